@@ -1,0 +1,46 @@
+# cwbc: set up a local virtual environment, run the demo, run the tests.
+# Every target is idempotent: a second `make setup` does nothing unless
+# pyproject.toml or this Makefile changed.
+
+PYTHON ?= python3
+VENV   ?= .venv
+TORCH_SPEC ?= torch==2.13.0
+L4CASADI_SPEC ?= l4casadi==2.0.0
+export CMAKE_POLICY_VERSION_MINIMUM = 3.5
+
+BIN   := $(VENV)/bin
+STAMP := $(VENV)/.cwbc-setup-stamp
+DEMO_OUT ?= results/demo
+
+.PHONY: setup demo test test-slow test-all bench clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml Makefile
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --upgrade pip
+	$(BIN)/python -m pip install "$(TORCH_SPEC)"
+	$(BIN)/python -m pip install setuptools wheel scikit-build cmake ninja
+	$(BIN)/python -m pip install -e ".[dev]"
+	$(BIN)/python -c "import l4casadi" 2>/dev/null || \
+		$(BIN)/python -m pip install --no-build-isolation "$(L4CASADI_SPEC)"
+	$(BIN)/python -c "import cwbc, casadi, torch, torchdiffeq, l4casadi; print('cwbc setup ok: torch', torch.__version__, 'casadi', casadi.__version__)"
+	touch $(STAMP)
+
+demo: setup
+	$(BIN)/cwbc demo --out $(DEMO_OUT)
+
+test: setup
+	$(BIN)/python -m pytest -q
+
+test-slow: setup
+	$(BIN)/python -m pytest -q -m slow
+
+test-all: setup
+	$(BIN)/python -m pytest -q -m "slow or not slow"
+
+bench: setup
+	$(BIN)/python benchmarks/bench_model.py
+
+clean:
+	rm -rf $(VENV) build .pytest_cache results
