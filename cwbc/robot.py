@@ -255,7 +255,7 @@ class RobotSpec:
             where = f"{name}[{', '.join(str(int(i)) for i in idx)}]"
             raise ValueError(
                 f"{where} ({self.q_labels()[j]}) = {q[tuple(idx)]:.6g} m is outside its limits "
-                f"[{self._q_min[j]:.6g}, {self._q_max[j]:.6g}] m ({int(bad.sum())} entries out of range)"
+                f"[{self._q_min[j]:.6g}, {self._q_max[j]:.6g}] m ({int(bad.sum())} of {q.size} entries out of range)"
             )
         return q
 
@@ -356,11 +356,23 @@ class RobotSpec:
         return cls.from_toml_string(text, source=str(path))
 
     def to_toml_string(self) -> str:
-        header = (
-            "# cwbc robot description. Units: metres.\n"
-            "# One [[segments]] table per segment, base first. Actuation per segment: [dL, c1, c2].\n"
-        )
-        return header + tomli_w.dumps(self.to_dict())
+        """The description as TOML text (loads back with :meth:`from_toml_string` to an equal spec)."""
+        lines = [
+            "# cwbc robot description. Units: metres.",
+            "# One [[segments]] table per segment, base first. Actuation per segment: [dL, c1, c2];",
+            "# l = l0 + dL, curvature uy = c1 / (l d), ux = -c2 / (l d).",
+            f"name = {tomli_w.dumps({'n': self.name})[4:].strip()}",
+        ]
+        for s in self.segments:
+            lines += [
+                "",
+                "[[segments]]",
+                f"l0 = {s.l0!r}",
+                f"d = {s.d!r}",
+                f"dl_limits = [{s.dl_limits[0]!r}, {s.dl_limits[1]!r}]",
+                f"c_limits = [{s.c_limits[0]!r}, {s.c_limits[1]!r}]",
+            ]
+        return "\n".join(lines) + "\n"
 
     def to_toml(self, path: str | os.PathLike[str]) -> None:
         """Write the description atomically (a temporary file renamed into place)."""

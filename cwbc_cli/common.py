@@ -1,0 +1,43 @@
+"""Option parsing shared by the commands."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from cwbc import RobotSpec
+
+
+def load_robot(path: str | None) -> RobotSpec:
+    """``--robot FILE`` -> RobotSpec (default: the paper's robot); errors become click errors."""
+    if path is None:
+        return RobotSpec.default()
+    try:
+        return RobotSpec.from_toml(Path(path))
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="--robot") from None
+
+
+def robot_option(f):
+    return click.option(
+        "--robot",
+        "robot_path",
+        type=click.Path(dir_okay=False),
+        default=None,
+        help="Robot description TOML (default: the paper's 3-segment robot, robots/default.toml).",
+    )(f)
+
+
+def parse_vector(text: str, n: int, name: str) -> list[float]:
+    """Parse ``"0,0.01,0"`` into n floats or raise a click error naming ``name``."""
+    parts = [p for p in text.replace(" ", ",").split(",") if p != ""]
+    try:
+        vals = [float(p) for p in parts]
+    except ValueError:
+        raise click.BadParameter(f"expected {n} comma-separated numbers (metres), got {text!r}", param_hint=name) from None
+    if len(vals) != n:
+        raise click.BadParameter(
+            f"expected {n} comma-separated numbers ([dL, c1, c2] per segment), got {len(vals)}", param_hint=name
+        )
+    return vals

@@ -1,0 +1,28 @@
+"""The ``cwbc`` command: a thin click group; every command parses options, builds a config
+and calls one library function."""
+
+from __future__ import annotations
+
+import click
+
+from .model_cmds import bench, demo, model
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(package_name="cwbc")
+def cli() -> None:
+    """cwbc -- continuum whole-body control.
+
+    Model, learn, simulate and control a tendon-driven continuum robot by its
+    whole shape.  Run `cwbc COMMAND --help` for the options and examples of
+    each command.
+    """
+
+
+cli.add_command(model)
+cli.add_command(bench)
+cli.add_command(demo)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    cli()
