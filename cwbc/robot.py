@@ -53,13 +53,13 @@ import tomli_w
 
 from .io import write_text_atomic
 
-__all__ = ["SegmentSpec", "RobotSpec", "TENDON_ANGLES", "as_actuation"]
+__all__ = ["SegmentSpec", "PlantParams", "RobotSpec", "TENDON_ANGLES", "as_actuation"]
 
 #: Angles of the three tendons of every segment about its local z axis (radians).
 TENDON_ANGLES = np.array([0.0, 2.0 * math.pi / 3.0, 4.0 * math.pi / 3.0])
 
 _SEGMENT_KEYS = {"l0", "d", "dl_limits", "c_limits"}
-_ROBOT_KEYS = {"name", "segments"}
+_ROBOT_KEYS = {"name", "segments", "plant"}
 
 
 def _finite_float(value: Any, field_name: str) -> float:
@@ -153,6 +153,88 @@ class SegmentSpec:
         }
 
 
+def _vec3(value: Any, field_name: str) -> tuple[float, float, float]:
+    if isinstance(value, (str, bytes)) or not isinstance(value, Sequence) or len(value) != 3:
+        raise ValueError(f"{field_name} must be a list of 3 numbers, got {value!r}")
+    return tuple(_finite_float(v, f"{field_name}[{i}]") for i, v in enumerate(value))  # type: ignore[return-value]
+
+
+@dataclass(frozen=True)
+class PlantParams:
+    """Mechanical properties of the robot body, used by the Cosserat "real robot" plant
+    (:mod:`cwbc.plant`); the kinematic model ignores them.  TOML table ``[plant]``.
+
+    The body is modelled as an elastic rod of circular cross-section (radius
+    ``rod_radius``) with Young's modulus ``youngs_modulus`` and shear modulus
+    ``shear_modulus`` (Pa), so ``EI = E pi r^4 / 4``, ``GJ = G pi r^4 / 2``,
+    ``EA = E pi r^2``, ``GA = G pi r^2``; its weight per unit length is
+    ``density * pi r^2 * |gravity|`` (the effective density of the whole body: backbone,
+    spacer disks, tendons).  ``gravity`` (m/s^2, world frame; the base is at the origin with z
+    up) and a constant external ``tip_force`` (N) and ``tip_moment`` (N m) load it.
+    ``tendon_coupling`` in [0, 1] scales how much the tendons of distal segments, routed
+    through proximal ones, compress and bend them (0 disables it, 1 is frictionless
+    straight routing with equal tensions).
+
+    The defaults describe a soft polymer body of 17 mm diameter whose sag under its own
+    weight moves the tip by a few millimetres when the robot is bent.
+    """
+
+    youngs_modulus: float = 8.0e6
+    shear_modulus: float = 2.76e6  # Poisson ratio about 0.45
+    rod_radius: float = 0.0085
+    density: float = 1100.0
+    gravity: tuple[float, float, float] = (0.0, 0.0, -9.81)
+    tip_force: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    tip_moment: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    tendon_coupling: float = 0.03
+
+    def __post_init__(self) -> None:
+        for name in ("youngs_modulus", "shear_modulus", "rod_radius", "density"):
+            v = _finite_float(getattr(self, name), name)
+            if v <= 0:
+                raise ValueError(f"plant.{name} must be > 0, got {v}")
+            object.__setattr__(self, name, v)
+        for name in ("gravity", "tip_force", "tip_moment"):
+            object.__setattr__(self, name, _vec3(getattr(self, name), f"plant.{name}"))
+        c = _finite_float(self.tendon_coupling, "plant.tendon_coupling")
+        if not 0.0 <= c <= 1.0:
+            raise ValueError(f"plant.tendon_coupling must be in [0, 1], got {c}")
+        object.__setattr__(self, "tendon_coupling", c)
+
+    @property
+    def area(self) -> float:
+        return math.pi * self.rod_radius**2
+
+    @property
+    def second_moment(self) -> float:
+        return math.pi * self.rod_radius**4 / 4.0
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "youngs_modulus": self.youngs_modulus,
+            "shear_modulus": self.shear_modulus,
+            "rod_radius": self.rod_radius,
+            "density": self.density,
+            "gravity": list(self.gravity),
+            "tip_force": list(self.tip_force),
+            "tip_moment": list(self.tip_moment),
+            "tendon_coupling": self.tendon_coupling,
+        }
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], where: str = "plant") -> "PlantParams":
+        if not isinstance(data, Mapping):
+            raise ValueError(f"{where} must be a table, got {data!r}")
+        keys = set(cls.__dataclass_fields__)
+        unknown = set(data) - keys
+        if unknown:
+            raise ValueError(f"{where}: unknown key(s) {sorted(unknown)}; accepted keys are {sorted(keys)}")
+        try:
+            return cls(**dict(data))
+        except (ValueError, TypeError) as exc:
+            raise ValueError(f"{where}: {exc}") from None
+
+
 @dataclass(frozen=True)
 class RobotSpec:
     """A multi-segment tendon-driven continuum robot (any number of segments).
@@ -163,6 +245,7 @@ class RobotSpec:
 
     segments: tuple[SegmentSpec, ...]
     name: str = "robot"
+    plant: PlantParams = field(default_factory=PlantParams)
     _q_min: np.ndarray = field(init=False, repr=False, compare=False)
     _q_max: np.ndarray = field(init=False, repr=False, compare=False)
 
@@ -175,6 +258,8 @@ class RobotSpec:
                 raise ValueError(f"segments[{i}] must be a SegmentSpec, got {type(s).__name__}")
         if not isinstance(self.name, str):
             raise ValueError(f"name must be a string, got {self.name!r}")
+        if not isinstance(self.plant, PlantParams):
+            raise ValueError(f"plant must be a PlantParams, got {type(self.plant).__name__}")
         object.__setattr__(self, "segments", segs)
         lo = np.array([[s.dl_limits[0], s.c_limits[0], s.c_limits[0]] for s in segs]).ravel()
         hi = np.array([[s.dl_limits[1], s.c_limits[1], s.c_limits[1]] for s in segs]).ravel()
@@ -313,7 +398,7 @@ class RobotSpec:
 
     # ---------------------------------------------------------------- TOML I/O
     def to_dict(self) -> dict[str, Any]:
-        return {"name": self.name, "segments": [s.to_dict() for s in self.segments]}
+        return {"name": self.name, "segments": [s.to_dict() for s in self.segments], "plant": self.plant.to_dict()}
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], source: str = "robot description") -> "RobotSpec":
@@ -333,7 +418,8 @@ class RobotSpec:
         name = data.get("name", "robot")
         if not isinstance(name, str):
             raise ValueError(f"{source}: name must be a string, got {name!r}")
-        return cls(segments=segs, name=name)
+        plant = PlantParams.from_dict(data.get("plant", {}), where=f"{source}: [plant]")
+        return cls(segments=segs, name=name, plant=plant)
 
     @classmethod
     def from_toml_string(cls, text: str, source: str = "<string>") -> "RobotSpec":
@@ -372,6 +458,20 @@ class RobotSpec:
                 f"dl_limits = [{s.dl_limits[0]!r}, {s.dl_limits[1]!r}]",
                 f"c_limits = [{s.c_limits[0]!r}, {s.c_limits[1]!r}]",
             ]
+        p = self.plant
+        lines += [
+            "",
+            "# Mechanical properties for the Cosserat plant (SI units: Pa, m, kg/m^3, m/s^2, N, N m).",
+            "[plant]",
+            f"youngs_modulus = {p.youngs_modulus!r}",
+            f"shear_modulus = {p.shear_modulus!r}",
+            f"rod_radius = {p.rod_radius!r}",
+            f"density = {p.density!r}",
+            f"gravity = [{', '.join(repr(v) for v in p.gravity)}]",
+            f"tip_force = [{', '.join(repr(v) for v in p.tip_force)}]",
+            f"tip_moment = [{', '.join(repr(v) for v in p.tip_moment)}]",
+            f"tendon_coupling = {p.tendon_coupling!r}",
+        ]
         return "\n".join(lines) + "\n"
 
     def to_toml(self, path: str | os.PathLike[str]) -> None:

@@ -1,0 +1,269 @@
+"""A static Cosserat-rod model of the robot: the simulated "real robot".
+
+The kinematic model (:mod:`cwbc.model`) is exact only for an ideal, weightless robot.  This
+plant adds the physics that make a real one differ, and is what the learned residual is
+trained to reproduce.
+
+Model (Rucker & Webster style static Cosserat rod, world-frame internal force ``n`` and
+moment ``m``, reference arc length ``s`` over the commanded segment lengths
+``l_i = l0_i + dL_i``):
+
+    p' = R v,      R' = R [u]x,
+    n' = -f,       m' = -p' x n,
+    u  = u*(s) + K_bt^-1 R^T m,     v = v*(s) + K_se^-1 R^T n,
+
+with ``K_bt = diag(EI, EI, GJ)``, ``K_se = diag(GA, GA, EA)`` from :class:`~cwbc.robot.PlantParams`,
+distributed weight ``f = rho A g`` and boundary conditions ``p(0) = 0, R(0) = I`` at the base
+and ``n(L) = F_tip, m(L) = M_tip`` at the tip.  Because ``f`` is constant, ``n`` is known in
+closed form, ``n(s) = F_tip + f (L - s)``, and the boundary-value problem reduces to three
+unknowns, the base moment ``m(0)``.  It is solved by shooting: CasADi's Newton
+``rootfinder`` over a fixed-step RK4 integration of the rod ODE (exact Jacobians), warm-started
+from the previous solution.
+
+The actuation enters as the intrinsic strains ``u*``, ``v*``:
+
+* own tendons: ``u*_i = (-c2_i / (l_i d_i), c1_i / (l_i d_i), 0)`` and ``v* = e3`` over the
+  commanded length ``l_i`` -- exactly the kinematic model, so with zero weight, zero load
+  and zero coupling the plant reproduces :func:`cwbc.backbone`;
+* tendon coupling (coefficient ``gamma = tendon_coupling``): a tendon of a distal segment
+  ``k`` carries the tension that holds its segment's bending moment ``EI_k u_k`` at offset
+  ``d_k``; routed straight through a proximal segment ``i < k`` it applies the same moment
+  there (extra intrinsic curvature ``EI_k / EI_i u_k``) and compresses it by its total tension
+  ``|EI_k u_k| / d_k`` (axial strain ``-T / EA_i``).  Friction, routing and pretension make the
+  real effect a fraction of that: ``u*_i += gamma sum_{k>i} (EI_k/EI_i) u_k``,
+  ``v*_z,i = 1 - gamma sum_{k>i} |EI_k u_k| / (d_k EA_i)``.
+
+Shapes: ``q (nq,)``; backbone ``(m, 3)`` with the points of DESIGN.md (``pps`` per segment at
+``s = l j / pps``, base excluded, last point the tip).
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from ..model.kinematics import check_points_per_segment
+from ..robot import RobotSpec
+
+__all__ = ["CosseratPlant", "CosseratSolver", "build_solver"]
+
+
+@dataclass(frozen=True)
+class CosseratSolver:
+    """The compiled shooting problem of one robot at one sampling.
+
+    rootfinder : casadi.Function ``(m0 (3,), P) -> (m0* (3,), points (3m,), m_tip_residual (3,))``
+        where ``P = [q (nq), gravity (3), tip_force (3), tip_moment (3)]``.
+    shoot : casadi.Function ``(m0, P) -> (residual (3,), points (3m,))`` (no solve).
+    """
+
+    rootfinder: ca.Function
+    shoot: ca.Function
+    nq: int
+    m: int
+    steps_per_point: int
+
+
+def _hat(u: Any) -> Any:
+    return ca.vertcat(
+        ca.horzcat(0, -u[2], u[1]),
+        ca.horzcat(u[2], 0, -u[0]),
+        ca.horzcat(-u[1], u[0], 0),
+    )
+
+
+@functools.lru_cache(maxsize=16)
+def build_solver(spec: RobotSpec, points_per_segment: int = 10, steps_per_point: int = 2) -> CosseratSolver:
+    """Build the CasADi shooting function and its Newton rootfinder (cached per robot/sampling).
+
+    ``steps_per_point`` RK4 steps between consecutive backbone points (step ``l / (pps * steps)``).
+    """
+    pps = check_points_per_segment(points_per_segment)
+    steps = check_points_per_segment(steps_per_point)
+    pl = spec.plant
+    E, G, r, rho = pl.youngs_modulus, pl.shear_modulus, pl.rod_radius, pl.density
+    A = np.pi * r**2
+    I = np.pi * r**4 / 4.0
+    EI, GJ, EA, GA = E * I, G * 2.0 * I, E * A, G * A
+    Kbt_inv = ca.DM(np.diag([1.0 / EI, 1.0 / EI, 1.0 / GJ]))
+    Kse_inv = ca.DM(np.diag([1.0 / GA, 1.0 / GA, 1.0 / EA]))
+    gamma = pl.tendon_coupling
+    nseg = spec.n_segments
+
+    q = ca.SX.sym("q", spec.nq)
+    g = ca.SX.sym("g", 3)
+    F_tip = ca.SX.sym("F_tip", 3)
+    M_tip = ca.SX.sym("M_tip", 3)
+    m0 = ca.SX.sym("m0", 3)
+    P = ca.vertcat(q, g, F_tip, M_tip)
+
+    lengths = [spec.segments[i].l0 + q[3 * i] for i in range(nseg)]
+    u_kin = [
+        ca.vertcat(-q[3 * i + 2] / (lengths[i] * spec.segments[i].d), q[3 * i + 1] / (lengths[i] * spec.segments[i].d), 0)
+        for i in range(nseg)
+    ]
+    # tendon coupling: distal tendons bend and compress proximal segments (same EI for all segments)
+    u_star, vz_star = [], []
+    for i in range(nseg):
+        extra_u = ca.SX.zeros(3, 1)
+        compress = 0
+        for k in range(i + 1, nseg):
+            extra_u += u_kin[k]
+            compress += EI * ca.sqrt(u_kin[k][0] ** 2 + u_kin[k][1] ** 2 + 1e-300) / spec.segments[k].d
+        u_star.append(u_kin[i] + gamma * extra_u)
+        vz_star.append(1 - gamma * compress / EA)
+    L_total = sum(lengths)
+    f = rho * A * g  # weight per unit reference length (world frame)
+
+    def rhs(s_glob, p, R, m, i):
+        n = F_tip + f * (L_total - s_glob)
+        u = u_star[i] + Kbt_inv @ (R.T @ m)
+        v = ca.vertcat(0, 0, vz_star[i]) + Kse_inv @ (R.T @ n)
+        dp = R @ v
+        dR = R @ _hat(u)
+        dm = -ca.cross(dp, n)
+        return dp, dR, dm
+
+    p = ca.SX.zeros(3, 1)
+    R = ca.SX.eye(3)
+    m = m0
+    s_glob = 0
+    pts = []
+    for i in range(nseg):
+        h = lengths[i] / (pps * steps)
+        for _j in range(pps):
+            for _k in range(steps):
+                k1 = rhs(s_glob, p, R, m, i)
+                k2 = rhs(s_glob + h / 2, p + h / 2 * k1[0], R + h / 2 * k1[1], m + h / 2 * k1[2], i)
+                k3 = rhs(s_glob + h / 2, p + h / 2 * k2[0], R + h / 2 * k2[1], m + h / 2 * k2[2], i)
+                k4 = rhs(s_glob + h, p + h * k3[0], R + h * k3[1], m + h * k3[2], i)
+                p = p + h / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
+                R = R + h / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
+                m = m + h / 6 * (k1[2] + 2 * k2[2] + 2 * k3[2] + k4[2])
+                s_glob = s_glob + h
+            pts.append(p)
+    points = ca.vertcat(*pts)  # point by point
+    # residual scaled by 1/EI/L so that its magnitude is a curvature-like quantity (1/m)
+    residual = (m - M_tip) / EI
+    shoot = ca.Function("cosserat_shoot", [m0, P], [residual, points], ["m0", "P"], ["residual", "points"])
+    rf = ca.rootfinder(
+        "cosserat_equilibrium",
+        "fast_newton",
+        shoot,
+        {"abstol": 1e-12, "abstolStep": 1e-14, "max_iter": 30, "error_on_fail": False},
+    )
+    return CosseratSolver(rootfinder=rf, shoot=shoot, nq=spec.nq, m=nseg * pps, steps_per_point=steps)
+
+
+class CosseratPlant:
+    """The Cosserat rod as a plant for the closed-loop runner (static: it settles at every step).
+
+    Parameters
+    ----------
+    spec : RobotSpec
+        Geometry, limits and ``spec.plant`` (material, gravity, load, coupling).
+    points_per_segment : int
+        Default backbone sampling.
+    steps_per_point : int
+        RK4 steps between backbone points.
+
+    ``reset(q0)``, ``apply(q_cmd, dt) -> q_actual`` (the plant follows the command exactly;
+    wrap it in :class:`~cwbc.plant.ActuatorLag` for actuator dynamics), ``backbone(pps=None)``.
+    ``equilibrium(q)`` solves for any batch ``q (..., nq) -> (..., m, 3)``; ``set_load`` changes
+    the tip load and gravity at run time.
+    """
+
+    def __init__(self, spec: RobotSpec, points_per_segment: int = 10, steps_per_point: int = 2) -> None:
+        self.spec = spec
+        self.points_per_segment = check_points_per_segment(points_per_segment)
+        self.steps_per_point = check_points_per_segment(steps_per_point)
+        self._load = np.concatenate([spec.plant.gravity, spec.plant.tip_force, spec.plant.tip_moment])
+        self._m0: dict[int, np.ndarray] = {}
+        self.q = spec.zero()
+        self._points: dict[int, np.ndarray] = {}
+        self.last_residual = 0.0
+
+    # -------------------------------------------------------------- configuration
+    def set_load(self, gravity: Any = None, tip_force: Any = None, tip_moment: Any = None) -> None:
+        """Change gravity (m/s^2), tip force (N) or tip moment (N m), world frame; None keeps."""
+        for k, v in enumerate((gravity, tip_force, tip_moment)):
+            if v is None:
+                continue
+            arr = np.asarray(v, dtype=float)
+            name = ("gravity", "tip_force", "tip_moment")[k]
+            if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+                raise ValueError(f"{name} must be 3 finite numbers, got {v!r}")
+            self._load[3 * k : 3 * k + 3] = arr
+        self._points.clear()
+
+    def _solver(self, pps: int) -> CosseratSolver:
+        return build_solver(self.spec, pps, self.steps_per_point)
+
+    # -------------------------------------------------------------------- solving
+    def _solve_one(self, q: np.ndarray, pps: int) -> np.ndarray:
+        solver = self._solver(pps)
+        P = np.concatenate([q, self._load])
+        guess = self._m0.get(pps, np.zeros(3))
+        m0, pts, res = self._run(solver, guess, P)
+        if not self._ok(res):
+            m0, pts, res = self._run(solver, np.zeros(3), P)  # cold start
+        if not self._ok(res):
+            # load continuation: ramp gravity and tip load up from zero, each step warm-started
+            m0 = np.zeros(3)
+            for frac in np.linspace(0.1, 1.0, 10):
+                Pk = np.concatenate([q, frac * self._load])
+                m0, pts, res = self._run(solver, m0, Pk)
+                if not self._ok(res):
+                    break
+        err = float(np.abs(res).max())
+        if not self._ok(res):
+            raise RuntimeError(
+                f"Cosserat equilibrium did not converge for q = {np.array2string(q, precision=5)} "
+                f"(tip moment residual {err:.3g} 1/m) from a warm start, a cold start or load continuation; "
+                "the rod is too soft for its load (check [plant] youngs_modulus, density, tip_force)"
+            )
+        self._m0[pps] = m0
+        self.last_residual = err
+        return pts.reshape(-1, 3)
+
+    @staticmethod
+    def _ok(res: np.ndarray) -> bool:
+        return bool(np.all(np.isfinite(res)) and np.abs(res).max() <= 1e-8)
+
+    @staticmethod
+    def _run(solver: CosseratSolver, guess: np.ndarray, P: np.ndarray):
+        m0, pts = solver.rootfinder(guess, P)
+        m0 = np.asarray(m0).ravel()
+        res = np.asarray(solver.shoot(m0, P)[0]).ravel()
+        return m0, np.asarray(pts).ravel(), res
+
+    def equilibrium(self, q: Any, points_per_segment: int | None = None) -> np.ndarray:
+        """Backbone at static equilibrium for ``q (..., nq)`` -> ``(..., m, 3)`` (warm-started
+        sample to sample)."""
+        pps = self.points_per_segment if points_per_segment is None else check_points_per_segment(points_per_segment)
+        q = self.spec.validate_q(q)
+        flat = q.reshape(-1, self.spec.nq)
+        out = np.empty((flat.shape[0], self.spec.n_segments * pps, 3))
+        for i, qi in enumerate(flat):
+            out[i] = self._solve_one(qi, pps)
+        return out.reshape(q.shape[:-1] + out.shape[1:])
+
+    # ------------------------------------------------------------- plant protocol
+    def reset(self, q0: Any) -> None:
+        self.q = self.spec.check(q0, "q0").astype(float).copy()
+        self._points.clear()
+
+    def apply(self, q_cmd: Any, dt: float) -> np.ndarray:
+        self.q = self.spec.check(q_cmd, "q_cmd").astype(float).copy()
+        self._points.clear()
+        return self.q.copy()
+
+    def backbone(self, points_per_segment: int | None = None) -> np.ndarray:
+        pps = self.points_per_segment if points_per_segment is None else check_points_per_segment(points_per_segment)
+        if pps not in self._points:
+            self._points[pps] = self._solve_one(self.q, pps)
+        return self._points[pps].copy()
