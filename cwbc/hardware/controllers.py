@@ -1,0 +1,81 @@
+"""Controllers for the hardware loop, built by name (imports of cwbc.control are lazy).
+
+Any object with ``step(q (nq,), tip_ref (T, 3), shape_ref=None, obstacles=None) -> (nq,)``
+works; ``reset()`` is called before a run when it exists and ``config.horizon`` (if present)
+sets how many reference points T the loop passes.
+
+Names: ``mppi`` (the whole-body MPPI of :mod:`cwbc.control`, its period set to the loop's),
+``hold`` (returns the measured actuation: nothing moves -- for link checks), and
+``python:MODULE:FACTORY`` (``FACTORY(spec, dt)`` returns a controller; for your own code).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+from typing import Any
+
+import numpy as np
+
+from ..robot import RobotSpec
+
+__all__ = ["CONTROLLERS", "make_controller", "HoldController", "controller_horizon"]
+
+CONTROLLERS = ("mppi", "hold", "python:MODULE:FACTORY")
+
+
+class HoldController:
+    """Returns the measured actuation unchanged (the robot holds still)."""
+
+    horizon = 1
+
+    def step(self, q, tip_ref, shape_ref=None, obstacles=None):
+        return np.array(q, dtype=float)
+
+
+def controller_horizon(ctrl: Any, default: int = 10) -> int:
+    """How many reference points the controller wants: ``config.horizon``, ``horizon``, or ``default``."""
+    for obj in (getattr(ctrl, "config", None), ctrl):
+        h = getattr(obj, "horizon", None)
+        if isinstance(h, (int, np.integer)) and h >= 1:
+            return int(h)
+    return default
+
+
+def make_controller(name: str, spec: RobotSpec, dt: float, options: dict[str, Any] | None = None) -> Any:
+    """Build a controller by name (see the module docstring).  ``options`` override fields of
+    the controller's config dataclass (``mppi``: e.g. ``{"n_samples": 1000, "horizon": 10}``;
+    names are checked against the dataclass and a wrong one is a ``ValueError``)."""
+    options = dict(options or {})
+    if name == "hold":
+        if options:
+            raise ValueError(f"controller 'hold' takes no options, got {sorted(options)}")
+        return HoldController()
+    if name == "mppi":
+        try:
+            from ..control import MPPI, MPPIConfig  # type: ignore[attr-defined]
+        except ImportError as exc:
+            raise ValueError(f"controller 'mppi' needs cwbc.control.MPPI, which cannot be imported: {exc}") from None
+        fields = {f.name for f in dataclasses.fields(MPPIConfig)}
+        unknown = set(options) - fields
+        if unknown:
+            raise ValueError(f"unknown MPPI option(s) {sorted(unknown)}; MPPIConfig accepts {sorted(fields)}")
+        if "dt" in fields and "dt" not in options:
+            options["dt"] = float(dt)
+        return MPPI(spec, config=MPPIConfig(**options))
+    if name.startswith("python:"):
+        parts = name.split(":")
+        if len(parts) != 3 or not parts[1] or not parts[2]:
+            raise ValueError(f"controller must look like python:MODULE:FACTORY, got {name!r}")
+        try:
+            mod = importlib.import_module(parts[1])
+        except ImportError as exc:
+            raise ValueError(f"cannot import module {parts[1]!r} for the controller: {exc}") from None
+        factory = getattr(mod, parts[2], None)
+        if factory is None or not callable(factory):
+            raise ValueError(f"module {parts[1]!r} has no callable {parts[2]!r}")
+        ctrl = factory(spec, dt, **options)
+        if not callable(getattr(ctrl, "step", None)):
+            raise ValueError(f"{name} returned {type(ctrl).__name__}, which has no step() method")
+        return ctrl
+    raise ValueError(f"controller must be one of {CONTROLLERS}, got {name!r}")

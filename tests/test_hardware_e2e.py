@@ -1,0 +1,164 @@
+"""End to end through the command line: `cwbc emulate-robot` on a pty, `cwbc run-robot` with the
+MPPI controller tracking a circle, `cwbc replay`; the tip error against the simulation of the
+same controller on the same reference; exit codes of the fault paths; Ctrl-C."""
+
+from __future__ import annotations
+
+import json
+import os
+import select
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cwbc import RobotSpec
+
+ROOT = Path(__file__).resolve().parents[1]
+CWBC = [sys.executable, "-m", "cwbc_cli.main"]
+ENV = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+
+
+def have_mppi() -> bool:
+    try:
+        from cwbc.control import MPPI, MPPIConfig  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+class Emulator:
+    """`cwbc emulate-robot` in a subprocess; .port is read from its first stdout line."""
+
+    def __init__(self, *args, duration=40):
+        self.proc = subprocess.Popen(CWBC + ["emulate-robot", "--duration", str(duration), *args], stdout=subprocess.PIPE,
+                                     stderr=subprocess.PIPE, cwd=ROOT, env=ENV)
+        ready, _, _ = select.select([self.proc.stdout], [], [], 20)
+        assert ready, "emulator printed no PORT line within 20 s"
+        line = self.proc.stdout.readline().decode().strip()
+        assert line.startswith("PORT "), line
+        self.port = line.split(" ", 1)[1]
+
+    def close(self):
+        self.proc.send_signal(signal.SIGINT)
+        try:
+            self.proc.wait(5)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(5)
+
+
+def run_robot(port, *args, timeout=90):
+    return subprocess.run(CWBC + ["run-robot", "--port", port, "--json", *args], capture_output=True, text=True,
+                          cwd=ROOT, env=ENV, timeout=timeout)
+
+
+@pytest.mark.skipif(not have_mppi(), reason="cwbc.control.MPPI not available yet")
+def test_mppi_tracks_a_circle_through_the_emulator_like_in_simulation(tmp_path):
+    from cwbc.control import MPPI, MPPIConfig
+    from cwbc.hardware.runner import make_run_reference
+    from cwbc.sim.runner import SimConfig, run_trial
+    from cwbc.sim.scenarios import TrialSetup
+
+    duration, rate = 4.0, 100.0
+    emu = Emulator("--link", "pty", "--lag-ms", "0")
+    try:
+        log = tmp_path / "run.jsonl"
+        res = run_robot(emu.port, "--scenario", "circle", "--seed", "0", "--duration", str(duration), "--rate", str(rate),
+                        "--log", str(log), "--max-rate", "0.05", "--stale-ms", "500")  # shared machine, see driver tests
+    finally:
+        emu.close()
+    assert res.returncode == 0, res.stderr
+    hw = json.loads(res.stdout)
+    assert hw["stop_reason"] == "COMPLETED"
+    # MPPI at the paper's K = 1000, T = 10; 10 % slack for a loaded CI machine (the benchmark
+    # benchmarks/bench_hardware.py reports the real number)
+    assert hw["loop_rate_hz"] >= 0.9 * rate
+    assert hw["link"]["rx_bad"] == 0
+
+    spec = RobotSpec.default()
+    ref = make_run_reference("circle", seed=0, duration=duration)
+    ctrl = MPPI(spec, config=MPPIConfig(dt=1 / rate))
+    sim = run_trial(spec, TrialSetup(scenario="circle", reference=ref, q0=np.zeros(spec.nq), duration=duration), ctrl,
+                    config=SimConfig(dt=1 / rate, check_reachability=False)).metrics
+    sim_ss_mm = sim["tip_ss_mean_m"] * 1e3
+    # steady state: the same controller through the wire tracks like the simulation (the
+    # emulator adds up to one telemetry period of measurement delay, 5 ms ~ 0.16 mm here)
+    assert hw["tip_ss_mean_mm"] <= 2 * sim_ss_mm + 0.2, (hw["tip_ss_mean_mm"], sim_ss_mm)
+    # no gross excursion (a late cycle on a loaded machine costs a fraction of a millimetre)
+    assert hw["tip_ss_max_mm"] <= 3.0
+
+    out = tmp_path / "figs"
+    rep = subprocess.run(CWBC + ["replay", str(log), "--out", str(out), "--json"], capture_output=True, text=True,
+                         cwd=ROOT, env=ENV, timeout=60)
+    assert rep.returncode == 0, rep.stderr
+    stats = json.loads(rep.stdout)
+    assert stats["sets_outside_limits"] == 0 and stats["complete"]
+    assert stats["max_set_step_m"] <= 0.05 / rate + 1e-12
+    assert stats["tip_ss_mean_mm"] == pytest.approx(hw["tip_ss_mean_mm"])
+    assert all(Path(f).exists() for f in stats["figures"]) and len(stats["figures"]) == 4
+
+
+@pytest.mark.parametrize(
+    "emu_args, code, words",
+    [
+        (["--n-actuators", "6"], 3, "6 actuators"),
+        (["--freeze-after", "0.8"], 4, "stale"),
+        (["--fault-after", "0.8"], 6, "FAULT INJECTED"),
+    ],
+    ids=["wrong-actuator-count", "telemetry-stops", "fault"],
+)
+def test_fault_exit_codes_through_the_cli(tmp_path, emu_args, code, words):
+    emu = Emulator("--link", "socket://127.0.0.1:0", *emu_args)
+    try:
+        res = run_robot(emu.port, "--controller", "python:tests.test_hardware_driver:make_dls", "--duration", "5",
+                        "--log", str(tmp_path / "r.jsonl"), timeout=60)
+    finally:
+        emu.close()
+    assert res.returncode == code, res.stderr
+    assert words in res.stderr and "STOP sent" in res.stderr
+    assert (tmp_path / "r.jsonl.summary.json").exists()
+
+
+def test_ctrl_c_stops_the_robot_and_exits_130(tmp_path):
+    emu = Emulator("--link", "pty")
+    log = tmp_path / "r.jsonl"
+    try:
+        proc = subprocess.Popen(CWBC + ["run-robot", "--port", emu.port, "--controller", "hold", "--duration", "30",
+                                        "--log", str(log)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT, env=ENV)
+        end = time.monotonic() + 20
+        while time.monotonic() < end and not (log.exists() and '"event":"start"' in log.read_text()):
+            time.sleep(0.05)
+        time.sleep(0.3)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=20)
+    finally:
+        emu.close()
+    assert proc.returncode == 130, err
+    recs = [json.loads(x) for x in log.read_text().splitlines()]
+    assert any(r.get("tx", "").startswith("STOP") for r in recs)
+    assert [r["reason"] for r in recs if r.get("event") == "stop"] == ["INTERRUPTED"]
+    assert b"interrupted" in err
+
+
+def test_csv_reference_and_usage_errors(tmp_path):
+    csv = tmp_path / "ref.csv"
+    t = np.linspace(0, 1.0, 21)
+    csv.write_text("t,x,y,z\n" + "".join(f"{a},{0.01 * a},0.0,{0.149 - 0.005 * a}\n" for a in t))
+    emu = Emulator("--link", "socket://127.0.0.1:0")
+    try:
+        res = run_robot(emu.port, "--reference", str(csv), "--controller", "python:tests.test_hardware_driver:make_dls",
+                        "--log", str(tmp_path / "r.jsonl"), "--stale-ms", "500", timeout=60)
+        assert res.returncode == 0, res.stderr
+        s = json.loads(res.stdout)
+        assert s["cycles"] >= 80 and s["tip_mean_mm"] < 1.0
+        bad = run_robot(emu.port, "--controller", "no-such-controller", timeout=60)
+        assert bad.returncode == 2 and "controller must be one of" in bad.stderr
+        both = run_robot(emu.port, "--reference", str(csv), "--scenario", "circle", timeout=60)
+        assert both.returncode == 2
+    finally:
+        emu.close()
