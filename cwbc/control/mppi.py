@@ -1,0 +1,623 @@
+"""Numpy-vectorized Model Predictive Path Integral (MPPI) whole-body controller.
+
+Shapes: K samples, T horizon, nq actuation size, m backbone points.
+
+Each :meth:`MPPI.step`:
+
+1. validates the current actuation ``q (nq,)`` and the references;
+2. re-estimates the backbone ``x0 (m, 3)`` and its Jacobian ``J (3m, nq)`` at ``q`` by
+   batch central differences (one batch of 1 + 2 nq backbones; identical to
+   ``cwbc.jacobian(..., method="central")``);
+3. shifts the previous plan one step (warm start), clamps it into the bounds of this step
+   (actuation bounds intersected with the trust region, ``max_step``);
+4. solves the linearized objective (an exact quadratic in the sequence under the first-order
+   model, :class:`cwbc.control.costs.LinearizedCost`) for its box-constrained minimum, the
+   *guide* (``lq_guide``, see below);
+5. samples K sequences: ``(1 - lq_guide) K`` around the shifted plan with time-correlated
+   noise, ``lq_guide K`` around the guide with small constant offsets; every sequence is
+   clamped into the bounds and the perturbation is what remains after the clamp;
+6. evaluates them through the paper's first-order model ``x_t = x0 + J (q_t - q0)``
+   (``rollout="linear"``, the quadratic form: no (K, T, 3m) array is formed) or through the
+   full batch kinematics on all K T configurations (``rollout="nonlinear"``), plus the
+   obstacle barrier on the predicted backbones when obstacles are given;
+7. weights the samples with ``exp(-(S - min S) / lambda)`` and takes the weighted mean of
+   the (clamped) sequences as the new plan; returns its first entry.
+
+**Sampled variable and noise.**  The controller samples the *absolute actuation sequence*
+(the plan of set-points) around the warm start.  With the quasi-static kinematic model the
+actuation *is* the state, so a perturbed set-point is directly a perturbed shape, and the
+clamp into the actuation box is exact (no integration of increments that could leave the
+box).  The noise is time-correlated: independent N(0, sigma^2) values at ``noise_knots``
+knots over the horizon, linearly interpolated in between and renormalized so every step has
+standard deviation sigma.  With 2 knots a candidate has 18 random numbers instead of T nq =
+90: the samples cover the space more densely and drawing them (the dominant cost of a step)
+is 5x cheaper.  Default sigma = 3e-4 m in every entry: 1 mm of base cable moves the tip about
+13 mm, so sigma is a ~4 mm tip perturbation, the order of the tip motion per control step on
+the paper's references.  The paper's covariance 5e-5 I (sigma = 7.1 mm, half the +-15 mm cable
+range) explores the whole workspace and cannot resolve a millimetre: with it, plain MPPI on
+the circle reference never leaves the straight pose (every perturbed sample is worse than the
+nominal one).
+
+**The guide.**  Plain MPPI (``lq_guide = 0``, the paper's algorithm) tracks the circle
+reference with a steady-state error of 2-5 mm (best setting found: 3 knots, 2.5 mm): with
+K = 1000 samples in 18-90 dimensions the weighted mean improves the plan only partly each
+step and the moving reference keeps ahead of it.  Under the first-order model the
+obstacle-free objective is an exact quadratic in the sequence, so its box-constrained
+minimum costs one 90 x 90 Cholesky solve plus a few active-set corrections (~0.1 ms).
+Three quarters of the samples (``lq_guide = 0.75``) are drawn around that minimum, the rest
+around the shifted plan; the importance weights then choose between
+"continue the previous plan" and "the model optimum", and obstacles (absent from the guide)
+are still handled by the sampling: when the guide's neighbourhood violates the clearance the
+barrier gives it zero weight.  Measured on the circle (r = 0.04 m, period 4 s, dt = 0.05 s,
+5 seeds): steady-state mean error 0.16 mm with the guide vs 5.3 mm without (same noise).
+The split was chosen on tracking and on a moving-obstacle circle: 0.5, 0.75 and 0.9 track the
+free circle equally well; with two moving spheres 0.75 tracked best (steady-state 1.5-1.9 mm
+vs 1.6-5.5 mm at 0.5 and 1.9-2.9 mm at 0.9, clearance 0.0198-0.0200 m for all) and the
+step is cheaper the more samples sit around the guide (their costs need no arrays).
+
+**Trust region.**  The Jacobian is taken at the current actuation only; ``max_step`` bounds
+how far step t of a sequence may move from it (``(t + 1) max_step`` per entry, default 2 mm),
+so the linear prediction stays accurate.  Without it the first step from the straight pose
+toward the circle (45 mm away) jumps several millimetres of cable and lands 17 mm from its
+prediction; with it, reaching past a sphere keeps the predicted and the real clearance within
+about 0.1 mm (the barrier holds 0.0199-0.0201 m for a 0.02 m clearance).  Give the barrier a
+margin of that size (``clearance = 0.021`` for a hard 0.02 m) where the clearance is a
+requirement.
+
+**Control-cost term.**  ``control_cost = gamma`` adds the MPPI term
+``gamma lambda (u - q)^T Sigma^-1 eps`` with the passive action "hold the current actuation";
+measured on the circle (plain MPPI, 3 knots) it makes tracking worse (steady-state 6.7 mm vs
+2.5 mm), so it is off by default.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import numpy as np
+
+from ..model.jacobian import DEFAULT_EPS
+from ..model.kinematics import backbone, check_points_per_segment
+from ..robot import RobotSpec
+from .costs import (
+    CostWeights,
+    LinearizedCost,
+    horizon_cost,
+    tip_nullspace_projector,
+    validate_shape_ref,
+    validate_tip_ref,
+)
+from .obstacles import ObstacleSet, as_obstacle_set
+
+__all__ = ["MPPIConfig", "MPPI", "StepInfo", "ROLLOUTS"]
+
+ROLLOUTS = ("linear", "nonlinear")
+
+
+def _pos_int(value: Any, name: str, lo: int = 1) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise ValueError(f"{name} must be an integer >= {lo}, got {value!r}")
+    if value < lo:
+        raise ValueError(f"{name} must be an integer >= {lo}, got {value}")
+    return int(value)
+
+
+def _pos_float(value: Any, name: str, allow_zero: bool = False) -> float:
+    if isinstance(value, bool):
+        raise ValueError(f"{name} must be a number, got {value!r}")
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number, got {value!r}") from None
+    if not math.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
+        raise ValueError(f"{name} must be a finite number {'>=' if allow_zero else '>'} 0, got {value!r}")
+    return v
+
+
+@dataclass(frozen=True)
+class MPPIConfig:
+    """Settings of :class:`MPPI` (validated at construction).
+
+    Parameters
+    ----------
+    samples : int
+        K, number of sampled sequences (paper: 1000).
+    horizon : int
+        T, steps in a sequence (paper: 10).
+    temperature : float
+        lambda of the importance weights ``exp(-(S - min S) / lambda)`` (paper: 0.001).
+    noise_sigma : float or sequence
+        Standard deviation of the actuation perturbation per step, metres: one number for every
+        entry, three numbers for the ``[dL, c1, c2]`` of every segment, or nq numbers.
+        Default 3e-4 m (see the module docstring; the paper's covariance 5e-5 I is sigma =
+        7.1e-3 m and does not track on this robot).
+    noise_knots : int
+        Independent noise values per sequence, spread over the horizon and linearly
+        interpolated (1 = one offset for the whole sequence, ``horizon`` = white noise).
+    dt : float
+        Control period, s (default 0.05).  The quasi-static model has no time constant, so the
+        controller itself does not use dt: it documents the rate the references must be sampled
+        at (``tip_ref[t]`` is the target at ``(t + 1) dt`` from now), for the runner and the
+        hardware loop.
+    seed : int
+        Seed of the controller's own ``numpy.random.Generator``.
+    rollout : "linear" | "nonlinear"
+        First-order Jacobian model (fast) or full batch kinematics on all K T samples.
+    points_per_segment : int
+        Backbone points per segment used by the cost (m = n_segments * points_per_segment).
+    include_nominal : bool
+        Evaluate the unperturbed warm-start plan as one of the K samples (it can then only be
+        replaced by a better one).
+    control_cost : float
+        gamma in [0, 1] of the MPPI control-cost term ``gamma lambda sum_t (u_t - q)^T
+        Sigma^-1 eps_t``, with the passive action "hold the current actuation q" (0 disables).
+    lq_guide : float
+        Fraction in [0, 1] of the samples centred on the minimizer of the linearized
+        (quadratic) objective, clamped into the bounds, instead of on the shifted plan.  The
+        linear model makes the obstacle-free objective an exact quadratic in the sequence, so
+        its minimum is one small linear solve; sampling around it as well lets the importance
+        weights pick between "continue the previous plan" and "jump to the model optimum"
+        (obstacles and bounds are still handled by the sampling).  0 gives plain MPPI.
+        Default 0.75 (see the module docstring for the measurements).
+    guide_noise_scale : float
+        Noise of the samples around the LQ minimizer, as a multiple of ``noise_sigma`` (> 0):
+        that centre is already accurate, so small perturbations refine it while the samples
+        around the shifted plan keep exploring at the full scale.  They are constant offsets
+        over the horizon (one draw per sample and entry).
+    max_step : float or None
+        Trust region of the first-order model, metres (default 2e-3): step t of every sequence
+        stays within ``(t + 1) * max_step`` of the current actuation in every entry (``None``:
+        only the bounds).  The Jacobian is taken at the current actuation; a plan that moves several
+        millimetres of cable in one step leaves the region where it is accurate (the tip moves
+        ~13 mm per mm of base cable), which costs overshoot and, with obstacles, clearance.
+        ``inf`` means the same as ``None`` (TOML has no null).
+    """
+
+    samples: int = 1000
+    horizon: int = 10
+    temperature: float = 1e-3
+    noise_sigma: Any = 3e-4
+    noise_knots: int = 2
+    dt: float = 0.05
+    seed: int = 0
+    rollout: str = "linear"
+    points_per_segment: int = 10
+    include_nominal: bool = True
+    control_cost: float = 0.0
+    lq_guide: float = 0.75
+    guide_noise_scale: float = 0.1
+    max_step: float | None = 2e-3
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "samples", _pos_int(self.samples, "samples", 2))
+        object.__setattr__(self, "horizon", _pos_int(self.horizon, "horizon", 1))
+        object.__setattr__(self, "temperature", _pos_float(self.temperature, "temperature"))
+        sig = self.noise_sigma
+        if isinstance(sig, (int, float, np.floating, np.integer)) and not isinstance(sig, bool):
+            sig = (_pos_float(sig, "noise_sigma", allow_zero=True),)
+        else:
+            try:
+                sig = tuple(float(s) for s in sig)
+            except (TypeError, ValueError):
+                raise ValueError(
+                    f"noise_sigma must be a number or a sequence of numbers (metres), got {self.noise_sigma!r}"
+                ) from None
+            if not sig:
+                raise ValueError("noise_sigma must not be empty")
+            for i, s in enumerate(sig):
+                _pos_float(s, f"noise_sigma[{i}]", allow_zero=True)
+        if all(s == 0 for s in sig):
+            raise ValueError("noise_sigma must have at least one entry > 0 (otherwise MPPI cannot explore)")
+        object.__setattr__(self, "noise_sigma", sig[0] if len(sig) == 1 else sig)
+        knots = _pos_int(self.noise_knots, "noise_knots", 1)
+        if knots > self.horizon:
+            raise ValueError(f"noise_knots must be in [1, horizon = {self.horizon}], got {knots}")
+        object.__setattr__(self, "noise_knots", knots)
+        object.__setattr__(self, "dt", _pos_float(self.dt, "dt"))
+        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
+        object.__setattr__(self, "seed", int(self.seed))
+        if self.rollout not in ROLLOUTS:
+            raise ValueError(f"rollout must be one of {ROLLOUTS}, got {self.rollout!r}")
+        object.__setattr__(self, "points_per_segment", check_points_per_segment(self.points_per_segment))
+        if not isinstance(self.include_nominal, (bool, np.bool_)):
+            raise ValueError(f"include_nominal must be true or false, got {self.include_nominal!r}")
+        object.__setattr__(self, "include_nominal", bool(self.include_nominal))
+        g = _pos_float(self.control_cost, "control_cost", allow_zero=True)
+        if g > 1:
+            raise ValueError(f"control_cost (gamma) must be in [0, 1], got {g}")
+        object.__setattr__(self, "control_cost", g)
+        f = _pos_float(self.lq_guide, "lq_guide", allow_zero=True)
+        if f > 1:
+            raise ValueError(f"lq_guide (fraction of samples) must be in [0, 1], got {f}")
+        object.__setattr__(self, "lq_guide", f)
+        object.__setattr__(self, "guide_noise_scale", _pos_float(self.guide_noise_scale, "guide_noise_scale"))
+        if self.max_step is not None:
+            if isinstance(self.max_step, (int, float)) and not isinstance(self.max_step, bool) and self.max_step == math.inf:
+                object.__setattr__(self, "max_step", None)  # inf (TOML has no null) = no trust region
+            else:
+                object.__setattr__(self, "max_step", _pos_float(self.max_step, "max_step"))
+
+    def sigma_vector(self, spec: RobotSpec) -> np.ndarray:
+        """``noise_sigma`` expanded to shape (nq,) for ``spec``."""
+        sig = np.atleast_1d(np.asarray(self.noise_sigma, dtype=float))
+        if sig.size == 1:
+            return np.full(spec.nq, sig[0])
+        if sig.size == 3:
+            return np.tile(sig, spec.n_segments)
+        if sig.size == spec.nq:
+            return sig.copy()
+        raise ValueError(
+            f"noise_sigma has {sig.size} entries; give 1, 3 ([dL, c1, c2] per segment) or nq = {spec.nq}"
+        )
+
+    def replace(self, **changes: Any) -> "MPPIConfig":
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain values for TOML/JSON (``max_step=None`` is written as ``inf``)."""
+        d = dataclasses.asdict(self)
+        if isinstance(d["noise_sigma"], tuple):
+            d["noise_sigma"] = list(d["noise_sigma"])
+        if d["max_step"] is None:
+            d["max_step"] = math.inf
+        return d
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> "MPPIConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - names
+        if unknown:
+            raise ValueError(f"unknown MPPI setting(s) {sorted(unknown)}; accepted: {sorted(names)}")
+        return cls(**dict(data))
+
+
+@dataclass(frozen=True)
+class StepInfo:
+    """Diagnostics of the last :meth:`MPPI.step`.
+
+    cost_min: smallest sampled cost; cost_nominal: cost of the warm-start plan (NaN when it is
+    not sampled); ess: effective sample size ``1 / sum w^2`` (1..K); entropy: of the
+    importance weights, nats (0..log K); t_step_s / t_jacobian_s: wall time of the whole step
+    and of the Jacobian + backbone update, s; predicted_tip (T, 3): the tip along the new plan
+    under the rollout model.
+    """
+
+    cost_min: float
+    cost_nominal: float
+    ess: float
+    entropy: float
+    t_step_s: float
+    t_jacobian_s: float
+    predicted_tip: np.ndarray
+
+
+def _knot_weights(T: int, n_knots: int) -> np.ndarray:
+    """Interpolation matrix (T, n_knots): linear between knots spread evenly over [0, T-1],
+    each row normalized to unit norm (every step gets variance sigma^2)."""
+    if n_knots == T:
+        return np.eye(T)
+    if n_knots == 1:
+        return np.ones((T, 1))
+    pos = np.linspace(0.0, n_knots - 1.0, T)
+    W = np.zeros((T, n_knots))
+    lo = np.minimum(np.floor(pos).astype(int), n_knots - 2)
+    frac = pos - lo
+    W[np.arange(T), lo] = 1.0 - frac
+    W[np.arange(T), lo + 1] = frac
+    return W / np.linalg.norm(W, axis=1, keepdims=True)
+
+
+class MPPI:
+    """Shape-aware whole-body MPPI controller.
+
+    Parameters
+    ----------
+    spec : RobotSpec
+    config : MPPIConfig
+    weights : CostWeights
+
+    Use :meth:`step` once per control period.  :meth:`set_weights` and :meth:`set_bounds`
+    change the objective and the actuation bounds between steps without rebuilding; the
+    warm start is kept.  :meth:`reset` forgets the plan and restarts the random stream.
+    """
+
+    def __init__(self, spec: RobotSpec, config: MPPIConfig | None = None, weights: CostWeights | None = None):
+        if not isinstance(spec, RobotSpec):
+            raise ValueError(f"spec must be a RobotSpec, got {type(spec).__name__}")
+        config = MPPIConfig() if config is None else config
+        weights = CostWeights() if weights is None else weights
+        if not isinstance(config, MPPIConfig):
+            raise ValueError(f"config must be an MPPIConfig, got {type(config).__name__}")
+        if not isinstance(weights, CostWeights):
+            raise ValueError(f"weights must be a CostWeights, got {type(weights).__name__}")
+        self.spec = spec
+        self.config = config
+        weights.point_scale(spec.n_segments, config.points_per_segment)  # validates segment_shape_scale
+        self._weights = weights
+        K, T, nq = config.samples, config.horizon, spec.nq
+        self.pps = config.points_per_segment
+        self.m = spec.n_segments * self.pps
+        self._sigma = config.sigma_vector(spec)
+        self._W = _knot_weights(T, config.noise_knots)
+        self._white = config.noise_knots == T
+        self._lo = np.array(spec.q_min, dtype=float)
+        self._hi = np.array(spec.q_max, dtype=float)
+        # sample groups: [0, n_warm) around the shifted plan, [n_warm, K) around the LQ minimizer
+        n_guide = int(round(K * config.lq_guide))
+        if config.lq_guide > 0:
+            n_guide = max(n_guide, 1)
+        self._n_warm = K - n_guide
+        # model evaluation: q0 and the 2 nq central-difference perturbations in one batch
+        self._jac_eps = DEFAULT_EPS
+        self._delta = np.concatenate([np.zeros((1, nq)), np.eye(nq), -np.eye(nq)]) * self._jac_eps
+        # work arrays
+        self._z = np.empty((self._n_warm, config.noise_knots, nq))
+        self._zg = np.empty((n_guide, nq))
+        self._S = np.empty(K)
+        self._sigma_guide = self._sigma * config.guide_noise_scale
+        self._U = np.empty((K, T, nq))
+        self._w = np.empty(K)
+        self._lo_f = np.empty(T * nq)
+        self._hi_f = np.empty(T * nq)
+        self._cost = LinearizedCost(K, T, nq, self.m)
+        with np.errstate(divide="ignore"):
+            self._inv_var = np.where(self._sigma > 0, 1.0 / self._sigma**2, 0.0)
+        self._set_flat_bounds()
+        self._reach = None if config.max_step is None else (np.arange(1, T + 1) * config.max_step)[:, None]
+        self.last_info: StepInfo | None = None
+        self.reset()
+
+    # ----------------------------------------------------------------- state
+    def reset(self, seed: int | None = None) -> None:
+        """Forget the warm-start plan and restart the random stream from ``seed`` (default: the
+        config's seed), so a reset controller repeats its first run exactly."""
+        s = self.config.seed if seed is None else seed
+        if isinstance(s, bool) or not isinstance(s, (int, np.integer)) or s < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+        self._rng = np.random.Generator(np.random.SFC64(int(s)))
+        self._plan: np.ndarray | None = None
+        self.last_info = None
+
+    @property
+    def weights(self) -> CostWeights:
+        return self._weights
+
+    def set_weights(self, weights: CostWeights | None = None, **changes: Any) -> CostWeights:
+        """Replace the cost weights (a :class:`CostWeights`) or change some of them by name
+        (``set_weights(w_tip=200, clearance=0.03)``); validated; takes effect at the next step.
+        Returns the weights now in use."""
+        if weights is not None and not isinstance(weights, CostWeights):
+            raise ValueError(f"weights must be a CostWeights, got {type(weights).__name__}")
+        new = weights if weights is not None else self._weights
+        if changes:
+            new = new.replace(**changes)
+        new.point_scale(self.spec.n_segments, self.pps)  # segment_shape_scale must match the robot
+        self._weights = new
+        return new
+
+    @property
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Run-time actuation bounds ``(q_min, q_max)``, each (nq,) (copies)."""
+        return self._lo.copy(), self._hi.copy()
+
+    def set_bounds(self, q_min: Any = None, q_max: Any = None) -> None:
+        """Narrow the actuation bounds at run time (``None`` = the robot's limit on that side).
+
+        Both must be (nq,), finite, ``q_min <= q_max`` (equal freezes an entry), and inside
+        the robot's hardware limits; otherwise ``ValueError``.  The warm-start plan is clamped
+        into the new bounds; commands are clamped too, so a command can jump when the current
+        actuation lies outside the new bounds (rate limiting is the caller's job).
+        """
+        spec = self.spec
+        lo = spec.q_min.copy() if q_min is None else spec.validate_q(q_min, "q_min").copy()
+        hi = spec.q_max.copy() if q_max is None else spec.validate_q(q_max, "q_max").copy()
+        if lo.shape != (spec.nq,) or hi.shape != (spec.nq,):
+            raise ValueError(f"q_min and q_max must have shape ({spec.nq},), got {lo.shape} and {hi.shape}")
+        spec.check(lo, "q_min")
+        spec.check(hi, "q_max")
+        bad = np.flatnonzero(lo > hi)
+        if bad.size:
+            j = int(bad[0])
+            raise ValueError(
+                f"q_min[{j}] ({spec.q_labels()[j]}) = {lo[j]:.6g} m is above q_max[{j}] = {hi[j]:.6g} m; "
+                f"bounds must satisfy q_min <= q_max"
+            )
+        self._lo, self._hi = lo, hi
+        self._set_flat_bounds()
+        if self._plan is not None:
+            np.clip(self._plan, lo, hi, out=self._plan)
+
+    def _set_flat_bounds(self) -> None:
+        T = self.config.horizon
+        self._q_rest = 0.5 * (self._lo + self._hi)
+        self._lo_f[:] = np.tile(self._lo, T)
+        self._hi_f[:] = np.tile(self._hi, T)
+
+    def _step_bounds(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Bounds of the sequence entries this step, each (T, nq): the run-time bounds,
+        intersected with the trust region ``|U_t - q| <= (t + 1) max_step``."""
+        T, nq = self.config.horizon, self.spec.nq
+        lo = self._lo_f.reshape(T, nq)
+        hi = self._hi_f.reshape(T, nq)
+        if self.config.max_step is None:
+            return lo, hi
+        r = self._reach  # (T, 1)
+        return np.clip(q - r, lo, hi), np.clip(q + r, lo, hi)
+
+    def _model(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Backbone x0 (m, 3) and central-difference Jacobian J (3m, nq) at q, from one batch
+        evaluation (identical to ``cwbc.jacobian(spec, q, pps, method="central")``).  Used by
+        every rollout: the guide and the posture projector need J."""
+        nq = self.spec.nq
+        pts = backbone(self.spec, q + self._delta, self.pps)  # (1 + 2 nq, m, 3)
+        flat = pts.reshape(1 + 2 * nq, -1)
+        J = (flat[1 : nq + 1] - flat[nq + 1 :]).T * (0.5 / self._jac_eps)
+        return pts[0], J
+
+    @property
+    def plan(self) -> np.ndarray | None:
+        """The current plan (T, nq), a copy (``None`` before the first step)."""
+        return None if self._plan is None else self._plan.copy()
+
+    # ------------------------------------------------------------------ step
+    def _validate(self, q: Any, tip_ref: Any, shape_ref: Any, obstacles: Any):
+        spec, T = self.spec, self.config.horizon
+        q = spec.validate_q(q, "q")
+        if q.shape != (spec.nq,):
+            raise ValueError(f"q must have shape ({spec.nq},) (one actuation vector), got {q.shape}")
+        q = np.clip(spec.check(q, "q", tol=1e-9), spec.q_min, spec.q_max)
+        ref = validate_tip_ref(tip_ref, T)
+        sref = validate_shape_ref(shape_ref, T, self.m)
+        obs = as_obstacle_set(obstacles)
+        if obs is not None and obs.batch_shape not in ((), (T,)):
+            raise ValueError(
+                f"obstacles must be static (batch shape ()) or given per horizon step (batch shape "
+                f"({T},)), got batch shape {obs.batch_shape}"
+            )
+        return q, ref, sref, obs
+
+    def step(self, q: Any, tip_ref: Any, shape_ref: Any = None, obstacles: Any = None) -> np.ndarray:
+        """One control step.
+
+        Parameters
+        ----------
+        q : array (nq,)
+            Actuation applied now (measured or last commanded), inside the robot's limits.
+        tip_ref : array (T, 3)
+            Tip targets for the next T steps, metres; ``tip_ref[0]`` is the target of the
+            command returned now.  A single point (3,) is held over the horizon.
+        shape_ref : None, array (m, 3) or (T, m, 3)
+            Desired backbone (``m = n_segments * points_per_segment`` points); ``None``
+            regularizes toward the current backbone.
+        obstacles : None, Sphere, Capsule, list of them, ObstacleSet or SDFObstacle
+            Static, or an ObstacleSet with batch shape (T,) giving their positions at each step;
+            an SDFObstacle wraps any vectorized signed-distance function (e.g. an airway wall).
+
+        Returns
+        -------
+        q_next : array (nq,), the command, inside the robot's limits and the run-time bounds.
+        """
+        t_start = time.perf_counter()
+        q, ref, sref, obs = self._validate(q, tip_ref, shape_ref, obstacles)
+        cfg, spec = self.config, self.spec
+        K, T, nq = cfg.samples, cfg.horizon, spec.nq
+        lo, hi = self._step_bounds(q)  # (T, nq)
+        w = self._weights
+
+        # model at the current actuation
+        t_j = time.perf_counter()
+        x0, J = self._model(q)
+        t_jac = time.perf_counter() - t_j
+
+        # warm start: shift the previous plan, clamp into the current bounds
+        if self._plan is None:
+            nominal = np.clip(np.broadcast_to(q, (T, nq)), lo, hi)
+        else:
+            nominal = np.empty((T, nq))
+            nominal[:-1] = self._plan[1:]
+            nominal[-1] = self._plan[-1]
+            np.clip(nominal, lo, hi, out=nominal)
+
+        cost = self._cost
+        P = tip_nullspace_projector(J[-3:])
+        cost.update(J, x0, q, ref, w, shape_ref=sref, obstacles=obs, q_rest=self._q_rest, posture_projector=P)
+        nw = self._n_warm
+        guide = None
+        if nw < K:
+            guide = cost.minimizer(nominal, lo, hi)
+
+        # sample: time-correlated noise around the shifted plan; around the guide (already the
+        # model optimum, only its level needs refining) constant offsets, each entry clamped to
+        # the largest offset that keeps the whole sequence inside the box
+        U = self._U
+        Uf = U.reshape(K, T * nq)
+        if nw > 0:
+            z = self._z
+            self._rng.standard_normal(out=z)
+            z *= self._sigma
+            if cfg.include_nominal:
+                z[0] = 0.0
+            if self._white:
+                U[:nw] = z
+            else:
+                np.matmul(self._W, z, out=U[:nw])
+            Uf[:nw] += nominal.reshape(-1)
+            np.maximum(Uf[:nw], lo.reshape(-1), out=Uf[:nw])
+            np.minimum(Uf[:nw], hi.reshape(-1), out=Uf[:nw])
+        delta = None
+        if guide is not None:
+            delta = self._zg
+            self._rng.standard_normal(out=delta)
+            delta *= self._sigma_guide
+            if cfg.include_nominal:
+                delta[0] = 0.0
+            np.clip(delta, (lo - guide).max(axis=0), (hi - guide).min(axis=0), out=delta)
+        # the guide group's cost is an exact 9-dimensional quadratic in its offset under the
+        # linear model (no obstacle, no control-cost term): no (K, T, nq) arrays for it
+        fast = guide is not None and cfg.rollout == "linear" and obs is None and cfg.control_cost == 0
+        if guide is not None and not fast:
+            np.add(delta[:, None, :], guide, out=U[nw:])  # (ng, 1, nq) + (T, nq) -> (ng, T, nq)
+
+        # evaluate
+        S = self._S
+        if cfg.rollout == "linear":
+            if fast:
+                S[:nw] = cost(U[:nw]) if nw > 0 else 0.0
+                S[nw:] = cost.offset_costs(guide, delta)
+            else:
+                S[:] = cost(U)
+        else:
+            X = backbone(spec, U.reshape(K * T, nq), self.pps).reshape(K, T, self.m, 3)
+            S[:] = horizon_cost(
+                U, q, X, ref, w, shape_ref=sref, current_backbone=x0, obstacles=obs, q_rest=self._q_rest,
+                posture_projector=P, points_per_segment=self.pps,
+            )
+        if cfg.control_cost > 0:
+            # gamma lambda sum_t (u_t - q)^T Sigma^-1 eps_t, eps = clamped sample - its centre
+            v = ((nominal - q) * self._inv_var).reshape(-1)  # (T nq,)
+            cc = Uf @ v
+            cc[:nw] -= float(nominal.reshape(-1) @ v)
+            if guide is not None:
+                cc[nw:] -= float(guide.reshape(-1) @ v)
+            S += (cfg.control_cost * cfg.temperature) * cc
+
+        # importance weights and update
+        s_min = float(S.min())
+        wts = self._w
+        np.subtract(S, s_min, out=wts)
+        wts *= -1.0 / cfg.temperature
+        np.exp(wts, out=wts)
+        wts /= float(wts.sum())
+        if fast:
+            wg = wts[nw:]
+            plan = (wts[:nw] @ Uf[:nw]).reshape(T, nq) if nw > 0 else np.zeros((T, nq))
+            plan += float(wg.sum()) * guide + wg @ delta
+        else:
+            plan = (wts @ Uf).reshape(T, nq)
+        np.clip(plan, lo, hi, out=plan)
+        self._plan = plan
+        cmd = plan[0].copy()
+
+        # diagnostics (cheap: K-vectors and one (T, nq) prediction)
+        ess = 1.0 / float(wts @ wts)
+        nz = wts > 0
+        entropy = float(-(wts[nz] @ np.log(wts[nz])))
+        if cfg.rollout == "linear":
+            pred_tip = x0[-1] + (plan - q) @ J[-3:].T
+        else:
+            pred_tip = backbone(spec, plan, 1)[:, -1, :]
+        self.last_info = StepInfo(
+            cost_min=s_min,
+            cost_nominal=float(S[0]) if cfg.include_nominal and nw > 0 else float("nan"),
+            ess=ess,
+            entropy=entropy,
+            t_step_s=time.perf_counter() - t_start,
+            t_jacobian_s=t_jac,
+            predicted_tip=pred_tip,
+        )
+        return cmd
