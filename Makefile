@@ -40,7 +40,10 @@ test-all: setup
 	$(BIN)/python -m pytest -q -m "slow or not slow"
 
 bench: setup
-	$(BIN)/python benchmarks/bench_model.py
+	$(BIN)/python -c "import pytorch_mppi" 2>/dev/null || $(BIN)/python -m pip install "pytorch-mppi==0.9.1"
+	OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 $(BIN)/python benchmarks/bench_model.py
+	OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 $(BIN)/python benchmarks/bench_plant.py
+	OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 $(BIN)/python benchmarks/bench_mppi.py
 
 clean:
 	rm -rf $(VENV) build .pytest_cache results
