@@ -14,7 +14,7 @@ body, not only moving the tip.
 
 Representation: plain arrays -- centres ``(..., k, 3)`` and radii ``(k,)`` (metres) -- so the
 runner needs nothing else; :func:`to_controller_obstacles` converts a horizon of centres into
-the controller's obstacle objects (``cwbc.control.obstacles.Sphere``) when that package exists.
+the controller's obstacle set (``cwbc.control.obstacles.ObstacleSet``, batch shape ``(T,)``).
 
 Clearance: the distance from the backbone *curve* to the sphere *surfaces*,
 ``min_{points, spheres} (|p - c| - radius)`` (negative inside a sphere), evaluated on a
@@ -171,14 +171,13 @@ def sphere_clearance(points: Any, centers: Any, radius: Any, per_sphere: bool = 
     return d if per_sphere else d.min(axis=-1)
 
 
-def to_controller_obstacles(centers: Any, radius: Sequence[float]) -> list[Any]:
-    """Convert a horizon of sphere centres into the controller's obstacle list.
+def to_controller_obstacles(centers: Any, radius: Sequence[float]) -> Any:
+    """Convert a horizon of sphere centres into the controller's obstacle set.
 
-    centers : (T, k, 3) positions over the controller's horizon; radius : (k,).  Returns one
-    ``cwbc.control.obstacles.Sphere`` per sphere whose ``center`` is its ``(T, 3)`` trajectory
-    over the horizon.  Imported lazily so this module works before the controller package exists.
+    centers : (T, k, 3) positions over the controller's horizon; radius : (k,).  Returns a
+    ``cwbc.control.obstacles.ObstacleSet`` with batch shape ``(T,)``.  Imported lazily so this
+    module works without the controller package.
     """
-    from cwbc.control.obstacles import Sphere  # noqa: PLC0415 (lazy on purpose)
+    from cwbc.control.obstacles import ObstacleSet  # noqa: PLC0415 (lazy on purpose)
 
-    c = np.asarray(centers, dtype=float)
-    return [Sphere(center=c[:, i, :], radius=float(radius[i])) for i in range(c.shape[1])]
+    return ObstacleSet.moving_spheres(np.asarray(centers, dtype=float), np.asarray(radius, dtype=float))

@@ -35,7 +35,8 @@ A user reference comes from a CSV file with the header ``t,x,y,z`` (seconds, met
 
 Reachability: :func:`check_reachability` solves a bound-constrained least-squares inverse
 kinematics problem for every sampled reference point (a batched, projected Levenberg-Marquardt
-from several starts, then ``scipy.optimize.least_squares`` with bounds on any point still off)
+from several starts, more starts and ``scipy.optimize.least_squares`` with bounds on any point
+still off)
 and reports the points the robot cannot reach within its actuation limits, with the distance.
 """
 
@@ -399,7 +400,7 @@ class ReachabilityReport:
         if bad.size:
             first = bad[:20]
             if times is not None:
-                out["unreachable_times_s"] = [float(times[i]) for i in first]
+                out["unreachable_times_s"] = [round(float(times[i]), 6) for i in first]
             else:
                 out["unreachable_indices"] = [int(i) for i in first]
         return out
@@ -448,9 +449,9 @@ def check_reachability(
 
     Solves ``min_q ||tip(q) - p||`` subject to ``q_min <= q <= q_max`` for every point:
     first a batched projected Levenberg-Marquardt from the straight robot and ``n_starts - 1``
-    random configurations (all points at once); then, for any point whose residual is still
-    above ``tol``, ``scipy.optimize.least_squares`` (trust-region reflective, bounds) from the
-    best solution and from 8 more random starts.  A point is reported unreachable when no start
+    random configurations (all points at once); for points whose residual is still above
+    ``tol``, 8 more batched random starts, then ``scipy.optimize.least_squares`` (trust-region
+    reflective with bounds) from the best solution found.  A point is reported unreachable when no start
     brings the tip within ``tol`` metres -- a local method, so "unreachable" means "not found",
     but the check is independent of any controller and never assumes reachability.
 
@@ -473,7 +474,16 @@ def check_reachability(
         best_r[better] = res[better]
         if np.all(best_r <= tol):
             break
-    for i in np.flatnonzero(best_r > tol):
+    bad = np.flatnonzero(best_r > tol)
+    if bad.size:  # more batched random starts on the points still off
+        for _ in range(8):
+            q0 = rng.uniform(spec.q_min, spec.q_max, size=(bad.size, spec.nq))
+            q, res = _batched_lm(spec, pts[bad], q0, iters)
+            better = res < best_r[bad]
+            best_q[bad[better]] = q[better]
+            best_r[bad[better]] = res[better]
+        bad = bad[best_r[bad] > tol]
+    for i in bad:  # bound-constrained trust region (proper KKT handling) from the best start
         p = pts[i]
 
         def fun(q: np.ndarray) -> np.ndarray:
@@ -482,15 +492,14 @@ def check_reachability(
         def jac(q: np.ndarray) -> np.ndarray:
             return jacobian(spec, q, points_per_segment=1)[-3:, :]
 
-        cands = [best_q[i]] + [rng.uniform(spec.q_min, spec.q_max) for _ in range(8)]
-        for q0 in cands:
-            sol = least_squares(fun, q0, jac=jac, bounds=(spec.q_min, spec.q_max), method="trf", xtol=1e-12, ftol=1e-12)
-            q_sol = np.clip(sol.x, spec.q_min, spec.q_max)
-            r = float(np.linalg.norm(tip(spec, q_sol) - p))
-            if r < best_r[i]:
-                best_r[i], best_q[i] = r, q_sol
-            if best_r[i] <= tol:
-                break
+        sol = least_squares(
+            fun, best_q[i], jac=jac, bounds=(spec.q_min, spec.q_max), method="trf", xtol=1e-10, ftol=1e-10,
+            max_nfev=100,
+        )
+        q_sol = np.clip(sol.x, spec.q_min, spec.q_max)
+        r = float(np.linalg.norm(tip(spec, q_sol) - p))
+        if r < best_r[i]:
+            best_r[i], best_q[i] = r, q_sol
     best_r.setflags(write=False)
     best_q.setflags(write=False)
     return ReachabilityReport(residual=best_r, q=best_q, tol=float(tol))

@@ -1,0 +1,195 @@
+"""Scenario registry: what one trial of each simulation task looks like.
+
+=============  ===========================================================================
+circle, ...    tracking of one of the paper's references (:mod:`cwbc.sim.references`) with
+               random parameters, from the straight robot, 10 s
+obstacles      tracking a circle of radius 0.05 m at z = 0.13 m (10 s) while two spheres
+               oscillate (:func:`cwbc.sim.obstacles.dynamic_obstacles`), random phases
+reaching       a constant target: the tip and the full backbone of a random feasible
+               configuration (uniform in the middle :data:`REACH_FRACTION` of every actuation
+               range), from the straight robot, 3 s
+all-tracking   the five tracking scenarios one after the other
+file           a user reference from CSV (:func:`file_scenario`)
+=============  ===========================================================================
+
+Every trial starts from the straight robot ``q0 = 0``.  A scenario draws everything random
+from the Generator it is given (one per trial, see :mod:`cwbc.sim.runner`).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+from ..model import backbone, tip
+from ..robot import RobotSpec
+from .obstacles import MovingSpheres, dynamic_obstacles
+from .references import (
+    DEFAULT_DURATION,
+    TRACKING_KINDS,
+    Reference,
+    SampledReference,
+    load_csv_reference,
+    make_reference,
+)
+
+__all__ = [
+    "TrialSetup",
+    "Scenario",
+    "SCENARIOS",
+    "SCENARIO_NAMES",
+    "REACH_FRACTION",
+    "REACH_DURATION",
+    "OBSTACLE_CIRCLE_RADIUS",
+    "get_scenario",
+    "resolve_scenarios",
+    "file_scenario",
+]
+
+#: Reaching targets are drawn uniformly from this central fraction of each actuation range.
+REACH_FRACTION = 0.6
+#: Duration of a reaching trial (s).
+REACH_DURATION = 3.0
+#: Radius of the circle tracked in the dynamic-obstacle scenario (m).
+OBSTACLE_CIRCLE_RADIUS = 0.05
+
+
+@dataclass(frozen=True)
+class TrialSetup:
+    """Everything one trial needs besides the robot, controller and plant.
+
+    reference : tip reference p(t) (m).  q0 : (nq,) start configuration.  duration : s.
+    shape_q : (nq,) or None, the configuration whose backbone is the shape reference
+    (reaching); the runner evaluates it at whatever points per segment it needs.
+    obstacles : MovingSpheres or None.  params : JSON-ready random parameters of the trial.
+    """
+
+    scenario: str
+    reference: Reference
+    q0: np.ndarray
+    duration: float
+    shape_q: np.ndarray | None = None
+    obstacles: MovingSpheres | None = None
+    params: Mapping[str, Any] = field(default_factory=dict)
+    kind: str = "tracking"
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("tracking", "obstacles", "reaching"):
+            raise ValueError(f"kind must be tracking, obstacles or reaching, got {self.kind!r}")
+        d = float(self.duration)
+        if not (math.isfinite(d) and d > 0):
+            raise ValueError(f"duration must be a positive number of seconds, got {self.duration}")
+        object.__setattr__(self, "duration", d)
+
+    def shape_ref(self, spec: RobotSpec, points_per_segment: int) -> np.ndarray | None:
+        """The reference backbone ``(m, 3)`` at ``points_per_segment``, or None."""
+        if self.shape_q is None:
+            return None
+        return backbone(spec, self.shape_q, points_per_segment)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A named task: ``make(spec, rng, duration)`` -> :class:`TrialSetup`."""
+
+    name: str
+    kind: str
+    default_duration: float
+    description: str
+    make: Callable[[RobotSpec, np.random.Generator, float], TrialSetup] = field(repr=False)
+
+    def trial(self, spec: RobotSpec, rng: np.random.Generator, duration: float | None = None) -> TrialSetup:
+        """Draw one trial; ``duration`` (s) overrides the default."""
+        if not isinstance(rng, np.random.Generator):
+            raise ValueError("rng must be a numpy.random.Generator")
+        if duration is None:
+            duration = self.default_duration
+        duration = float(duration)
+        if not (math.isfinite(duration) and duration > 0):
+            raise ValueError(f"duration must be a positive number of seconds, got {duration}")
+        return self.make(spec, rng, duration)
+
+
+def _tracking(kind: str) -> Scenario:
+    def make(spec: RobotSpec, rng: np.random.Generator, duration: float) -> TrialSetup:
+        ref = make_reference(kind, rng, duration=duration)
+        return TrialSetup(
+            scenario=kind, reference=ref, q0=spec.zero(), duration=duration, params=dict(ref.params), kind="tracking"
+        )
+
+    return Scenario(kind, "tracking", DEFAULT_DURATION, f"track the paper's {kind} reference, random parameters", make)
+
+
+def _obstacles_make(spec: RobotSpec, rng: np.random.Generator, duration: float) -> TrialSetup:
+    ref = make_reference("circle", None, duration=duration, r=OBSTACLE_CIRCLE_RADIUS)
+    obs = dynamic_obstacles(rng)
+    params = {"r": OBSTACLE_CIRCLE_RADIUS, "phases": [s.phase for s in obs.spheres]}
+    return TrialSetup(
+        scenario="obstacles", reference=ref, q0=spec.zero(), duration=duration, obstacles=obs, params=params,
+        kind="obstacles",
+    )
+
+
+def _reaching_make(spec: RobotSpec, rng: np.random.Generator, duration: float) -> TrialSetup:
+    mid = 0.5 * (spec.q_min + spec.q_max)
+    half = 0.5 * (spec.q_max - spec.q_min) * REACH_FRACTION
+    q_star = rng.uniform(mid - half, mid + half)
+    p = tip(spec, q_star)
+    ref = SampledReference(times=np.array([0.0, duration]), points=np.stack([p, p]), name="reaching")
+    return TrialSetup(
+        scenario="reaching", reference=ref, q0=spec.zero(), duration=duration, shape_q=q_star,
+        params={"q_target": q_star.tolist(), "tip_target": p.tolist()}, kind="reaching",
+    )
+
+
+SCENARIOS: Mapping[str, Scenario] = MappingProxyType(
+    {
+        **{k: _tracking(k) for k in TRACKING_KINDS},
+        "obstacles": Scenario(
+            "obstacles", "obstacles", DEFAULT_DURATION,
+            "track a 0.05 m circle while two spheres oscillate; clearance >= 0.02 m", _obstacles_make,
+        ),
+        "reaching": Scenario(
+            "reaching", "reaching", REACH_DURATION,
+            "reach the tip and backbone of a random feasible configuration", _reaching_make,
+        ),
+    }
+)
+
+#: Every name accepted by :func:`resolve_scenarios` (and ``cwbc simulate --scenario``).
+SCENARIO_NAMES = (*TRACKING_KINDS, "obstacles", "reaching", "all-tracking")
+
+
+def get_scenario(name: str) -> Scenario:
+    try:
+        return SCENARIOS[name]
+    except KeyError:
+        raise ValueError(f"unknown scenario {name!r}; choose one of {', '.join(SCENARIO_NAMES)}") from None
+
+
+def resolve_scenarios(name: str) -> list[Scenario]:
+    """A scenario name -> the list of scenarios it runs ("all-tracking" -> the five tracking ones)."""
+    if name == "all-tracking":
+        return [SCENARIOS[k] for k in TRACKING_KINDS]
+    return [get_scenario(name)]
+
+
+def file_scenario(path: str | os.PathLike[str]) -> Scenario:
+    """A tracking scenario from a CSV reference (``t,x,y,z``; see
+    :func:`cwbc.sim.references.load_csv_reference`); its duration is the file's time span.
+    Every trial is the same reference (only the controller's seed differs)."""
+    ref = load_csv_reference(path)
+
+    def make(spec: RobotSpec, rng: np.random.Generator, duration: float) -> TrialSetup:
+        return TrialSetup(
+            scenario="file", reference=ref, q0=spec.zero(), duration=duration,
+            params={"source": ref.source}, kind="tracking",
+        )
+
+    return Scenario("file", "tracking", ref.duration, f"track the reference in {ref.source}", make)
+
