@@ -43,8 +43,8 @@ def brute_force_cost(spec, U, q_prev, tip_ref, w, shape_ref, obstacles, q_rest, 
                 total += w.w_posture * np.sum((P @ (U[k, t] - q_rest)) ** 2)
             if obstacles is not None:
                 dmin = min(obstacles.at(t).signed_distance(x).min(), np.inf)
-                if dmin < w.clearance:
-                    total += w.w_obs * (1 + (w.clearance - dmin) / w.obstacle_ramp)
+                if dmin < w.clearance + w.clearance_margin:
+                    total += w.w_obs * (1 + (w.clearance + w.clearance_margin - dmin) / w.obstacle_ramp)
             prev = U[k, t]
         e = model(U[k, -1])[-1] - tip_ref[-1]
         total += w.w_term * e @ M @ e
@@ -214,12 +214,18 @@ def test_box_minimizer_satisfies_kkt(spec, rng):
 
 
 def test_obstacle_penalty_shape():
-    w = CostWeights(w_obs=1e5, clearance=0.02, obstacle_ramp=0.01)
+    w = CostWeights(w_obs=1e5, clearance=0.02, clearance_margin=0.0, obstacle_ramp=0.01)
     d = np.array([0.05, 0.0201, 0.02, 0.0199, 0.01, -0.01])
     phi = obstacle_penalty(d, w)
     assert phi[0] == 0 and phi[1] == 0 and phi[2] == 0
     assert phi[3] > 1e5 and np.all(np.diff(phi[3:]) > 0)  # grows with the violation
     np.testing.assert_allclose(phi[4], 1e5 * (1 + 0.01 / 0.01))
+    # the default safety margin moves the barrier out by 1 mm
+    wm = CostWeights()
+    assert wm.clearance_margin == 0.001
+    phim = obstacle_penalty(np.array([0.0211, 0.0209, 0.02]), wm)
+    assert phim[0] == 0 and phim[1] > 1e5
+    np.testing.assert_allclose(phim[2], 1e5 * (1 + 0.001 / 0.01))
 
 
 @pytest.mark.parametrize(

@@ -196,3 +196,20 @@ def test_tendon_angles():
     assert np.allclose(np.degrees(TENDON_ANGLES), [0, 120, 240])
     assert abs(np.cos(TENDON_ANGLES).sum()) < 1e-15 and abs(np.sin(TENDON_ANGLES).sum()) < 1e-15
     assert math.isclose(np.cos(TENDON_ANGLES) @ np.cos(TENDON_ANGLES), 1.5)
+
+
+def test_atomic_writes_are_complete_and_ordinary_files(tmp_path):
+    import os
+    import stat
+
+    from cwbc.io import save_npz_atomic, write_text_atomic
+
+    write_text_atomic(tmp_path / "a" / "x.txt", "hello")
+    save_npz_atomic(tmp_path / "a" / "y.npz", q=np.arange(3.0))
+    assert (tmp_path / "a" / "x.txt").read_text() == "hello"
+    np.testing.assert_array_equal(np.load(tmp_path / "a" / "y.npz")["q"], np.arange(3.0))
+    mask = os.umask(0)
+    os.umask(mask)
+    mode = stat.S_IMODE((tmp_path / "a" / "x.txt").stat().st_mode)
+    assert mode == 0o666 & ~mask
+    assert sorted(p.name for p in (tmp_path / "a").iterdir()) == ["x.txt", "y.npz"]  # no temporaries left

@@ -80,7 +80,7 @@ __all__ = [
     "tip_nullspace_projector",
 ]
 
-_WEIGHT_FIELDS = ("w_tip", "w_shape", "w_u", "w_term", "w_obs", "clearance", "obstacle_ramp", "w_posture")
+_WEIGHT_FIELDS = ("w_tip", "w_shape", "w_u", "w_term", "w_obs", "clearance", "clearance_margin", "obstacle_ramp", "w_posture")
 _SHAPING_FIELDS = ("tip_metric", "segment_shape_scale")
 _ALL_FIELDS = _WEIGHT_FIELDS + _SHAPING_FIELDS
 
@@ -104,6 +104,12 @@ class CostWeights:
         Obstacle barrier height (paper: 1e5).
     clearance : float
         Distance from the obstacle surfaces below which the barrier applies, m (paper: 0.02).
+    clearance_margin : float
+        Safety margin the barrier adds to ``clearance``, m (default 0.001).  The cost sees the
+        body only at its cost points (5-8 mm apart) and through the linear model; a body point
+        between two cost points can be ~0.3 mm closer to a 1 cm sphere than both of them.
+        The barrier acts below ``clearance + clearance_margin`` so the whole body keeps
+        ``clearance`` (which is what the simulation measures, on a dense backbone).
     obstacle_ramp : float
         Violation depth that adds another ``w_obs``, m (> 0).
     w_posture : float
@@ -131,6 +137,7 @@ class CostWeights:
     w_term: float = 100.0
     w_obs: float = 1e5
     clearance: float = 0.02
+    clearance_margin: float = 0.001
     obstacle_ramp: float = 0.01
     w_posture: float = 1.0
     tip_metric: Any = None
@@ -270,7 +277,7 @@ def tip_nullspace_projector(J_tip: np.ndarray, rcond: float = 1e-10) -> np.ndarr
 
 def obstacle_penalty(dmin: np.ndarray, weights: CostWeights) -> np.ndarray:
     """Barrier ``phi`` on the smallest signed distance of each step, ``dmin (...)`` -> ``(...)``."""
-    v = weights.clearance - dmin
+    v = (weights.clearance + weights.clearance_margin) - dmin
     return np.where(v > 0, weights.w_obs * (1.0 + v / weights.obstacle_ramp), 0.0)
 
 
@@ -632,7 +639,7 @@ class LinearizedCost:
         centers = (self.x0.reshape(-1) + c @ self.J.T).reshape(T, m, 3)
         rad = np.sqrt(((h @ np.abs(self.J).T).reshape(T, m, 3) ** 2).sum(axis=-1))  # (T, m)
         d = self.obstacles._signed_distance(centers)  # (T, m)
-        return np.flatnonzero((d - rad <= self.weights.clearance).any(axis=0))
+        return np.flatnonzero((d - rad <= self.weights.clearance + self.weights.clearance_margin).any(axis=0))
 
     def obstacle_cost(self, U: np.ndarray) -> np.ndarray:
         """Barrier summed over the horizon for actuations ``U (k, T, nq)`` -> ``(k,)``.
