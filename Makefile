@@ -28,7 +28,7 @@ $(STAMP): pyproject.toml Makefile
 	touch $(STAMP)
 
 demo: setup
-	$(BIN)/cwbc demo --out $(DEMO_OUT)
+	$(BIN)/cwbc simulate --scenario circle --trials 4 --jobs 2 --out $(DEMO_OUT)
 
 test: setup
 	$(BIN)/python -m pytest -q

@@ -99,11 +99,20 @@ def _print_table(results, out_dir: Path | None) -> None:
     help="TOML with optional [mppi], [weights] and [sim] tables (MPPIConfig, CostWeights, SimConfig fields).",
 )
 @click.option("--duration", type=click.FloatRange(min=0, min_open=True), default=None, help="Run length per trial in seconds (default: the scenario's).")
+@click.option(
+    "--plant",
+    "plant_kind",
+    type=click.Choice(["nominal", "cosserat"]),
+    default="nominal",
+    show_default=True,
+    help="The simulated robot: the kinematic model, or the Cosserat rod of the robot file's [plant] table.",
+)
+@click.option("--lag-ms", type=click.FloatRange(min=0, min_open=True), default=None, help="First-order actuator lag time constant in ms (default: none).")
 @click.option("--no-figures", is_flag=True, help="Skip the PNG figures and the GIF.")
 @click.option("--no-gif", is_flag=True, help="Write the PNG figures but not the animated GIF.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-def simulate(scenario, reference_path, trials, seed, jobs, out_dir, robot_path, config_path, duration, no_figures, no_gif, quiet):
-    """Run closed-loop trials (MPPI on the nominal plant) and report honest metrics.
+def simulate(scenario, reference_path, trials, seed, jobs, out_dir, robot_path, config_path, duration, plant_kind, lag_ms, no_figures, no_gif, quiet):
+    """Run closed-loop trials (MPPI on a simulated robot) and report honest metrics.
 
     Tip error is measured on the plant after each command against the reference at that
     time, including the initial approach from the straight robot.  Writes
@@ -118,7 +127,9 @@ def simulate(scenario, reference_path, trials, seed, jobs, out_dir, robot_path, 
       cwbc simulate --scenario reaching --trials 20 --config mppi.toml
       cwbc simulate --reference my_path.csv --out results/mine
       cwbc simulate --scenario helix --duration 4 --no-figures --robot robots/default.toml
+      cwbc simulate --scenario circle --plant cosserat --lag-ms 30 --trials 5
     """
+    from cwbc.plant import PlantFactory
     from cwbc.sim import file_scenario, load_config_file, simulate as run
 
     if reference_path is not None and scenario is not None:
@@ -140,6 +151,7 @@ def simulate(scenario, reference_path, trials, seed, jobs, out_dir, robot_path, 
     try:
         results = run(
             spec, target, factory, n_trials=trials, seed=seed, jobs=jobs, config=sim_config, out=out,
+            plant_factory=PlantFactory(plant_kind, None if lag_ms is None else lag_ms / 1e3),
             figures=not no_figures, progress=not quiet, gif=not no_gif,
         )
     except ValueError as exc:

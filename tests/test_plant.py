@@ -204,3 +204,46 @@ def test_plant_params_validation_and_toml(tmp_path):
     spec = RobotSpec.from_toml(path)
     assert spec.plant.youngs_modulus == 1e7 and spec.plant.gravity == (0.0, 0.0, -1.62)
     assert spec.plant.density == PlantParams().density
+
+
+def test_plant_factory(spec):
+    from cwbc.plant import NominalPlant, PlantFactory
+
+    assert isinstance(PlantFactory()(spec), NominalPlant)
+    assert isinstance(PlantFactory("cosserat")(spec), CosseratPlant)
+    lagged = PlantFactory("cosserat", lag_tau=0.03)(spec)
+    assert isinstance(lagged, ActuatorLag) and lagged.tau == 0.03
+    assert PlantFactory("cosserat", 0.03).__name__ == "cosserat+lag(0.03 s)"
+    with pytest.raises(ValueError, match="plant must be one of nominal, cosserat"):
+        PlantFactory("rubber")
+    with pytest.raises(ValueError, match="lag_tau"):
+        PlantFactory("nominal", lag_tau=-1.0)
+    import pickle
+
+    assert pickle.loads(pickle.dumps(PlantFactory("cosserat", 0.05))) == PlantFactory("cosserat", 0.05)
+
+
+def test_simulate_on_the_cosserat_plant_is_scored_on_the_plant(tmp_path):
+    # the nominal-model MPPI cannot see the sag: the error measured on the Cosserat plant is
+    # millimetres while the same run on the nominal plant is sub-millimetre in steady state
+    from click.testing import CliRunner
+
+    from cwbc_cli.main import cli
+
+    def run(plant):
+        out = tmp_path / plant
+        res = CliRunner().invoke(
+            cli,
+            ["simulate", "--scenario", "circle", "--trials", "1", "--duration", "2", "--plant", plant,
+             "--out", str(out), "--no-figures", "--quiet"],
+            catch_exceptions=False,
+        )
+        assert res.exit_code == 0, res.output
+        import json
+
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["config"]["plant"] == plant
+        return summary["trials"][0]["metrics"]["tip_ss_mean_m"]
+
+    nominal, cosserat = run("nominal"), run("cosserat")
+    assert nominal < 1e-3 < cosserat

@@ -35,6 +35,7 @@ import numpy as np
 
 from ..io import save_npz_atomic, write_text_atomic
 from ..model import backbone as model_backbone
+from ..plant import NominalPlant
 from ..robot import RobotSpec
 from . import metrics as M
 from .obstacles import CLEARANCE_THRESHOLD, sphere_clearance
@@ -81,29 +82,6 @@ class Controller(Protocol):
     """Anything with ``step(q (nq,), tip_ref (T, 3), shape_ref=None, obstacles=None) -> (nq,)``."""
 
     def step(self, q: np.ndarray, tip_ref: np.ndarray, shape_ref: Any = None, obstacles: Any = None) -> np.ndarray: ...
-
-
-class NominalPlant:
-    """The nominal kinematic model as a plant: the actuation follows the command exactly.
-
-    spec : RobotSpec; points_per_segment : default backbone sampling.
-    """
-
-    def __init__(self, spec: RobotSpec, points_per_segment: int = 10) -> None:
-        self.spec = spec
-        self.points_per_segment = int(points_per_segment)
-        self.q = spec.zero()
-
-    def reset(self, q0: np.ndarray) -> None:
-        self.q = self.spec.check(q0, "q0").astype(float).copy()
-
-    def apply(self, q_cmd: np.ndarray, dt: float) -> np.ndarray:
-        self.q = self.spec.check(q_cmd, "q_cmd").astype(float).copy()
-        return self.q.copy()
-
-    def backbone(self, points_per_segment: int | None = None) -> np.ndarray:
-        pps = self.points_per_segment if points_per_segment is None else points_per_segment
-        return model_backbone(self.spec, self.q, pps)
 
 
 def _nominal_plant_factory(spec: RobotSpec) -> NominalPlant:
