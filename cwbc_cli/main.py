@@ -6,6 +6,8 @@ from __future__ import annotations
 import click
 
 from .model_cmds import bench, demo, model
+from .hardware import emulate_robot_cmd, replay_cmd, run_robot_cmd
+from .simulate import simulate
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -20,8 +22,12 @@ def cli() -> None:
 
 
 cli.add_command(model)
+cli.add_command(run_robot_cmd)
+cli.add_command(emulate_robot_cmd)
+cli.add_command(replay_cmd)
 cli.add_command(bench)
 cli.add_command(demo)
+cli.add_command(simulate)
 
 
 if __name__ == "__main__":  # pragma: no cover
