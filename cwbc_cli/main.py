@@ -8,6 +8,7 @@ import click
 from .model_cmds import bench, demo, model
 from .hardware import emulate_robot_cmd, replay_cmd, run_robot_cmd
 from .simulate import simulate
+from .control import control_cmd
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -28,6 +29,7 @@ cli.add_command(replay_cmd)
 cli.add_command(bench)
 cli.add_command(demo)
 cli.add_command(simulate)
+cli.add_command(control_cmd)
 
 
 if __name__ == "__main__":  # pragma: no cover

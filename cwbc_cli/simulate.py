@@ -36,13 +36,15 @@ def _print_table(results, out_dir: Path | None) -> None:
     kinds = {r.kind for r in results}
     if "obstacles" in kinds:
         cols += [("min clearance (mm)", "min_clearance_m", 1e3, 1), ("steps < 20 mm", "clearance_violations", 1, 1)]
-    if "reaching" in kinds:
+    if "reaching" in kinds or "teleop" in kinds:
         cols = cols[:3] + [
             ("final tip (mm)", "final_tip_error_m", 1e3, 2),
             ("final shape (mm)", "final_shape_error_m", 1e3, 2),
             ("settle tip (s)", "settling_time_tip_s", 1, 2),
             ("settle shape (s)", "settling_time_shape_s", 1, 2),
         ]
+    if "teleop" in kinds:
+        cols += [("command complexity C", "complexity_C", 1, 2), ("eta (1/m)", "eta", 1, 0)]
     cols += [
         ("step median (ms)", "step_time_median_s", 1e3, 2),
         ("step p95 (ms)", "step_time_p95_s", 1e3, 2),

@@ -360,3 +360,16 @@ def test_sdf_obstacle_keeps_the_body_inside_a_lumen(spec):
     # the same tube as a plain function of the free run: without it the body leaves the tube
     _, free, _ = reach(spec, target, MPPIConfig(seed=0), steps=40)
     assert np.hypot(*cwbc.backbone(spec, free, 50)[..., :2].transpose(2, 0, 1)).max() > 0.025
+
+
+def test_trust_region_can_be_changed_at_run_time(spec):
+    ctrl = MPPI(spec, MPPIConfig(**SMALL))
+    assert ctrl.max_step == pytest.approx(ctrl.config.max_step)
+    ctrl.set_max_step(5e-4)
+    assert ctrl.max_step == 5e-4
+    q = ctrl.step(spec.zero(), [0.04, 0.0, 0.12])
+    assert np.abs(q).max() <= 5e-4 + 1e-12  # the first step moves at most one trust region
+    with pytest.raises(ValueError, match="max_step"):
+        ctrl.set_max_step(-1.0)
+    ctrl.set_max_step(None)
+    assert ctrl.max_step is None

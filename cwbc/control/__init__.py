@@ -18,6 +18,7 @@ the bounds at run time; ``ctrl.last_info`` holds the diagnostics of the last ste
 from .costs import CostWeights, LinearizedCost, horizon_cost, obstacle_penalty, tip_nullspace_projector
 from .mppi import MPPI, ROLLOUTS, MPPIConfig, StepInfo
 from .obstacles import Capsule, ObstacleSet, SDFObstacle, Sphere, as_obstacle_set, point_segment_distance
+from .task_manager import MODES, Change, Command, ManagedController, ModeSettings, TaskManager, parse_command
 
 __all__ = [
     "MPPI",
@@ -35,4 +36,11 @@ __all__ = [
     "SDFObstacle",
     "as_obstacle_set",
     "point_segment_distance",
+    "MODES",
+    "Change",
+    "Command",
+    "ManagedController",
+    "ModeSettings",
+    "TaskManager",
+    "parse_command",
 ]

@@ -405,6 +405,23 @@ class MPPI:
         """Run-time actuation bounds ``(q_min, q_max)``, each (nq,) (copies)."""
         return self._lo.copy(), self._hi.copy()
 
+    @property
+    def max_step(self) -> float | None:
+        """The trust region in use: the largest change of any actuation entry per horizon step
+        from the current actuation (m), or None when off."""
+        return None if self._reach is None else float(self._reach[0, 0])
+
+    def set_max_step(self, max_step: float | None) -> None:
+        """Change the trust region at run time (m per horizon step, > 0; None switches it off),
+        e.g. to plan at the speed a task manager lets through."""
+        if max_step is None:
+            self._reach = None
+            return
+        v = float(max_step)
+        if not np.isfinite(v) or v <= 0:
+            raise ValueError(f"max_step must be a positive number of metres per step or None, got {max_step!r}")
+        self._reach = (np.arange(1, self.config.horizon + 1) * v)[:, None]
+
     def set_bounds(self, q_min: Any = None, q_max: Any = None) -> None:
         """Narrow the actuation bounds at run time (``None`` = the robot's limit on that side).
 

@@ -185,6 +185,22 @@ def _stats(d: RunLogData) -> dict[str, Any]:
     return out
 
 
+def _header_kind(path: str | os.PathLike[str]) -> str | None:
+    """``kind`` of the log's header record (first line that parses), or None."""
+    try:
+        with open(path, encoding="utf-8") as fh:
+            for line in fh:
+                try:
+                    rec = json.loads(line)
+                except json.JSONDecodeError:
+                    continue
+                if isinstance(rec, dict) and rec.get("event") == "header":
+                    return rec.get("kind")
+    except (OSError, UnicodeDecodeError):
+        return None
+    return None
+
+
 def replay(log_path: str | os.PathLike[str], out_dir: str | os.PathLike[str]) -> dict[str, Any]:
     """Figures and ``replay.json`` from a run-robot log into ``out_dir``; returns the statistics
     (with ``figures``: the PNG paths written)."""
@@ -195,6 +211,10 @@ def replay(log_path: str | os.PathLike[str], out_dir: str | os.PathLike[str]) ->
 
     from ..model import tip
 
+    if _header_kind(log_path) == "control":  # a `cwbc control` log: its own figures (cwbc.sim.live)
+        from ..sim.live import replay_control
+
+        return replay_control(log_path, out_dir)
     d = load_log(log_path)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

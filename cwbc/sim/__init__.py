@@ -32,6 +32,7 @@ from .runner import (
     load_config_file,
 )
 from .scenarios import SCENARIO_NAMES, SCENARIOS, Scenario, TrialSetup, file_scenario, get_scenario, resolve_scenarios
+from .teleop import VirtualRobot, VirtualTrajectory, command_complexity, teleop_trial
 
 __all__ = [
     "aggregate", "settling_time", "shape_errors", "tip_errors", "timing_metrics", "tracking_metrics",
@@ -41,4 +42,5 @@ __all__ = [
     "Controller", "MPPIFactory", "NominalPlant", "Plant", "ScenarioResult", "SimConfig", "TrialResult",
     "run_scenario", "run_trial", "run_trials", "simulate", "trial_seeds", "load_config_file",
     "SCENARIO_NAMES", "SCENARIOS", "Scenario", "TrialSetup", "file_scenario", "get_scenario", "resolve_scenarios",
+    "VirtualRobot", "VirtualTrajectory", "command_complexity", "teleop_trial",
 ]

@@ -108,7 +108,8 @@ def _draw_frame(ax: Any, arrays: dict[str, np.ndarray], k: int, center: np.ndarr
     ref = arrays["tip_ref"] * mm
     ax.plot(ref[:, 0], ref[:, 1], ref[:, 2], "g--", lw=1.2, label="reference")
     if "shape_ref" in arrays:
-        sr = np.vstack([np.zeros((1, 3)), arrays["shape_ref"]]) * mm
+        sr = arrays["shape_ref"] if arrays["shape_ref"].ndim == 2 else arrays["shape_ref"][k]  # (N, m, 3): per step
+        sr = np.vstack([np.zeros((1, 3)), sr]) * mm
         ax.plot(sr[:, 0], sr[:, 1], sr[:, 2], color="g", alpha=0.5, lw=3, label="reference shape")
     path = arrays["tip"][: k + 1] * mm
     ax.plot(path[:, 0], path[:, 1], path[:, 2], color="tab:red", lw=0.8, alpha=0.6)
@@ -137,7 +138,7 @@ def snapshots(trial: Any, path: str | os.PathLike[str], n: int = 4, title: str =
     or, for reaching (a fixed target), geometrically spaced so the fast transient is visible."""
     a = trial.arrays
     N = a["t"].size
-    if "shape_ref" in a:
+    if "shape_ref" in a and a["shape_ref"].ndim == 2:
         ks = np.unique(np.geomspace(1, N, n).round().astype(int) - 1)
     else:
         ks = np.unique(np.linspace(0, N - 1, n + 1)[1:].round().astype(int))

@@ -289,6 +289,11 @@ def run_trial(
     ctrl_pps = _controller_pps(controller) or pps
     shape_ref_ctrl = setup.shape_ref(spec, ctrl_pps)
     shape_ref_rec = setup.shape_ref(spec, pps)
+    shape_seq = getattr(setup, "shape_reference", None)  # time-varying shape reference (teleop)
+    preview = bool(getattr(setup, "preview", True))
+    if shape_seq is not None:
+        shape_all_ctrl = np.asarray(shape_seq.backbones(spec, t_all, ctrl_pps), dtype=float)
+        shape_ref_rec = np.asarray(shape_seq.backbones(spec, t_all[1 : n + 1], pps), dtype=float)
     obs = setup.obstacles
     if obs is not None:
         centers_all = obs.centers(t_all)  # (n+T+1, k, 3)
@@ -315,7 +320,10 @@ def run_trial(
     bb0 = np.asarray(plant.backbone(pps), dtype=float)
     q = np.asarray(setup.q0, dtype=float).copy()
     for k in range(n):
-        tip_ref = ref_all[k + 1 : k + 1 + T]
+        # preview=False: only the present reference (t_k), held over the horizon
+        tip_ref = ref_all[k + 1 : k + 1 + T] if preview else ref_all[k]
+        if shape_seq is not None:
+            shape_ref_ctrl = shape_all_ctrl[k + 1 : k + 1 + T] if preview else shape_all_ctrl[k]
         obstacles = convert(centers_all[k + 1 : k + 1 + T]) if obs is not None else None
         t0 = time.perf_counter()
         q_cmd = controller.step(q, tip_ref, shape_ref=shape_ref_ctrl, obstacles=obstacles)
@@ -375,6 +383,9 @@ def run_trial(
         arrays["clearance"] = clearance
         metrics["min_clearance_m"] = float(clearance.min())
         metrics["clearance_violations"] = int(np.sum(clearance < config.clearance_threshold))
+    hook = getattr(setup, "metrics_hook", None)
+    if hook is not None:
+        metrics.update(hook(arrays, metrics))
     reach = None
     if config.check_reachability:
         rep = check_reachability(spec, tip_ref_rec)
@@ -585,6 +596,9 @@ def run_scenario(
         ],
         "aggregate": agg,
     }
+    extra_figures = []
+    if getattr(scenario, "report", None) is not None:  # scenario keys and figures (teleop)
+        extra_figures = list(scenario.report(trials, summary, Path(out) if (out is not None and figures) else None) or [])
     result = ScenarioResult(scenario.name, scenario.kind, trials, agg, summary)
     if out is not None:
         out = Path(out)
@@ -602,6 +616,7 @@ def run_scenario(
             from .plots import scenario_figures
 
             result.figures = scenario_figures(trials, spec, out, gif=gif, settle_threshold=config.settle_threshold)
+            result.figures += extra_figures
     return result
 
 

@@ -77,10 +77,17 @@ class TrialSetup:
     obstacles: MovingSpheres | None = None
     params: Mapping[str, Any] = field(default_factory=dict)
     kind: str = "tracking"
+    # optional hooks (tele-operation, :mod:`cwbc.sim.teleop`): a time-varying shape reference
+    # with ``backbones(spec, t (n,), pps) -> (n, m, 3)``; ``preview=False`` hands the controller
+    # only the references at the present time (held over its horizon), never the future;
+    # ``metrics_hook(arrays, metrics) -> dict`` adds per-trial metrics.
+    shape_reference: Any = None
+    preview: bool = True
+    metrics_hook: Any = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
-        if self.kind not in ("tracking", "obstacles", "reaching"):
-            raise ValueError(f"kind must be tracking, obstacles or reaching, got {self.kind!r}")
+        if self.kind not in ("tracking", "obstacles", "reaching", "teleop"):
+            raise ValueError(f"kind must be tracking, obstacles, reaching or teleop, got {self.kind!r}")
         d = float(self.duration)
         if not (math.isfinite(d) and d > 0):
             raise ValueError(f"duration must be a positive number of seconds, got {self.duration}")
@@ -102,6 +109,9 @@ class Scenario:
     default_duration: float
     description: str
     make: Callable[[RobotSpec, np.random.Generator, float], TrialSetup] = field(repr=False)
+    #: optional ``report(trials, summary, out_or_None) -> [figure paths]``: adds scenario keys to
+    #: summary.json before it is written and writes extra figures (tele-operation: efficiency bars)
+    report: Callable[..., Any] | None = field(default=None, repr=False)
 
     def trial(self, spec: RobotSpec, rng: np.random.Generator, duration: float | None = None) -> TrialSetup:
         """Draw one trial; ``duration`` (s) overrides the default."""
@@ -147,6 +157,18 @@ def _reaching_make(spec: RobotSpec, rng: np.random.Generator, duration: float) -
     )
 
 
+def _teleop_make(spec: RobotSpec, rng: np.random.Generator, duration: float) -> TrialSetup:
+    from .teleop import teleop_trial  # noqa: PLC0415  (teleop imports this module)
+
+    return teleop_trial(spec, rng, duration)
+
+
+def _teleop_report(*args: Any) -> Any:
+    from .teleop import teleop_report  # noqa: PLC0415
+
+    return teleop_report(*args)
+
+
 SCENARIOS: Mapping[str, Scenario] = MappingProxyType(
     {
         **{k: _tracking(k) for k in TRACKING_KINDS},
@@ -158,11 +180,16 @@ SCENARIOS: Mapping[str, Scenario] = MappingProxyType(
             "reaching", "reaching", REACH_DURATION,
             "reach the tip and backbone of a random feasible configuration", _reaching_make,
         ),
+        "teleop": Scenario(
+            "teleop", "teleop", 10.0,
+            "track the tip and backbone of a virtual robot driven by a random operator (cwbc.sim.teleop)",
+            _teleop_make, _teleop_report,
+        ),
     }
 )
 
 #: Every name accepted by :func:`resolve_scenarios` (and ``cwbc simulate --scenario``).
-SCENARIO_NAMES = (*TRACKING_KINDS, "obstacles", "reaching", "all-tracking")
+SCENARIO_NAMES = (*TRACKING_KINDS, "obstacles", "reaching", "teleop", "all-tracking")
 
 
 def get_scenario(name: str) -> Scenario:
