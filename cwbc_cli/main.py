@@ -9,6 +9,7 @@ from .model_cmds import bench, demo, model
 from .hardware import emulate_robot_cmd, replay_cmd, run_robot_cmd
 from .simulate import simulate
 from .control import control_cmd
+from .learn import eval_model_cmd, export_model_cmd, make_dataset_cmd, train_residual_cmd
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -30,6 +31,10 @@ cli.add_command(bench)
 cli.add_command(demo)
 cli.add_command(simulate)
 cli.add_command(control_cmd)
+cli.add_command(make_dataset_cmd)
+cli.add_command(train_residual_cmd)
+cli.add_command(eval_model_cmd)
+cli.add_command(export_model_cmd)
 
 
 if __name__ == "__main__":  # pragma: no cover

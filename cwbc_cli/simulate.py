@@ -109,11 +109,18 @@ def _print_table(results, out_dir: Path | None) -> None:
     show_default=True,
     help="The simulated robot: the kinematic model, or the Cosserat rod of the robot file's [plant] table.",
 )
+@click.option(
+    "--model",
+    "model_path",
+    type=click.Path(exists=True),
+    default=None,
+    help="Trained residual model folder (cwbc train-residual --out DIR): MPPI plans with it instead of the kinematic model.",
+)
 @click.option("--lag-ms", type=click.FloatRange(min=0, min_open=True), default=None, help="First-order actuator lag time constant in ms (default: none).")
 @click.option("--no-figures", is_flag=True, help="Skip the PNG figures and the GIF.")
 @click.option("--no-gif", is_flag=True, help="Write the PNG figures but not the animated GIF.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-def simulate(scenario, reference_path, trials, seed, jobs, out_dir, robot_path, config_path, duration, plant_kind, lag_ms, no_figures, no_gif, quiet):
+def simulate(scenario, reference_path, trials, seed, jobs, out_dir, robot_path, config_path, duration, plant_kind, model_path, lag_ms, no_figures, no_gif, quiet):
     """Run closed-loop trials (MPPI on a simulated robot) and report honest metrics.
 
     Tip error is measured on the plant after each command against the reference at that
@@ -130,6 +137,7 @@ def simulate(scenario, reference_path, trials, seed, jobs, out_dir, robot_path, 
       cwbc simulate --reference my_path.csv --out results/mine
       cwbc simulate --scenario helix --duration 4 --no-figures --robot robots/default.toml
       cwbc simulate --scenario circle --plant cosserat --lag-ms 30 --trials 5
+      cwbc simulate --scenario circle --plant cosserat --model results/learn/model --trials 5
     """
     from cwbc.plant import PlantFactory
     from cwbc.sim import file_scenario, load_config_file, simulate as run
@@ -141,6 +149,13 @@ def simulate(scenario, reference_path, trials, seed, jobs, out_dir, robot_path, 
         factory, sim_config = load_config_file(config_path, {"duration": duration})
     except ValueError as exc:
         raise click.BadParameter(str(exc), param_hint="--config") from None
+    if model_path is not None:
+        from cwbc.sim import MPPIFactory
+
+        try:
+            factory = MPPIFactory(factory.config, factory.weights, model_path=model_path)
+        except ValueError as exc:
+            raise click.BadParameter(str(exc), param_hint="--model") from None
     if reference_path is not None:
         try:
             target = file_scenario(reference_path)

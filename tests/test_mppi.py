@@ -373,3 +373,40 @@ def test_trust_region_can_be_changed_at_run_time(spec):
         ctrl.set_max_step(-1.0)
     ctrl.set_max_step(None)
     assert ctrl.max_step is None
+
+
+class _SaggingModel:
+    """A stand-in for a learned model: the kinematic backbone pulled down and sideways in
+    proportion to arc position (a crude sag), so it differs from the kinematic model by ~mm."""
+
+    def __init__(self, spec):
+        self.spec = spec
+
+    def backbone(self, q, points_per_segment=10):
+        pts = cwbc.backbone(self.spec, q, points_per_segment)
+        frac = np.arange(1, pts.shape[-2] + 1) / pts.shape[-2]
+        return pts + frac[:, None] * np.array([0.004, 0.0, -0.006])
+
+
+def test_mppi_plans_with_a_given_model(spec):
+    model = _SaggingModel(spec)
+    target = np.array([0.03, 0.02, 0.12])
+
+    def final_error(use_model):
+        ctrl = MPPI(spec, MPPIConfig(seed=0), model=model if use_model else None)
+        q = spec.zero()
+        for _ in range(40):
+            q = ctrl.step(q, target)
+        return np.linalg.norm(model.backbone(q)[-1] - target)  # scored on the "real" robot
+
+    assert final_error(True) < 5e-4
+    assert final_error(False) > 5e-3  # the kinematic model misses by the sag
+
+
+def test_model_must_match_the_robot(spec):
+    from .conftest import SPECS
+
+    with pytest.raises(ValueError, match="different robot"):
+        MPPI(spec, MPPIConfig(**SMALL), model=_SaggingModel(SPECS["three-unequal"]))
+    with pytest.raises(ValueError, match="backbone"):
+        MPPI(spec, MPPIConfig(**SMALL), model=object())

@@ -320,15 +320,29 @@ class MPPI:
     spec : RobotSpec
     config : MPPIConfig
     weights : CostWeights
+    model : None or an object with ``spec`` and ``backbone(q (..., nq), points_per_segment)
+        -> (..., m, 3)``, e.g. a learned :class:`cwbc.learn.HybridModel`; it replaces the
+        kinematic model in the Jacobian estimate (one batch of ``1 + 2 nq`` configurations per
+        step) and in the nonlinear rollout.  It must describe the same robot as ``spec``.
 
     Use :meth:`step` once per control period.  :meth:`set_weights` and :meth:`set_bounds`
     change the objective and the actuation bounds between steps without rebuilding; the
     warm start is kept.  :meth:`reset` forgets the plan and restarts the random stream.
     """
 
-    def __init__(self, spec: RobotSpec, config: MPPIConfig | None = None, weights: CostWeights | None = None):
+    def __init__(
+        self, spec: RobotSpec, config: MPPIConfig | None = None, weights: CostWeights | None = None, model: Any = None
+    ):
         if not isinstance(spec, RobotSpec):
             raise ValueError(f"spec must be a RobotSpec, got {type(spec).__name__}")
+        if model is not None:
+            if not callable(getattr(model, "backbone", None)):
+                raise ValueError("model must have a backbone(q, points_per_segment) method (e.g. cwbc.learn.HybridModel)")
+            mspec = getattr(model, "spec", None)
+            if mspec is not None and (mspec.segments != spec.segments):
+                raise ValueError("model describes a different robot than spec (segment geometry or limits differ)")
+        self.model = model
+        self._backbone = self._kinematic_backbone if model is None else model.backbone
         config = MPPIConfig() if config is None else config
         weights = CostWeights() if weights is None else weights
         if not isinstance(config, MPPIConfig):
@@ -466,12 +480,15 @@ class MPPI:
         r = self._reach  # (T, 1)
         return np.clip(q - r, lo, hi), np.clip(q + r, lo, hi)
 
+    def _kinematic_backbone(self, q: np.ndarray, pps: int) -> np.ndarray:
+        return backbone(self.spec, q, pps)
+
     def _model(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Backbone x0 (m, 3) and central-difference Jacobian J (3m, nq) at q, from one batch
         evaluation (identical to ``cwbc.jacobian(spec, q, pps, method="central")``).  Used by
         every rollout: the guide and the posture projector need J."""
         nq = self.spec.nq
-        pts = backbone(self.spec, q + self._delta, self.pps)  # (1 + 2 nq, m, 3)
+        pts = self._backbone(q + self._delta, self.pps)  # (1 + 2 nq, m, 3)
         flat = pts.reshape(1 + 2 * nq, -1)
         J = (flat[1 : nq + 1] - flat[nq + 1 :]).T * (0.5 / self._jac_eps)
         return pts[0], J
@@ -589,7 +606,7 @@ class MPPI:
             else:
                 S[:] = cost(U)
         else:
-            X = backbone(spec, U.reshape(K * T, nq), self.pps).reshape(K, T, self.m, 3)
+            X = self._backbone(U.reshape(K * T, nq), self.pps).reshape(K, T, self.m, 3)
             S[:] = horizon_cost(
                 U, q, X, ref, w, shape_ref=sref, current_backbone=x0, obstacles=obs, q_rest=self._q_rest,
                 posture_projector=P, points_per_segment=self.pps,
@@ -627,7 +644,7 @@ class MPPI:
         if cfg.rollout == "linear":
             pred_tip = x0[-1] + (plan - q) @ J[-3:].T
         else:
-            pred_tip = backbone(spec, plan, 1)[:, -1, :]
+            pred_tip = self._backbone(plan, self.pps)[:, -1, :]
         self.last_info = StepInfo(
             cost_min=s_min,
             cost_nominal=float(S[0]) if cfg.include_nominal and nw > 0 else float("nan"),

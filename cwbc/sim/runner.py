@@ -146,14 +146,20 @@ class SimConfig:
 class MPPIFactory:
     """Builds one ``cwbc.control.MPPI`` per trial with the trial's seed (imported lazily).
 
-    config : MPPIConfig or None (defaults); weights : CostWeights or None (defaults).
+    config : MPPIConfig or None (defaults); weights : CostWeights or None (defaults);
+    model_path : None (the kinematic model) or a trained residual model folder
+    (``cwbc train-residual --out DIR``), loaded once per worker process and given to MPPI as
+    its model.
     """
 
-    def __init__(self, config: Any = None, weights: Any = None) -> None:
+    def __init__(self, config: Any = None, weights: Any = None, model_path: str | os.PathLike[str] | None = None) -> None:
         from cwbc.control import CostWeights, MPPIConfig  # noqa: PLC0415
 
         self.config = MPPIConfig() if config is None else config
         self.weights = CostWeights() if weights is None else weights
+        self.model_path = None if model_path is None else str(model_path)
+        if self.model_path is not None:
+            _load_model(self.model_path)  # fail early, in the parent, on a bad path
 
     @property
     def dt(self) -> float:
@@ -163,13 +169,27 @@ class MPPIFactory:
         from cwbc.control import MPPI  # noqa: PLC0415
 
         cfg = dataclasses.replace(self.config, seed=int(seed)) if _has_field(self.config, "seed") else self.config
-        return MPPI(spec, config=cfg, weights=self.weights)
+        model = None if self.model_path is None else _load_model(self.model_path)
+        return MPPI(spec, config=cfg, weights=self.weights, model=model)
 
     def describe(self) -> dict[str, Any]:
         mppi = _jsonable(self.config)
         if isinstance(mppi, dict) and "seed" in mppi:
             mppi["seed"] = "per trial: trials[i].params.controller_seed (from SeedSequence(seed).spawn)"
-        return {"controller": "mppi", "mppi": mppi, "weights": _jsonable(self.weights)}
+        model = "kinematic" if self.model_path is None else f"learned residual: {self.model_path}"
+        return {"controller": "mppi", "model": model, "mppi": mppi, "weights": _jsonable(self.weights)}
+
+
+_MODELS: dict[str, Any] = {}
+
+
+def _load_model(path: str) -> Any:
+    """A trained hybrid model, cached per process (torch imported only when used)."""
+    if path not in _MODELS:
+        from cwbc.learn import HybridModel  # noqa: PLC0415
+
+        _MODELS[path] = HybridModel.load(path)
+    return _MODELS[path]
 
 
 def _has_field(obj: Any, name: str) -> bool:
