@@ -17,6 +17,7 @@ TOL = {
     "rk4_order": 0.5,  # fitted convergence order = 4 +- this
     "tendon_roundtrip_m": 1e-15,  # q -> tendons -> q (m)
     "backend_agreement": 1e-6,  # numpy / CasADi / torch / l4casadi agreement (m)
+    "casadi_vs_torch": 1e-5,  # learned residual exported to CasADi vs torch (values in m, Jacobians)
 }
 
 
