@@ -8,6 +8,7 @@ import click
 from .model_cmds import bench, demo, model
 from .hardware import emulate_robot_cmd, replay_cmd, run_robot_cmd
 from .simulate import simulate
+from .compare import compare_cmd, train_policy_cmd
 from .control import control_cmd
 from .learn import eval_model_cmd, export_model_cmd, make_dataset_cmd, train_residual_cmd
 
@@ -30,6 +31,8 @@ cli.add_command(replay_cmd)
 cli.add_command(bench)
 cli.add_command(demo)
 cli.add_command(simulate)
+cli.add_command(compare_cmd)
+cli.add_command(train_policy_cmd)
 cli.add_command(control_cmd)
 cli.add_command(make_dataset_cmd)
 cli.add_command(train_residual_cmd)

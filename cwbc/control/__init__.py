@@ -17,6 +17,8 @@ the bounds at run time; ``ctrl.last_info`` holds the diagnostics of the last ste
 
 from .costs import CostWeights, LinearizedCost, horizon_cost, obstacle_penalty, tip_nullspace_projector
 from .mppi import MPPI, ROLLOUTS, MPPIConfig, StepInfo
+from .gradient_mpc import GradientMPC, MPCConfig, MPCFromMPPI, MPPIFromMPC
+from .baselines import JacobianPD, PDConfig, TipMPPI, PolicyConfig, LearnedPolicy, train_policy, load_policy
 from .obstacles import Capsule, ObstacleSet, SDFObstacle, Sphere, as_obstacle_set, point_segment_distance
 from .task_manager import MODES, Change, Command, ManagedController, ModeSettings, TaskManager, parse_command
 
@@ -36,6 +38,17 @@ __all__ = [
     "SDFObstacle",
     "as_obstacle_set",
     "point_segment_distance",
+    "GradientMPC",
+    "MPCConfig",
+    "MPCFromMPPI",
+    "MPPIFromMPC",
+    "JacobianPD",
+    "PDConfig",
+    "TipMPPI",
+    "PolicyConfig",
+    "LearnedPolicy",
+    "train_policy",
+    "load_policy",
     "MODES",
     "Change",
     "Command",

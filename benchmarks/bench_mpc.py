@@ -1,0 +1,134 @@
+"""Gradient MPC solve times, solver statuses, and the MPPI <-> MPC warm starts.
+
+    OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/bench_mpc.py [--duration S] [--trials N]
+
+Problem: the paper's robot, horizon T = 10, 30 backbone points, control period 0.05 s, the
+nominal plant (q_{k+1} = command), closed loop from the straight robot.
+
+Part 1 -- solve time per configuration (model x solver, warm vs cold start) on the circle
+scenario (random radius/phase per trial, same trials for every row) and on a fixed reaching
+target: median and p95 of the solver call (``last_info.t_solve_s``), iterations, every return
+status counted (failures included), tip RMSE.  The issue's target: warm-started solve
+<= 20 ms median at T = 10.
+
+Part 2 -- warm starts between the controllers on circle and obstacles: ``mppi``, ``mpc``,
+``mppi+mpc`` (MPPI nominal seeded with the MPC plan) and ``mpc<-mppi`` (MPC started from the
+MPPI plan): tip error, step time and MPC iterations, so each warm start can be judged.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import os
+import platform
+import time
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import numpy as np  # noqa: E402
+
+from cwbc import RobotSpec  # noqa: E402
+from cwbc.control import MPPI, MPPIConfig  # noqa: E402
+from cwbc.control.gradient_mpc import GradientMPC, MPCConfig, MPCFromMPPI, MPPIFromMPC, SUCCESS_STATUSES  # noqa: E402
+from cwbc.sim import SimConfig, get_scenario, run_trial, trial_seeds  # noqa: E402
+
+
+def _setups(spec, name, n, duration, seed=0):
+    sc = get_scenario(name)
+    return [sc.trial(spec, np.random.default_rng(s), duration) for s, _ in trial_seeds(seed, n)]
+
+
+class _Recorder:
+    """Wraps a controller; records the MPC part's solve time and iterations per step."""
+
+    def __init__(self, ctrl, mpc):
+        self.ctrl, self.mpc = ctrl, mpc
+        self.config = ctrl.config
+        self.t, self.it = [], []
+
+    def reset(self, seed=None):
+        self.ctrl.reset()
+
+    def step(self, q, tip_ref, shape_ref=None, obstacles=None):
+        out = self.ctrl.step(q, tip_ref, shape_ref=shape_ref, obstacles=obstacles)
+        if self.mpc is not None:
+            self.t.append(self.mpc.last_info.t_solve_s)
+            self.it.append(self.mpc.last_info.iterations)
+        return out
+
+
+def part1(spec, duration, trials):
+    print("## Part 1: gradient MPC solve time (T = 10, 30 points)\n")
+    print("| scenario | model | solver | start | solve median (ms) | solve p95 (ms) | iterations median / max | statuses | tip RMSE (mm) |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    rows = [("nonlinear", "ipopt", True), ("nonlinear", "ipopt", False), ("linear", "ipopt", True),
+            ("linear", "sqp", True), ("nonlinear", "sqp", True)]
+    for scen in ("circle", "reaching"):
+        setups = _setups(spec, scen, trials, duration)
+        for model, solver, warm in rows:
+            cfg = MPCConfig(model=model, solver=solver, warm_start=warm)
+            mpc = GradientMPC(spec, cfg)
+            mpc.build()
+            rec = _Recorder(mpc, mpc)
+            rmse = []
+            for s in setups:
+                r = run_trial(spec, s, rec, config=SimConfig(check_reachability=False))
+                rmse.append(r.metrics["tip_rmse_m"])
+            t = np.array(rec.t) * 1e3
+            st = ", ".join(f"{k} {v}" for k, v in sorted(mpc.status_counts.items()))
+            print(f"| {scen} | {model} | {solver} | {'warm' if warm else 'cold'} | {np.median(t):.2f} | "
+                  f"{np.percentile(t, 95):.2f} | {np.median(rec.it):.0f} / {max(rec.it)} | {st} | "
+                  f"{np.mean(rmse) * 1e3:.3f} |", flush=True)
+    print("\nIPOPT options:", MPCConfig().solver_options())
+    print("SQP options:", MPCConfig(solver="sqp").solver_options())
+
+
+def part2(spec, duration, trials):
+    print("\n## Part 2: warm starts between MPPI and the gradient MPC\n")
+    print("| scenario | controller | tip RMSE (mm) | steady mean (mm) | min clearance (mm) | step median (ms) | MPC iterations median | MPC failures |")
+    print("|---|---|---|---|---|---|---|---|")
+    for scen in ("circle", "obstacles"):
+        setups = _setups(spec, scen, trials, duration)
+        for name in ("mppi", "mpc", "mppi+mpc", "mpc<-mppi"):
+            res = collections.defaultdict(list)
+            its, steps = [], []
+            fails = total = 0
+            for i, s in enumerate(setups):
+                mppi = MPPI(spec, MPPIConfig(seed=i))
+                mpc = GradientMPC(spec)
+                ctrl = {"mppi": mppi, "mpc": mpc, "mppi+mpc": MPPIFromMPC(mppi, mpc), "mpc<-mppi": MPCFromMPPI(mppi, mpc)}[name]
+                rec = _Recorder(ctrl, None if name == "mppi" else mpc)
+                r = run_trial(spec, s, rec, config=SimConfig(check_reachability=False))
+                for k in ("tip_rmse_m", "tip_ss_mean_m", "min_clearance_m"):
+                    if k in r.metrics:
+                        res[k].append(r.metrics[k])
+                steps.append(r.arrays["step_time"])
+                its += rec.it
+                fails += sum(v for k, v in mpc.status_counts.items() if k not in SUCCESS_STATUSES)
+                total += sum(mpc.status_counts.values())
+            clr = f"{np.min(res['min_clearance_m']) * 1e3:.2f}" if res["min_clearance_m"] else "-"
+            it = f"{np.median(its):.0f}" if its else "-"
+            print(f"| {scen} | {name} | {np.mean(res['tip_rmse_m']) * 1e3:.3f} | {np.mean(res['tip_ss_mean_m']) * 1e3:.3f} | "
+                  f"{clr} | {np.median(np.concatenate(steps)) * 1e3:.2f} | {it} | {fails}/{total if name != 'mppi' else 0} |",
+                  flush=True)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--duration", type=float, default=3.0, help="seconds per trial (default 3)")
+    ap.add_argument("--trials", type=int, default=2, help="trials per scenario (default 2)")
+    ap.add_argument("--part", choices=["1", "2", "all"], default="all")
+    args = ap.parse_args()
+    spec = RobotSpec.default()
+    print(f"# bench_mpc ({platform.processor() or platform.machine()}, {os.cpu_count()} cores, load "
+          f"{os.getloadavg()[0]:.1f}; {time.strftime('%Y-%m-%d %H:%M')})\n")
+    if args.part in ("1", "all"):
+        part1(spec, args.duration, args.trials)
+    if args.part in ("2", "all"):
+        part2(spec, args.duration, args.trials)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,499 @@
+"""The comparison study: every controller on identical references and seeds, one table.
+
+:func:`run_comparison` runs, for every scenario and every controller, the same trials (the
+scenario draws and the controller seeds come from ``SeedSequence(seed).spawn(n_trials)`` as in
+:func:`cwbc.sim.runner.run_trials`, so trial i has the same reference, obstacles and targets for
+every controller) and writes
+
+* ``OUT/comparison.md`` -- the table (mean +- std over trials; errors in mm, times in ms or s),
+* ``OUT/comparison.csv`` -- the same numbers, one row per (scenario, controller), SI units,
+* ``OUT/comparison.json`` -- rows, per-trial metrics, solver status counts, definitions, the
+  settings of every controller and the policy's training record,
+* ``OUT/error_<scenario>.png`` -- tip (and shape) error over time, mean over trials with the
+  min-max band, one line per controller,
+* ``OUT/robot.toml``.
+
+Controllers (:data:`CONTROLLERS`): ``mppi`` (whole-body MPPI), ``mpc`` (gradient MPC, IPOPT,
+nonlinear model), ``mppi+mpc`` (MPPI seeded by the MPC plan), ``mpc<-mppi`` (MPC started from
+the MPPI plan), ``pd`` (Jacobian PD, tip only), ``tip-mppi`` (MPPI, tip terms only), ``policy``
+(the learned end-to-end policy; trained into ``OUT/policy`` when no folder is given).
+
+Success of a trial (:func:`trial_success`): tracking -- steady-state mean tip error <=
+:data:`SUCCESS_TIP_M`; obstacles -- the same and no step below the clearance threshold;
+reaching -- final tip and final shape error both <= :data:`SUCCESS_TIP_M`.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+
+from ..io import write_text_atomic
+from ..robot import RobotSpec
+from .runner import SimConfig, TrialResult, _jsonable, run_trial, trial_seeds
+from .scenarios import Scenario, get_scenario
+
+__all__ = [
+    "CONTROLLERS",
+    "SUCCESS_TIP_M",
+    "ComparisonFactory",
+    "ComparisonResult",
+    "run_comparison",
+    "trial_success",
+    "parse_list",
+]
+
+CONTROLLERS = ("mppi", "mpc", "mppi+mpc", "mpc<-mppi", "pd", "tip-mppi", "policy")
+#: Error threshold of a successful trial (m).
+SUCCESS_TIP_M = 2e-3
+
+
+def parse_list(text: str | Sequence[str], allowed: Sequence[str], what: str) -> list[str]:
+    """``"a,b"`` (or a list) -> ["a", "b"], each checked against ``allowed``; duplicates removed."""
+    items = [t.strip() for t in text.split(",")] if isinstance(text, str) else [str(t).strip() for t in text]
+    items = [t for t in items if t]
+    if not items:
+        raise ValueError(f"give at least one {what}; choose from {', '.join(allowed)}")
+    bad = [t for t in items if t not in allowed]
+    if bad:
+        raise ValueError(f"unknown {what}(s) {', '.join(bad)}; choose from {', '.join(allowed)}")
+    return list(dict.fromkeys(items))
+
+
+@dataclass(frozen=True)
+class ComparisonFactory:
+    """Builds one controller of a named kind per trial (picklable, for parallel trials).
+
+    name : one of :data:`CONTROLLERS`; mppi / mpc / pd : their configs (None = defaults);
+    weights : CostWeights shared by the MPPI and MPC variants; policy_dir : folder of a trained
+    policy (required for ``policy``).
+    """
+
+    name: str
+    mppi: Any = None
+    mpc: Any = None
+    pd: Any = None
+    weights: Any = None
+    policy_dir: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.name not in CONTROLLERS:
+            raise ValueError(f"controller must be one of {', '.join(CONTROLLERS)}, got {self.name!r}")
+        if self.name == "policy" and self.policy_dir is None:
+            raise ValueError("the policy controller needs policy_dir (a folder written by `cwbc train-policy`)")
+
+    def _configs(self, seed: int):
+        from cwbc.control import CostWeights, MPPIConfig  # noqa: PLC0415
+        from cwbc.control.gradient_mpc import MPCConfig  # noqa: PLC0415
+
+        mppi = (MPPIConfig() if self.mppi is None else self.mppi).replace(seed=int(seed))
+        mpc = MPCConfig() if self.mpc is None else self.mpc
+        w = CostWeights() if self.weights is None else self.weights
+        return mppi, mpc, w
+
+    def __call__(self, spec: RobotSpec, seed: int) -> Any:
+        from cwbc.control import MPPI  # noqa: PLC0415
+        from cwbc.control.baselines import JacobianPD, PDConfig, TipMPPI, load_policy  # noqa: PLC0415
+        from cwbc.control.gradient_mpc import GradientMPC, MPCFromMPPI, MPPIFromMPC  # noqa: PLC0415
+
+        mppi_cfg, mpc_cfg, w = self._configs(seed)
+        if self.name == "mppi":
+            return MPPI(spec, mppi_cfg, w)
+        if self.name == "mpc":
+            return GradientMPC(spec, mpc_cfg, w)
+        if self.name == "mppi+mpc":
+            return MPPIFromMPC(MPPI(spec, mppi_cfg, w), GradientMPC(spec, mpc_cfg, w))
+        if self.name == "mpc<-mppi":
+            return MPCFromMPPI(MPPI(spec, mppi_cfg, w), GradientMPC(spec, mpc_cfg, w))
+        if self.name == "pd":
+            return JacobianPD(spec, PDConfig() if self.pd is None else self.pd)
+        if self.name == "tip-mppi":
+            return TipMPPI(spec, mppi_cfg, w)
+        return load_policy(self.policy_dir, spec)
+
+    def describe(self) -> dict[str, Any]:
+        from cwbc.control.baselines import PDConfig  # noqa: PLC0415
+
+        mppi_cfg, mpc_cfg, w = self._configs(0)
+        d: dict[str, Any] = {"controller": self.name}
+        if self.name in ("mppi", "mppi+mpc", "mpc<-mppi", "tip-mppi"):
+            d["mppi"] = {**_jsonable(mppi_cfg), "seed": "per trial (SeedSequence child)"}
+        if self.name in ("mpc", "mppi+mpc", "mpc<-mppi"):
+            d["mpc"] = _jsonable(mpc_cfg)
+            d["solver_options"] = _jsonable(mpc_cfg.solver_options())
+        if self.name == "pd":
+            d["pd"] = _jsonable(PDConfig() if self.pd is None else self.pd)
+        if self.name == "policy":
+            d["policy_dir"] = str(self.policy_dir)
+        if self.name != "pd" and self.name != "policy":
+            d["weights"] = _jsonable(w if self.name != "tip-mppi" else _tip_w(w))
+        return d
+
+
+def _tip_w(w: Any) -> Any:
+    from cwbc.control.baselines import tip_only_weights  # noqa: PLC0415
+
+    return tip_only_weights(w)
+
+
+def trial_success(kind: str, metrics: Mapping[str, float]) -> bool:
+    """The success rule of the module docstring for one trial's metrics."""
+    if kind == "reaching":
+        return bool(metrics.get("final_tip_error_m", math.inf) <= SUCCESS_TIP_M
+                    and metrics.get("final_shape_error_m", math.inf) <= SUCCESS_TIP_M)
+    ss = metrics.get("tip_ss_mean_m", math.nan)
+    ok = math.isfinite(ss) and ss <= SUCCESS_TIP_M
+    if kind == "obstacles":
+        ok = ok and int(metrics.get("clearance_violations", 1)) == 0
+    return bool(ok)
+
+
+def _one(spec, scenario, factory, plant_factory, config, index, scen_ss, ctrl_seed) -> tuple[TrialResult, dict]:
+    from ..plant import NominalPlant  # noqa: PLC0415
+
+    rng = np.random.default_rng(scen_ss)
+    setup = scenario.trial(spec, rng, config.duration)
+    controller = factory(spec, ctrl_seed)
+    plant = plant_factory(spec) if plant_factory is not None else NominalPlant(spec)
+    res = run_trial(spec, setup, controller, plant, config, index=index)
+    res.params["controller_seed"] = ctrl_seed
+    counts = dict(getattr(controller, "status_counts", {}) or {})
+    res.arrays = {k: res.arrays[k] for k in ("t", "tip_error", "shape_error", "clearance", "step_time") if k in res.arrays}
+    return res, counts
+
+
+@dataclass
+class ComparisonResult:
+    """Rows of the table (one per scenario and controller, JSON-ready), the per-trial results
+    and where they were written."""
+
+    rows: list[dict[str, Any]]
+    trials: dict[tuple[str, str], list[TrialResult]]
+    summary: dict[str, Any]
+    out: Path | None = None
+    figures: list[Path] = field(default_factory=list)
+
+    def markdown(self) -> str:
+        return comparison_markdown(self.rows, self.summary)
+
+
+def _stats(vals: Sequence[float]) -> dict[str, Any]:
+    a = np.asarray([v for v in vals if v is not None], dtype=float)
+    fin = a[np.isfinite(a)]
+    return {
+        "mean": float(fin.mean()) if fin.size else None,
+        "std": float(fin.std()) if fin.size else None,
+        "n": int(fin.size),
+        "n_nan": int(a.size - fin.size),
+    }
+
+
+def _row(scenario: Scenario, name: str, trials: list[TrialResult], counts: list[dict], training: str) -> dict[str, Any]:
+    def col(key: str) -> dict[str, Any]:
+        return _stats([r.metrics.get(key, math.nan) for r in trials])
+
+    steps = np.concatenate([r.arrays["step_time"] for r in trials])
+    status: collections.Counter[str] = collections.Counter()
+    for c in counts:
+        status.update(c)
+    from cwbc.control.gradient_mpc import SUCCESS_STATUSES  # noqa: PLC0415
+
+    n_fail = sum(v for k, v in status.items() if k not in SUCCESS_STATUSES)
+    success = [trial_success(scenario.kind, r.metrics) for r in trials]
+    row: dict[str, Any] = {
+        "scenario": scenario.name,
+        "kind": scenario.kind,
+        "controller": name,
+        "n_trials": len(trials),
+        "tip_rmse_m": col("tip_rmse_m"),
+        "tip_mean_m": col("tip_mean_m"),
+        "tip_ss_mean_m": col("tip_ss_mean_m"),
+        "step_time_median_s": float(np.median(steps)),
+        "step_time_p95_s": float(np.percentile(steps, 95)),
+        "success_rate": float(np.mean(success)),
+        "n_success": int(sum(success)),
+        "training": training,
+        "solver_status_counts": dict(status),
+        "solver_failures": int(n_fail),
+        "solver_steps": int(sum(status.values())),
+    }
+    if scenario.kind == "reaching":
+        for k in ("final_tip_error_m", "final_shape_error_m", "shape_mean_m", "settling_time_tip_s", "settling_time_shape_s"):
+            row[k] = col(k)
+    if scenario.kind == "obstacles":
+        row["min_clearance_m"] = col("min_clearance_m")
+        row["clearance_violations"] = col("clearance_violations")
+    return row
+
+
+def _fmt(stat: Any, scale: float, digits: int, never: str = "n/a") -> str:
+    if not isinstance(stat, Mapping) or stat.get("mean") is None:
+        return never if isinstance(stat, Mapping) else "-"
+    s = f"{stat['mean'] * scale:.{digits}f} ± {stat['std'] * scale:.{digits}f}"
+    if stat.get("n_nan"):
+        s += f" ({stat['n_nan']} {never})"
+    return s
+
+
+_COLUMNS = [
+    ("tip RMSE (mm)", "tip_rmse_m", 1e3, 2, "n/a"),
+    ("tip mean (mm)", "tip_mean_m", 1e3, 2, "n/a"),
+    ("steady tip mean (mm)", "tip_ss_mean_m", 1e3, 3, "n/a"),
+    ("final tip (mm)", "final_tip_error_m", 1e3, 2, "n/a"),
+    ("final shape (mm)", "final_shape_error_m", 1e3, 2, "n/a"),
+    ("settle tip (s)", "settling_time_tip_s", 1, 2, "never"),
+    ("settle shape (s)", "settling_time_shape_s", 1, 2, "never"),
+    ("min clearance (mm)", "min_clearance_m", 1e3, 2, "n/a"),
+]
+
+
+def comparison_markdown(rows: Sequence[Mapping[str, Any]], summary: Mapping[str, Any]) -> str:
+    """The comparison table as Markdown (one table per scenario, only its meaningful columns)."""
+    lines = [
+        "# cwbc compare",
+        "",
+        f"{summary.get('n_trials')} trial(s) per scenario and controller, seed {summary.get('seed')}, "
+        f"plant {summary.get('plant')}; mean ± std over trials.  Success: {summary['definitions']['success']}",
+        "",
+    ]
+    by_scen: dict[str, list[Mapping[str, Any]]] = {}
+    for r in rows:
+        by_scen.setdefault(r["scenario"], []).append(r)
+    for scen, rs in by_scen.items():
+        cols = [c for c in _COLUMNS if c[1] in rs[0]]
+        head = ["controller", *[c[0] for c in cols], "success", "step median (ms)", "step p95 (ms)",
+                "solver failures", "training"]
+        lines += [f"## {scen} ({rs[0]['kind']}, {summary.get('durations_s', {}).get(scen, '?')} s per trial)", "",
+                  "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        for r in rs:
+            fails = f"{r['solver_failures']}/{r['solver_steps']}" if r["solver_steps"] else "-"
+            cells = [r["controller"], *[_fmt(r.get(c[1]), c[2], c[3], c[4]) for c in cols],
+                     f"{r['n_success']}/{r['n_trials']}", f"{r['step_time_median_s'] * 1e3:.2f}",
+                     f"{r['step_time_p95_s'] * 1e3:.2f}", fails, r["training"]]
+            lines.append("| " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _csv(rows: Sequence[Mapping[str, Any]]) -> str:
+    keys = ["scenario", "controller", "n_trials"]
+    stat_keys = ["tip_rmse_m", "tip_mean_m", "tip_ss_mean_m", "final_tip_error_m", "final_shape_error_m", "shape_mean_m",
+                 "settling_time_tip_s", "settling_time_shape_s", "min_clearance_m", "clearance_violations"]
+    head = keys + [f"{k}_{s}" for k in stat_keys for s in ("mean", "std")] + [
+        "success_rate", "step_time_median_s", "step_time_p95_s", "solver_failures", "solver_steps", "training"]
+    out = [",".join(head)]
+    for r in rows:
+        cells = [str(r[k]) for k in keys]
+        for k in stat_keys:
+            st = r.get(k)
+            for s in ("mean", "std"):
+                v = st.get(s) if isinstance(st, Mapping) else None
+                cells.append("" if v is None else repr(float(v)))
+        cells += [repr(r["success_rate"]), repr(r["step_time_median_s"]), repr(r["step_time_p95_s"]),
+                  str(r["solver_failures"]), str(r["solver_steps"]), '"' + str(r["training"]).replace('"', "'") + '"']
+        out.append(",".join(cells))
+    return "\n".join(out) + "\n"
+
+
+def _figure(scenario: str, per_ctrl: Mapping[str, list[TrialResult]], path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    has_shape = any("shape_error" in r.arrays for rs in per_ctrl.values() for r in rs)
+    fig, axes = plt.subplots(1, 2 if has_shape else 1, figsize=(11 if has_shape else 6.5, 4), squeeze=False)
+    for ax, key, title in zip(axes[0], ("tip_error", "shape_error"), ("tip error", "shape error")):
+        for i, (name, rs) in enumerate(per_ctrl.items()):
+            if key not in rs[0].arrays:
+                continue
+            t = rs[0].arrays["t"]
+            E = np.stack([r.arrays[key] for r in rs]) * 1e3
+            color = f"C{i}"
+            ax.plot(t, E.mean(axis=0), color=color, label=name, lw=1.4, ls=("-", "--", "-.", ":")[i % 4])
+            ax.fill_between(t, E.min(axis=0), E.max(axis=0), color=color, alpha=0.15, lw=0)
+        ax.set_yscale("log")
+        ax.set_xlabel("t (s)")
+        ax.set_ylabel(f"{title} (mm)")
+        ax.set_title(f"{scenario}: {title} (mean, min-max band)")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    tmp = path.with_suffix(f".{os.getpid()}.tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path
+
+
+def run_comparison(
+    spec: RobotSpec,
+    scenarios: Sequence[str] | str = ("butterfly", "reaching", "obstacles"),
+    controllers: Sequence[str] | str = CONTROLLERS,
+    n_trials: int = 20,
+    seed: int = 0,
+    jobs: int = 1,
+    out: str | os.PathLike[str] | None = None,
+    duration: float | None = None,
+    policy_dir: str | os.PathLike[str] | None = None,
+    policy_config: Any = None,
+    plant_factory: Callable[[RobotSpec], Any] | None = None,
+    mppi_config: Any = None,
+    mpc_config: Any = None,
+    weights: Any = None,
+    figures: bool = True,
+    progress: bool = True,
+) -> ComparisonResult:
+    """Run every controller on every scenario's identical trials and tabulate.
+
+    scenarios / controllers : names (lists or comma-separated).  duration : seconds per trial
+    for every scenario (None: each scenario's default).  policy_dir : a trained policy; when the
+    ``policy`` controller is asked for without one, a policy is trained with ``policy_config``
+    (default :class:`cwbc.control.baselines.PolicyConfig`) into ``OUT/policy`` (``out`` is then
+    required) and its training time is part of the table.  jobs : parallel processes (results do
+    not depend on it).  Reachability checks are off (they do not change the controllers' errors).
+    """
+    scen_names = parse_list(scenarios, [*_scenario_names()], "scenario")
+    ctrl_names = parse_list(controllers, CONTROLLERS, "controller")
+    if isinstance(n_trials, bool) or not isinstance(n_trials, (int, np.integer)) or n_trials < 1:
+        raise ValueError(f"n_trials must be an integer >= 1, got {n_trials!r}")
+    if isinstance(jobs, bool) or not isinstance(jobs, (int, np.integer)) or jobs == 0 or jobs < -1:
+        raise ValueError(f"jobs must be a positive integer or -1 (all cores), got {jobs!r}")
+    if duration is not None and not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
+        raise ValueError(f"duration must be a positive number of seconds or None, got {duration!r}")
+    out_p = None if out is None else Path(out)
+    training_note = "none"
+    training_record = None
+    if "policy" in ctrl_names:
+        from cwbc.control.baselines import load_policy, train_policy  # noqa: PLC0415
+
+        if policy_dir is None:
+            if out_p is None:
+                raise ValueError("the policy controller needs policy_dir, or out (it is then trained into OUT/policy)")
+            policy_dir = out_p / "policy"
+            pol = train_policy(spec, policy_config, out=policy_dir, progress=progress)
+        else:
+            pol = load_policy(policy_dir, spec)
+        tr = pol.training
+        if tr is not None:
+            training_record = tr.to_dict()
+            training_record.pop("history", None)
+            training_note = f"{tr.n_states} states, {tr.samples_seen} samples, {tr.train_time_s:.0f} s"
+        else:
+            training_note = "trained (no record)"
+        policy_dir = str(policy_dir)
+
+    config = SimConfig(duration=duration, check_reachability=False)
+    seeds = trial_seeds(seed, int(n_trials))
+    rows: list[dict[str, Any]] = []
+    all_trials: dict[tuple[str, str], list[TrialResult]] = {}
+    per_trial: list[dict[str, Any]] = []
+    descriptions = {}
+    durations = {}
+    bar = None
+    total = len(scen_names) * len(ctrl_names) * int(n_trials)
+    if progress:
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+        bar = Progress(TextColumn("[bold]compare[/bold] {task.fields[what]}"), BarColumn(), MofNCompleteColumn(),
+                       TimeElapsedColumn())
+        bar.start()
+        task = bar.add_task("compare", total=total, what="")
+    t0 = time.perf_counter()
+    try:
+        for sname in scen_names:
+            scenario = get_scenario(sname)
+            durations[sname] = float(duration if duration is not None else scenario.default_duration)
+            figs_in: dict[str, list[TrialResult]] = {}
+            for cname in ctrl_names:
+                factory = ComparisonFactory(cname, mppi_config, mpc_config, None, weights,
+                                            policy_dir if cname == "policy" else None)
+                descriptions[cname] = factory.describe()
+                tasks = [(spec, scenario, factory, plant_factory, config, i, s, c) for i, (s, c) in enumerate(seeds)]
+                if bar is not None:
+                    bar.update(task, what=f"{sname} / {cname}")
+                if jobs == 1:
+                    gen = (_one(*a) for a in tasks)
+                else:
+                    from joblib import Parallel, delayed
+
+                    gen = Parallel(n_jobs=int(jobs), return_as="generator")(delayed(_one)(*a) for a in tasks)
+                results = []
+                for r in gen:
+                    results.append(r)
+                    if bar is not None:
+                        bar.advance(task)
+                results.sort(key=lambda rc: rc[0].index)
+                trials = [r for r, _ in results]
+                counts = [c for _, c in results]
+                all_trials[(sname, cname)] = trials
+                figs_in[cname] = trials
+                rows.append(_row(scenario, cname, trials, counts, training_note if cname == "policy" else "none"))
+                for r, c in results:
+                    per_trial.append({"scenario": sname, "controller": cname, "trial": r.index, "params": r.params,
+                                      "metrics": r.metrics, "success": trial_success(scenario.kind, r.metrics),
+                                      "solver_status_counts": c})
+    finally:
+        if bar is not None:
+            bar.stop()
+    summary: dict[str, Any] = {
+        "n_trials": int(n_trials),
+        "seed": int(seed),
+        "scenarios": scen_names,
+        "controllers": ctrl_names,
+        "durations_s": durations,
+        "plant": "nominal" if plant_factory is None else getattr(plant_factory, "__name__", repr(plant_factory)),
+        "wall_time_s": time.perf_counter() - t0,
+        "jobs": int(jobs),
+        "units": "SI: metres and seconds (keys end in _m or _s); the Markdown table prints mm and ms",
+        "definitions": {
+            "success": (
+                f"tracking: steady-state mean tip error <= {SUCCESS_TIP_M * 1e3:g} mm; obstacles: the same and no step "
+                f"with clearance < {config.clearance_threshold} m; reaching: final tip and final shape error both <= "
+                f"{SUCCESS_TIP_M * 1e3:g} mm"
+            ),
+            "tip error": "plant tip after each command vs the reference at that time, initial approach included",
+            "steady": f"samples with t >= {config.settle_window} s",
+            "settling time": f"earliest time after which the error stays <= {config.settle_threshold} m (never: not settled)",
+            "step time": "wall time of controller.step, pooled over all steps of all trials (median, 95th percentile)",
+            "solver failures": "MPC solves whose status is not one of " + ", ".join(_success_statuses()),
+            "identical trials": "trial i of a scenario has the same reference, obstacles, target and seed for every controller",
+        },
+        "controllers_config": descriptions,
+        "policy_training": training_record,
+        "robot": spec.to_dict(),
+    }
+    result = ComparisonResult(rows=rows, trials=all_trials, summary=summary)
+    if out_p is not None:
+        out_p.mkdir(parents=True, exist_ok=True)
+        write_text_atomic(out_p / "comparison.md", result.markdown())
+        write_text_atomic(out_p / "comparison.csv", _csv(rows))
+        payload = {**summary, "rows": rows, "trials": per_trial}
+        write_text_atomic(out_p / "comparison.json", json.dumps(_jsonable(payload), indent=2, allow_nan=False) + "\n")
+        spec.to_toml(out_p / "robot.toml")
+        result.out = out_p
+        if figures:
+            for sname in scen_names:
+                per = {c: all_trials[(sname, c)] for c in ctrl_names}
+                result.figures.append(_figure(sname, per, out_p / f"error_{sname}.png"))
+    return result
+
+
+def _scenario_names() -> tuple[str, ...]:
+    from .scenarios import SCENARIOS  # noqa: PLC0415
+
+    return tuple(SCENARIOS)
+
+
+def _success_statuses() -> tuple[str, ...]:
+    from cwbc.control.gradient_mpc import SUCCESS_STATUSES  # noqa: PLC0415
+
+    return SUCCESS_STATUSES
