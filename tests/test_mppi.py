@@ -410,3 +410,16 @@ def test_model_must_match_the_robot(spec):
         MPPI(spec, MPPIConfig(**SMALL), model=_SaggingModel(SPECS["three-unequal"]))
     with pytest.raises(ValueError, match="backbone"):
         MPPI(spec, MPPIConfig(**SMALL), model=object())
+
+
+def test_warm_start_plan_is_sampled_around(spec):
+    # a plan that already holds the target: with tiny noise the first command follows it
+    target_q = np.zeros(9)
+    target_q[1] = 1e-3
+    target = cwbc.tip(spec, target_q)
+    ctrl = MPPI(spec, MPPIConfig(samples=64, horizon=6, noise_sigma=1e-9, lq_guide=0.0, seed=0))
+    ctrl.warm_start(np.tile(target_q, (6, 1)))
+    q = ctrl.step(spec.zero(), np.tile(target, (6, 1)))
+    np.testing.assert_allclose(q, target_q, atol=1e-6)
+    with pytest.raises(ValueError, match=r"shape \(6, 9\)"):
+        ctrl.warm_start(np.zeros((5, 9)))

@@ -828,9 +828,7 @@ class MPPIFromMPC:
         t0 = time.perf_counter()
         self.mpc.step(q, tip_ref, shape_ref=shape_ref, obstacles=obstacles)
         self.mpc_time_s = time.perf_counter() - t0
-        plan = self.mpc.plan  # (T, nq) for this step
-        # MPPI shifts its stored plan by one step before sampling: store it one step back
-        self.mppi._plan = np.vstack([plan[:1], plan[:-1]]) if plan.shape[0] > 1 else plan.copy()
+        self.mppi.warm_start(self.mpc.plan)  # (T, nq) for this step
         cmd = self.mppi.step(q, tip_ref, shape_ref=shape_ref, obstacles=obstacles)
         self.last_info = self.mppi.last_info
         return cmd

@@ -498,6 +498,18 @@ class MPPI:
         """The current plan (T, nq), a copy (``None`` before the first step)."""
         return None if self._plan is None else self._plan.copy()
 
+    def warm_start(self, plan: Any) -> None:
+        """Make ``plan (T, nq)`` the nominal sequence the next :meth:`step` samples around
+        (instead of the shifted previous plan), e.g. a gradient MPC's solution.  It is clamped
+        into the current bounds."""
+        T, nq = self.config.horizon, self.spec.nq
+        arr = np.asarray(plan, dtype=float)
+        if arr.shape != (T, nq) or not np.all(np.isfinite(arr)):
+            raise ValueError(f"plan must be a finite array of shape ({T}, {nq}), got shape {arr.shape}")
+        arr = np.clip(arr, self._lo, self._hi)
+        # step() shifts the stored plan by one before sampling: store it one step back
+        self._plan = np.vstack([arr[:1], arr[:-1]]) if T > 1 else arr.copy()
+
     # ------------------------------------------------------------------ step
     def _validate(self, q: Any, tip_ref: Any, shape_ref: Any, obstacles: Any):
         spec, T = self.spec, self.config.horizon
