@@ -11,6 +11,7 @@ from .simulate import simulate
 from .compare import compare_cmd, train_policy_cmd
 from .control import control_cmd
 from .learn import eval_model_cmd, export_model_cmd, make_dataset_cmd, train_residual_cmd
+from .broncho import broncho
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -38,6 +39,7 @@ cli.add_command(make_dataset_cmd)
 cli.add_command(train_residual_cmd)
 cli.add_command(eval_model_cmd)
 cli.add_command(export_model_cmd)
+cli.add_command(broncho)
 
 
 if __name__ == "__main__":  # pragma: no cover
