@@ -30,6 +30,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from .._checks import check_int, check_number
+
 from ..io import write_text_atomic
 from ..model.kinematics import backbone, check_points_per_segment
 from ..model.symbolic import symbolic_model
@@ -49,24 +51,6 @@ __all__ = [
     "train_policy",
     "load_policy",
 ]
-
-
-def _num(value: Any, name: str, lo: float = 0.0, strict: bool = False) -> float:
-    if isinstance(value, bool):
-        raise ValueError(f"{name} must be a number, got {value!r}")
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number, got {value!r}") from None
-    if not math.isfinite(v) or v < lo or (strict and v == lo):
-        raise ValueError(f"{name} must be a finite number {'>' if strict else '>='} {lo}, got {value!r}")
-    return v
-
-
-def _int(value: Any, name: str, lo: int = 1) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lo:
-        raise ValueError(f"{name} must be an integer >= {lo}, got {value!r}")
-    return int(value)
 
 
 def _first_ref(tip_ref: Any) -> np.ndarray:
@@ -136,13 +120,13 @@ class PDConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "kp", _num(self.kp, "kp", strict=True))
-        object.__setattr__(self, "kd", _num(self.kd, "kd"))
-        object.__setattr__(self, "damping", _num(self.damping, "damping", strict=True))
+        object.__setattr__(self, "kp", check_number(self.kp, "kp", strict=True))
+        object.__setattr__(self, "kd", check_number(self.kd, "kd"))
+        object.__setattr__(self, "damping", check_number(self.damping, "damping", strict=True))
         if self.max_step is not None:
-            object.__setattr__(self, "max_step", _num(self.max_step, "max_step", strict=True))
-        object.__setattr__(self, "dt", _num(self.dt, "dt", strict=True))
-        object.__setattr__(self, "horizon", _int(self.horizon, "horizon"))
+            object.__setattr__(self, "max_step", check_number(self.max_step, "max_step", strict=True))
+        object.__setattr__(self, "dt", check_number(self.dt, "dt", strict=True))
+        object.__setattr__(self, "horizon", check_int(self.horizon, "horizon"))
         object.__setattr__(self, "points_per_segment", check_points_per_segment(self.points_per_segment))
         if not isinstance(self.feedforward, bool):
             raise ValueError(f"feedforward must be true or false, got {self.feedforward!r}")
@@ -284,7 +268,7 @@ class PolicyConfig:
             raise ValueError(f"hidden must hold at least one width >= 1, got {self.hidden!r}")
         object.__setattr__(self, "hidden", hidden)
         for name in ("n_states", "iterations", "batch", "input_points_per_segment", "horizon"):
-            object.__setattr__(self, name, _int(getattr(self, name), name))
+            object.__setattr__(self, name, check_int(getattr(self, name), name))
         object.__setattr__(self, "points_per_segment", check_points_per_segment(self.points_per_segment))
         if self.points_per_segment % self.input_points_per_segment:
             raise ValueError(
@@ -292,11 +276,11 @@ class PolicyConfig:
                 f"({self.points_per_segment})"
             )
         for name in ("lr", "near_scale", "dt"):
-            object.__setattr__(self, name, _num(getattr(self, name), name, strict=True))
+            object.__setattr__(self, name, check_number(getattr(self, name), name, strict=True))
         for name in ("w_tip", "w_u", "w_shape", "w_shape_change", "clearance", "w_obs"):
-            object.__setattr__(self, name, _num(getattr(self, name), name))
+            object.__setattr__(self, name, check_number(getattr(self, name), name))
         for name in ("far_fraction", "shape_target_fraction"):
-            v = _num(getattr(self, name), name)
+            v = check_number(getattr(self, name), name)
             if v > 1:
                 raise ValueError(f"{name} must be in [0, 1], got {v}")
             object.__setattr__(self, name, v)

@@ -62,6 +62,8 @@ from typing import Any, Mapping
 import casadi as ca
 import numpy as np
 
+from .._checks import check_int, check_number, config_from_dict
+
 from ..model.kinematics import backbone, check_points_per_segment
 from ..model.symbolic import backbone_expr, symbolic_model
 from ..robot import RobotSpec
@@ -89,24 +91,6 @@ OBJ_SCALE = 100.0
 _MM = 1e3  # decision variables in millimetres
 #: Solver return statuses counted as converged.
 SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level", "SOLVED")
-
-
-def _pos_int(value: Any, name: str, lo: int = 1) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lo:
-        raise ValueError(f"{name} must be an integer >= {lo}, got {value!r}")
-    return int(value)
-
-
-def _pos_float(value: Any, name: str) -> float:
-    if isinstance(value, bool):
-        raise ValueError(f"{name} must be a number, got {value!r}")
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number, got {value!r}") from None
-    if not math.isfinite(v) or v <= 0:
-        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
-    return v
 
 
 @dataclass(frozen=True)
@@ -171,15 +155,15 @@ class MPCConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "horizon", _pos_int(self.horizon, "horizon"))
-        object.__setattr__(self, "dt", _pos_float(self.dt, "dt"))
+        object.__setattr__(self, "horizon", check_int(self.horizon, "horizon"))
+        object.__setattr__(self, "dt", check_number(self.dt, "dt", strict=True))
         if self.model not in MPC_MODELS:
             raise ValueError(f"model must be one of {MPC_MODELS}, got {self.model!r}")
         if self.solver not in MPC_SOLVERS:
             raise ValueError(f"solver must be one of {MPC_SOLVERS}, got {self.solver!r}")
         object.__setattr__(self, "points_per_segment", check_points_per_segment(self.points_per_segment))
-        object.__setattr__(self, "max_iter", _pos_int(self.max_iter, "max_iter"))
-        object.__setattr__(self, "tol", _pos_float(self.tol, "tol"))
+        object.__setattr__(self, "max_iter", check_int(self.max_iter, "max_iter"))
+        object.__setattr__(self, "tol", check_number(self.tol, "tol", strict=True))
         if self.obstacle_mode not in OBSTACLE_MODES:
             raise ValueError(f"obstacle_mode must be one of {OBSTACLE_MODES}, got {self.obstacle_mode!r}")
         ms = self.max_step
@@ -190,10 +174,10 @@ class MPCConfig:
             v = float(ms) if not isinstance(ms, bool) and isinstance(ms, (int, float)) else None
             if v is None:
                 raise ValueError(f"max_step must be a positive number of metres, None or 'auto', got {ms!r}")
-            object.__setattr__(self, "max_step", None if v == math.inf else _pos_float(v, "max_step"))
+            object.__setattr__(self, "max_step", None if v == math.inf else check_number(v, "max_step", strict=True))
         if not isinstance(self.warm_start, (bool, np.bool_)):
             raise ValueError(f"warm_start must be true or false, got {self.warm_start!r}")
-        object.__setattr__(self, "mu_init", _pos_float(self.mu_init, "mu_init"))
+        object.__setattr__(self, "mu_init", check_number(self.mu_init, "mu_init", strict=True))
         if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
 
@@ -215,11 +199,7 @@ class MPCConfig:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> "MPCConfig":
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(data) - names
-        if unknown:
-            raise ValueError(f"unknown MPC setting(s) {sorted(unknown)}; accepted: {sorted(names)}")
-        return cls(**dict(data))
+        return config_from_dict(cls, data, "MPC")
 
     def solver_options(self) -> dict[str, Any]:
         """The options handed to ``casadi.nlpsol`` (reported with the timings)."""
@@ -753,19 +733,15 @@ class GradientMPC:
 
 
 # ------------------------------------------------------------- MPPI <-> MPC warm starts
-class MPCFromMPPI:
-    """``mpc<-mppi``: MPPI runs first; the gradient MPC starts from the MPPI plan (primal; its
-    own shifted duals) and returns the command.  ``mppi`` and ``mpc`` are built controllers
-    with the same horizon.  ``last_info`` is the MPC's; ``mppi_time_s`` the MPPI part of the last
-    step."""
+class _MPPIMPCPair:
+    """Shared plumbing of the two MPPI/MPC combinations: both controllers get every reset,
+    weight and bound change; solver statuses are the MPC's."""
 
     def __init__(self, mppi: Any, mpc: GradientMPC) -> None:
         _check_pair(mppi, mpc)
         self.mppi, self.mpc = mppi, mpc
-        self.config = mpc.config
         self.spec = mpc.spec
         self.last_info = None
-        self.mppi_time_s = 0.0
 
     @property
     def status_counts(self) -> collections.Counter:
@@ -784,6 +760,18 @@ class MPCFromMPPI:
         self.mppi.set_bounds(q_min, q_max)
         self.mpc.set_bounds(q_min, q_max)
 
+
+class MPCFromMPPI(_MPPIMPCPair):
+    """``mpc<-mppi``: MPPI runs first; the gradient MPC starts from the MPPI plan (primal; its
+    own shifted duals) and returns the command.  ``mppi`` and ``mpc`` are built controllers
+    with the same horizon.  ``last_info`` is the MPC's; ``mppi_time_s`` the MPPI part of the last
+    step."""
+
+    def __init__(self, mppi: Any, mpc: GradientMPC) -> None:
+        super().__init__(mppi, mpc)
+        self.config = mpc.config
+        self.mppi_time_s = 0.0
+
     def step(self, q: Any, tip_ref: Any, shape_ref: Any = None, obstacles: Any = None) -> np.ndarray:
         t0 = time.perf_counter()
         self.mppi.step(q, tip_ref, shape_ref=shape_ref, obstacles=obstacles)
@@ -793,36 +781,16 @@ class MPCFromMPPI:
         return cmd
 
 
-class MPPIFromMPC:
+class MPPIFromMPC(_MPPIMPCPair):
     """``mppi+mpc``: the gradient MPC runs first (warm-started from its own shifted solution);
-    its plan becomes the nominal sequence MPPI samples around (it is shifted by one step inside
-    MPPI, so it is stored one step back), and MPPI's importance-weighted plan is the command --
-    the sampler keeps the MPPI barrier and can still leave a poor local optimum."""
+    its plan becomes the nominal sequence MPPI samples around (:meth:`MPPI.warm_start`), and
+    MPPI's importance-weighted plan is the command -- the sampler keeps the MPPI barrier and can
+    still leave a poor local optimum."""
 
     def __init__(self, mppi: Any, mpc: GradientMPC) -> None:
-        _check_pair(mppi, mpc)
-        self.mppi, self.mpc = mppi, mpc
+        super().__init__(mppi, mpc)
         self.config = mppi.config
-        self.spec = mpc.spec
-        self.last_info = None
         self.mpc_time_s = 0.0
-
-    @property
-    def status_counts(self) -> collections.Counter:
-        return self.mpc.status_counts
-
-    def reset(self, seed: int | None = None) -> None:
-        self.mppi.reset(seed)
-        self.mpc.reset(seed)
-        self.last_info = None
-
-    def set_weights(self, weights: CostWeights | None = None, **changes: Any) -> CostWeights:
-        self.mpc.set_weights(weights, **changes)
-        return self.mppi.set_weights(weights, **changes)
-
-    def set_bounds(self, q_min: Any = None, q_max: Any = None) -> None:
-        self.mppi.set_bounds(q_min, q_max)
-        self.mpc.set_bounds(q_min, q_max)
 
     def step(self, q: Any, tip_ref: Any, shape_ref: Any = None, obstacles: Any = None) -> np.ndarray:
         t0 = time.perf_counter()

@@ -80,6 +80,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from .._checks import check_int, check_number, config_from_dict
+
 from ..model.jacobian import DEFAULT_EPS
 from ..model.kinematics import backbone, check_points_per_segment
 from ..robot import RobotSpec
@@ -96,26 +98,6 @@ from .obstacles import ObstacleSet, as_obstacle_set
 __all__ = ["MPPIConfig", "MPPI", "StepInfo", "ROLLOUTS"]
 
 ROLLOUTS = ("linear", "nonlinear")
-
-
-def _pos_int(value: Any, name: str, lo: int = 1) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise ValueError(f"{name} must be an integer >= {lo}, got {value!r}")
-    if value < lo:
-        raise ValueError(f"{name} must be an integer >= {lo}, got {value}")
-    return int(value)
-
-
-def _pos_float(value: Any, name: str, allow_zero: bool = False) -> float:
-    if isinstance(value, bool):
-        raise ValueError(f"{name} must be a number, got {value!r}")
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number, got {value!r}") from None
-    if not math.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
-        raise ValueError(f"{name} must be a finite number {'>=' if allow_zero else '>'} 0, got {value!r}")
-    return v
 
 
 @dataclass(frozen=True)
@@ -193,12 +175,12 @@ class MPPIConfig:
     max_step: float | None = 2e-3
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "samples", _pos_int(self.samples, "samples", 2))
-        object.__setattr__(self, "horizon", _pos_int(self.horizon, "horizon", 1))
-        object.__setattr__(self, "temperature", _pos_float(self.temperature, "temperature"))
+        object.__setattr__(self, "samples", check_int(self.samples, "samples", 2))
+        object.__setattr__(self, "horizon", check_int(self.horizon, "horizon", 1))
+        object.__setattr__(self, "temperature", check_number(self.temperature, "temperature", strict=True))
         sig = self.noise_sigma
         if isinstance(sig, (int, float, np.floating, np.integer)) and not isinstance(sig, bool):
-            sig = (_pos_float(sig, "noise_sigma", allow_zero=True),)
+            sig = (check_number(sig, "noise_sigma"),)
         else:
             try:
                 sig = tuple(float(s) for s in sig)
@@ -209,15 +191,15 @@ class MPPIConfig:
             if not sig:
                 raise ValueError("noise_sigma must not be empty")
             for i, s in enumerate(sig):
-                _pos_float(s, f"noise_sigma[{i}]", allow_zero=True)
+                check_number(s, f"noise_sigma[{i}]")
         if all(s == 0 for s in sig):
             raise ValueError("noise_sigma must have at least one entry > 0 (otherwise MPPI cannot explore)")
         object.__setattr__(self, "noise_sigma", sig[0] if len(sig) == 1 else sig)
-        knots = _pos_int(self.noise_knots, "noise_knots", 1)
+        knots = check_int(self.noise_knots, "noise_knots", 1)
         if knots > self.horizon:
             raise ValueError(f"noise_knots must be in [1, horizon = {self.horizon}], got {knots}")
         object.__setattr__(self, "noise_knots", knots)
-        object.__setattr__(self, "dt", _pos_float(self.dt, "dt"))
+        object.__setattr__(self, "dt", check_number(self.dt, "dt", strict=True))
         if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
         object.__setattr__(self, "seed", int(self.seed))
@@ -227,20 +209,20 @@ class MPPIConfig:
         if not isinstance(self.include_nominal, (bool, np.bool_)):
             raise ValueError(f"include_nominal must be true or false, got {self.include_nominal!r}")
         object.__setattr__(self, "include_nominal", bool(self.include_nominal))
-        g = _pos_float(self.control_cost, "control_cost", allow_zero=True)
+        g = check_number(self.control_cost, "control_cost")
         if g > 1:
             raise ValueError(f"control_cost (gamma) must be in [0, 1], got {g}")
         object.__setattr__(self, "control_cost", g)
-        f = _pos_float(self.lq_guide, "lq_guide", allow_zero=True)
+        f = check_number(self.lq_guide, "lq_guide")
         if f > 1:
             raise ValueError(f"lq_guide (fraction of samples) must be in [0, 1], got {f}")
         object.__setattr__(self, "lq_guide", f)
-        object.__setattr__(self, "guide_noise_scale", _pos_float(self.guide_noise_scale, "guide_noise_scale"))
+        object.__setattr__(self, "guide_noise_scale", check_number(self.guide_noise_scale, "guide_noise_scale", strict=True))
         if self.max_step is not None:
             if isinstance(self.max_step, (int, float)) and not isinstance(self.max_step, bool) and self.max_step == math.inf:
                 object.__setattr__(self, "max_step", None)  # inf (TOML has no null) = no trust region
             else:
-                object.__setattr__(self, "max_step", _pos_float(self.max_step, "max_step"))
+                object.__setattr__(self, "max_step", check_number(self.max_step, "max_step", strict=True))
 
     def sigma_vector(self, spec: RobotSpec) -> np.ndarray:
         """``noise_sigma`` expanded to shape (nq,) for ``spec``."""
@@ -269,11 +251,7 @@ class MPPIConfig:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> "MPPIConfig":
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(data) - names
-        if unknown:
-            raise ValueError(f"unknown MPPI setting(s) {sorted(unknown)}; accepted: {sorted(names)}")
-        return cls(**dict(data))
+        return config_from_dict(cls, data, "MPPI")
 
 
 @dataclass(frozen=True)
