@@ -1,0 +1,810 @@
+"""A pinhole camera at the robot's tip: depth and shaded images of the airway lumen, and a
+simulated monocular depth estimator.
+
+Frames and conventions (metres, radians inside, degrees in ``fov_deg``)
+-----------------------------------------------------------------------
+*Camera frame* (OpenCV): x right, y down, z forward along the optical axis.  Pixels are
+``(u, v)`` = (column, row) with pixel centres at integer coordinates, so the principal point
+``(cx, cy) = ((W - 1) / 2, (H - 1) / 2)`` is the image centre.  Square pixels: ``fx = fy =
+(W / 2) / tan(fov / 2)`` with ``fov`` the *horizontal* field of view measured between the
+outer pixel edges; the vertical field of view follows from the aspect ratio.  The default
+100 degrees is our choice inside the 90-120 degree range of video bronchoscopes (early fibre
+bronchoscopes were specified with 80 degrees).
+
+*Pose*: :class:`CameraPose` holds the camera centre ``position`` (world) and ``rotation`` =
+world_from_camera, whose columns are the camera x, y, z axes in the world frame.
+:func:`camera_pose_from_tip` puts the camera on a robot tip frame: the robot's backbone runs
+along its local z axis (DESIGN.md), so the optical axis is the backbone tangent.
+
+*Depth* is **z-depth** (the distance along the optical axis, ``z`` in the camera frame), not the
+range along the ray: ``range = depth / ray_z``.  :meth:`PinholeCamera.back_project` inverts
+:meth:`PinholeCamera.project` with it.  ``far`` is a far *plane*: a ray that does not meet
+the wall at a depth ``<= far`` has ``hit = False`` and depth ``far``; hits closer than
+``near`` (the lens touching the wall) are reported at ``near``.
+
+Rendering
+---------
+:func:`render_depth` casts one ray per pixel from the camera centre, which must be inside the
+lumen (otherwise it returns ``inside=False``: depth ``near``, ``hit`` all True, black image,
+no exception; the caller logs a wall contact).  The lumen is a union of round cones
+(:mod:`cwbc.broncho.airway`).  Only the cones whose bounding sphere meets the viewing
+pyramid cut at the far plane are kept; inside that pyramid their union *is* the lumen, so the
+culling is exact.  Two methods:
+
+* ``"analytic"`` (default): each ray is intersected in closed form with the kept round cones
+  whose bounding sphere it meets (two end spheres and the conical side, each a quadratic; a
+  round cone is convex, so the ray meets it in one interval).  The ray leaves the lumen where
+  the chain of overlapping intervals that starts at the camera ends.  Exact to rounding
+  (the rendered wall points have ``|signed_distance| < 1e-9`` m); ``steps`` counts the
+  chain-extension passes.  Roughly 20-40 ms for 128 x 128 on one core in the nominal tree
+  (median about 26 ms over the nine poses of ``benchmarks/bench_camera.py``); the cost grows
+  with the number of cones in view, so a shorter ``far`` or ``branches=`` (the route) makes
+  it cheaper.
+* ``"sphere"``: sphere tracing of the kept cones' union signed distance (a lower bound of the
+  clearance inside, so every step is safe), dropping converged rays each step; it stops
+  where the distance is below ``eps`` (so depths are short by up to about ``eps`` /
+  cos(incidence)) or after ``max_steps``.  A cross-check, several times slower.
+
+The shaded ``intensity`` imitates an endoscope with the light at the lens: Lambert
+``cos(incidence) / range**2``, auto-exposed so that the 99th percentile of the wall pixels is
+1, clipped and gamma-encoded (exponent 1/1.5, our choice: milder than sRGB's 1/2.2, so that
+the openings stay dark).  Walls far away, and the open lumen beyond ``far``, are dark: the
+openings of the next bronchi are the dark blobs.
+
+Monocular depth model
+---------------------
+:class:`MonocularDepth` imitates a learned single-image depth network: its output is right
+only up to an unknown global scale.  A :meth:`~MonocularDepth.sequence` (one per video / trial)
+draws ``log(scale)`` uniformly in ``log(scale_range)``; before every frame after the first the
+log-scale takes a gaussian random-walk step of standard deviation ``scale_drift`` (reflected
+at the ends of the range).  A frame's estimate is::
+
+    estimate = scale * gaussian_filter(depth, blur_sigma_px) * exp(noise_rel * n)
+
+with ``n`` unit-variance gaussian noise, white (``noise_corr_px = 0``) or smoothed by a gaussian of
+``noise_corr_px`` pixels and rescaled back to unit variance (default 2 px: errors of learned
+estimators are spatially correlated).  The median of ``estimate / depth`` is therefore the
+hidden ``scale`` (for smooth depth), the relative noise about ``noise_rel``, and the estimate is
+always positive and finite.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import cached_property
+from typing import Any, Iterable
+
+import numpy as np
+
+from .airway import Airway, _cone_arrays, _union_sd
+
+__all__ = [
+    "PinholeCamera",
+    "CameraPose",
+    "camera_pose_from_tip",
+    "DepthFrame",
+    "render_depth",
+    "sdf_normals",
+    "MonocularDepth",
+    "MonocularDepthSequence",
+    "RENDER_METHODS",
+]
+
+#: Ray casting methods of :func:`render_depth`.
+RENDER_METHODS = ("analytic", "sphere")
+
+_GAMMA = 1.0 / 1.5  # display gamma exponent of the shaded image (our choice: the openings stay dark)
+_EXPOSURE_PERCENTILE = 99.0  # auto-exposure: this percentile of the wall pixels maps to 1
+_ORTHO_TOL = 1e-6  # ||R^T R - I|| accepted for a rotation
+
+
+def _readonly(a: np.ndarray) -> np.ndarray:
+    a = np.ascontiguousarray(a)
+    a.setflags(write=False)
+    return a
+
+
+def _finite_array(x: Any, name: str, shape_desc: str) -> np.ndarray:
+    try:
+        a = np.asarray(x, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be numbers with shape {shape_desc}") from None
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} contains NaN or inf")
+    return a
+
+
+# ------------------------------------------------------------------------------- camera
+@dataclass(frozen=True)
+class PinholeCamera:
+    """Pinhole intrinsics.  ``width``, ``height``: pixels (integers >= 8); ``fov_deg``:
+    horizontal field of view in degrees, in (1, 170); ``near``, ``far``: depth range in metres,
+    ``0 < near < far`` (``far`` is the far plane, see the module docstring)."""
+
+    width: int = 128
+    height: int = 128
+    fov_deg: float = 100.0
+    near: float = 1e-3
+    far: float = 0.25
+
+    def __post_init__(self) -> None:
+        for name in ("width", "height"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+                raise ValueError(f"PinholeCamera.{name} must be an integer >= 8 (pixels), got {v!r}")
+            if v < 8:
+                raise ValueError(f"PinholeCamera.{name} must be an integer >= 8 (pixels), got {v}")
+            object.__setattr__(self, name, int(v))
+        vals = {}
+        for name in ("fov_deg", "near", "far"):
+            v = getattr(self, name)
+            try:
+                f = float(v)
+            except (TypeError, ValueError):
+                raise ValueError(f"PinholeCamera.{name} must be a finite number, got {v!r}") from None
+            if isinstance(v, bool) or not math.isfinite(f):
+                raise ValueError(f"PinholeCamera.{name} must be a finite number, got {v!r}")
+            vals[name] = f
+        if not 1.0 < vals["fov_deg"] < 170.0:
+            raise ValueError(f"PinholeCamera.fov_deg must be in (1, 170) degrees, got {self.fov_deg!r}")
+        if not vals["near"] > 0.0:
+            raise ValueError(f"PinholeCamera.near must be > 0 m (and < far), got {self.near!r}")
+        if not vals["far"] > vals["near"]:
+            raise ValueError(f"PinholeCamera.far must be > near = {vals['near']:g} m, got {self.far!r}")
+        for name, f in vals.items():
+            object.__setattr__(self, name, f)
+
+    @property
+    def focal(self) -> float:
+        """Focal length in pixels (``fx = fy``)."""
+        return 0.5 * self.width / math.tan(0.5 * math.radians(self.fov_deg))
+
+    @property
+    def principal_point(self) -> tuple[float, float]:
+        """``(cx, cy)`` in pixels: the image centre."""
+        return 0.5 * (self.width - 1), 0.5 * (self.height - 1)
+
+    @property
+    def vertical_fov_deg(self) -> float:
+        return math.degrees(2.0 * math.atan(0.5 * self.height / self.focal))
+
+    @property
+    def K(self) -> np.ndarray:
+        """(3, 3) intrinsic matrix (OpenCV convention)."""
+        f = self.focal
+        cx, cy = self.principal_point
+        return np.array([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])
+
+    @cached_property
+    def _grid(self) -> np.ndarray:
+        """(H, W, 3) ``(x/z, y/z, 1)`` of every pixel centre, read-only."""
+        f = self.focal
+        cx, cy = self.principal_point
+        u = (np.arange(self.width) - cx) / f
+        v = (np.arange(self.height) - cy) / f
+        g = np.empty((self.height, self.width, 3))
+        g[..., 0] = u[None, :]
+        g[..., 1] = v[:, None]
+        g[..., 2] = 1.0
+        return _readonly(g)
+
+    @cached_property
+    def _rays(self) -> np.ndarray:
+        g = self._grid
+        return _readonly(g / np.linalg.norm(g, axis=-1, keepdims=True))
+
+    def rays(self) -> np.ndarray:
+        """(H, W, 3) unit ray directions through the pixel centres, camera frame (cached, read-only)."""
+        return self._rays
+
+    def project(self, points_cam: Any) -> tuple[np.ndarray, np.ndarray]:
+        """Camera-frame points ``(..., 3)`` -> pixels ``(..., 2)`` as ``(u, v)`` and z-depth ``(...)``.
+        Points with ``z <= 0`` (at or behind the camera) get NaN pixels."""
+        p = _finite_array(points_cam, "points_cam", "(..., 3)")
+        if p.ndim < 1 or p.shape[-1] != 3:
+            raise ValueError(f"points_cam must have shape (..., 3), got {p.shape}")
+        z = p[..., 2]
+        f = self.focal
+        cx, cy = self.principal_point
+        with np.errstate(divide="ignore", invalid="ignore"):
+            zi = np.where(z > 0, 1.0 / np.where(z > 0, z, 1.0), np.nan)
+        uv = np.stack([f * p[..., 0] * zi + cx, f * p[..., 1] * zi + cy], axis=-1)
+        return uv, z.copy()
+
+    def back_project(self, depth: Any, pixels: Any = None) -> np.ndarray:
+        """z-depth -> camera-frame points.  ``depth (H, W)`` -> ``(H, W, 3)``; or, with
+        ``pixels (n, 2)`` as ``(u, v)`` (any real values), ``depth (n,)`` -> ``(n, 3)``."""
+        d = _finite_array(depth, "depth", "(H, W) or (n,)")
+        if pixels is None:
+            if d.shape != (self.height, self.width):
+                raise ValueError(f"depth must have shape (H, W) = ({self.height}, {self.width}), got {d.shape}")
+            return self._grid * d[..., None]
+        px = _finite_array(pixels, "pixels", "(n, 2)")
+        if px.ndim != 2 or px.shape[1] != 2:
+            raise ValueError(f"pixels must have shape (n, 2) as (u, v), got {px.shape}")
+        if d.shape != (px.shape[0],):
+            raise ValueError(f"with pixels (n, 2), depth must have shape (n,) = ({px.shape[0]},), got {d.shape}")
+        f = self.focal
+        cx, cy = self.principal_point
+        return np.stack([(px[:, 0] - cx) / f * d, (px[:, 1] - cy) / f * d, d], axis=-1)
+
+
+def _check_rotation(R: Any, name: str) -> np.ndarray:
+    R = _finite_array(R, name, "(3, 3)")
+    if R.shape != (3, 3):
+        raise ValueError(f"{name} must have shape (3, 3), got {R.shape}")
+    err = float(np.linalg.norm(R.T @ R - np.eye(3)))
+    if err > _ORTHO_TOL:
+        raise ValueError(f"{name} must be orthonormal (||R^T R - I|| = {err:.3g} > {_ORTHO_TOL:g})")
+    if np.linalg.det(R) <= 0:
+        raise ValueError(f"{name} must be a proper rotation (det = +1), got det = {np.linalg.det(R):.6g}")
+    U, _, Vt = np.linalg.svd(R)  # nearest rotation: removes the rounding left by the tolerance
+    return U @ Vt
+
+
+@dataclass(frozen=True, eq=False)
+class CameraPose:
+    """Camera centre ``position (3,)`` (world, metres) and ``rotation (3, 3)`` = world_from_camera
+    (columns: camera x, y, z axes in the world frame; orthonormal, det +1, checked)."""
+
+    position: np.ndarray
+    rotation: np.ndarray
+
+    def __post_init__(self) -> None:
+        p = _finite_array(self.position, "CameraPose.position", "(3,)")
+        if p.shape != (3,):
+            raise ValueError(f"CameraPose.position must have shape (3,), got {p.shape}")
+        object.__setattr__(self, "position", _readonly(p.copy()))
+        object.__setattr__(self, "rotation", _readonly(_check_rotation(self.rotation, "CameraPose.rotation")))
+
+    @property
+    def axis(self) -> np.ndarray:
+        """The optical axis (camera z) in the world frame."""
+        return self.rotation[:, 2].copy()
+
+    def to_camera(self, points_world: Any) -> np.ndarray:
+        """World points ``(..., 3)`` -> camera frame ``(..., 3)``."""
+        p = _finite_array(points_world, "points_world", "(..., 3)")
+        if p.ndim < 1 or p.shape[-1] != 3:
+            raise ValueError(f"points_world must have shape (..., 3), got {p.shape}")
+        return (p - self.position) @ self.rotation
+
+    def to_world(self, points_cam: Any) -> np.ndarray:
+        """Camera-frame points ``(..., 3)`` -> world ``(..., 3)``."""
+        p = _finite_array(points_cam, "points_cam", "(..., 3)")
+        if p.ndim < 1 or p.shape[-1] != 3:
+            raise ValueError(f"points_cam must have shape (..., 3), got {p.shape}")
+        return p @ self.rotation.T + self.position
+
+    @classmethod
+    def look_at(cls, position: Any, target: Any, up: Any = None) -> "CameraPose":
+        """The camera at ``position`` looking at ``target`` (world points), with the image's up
+        direction (-y) as close as possible to ``up`` (default: world +y, the phantom's anterior,
+        or world -z when looking along y)."""
+        p = _finite_array(position, "position", "(3,)").reshape(-1)
+        t = _finite_array(target, "target", "(3,)").reshape(-1)
+        if p.shape != (3,) or t.shape != (3,):
+            raise ValueError("position and target must be 3 numbers each")
+        z = t - p
+        n = np.linalg.norm(z)
+        if n < 1e-12:
+            raise ValueError("target must differ from position")
+        z = z / n
+        if up is None:
+            up = np.array([0.0, 1.0, 0.0]) if abs(z[1]) < 0.9 else np.array([0.0, 0.0, -1.0])
+        upv = _finite_array(up, "up", "(3,)").reshape(-1)
+        y = -(upv - (upv @ z) * z)
+        if upv.shape != (3,) or np.linalg.norm(y) < 1e-9:
+            raise ValueError(f"up must be 3 numbers not parallel to the viewing direction, got {up!r}")
+        y /= np.linalg.norm(y)
+        x = np.cross(y, z)
+        return cls(p, np.stack([x, y, z], axis=1))
+
+
+def camera_pose_from_tip(tip_position: Any, tip_rotation: Any, offset: float = 0.0) -> CameraPose:
+    """Camera at the robot tip, ``offset`` metres ahead along the tip tangent.
+
+    The optical axis is the tip frame's z axis (the backbone tangent: the third column of the
+    rotations from ``cwbc.model.kinematics.backbone(spec, q, frames=True)``); camera x and y
+    are the tip frame's x and y, so ``rotation = tip_rotation``.
+    """
+    R = _check_rotation(tip_rotation, "tip_rotation")
+    p = _finite_array(tip_position, "tip_position", "(3,)")
+    if p.shape != (3,):
+        raise ValueError(f"tip_position must have shape (3,), got {p.shape}")
+    try:
+        off = float(offset)
+    except (TypeError, ValueError):
+        raise ValueError(f"offset must be a finite number of metres, got {offset!r}") from None
+    if not math.isfinite(off):
+        raise ValueError(f"offset must be a finite number of metres, got {offset!r}")
+    return CameraPose(p + off * R[:, 2], R)
+
+
+# ------------------------------------------------------------------------------- render
+@dataclass(frozen=True, eq=False)
+class DepthFrame:
+    """One rendered frame.  ``depth (H, W)``: true z-depth, metres (``far`` where ``hit`` is
+    False); ``hit (H, W)``: the ray met the wall at a depth ``<= far``; ``intensity (H, W)``:
+    the shaded endoscope image in [0, 1]; ``steps``: ray-casting passes used; ``inside``: the
+    camera centre was inside the lumen (when False: depth ``near``, hit all True, intensity 0)."""
+
+    depth: np.ndarray
+    hit: np.ndarray
+    intensity: np.ndarray
+    camera: PinholeCamera
+    pose: CameraPose
+    steps: int
+    inside: bool
+
+    def points_world(self) -> np.ndarray:
+        """(H, W, 3) world points of the depth image (the wall where ``hit``)."""
+        return self.pose.to_world(self.camera.back_project(self.depth))
+
+
+@dataclass(frozen=True)
+class _Cones:
+    """The kept round cones of one render, with their ray-casting terms (all (S,) or (S, 3))."""
+
+    a: np.ndarray
+    b: np.ndarray
+    r1: np.ndarray
+    r2: np.ndarray
+    u: np.ndarray  # unit axis a -> b
+    length: np.ndarray
+    sphi: np.ndarray  # sine of the half-angle (positive: narrowing toward b)
+    cphi: np.ndarray
+    lateral: np.ndarray  # bool: has a conical side (not one sphere inside the other)
+
+
+def _cone_terms(a: np.ndarray, b: np.ndarray, r1: np.ndarray, r2: np.ndarray) -> _Cones:
+    ba = b - a
+    length = np.linalg.norm(ba, axis=1)
+    rr = r1 - r2
+    lateral = length > np.abs(rr) * (1.0 + 1e-12) + 1e-15
+    # a degenerate round cone is its larger end sphere: put both "ends" there
+    big_b = r2 > r1
+    c = np.where(big_b[:, None], b, a)
+    rbig = np.maximum(r1, r2)
+    a = np.where(lateral[:, None], a, c)
+    b = np.where(lateral[:, None], b, c)
+    r1 = np.where(lateral, r1, rbig)
+    r2 = np.where(lateral, r2, rbig)
+    safe_len = np.where(lateral, length, 1.0)
+    u = np.where(lateral[:, None], ba / safe_len[:, None], np.array([0.0, 0.0, 1.0]))
+    sphi = np.where(lateral, rr / safe_len, 0.0)
+    cphi = np.sqrt(np.maximum(1.0 - sphi * sphi, 0.0))
+    return _Cones(a, b, r1, r2, u, np.where(lateral, length, 0.0), sphi, cphi, lateral)
+
+
+def _select_cones(airway: Airway, branches: Iterable[str] | None, camera: PinholeCamera,
+                  pose: CameraPose) -> _Cones:
+    """The round cones of ``branches`` whose bounding sphere meets the viewing frustum cut at ``far``."""
+    a, b, r1, r2, owner = airway._cones["raw"]
+    if branches is not None:
+        names = list(branches)
+        airway._subset(names)  # validates the names (clear error for unknown ones)
+        idx = np.array([airway._index[n] for n in names])
+        m = np.isin(owner, idx)
+        a, b, r1, r2 = a[m], b[m], r1[m], r2[m]
+    centre = 0.5 * (a + b)
+    rho = 0.5 * np.linalg.norm(b - a, axis=1) + np.maximum(r1, r2)
+    mc = (centre - pose.position) @ pose.rotation  # camera frame
+    tx = 0.5 * camera.width / camera.focal
+    ty = 0.5 * camera.height / camera.focal
+    nx = 1.0 / math.sqrt(1.0 + tx * tx)
+    ny = 1.0 / math.sqrt(1.0 + ty * ty)
+    keep = (
+        (nx * (np.abs(mc[:, 0]) - tx * mc[:, 2]) <= rho)
+        & (ny * (np.abs(mc[:, 1]) - ty * mc[:, 2]) <= rho)
+        & (mc[:, 2] <= camera.far + rho)
+    )
+    return _cone_terms(a[keep], b[keep], r1[keep], r2[keep])
+
+
+def _cone_origin_terms(o: np.ndarray, c: _Cones) -> dict[str, np.ndarray]:
+    """Per-cone terms of the ray / round-cone intersection for rays starting at ``o``, (S,)."""
+    wa = o - c.a
+    wb = o - c.b
+    y0 = np.einsum("si,si->s", wa, c.u)
+    waa = np.einsum("si,si->s", wa, wa)
+    c2 = c.cphi * c.cphi
+    kk = c.r1 - c.sphi * y0
+    lat = c.lateral
+    return {
+        "W": np.concatenate([wa, wb, c.u], axis=0),  # (3S, 3): d.(o - a), d.(o - b), d.u by one product
+        "ca": waa - c.r1 * c.r1,
+        "cb": np.einsum("si,si->s", wb, wb) - c.r2 * c.r2,
+        "C": np.where(lat, c2 * (waa - y0 * y0) - kk * kk, 1.0),
+        "ya": np.where(lat, c.r1 * c.sphi - y0, 1.0),  # tangency planes, relative to the origin
+        "yb": np.where(lat, c.length + c.r2 * c.sphi - y0, 1.0),
+        "c2": c2,
+        "e": c.sphi * kk - c2 * y0,
+    }
+
+
+def _pair_intervals(da: np.ndarray, db: np.ndarray, dy: np.ndarray, pc: dict[str, np.ndarray], k: np.ndarray,
+                    wlo: float, whi: float) -> tuple[np.ndarray, np.ndarray]:
+    """Entry / exit ``t`` of rays through round cones ``k``, clipped to ``[wlo, whi]``; empty
+    intervals are ``(+inf, -inf)``.  ``da = d.(o - a)``, ``db = d.(o - b)``, ``dy = d.u`` per pair.
+
+    A round cone is the union of its two end spheres and the conical side between the planes of
+    the tangency circles, ``cos^2(phi) x^2 <= (r1 - sin(phi) y)^2`` for ``y`` in
+    ``[r1 sin(phi), L + r2 sin(phi)]`` (``y`` along the axis from ``a``, ``x`` the distance to
+    it); it is convex, so its interval is the hull of the pieces' intervals."""
+    inf = np.inf
+    ha = da * da - pc["ca"][k]
+    hb = db * db - pc["cb"][k]
+    sa = np.sqrt(np.abs(ha))
+    sb = np.sqrt(np.abs(hb))
+    ma = ha >= 0.0
+    mb = hb >= 0.0
+    t0 = np.minimum(np.where(ma, -da - sa, inf), np.where(mb, -db - sb, inf))
+    t1 = np.maximum(np.where(ma, sa - da, -inf), np.where(mb, sb - db, -inf))
+    # conical side: A t^2 + 2 Bh t + C <= 0 inside the slab [p0, p3]
+    c2 = pc["c2"][k]
+    C = pc["C"][k]
+    A = c2 - dy * dy
+    Bh = c2 * da + pc["e"][k] * dy
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s1 = pc["ya"][k] / dy  # +-inf when parallel to the planes: the slab is all or nothing
+        s2 = pc["yb"][k] / dy
+        p0 = np.maximum(np.minimum(s1, s2), wlo)
+        p3 = np.minimum(np.maximum(s1, s2), whi)
+        ok = p0 < p3  # False for NaN and for degenerate cones (ya = yb = 1 gives an empty slab)
+        disc = Bh * Bh - A * C
+        sq = np.sqrt(np.abs(disc))
+        q = -(Bh + np.copysign(sq, Bh))  # stable roots q / A and C / q
+        ra = q / A
+        rb = C / q
+    real = disc >= 0.0
+    ra = np.minimum(np.maximum(np.where(real, ra, p0), p0), p3)
+    rb = np.minimum(np.maximum(np.where(real, rb, p0), p0), p3)
+    ra = np.where(ra == ra, ra, p0)  # NaN (0 / 0) -> no breakpoint
+    rb = np.where(rb == rb, rb, p0)
+    p1 = np.minimum(ra, rb)
+    p2 = np.maximum(ra, rb)
+
+    def neg(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:  # the quadratic <= 0 on (lo, hi)
+        m = 0.5 * (lo + hi)
+        return ok & (hi > lo) & ((A * m + 2.0 * Bh) * m + C <= 0.0)
+
+    i0, i1, i2 = neg(p0, p1), neg(p1, p2), neg(p2, p3)
+    l0 = np.where(i0, p0, np.where(i1, p1, np.where(i2, p2, inf)))
+    l1 = np.where(i2, p3, np.where(i1, p2, np.where(i0, p1, -inf)))
+    t0 = np.maximum(np.minimum(t0, l0), wlo)
+    t1 = np.minimum(np.maximum(t1, l1), whi)
+    empty = ~(t0 <= t1)
+    return np.where(empty, inf, t0), np.where(empty, -inf, t1)
+
+
+_CHUNK = 16384  # pairs per vectorized block (keeps the temporaries in cache)
+
+
+def _cast_analytic(D: np.ndarray, o: np.ndarray, c: _Cones, t_cap: float) -> tuple[np.ndarray, np.ndarray, int]:
+    """Exit parameter ``(N,)`` of each ray ``o + t D`` from the union of the cones (the camera
+    ``o`` inside it), the exiting cone ``(N,)`` (-1: none) and the longest chain of intervals.
+
+    Only the (ray, cone) pairs whose ray meets the cone's bounding sphere are intersected.  The
+    ray leaves the union where the chain of overlapping intervals that starts at the camera
+    (t = 0) ends: sorted by entry, the first interval that starts beyond the running maximum of
+    the exits breaks it."""
+    n = D.shape[0]
+    S = c.r1.shape[0]
+    centre = 0.5 * (c.a + c.b)
+    rho = 0.5 * c.length + np.maximum(c.r1, c.r2) + 1e-5  # padded: the test below is float32
+    v = centre - o
+    L2 = np.einsum("si,si->s", v, v)
+    # the ray meets the bounding sphere iff d.v >= sqrt(|v|^2 - rho^2) (any ray if o is inside)
+    thr = np.where(L2 > rho * rho, np.sqrt(np.maximum(L2 - rho * rho, 0.0)), -np.inf)
+    cand = (D.astype(np.float32) @ v.T.astype(np.float32)) >= thr.astype(np.float32)
+    ray, cone = np.nonzero(cand)  # row-major: sorted by ray
+    pc = _cone_origin_terms(o, c)
+    M = D @ pc["W"].T  # (N, 3S)
+    flat = ray * (3 * S) + cone
+    t0p = np.empty(ray.size)
+    t1p = np.empty(ray.size)
+    for i in range(0, ray.size, _CHUNK):
+        f = flat[i : i + _CHUNK]
+        t0p[i : i + _CHUNK], t1p[i : i + _CHUNK] = _pair_intervals(
+            M.take(f), M.take(f + S), M.take(f + 2 * S), pc, cone[i : i + _CHUNK], -1.0, t_cap)
+    # pack each ray's intervals into a row of an (N, m) table
+    counts = np.bincount(ray, minlength=n)
+    m = max(int(counts.max()) if n else 1, 1)
+    start = np.cumsum(counts) - counts
+    slot = np.arange(ray.size) - start[ray]
+    t0 = np.full((n, m), np.inf)
+    t1 = np.full((n, m), -np.inf)
+    kk = np.full((n, m), -1)
+    t0[ray, slot] = t0p
+    t1[ray, slot] = t1p
+    kk[ray, slot] = cone
+    # extend every chain from t = 0 with the intervals it reaches, until none grows
+    end = np.zeros(n)
+    k = np.full(n, -1)
+    active = np.arange(n)
+    a0, a1 = t0, t1
+    steps = 0
+    while active.size:
+        steps += 1
+        reach = np.where(a0 <= end[active, None], a1, -np.inf)
+        j = np.argmax(reach, axis=1)
+        r = reach[np.arange(active.size), j]
+        grow = r > end[active]
+        end[active[grow]] = r[grow]
+        k[active[grow]] = kk[active[grow], j[grow]]
+        active = active[grow]
+        a0, a1 = t0[active], t1[active]
+    return end, k, steps
+
+
+def _cast_sphere(D: np.ndarray, o: np.ndarray, c: _Cones, t_cap: np.ndarray, max_steps: int,
+                 eps: float) -> tuple[np.ndarray, np.ndarray, int]:
+    """Sphere tracing of the union of ``c``; returns ``t``, a converged flag and the steps."""
+    arr = _cone_arrays(c.a, c.b, c.r1, c.r2)
+    n = D.shape[0]
+    t = np.zeros(n)
+    done = np.zeros(n, dtype=bool)
+    active = np.arange(n)
+    steps = 0
+    for _ in range(max_steps):
+        if active.size == 0:
+            break
+        steps += 1
+        p = o + t[active, None] * D[active]
+        sd = -_union_sd(p, arr)
+        conv = sd < eps
+        done[active[conv]] = True
+        t[active] += np.maximum(sd, 0.0)
+        gone = conv | (t[active] > t_cap[active])
+        active = active[~gone]
+    return t, done, steps
+
+
+def _cone_normals(p: np.ndarray, c: _Cones, k: np.ndarray) -> np.ndarray:
+    """Outward unit normals ``(N, 3)`` of round cone ``k[i]`` at its surface points ``p[i]``."""
+    a, b, u = c.a[k], c.b[k], c.u[k]
+    w = p - a
+    y = np.einsum("ni,ni->n", w, u)
+    radial = w - y[:, None] * u
+    x = np.linalg.norm(radial, axis=1)
+    sphi, cphi = c.sphi[k], c.cphi[k]
+    ya = c.r1[k] * sphi
+    yb = c.length[k] + c.r2[k] * sphi
+    side = c.lateral[k] & (y > ya) & (y < yb) & (x > 0)
+    na = w
+    nb = p - b
+    ns = sphi[:, None] * u + cphi[:, None] * radial / np.where(x > 0, x, 1.0)[:, None]
+    n = np.where(side[:, None], ns, np.where((y >= yb)[:, None], nb, na))
+    nn = np.linalg.norm(n, axis=1, keepdims=True)
+    return n / np.where(nn > 0, nn, 1.0)
+
+
+def render_depth(airway: Airway, camera: PinholeCamera, pose: CameraPose, branches: Iterable[str] | None = None,
+                 max_steps: int = 96, eps: float = 2e-4, method: str = "analytic") -> DepthFrame:
+    """Render the lumen seen from ``pose``: z-depth, hit mask and the shaded image, ``(H, W)``.
+
+    ``branches`` restricts the lumen to those branches (as in :meth:`Airway.signed_distance`).
+    ``method``: ``"analytic"`` (exact closed-form ray casting, default) or ``"sphere"`` (sphere
+    tracing; ``max_steps`` and ``eps``, metres, apply to it only: a ray stops where the
+    clearance is below ``eps``; one still running after ``max_steps`` is a hit at its current
+    depth if that is ``<= far``).  A camera outside the lumen gives ``inside=False`` (no error).
+    """
+    if not isinstance(airway, Airway):
+        raise ValueError(f"airway must be a cwbc.broncho.Airway, got {type(airway).__name__}")
+    if not isinstance(camera, PinholeCamera):
+        raise ValueError(f"camera must be a PinholeCamera, got {type(camera).__name__}")
+    if not isinstance(pose, CameraPose):
+        raise ValueError(f"pose must be a CameraPose, got {type(pose).__name__}")
+    if method not in RENDER_METHODS:
+        raise ValueError(f"method must be one of {RENDER_METHODS}, got {method!r}")
+    if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
+        raise ValueError(f"max_steps must be an integer >= 1, got {max_steps!r}")
+    if not (isinstance(eps, (int, float, np.floating)) and math.isfinite(eps) and eps > 0):
+        raise ValueError(f"eps must be a finite number of metres > 0, got {eps!r}")
+    H, W = camera.height, camera.width
+    if branches is not None:
+        branches = list(branches)
+    inside = bool(airway.signed_distance(pose.position, branches) > 0)
+    if not inside:
+        return DepthFrame(_readonly(np.full((H, W), camera.near)), _readonly(np.ones((H, W), dtype=bool)),
+                          _readonly(np.zeros((H, W))), camera, pose, 0, False)
+    cones = _select_cones(airway, branches, camera, pose)
+    rc = camera.rays().reshape(-1, 3)
+    D = rc @ pose.rotation.T  # world directions
+    o = pose.position
+    dz = rc[:, 2]
+    t_far = camera.far / dz  # range of the far plane along each ray
+    t_cap = float(t_far.max()) * 1.01 + 1e-3
+    if method == "analytic":
+        t, k, steps = _cast_analytic(D, o, cones, t_cap)
+        hit = t <= t_far
+    else:
+        t, done, steps = _cast_sphere(D, o, cones, t_far, int(max_steps), float(eps))
+        hit = t <= t_far
+        k = None
+    depth = np.where(hit, np.maximum(t * dz, camera.near), camera.far)
+    # shading: headlight at the lens, Lambert / range^2, auto-exposure, gamma
+    intensity = np.zeros(H * W)
+    hi = np.flatnonzero(hit)
+    if hi.size:
+        p = o + t[hi, None] * D[hi]
+        if k is not None:
+            kh = k[hi]
+            nrm = _cone_normals(p, cones, np.maximum(kh, 0))  # outward of the cone = into the tissue
+            cosi = np.where(kh >= 0, np.einsum("ni,ni->n", nrm, D[hi]), 1.0)  # -1: the lens on the wall
+        else:
+            arr = _cone_arrays(cones.a, cones.b, cones.r1, cones.r2)
+            g = _sdf_grad(lambda q: -_union_sd(q, arr), p, 1e-5)  # into the lumen
+            cosi = -np.einsum("ni,ni->n", g, D[hi])
+        raw = np.clip(cosi, 0.0, 1.0) / np.maximum(t[hi], camera.near) ** 2
+        ref = float(np.percentile(raw, _EXPOSURE_PERCENTILE))
+        if ref > 0:
+            intensity[hi] = np.clip(raw / ref, 0.0, 1.0) ** _GAMMA
+    return DepthFrame(
+        depth=_readonly(depth.reshape(H, W)),
+        hit=_readonly(hit.reshape(H, W)),
+        intensity=_readonly(intensity.reshape(H, W)),
+        camera=camera,
+        pose=pose,
+        steps=int(steps),
+        inside=True,
+    )
+
+
+def _sdf_grad(fn: Any, p: np.ndarray, h: float) -> np.ndarray:
+    """Unit central-difference gradient of ``fn`` at ``p (N, 3)``."""
+    g = np.empty_like(p)
+    for i in range(3):
+        e = np.zeros(3)
+        e[i] = h
+        g[:, i] = fn(p + e) - fn(p - e)
+    n = np.linalg.norm(g, axis=1, keepdims=True)
+    return g / np.where(n > 0, n, 1.0)
+
+
+def sdf_normals(airway: Airway, points: Any, branches: Iterable[str] | None = None, h: float = 1e-4) -> np.ndarray:
+    """Unit wall normals ``(..., 3)`` at ``points (..., 3)``: the normalized central-difference
+    gradient (step ``h`` metres) of :meth:`Airway.signed_distance`, which points **into the
+    lumen** (the distance grows away from the wall).  Zero where the gradient vanishes."""
+    if not isinstance(airway, Airway):
+        raise ValueError(f"airway must be a cwbc.broncho.Airway, got {type(airway).__name__}")
+    if not (isinstance(h, (int, float, np.floating)) and math.isfinite(h) and h > 0):
+        raise ValueError(f"h must be a finite step in metres > 0, got {h!r}")
+    p = _finite_array(points, "points", "(..., 3)")
+    if p.ndim < 1 or p.shape[-1] != 3:
+        raise ValueError(f"points must have shape (..., 3), got {p.shape}")
+    br = None if branches is None else list(branches)
+    flat = p.reshape(-1, 3)
+    return _sdf_grad(lambda q: airway.signed_distance(q, br), flat, float(h)).reshape(p.shape)
+
+
+# ---------------------------------------------------------------------------- monocular
+def _check_number(cls: str, name: str, value: Any, lo: float, hi: float, lo_open: bool, hi_open: bool) -> float:
+    lb, rb = "(" if lo_open else "[", ")" if hi_open else "]"
+    rng = f"{lb}{lo:g}, {hi:g}{rb}"
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{cls}.{name} must be a number in {rng}, got {value!r}") from None
+    if isinstance(value, bool) or not math.isfinite(v):
+        raise ValueError(f"{cls}.{name} must be a finite number in {rng}, got {value!r}")
+    if (v <= lo if lo_open else v < lo) or (v >= hi if hi_open else v > hi):
+        raise ValueError(f"{cls}.{name} must be in {rng}, got {value!r}")
+    return v
+
+
+@dataclass(frozen=True)
+class MonocularDepth:
+    """Simulated monocular (learned, single-image) depth estimate: right up to an unknown,
+    slowly drifting global scale, blurred and noisy (see the module docstring).
+
+    scale_range : (lo, hi), 0 < lo <= hi: the per-sequence scale is log-uniform in it.
+    blur_sigma_px : gaussian blur of the depth, pixels, >= 0 (scipy.ndimage.gaussian_filter).
+    noise_rel : relative (multiplicative, log-normal) noise, standard deviation, in [0, 1).
+    noise_corr_px : correlation length of the noise, pixels, >= 0 (0 = white noise).
+    scale_drift : standard deviation of the per-frame random-walk step of log(scale), in [0, 1).
+    """
+
+    scale_range: tuple[float, float] = (0.5, 2.0)
+    blur_sigma_px: float = 1.5
+    noise_rel: float = 0.05
+    noise_corr_px: float = 2.0
+    scale_drift: float = 0.02
+
+    def __post_init__(self) -> None:
+        sr = self.scale_range
+        try:
+            lo, hi = (float(v) for v in sr)
+        except (TypeError, ValueError):
+            raise ValueError(f"MonocularDepth.scale_range must be two numbers (lo, hi), got {sr!r}") from None
+        if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= hi):
+            raise ValueError(f"MonocularDepth.scale_range must be finite with 0 < lo <= hi, got {sr!r}")
+        object.__setattr__(self, "scale_range", (lo, hi))
+        big = 1e3
+        object.__setattr__(self, "blur_sigma_px",
+                           _check_number("MonocularDepth", "blur_sigma_px", self.blur_sigma_px, 0, big, False, False))
+        object.__setattr__(self, "noise_rel",
+                           _check_number("MonocularDepth", "noise_rel", self.noise_rel, 0, 1, False, True))
+        object.__setattr__(self, "noise_corr_px",
+                           _check_number("MonocularDepth", "noise_corr_px", self.noise_corr_px, 0, big, False, False))
+        object.__setattr__(self, "scale_drift",
+                           _check_number("MonocularDepth", "scale_drift", self.scale_drift, 0, 1, False, True))
+
+    def sequence(self, seed: int | np.random.Generator | np.random.SeedSequence) -> "MonocularDepthSequence":
+        """A new sequence (one video): draws its hidden scale from ``seed`` (an int >= 0, a
+        ``numpy.random.SeedSequence`` or a ``Generator``, which is then used, not copied)."""
+        if isinstance(seed, np.random.Generator):
+            gen = seed
+        elif isinstance(seed, np.random.SeedSequence):
+            gen = np.random.default_rng(seed)
+        elif isinstance(seed, (int, np.integer)) and not isinstance(seed, bool) and seed >= 0:
+            gen = np.random.default_rng(int(seed))
+        else:
+            raise ValueError(f"seed must be an integer >= 0, a SeedSequence or a numpy Generator, got {seed!r}")
+        return MonocularDepthSequence(self, gen)
+
+
+class MonocularDepthSequence:
+    """The state of one simulated monocular-depth video: its Generator and the current hidden
+    ``scale`` (exposed for tests and diagnostics only: a navigator must not read it)."""
+
+    def __init__(self, model: MonocularDepth, gen: np.random.Generator) -> None:
+        self.model = model
+        self._gen = gen
+        lo, hi = model.scale_range
+        self._llo, self._lhi = math.log(lo), math.log(hi)
+        self._log_scale = float(gen.uniform(self._llo, self._lhi)) if hi > lo else self._llo
+        self.frames = 0
+        self._noise_norm: float | None = None
+
+    @property
+    def scale(self) -> float:
+        """The scale used for the latest estimate (before the first: the one the first will use)."""
+        return math.exp(self._log_scale)
+
+    def _step_scale(self) -> None:
+        m = self.model
+        if m.scale_drift > 0:
+            v = self._log_scale + float(self._gen.normal(0.0, m.scale_drift))
+            span = self._lhi - self._llo
+            if span <= 0:
+                v = self._llo
+            else:  # reflect into [lo, hi]
+                v = (v - self._llo) % (2 * span)
+                v = self._llo + (v if v <= span else 2 * span - v)
+            self._log_scale = v
+
+    def _smooth_noise(self, shape: tuple[int, int]) -> np.ndarray:
+        from scipy.ndimage import gaussian_filter
+
+        n = self._gen.standard_normal(shape)
+        s = self.model.noise_corr_px
+        if s <= 0:
+            return n
+        if self._noise_norm is None:  # the exact std of filtered unit white noise (away from borders)
+            size = 2 * int(math.ceil(4 * s)) + 1
+            delta = np.zeros((size, size))
+            delta[size // 2, size // 2] = 1.0
+            k = gaussian_filter(delta, s, mode="constant")
+            self._noise_norm = float(np.sqrt(np.sum(k * k)))
+        return gaussian_filter(n, s, mode="reflect") / self._noise_norm
+
+    def estimate(self, frame: DepthFrame) -> np.ndarray:
+        """(H, W) estimated depth (positive, finite) of ``frame``; advances the sequence."""
+        from scipy.ndimage import gaussian_filter
+
+        if not isinstance(frame, DepthFrame):
+            raise ValueError(f"frame must be a DepthFrame, got {type(frame).__name__}")
+        if self.frames > 0:
+            self._step_scale()
+        self.frames += 1
+        m = self.model
+        d = np.asarray(frame.depth, dtype=float)
+        if m.blur_sigma_px > 0:
+            d = gaussian_filter(d, m.blur_sigma_px, mode="nearest")
+        est = self.scale * d
+        if m.noise_rel > 0:
+            est = est * np.exp(m.noise_rel * self._smooth_noise(d.shape))
+        return np.maximum(est, np.finfo(float).tiny)
