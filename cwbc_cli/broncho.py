@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import click
 
+from .common import load_robot, robot_option
+
 
 @click.group("broncho")
 def broncho() -> None:
-    """Bronchoscopy application: the airway phantom (and, later, navigation trials)."""
+    """Bronchoscopy application: the airway phantom, navigation trials (joystick vs assisted), the study."""
 
 
 @broncho.command("phantom")
@@ -35,3 +37,123 @@ def phantom_cmd(seed: int | None, scale: float | None, out_dir: str) -> None:
     except ValueError as exc:
         raise click.ClickException(str(exc)) from None
     click.echo(f"wrote {paths['json']} and {paths['png']}")
+
+
+def _phantom(phantom_path: str | None, seed: int | None):
+    from cwbc.broncho.airway import load_phantom, make_airway
+
+    try:
+        if phantom_path is not None:
+            return load_phantom(phantom_path), {"file": str(phantom_path)}
+        return make_airway(seed), {"seed": seed, "nominal": seed is None}
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="--phantom") from None
+
+
+def _nav_options(f):
+    f = click.option("--targets", default="all", show_default=True,
+                     help="'all' (the 18 segmental targets) or comma-separated names, e.g. RB1,LB6.")(f)
+    f = click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
+                     help="Seed of the trials (operator noise, depth-estimate scale, MPPI).")(f)
+    f = click.option("--phantom-seed", type=click.IntRange(min=0), default=None,
+                     help="Randomize the phantom with this seed (default: the nominal literature tree).")(f)
+    f = click.option("--phantom", "phantom_path", type=click.Path(dir_okay=False, exists=True), default=None,
+                     help="Use this phantom.json instead of building one.")(f)
+    f = click.option("--jobs", type=int, default=1, show_default=True, help="Parallel trials (joblib processes; -1 = all cores).")(f)
+    f = click.option("--time-limit", type=click.FloatRange(min=0, min_open=True), default=None,
+                     help="Simulated seconds before a trial fails (default 150).")(f)
+    f = click.option("--samples", type=click.IntRange(min=2), default=None, help="MPPI samples (default 1000).")(f)
+    f = click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True, help="Result folder.")(f)
+    return f
+
+
+def _config(time_limit, samples):
+    from cwbc.broncho.navigation import NavigationConfig
+
+    kw = {}
+    if time_limit is not None:
+        kw["time_limit"] = time_limit
+    if samples is not None:
+        kw["samples"] = samples
+    try:
+        return NavigationConfig(**kw)
+    except ValueError as exc:
+        raise click.ClickException(str(exc)) from None
+
+
+def _detector(kind: str, model: str | None):
+    from cwbc.broncho.lumen import make_detector
+
+    try:
+        return None if kind == "classical" and model is None else make_detector(kind, **({"path": model} if model else {}))
+    except (ValueError, ImportError, FileNotFoundError) as exc:
+        raise click.BadParameter(str(exc), param_hint="--detector") from None
+
+
+@broncho.command("navigate")
+@click.option("--mode", type=click.Choice(["assisted", "joystick"]), default="assisted", show_default=True,
+              help="assisted: perception -> planned path -> whole-body MPPI (airway wall as obstacle) -> task manager; "
+                   "joystick: a human operator model steering the tip only.")
+@click.option("--task", type=click.Choice(["balanced", "clearance", "advance"]), default="balanced", show_default=True,
+              help="Task-manager mode of the assisted navigation (wall clearance vs direct advancement).")
+@click.option("--detector", "detector_kind", type=click.Choice(["classical", "onnx"]), default="classical", show_default=True,
+              help="Lumen detector: the classical depth-based one, or a trained ONNX model (--detector-model).")
+@click.option("--detector-model", type=click.Path(dir_okay=False), default=None, help="ONNX file for --detector onnx.")
+@click.option("--no-gif", is_flag=True, help="Skip the GIF of the first target's run.")
+@_nav_options
+@robot_option
+def navigate_cmd(mode, task, detector_kind, detector_model, no_gif, targets, seed, phantom_seed, phantom_path, jobs,
+                 time_limit, samples, out_dir, robot_path):
+    """Navigate the robot to the phantom's segmental targets and write DIR/summary.json (one record
+    per target: reached, wall_contacts, time_s, path_length_m, min_clearance_m), DIR/phantom.json,
+    DIR/<target>.npz (t, q, base, backbone, body_radius, ...), DIR/paths.png, DIR/camera_frames.png
+    and a GIF of the first target.
+
+    \b
+    Examples:
+      cwbc broncho navigate --mode assisted --targets all --seed 0 --jobs 2 --out results/nav-assisted
+      cwbc broncho navigate --mode joystick --targets all --seed 0 --jobs 2 --out results/nav-joystick
+      cwbc broncho navigate --mode assisted --task clearance --targets RB1,LB6 --out results/nav-clear
+    """
+    from cwbc.broncho.navigation import run_navigation
+
+    if mode == "joystick" and task != "balanced":
+        raise click.BadParameter("the joystick mode has no task manager; leave --task at balanced", param_hint="--task")
+    spec = load_robot(robot_path)
+    airway, info = _phantom(phantom_path, phantom_seed)
+    cfg = _config(time_limit, samples)
+    det = _detector(detector_kind, detector_model)
+    try:
+        s = run_navigation(airway, spec, out_dir, mode=mode, task=task, targets=targets, seed=seed, config=cfg,
+                           jobs=jobs, gif=not no_gif, detector=det, phantom_info=info)
+    except ValueError as exc:
+        raise click.ClickException(str(exc)) from None
+    t = s["totals"]
+    click.echo(f"{mode}{'/' + task if mode == 'assisted' else ''}: reached {t['reached']}/{t['n_targets']}, "
+               f"wall contacts {t['wall_contacts_mean']:.2f} +- {t['wall_contacts_std']:.2f} per trial, "
+               f"time {t['time_s_mean_reached'] or float('nan'):.1f} s (reached), "
+               f"min clearance {t['min_clearance_m'] * 1e3:.2f} mm; wrote {out_dir}/summary.json")
+
+
+@broncho.command("study")
+@_nav_options
+@robot_option
+def study_cmd(targets, seed, phantom_seed, phantom_path, jobs, time_limit, samples, out_dir, robot_path):
+    """The paper's bronchoscopy table: joystick, assisted (balanced), assisted with the clearance
+    task and with the advance task, on the same targets; writes DIR/<run>/ for each, DIR/study.md
+    (our numbers beside the paper's), DIR/study.json and DIR/modes.png.
+
+    \b
+    Example:
+      cwbc broncho study --targets all --seed 0 --jobs 2 --out results/broncho-study
+    """
+    from cwbc.broncho.navigation import run_study
+
+    spec = load_robot(robot_path)
+    airway, info = _phantom(phantom_path, phantom_seed)
+    cfg = _config(time_limit, samples)
+    try:
+        run_study(airway, spec, out_dir, targets=targets, seed=seed, config=cfg, jobs=jobs, phantom_info=info)
+    except ValueError as exc:
+        raise click.ClickException(str(exc)) from None
+    click.echo(open(f"{out_dir}/study.md").read())

@@ -100,6 +100,7 @@ __all__ = [
     "Branch",
     "Target",
     "Airway",
+    "GridSDF",
     "make_airway",
     "scale_for_robot",
     "round_cone_sd",
@@ -503,6 +504,52 @@ def _points(points: Any) -> np.ndarray:
     return p
 
 
+class GridSDF:
+    """A signed-distance field sampled on a regular grid, evaluated by trilinear interpolation.
+
+    ``origin (3,)`` of node (0, 0, 0), ``spacing`` h (m), ``values (nx, ny, nz)``.  Outside the
+    box the value at the nearest box point minus the distance to the box is returned (a lower
+    bound of the true value for a 1-Lipschitz field whose region of interest lies in the box:
+    conservative for clearance).  Inside, trilinear interpolation of a 1-Lipschitz field errs
+    by at most ``sqrt(3) h / 2``; on the smooth lumen wall (the part a clearance test needs) the
+    error is second order, ~ ``h^2 / (8 r)`` for a tube of radius r (0.02 mm at h = 1.5 mm,
+    r = 12 mm); the ridge on a tube's axis is under-estimated (conservative).
+    Callable on points ``(..., 3)`` -> ``(...)``.
+    """
+
+    def __init__(self, origin: Any, spacing: float, values: Any) -> None:
+        self.origin = np.asarray(origin, dtype=float).reshape(3)
+        self.spacing = float(spacing)
+        self.values = np.ascontiguousarray(values, dtype=float)
+        if self.values.ndim != 3 or min(self.values.shape) < 2:
+            raise ValueError(f"values must be a 3-D grid with >= 2 nodes per axis, got shape {self.values.shape}")
+        self._flat = self.values.reshape(-1)
+        nx, ny, nz = self.values.shape
+        self._strides = np.array([ny * nz, nz, 1])
+        self._hi = self.origin + self.spacing * (np.array(self.values.shape) - 1)
+
+    def __call__(self, points: Any) -> np.ndarray:
+        p = np.asarray(points, dtype=float)
+        shape = p.shape[:-1]
+        p = p.reshape(-1, 3)
+        pc = np.clip(p, self.origin, self._hi)
+        outside = np.linalg.norm(p - pc, axis=1)
+        g = (pc - self.origin) / self.spacing
+        i = np.minimum(g.astype(np.int64), np.array(self.values.shape) - 2)
+        f = g - i
+        base = i @ self._strides
+        sx, sy, sz = self._strides
+        v = self._flat
+        fx, fy, fz = f[:, 0], f[:, 1], f[:, 2]
+        c00 = v[base] * (1 - fz) + v[base + sz] * fz
+        c01 = v[base + sy] * (1 - fz) + v[base + sy + sz] * fz
+        c10 = v[base + sx] * (1 - fz) + v[base + sx + sz] * fz
+        c11 = v[base + sx + sy] * (1 - fz) + v[base + sx + sy + sz] * fz
+        c0 = c00 * (1 - fy) + c01 * fy
+        c1 = c10 * (1 - fy) + c11 * fy
+        return (c0 * (1 - fx) + c1 * fx - outside).reshape(shape)
+
+
 # ------------------------------------------------------------------------------- the tree
 @dataclass(frozen=True, eq=False)
 class Airway:
@@ -662,6 +709,27 @@ class Airway:
             return -_union_sd(p.reshape(-1, 3), c).reshape(p.shape[:-1])
 
         return SDFObstacle(fn, name=name)
+
+    def sdf_grid(self, branches: Iterable[str] | None = None, spacing: float = 0.0015, margin: float = 0.01) -> "GridSDF":
+        """The signed distance of :meth:`signed_distance` (``branches`` as there) sampled on a
+        regular grid over the lumen's bounding box plus ``margin``, for fast trilinear lookups
+        (:class:`GridSDF`).  Building it evaluates every grid node once (about 1 s for one route
+        at the default 1.5 mm)."""
+        h = float(spacing)
+        if not (math.isfinite(h) and h > 0):
+            raise ValueError(f"spacing must be a finite number > 0 m, got {spacing!r}")
+        m = float(margin)
+        if not (math.isfinite(m) and m >= 0):
+            raise ValueError(f"margin must be a finite number >= 0 m, got {margin!r}")
+        names = self.names if branches is None else list(branches)
+        sub = [self.branch(n) for n in names]
+        lo = np.min([(b.points - b.radius[:, None]).min(0) for b in sub], axis=0) - m
+        hi = np.max([(b.points + b.radius[:, None]).max(0) for b in sub], axis=0) + m
+        n = np.ceil((hi - lo) / h).astype(int) + 1
+        axes = [lo[k] + h * np.arange(n[k]) for k in range(3)]
+        P = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+        values = self.signed_distance(P, branches=branches).reshape(tuple(n))
+        return GridSDF(lo, h, values)
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Axis-aligned box ``(lo (3,), hi (3,))`` holding the whole lumen (metres)."""
@@ -870,61 +938,77 @@ _LEVEL_COLORS = {
 }
 
 
-def plot_airway(airway: Airway, path: str | os.PathLike[str], title: str | None = None, dpi: int = 110) -> Path:
-    """Save a PNG of the tree (anterior and lateral views, superior up) with the labelled
-    targets; written atomically.  Returns the path."""
-    import io
-
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
+def draw_tree(ax: Any, airway: Airway, hcoord: int = 0, alpha: float = 1.0, targets: bool = True) -> None:
+    """Draw the lumen of every branch on a matplotlib axis, projected on (``hcoord``, -z) in
+    millimetres (``hcoord`` 0: anterior view, 1: lateral view; superior up), with the targets."""
     from matplotlib.patches import Circle, Polygon
 
-    fig = Figure(figsize=(13, 8))
-    FigureCanvasAgg(fig)
-    axes = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.5, 1.0]})
-    views = (
-        ("anterior view", 0, "x (mm, patient's left ->)"),
-        ("view from the patient's left", 1, "y (mm, anterior ->)"),
-    )
-    for ax, (vname, hcoord, xlabel) in zip(axes, views):
-        for b in airway.branches:
-            try:
-                level = level_of(b.name)
-            except ValueError:
-                level = "subsegmental"
-            color = _LEVEL_COLORS[level]
-            P = np.stack([b.points[:, hcoord], -b.points[:, 2]], axis=1) * 1e3
-            R = b.radius * 1e3
-            for j in range(len(P) - 1):
-                seg = P[j + 1] - P[j]
-                L = np.linalg.norm(seg)
-                if L > 0:
-                    nrm = np.array([-seg[1], seg[0]]) / L
-                    quad = [P[j] + nrm * R[j], P[j + 1] + nrm * R[j + 1], P[j + 1] - nrm * R[j + 1], P[j] - nrm * R[j]]
-                    ax.add_patch(Polygon(quad, closed=True, fc=color, ec="none"))
-            for j in range(len(P)):
-                ax.add_patch(Circle(P[j], R[j], fc=color, ec="none"))
-            ax.plot(P[:, 0], P[:, 1], color="#7a3b3b", lw=0.8)
+    for b in airway.branches:
+        try:
+            level = level_of(b.name)
+        except ValueError:
+            level = "subsegmental"
+        color = _LEVEL_COLORS[level]
+        P = np.stack([b.points[:, hcoord], -b.points[:, 2]], axis=1) * 1e3
+        R = b.radius * 1e3
+        for j in range(len(P) - 1):
+            seg = P[j + 1] - P[j]
+            L = np.linalg.norm(seg)
+            if L > 0:
+                nrm = np.array([-seg[1], seg[0]]) / L
+                quad = [P[j] + nrm * R[j], P[j + 1] + nrm * R[j + 1], P[j + 1] - nrm * R[j + 1], P[j] - nrm * R[j]]
+                ax.add_patch(Polygon(quad, closed=True, fc=color, ec="none", alpha=alpha))
+        for j in range(len(P)):
+            ax.add_patch(Circle(P[j], R[j], fc=color, ec="none", alpha=alpha))
+        ax.plot(P[:, 0], P[:, 1], color="#7a3b3b", lw=0.8, alpha=alpha)
+    if targets:
         for t in airway.targets:
             x, y = t.point[hcoord] * 1e3, -t.point[2] * 1e3
             ax.plot(x, y, "o", color="tab:blue", ms=5, zorder=5)
             ax.annotate(t.name, (x, y), xytext=(4, 3), textcoords="offset points", fontsize=8, color="navy", zorder=6)
-        ax.plot(0, 0, marker="^", color="k", ms=8, zorder=6)
-        ax.annotate("robot base", (0, 0), xytext=(6, 4), textcoords="offset points", fontsize=8)
-        ax.set_aspect("equal")
-        ax.autoscale_view()
-        ax.set_xlabel(xlabel)
-        ax.set_ylabel("-z (mm, superior up; z runs caudal)")
-        ax.set_title(vname)
-        ax.grid(alpha=0.3)
-    default = f"airway phantom, {len(airway.branches)} branches, {len(airway.targets)} targets"
-    fig.suptitle(title or f"{default}, scale {airway.scale:g}x human")
-    fig.tight_layout()
+    ax.set_aspect("equal")
+    ax.autoscale_view()
+    ax.set_ylabel("-z (mm, superior up; z runs caudal)")
+    ax.grid(alpha=0.3)
+
+
+#: The two projections of the figures: (title, horizontal coordinate, its label).
+VIEWS = (
+    ("anterior view", 0, "x (mm, patient's left ->)"),
+    ("view from the patient's left", 1, "y (mm, anterior ->)"),
+)
+
+
+def save_figure(fig: Any, path: str | os.PathLike[str], dpi: int = 110) -> Path:
+    """Render a matplotlib Figure to PNG and write it atomically."""
+    import io
+
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=dpi)
     path = Path(path)
     write_bytes_atomic(path, buf.getvalue())
     return path
+
+
+def plot_airway(airway: Airway, path: str | os.PathLike[str], title: str | None = None, dpi: int = 110) -> Path:
+    """Save a PNG of the tree (anterior and lateral views, superior up) with the labelled
+    targets; written atomically.  Returns the path."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(13, 8))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.5, 1.0]})
+    for ax, (vname, hcoord, xlabel) in zip(axes, VIEWS):
+        draw_tree(ax, airway, hcoord)
+        ax.plot(0, 0, marker="^", color="k", ms=8, zorder=6)
+        ax.annotate("robot base", (0, 0), xytext=(6, 4), textcoords="offset points", fontsize=8)
+        ax.set_xlabel(xlabel)
+        ax.set_title(vname)
+    default = f"airway phantom, {len(airway.branches)} branches, {len(airway.targets)} targets"
+    fig.suptitle(title or f"{default}, scale {airway.scale:g}x human")
+    fig.tight_layout()
+    return save_figure(fig, path, dpi)
 
 
 def export_phantom(out_dir: str | os.PathLike[str], seed: int | None = None,

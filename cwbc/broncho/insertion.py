@@ -1,0 +1,285 @@
+"""The robot in the airway: an insertion stage carrying the active segments, and wall contacts.
+
+Follow-the-leader insertion
+---------------------------
+A bronchoscopic robot is a long passive shaft pushed by an insertion stage, with the robot
+description's active segments at its distal end.  The shaft follows the path its tip has
+travelled (the leader): :class:`Trail` records the tip positions (world frame, the phantom's
+frame, metres) as an arc-length parametrized polyline, and :class:`InsertionStage` places the
+base of the active segments on that trail at arc length ``s_base``; advancing the stage by
+``v dt`` moves the base ``v dt`` further along the trail.  The base frame's z axis is the
+trail's tangent at ``s_base`` (a central chord over ``tangent_window``), its x/y axes are
+carried from step to step by parallel transport (the minimal rotation taking the previous
+tangent to the new one), so the frame does not twist.  Initially the robot is straight, its
+base at the trachea entrance (the origin) looking along +z (DESIGN.md's base frame), and the
+trail is the straight line from the base to the tip.
+
+The active segments' backbone in the world is ``p_base + R_base @ x`` with ``x (m, 3)`` the
+backbone in the base frame (:func:`cwbc.model.backbone`).  The base never overtakes its own
+tip: ``s_base`` stays at least ``min_lead`` (default half the robot's rest length) behind the
+trail's end, and it never retracts behind the entrance (``s_base >= 0``).
+
+Wall contact
+------------
+The body is a tube of radius ``body_radius`` (``spec.plant.rod_radius``, 8.5 mm) around the
+backbone.  Its clearance is ``airway.signed_distance(point) - body_radius``, the distance from
+the body surface to the wall (negative: the body cuts into the wall), evaluated on a dense
+sampling of the active segments (``points_per_segment`` = 20 per segment, 2.5 mm apart on the
+default robot) including the tip, against the **whole** tree.  A *wall contact* is a rising
+edge of "the smallest clearance is below zero" (the issue's definition); a contact ends when the
+clearance is back above ``release`` (default 0.5 mm, a hysteresis so that a body grazing the
+wall at +-0.01 mm is one contact, not a hundred).  The passive shaft is not counted (it lies on
+the path the tip has already travelled).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .._checks import check_number
+from ..model import backbone as model_backbone
+from ..robot import RobotSpec
+
+__all__ = ["Trail", "InsertionStage", "ContactMonitor", "transport_frame", "frame_from_tangent"]
+
+
+def _vec3(value: Any, name: str) -> np.ndarray:
+    try:
+        v = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be 3 numbers (metres), got {value!r}") from None
+    if v.shape != (3,) or not np.all(np.isfinite(v)):
+        raise ValueError(f"{name} must be 3 finite numbers (metres), got {value!r}")
+    return v
+
+
+def frame_from_tangent(t: Any, hint: Any = (1.0, 0.0, 0.0)) -> np.ndarray:
+    """A rotation (3, 3) whose third column is the unit tangent ``t`` and whose first column is
+    ``hint`` made orthogonal to it."""
+    z = _vec3(t, "tangent")
+    n = float(np.linalg.norm(z))
+    if n < 1e-12:
+        raise ValueError("tangent must be a non-zero vector")
+    z = z / n
+    x = np.asarray(hint, dtype=float) - z * float(np.dot(hint, z))
+    if np.linalg.norm(x) < 1e-6:
+        x = np.array([0.0, 1.0, 0.0]) - z * z[1]
+    x /= np.linalg.norm(x)
+    return np.column_stack([x, np.cross(z, x), z])
+
+
+def transport_frame(R: np.ndarray, t_new: np.ndarray) -> np.ndarray:
+    """Parallel transport of the frame ``R`` (z = its tangent) to the unit tangent ``t_new``:
+    the minimal rotation taking ``R[:, 2]`` to ``t_new``, applied to the whole frame."""
+    a = R[:, 2]
+    b = t_new / np.linalg.norm(t_new)
+    v = np.cross(a, b)
+    c = float(np.dot(a, b))
+    s = float(np.linalg.norm(v))
+    if s < 1e-12:
+        if c > 0:
+            return R.copy()
+        return frame_from_tangent(b, R[:, 0])  # reversed (never happens on a trail); rebuild
+    k = v / s
+    Kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    Rot = np.eye(3) + s * Kx + (1.0 - c) * (Kx @ Kx)
+    out = Rot @ R
+    # re-orthonormalize (round-off over thousands of steps)
+    u, _, vt = np.linalg.svd(out)
+    return u @ vt
+
+
+class Trail:
+    """The path travelled by the tip: a polyline (world frame, metres) with arc length.
+
+    ``points (n >= 2, 3)`` start it; :meth:`extend` appends a tip position when it is at least
+    ``spacing`` from the last point.  :meth:`at` interpolates positions at arc lengths
+    (clamped to ``[0, length]``).
+    """
+
+    def __init__(self, points: Any, spacing: float = 1e-3) -> None:
+        p = np.asarray(points, dtype=float)
+        if p.ndim != 2 or p.shape[1] != 3 or p.shape[0] < 2 or not np.all(np.isfinite(p)):
+            raise ValueError(f"trail points must be a finite (n >= 2, 3) array, got shape {p.shape}")
+        self.spacing = check_number(spacing, "spacing", strict=True)
+        self._p = [row.copy() for row in p]
+        seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
+        if np.any(seg <= 0):
+            raise ValueError("trail points must be distinct consecutive points")
+        self._s = list(np.concatenate([[0.0], np.cumsum(seg)]))
+        self._cache: tuple[np.ndarray, np.ndarray] | None = None
+
+    @property
+    def length(self) -> float:
+        return float(self._s[-1])
+
+    @property
+    def points(self) -> np.ndarray:
+        return self._arrays()[0]
+
+    def _arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._cache is None:
+            self._cache = (np.array(self._p), np.array(self._s))
+        return self._cache
+
+    def extend(self, point: Any) -> bool:
+        """Append ``point`` if it is at least ``spacing`` from the last point (returns whether)."""
+        p = _vec3(point, "trail point")
+        d = float(np.linalg.norm(p - self._p[-1]))
+        if d < self.spacing:
+            return False
+        self._p.append(p.copy())
+        self._s.append(self._s[-1] + d)
+        self._cache = None
+        return True
+
+    def at(self, s: Any) -> np.ndarray:
+        """Points at arc lengths ``s (...)`` -> ``(..., 3)`` (clamped to the trail)."""
+        P, S = self._arrays()
+        s = np.clip(np.asarray(s, dtype=float), 0.0, S[-1])
+        i = np.clip(np.searchsorted(S, s, side="right") - 1, 0, len(S) - 2)
+        w = ((s - S[i]) / (S[i + 1] - S[i]))[..., None]
+        return P[i] * (1.0 - w) + P[i + 1] * w
+
+    def tangent(self, s: float, window: float) -> np.ndarray:
+        """Unit chord direction from ``s - window`` to ``s + window`` (clamped to the trail)."""
+        lo, hi = max(0.0, s - window), min(self.length, s + window)
+        if hi - lo < 1e-9:
+            lo, hi = max(0.0, hi - 2 * window), hi
+        d = self.at(hi) - self.at(lo)
+        n = float(np.linalg.norm(d))
+        if n < 1e-12:
+            P = self.points
+            d, n = P[-1] - P[0], float(np.linalg.norm(P[-1] - P[0]))
+        return d / n
+
+
+@dataclass
+class InsertionStage:
+    """An insertion stage pushing the active segments along the trail of their tip.
+
+    spec : the robot (its segments are the active segments).
+    tangent_window : half-width of the chord giving the base tangent, m (default 10 mm).
+    min_lead : the base stays at least this far (arc length) behind the trail's end, m
+        (default ``None`` = half the robot's rest length).
+    start : base position at ``s_base = 0`` (default the origin, the trachea entrance), and
+        the robot's initial direction ``direction`` (default +z).
+    """
+
+    spec: RobotSpec
+    tangent_window: float = 0.01
+    min_lead: float | None = None
+    start: Any = (0.0, 0.0, 0.0)
+    direction: Any = (0.0, 0.0, 1.0)
+    s_base: float = field(init=False, default=0.0)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.spec, RobotSpec):
+            raise ValueError(f"spec must be a RobotSpec, got {type(self.spec).__name__}")
+        self.tangent_window = check_number(self.tangent_window, "tangent_window", strict=True)
+        lead = 0.5 * self.spec.rest_length if self.min_lead is None else self.min_lead
+        self.min_lead = check_number(lead, "min_lead")
+        self.start = _vec3(self.start, "start")
+        d = _vec3(self.direction, "direction")
+        if np.linalg.norm(d) < 1e-12:
+            raise ValueError("direction must be a non-zero vector")
+        self.direction = d / np.linalg.norm(d)
+        self.reset()
+
+    def reset(self, q0: Any = None) -> None:
+        """Base at the start, robot straight along ``direction`` (q0 only sets the trail length)."""
+        q0 = self.spec.zero() if q0 is None else self.spec.check(q0, "q0")
+        L = float(self.spec.lengths(q0).sum())
+        n = max(2, int(math.ceil(L / 1e-3)) + 1)
+        self.trail = Trail(self.start + np.linspace(0.0, L, n)[:, None] * self.direction)
+        self.s_base = 0.0
+        self.R = frame_from_tangent(self.direction)
+        self.p = self.start.copy()
+        self.inserted = 0.0  # total stage travel (m), forward and back
+
+    def pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """Base position (3,) and rotation (3, 3) (world_from_base)."""
+        return self.p.copy(), self.R.copy()
+
+    def advance(self, distance: float) -> float:
+        """Move the base by ``distance`` m along the trail (negative retracts), clamped to
+        ``[0, trail length - min_lead]``; returns the distance actually moved."""
+        d = float(distance)
+        if not math.isfinite(d):
+            raise ValueError(f"insertion distance must be finite, got {distance!r}")
+        s_max = max(0.0, self.trail.length - self.min_lead)
+        if d >= 0:  # forward, never past s_max (and never backward because of it)
+            s_new = max(self.s_base, min(self.s_base + d, s_max))
+        else:
+            s_new = max(0.0, self.s_base + d)
+        moved = s_new - self.s_base
+        self.s_base = s_new
+        self.p = self.trail.at(s_new)
+        self.R = transport_frame(self.R, self.trail.tangent(s_new, self.tangent_window))
+        self.inserted += abs(moved)
+        return moved
+
+    def to_world(self, x_base: np.ndarray) -> np.ndarray:
+        """Points ``(..., 3)`` in the base frame -> world."""
+        return self.p + np.asarray(x_base, dtype=float) @ self.R.T
+
+    def to_base(self, x_world: np.ndarray) -> np.ndarray:
+        """Points ``(..., 3)`` in the world -> base frame."""
+        return (np.asarray(x_world, dtype=float) - self.p) @ self.R
+
+    def backbone_world(self, q: Any, points_per_segment: int = 10, frames: bool = False):
+        """The active segments' backbone at ``q`` in the world, ``(m, 3)`` (and rotations
+        ``(m, 3, 3)`` world_from_point when ``frames``)."""
+        if frames:
+            x, R = model_backbone(self.spec, q, points_per_segment, frames=True)
+            return self.to_world(x), np.einsum("ij,mjk->mik", self.R, R)
+        return self.to_world(model_backbone(self.spec, q, points_per_segment))
+
+    def record_tip(self, tip_world: Any) -> None:
+        """The leader: extend the trail with the tip position."""
+        self.trail.extend(tip_world)
+
+
+@dataclass
+class ContactMonitor:
+    """Counts wall contacts (rising edges, see the module docstring) and the smallest clearance
+    from the body surface to the wall.
+
+    airway : the phantom (its whole tree is the wall); body_radius : m (> 0);
+    release : clearance above which a contact ends, m (>= 0, default 0.5 mm).
+    """
+
+    airway: Any
+    body_radius: float
+    release: float = 5e-4
+    contacts: int = field(init=False, default=0)
+    in_contact: bool = field(init=False, default=False)
+    min_clearance: float = field(init=False, default=math.inf)
+
+    def __post_init__(self) -> None:
+        self.body_radius = check_number(self.body_radius, "body_radius", strict=True)
+        self.release = check_number(self.release, "release")
+
+    def reset(self) -> None:
+        self.contacts = 0
+        self.in_contact = False
+        self.min_clearance = math.inf
+
+    def clearance(self, points_world: np.ndarray) -> np.ndarray:
+        """Clearance of the body surface at each backbone point ``(..., 3)`` -> ``(...)``, m."""
+        return self.airway.signed_distance(points_world) - self.body_radius
+
+    def update(self, points_world: np.ndarray) -> float:
+        """Check one backbone ``(m, 3)`` (world); returns its smallest clearance (m)."""
+        c = float(self.clearance(points_world).min())
+        self.min_clearance = min(self.min_clearance, c)
+        if not self.in_contact and c < 0.0:
+            self.in_contact = True
+            self.contacts += 1
+        elif self.in_contact and c > self.release:
+            self.in_contact = False
+        return c

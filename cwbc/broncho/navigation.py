@@ -1,0 +1,915 @@
+"""Navigation trials in the airway phantom: joystick-only tele-operation vs assisted navigation.
+
+One trial drives the robot from the trachea entrance to one of the 18 segmental targets.  Both
+modes share the robot, the insertion stage (:mod:`cwbc.broncho.insertion`), the tip camera with
+its simulated monocular depth (:mod:`cwbc.broncho.camera`) and the lumen detector
+(:mod:`cwbc.broncho.lumen`); they differ in who closes the loop.
+
+The operator's choice (both modes)
+----------------------------------
+The operator knows the route to the target on the pre-operative (CT) roadmap -- the phantom's
+centrelines -- and, at every camera frame, picks the detected opening whose bearing is closest
+to the direction of the route ``route_lookahead`` ahead of the tip (the tip projected on the
+route centreline).  That is the issue's "the operator chooses the target lumen (scripted by the
+route to the target region)".  No detection within ``max_selection_angle_deg`` of it: nothing is
+chosen and the previous goal direction is kept.  Only bearings are used: the monocular depth's
+scale is unknown (see :mod:`cwbc.broncho.lumen`).
+
+Assisted (the framework)
+------------------------
+perception -> planned path -> whole-body MPPI with the airway wall as obstacle -> task manager:
+
+* the goal direction is the chosen lumen's bearing (world frame); :func:`cwbc.broncho.lumen.plan_path`
+  plans a smooth path of ``lookahead`` metres from the tip, tangent to the tip, arriving along it;
+* the tip reference over the horizon moves along that path at the insertion speed; the shape
+  reference is the robot's own travelled trail ahead of the base continued by the planned path,
+  sampled at the backbone's arc lengths (follow the leader: the body stays where the tip has been,
+  which is where there was room);
+* the obstacle is the lumen wall of the route's branches (the others are tissue: conservative),
+  from the roadmap, expressed in the base frame; the barrier keeps every cost point at
+  ``body_radius + clearance_extra`` from the wall (CostWeights.clearance);
+* a :class:`cwbc.control.TaskManager` applies the task (balanced, clearance, advance) to the MPPI
+  weights; the insertion speed follows :class:`InsertionPolicy` for the task: full speed where the
+  body has room and the tip is aligned with the goal, slower near the wall and in turns.
+
+Joystick only
+-------------
+A human operator model (:class:`JoystickOperator`) looks at the same camera image and steers the
+*tip* toward the chosen lumen (a resolved-rate tip command through :class:`cwbc.control.JacobianPD`,
+damped least squares on the tip Jacobian: no shape, no wall, no whole-body awareness) while
+pushing the insertion at a speed that depends on how centred the lumen is.  See its docstring for
+its parameters and their sources.
+
+Metrics (per trial; :class:`~cwbc.broncho.insertion.ContactMonitor` against the **whole** tree,
+on 20 points per segment): ``reached`` (the tip within ``reach_fraction`` of the target branch's
+end radius from the target point before ``time_limit``), ``wall_contacts`` (rising edges of body
+clearance < 0), ``time_s`` (simulated seconds to reach, or the time limit), ``path_length_m``
+(distance travelled by the tip), ``min_clearance_m`` (smallest body-surface-to-wall distance).
+
+The plant is the kinematic model (quasi-static).  The wall is rigid to first order: a step that
+would push the body more than ``max_penetration`` (1 mm, the give of the mucosa) into the wall,
+and deeper than it already is, is not taken (:func:`_wall_blocks`); contacts are counted, not
+simulated as forces.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from .._checks import check_int, check_number
+from ..io import save_npz_atomic, write_text_atomic
+from ..model import backbone as model_backbone
+from ..robot import RobotSpec
+from .airway import Airway
+from .insertion import ContactMonitor, InsertionStage
+
+__all__ = [
+    "MODES",
+    "TASKS",
+    "InsertionPolicy",
+    "JoystickParams",
+    "NavigationConfig",
+    "Observation",
+    "Perception",
+    "JoystickOperator",
+    "TargetResult",
+    "navigate_target",
+    "run_navigation",
+]
+
+MODES = ("assisted", "joystick")
+E_Z = np.array([0.0, 0.0, 1.0])
+TASKS = ("balanced", "clearance", "advance")
+
+
+@dataclass(frozen=True)
+class InsertionPolicy:
+    """Insertion speed of the assisted mode, per task.
+
+    ``v = v_max * f_clear * f_align`` with ``f_clear = clip(c / slow_clearance, min_fraction, 1)``
+    (c the body's clearance from the route wall of the roadmap, m) and ``f_align =
+    clip((cos a - cos(turn_angle)) / (1 - cos(turn_angle)), min_fraction, 1)`` (a the angle between
+    the tip tangent and the goal direction): slow down near the wall and while the tip turns.
+    """
+
+    v_max: float = 0.010
+    slow_clearance: float = 0.002
+    turn_angle_deg: float = 60.0
+    min_fraction: float = 0.4
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "v_max", check_number(self.v_max, "v_max", strict=True))
+        object.__setattr__(self, "slow_clearance", check_number(self.slow_clearance, "slow_clearance", strict=True))
+        a = check_number(self.turn_angle_deg, "turn_angle_deg", strict=True)
+        if a >= 90:
+            raise ValueError(f"turn_angle_deg must be in (0, 90), got {a}")
+        object.__setattr__(self, "turn_angle_deg", a)
+        f = check_number(self.min_fraction, "min_fraction", strict=True)
+        if f > 1:
+            raise ValueError(f"min_fraction must be in (0, 1], got {f}")
+        object.__setattr__(self, "min_fraction", f)
+
+    def speed(self, clearance: float, cos_angle: float) -> float:
+        fc = min(1.0, max(self.min_fraction, clearance / self.slow_clearance))
+        c0 = math.cos(math.radians(self.turn_angle_deg))
+        fa = min(1.0, max(self.min_fraction, (cos_angle - c0) / (1.0 - c0)))
+        return self.v_max * fc * fa
+
+
+#: The assisted tasks: what the task manager does to the MPPI (``clearance_extra`` m added to the
+#: barrier, weight multipliers; see cwbc.control.task_manager) and the insertion policy.
+TASK_SETTINGS: dict[str, dict[str, Any]] = {
+    "balanced": {"modes": (), "insertion": InsertionPolicy()},
+    "clearance": {"modes": ("clearance",), "insertion": InsertionPolicy(slow_clearance=0.004)},
+    "advance": {"modes": ("advance",), "insertion": InsertionPolicy(slow_clearance=0.001, turn_angle_deg=75.0)},
+}
+
+
+@dataclass(frozen=True)
+class JoystickParams:
+    """The human operator model of the joystick-only mode (SI units).
+
+    reaction_delay : 0.25 s -- visuo-motor delay of a human in compensatory tracking, 0.2-0.3 s
+        (McRuer & Jex, "A review of quasi-linear pilot models", IEEE Trans. HFE 8(3), 1967: the
+        crossover model's effective delay; simple visual reaction times are 0.2-0.25 s).
+    bandwidth_hz : 1.0 Hz -- first-order low-pass on the joystick deflection: humans track with a
+        crossover frequency of about 0.5-1.5 Hz (McRuer & Jex 1967).
+    steer_gain : 1.5 1/s -- bending rate of the tip (rad/s of its tangent) per radian of the
+        lumen's offset from the image centre: a lumen 30 degrees off is turned toward at 45 deg/s,
+        i.e. centred in about 0.7 s, the time scale of the 1 Hz bandwidth (our choice).
+    damping / max_step : the joystick's bending command is resolved over the segments by damped
+        least squares on the tip-tangent Jacobian (damping 0.05 rad, at most 1 mm per actuation
+        entry and step), weighted toward the distal segment like a bronchoscope's bending
+        section: each segment is ``proximal_mobility`` (0.3) times as mobile as the next one.
+    motor_noise : 0.15 -- signal-dependent motor noise, the standard deviation of the deflection
+        noise as a fraction of the deflection (Harris & Wolpert, Nature 394, 1998: noise grows
+        with the command; 10-20 % is typical of hand movements), plus ``motor_noise_floor``
+        0.02 rad/s of constant tremor-like noise.
+    perception_noise_px : 2.0 px -- error of the operator's estimate of the lumen centre.
+    v_max : 0.010 m/s -- insertion speed with the lumen centred (same as the assisted mode's).
+    centred_deg / off_deg : full insertion speed with the lumen within 15 degrees of the image
+        centre, ``slow_fraction`` (0.3) of it beyond 35 degrees (linear in between).
+    near_wall_ratio / wall_gain : when the nearest tenth of the image is closer than 0.5 x the
+        frame's median depth (a wall close on one side; a scale-free test), the aim moves away from
+        that region's direction by ``wall_gain`` (1.0) x its angular offset: lumen centring.
+    retract_speed / retract_time : the operator pulls back at 5 mm/s for 1.0 s when no opening
+        is in view ("red-out": the wall fills the image; the usual reaction) or the lens touches
+        the wall, or after pushing ``stuck_time`` (1.0 s) without the insertion moving; every
+        further attempt that sticks (without 2 cm of progress in between) pulls back one
+        ``retract_time`` longer, up to 4x.
+    """
+
+    reaction_delay: float = 0.25
+    bandwidth_hz: float = 1.0
+    steer_gain: float = 0.8
+    motor_noise: float = 0.15
+    motor_noise_floor: float = 0.02
+    damping: float = 0.05
+    max_step: float = 0.001
+    proximal_mobility: float = 0.3
+    perception_noise_px: float = 2.0
+    v_max: float = 0.010
+    centred_deg: float = 15.0
+    off_deg: float = 35.0
+    slow_fraction: float = 0.3
+    retract_speed: float = 0.005
+    retract_time: float = 2.0
+    stuck_time: float = 1.0
+    near_wall_ratio: float = 0.5
+    wall_gain: float = 0.5
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            object.__setattr__(self, f.name, check_number(getattr(self, f.name), f"JoystickParams.{f.name}"))
+        if self.bandwidth_hz <= 0:
+            raise ValueError(f"JoystickParams.bandwidth_hz must be > 0, got {self.bandwidth_hz}")
+        if not self.centred_deg < self.off_deg < 90:
+            raise ValueError("JoystickParams needs 0 <= centred_deg < off_deg < 90")
+        for name in ("slow_fraction",):
+            if not 0 < getattr(self, name) <= 1:
+                raise ValueError(f"JoystickParams.{name} must be in (0, 1], got {getattr(self, name)}")
+
+
+@dataclass(frozen=True)
+class NavigationConfig:
+    """Settings of a navigation trial (SI units).
+
+    dt : control period (0.05 s, the MPPI's).  time_limit : a trial that has not reached its
+    target after this many simulated seconds fails (150 s).  camera_period : seconds between
+    camera frames (0.2 s: perception at 5 Hz).  lookahead : length of the planned path (0.04 m).
+    route_lookahead : how far ahead on the route the operator looks to choose a lumen (0.05 m).
+    final_approach : within this distance of the target the desired direction is the target
+    itself (0.06 m).  max_selection_angle_deg : 50.  reach_fraction : reached when the tip is
+    within this fraction of the target branch's end radius of the target point (0.5).
+    clearance_extra : the assisted barrier keeps every cost point ``body_radius +
+    clearance_extra`` from the roadmap's wall (0.001 m; the CostWeights' own 1 mm margin adds to
+    it).  samples / horizon : MPPI (1000, 10).  camera_fov_deg / image_size : tip camera
+    (100 degrees, 128 px).  monocular : parameters of :class:`cwbc.broncho.camera.MonocularDepth`
+    (None = its defaults).  joystick : :class:`JoystickParams`.  release : contact hysteresis (m).
+    contact_points_per_segment : dense sampling of the metrics (20).
+    """
+
+    dt: float = 0.1
+    time_limit: float = 120.0
+    camera_period: float = 0.2
+    lookahead: float = 0.04
+    final_approach: float = 0.06
+    max_selection_angle_deg: float = 50.0
+    reach_fraction: float = 0.5
+    clearance_extra: float = 0.001
+    tip_lead: float = 0.008
+    steer_lead: float = 0.0
+    wall_grid_spacing: float = 0.0015
+    samples: int = 500
+    horizon: int = 10
+    camera_fov_deg: float = 100.0
+    image_size: int = 128
+    monocular: Mapping[str, Any] | None = None
+    joystick: JoystickParams = JoystickParams()
+    release: float = 5e-4
+    max_penetration: float = 0.001
+    contact_points_per_segment: int = 20
+    log_frames: int = 8
+
+    def __post_init__(self) -> None:
+        for name in ("dt", "time_limit", "camera_period", "lookahead", "final_approach",
+                     "reach_fraction", "camera_fov_deg", "wall_grid_spacing"):
+            object.__setattr__(self, name, check_number(getattr(self, name), name, strict=True))
+        for name in ("clearance_extra", "release", "tip_lead", "steer_lead", "max_penetration"):
+            object.__setattr__(self, name, check_number(getattr(self, name), name))
+        a = check_number(self.max_selection_angle_deg, "max_selection_angle_deg", strict=True)
+        if a > 180:
+            raise ValueError(f"max_selection_angle_deg must be in (0, 180], got {a}")
+        object.__setattr__(self, "max_selection_angle_deg", a)
+        if self.camera_period < self.dt - 1e-12:
+            raise ValueError(f"camera_period ({self.camera_period} s) must be >= dt ({self.dt} s)")
+        object.__setattr__(self, "samples", check_int(self.samples, "samples", 2))
+        object.__setattr__(self, "horizon", check_int(self.horizon, "horizon", 1))
+        object.__setattr__(self, "image_size", check_int(self.image_size, "image_size", 16))
+        object.__setattr__(self, "contact_points_per_segment", check_int(self.contact_points_per_segment, "contact_points_per_segment", 2))
+        object.__setattr__(self, "log_frames", check_int(self.log_frames, "log_frames", 0))
+        if not isinstance(self.joystick, JoystickParams):
+            raise ValueError(f"joystick must be a JoystickParams, got {type(self.joystick).__name__}")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["monocular"] = dict(self.monocular) if self.monocular else None
+        return d
+
+
+# ------------------------------------------------------------------------------ perception
+@dataclass
+class Observation:
+    """One camera frame and what perception made of it."""
+
+    t: float
+    frame: Any  # cwbc.broncho.camera.DepthFrame (the true render)
+    estimate: np.ndarray  # (H, W) monocular depth estimate (unknown scale)
+    detections: list
+    chosen: Any  # Detection or None
+    goal_world: np.ndarray | None  # unit bearing of the chosen lumen, world frame
+    desired_world: np.ndarray  # the operator's desired direction (route), world frame
+
+
+class Perception:
+    """Tip camera -> monocular depth -> lumen detections -> the operator's choice.
+
+    airway, camera (:class:`~cwbc.broncho.camera.PinholeCamera`), depth model
+    (:class:`~cwbc.broncho.camera.MonocularDepth`) and a detector with ``detect(image)``
+    (:class:`~cwbc.broncho.lumen.LumenDetector`).
+    """
+
+    def __init__(self, airway: Airway, camera: Any, monocular: Any, detector: Any, seed: int,
+                 max_selection_angle_deg: float = 50.0) -> None:
+        self.airway = airway
+        self.camera = camera
+        self.depth_seq = monocular.sequence(seed)
+        self.detector = detector
+        self.max_angle = math.radians(max_selection_angle_deg)
+
+    def observe(self, t: float, tip: np.ndarray, tip_R: np.ndarray, desired_world: np.ndarray,
+                pixel_noise: tuple[np.random.Generator, float] | None = None) -> Observation:
+        from .camera import camera_pose_from_tip, render_depth
+        from .lumen import bearing
+
+        pose = camera_pose_from_tip(tip, tip_R)
+        frame = render_depth(self.airway, self.camera, pose)
+        if not frame.inside:
+            return Observation(t, frame, np.zeros_like(frame.depth), [], None, None, desired_world)
+        est = self.depth_seq.estimate(frame)
+        dets = list(self.detector.detect(est))
+        K = self.camera.K
+        best, best_cos, best_dir = None, -2.0, None
+        for d in dets:
+            b = np.asarray(bearing(d, K), dtype=float)
+            if pixel_noise is not None:
+                rng, sd = pixel_noise
+                u, v = d.center
+                u, v = u + sd * rng.standard_normal(), v + sd * rng.standard_normal()
+                b = np.linalg.solve(K, np.array([u, v, 1.0]))
+                b /= np.linalg.norm(b)
+            w = pose.rotation @ b
+            c = float(w @ desired_world)
+            if c > best_cos:
+                best, best_cos, best_dir = d, c, w
+        if best is not None and best_cos < math.cos(self.max_angle):
+            best, best_dir = None, None
+        return Observation(t, frame, est, dets, best, best_dir, desired_world)
+
+
+class RouteGuide:
+    """The operator's knowledge of the route on the roadmap: which opening to take next.
+
+    The tip is located on the route's centreline (projection, never jumping back more than 5 cm
+    along it); the desired direction points from the tip to the far end of the *next* branch of
+    the route (so at every bifurcation it names the correct side, however far the carina still
+    is; a point just inside the next branch lies so close to the carina that, from a tip off the
+    axis, the wrong opening can be the closer bearing), or to the target itself within ``final``
+    of it or in the last branch.
+    """
+
+    def __init__(self, airway: Airway, target: str, final: float) -> None:
+        t = airway.target(target)
+        self.target = np.asarray(t.point, dtype=float)
+        self.route = airway.path_to(t.branch)
+        self.branches = [airway.branch(n) for n in self.route]
+        self.final = float(final)
+        pts, owner = [], []
+        for i, b in enumerate(self.branches):
+            p = b.points if i == 0 else b.points[1:]
+            pts.append(p)
+            owner += [i] * len(p)
+        self.line = np.concatenate(pts)
+        self.owner = np.array(owner)
+        self.s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(self.line, axis=0), axis=1))])
+        self.s_hint = 0.0
+        self.index = 0
+
+    def locate(self, tip: np.ndarray) -> int:
+        """Index (into the route) of the branch the tip is in, by projection on the centreline."""
+        a, b = self.line[:-1], self.line[1:]
+        ab = b - a
+        L2 = np.maximum((ab * ab).sum(1), 1e-18)
+        w = np.clip(((tip - a) * ab).sum(1) / L2, 0.0, 1.0)
+        dist = np.linalg.norm(a + w[:, None] * ab - tip, axis=1)
+        s_proj = self.s[:-1] + w * np.sqrt(L2)
+        dist = np.where(s_proj >= self.s_hint - 0.05, dist, np.inf)
+        i = int(np.argmin(dist))
+        self.s_hint = max(self.s_hint, float(s_proj[i]))
+        self.index = max(self.index, int(self.owner[i + 1]))
+        return self.index
+
+    def desired(self, tip: np.ndarray) -> np.ndarray:
+        """Unit desired direction (world) from the tip."""
+        i = self.locate(tip)
+        if i + 1 >= len(self.branches) or np.linalg.norm(self.target - tip) < self.final:
+            goal = self.target
+        else:  # the far end of the next branch: which opening leads where the route goes
+            goal = self.branches[i + 1].points[-1]
+        d = goal - tip
+        n = float(np.linalg.norm(d))
+        return d / n if n > 1e-9 else self.branches[min(i + 1, len(self.branches) - 1)].direction
+
+
+# ------------------------------------------------------------------------------ joystick
+class JoystickOperator:
+    """The human operator of the joystick-only mode (see :class:`JoystickParams`).
+
+    Each camera frame gives a perceived offset of the chosen lumen from the image centre; the
+    operator's deflection ``omega = steer_gain * offset`` (bending rate about the camera's x / y
+    axes, rad/s) reaches the joystick ``reaction_delay`` later, through a first-order low-pass of
+    ``bandwidth_hz``, with signal-dependent motor noise.  :meth:`command` returns the bending
+    rate and the insertion speed for this control step.
+    """
+
+    def __init__(self, params: JoystickParams, dt: float, rng: np.random.Generator) -> None:
+        self.p = params
+        self.dt = float(dt)
+        self.rng = rng
+        n = max(0, int(round(params.reaction_delay / self.dt)))
+        self._queue: deque = deque([(np.zeros(2), 0.0)] * n)
+        self._lat = np.zeros(2)
+        self._alpha = 1.0 - math.exp(-2.0 * math.pi * params.bandwidth_hz * self.dt)
+        self._intent = (np.zeros(2), 0.0)
+        self._retract_left = 0.0
+        self._stuck = 0.0
+        self._attempts = 0
+        self._progress = 0.0
+        self._t = 0.0
+
+    def perceive(self, obs: Observation) -> None:
+        """Update the operator's intent from a camera frame."""
+        p = self.p
+        frame = obs.frame
+        if not frame.inside:
+            self._retract_left = p.retract_time
+            self._intent = (np.zeros(2), 0.0)
+            return
+        if not obs.detections:  # "red-out": no opening in view, the wall fills the image
+            self._retract_left = p.retract_time
+        if obs.goal_world is None:
+            self._intent = (np.zeros(2), p.slow_fraction * p.v_max)
+            return
+        g = frame.pose.rotation.T @ obs.goal_world  # camera frame
+        off = np.array([math.atan2(g[0], g[2]), math.atan2(g[1], g[2])])
+        # the wall that looks close (the nearest tenth of the image, much nearer than the
+        # frame's median) pushes the aim away from it: lumen centring as a human does it
+        est = obs.estimate
+        near = est <= np.quantile(est, 0.1)
+        if float(np.median(est[near])) < p.near_wall_ratio * float(np.median(est)):
+            K = frame.camera.K
+            vv, uu = np.nonzero(near)
+            wall_off = np.array([math.atan((uu.mean() - K[0, 2]) / K[0, 0]), math.atan((vv.mean() - K[1, 2]) / K[1, 1])])
+            off = off - p.wall_gain * wall_off
+        ang = math.degrees(math.acos(max(-1.0, min(1.0, g[2]))))
+        f = 1.0 if ang <= p.centred_deg else (
+            p.slow_fraction if ang >= p.off_deg else
+            1.0 - (1.0 - p.slow_fraction) * (ang - p.centred_deg) / (p.off_deg - p.centred_deg))
+        self._intent = (p.steer_gain * off, f * p.v_max)  # (tangent rate about camera x/y, rad/s; m/s)
+
+    def feedback(self, commanded: float, moved: float) -> None:
+        """What the operator sees of the insertion: pushing without moving for ``stuck_time``
+        (the view does not change, the shaft resists) makes them pull back."""
+        if commanded > 0 and moved < 0.25 * commanded:
+            self._stuck += self.dt
+        else:
+            self._stuck = 0.0
+        if self._stuck >= self.p.stuck_time and self._retract_left <= 0:
+            # each further attempt that sticks pulls back farther (up to 4x) before the next try
+            self._attempts = min(self._attempts + 1, 4)
+            self._retract_left = self.p.retract_time * self._attempts
+            self._stuck = 0.0
+        elif moved > 0 and self._retract_left <= 0 and self._stuck == 0.0:
+            self._progress += moved
+            if self._progress > 0.02:  # 2 cm of progress: the obstacle is behind
+                self._attempts, self._progress = 0, 0.0
+
+    def command(self) -> tuple[np.ndarray, float]:
+        p = self.p
+        self._t += self.dt
+        self._queue.append((self._intent[0].copy(), self._intent[1]))
+        lat, v = self._queue.popleft()
+        self._lat += self._alpha * (lat - self._lat)
+        noise = self.rng.standard_normal(2) * (p.motor_noise * np.abs(self._lat) + p.motor_noise_floor)
+        out = self._lat + noise
+        if self._retract_left > 0:
+            self._retract_left -= self.dt
+            return out, -p.retract_speed
+        return out, v
+
+
+# ------------------------------------------------------------------------------- a trial
+@dataclass
+class TargetResult:
+    """One trial's record (the summary entry) and its log."""
+
+    record: dict[str, Any]
+    log: dict[str, np.ndarray]
+    frames: list[dict[str, Any]] = field(default_factory=list)
+
+
+def _curve_at(points: np.ndarray, s: np.ndarray) -> np.ndarray:
+    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    keep = np.concatenate([[True], seg > 1e-9])
+    points = points[keep]
+    S = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
+    s = np.clip(s, 0.0, S[-1])
+    return np.stack([np.interp(s, S, points[:, k]) for k in range(3)], axis=-1)
+
+
+def _arc_lengths(x: np.ndarray) -> np.ndarray:
+    """Arc length from the base (origin of the base frame) to each backbone point (m,)."""
+    pts = np.concatenate([np.zeros((1, 3)), x])
+    return np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))
+
+
+def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "assisted", task: str = "balanced",
+                    config: NavigationConfig | None = None, seed: int = 0, detector: Any = None,
+                    keep_frames: bool = False) -> TargetResult:
+    """Drive the robot from the trachea entrance to ``target``; see the module docstring.
+
+    detector : a :class:`~cwbc.broncho.lumen.LumenDetector` (default the classical one).
+    keep_frames : keep up to ``config.log_frames`` camera frames (for figures).
+    """
+    from ..control import CostWeights, JacobianPD, MPPI, MPPIConfig, ModeSettings, ManagedController, PDConfig, SDFObstacle, TaskManager
+    from ..plant import NominalPlant
+    from .camera import MonocularDepth, PinholeCamera
+    from .lumen import ClassicalLumenDetector, plan_path
+
+    cfg = NavigationConfig() if config is None else config
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+    if task not in TASKS:
+        raise ValueError(f"task must be one of {', '.join(TASKS)}, got {task!r}")
+    tgt = airway.target(target)
+    ss = np.random.SeedSequence([int(seed), TARGET_INDEX.get(target, 99)])
+    s_ctrl, s_cam, s_op = (int(c.generate_state(1)[0]) for c in ss.spawn(3))
+    rng_op = np.random.default_rng(s_op)
+
+    body_r = float(spec.plant.rod_radius)
+    route = airway.path_to(tgt.branch)
+    guide = RouteGuide(airway, target, cfg.final_approach)
+    end_r = float(airway.branch(tgt.branch).radius[-1])
+    reach_r = cfg.reach_fraction * end_r
+
+    stage = InsertionStage(spec)
+    plant = NominalPlant(spec)
+    q = spec.zero()
+    plant.reset(q)
+    monitor = ContactMonitor(airway, body_r, release=cfg.release)
+    camera = PinholeCamera(width=cfg.image_size, height=cfg.image_size, fov_deg=cfg.camera_fov_deg)
+    mono = MonocularDepth(**dict(cfg.monocular or {}))
+    perception = Perception(airway, camera, mono, detector or ClassicalLumenDetector(), s_cam, cfg.max_selection_angle_deg)
+
+    wall = airway.sdf_grid(route, spacing=cfg.wall_grid_spacing)  # the roadmap's wall along the route
+    wall_base = SDFObstacle(lambda p: wall(stage.to_world(p)), name="airway wall (route, base frame)")
+    T = cfg.horizon
+    if mode == "assisted":
+        ts = TASK_SETTINGS[task]
+        weights = CostWeights(clearance=body_r + cfg.clearance_extra)
+        mppi = MPPI(spec, MPPIConfig(samples=cfg.samples, horizon=T, dt=cfg.dt, seed=s_ctrl), weights)
+        settings = ModeSettings(clearance_extra=0.0015)
+        manager = TaskManager(spec, weights, settings, dt=cfg.dt, modes=ts["modes"])
+        ctrl: Any = ManagedController(mppi, manager)
+        policy: InsertionPolicy = ts["insertion"]
+        operator = None
+    else:
+        ctrl = JacobianPD(spec, PDConfig(dt=cfg.dt, horizon=T, kp=0.8 / cfg.dt))  # 80 % of the error per step
+        operator = JoystickOperator(cfg.joystick, cfg.dt, rng_op)
+        nseg = spec.n_segments
+        mobility = cfg.joystick.proximal_mobility ** np.arange(nseg - 1, -1, -1.0)  # base ... tip = 1
+        policy = None
+
+    pps_c = cfg.contact_points_per_segment
+    n_steps = int(round(cfg.time_limit / cfg.dt))
+    cam_every = max(1, int(round(cfg.camera_period / cfg.dt)))
+    log: dict[str, list] = {k: [] for k in ("t", "q", "base", "backbone", "clearance", "in_contact", "speed", "goal", "tip")}
+    frames: list[dict[str, Any]] = []
+    goal = stage.direction.copy()
+    reached = False
+    t = 0.0
+    tip_path = 0.0
+    last_tip = None
+    last_chosen_branch = None
+    wall_t = time.perf_counter()
+    for k in range(n_steps + 1):
+        t = k * cfg.dt
+        X, Rs = stage.backbone_world(q, pps_c, frames=True)
+        tip, tip_R = X[-1], Rs[-1]
+        if last_tip is not None:
+            tip_path += float(np.linalg.norm(tip - last_tip))
+        last_tip = tip
+        c = monitor.update(X)
+        p_b, R_b = stage.pose()
+        Tb = np.eye(4)
+        Tb[:3, :3], Tb[:3, 3] = R_b, p_b
+        log["t"].append(t)
+        log["q"].append(q.copy())
+        log["base"].append(Tb)
+        log["backbone"].append(X)
+        log["clearance"].append(c)
+        log["in_contact"].append(monitor.in_contact)
+        log["tip"].append(tip)
+        if np.linalg.norm(tip - tgt.point) <= reach_r and airway.signed_distance(tip) > 0:
+            reached = True
+            log["speed"].append(0.0)
+            log["goal"].append(goal.copy())
+            break
+        if k == n_steps:
+            log["speed"].append(0.0)
+            log["goal"].append(goal.copy())
+            break
+
+        # perception at the camera rate
+        if k % cam_every == 0:
+            desired = guide.desired(tip)
+            noise = (rng_op, cfg.joystick.perception_noise_px) if mode == "joystick" else None
+            obs = perception.observe(t, tip, tip_R, desired, pixel_noise=noise)
+            # the chosen lumen's bearing; with no opening in view toward the route the previous
+            # goal is kept (the roadmap's straight line to the next branch would cut corners)
+            if obs.goal_world is not None:
+                goal = obs.goal_world
+            if operator is not None:
+                operator.perceive(obs)
+            if keep_frames and len(frames) < cfg.log_frames:
+                here = _branch_at(airway, tip, route)
+                if here != last_chosen_branch or k == 0:
+                    frames.append({"t": t, "branch": here, "intensity": obs.frame.intensity, "estimate": obs.estimate,
+                                   "detections": obs.detections, "chosen": obs.chosen})
+                    last_chosen_branch = here
+
+        if mode == "assisted":
+            x_b = model_backbone(spec, q, mppi.pps)
+            tip_t = tip_R[:, 2]
+            v = policy.speed(float(wall(X).min()) - body_r, float(tip_t @ goal))
+            path = plan_path(tip, tip_t, goal, cfg.lookahead, n=20)
+            s_i = _arc_lengths(x_b)
+            # follow the leader: the desired body lies along "current body, then the planned path",
+            # at the rest length plus the tip lead, slid forward by the insertion over the horizon
+            curve = np.concatenate([stage.p[None], stage.to_world(x_b), path[1:]])
+            steps = (np.arange(1, T + 1) * cfg.dt) * v
+            L_ref = spec.rest_length + cfg.tip_lead
+            s_ref = s_i * (L_ref / s_i[-1])
+            shape_w = _curve_at(curve, s_ref[None, :] + steps[:, None])  # (T, m, 3)
+            shape_ref = stage.to_base(shape_w) - steps[:, None, None] * E_Z
+            # steering: the tip is also pulled sideways (never along its axis, which would
+            # extend the robot) toward the planned path ``steer_lead`` ahead
+            tip_ref = shape_ref[:, -1, :]
+            if cfg.steer_lead > 0:
+                d = _curve_at(path, np.array([cfg.steer_lead]))[0] - tip
+                tip_ref = tip_ref + R_b.T @ (d - float(d @ tip_t) * tip_t)
+            q_cmd = ctrl.step(q, tip_ref, shape_ref=shape_ref, obstacles=wall_base)
+        else:
+            omega, v = operator.command()
+            # the joystick bends the tip: a tangent rate about the camera's x / y axes, resolved
+            # over all segments by damped least squares on the tip-tangent Jacobian (no shape,
+            # no wall: no whole-body awareness)
+            t_b = R_b.T @ tip_R[:, 2]
+            turn = R_b.T @ (tip_R[:, 0] * omega[0] + tip_R[:, 1] * omega[1]) * cfg.dt
+            t_des = t_b + turn
+            t_des /= np.linalg.norm(t_des)
+            Jt = _tangent_jacobian(spec, q)
+            Wi = np.repeat(mobility, 3)  # a bronchoscope's bending section: mostly the distal segment
+            G = (Jt * Wi) @ Jt.T + cfg.joystick.damping**2 * np.eye(3)
+            dq = Wi * (Jt.T @ np.linalg.solve(G, t_des - t_b))
+            q_cmd = q + np.clip(dq, -cfg.joystick.max_step, cfg.joystick.max_step)
+        q_new, adv = _wall_blocks(stage, monitor, spec, q, spec.clip(q_cmd), v * cfg.dt, c, cfg.max_penetration,
+                                pps_c)
+        if operator is not None:
+            operator.feedback(v * cfg.dt, adv)
+        log["speed"].append(adv / cfg.dt)
+        log["goal"].append(goal.copy())
+        q = plant.apply(q_new, cfg.dt)
+        stage.record_tip(stage.backbone_world(q, 1)[-1])
+
+    rec = {
+        "name": target,
+        "reached": bool(reached),
+        "wall_contacts": int(monitor.contacts),
+        "time_s": float(t),
+        "path_length_m": float(tip_path),
+        "min_clearance_m": float(monitor.min_clearance),
+        "final_tip_error_m": float(np.linalg.norm(log["tip"][-1] - tgt.point)),
+        "steps": len(log["t"]),
+        "wall_time_s": time.perf_counter() - wall_t,
+        "route": route,
+    }
+    arrays = {k: np.asarray(v) for k, v in log.items()}
+    arrays["body_radius"] = np.asarray(body_r)
+    arrays["target_point"] = np.asarray(tgt.point)
+    return TargetResult(rec, arrays, frames)
+
+
+def _tangent_jacobian(spec: RobotSpec, q: np.ndarray, h: float = 1e-6) -> np.ndarray:
+    """d(tip tangent, base frame)/dq (3, nq) by central differences (one batch of 2 nq tips)."""
+    nq = spec.nq
+    Q = np.repeat(q[None], 2 * nq, axis=0)
+    Q[np.arange(nq), np.arange(nq)] += h
+    Q[nq + np.arange(nq), np.arange(nq)] -= h
+    _, R = model_backbone(spec, Q, 1, frames=True)
+    t = R[:, -1, :, 2]
+    return ((t[:nq] - t[nq:]) / (2 * h)).T
+
+
+def _wall_blocks(stage: InsertionStage, monitor: ContactMonitor, spec: RobotSpec, q: np.ndarray, q_cmd: np.ndarray,
+                 advance: float, c_now: float, max_penetration: float, pps: int) -> tuple[np.ndarray, float]:
+    """The wall stops the robot: a step (actuation change and insertion) that would push the body
+    more than ``max_penetration`` into the wall, and deeper than it is now, is not taken; the
+    insertion alone, then the actuation change alone, are tried instead.  Advances the stage by
+    what is taken; returns (actuation, insertion distance)."""
+    floor = min(-max_penetration, c_now)
+
+    def ok(qq: np.ndarray) -> bool:
+        return float(monitor.clearance(stage.backbone_world(qq, pps)).min()) >= floor
+
+    saved = (stage.s_base, stage.p.copy(), stage.R.copy(), stage.inserted)
+    moved = stage.advance(advance)
+    if ok(q_cmd):
+        return q_cmd, moved
+    if ok(q):
+        return q.copy(), moved
+    stage.s_base, stage.p, stage.R, stage.inserted = saved
+    if ok(q_cmd):
+        return q_cmd, 0.0
+    return q.copy(), 0.0
+
+
+def _branch_at(airway: Airway, p: np.ndarray, names: Sequence[str]) -> str:
+    """The branch of ``names`` whose lumen holds ``p`` deepest."""
+    best, bd = names[0], -np.inf
+    for n in names:
+        d = float(airway.signed_distance(p, branches=[n]))
+        if d > bd:
+            best, bd = n, d
+    return best
+
+
+from .airway import TARGET_NAMES  # noqa: E402
+
+TARGET_INDEX = {n: i for i, n in enumerate(TARGET_NAMES)}
+
+
+# ------------------------------------------------------------------------------ many trials
+def _one(airway: Airway, spec: RobotSpec, target: str, mode: str, task: str, config: NavigationConfig,
+         seed: int, keep_frames: bool, detector: Any) -> TargetResult:
+    return navigate_target(airway, spec, target, mode, task, config, seed, detector=detector, keep_frames=keep_frames)
+
+
+def _mean_std(values: Sequence[float]) -> tuple[float | None, float | None]:
+    if not values:
+        return None, None
+    a = np.asarray(values, dtype=float)
+    return float(a.mean()), float(a.std(ddof=1)) if a.size > 1 else 0.0
+
+
+def summarize(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Totals over the trials: targets reached, contacts per trial (mean, std over all trials),
+    time (mean, std over the reached ones), the smallest clearance."""
+    contacts = [r["wall_contacts"] for r in records]
+    times = [r["time_s"] for r in records if r["reached"]]
+    cm, cs = _mean_std(contacts)
+    tm, tsd = _mean_std(times)
+    return {
+        "n_targets": len(records),
+        "reached": int(sum(bool(r["reached"]) for r in records)),
+        "wall_contacts_mean": cm,
+        "wall_contacts_std": cs,
+        "wall_contacts_total": int(sum(contacts)),
+        "time_s_mean_reached": tm,
+        "time_s_std_reached": tsd,
+        "path_length_m_mean": _mean_std([r["path_length_m"] for r in records])[0],
+        "min_clearance_m": float(min(r["min_clearance_m"] for r in records)) if records else None,
+    }
+
+
+def resolve_targets(airway: Airway, targets: str | Sequence[str]) -> list[str]:
+    """``"all"`` or names (a sequence, or one comma-separated string) -> target names, checked."""
+    if isinstance(targets, str):
+        names = [t.strip() for t in targets.split(",") if t.strip()]
+    else:
+        names = [str(t) for t in targets]
+    if names == ["all"]:
+        return [t.name for t in airway.targets]
+    if not names:
+        raise ValueError("targets must be 'all' or a list of target names")
+    known = {t.name for t in airway.targets}
+    bad = [n for n in names if n not in known]
+    if bad:
+        raise ValueError(f"unknown targets {bad}; accepted: 'all' or {', '.join(sorted(known))}")
+    return names
+
+
+def run_navigation(airway: Airway, spec: RobotSpec, out_dir: str | os.PathLike[str] | None, mode: str = "assisted",
+                   task: str = "balanced", targets: str | Sequence[str] = "all", seed: int = 0,
+                   config: NavigationConfig | None = None, jobs: int = 1, progress: bool = True,
+                   figures: bool = True, gif: bool = True, detector: Any = None,
+                   phantom_info: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """Run one trial per target (in parallel with joblib when ``jobs`` > 1) and write
+    ``DIR/summary.json``, ``DIR/phantom.json``, ``DIR/<name>.npz`` and the figures.  Returns the
+    summary.  Results do not depend on ``jobs``.  ``out_dir=None`` writes nothing."""
+    cfg = NavigationConfig() if config is None else config
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+    if task not in TASKS:
+        raise ValueError(f"task must be one of {', '.join(TASKS)}, got {task!r}")
+    if mode == "joystick" and task != "balanced":
+        raise ValueError("the joystick mode has no task manager: task must be 'balanced'")
+    if isinstance(jobs, bool) or not isinstance(jobs, (int, np.integer)) or jobs == 0 or jobs < -1:
+        raise ValueError(f"jobs must be a positive integer or -1 (all cores), got {jobs!r}")
+    names = resolve_targets(airway, targets)
+    keep = [i == 0 and figures for i in range(len(names))]
+    tasks = [(airway, spec, n, mode, task, cfg, int(seed), keep[i], detector) for i, n in enumerate(names)]
+    if jobs == 1:
+        gen = (_one(*a) for a in tasks)
+    else:
+        from joblib import Parallel, delayed
+
+        gen = Parallel(n_jobs=int(jobs), return_as="generator")(delayed(_one)(*a) for a in tasks)
+    results: list[TargetResult] = []
+    label = f"{mode}" + (f"/{task}" if mode == "assisted" else "")
+    if progress:
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+        with Progress(TextColumn(f"[bold]navigate[/bold] {label}"), BarColumn(), MofNCompleteColumn(),
+                      TimeElapsedColumn(), TextColumn("{task.fields[last]}")) as bar:
+            job = bar.add_task(label, total=len(tasks), last="")
+            for r in gen:
+                results.append(r)
+                rec = r.record
+                bar.update(job, advance=1, last=f"{rec['name']}: {'reached' if rec['reached'] else 'NOT reached'}, "
+                                                f"{rec['wall_contacts']} contacts, {rec['time_s']:.1f} s")
+    else:
+        results = list(gen)
+    order = {n: i for i, n in enumerate(names)}
+    results.sort(key=lambda r: order[r.record["name"]])
+    records = [r.record for r in results]
+    summary = {
+        "format": "cwbc-navigation",
+        "version": 1,
+        "mode": mode,
+        "task": task if mode == "assisted" else None,
+        "seed": int(seed),
+        "phantom": dict(phantom_info or {"scale": airway.scale}),
+        "robot": spec.name,
+        "body_radius_m": float(spec.plant.rod_radius),
+        "config": cfg.to_dict(),
+        "targets": records,
+        "totals": summarize(records),
+    }
+    if out_dir is not None:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        airway.save(out / "phantom.json")
+        for r in results:
+            save_npz_atomic(out / f"{r.record['name']}.npz", **r.log)
+        if figures:
+            from .figures import plot_camera_frames, plot_navigation_paths, write_run_gif
+
+            plot_navigation_paths(airway, results, out / "paths.png", title=f"{label}: tip paths")
+            if results and results[0].frames:
+                plot_camera_frames(results[0].frames, out / "camera_frames.png",
+                                   title=f"{label}, {results[0].record['name']}: camera frames")
+            if gif and results:
+                write_run_gif(airway, results[0], out / f"{results[0].record['name']}.gif")
+        write_text_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+#: The paper's Table (Kasaei et al. 2025, bronchoscopy experiment): contacts per trial (mean, std),
+#: targets reached of 18, time (mean, std) in seconds; the modes' relative changes vs balanced.
+PAPER = {
+    "joystick": {"contacts": (7.4, 2.0), "reached": 12, "time_s": (61.0, 8.0)},
+    "assisted": {"contacts": (2.3, 1.1), "reached": 18, "time_s": (54.0, 6.0)},
+    "clearance_vs_balanced_contacts": -0.30,
+    "advance_vs_balanced_time": -0.10,
+}
+
+STUDY_RUNS = (("joystick", "balanced"), ("assisted", "balanced"), ("assisted", "clearance"), ("assisted", "advance"))
+
+
+def _fmt(mean: float | None, std: float | None, digits: int = 1) -> str:
+    if mean is None:
+        return "-"
+    return f"{mean:.{digits}f} +- {std:.{digits}f}" if std is not None else f"{mean:.{digits}f}"
+
+
+def study_table(rows: Sequence[Mapping[str, Any]]) -> str:
+    """A markdown table of the study (ours beside the paper's)."""
+    lines = ["| mode | wall contacts / trial | reached | time to target (s) | min clearance (mm) | paper contacts | paper reached | paper time (s) |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        t = r["totals"]
+        p = PAPER["joystick"] if r["mode"] == "joystick" else (PAPER["assisted"] if r["task"] == "balanced" else None)
+        pc = _fmt(*p["contacts"]) if p else "-"
+        pr = f"{p['reached']}/18" if p else "-"
+        pt = _fmt(*p["time_s"], digits=0) if p else "-"
+        lines.append(f"| {r['label']} | {_fmt(t['wall_contacts_mean'], t['wall_contacts_std'])} | {t['reached']}/{t['n_targets']} | "
+                     f"{_fmt(t['time_s_mean_reached'], t['time_s_std_reached'])} | {t['min_clearance_m'] * 1e3:.1f} | {pc} | {pr} | {pt} |")
+    by = {(r["mode"], r["task"]): r["totals"] for r in rows}
+    bal = by.get(("assisted", "balanced"))
+    notes = []
+    if bal and ("assisted", "clearance") in by and bal["wall_contacts_mean"]:
+        c = by[("assisted", "clearance")]["wall_contacts_mean"]
+        notes.append(f"clearance vs balanced: contacts {100 * (c / bal['wall_contacts_mean'] - 1):+.0f} % (paper -30 %)")
+    elif bal and ("assisted", "clearance") in by:
+        c = by[("assisted", "clearance")]["wall_contacts_mean"]
+        notes.append(f"clearance vs balanced: contacts {c:.2f} vs {bal['wall_contacts_mean']:.2f} per trial (paper -30 %)")
+    if bal and ("assisted", "advance") in by and bal["time_s_mean_reached"] and by[("assisted", "advance")]["time_s_mean_reached"]:
+        a = by[("assisted", "advance")]["time_s_mean_reached"]
+        notes.append(f"advance vs balanced: time {100 * (a / bal['time_s_mean_reached'] - 1):+.0f} % (paper -10 %)")
+    return "\n".join(lines) + ("\n\n" + "\n".join(f"- {n}" for n in notes) if notes else "") + "\n"
+
+
+def run_study(airway: Airway, spec: RobotSpec, out_dir: str | os.PathLike[str], targets: str | Sequence[str] = "all",
+              seed: int = 0, config: NavigationConfig | None = None, jobs: int = 1, progress: bool = True,
+              runs: Sequence[tuple[str, str]] = STUDY_RUNS, phantom_info: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The paper's bronchoscopy table: every (mode, task) of ``runs`` on the same targets and seed,
+    each into ``DIR/<mode>[-<task>]/`` (see :func:`run_navigation`), plus ``DIR/study.json``,
+    ``DIR/study.md`` (the table beside the paper's) and ``DIR/modes.png``."""
+    out = Path(out_dir)
+    rows = []
+    for mode, task in runs:
+        label = mode if mode == "joystick" else f"assisted-{task}"
+        s = run_navigation(airway, spec, out / label, mode=mode, task=task, targets=targets, seed=seed, config=config,
+                           jobs=jobs, progress=progress, phantom_info=phantom_info)
+        rows.append({"label": label, "mode": mode, "task": task if mode == "assisted" else None, "totals": s["totals"]})
+    from .figures import plot_mode_table
+
+    table = study_table(rows)
+    study = {"format": "cwbc-navigation-study", "version": 1, "seed": int(seed), "phantom": dict(phantom_info or {}),
+             "runs": rows, "paper": {k: v for k, v in PAPER.items()}}
+    out.mkdir(parents=True, exist_ok=True)
+    plot_mode_table(rows, out / "modes.png")
+    write_text_atomic(out / "study.md", table)
+    write_text_atomic(out / "study.json", json.dumps(study, indent=2) + "\n")
+    return study

@@ -1,0 +1,130 @@
+"""The insertion stage (follow-the-leader base on the tip's trail) and the wall-contact monitor,
+against geometry: straight and circular trails, a straight tube of known radius."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from cwbc.broncho import Airway, Branch
+from cwbc.broncho.insertion import ContactMonitor, InsertionStage, Trail, frame_from_tangent, transport_frame
+from cwbc.model import backbone
+from cwbc.robot import RobotSpec
+
+from .conftest import TOL
+
+
+def _arc(radius: float, angle: float, n: int = 2001) -> np.ndarray:
+    """A circular arc in the x-z plane starting at the origin along +z, bending toward +x."""
+    th = np.linspace(0.0, angle, n)
+    return np.stack([radius * (1 - np.cos(th)), np.zeros_like(th), radius * np.sin(th)], axis=1)
+
+
+def test_trail_arc_length_interpolation_and_spacing():
+    tr = Trail([[0, 0, 0], [0, 0, 0.1]], spacing=1e-3)
+    assert tr.length == pytest.approx(0.1, abs=1e-15)
+    np.testing.assert_allclose(tr.at([0.0, 0.025, 0.2, -1.0]), [[0, 0, 0], [0, 0, 0.025], [0, 0, 0.1], [0, 0, 0]], atol=1e-15)
+    assert not tr.extend([0, 0, 0.1005])  # closer than the spacing: ignored
+    assert tr.extend([0.003, 0, 0.104])
+    assert tr.length == pytest.approx(0.105, abs=1e-12)
+    with pytest.raises(ValueError, match="trail point"):
+        tr.extend([0, float("nan"), 0])
+    with pytest.raises(ValueError, match="distinct"):
+        Trail([[0, 0, 0], [0, 0, 0]])
+
+
+def test_transport_frame_is_the_minimal_rotation(rng):
+    R = frame_from_tangent([0, 0, 1])
+    for _ in range(20):
+        t = rng.normal(size=3)
+        t /= np.linalg.norm(t)
+        if t @ R[:, 2] < -0.9:
+            continue
+        R2 = transport_frame(R, t)
+        np.testing.assert_allclose(R2.T @ R2, np.eye(3), atol=TOL["rotation_orthonormal"])
+        assert np.linalg.det(R2) == pytest.approx(1.0, abs=1e-12)
+        np.testing.assert_allclose(R2[:, 2], t, atol=1e-12)
+        # the rotation R2 R^T has its axis perpendicular to both tangents (no twist about them)
+        Q = R2 @ R.T
+        w = np.array([Q[2, 1] - Q[1, 2], Q[0, 2] - Q[2, 0], Q[1, 0] - Q[0, 1]])
+        if np.linalg.norm(w) > 1e-9:
+            assert abs(w @ t) < 1e-9 and abs(w @ R[:, 2]) < 1e-9
+
+
+def test_stage_starts_straight_and_never_overtakes_its_tip(spec):
+    st = InsertionStage(spec)
+    p, R = st.pose()
+    np.testing.assert_allclose(p, 0.0, atol=0)
+    np.testing.assert_allclose(R, np.eye(3), atol=1e-15)
+    # the straight robot's tip is the trail's end
+    tip = st.backbone_world(spec.zero(), 5)[-1]
+    np.testing.assert_allclose(tip, [0, 0, spec.rest_length], atol=1e-12)
+    assert st.trail.length == pytest.approx(spec.rest_length, abs=1e-12)
+    # advancing without a moving tip stops min_lead behind the trail's end
+    moved = st.advance(1.0)
+    assert moved == pytest.approx(spec.rest_length - st.min_lead, abs=1e-12)
+    assert st.advance(0.01) == 0.0
+    # retracting stops at the entrance
+    assert st.advance(-1.0) == pytest.approx(-(spec.rest_length - st.min_lead), abs=1e-12)
+    assert st.s_base == 0.0
+    with pytest.raises(ValueError, match="finite"):
+        st.advance(float("inf"))
+
+
+def test_base_follows_a_circular_trail(spec):
+    """On a circular trail of radius rho the base sits on the circle with the circle's tangent
+    (the chord tangent over +-w is exact for a circle at the chord's midpoint)."""
+    rho = 0.2
+    st = InsertionStage(spec, min_lead=0.0, tangent_window=0.005)
+    st.trail = Trail(_arc(rho, 1.0))  # a tip that went along the arc
+    st.advance(0.01)  # one window from the trail's start (there the chord is one-sided)
+    for _ in range(50):
+        st.advance(0.002)
+        p, R = st.pose()
+        th = st.s_base / rho
+        want_p = [rho * (1 - math.cos(th)), 0.0, rho * math.sin(th)]
+        want_t = [math.sin(th), 0.0, math.cos(th)]
+        np.testing.assert_allclose(p, want_p, atol=2e-7)  # polyline of 2000 chords: sagitta 1e-7 m
+        np.testing.assert_allclose(R[:, 2], want_t, atol=1e-5)
+        np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
+        assert abs(R[1, 1] - 1.0) < 1e-9  # planar trail: the frame's y axis stays the plane normal
+
+
+def test_world_backbone_is_the_base_pose_applied(spec, rng):
+    st = InsertionStage(spec)
+    st.trail = Trail(_arc(0.3, 0.8))
+    st.advance(0.1)
+    q = rng.uniform(spec.q_min, spec.q_max)
+    x = backbone(spec, q, 7)
+    p, R = st.pose()
+    np.testing.assert_allclose(st.backbone_world(q, 7), p + x @ R.T, atol=1e-15)
+    np.testing.assert_allclose(st.to_base(st.to_world(x)), x, atol=1e-15)
+    Xw, Rw = st.backbone_world(q, 7, frames=True)
+    np.testing.assert_allclose(np.einsum("mij,mkj->mik", Rw, Rw), np.broadcast_to(np.eye(3), Rw.shape), atol=1e-12)
+
+
+def test_contact_monitor_counts_rising_edges_with_hysteresis():
+    R, r_body = 0.015, 0.0085
+    air = Airway((Branch("tube", None, [[0, 0, -0.05], [0, 0, 0.3]], [R, R]),), (), 1.0)
+    mon = ContactMonitor(air, r_body, release=5e-4)
+    line = np.stack([np.zeros(10), np.zeros(10), np.linspace(0, 0.1, 10)], axis=1)
+
+    def at(offset):  # the backbone moved sideways by offset: clearance = R - offset - r_body
+        return mon.update(line + [offset, 0, 0])
+
+    free = R - r_body
+    assert at(0.0) == pytest.approx(free, abs=1e-8)
+    offsets = [0.0, free + 1e-4, free - 1e-4, free + 2e-4, free - 3e-4, free - 6e-4, free + 1e-4, 0.0, free + 1e-3]
+    clear = [at(o) for o in offsets]
+    np.testing.assert_allclose(clear, [free - o for o in offsets], atol=1e-8)
+    # contacts: the first dip below 0 (grazing at -0.1..+0.3 mm stays one contact), released
+    # at clearance 0.6 mm > 0.5 mm, a second dip, released at full clearance, a third
+    assert mon.contacts == 3
+    assert mon.in_contact
+    assert mon.min_clearance == pytest.approx(-1e-3, abs=1e-8)
+    mon.reset()
+    assert mon.contacts == 0 and mon.min_clearance == math.inf
+    with pytest.raises(ValueError, match="body_radius"):
+        ContactMonitor(air, 0.0)
