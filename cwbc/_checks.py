@@ -8,26 +8,61 @@ from typing import Any, Mapping
 
 import numpy as np
 
-__all__ = ["check_number", "check_int", "config_from_dict"]
+__all__ = ["check_range", "check_number", "check_int", "config_from_dict"]
 
 
-def check_number(value: Any, name: str, lo: float = 0.0, strict: bool = False) -> float:
-    """``value`` as a finite float ``>= lo`` (``> lo`` when ``strict``), else ``ValueError`` naming ``name``."""
+def _accepted(lo: float, hi: float, lo_open: bool, hi_open: bool, unit: str) -> str:
+    """The accepted range in words: ``"in (1, 170) degrees"``, ``">= 0"``, ``"< 5 m"``, ``"(m)"`` or ``""``."""
+    if lo == -math.inf and hi == math.inf:
+        return f"({unit})" if unit else ""
+    if hi == math.inf:
+        rng = f"{'>' if lo_open else '>='} {lo:g}"
+    elif lo == -math.inf:
+        rng = f"{'<' if hi_open else '<='} {hi:g}"
+    else:
+        rng = f"in {'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
+    return f"{rng} {unit}" if unit else rng
+
+
+def check_range(value: Any, name: str, lo: float = -math.inf, hi: float = math.inf, lo_open: bool = False,
+                hi_open: bool = False, *, unit: str = "") -> float:
+    """``value`` as a finite float in the range from ``lo`` to ``hi`` (each end excluded when its
+    ``*_open`` is true; an infinite end means no bound), else ``ValueError`` naming ``name`` and the
+    accepted range (with ``unit``, if given), e.g. ``"fov_deg must be a finite number in (1, 170),
+    got 200"``.  Bools are refused; anything ``float()`` accepts is converted."""
     if isinstance(value, bool):
-        raise ValueError(f"{name} must be a number, got {value!r}")
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number, got {value!r}") from None
-    if not math.isfinite(v) or v < lo or (strict and v == lo):
-        raise ValueError(f"{name} must be a finite number {'>' if strict else '>='} {lo:g}, got {value!r}")
+        v = math.nan
+        number = False
+    else:
+        try:
+            v = float(value)
+            number = True
+        except OverflowError:  # an int too large for a float
+            v = math.inf
+            number = True
+        except (TypeError, ValueError):
+            v = math.nan
+            number = False
+    lo_ok = v > lo if lo_open else v >= lo
+    hi_ok = v < hi if hi_open else v <= hi
+    if not (math.isfinite(v) and lo_ok and hi_ok):
+        acc = _accepted(lo, hi, lo_open, hi_open, unit)
+        what = "a finite number" if number else "a number"
+        raise ValueError(f"{name} must be {what}{' ' + acc if acc else ''}, got {value!r}")
     return v
 
 
-def check_int(value: Any, name: str, lo: int = 1) -> int:
-    """``value`` as an integer ``>= lo`` (bools refused), else ``ValueError`` naming ``name``."""
+def check_number(value: Any, name: str, lo: float = 0.0, strict: bool = False) -> float:
+    """``value`` as a finite float ``>= lo`` (``> lo`` when ``strict``), else ``ValueError`` naming
+    ``name``: :func:`check_range` with no upper bound."""
+    return check_range(value, name, lo, math.inf, lo_open=strict)
+
+
+def check_int(value: Any, name: str, lo: int = 1, *, unit: str = "") -> int:
+    """``value`` as an integer ``>= lo`` (bools refused; numpy integers accepted), else
+    ``ValueError`` naming ``name`` and the bound (with ``unit``, if given)."""
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lo:
-        raise ValueError(f"{name} must be an integer >= {lo}, got {value!r}")
+        raise ValueError(f"{name} must be an integer >= {lo}{' ' + unit if unit else ''}, got {value!r}")
     return int(value)
 
 

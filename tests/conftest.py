@@ -18,6 +18,19 @@ TOL = {
     "tendon_roundtrip_m": 1e-15,  # q -> tendons -> q (m)
     "backend_agreement": 1e-6,  # numpy / CasADi / torch / l4casadi agreement (m)
     "casadi_vs_torch": 1e-5,  # learned residual exported to CasADi vs torch (values in m, Jacobians)
+    # tip camera (test_broncho_camera.py)
+    "cam_pixel_roundtrip": 1e-9,  # project(back_project(.)) in pixels
+    "cam_analytic_depth_rel": 1e-9,  # closed-form ray casting vs closed-form cylinder / sphere hits (relative)
+    "cam_cone_bisection_m": 1e-8,  # ray casting vs bisection on the exact round-cone distance (m)
+    "cam_sphere_trace_rel": 1e-4,  # sphere tracing with eps = 1e-7 m vs the analytic cylinder (relative)
+    "cam_on_wall_m": 1e-9,  # |signed distance| at rendered wall points (m)
+    "cam_tangent_fd": 1e-3,  # tip tangent from second-order differences of backbone points
+    "cam_monocular_scale_rel": 0.02,  # median(estimate / depth) vs the hidden scale (relative)
+    # lumen detection and planning (test_broncho_lumen.py)
+    "lumen_center_px": 1.0,  # detection centre vs the analytic vanishing point / principal point (px)
+    "lumen_bearing_deg": 1.0,  # bearing vs the analytic axis direction (deg)
+    "lumen_centerline_deg": 3.0,  # centreline direction vs the cylinder axis (deg)
+    "lumen_arc_rel": 0.01,  # planned arc length vs requested (relative)
 }
 
 

@@ -22,18 +22,7 @@ from cwbc.broncho.camera import (
 )
 from cwbc.model.kinematics import backbone
 
-from .conftest import random_q
-
-#: Tolerances of this file (metres unless "rel"); candidates for the TOL table in conftest.
-TOL_CAM = {
-    "pixel_roundtrip": 1e-9,  # project(back_project(.)) in pixels
-    "analytic_depth_rel": 1e-9,  # closed-form ray casting vs closed-form cylinder / sphere hits
-    "cone_bisection_m": 1e-8,  # ray casting vs bisection on the exact round-cone distance
-    "sphere_trace_rel": 1e-4,  # sphere tracing with eps = 1e-7 m vs the analytic cylinder
-    "on_wall_m": 1e-9,  # |signed distance| at rendered wall points
-    "tangent_fd": 1e-3,  # tip tangent from second-order differences of backbone points
-    "monocular_scale_rel": 0.02,  # median(estimate / depth) vs the hidden scale
-}
+from .conftest import TOL, random_q
 
 
 def _tube(a, b, r1, r2, name="t"):
@@ -76,18 +65,18 @@ def test_project_back_project_roundtrip(rng):
     pts = cam.back_project(depth)
     uv, z = cam.project(pts)
     vv, uu = np.mgrid[0:30, 0:40]
-    np.testing.assert_allclose(uv[..., 0], uu, atol=TOL_CAM["pixel_roundtrip"])
-    np.testing.assert_allclose(uv[..., 1], vv, atol=TOL_CAM["pixel_roundtrip"])
+    np.testing.assert_allclose(uv[..., 0], uu, atol=TOL["cam_pixel_roundtrip"])
+    np.testing.assert_allclose(uv[..., 1], vv, atol=TOL["cam_pixel_roundtrip"])
     np.testing.assert_allclose(z, depth, rtol=0, atol=1e-15)
     px = rng.uniform(-3, 43, size=(50, 2))
     d = rng.uniform(0.01, 0.3, size=50)
     uv2, z2 = cam.project(cam.back_project(d, px))
-    np.testing.assert_allclose(uv2, px, atol=TOL_CAM["pixel_roundtrip"])
+    np.testing.assert_allclose(uv2, px, atol=TOL["cam_pixel_roundtrip"])
     np.testing.assert_allclose(z2, d, atol=1e-15)
     # rays: unit, through the pixel centres, cached
     r = cam.rays()
     np.testing.assert_allclose(np.linalg.norm(r, axis=-1), 1.0, atol=1e-14)
-    np.testing.assert_allclose(cam.project(r)[0][..., 0], uu, atol=TOL_CAM["pixel_roundtrip"])
+    np.testing.assert_allclose(cam.project(r)[0][..., 0], uu, atol=TOL["cam_pixel_roundtrip"])
     assert cam.rays() is r and not r.flags.writeable
     # behind the camera: NaN pixels
     assert np.all(np.isnan(cam.project([[0.0, 0.0, -1.0]])[0]))
@@ -111,6 +100,19 @@ def test_project_back_project_roundtrip(rng):
 def test_camera_validation(kwargs, field):
     with pytest.raises(ValueError, match=f"PinholeCamera.{field}"):
         PinholeCamera(**kwargs)
+
+
+def test_camera_validation_messages_state_the_accepted_range():
+    with pytest.raises(ValueError, match=r"PinholeCamera\.fov_deg must be a finite number in \(1, 170\) degrees, got 2"):
+        PinholeCamera(fov_deg=200)
+    with pytest.raises(ValueError, match=r"PinholeCamera\.width must be an integer >= 8 pixels, got True"):
+        PinholeCamera(width=True)
+    with pytest.raises(ValueError, match=r"PinholeCamera\.far must be a finite number > 0\.3 m"):
+        PinholeCamera(near=0.3, far=0.25)
+    with pytest.raises(ValueError, match=r"MonocularDepth\.noise_rel must be a finite number in \[0, 1\), got 1"):
+        MonocularDepth(noise_rel=1.0)
+    with pytest.raises(ValueError, match=r"MonocularDepth\.scale_drift must be a number in \[0, 1\), got 'x'"):
+        MonocularDepth(scale_drift="x")
 
 
 def test_back_project_shape_errors():
@@ -156,13 +158,13 @@ def test_camera_pose_from_tip_follows_the_backbone_tangent(rng):
         tangent = (3 * P[-1] - 4 * P[-2] + P[-3]) / (2 * ds)  # second-order backward difference
         tangent /= np.linalg.norm(tangent)
         pose = camera_pose_from_tip(P[-1], Rs[-1], offset=0.004)
-        np.testing.assert_allclose(pose.axis, tangent, atol=TOL_CAM["tangent_fd"])
+        np.testing.assert_allclose(pose.axis, tangent, atol=TOL["cam_tangent_fd"])
         np.testing.assert_allclose(pose.position, P[-1] + 0.004 * Rs[-1][:, 2], atol=1e-15)
         np.testing.assert_allclose(pose.rotation[:, :2], Rs[-1][:, :2], atol=1e-12)
         # a point ahead along the tangent images at the principal point
         cam = PinholeCamera(33, 33)
         uv, z = cam.project(pose.to_camera(P[-1] + 0.05 * tangent))
-        np.testing.assert_allclose(uv, cam.principal_point, atol=0.05 * cam.focal * TOL_CAM["tangent_fd"] / 0.04)
+        np.testing.assert_allclose(uv, cam.principal_point, atol=0.05 * cam.focal * TOL["cam_tangent_fd"] / 0.04)
         assert z > 0
     with pytest.raises(ValueError, match="tip_rotation"):
         camera_pose_from_tip(np.zeros(3), np.ones((3, 3)))
@@ -194,12 +196,12 @@ def test_cylinder_on_axis_depth_is_R_over_tan():
     assert isinstance(f, DepthFrame) and f.inside and f.depth.shape == (33, 33)
     np.testing.assert_array_equal(f.hit, hit)
     assert not f.hit[16, 16] and f.depth[16, 16] == cam.far  # straight down the tube: a miss
-    np.testing.assert_allclose(f.depth[hit], want[hit], rtol=TOL_CAM["analytic_depth_rel"])
+    np.testing.assert_allclose(f.depth[hit], want[hit], rtol=TOL["cam_analytic_depth_rel"])
     assert np.all(f.depth[~hit] == cam.far)
     # the sphere tracer converges to the same wall (eps small)
     fs = render_depth(air, cam, pose, method="sphere", eps=1e-7, max_steps=4000)
     np.testing.assert_array_equal(fs.hit, hit)
-    np.testing.assert_allclose(fs.depth[hit], want[hit], rtol=TOL_CAM["sphere_trace_rel"])
+    np.testing.assert_allclose(fs.depth[hit], want[hit], rtol=TOL["cam_sphere_trace_rel"])
 
 
 def test_cylinder_off_axis_tilted_camera():
@@ -215,7 +217,7 @@ def test_cylinder_off_axis_tilted_camera():
     hit = z <= cam.far
     assert 0 < hit.mean() < 1
     np.testing.assert_array_equal(f.hit, hit)
-    np.testing.assert_allclose(f.depth[hit], z[hit], rtol=TOL_CAM["analytic_depth_rel"])
+    np.testing.assert_allclose(f.depth[hit], z[hit], rtol=TOL["cam_analytic_depth_rel"])
     # the wall points are on the cylinder
     pw = f.points_world()[hit]
     np.testing.assert_allclose(np.hypot(pw[:, 0], pw[:, 1]), R, atol=1e-12)
@@ -239,7 +241,7 @@ def test_hemisphere_end_cap():
     t = np.where(zc <= L, t, ts)  # (the axis ray has no cylinder root: NaN)
     want = t * d[..., 2]
     assert np.all(f.hit)
-    np.testing.assert_allclose(f.depth, want, rtol=TOL_CAM["analytic_depth_rel"])
+    np.testing.assert_allclose(f.depth, want, rtol=TOL["cam_analytic_depth_rel"])
 
 
 @pytest.mark.parametrize(
@@ -272,7 +274,7 @@ def test_round_cone_against_bisection(a, b, r1, r2, rng):
         z = (0.5 * (lo + hi) * cam.rays()[..., 2].reshape(-1)).reshape(f.depth.shape)
         hit = z <= cam.far
         np.testing.assert_array_equal(f.hit, hit)
-        np.testing.assert_allclose(f.depth[hit], z[hit], rtol=0, atol=TOL_CAM["cone_bisection_m"])
+        np.testing.assert_allclose(f.depth[hit], z[hit], rtol=0, atol=TOL["cam_cone_bisection_m"])
 
 
 # --------------------------------------------------------------------------- the tree
@@ -285,7 +287,7 @@ def test_tree_render_is_the_first_wall_crossing(nominal, where):
     f = render_depth(nominal, cam, pose)
     assert f.inside and f.hit.mean() > 0.5
     pw = f.points_world()
-    np.testing.assert_allclose(nominal.signed_distance(pw[f.hit]), 0.0, atol=TOL_CAM["on_wall_m"])
+    np.testing.assert_allclose(nominal.signed_distance(pw[f.hit]), 0.0, atol=TOL["cam_on_wall_m"])
     s = np.linspace(0.0, 1.0, 120)[1:-1]
     seg = pose.position + s[:, None, None, None] * (pw - pose.position)  # (s, H, W, 3)
     sd = nominal.signed_distance(seg.reshape(-1, 3)).reshape(seg.shape[:-1])
@@ -381,7 +383,7 @@ def test_monocular_scale_is_hidden_and_recoverable(tube_frame):
             est = seq.estimate(tube_frame)
             assert est.shape == tube_frame.depth.shape and np.all(np.isfinite(est)) and np.all(est > 0)
             ratio = np.median(est / tube_frame.depth)
-            assert ratio == pytest.approx(seq.scale, rel=TOL_CAM["monocular_scale_rel"])
+            assert ratio == pytest.approx(seq.scale, rel=TOL["cam_monocular_scale_rel"])
             assert 0.5 <= seq.scale <= 2.0
         scales.append(seq.scale)
     assert len(set(np.round(scales, 6))) == 6  # every seed its own scale

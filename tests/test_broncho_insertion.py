@@ -35,6 +35,20 @@ def test_trail_arc_length_interpolation_and_spacing():
         Trail([[0, 0, 0], [0, 0, 0]])
 
 
+def test_trail_only_grows_ahead():
+    """A tip that swings sideways or pulls back does not extend the path the shaft follows."""
+    tr = Trail([[0, 0, 0], [0, 0, 0.1]], spacing=1e-3, max_turn_deg=45.0)
+    assert not tr.extend([0.003, 0, 0.1])  # sideways (90 degrees)
+    assert not tr.extend([0, 0, 0.097])  # backward
+    assert not tr.extend([0.0021, 0, 0.102])  # 46 degrees
+    assert tr.extend([0.0019, 0, 0.102])  # 43.5 degrees
+    L = tr.length
+    for k in range(1, 60):  # a steady turn of 2 degrees per millimetre is followed
+        a = math.radians(43.5 + 2 * k)
+        assert tr.extend(tr.points[-1] + 1.5e-3 * np.array([math.sin(a), 0, math.cos(a)]))
+    assert tr.length > L + 0.08
+
+
 def test_transport_frame_is_the_minimal_rotation(rng):
     R = frame_from_tangent([0, 0, 1])
     for _ in range(20):

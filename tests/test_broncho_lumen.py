@@ -35,11 +35,8 @@ from cwbc.broncho.lumen import (
     select_detection,
 )
 
-#: Tolerances of this file (pixels, degrees, relative); candidates for conftest.TOL.
-PX_TOL = 1.0  # detection centre vs the analytic vanishing point / principal point (px)
-BEARING_DEG = 1.0  # bearing vs the analytic axis direction (deg)
-CENTERLINE_DEG = 3.0  # centreline direction vs the cylinder axis (deg)
-ARC_REL = 0.01  # planned arc length vs requested (relative)
+from .conftest import TOL
+
 EXACT = 1e-12  # closed-form geometry (m, unit vectors)
 
 FAR = 0.25  # far plane (m), as PinholeCamera's default
@@ -145,8 +142,8 @@ def test_tilted_tube_centre_is_the_projected_axis(tilt, azimuth):
     depth, a = tube_depth(tilt, azimuth)
     dets = DET.detect(depth)
     assert len(dets) == 1
-    assert np.linalg.norm(np.array(dets[0].center) - vanishing_point(a)) < PX_TOL
-    assert angle_deg(bearing(dets[0], K), a) < BEARING_DEG
+    assert np.linalg.norm(np.array(dets[0].center) - vanishing_point(a)) < TOL["lumen_center_px"]
+    assert angle_deg(bearing(dets[0], K), a) < TOL["lumen_bearing_deg"]
 
 
 def test_off_axis_camera_sees_the_far_axis_point():
@@ -156,7 +153,7 @@ def test_off_axis_camera_sees_the_far_axis_point():
     depth, _ = tube_depth(0.0, R=0.04, offset=(off, 0.0, 0.0))
     (d,) = DET.detect(depth)
     want = K[0, 2] - K[0, 0] * off / FAR
-    assert abs(d.center[0] - want) < PX_TOL and abs(d.center[1] - K[1, 2]) < 1e-6
+    assert abs(d.center[0] - want) < TOL["lumen_center_px"] and abs(d.center[1] - K[1, 2]) < 1e-6
 
 
 @pytest.mark.parametrize("half_angle,azimuth", [(12, 0), (20, 0), (30, 90), (40, 30)])
@@ -167,9 +164,9 @@ def test_bifurcation_gives_two_detections_along_the_two_axes(half_angle, azimuth
     bearings = [bearing(d, K) for d in dets]
     for a in (a1, a2):
         best = min(angle_deg(b, a) for b in bearings)
-        assert best < BEARING_DEG
+        assert best < TOL["lumen_bearing_deg"]
     # the two detections are different openings: each close to one axis only
-    assert angle_deg(bearings[0], bearings[1]) > 2 * half_angle - 2 * BEARING_DEG
+    assert angle_deg(bearings[0], bearings[1]) > 2 * half_angle - 2 * TOL["lumen_bearing_deg"]
     # and their boxes do not contain each other's centre
     for d, e in ((dets[0], dets[1]), (dets[1], dets[0])):
         u0, v0, u1, v1 = d.box
@@ -325,7 +322,7 @@ def test_centerline_of_a_tilted_cylinder_follows_its_axis(tilt, azimuth):
     cl = estimate_centerline(depth, K, d, n_bins=5)
     assert cl.shape[1] == 3 and 2 <= len(cl) <= 5
     assert np.all(np.diff(cl[:, 2]) > 0)  # ordered from near to far
-    assert angle_deg(centerline_direction(cl), a) < CENTERLINE_DEG
+    assert angle_deg(centerline_direction(cl), a) < TOL["lumen_centerline_deg"]
     # every bin centroid lies near the axis (which passes through the camera centre)
     off_axis = np.linalg.norm(cl - np.outer(cl @ a, a), axis=1)
     assert np.all(off_axis < 0.1 * 0.04 + 0.002)
@@ -372,7 +369,7 @@ def test_plan_path_turns_smoothly_with_the_requested_arc_length(turn_deg):
         p = plan_path(start, t0, g, L, n=n)
         assert p.shape == (n, 3)
         assert np.allclose(p[0], start, atol=EXACT)
-        assert abs(_arc(p) - L) < ARC_REL * L
+        assert abs(_arc(p) - L) < TOL["lumen_arc_rel"] * L
         seg = np.linalg.norm(np.diff(p, axis=0), axis=1)  # uniform in arc length
         assert seg.max() - seg.min() < 0.02 * seg.mean()
         # the end lies on the goal ray from the start, arriving along it
@@ -393,7 +390,7 @@ def test_plan_path_through_a_centerline():
     cl = np.stack([0.1 * (1 - np.cos(s / 0.1)), np.zeros_like(s), 0.1 * np.sin(s / 0.1)], axis=1)
     g = np.array([math.sin(0.6), 0.0, math.cos(0.6)])  # the arc's tangent at s = 0.06
     p = plan_path(start, t0, g, 0.08, n=400, centerline=cl)
-    assert np.allclose(p[0], start) and abs(_arc(p) - 0.08) < ARC_REL * 0.08
+    assert np.allclose(p[0], start) and abs(_arc(p) - 0.08) < TOL["lumen_arc_rel"] * 0.08
     dist = np.min(np.linalg.norm(p[:, None] - cl[None], axis=-1), axis=0)
     assert dist.max() < 2e-4  # passes through (the sampling is 0.2 mm)
     assert _max_turn(p) < 1.0
@@ -401,7 +398,7 @@ def test_plan_path_through_a_centerline():
     assert angle_deg(p[-1] - p[-50], g) < 0.1
     # shorter than the centreline: cut at the requested arc length
     q = plan_path(start, t0, g, 0.03, n=50, centerline=cl)
-    assert abs(_arc(q) - 0.03) < ARC_REL * 0.03
+    assert abs(_arc(q) - 0.03) < TOL["lumen_arc_rel"] * 0.03
 
 
 def test_plan_path_validation():
@@ -412,9 +409,9 @@ def test_plan_path_validation():
         plan_path(np.zeros(3), np.zeros(3), z, 0.1)
     with pytest.raises(ValueError, match="goal_direction.*NaN"):
         plan_path(np.zeros(3), z, [np.nan, 0, 1], 0.1)
-    with pytest.raises(ValueError, match="length"):
+    with pytest.raises(ValueError, match=r"length must be a finite number > 0, got 0\.0"):
         plan_path(np.zeros(3), z, z, 0.0)
-    with pytest.raises(ValueError, match="n must"):
+    with pytest.raises(ValueError, match="n must be an integer >= 2"):
         plan_path(np.zeros(3), z, z, 0.1, n=1)
     with pytest.raises(ValueError, match="centerline"):
         plan_path(np.zeros(3), z, z, 0.1, centerline=np.zeros((3, 2)))
@@ -595,5 +592,5 @@ def test_trachea_centerline_from_a_monocular_estimate(carina_view):
     est = camera.MonocularDepth().sequence(5).estimate(frame)
     (d,) = DET.detect(est)
     cl = estimate_centerline(est, cam.K, d)
-    assert angle_deg(pose.rotation @ centerline_direction(cl), trachea.direction) < CENTERLINE_DEG
+    assert angle_deg(pose.rotation @ centerline_direction(cl), trachea.direction) < TOL["lumen_centerline_deg"]
     assert angle_deg(pose.rotation @ bearing(d, cam.K), trachea.direction) < 5.0

@@ -1,4 +1,11 @@
-"""Bronchoscopy application.  :mod:`cwbc.broncho.airway`: the procedural airway phantom.
+"""Bronchoscopy application.
+
+* :mod:`cwbc.broncho.airway` -- the procedural airway phantom (round-cone lumen, 18 targets);
+* :mod:`cwbc.broncho.camera` -- the tip camera's depth rendering and a simulated monocular depth;
+* :mod:`cwbc.broncho.lumen` -- lumen detection, back-projection, centreline estimate, path;
+* :mod:`cwbc.broncho.insertion` -- the follow-the-leader insertion stage and wall contacts;
+* :mod:`cwbc.broncho.navigation` -- joystick vs assisted navigation trials and the study;
+* :mod:`cwbc.broncho.figures` -- their figures.
 
 >>> from cwbc.broncho import make_airway
 >>> airway = make_airway(rng=1)
@@ -26,9 +33,34 @@ from .airway import (
     round_cone_sd,
     save_phantom,
     scale_for_robot,
+    GridSDF,
 )
+from .camera import CameraPose, DepthFrame, MonocularDepth, PinholeCamera, camera_pose_from_tip, render_depth
+from .insertion import ContactMonitor, InsertionStage, Trail
+from .lumen import ClassicalLumenDetector, Detection, LumenDetector, OnnxLumenDetector, make_detector, plan_path
+from .navigation import NavigationConfig, navigate_target, run_navigation, run_study
 
 __all__ = [
+    "GridSDF",
+    "PinholeCamera",
+    "CameraPose",
+    "DepthFrame",
+    "MonocularDepth",
+    "camera_pose_from_tip",
+    "render_depth",
+    "Trail",
+    "InsertionStage",
+    "ContactMonitor",
+    "Detection",
+    "LumenDetector",
+    "ClassicalLumenDetector",
+    "OnnxLumenDetector",
+    "make_detector",
+    "plan_path",
+    "NavigationConfig",
+    "navigate_target",
+    "run_navigation",
+    "run_study",
     "Airway",
     "Branch",
     "Target",

@@ -77,6 +77,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
+from .._checks import check_int, check_range
 from .airway import Airway, _cone_arrays, _union_sd
 
 __all__ = [
@@ -130,30 +131,14 @@ class PinholeCamera:
 
     def __post_init__(self) -> None:
         for name in ("width", "height"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
-                raise ValueError(f"PinholeCamera.{name} must be an integer >= 8 (pixels), got {v!r}")
-            if v < 8:
-                raise ValueError(f"PinholeCamera.{name} must be an integer >= 8 (pixels), got {v}")
-            object.__setattr__(self, name, int(v))
-        vals = {}
-        for name in ("fov_deg", "near", "far"):
-            v = getattr(self, name)
-            try:
-                f = float(v)
-            except (TypeError, ValueError):
-                raise ValueError(f"PinholeCamera.{name} must be a finite number, got {v!r}") from None
-            if isinstance(v, bool) or not math.isfinite(f):
-                raise ValueError(f"PinholeCamera.{name} must be a finite number, got {v!r}")
-            vals[name] = f
-        if not 1.0 < vals["fov_deg"] < 170.0:
-            raise ValueError(f"PinholeCamera.fov_deg must be in (1, 170) degrees, got {self.fov_deg!r}")
-        if not vals["near"] > 0.0:
-            raise ValueError(f"PinholeCamera.near must be > 0 m (and < far), got {self.near!r}")
-        if not vals["far"] > vals["near"]:
-            raise ValueError(f"PinholeCamera.far must be > near = {vals['near']:g} m, got {self.far!r}")
-        for name, f in vals.items():
-            object.__setattr__(self, name, f)
+            object.__setattr__(self, name, check_int(getattr(self, name), f"PinholeCamera.{name}", 8, unit="pixels"))
+        fov = check_range(self.fov_deg, "PinholeCamera.fov_deg", 1.0, 170.0, lo_open=True, hi_open=True,
+                          unit="degrees")
+        near = check_range(self.near, "PinholeCamera.near", 0.0, lo_open=True, unit="m (and < far)")
+        far = check_range(self.far, "PinholeCamera.far", near, lo_open=True, unit="m (far > near)")
+        object.__setattr__(self, "fov_deg", fov)
+        object.__setattr__(self, "near", near)
+        object.__setattr__(self, "far", far)
 
     @property
     def focal(self) -> float:
@@ -313,12 +298,7 @@ def camera_pose_from_tip(tip_position: Any, tip_rotation: Any, offset: float = 0
     p = _finite_array(tip_position, "tip_position", "(3,)")
     if p.shape != (3,):
         raise ValueError(f"tip_position must have shape (3,), got {p.shape}")
-    try:
-        off = float(offset)
-    except (TypeError, ValueError):
-        raise ValueError(f"offset must be a finite number of metres, got {offset!r}") from None
-    if not math.isfinite(off):
-        raise ValueError(f"offset must be a finite number of metres, got {offset!r}")
+    off = check_range(offset, "offset", unit="m")
     return CameraPose(p + off * R[:, 2], R)
 
 
@@ -599,10 +579,8 @@ def render_depth(airway: Airway, camera: PinholeCamera, pose: CameraPose, branch
         raise ValueError(f"pose must be a CameraPose, got {type(pose).__name__}")
     if method not in RENDER_METHODS:
         raise ValueError(f"method must be one of {RENDER_METHODS}, got {method!r}")
-    if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
-        raise ValueError(f"max_steps must be an integer >= 1, got {max_steps!r}")
-    if not (isinstance(eps, (int, float, np.floating)) and math.isfinite(eps) and eps > 0):
-        raise ValueError(f"eps must be a finite number of metres > 0, got {eps!r}")
+    max_steps = check_int(max_steps, "max_steps", 1)
+    eps = check_range(eps, "eps", 0.0, lo_open=True, unit="m")
     H, W = camera.height, camera.width
     if branches is not None:
         branches = list(branches)
@@ -670,8 +648,7 @@ def sdf_normals(airway: Airway, points: Any, branches: Iterable[str] | None = No
     lumen** (the distance grows away from the wall).  Zero where the gradient vanishes."""
     if not isinstance(airway, Airway):
         raise ValueError(f"airway must be a cwbc.broncho.Airway, got {type(airway).__name__}")
-    if not (isinstance(h, (int, float, np.floating)) and math.isfinite(h) and h > 0):
-        raise ValueError(f"h must be a finite step in metres > 0, got {h!r}")
+    h = check_range(h, "h", 0.0, lo_open=True, unit="m")
     p = _finite_array(points, "points", "(..., 3)")
     if p.ndim < 1 or p.shape[-1] != 3:
         raise ValueError(f"points must have shape (..., 3), got {p.shape}")
@@ -681,20 +658,6 @@ def sdf_normals(airway: Airway, points: Any, branches: Iterable[str] | None = No
 
 
 # ---------------------------------------------------------------------------- monocular
-def _check_number(cls: str, name: str, value: Any, lo: float, hi: float, lo_open: bool, hi_open: bool) -> float:
-    lb, rb = "(" if lo_open else "[", ")" if hi_open else "]"
-    rng = f"{lb}{lo:g}, {hi:g}{rb}"
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{cls}.{name} must be a number in {rng}, got {value!r}") from None
-    if isinstance(value, bool) or not math.isfinite(v):
-        raise ValueError(f"{cls}.{name} must be a finite number in {rng}, got {value!r}")
-    if (v <= lo if lo_open else v < lo) or (v >= hi if hi_open else v > hi):
-        raise ValueError(f"{cls}.{name} must be in {rng}, got {value!r}")
-    return v
-
-
 @dataclass(frozen=True)
 class MonocularDepth:
     """Simulated monocular (learned, single-image) depth estimate: right up to an unknown,
@@ -723,14 +686,10 @@ class MonocularDepth:
             raise ValueError(f"MonocularDepth.scale_range must be finite with 0 < lo <= hi, got {sr!r}")
         object.__setattr__(self, "scale_range", (lo, hi))
         big = 1e3
-        object.__setattr__(self, "blur_sigma_px",
-                           _check_number("MonocularDepth", "blur_sigma_px", self.blur_sigma_px, 0, big, False, False))
-        object.__setattr__(self, "noise_rel",
-                           _check_number("MonocularDepth", "noise_rel", self.noise_rel, 0, 1, False, True))
-        object.__setattr__(self, "noise_corr_px",
-                           _check_number("MonocularDepth", "noise_corr_px", self.noise_corr_px, 0, big, False, False))
-        object.__setattr__(self, "scale_drift",
-                           _check_number("MonocularDepth", "scale_drift", self.scale_drift, 0, 1, False, True))
+        for name, top, top_open in (("blur_sigma_px", big, False), ("noise_rel", 1.0, True),
+                                    ("noise_corr_px", big, False), ("scale_drift", 1.0, True)):
+            v = check_range(getattr(self, name), f"MonocularDepth.{name}", 0.0, top, hi_open=top_open)
+            object.__setattr__(self, name, v)
 
     def sequence(self, seed: int | np.random.Generator | np.random.SeedSequence) -> "MonocularDepthSequence":
         """A new sequence (one video): draws its hidden scale from ``seed`` (an int >= 0, a

@@ -97,15 +97,17 @@ class Trail:
     """The path travelled by the tip: a polyline (world frame, metres) with arc length.
 
     ``points (n >= 2, 3)`` start it; :meth:`extend` appends a tip position when it is at least
-    ``spacing`` from the last point.  :meth:`at` interpolates positions at arc lengths
+    ``spacing`` from the last point and ahead of the trail's end (within ``max_turn_deg``).  :meth:`at` interpolates positions at arc lengths
     (clamped to ``[0, length]``).
     """
 
-    def __init__(self, points: Any, spacing: float = 1e-3) -> None:
+    def __init__(self, points: Any, spacing: float = 1e-3, max_turn_deg: float = 45.0, end_window: float = 0.005) -> None:
         p = np.asarray(points, dtype=float)
         if p.ndim != 2 or p.shape[1] != 3 or p.shape[0] < 2 or not np.all(np.isfinite(p)):
             raise ValueError(f"trail points must be a finite (n >= 2, 3) array, got shape {p.shape}")
         self.spacing = check_number(spacing, "spacing", strict=True)
+        self.max_turn_deg = check_number(max_turn_deg, "max_turn_deg", strict=True)
+        self.end_window = check_number(end_window, "end_window", strict=True)
         self._p = [row.copy() for row in p]
         seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
         if np.any(seg <= 0):
@@ -127,10 +129,17 @@ class Trail:
         return self._cache
 
     def extend(self, point: Any) -> bool:
-        """Append ``point`` if it is at least ``spacing`` from the last point (returns whether)."""
+        """Append ``point`` if it is at least ``spacing`` from the last point and *ahead*: within
+        ``max_turn_deg`` of the direction the trail ends in (the last ``end_window`` m).  A tip
+        that swings sideways or pulls back does not draw the path the shaft will follow (a
+        zig-zag trail would swing the base).  Returns whether it was appended."""
         p = _vec3(point, "trail point")
-        d = float(np.linalg.norm(p - self._p[-1]))
+        step = p - self._p[-1]
+        d = float(np.linalg.norm(step))
         if d < self.spacing:
+            return False
+        end = self.tangent(self.length, 0.5 * self.end_window)
+        if float(step @ end) < math.cos(math.radians(self.max_turn_deg)) * d:
             return False
         self._p.append(p.copy())
         self._s.append(self._s[-1] + d)
@@ -222,6 +231,16 @@ class InsertionStage:
         self.R = transport_frame(self.R, self.trail.tangent(s_new, self.tangent_window))
         self.inserted += abs(moved)
         return moved
+
+    def predict(self, distances: Any) -> tuple[np.ndarray, np.ndarray]:
+        """Base poses after advancing by each of ``distances (T,)`` (m, from the current pose;
+        clamped like :meth:`advance`), without moving: positions (T, 3), rotations (T, 3, 3)."""
+        d = np.asarray(distances, dtype=float).reshape(-1)
+        s_max = max(0.0, self.trail.length - self.min_lead)
+        s = np.where(d >= 0, np.maximum(self.s_base, np.minimum(self.s_base + d, s_max)), np.maximum(0.0, self.s_base + d))
+        P = self.trail.at(s)
+        R = np.stack([transport_frame(self.R, self.trail.tangent(float(si), self.tangent_window)) for si in s])
+        return P, R
 
     def to_world(self, x_base: np.ndarray) -> np.ndarray:
         """Points ``(..., 3)`` in the base frame -> world."""

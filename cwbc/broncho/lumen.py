@@ -61,6 +61,8 @@ import numpy as np
 from scipy import ndimage
 from scipy.interpolate import CubicHermiteSpline, make_interp_spline
 
+from .._checks import check_int, check_range
+
 __all__ = [
     "Detection",
     "LumenDetector",
@@ -135,28 +137,6 @@ def _intrinsics(K: Any) -> np.ndarray:
     return k
 
 
-def _check_number(value: Any, name: str, lo: float, hi: float = math.inf, lo_open: bool = False,
-                  hi_open: bool = False) -> float:
-    if isinstance(value, bool):
-        raise ValueError(f"{name} must be a number, got {value!r}")
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number, got {value!r}") from None
-    lo_ok = v > lo if lo_open else v >= lo
-    hi_ok = v < hi if hi_open else v <= hi
-    if not (math.isfinite(v) and lo_ok and hi_ok):
-        rng = f"{'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
-        raise ValueError(f"{name} must be a finite number in {rng}, got {value!r}")
-    return v
-
-
-def _check_int(value: Any, name: str, lo: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lo:
-        raise ValueError(f"{name} must be an integer >= {lo}, got {value!r}")
-    return int(value)
-
-
 # --------------------------------------------------------------------------- detections
 @dataclass(frozen=True)
 class Detection:
@@ -191,7 +171,7 @@ class Detection:
             )
         if len(center) != 2 or not all(map(math.isfinite, center)):
             raise ValueError(f"Detection.center must be 2 finite numbers (u, v), got {self.center!r}")
-        score = _check_number(self.score, "Detection.score", 0.0, 1.0)
+        score = check_range(self.score, "Detection.score", 0.0, 1.0)
         object.__setattr__(self, "box", box)
         object.__setattr__(self, "center", center)
         object.__setattr__(self, "score", score)
@@ -295,19 +275,19 @@ class ClassicalLumenDetector:
 
     def __post_init__(self) -> None:
         p = "ClassicalLumenDetector."
-        object.__setattr__(self, "min_ratio", _check_number(self.min_ratio, p + "min_ratio", 1.0, lo_open=True))
-        object.__setattr__(self, "n_levels", _check_int(self.n_levels, p + "n_levels", 2))
+        object.__setattr__(self, "min_ratio", check_range(self.min_ratio, p + "min_ratio", 1.0, lo_open=True))
+        object.__setattr__(self, "n_levels", check_int(self.n_levels, p + "n_levels", 2))
         object.__setattr__(self, "top_fraction",
-                           _check_number(self.top_fraction, p + "top_fraction", 0.0, 1.0, lo_open=True))
-        object.__setattr__(self, "min_area", _check_number(self.min_area, p + "min_area", 0.0, 1.0, lo_open=True))
+                           check_range(self.top_fraction, p + "top_fraction", 0.0, 1.0, lo_open=True))
+        object.__setattr__(self, "min_area", check_range(self.min_area, p + "min_area", 0.0, 1.0, lo_open=True))
         object.__setattr__(self, "min_prominence",
-                           _check_number(self.min_prominence, p + "min_prominence", 1.0, 100.0))
-        object.__setattr__(self, "area_half", _check_number(self.area_half, p + "area_half", 0.0, 1.0, lo_open=True))
-        object.__setattr__(self, "smooth_sigma", _check_number(self.smooth_sigma, p + "smooth_sigma", 0.0, 20.0))
-        object.__setattr__(self, "border_penalty", _check_number(self.border_penalty, p + "border_penalty", 0.0, 1.0))
-        object.__setattr__(self, "min_score", _check_number(self.min_score, p + "min_score", 0.0, 1.0))
-        object.__setattr__(self, "nms_iou", _check_number(self.nms_iou, p + "nms_iou", 0.0, 1.0))
-        object.__setattr__(self, "max_detections", _check_int(self.max_detections, p + "max_detections", 1))
+                           check_range(self.min_prominence, p + "min_prominence", 1.0, 100.0))
+        object.__setattr__(self, "area_half", check_range(self.area_half, p + "area_half", 0.0, 1.0, lo_open=True))
+        object.__setattr__(self, "smooth_sigma", check_range(self.smooth_sigma, p + "smooth_sigma", 0.0, 20.0))
+        object.__setattr__(self, "border_penalty", check_range(self.border_penalty, p + "border_penalty", 0.0, 1.0))
+        object.__setattr__(self, "min_score", check_range(self.min_score, p + "min_score", 0.0, 1.0))
+        object.__setattr__(self, "nms_iou", check_range(self.nms_iou, p + "nms_iou", 0.0, 1.0))
+        object.__setattr__(self, "max_detections", check_int(self.max_detections, p + "max_detections", 1))
 
     def levels(self, r_max: float) -> np.ndarray:
         """The normalised-depth thresholds for a frame whose deepest normalised value is ``r_max``."""
@@ -515,7 +495,7 @@ class OnnxLumenDetector:
         if len(hw) != 2 or min(hw) < 1 or any(float(x) != int(x) for x in input_size):
             raise ValueError(f"input_size must be (height, width) positive integers, got {input_size!r}")
         self.input_size: tuple[int, int] = (hw[0], hw[1])
-        self.score_threshold = _check_number(score_threshold, "score_threshold", 0.0, 1.0)
+        self.score_threshold = check_range(score_threshold, "score_threshold", 0.0, 1.0)
         if normalization not in _NORMALIZATIONS:
             raise ValueError(f"normalization must be one of {_NORMALIZATIONS}, got {normalization!r}")
         self.normalization = normalization
@@ -525,7 +505,7 @@ class OnnxLumenDetector:
         if output_format not in ("auto", "boxes", "yolov8"):
             raise ValueError(f"output_format must be 'auto', 'boxes' or 'yolov8', got {output_format!r}")
         self.output_format = output_format
-        self.nms_iou = _check_number(nms_iou, "nms_iou", 0.0, 1.0)
+        self.nms_iou = check_range(nms_iou, "nms_iou", 0.0, 1.0)
         self.class_names = tuple(str(c) for c in class_names)
         self.path: Path | None = None
         if session is None:
@@ -625,7 +605,7 @@ def lumen_points(depth: Any, K: Any, detection: Detection, quantile: float = 0.5
     above the box's ``quantile`` depth (``quantile`` in ``[0, 1)``; 0 keeps the whole box)."""
     d = _as_image(depth, "depth", positive=True)
     det = _check_detection(detection)
-    q = _check_number(quantile, "quantile", 0.0, 1.0, hi_open=True)
+    q = check_range(quantile, "quantile", 0.0, 1.0, hi_open=True)
     H, W = d.shape
     u0, v0, u1, v1 = det.box
     c0, c1 = max(0, math.ceil(u0)), min(W - 1, math.floor(u1))
@@ -665,8 +645,8 @@ def estimate_centerline(depth: Any, K: Any, detection: Detection, n_bins: int = 
     """
     d = _as_image(depth, "depth", positive=True)
     det = _check_detection(detection)
-    nb = _check_int(n_bins, "n_bins", 1)
-    q = _check_number(quantile, "quantile", 0.0, 1.0, hi_open=True)
+    nb = check_int(n_bins, "n_bins", 1)
+    q = check_range(quantile, "quantile", 0.0, 1.0, hi_open=True)
     k = _intrinsics(K)
     H, W = d.shape
     P = back_project(d, k)
@@ -759,8 +739,8 @@ def plan_path(start: Any, start_tangent: Any, goal_direction: Any, length: float
     p0 = _as_vector(start, "start")
     t0 = _unit(_as_vector(start_tangent, "start_tangent", nonzero=True))
     g = _unit(_as_vector(goal_direction, "goal_direction", nonzero=True))
-    L = _check_number(length, "length", 0.0, lo_open=True)
-    n = _check_int(n, "n", 2)
+    L = check_range(length, "length", 0.0, lo_open=True)
+    n = check_int(n, "n", 2)
     if centerline is not None:
         c = np.asarray(centerline, dtype=float)
         if c.ndim != 2 or c.shape[1] != 3 or c.shape[0] < 1:
@@ -806,7 +786,7 @@ def select_detection(detections: Iterable[Detection], K: Any, pose_rotation: Any
         raise ValueError("pose_rotation must be a rotation matrix (orthonormal, det +1)")
     want = _unit(_as_vector(desired_direction_world, "desired_direction_world", nonzero=True))
     if max_angle_deg is not None:
-        max_angle_deg = _check_number(max_angle_deg, "max_angle_deg", 0.0, 180.0)
+        max_angle_deg = check_range(max_angle_deg, "max_angle_deg", 0.0, 180.0)
     k = _intrinsics(K)
     if not dets:
         return None

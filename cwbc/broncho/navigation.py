@@ -9,42 +9,50 @@ The operator's choice (both modes)
 ----------------------------------
 The operator knows the route to the target on the pre-operative (CT) roadmap -- the phantom's
 centrelines -- and, at every camera frame, picks the detected opening whose bearing is closest
-to the direction of the route ``route_lookahead`` ahead of the tip (the tip projected on the
-route centreline).  That is the issue's "the operator chooses the target lumen (scripted by the
-route to the target region)".  No detection within ``max_selection_angle_deg`` of it: nothing is
-chosen and the previous goal direction is kept.  Only bearings are used: the monocular depth's
-scale is unknown (see :mod:`cwbc.broncho.lumen`).
+to the direction from the tip to the far end of the route's *next* branch (:class:`RouteGuide`;
+the target itself in the last branch or within ``final_approach``).  That is the issue's "the
+operator chooses the target lumen (scripted by the route to the target region)".  No detection
+within ``max_selection_angle_deg`` of it: nothing is chosen.  Only bearings are used: the
+monocular depth's scale is unknown (see :mod:`cwbc.broncho.lumen`).
 
 Assisted (the framework)
 ------------------------
 perception -> planned path -> whole-body MPPI with the airway wall as obstacle -> task manager:
 
-* the goal direction is the chosen lumen's bearing (world frame); :func:`cwbc.broncho.lumen.plan_path`
-  plans a smooth path of ``lookahead`` metres from the tip, tangent to the tip, arriving along it;
-* the tip reference over the horizon moves along that path at the insertion speed; the shape
-  reference is the robot's own travelled trail ahead of the base continued by the planned path,
-  sampled at the backbone's arc lengths (follow the leader: the body stays where the tip has been,
-  which is where there was room);
-* the obstacle is the lumen wall of the route's branches (the others are tissue: conservative),
-  from the roadmap, expressed in the base frame; the barrier keeps every cost point at
-  ``body_radius + clearance_extra`` from the wall (CostWeights.clearance);
+* the goal direction is the chosen lumen's bearing (world frame), low-passed over ``goal_tau``;
+  with no opening chosen for ``goal_hold`` seconds the roadmap's direction replaces it;
+  :func:`cwbc.broncho.lumen.plan_path` plans a smooth path of ``lookahead`` metres from the tip,
+  tangent to the tip, arriving along the goal direction;
+* follow the leader: the shape reference is "the current body, then the planned path", sampled
+  at the backbone's arc lengths scaled to the rest length plus ``tip_lead``, slid forward by the
+  insertion over the horizon; the tip reference is its last point, pulled up the roadmap's
+  wall-distance gradient when the tip has less than ``centre_clearance`` of room;
+* the base moves along the trail over the horizon (:meth:`InsertionStage.predict`): references
+  and obstacle are expressed in each step's base frame (:class:`MovingWall`);
+* the obstacle is the lumen wall of the route's branches from the roadmap (the other branches are
+  tissue: conservative), on a 1.5 mm grid (:meth:`cwbc.broncho.Airway.sdf_grid`); the barrier
+  keeps every cost point ``body_radius + clearance_extra`` from it (plus CostWeights' 1 mm
+  margin);
 * a :class:`cwbc.control.TaskManager` applies the task (balanced, clearance, advance) to the MPPI
-  weights; the insertion speed follows :class:`InsertionPolicy` for the task: full speed where the
-  body has room and the tip is aligned with the goal, slower near the wall and in turns.
+  weights and caps the actuation rate (``rate_limit``); the insertion speed follows the task's
+  :class:`InsertionPolicy`: full speed where the body has room and the tip is aligned with the
+  goal, slower near the wall and in turns, backing off when stuck.
 
 Joystick only
 -------------
-A human operator model (:class:`JoystickOperator`) looks at the same camera image and steers the
-*tip* toward the chosen lumen (a resolved-rate tip command through :class:`cwbc.control.JacobianPD`,
-damped least squares on the tip Jacobian: no shape, no wall, no whole-body awareness) while
-pushing the insertion at a speed that depends on how centred the lumen is.  See its docstring for
-its parameters and their sources.
+A human operator model (:class:`JoystickOperator`) looks at the same camera image and bends the
+*tip* toward the chosen lumen (a tip-tangent rate resolved over the segments by damped least
+squares, weighted toward the distal segment like a bronchoscope's bending section: no shape, no
+wall, no whole-body awareness) while pushing the insertion at a speed that depends on how
+centred the lumen is, pulling back on red-out or when stuck.  See :class:`JoystickParams` for its
+parameters and their sources.
 
 Metrics (per trial; :class:`~cwbc.broncho.insertion.ContactMonitor` against the **whole** tree,
-on 20 points per segment): ``reached`` (the tip within ``reach_fraction`` of the target branch's
-end radius from the target point before ``time_limit``), ``wall_contacts`` (rising edges of body
-clearance < 0), ``time_s`` (simulated seconds to reach, or the time limit), ``path_length_m``
-(distance travelled by the tip), ``min_clearance_m`` (smallest body-surface-to-wall distance).
+exact distances, ``contact_points_per_segment`` points per segment): ``reached`` (the tip within
+``reach_fraction`` of the target branch's end radius from the target point before
+``time_limit``), ``wall_contacts`` (rising edges of body clearance < 0), ``time_s`` (simulated
+seconds to reach, or the time limit), ``path_length_m`` (distance travelled by the tip),
+``min_clearance_m`` (smallest body-surface-to-wall distance).
 
 The plant is the kinematic model (quasi-static).  The wall is rigid to first order: a step that
 would push the body more than ``max_penetration`` (1 mm, the give of the mucosa) into the wall,
@@ -70,6 +78,7 @@ from .._checks import check_int, check_number
 from ..io import save_npz_atomic, write_text_atomic
 from ..model import backbone as model_backbone
 from ..robot import RobotSpec
+from ..control.obstacles import SDFObstacle as _SDFObstacle
 from .airway import Airway
 from .insertion import ContactMonitor, InsertionStage
 
@@ -100,12 +109,18 @@ class InsertionPolicy:
     (c the body's clearance from the route wall of the roadmap, m) and ``f_align =
     clip((cos a - cos(turn_angle)) / (1 - cos(turn_angle)), min_fraction, 1)`` (a the angle between
     the tip tangent and the goal direction): slow down near the wall and while the tip turns.
+    When the insertion could not move for ``stuck_time`` (the wall blocks it, see
+    :func:`_wall_blocks`, or the tip does not lead), the stage backs off at ``back_off_speed`` for
+    ``back_off_time`` and the controller tries again from there.
     """
 
-    v_max: float = 0.010
+    v_max: float = 0.015
     slow_clearance: float = 0.002
     turn_angle_deg: float = 60.0
     min_fraction: float = 0.4
+    stuck_time: float = 1.0
+    back_off_time: float = 1.0
+    back_off_speed: float = 0.01
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "v_max", check_number(self.v_max, "v_max", strict=True))
@@ -156,7 +171,7 @@ class JoystickParams:
         with the command; 10-20 % is typical of hand movements), plus ``motor_noise_floor``
         0.02 rad/s of constant tremor-like noise.
     perception_noise_px : 2.0 px -- error of the operator's estimate of the lumen centre.
-    v_max : 0.010 m/s -- insertion speed with the lumen centred (same as the assisted mode's).
+    v_max : 0.015 m/s -- insertion speed with the lumen centred (same as the assisted mode's).
     centred_deg / off_deg : full insertion speed with the lumen within 15 degrees of the image
         centre, ``slow_fraction`` (0.3) of it beyond 35 degrees (linear in between).
     near_wall_ratio / wall_gain : when the nearest tenth of the image is closer than 0.5 x the
@@ -178,7 +193,7 @@ class JoystickParams:
     max_step: float = 0.001
     proximal_mobility: float = 0.3
     perception_noise_px: float = 2.0
-    v_max: float = 0.010
+    v_max: float = 0.015
     centred_deg: float = 15.0
     off_deg: float = 35.0
     slow_fraction: float = 0.3
@@ -202,33 +217,42 @@ class JoystickParams:
 
 @dataclass(frozen=True)
 class NavigationConfig:
-    """Settings of a navigation trial (SI units).
+    """Settings of a navigation trial (SI units; defaults in brackets).
 
-    dt : control period (0.05 s, the MPPI's).  time_limit : a trial that has not reached its
-    target after this many simulated seconds fails (150 s).  camera_period : seconds between
-    camera frames (0.2 s: perception at 5 Hz).  lookahead : length of the planned path (0.04 m).
-    route_lookahead : how far ahead on the route the operator looks to choose a lumen (0.05 m).
-    final_approach : within this distance of the target the desired direction is the target
-    itself (0.06 m).  max_selection_angle_deg : 50.  reach_fraction : reached when the tip is
-    within this fraction of the target branch's end radius of the target point (0.5).
-    clearance_extra : the assisted barrier keeps every cost point ``body_radius +
-    clearance_extra`` from the roadmap's wall (0.001 m; the CostWeights' own 1 mm margin adds to
-    it).  samples / horizon : MPPI (1000, 10).  camera_fov_deg / image_size : tip camera
-    (100 degrees, 128 px).  monocular : parameters of :class:`cwbc.broncho.camera.MonocularDepth`
-    (None = its defaults).  joystick : :class:`JoystickParams`.  release : contact hysteresis (m).
-    contact_points_per_segment : dense sampling of the metrics (20).
+    dt : control period [0.05 s].  time_limit : a trial that has not reached its target after
+    this many simulated seconds fails [100 s].  camera_period : seconds between camera frames
+    [0.4 s].  lookahead : length of the planned path [0.04 m].  final_approach : within this
+    distance of the target the desired direction is the target itself [0.06 m].
+    max_selection_angle_deg [50].  reach_fraction : reached when the tip is within this fraction
+    of the target branch's end radius of the target point [0.5].  clearance_extra : the assisted
+    barrier keeps every cost point ``body_radius + clearance_extra`` from the roadmap's wall
+    [0.001 m; CostWeights' own 1 mm margin adds to it].  tip_lead : the shape reference's length
+    beyond the rest length [0.008 m].  centre_clearance : below this much room the tip reference
+    is pulled toward the lumen's centre [0.004 m].  goal_hold / goal_tau : seconds without a chosen
+    opening before the roadmap's direction is used [1.0], and the goal's low-pass time constant
+    [0.5].  rate_limit : the task manager's actuation rate limit [0.01 m/s; the tip moves ~13 mm
+    per mm of base cable].  wall_grid_spacing : of the roadmap wall's grid [0.0015 m].
+    samples / horizon : MPPI [500, 10].  camera_fov_deg / image_size : tip camera [100 degrees,
+    128 px].  monocular : parameters of :class:`cwbc.broncho.camera.MonocularDepth` [None: its
+    defaults].  joystick : :class:`JoystickParams`.  release : contact hysteresis [5e-4 m].
+    max_penetration : the wall's give before it stops the body [0.001 m].
+    contact_points_per_segment : sampling of the metrics [10].  log_frames : camera frames kept
+    for the figure [8].
     """
 
-    dt: float = 0.1
-    time_limit: float = 120.0
-    camera_period: float = 0.2
+    dt: float = 0.05
+    time_limit: float = 100.0
+    camera_period: float = 0.4
     lookahead: float = 0.04
     final_approach: float = 0.06
     max_selection_angle_deg: float = 50.0
     reach_fraction: float = 0.5
     clearance_extra: float = 0.001
     tip_lead: float = 0.008
-    steer_lead: float = 0.0
+    centre_clearance: float = 0.004
+    goal_hold: float = 1.0
+    goal_tau: float = 0.5
+    rate_limit: float = 0.01
     wall_grid_spacing: float = 0.0015
     samples: int = 500
     horizon: int = 10
@@ -238,14 +262,14 @@ class NavigationConfig:
     joystick: JoystickParams = JoystickParams()
     release: float = 5e-4
     max_penetration: float = 0.001
-    contact_points_per_segment: int = 20
+    contact_points_per_segment: int = 10
     log_frames: int = 8
 
     def __post_init__(self) -> None:
         for name in ("dt", "time_limit", "camera_period", "lookahead", "final_approach",
-                     "reach_fraction", "camera_fov_deg", "wall_grid_spacing"):
+                     "reach_fraction", "camera_fov_deg", "wall_grid_spacing", "goal_hold", "goal_tau", "rate_limit"):
             object.__setattr__(self, name, check_number(getattr(self, name), name, strict=True))
-        for name in ("clearance_extra", "release", "tip_lead", "steer_lead", "max_penetration"):
+        for name in ("clearance_extra", "release", "tip_lead", "max_penetration", "centre_clearance"):
             object.__setattr__(self, name, check_number(getattr(self, name), name))
         a = check_number(self.max_selection_angle_deg, "max_selection_angle_deg", strict=True)
         if a > 180:
@@ -501,7 +525,7 @@ def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "a
     detector : a :class:`~cwbc.broncho.lumen.LumenDetector` (default the classical one).
     keep_frames : keep up to ``config.log_frames`` camera frames (for figures).
     """
-    from ..control import CostWeights, JacobianPD, MPPI, MPPIConfig, ModeSettings, ManagedController, PDConfig, SDFObstacle, TaskManager
+    from ..control import CostWeights, JacobianPD, MPPI, MPPIConfig, ModeSettings, ManagedController, PDConfig, TaskManager
     from ..plant import NominalPlant
     from .camera import MonocularDepth, PinholeCamera
     from .lumen import ClassicalLumenDetector, plan_path
@@ -532,13 +556,12 @@ def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "a
     perception = Perception(airway, camera, mono, detector or ClassicalLumenDetector(), s_cam, cfg.max_selection_angle_deg)
 
     wall = airway.sdf_grid(route, spacing=cfg.wall_grid_spacing)  # the roadmap's wall along the route
-    wall_base = SDFObstacle(lambda p: wall(stage.to_world(p)), name="airway wall (route, base frame)")
     T = cfg.horizon
     if mode == "assisted":
         ts = TASK_SETTINGS[task]
         weights = CostWeights(clearance=body_r + cfg.clearance_extra)
         mppi = MPPI(spec, MPPIConfig(samples=cfg.samples, horizon=T, dt=cfg.dt, seed=s_ctrl), weights)
-        settings = ModeSettings(clearance_extra=0.0015)
+        settings = ModeSettings(clearance_extra=0.0015, rate_limit=cfg.rate_limit)
         manager = TaskManager(spec, weights, settings, dt=cfg.dt, modes=ts["modes"])
         ctrl: Any = ManagedController(mppi, manager)
         policy: InsertionPolicy = ts["insertion"]
@@ -557,6 +580,7 @@ def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "a
     frames: list[dict[str, Any]] = []
     goal = stage.direction.copy()
     reached = False
+    stuck = backing = t_seen = 0.0
     t = 0.0
     tip_path = 0.0
     last_tip = None
@@ -596,9 +620,17 @@ def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "a
             noise = (rng_op, cfg.joystick.perception_noise_px) if mode == "joystick" else None
             obs = perception.observe(t, tip, tip_R, desired, pixel_noise=noise)
             # the chosen lumen's bearing; with no opening in view toward the route the previous
-            # goal is kept (the roadmap's straight line to the next branch would cut corners)
+            # goal is kept for ``goal_hold`` s (the roadmap's straight line to the next branch
+            # cuts corners), then the roadmap's direction is used until an opening is seen again
+            new_goal = None
             if obs.goal_world is not None:
-                goal = obs.goal_world
+                new_goal, t_seen = obs.goal_world, t
+            elif t - t_seen > cfg.goal_hold:
+                new_goal = desired
+            if new_goal is not None:  # low-pass (time constant goal_tau): one noisy frame does not swing the tip
+                a = 1.0 - math.exp(-cfg.camera_period / cfg.goal_tau) if mode == "assisted" else 1.0
+                goal = (1.0 - a) * goal + a * new_goal
+                goal /= np.linalg.norm(goal)
             if operator is not None:
                 operator.perceive(obs)
             if keep_frames and len(frames) < cfg.log_frames:
@@ -612,23 +644,29 @@ def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "a
             x_b = model_backbone(spec, q, mppi.pps)
             tip_t = tip_R[:, 2]
             v = policy.speed(float(wall(X).min()) - body_r, float(tip_t @ goal))
+            if backing > 0:  # backing off after being stuck
+                backing -= cfg.dt
+                v = -policy.back_off_speed
             path = plan_path(tip, tip_t, goal, cfg.lookahead, n=20)
             s_i = _arc_lengths(x_b)
+            # where the base will be at each step of the horizon (it moves along the trail)
+            steps = (np.arange(1, T + 1) * cfg.dt) * v
+            P_t, R_t = stage.predict(steps)
             # follow the leader: the desired body lies along "current body, then the planned path",
             # at the rest length plus the tip lead, slid forward by the insertion over the horizon
             curve = np.concatenate([stage.p[None], stage.to_world(x_b), path[1:]])
-            steps = (np.arange(1, T + 1) * cfg.dt) * v
             L_ref = spec.rest_length + cfg.tip_lead
             s_ref = s_i * (L_ref / s_i[-1])
-            shape_w = _curve_at(curve, s_ref[None, :] + steps[:, None])  # (T, m, 3)
-            shape_ref = stage.to_base(shape_w) - steps[:, None, None] * E_Z
-            # steering: the tip is also pulled sideways (never along its axis, which would
-            # extend the robot) toward the planned path ``steer_lead`` ahead
-            tip_ref = shape_ref[:, -1, :]
-            if cfg.steer_lead > 0:
-                d = _curve_at(path, np.array([cfg.steer_lead]))[0] - tip
-                tip_ref = tip_ref + R_b.T @ (d - float(d @ tip_t) * tip_t)
-            q_cmd = ctrl.step(q, tip_ref, shape_ref=shape_ref, obstacles=wall_base)
+            shape_w = _curve_at(curve, s_ref[None, :] + np.maximum(steps, 0.0)[:, None])  # (T, m, 3)
+            tip_w = shape_w[:, -1, :]
+            # centring: a tip with less than ``centre_clearance`` of room is pulled up the wall
+            # distance's gradient (the roadmap's), by the missing room
+            c_tip = float(wall(tip)) - body_r
+            if c_tip < cfg.centre_clearance:
+                tip_w = tip_w + (cfg.centre_clearance - c_tip) * _grad(wall, tip)
+            shape_ref = np.einsum("tmj,tjk->tmk", shape_w - P_t[:, None, :], R_t)  # each step's base frame
+            tip_ref = np.einsum("tj,tjk->tk", tip_w - P_t, R_t)
+            q_cmd = ctrl.step(q, tip_ref, shape_ref=shape_ref, obstacles=MovingWall(wall, P_t, R_t))
         else:
             omega, v = operator.command()
             # the joystick bends the tip: a tangent rate about the camera's x / y axes, resolved
@@ -647,6 +685,12 @@ def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "a
                                 pps_c)
         if operator is not None:
             operator.feedback(v * cfg.dt, adv)
+        elif v > 0 and adv < 0.25 * v * cfg.dt:
+            stuck += cfg.dt  # the insertion could not move (wall, or a tip that does not lead)
+            if stuck >= policy.stuck_time:
+                backing, stuck = policy.back_off_time, 0.0
+        else:
+            stuck = 0.0
         log["speed"].append(adv / cfg.dt)
         log["goal"].append(goal.copy())
         q = plant.apply(q_new, cfg.dt)
@@ -668,6 +712,42 @@ def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "a
     arrays["body_radius"] = np.asarray(body_r)
     arrays["target_point"] = np.asarray(tgt.point)
     return TargetResult(rec, arrays, frames)
+
+
+class MovingWall(_SDFObstacle):
+    """The roadmap's wall seen from the robot's base at each step of the MPPI horizon.
+
+    MPPI predicts the backbone in the base frame; the base moves along the trail over the
+    horizon, so the points of step t are placed in the world with that step's base pose
+    ``(P[t], R[t])`` before the wall distance is looked up.  ``batch_shape = (T,)`` like a
+    moving obstacle set: the linear-rollout cost hands over points with the horizon as the
+    leading axis, ``(T, ..., 3)``; any other shape is placed with the first pose.
+    """
+
+    def __init__(self, fn: Any, P: np.ndarray, R: np.ndarray) -> None:
+        super().__init__(fn, name="airway wall (route roadmap, moving base frame)")
+        self.P, self.R = P, R
+        self.batch_shape = (P.shape[0],)
+
+    def _signed_distance(self, p: np.ndarray) -> np.ndarray:
+        p = np.asarray(p, dtype=float)
+        T = self.P.shape[0]
+        if p.ndim >= 2 and p.shape[0] == T:
+            flat = p.reshape(T, -1, 3)
+            w = self.P[:, None, :] + np.einsum("tnj,tij->tni", flat, self.R)
+        else:
+            w = self.P[0] + p.reshape(-1, 3) @ self.R[0].T
+        return np.asarray(self.fn(w)).reshape(p.shape[:-1])
+
+
+
+def _grad(fn: Any, p: np.ndarray, h: float = 5e-4) -> np.ndarray:
+    """Unit gradient of a scalar field at ``p`` (central differences; zero vector if flat)."""
+    P = p + h * np.concatenate([np.eye(3), -np.eye(3)])
+    v = np.asarray(fn(P), dtype=float)
+    g = (v[:3] - v[3:]) / (2 * h)
+    n = float(np.linalg.norm(g))
+    return g / n if n > 1e-12 else np.zeros(3)
 
 
 def _tangent_jacobian(spec: RobotSpec, q: np.ndarray, h: float = 1e-6) -> np.ndarray:

@@ -1,0 +1,281 @@
+"""Navigation trials: configuration, the operator's route knowledge, the joystick operator model,
+the rigid-wall rule, and short end-to-end trials with their result files (against geometry and
+invariants, not against recorded numbers)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from cwbc.broncho import make_airway
+from cwbc.broncho.insertion import ContactMonitor, InsertionStage
+from cwbc.broncho.navigation import (
+    InsertionPolicy,
+    JoystickOperator,
+    JoystickParams,
+    NavigationConfig,
+    Observation,
+    RouteGuide,
+    _tangent_jacobian,
+    _wall_blocks,
+    navigate_target,
+    resolve_targets,
+    run_navigation,
+    study_table,
+    summarize,
+)
+from cwbc.model import backbone
+from cwbc.robot import RobotSpec
+
+from .conftest import random_q
+
+#: A cheap trial: few samples, small images, a few simulated seconds.
+FAST = dict(samples=64, image_size=48, time_limit=1.5, contact_points_per_segment=8)
+
+
+@pytest.fixture(scope="module")
+def airway():
+    return make_airway(None)
+
+
+# ------------------------------------------------------------------- configuration
+@pytest.mark.parametrize("field,value,match", [
+    ("dt", 0.0, "dt"),
+    ("time_limit", -1.0, "time_limit"),
+    ("camera_period", 0.01, "camera_period"),  # below dt
+    ("max_selection_angle_deg", 200.0, "max_selection_angle_deg"),
+    ("samples", 1, "samples"),
+    ("clearance_extra", float("nan"), "clearance_extra"),
+    ("reach_fraction", 0.0, "reach_fraction"),
+])
+def test_navigation_config_rejects_bad_values(field, value, match):
+    with pytest.raises(ValueError, match=match):
+        NavigationConfig(**{field: value})
+
+
+def test_joystick_params_and_policy_validation():
+    with pytest.raises(ValueError, match="bandwidth_hz"):
+        JoystickParams(bandwidth_hz=0.0)
+    with pytest.raises(ValueError, match="centred_deg"):
+        JoystickParams(centred_deg=40.0, off_deg=30.0)
+    with pytest.raises(ValueError, match="reaction_delay"):
+        JoystickParams(reaction_delay=-0.1)
+    with pytest.raises(ValueError, match="turn_angle_deg"):
+        InsertionPolicy(turn_angle_deg=90.0)
+    with pytest.raises(ValueError, match="min_fraction"):
+        InsertionPolicy(min_fraction=1.5)
+
+
+def test_insertion_policy_slows_near_the_wall_and_in_turns():
+    pol = InsertionPolicy(v_max=0.01, slow_clearance=0.002, turn_angle_deg=60.0, min_fraction=0.4)
+    assert pol.speed(0.01, 1.0) == pytest.approx(0.01)
+    assert pol.speed(0.001, 1.0) == pytest.approx(0.005)  # half the slow-down clearance
+    assert pol.speed(-0.01, 1.0) == pytest.approx(0.004)  # never below min_fraction
+    assert pol.speed(0.01, math.cos(math.radians(80))) == pytest.approx(0.004)
+    c = np.linspace(-0.005, 0.01, 50)
+    v = [pol.speed(ci, 0.9) for ci in c]
+    assert np.all(np.diff(v) >= -1e-15) and max(v) <= 0.01
+
+
+# ------------------------------------------------------------------- route knowledge
+@pytest.mark.parametrize("target,side", [("RB1", -1), ("RB10", -1), ("LB6", +1), ("LB1+2", +1)])
+def test_route_guide_names_the_correct_main_bronchus_from_the_trachea(airway, target, side):
+    """From anywhere in the trachea the desired direction leans toward the target's side
+    (patient's right = -x, left = +x), even where the straight route line is still vertical."""
+    g = RouteGuide(airway, target, final=0.06)
+    for z in (0.15, 0.25, 0.29):
+        for x in (-0.02, 0.0, 0.02):
+            d = g.desired(np.array([x, 0.0, z]))
+            assert d[0] * side > 0.1
+            assert np.linalg.norm(d) == pytest.approx(1.0)
+    assert g.index == 0  # still in the trachea
+
+
+def test_route_guide_locates_monotonically_along_the_route(airway):
+    g = RouteGuide(airway, "LB10", final=0.06)
+    line = airway.route_centerline("LB10")
+    idx = [g.locate(p) for p in line[::3]]
+    assert idx[0] == 0 and idx[-1] == len(g.route) - 1
+    assert np.all(np.diff(idx) >= 0)
+    # near the target, the desired direction is the target itself
+    p = airway.target("LB10").point - 0.03 * airway.branch("LB10").direction
+    np.testing.assert_allclose(g.desired(p), airway.branch("LB10").direction, atol=1e-6)
+
+
+# ------------------------------------------------------------------- joystick operator
+class _Frame:
+    def __init__(self, cam_R, inside=True):
+        from cwbc.broncho.camera import CameraPose, PinholeCamera
+
+        self.inside = inside
+        self.pose = CameraPose(np.zeros(3), cam_R)
+        self.camera = PinholeCamera(width=32, height=32)
+
+
+def _obs(goal, dets=("d",), est=None):
+    est = np.ones((32, 32)) if est is None else est
+    return Observation(0.0, _Frame(np.eye(3)), est, list(dets), None, None if goal is None else np.asarray(goal, float),
+                       np.array([0.0, 0.0, 1.0]))
+
+
+def test_joystick_command_arrives_after_the_reaction_delay_through_the_low_pass():
+    p = JoystickParams(reaction_delay=0.3, bandwidth_hz=1.0, motor_noise=0.0, motor_noise_floor=0.0,
+                       perception_noise_px=0.0)
+    dt = 0.05
+    op = JoystickOperator(p, dt, np.random.default_rng(0))
+    g = np.array([math.sin(0.2), 0.0, math.cos(0.2)])  # lumen 0.2 rad to the right
+    op.perceive(_obs(g))
+    out = [op.command()[0][0] for _ in range(60)]
+    delay = int(round(0.3 / dt))
+    assert all(o == 0.0 for o in out[:delay])
+    assert out[delay] > 0
+    # first-order response toward steer_gain * 0.2 with the time constant 1 / (2 pi f)
+    target = p.steer_gain * 0.2
+    alpha = 1 - math.exp(-2 * math.pi * 1.0 * dt)
+    want = [target * (1 - (1 - alpha) ** (k + 1)) for k in range(60 - delay)]
+    np.testing.assert_allclose(out[delay:], want, rtol=1e-12)
+
+
+def test_joystick_insertion_slows_with_an_off_centre_lumen_and_retracts_on_red_out():
+    p = JoystickParams(reaction_delay=0.0, motor_noise=0.0, motor_noise_floor=0.0)
+    op = JoystickOperator(p, 0.05, np.random.default_rng(0))
+    op.perceive(_obs([0.0, 0.0, 1.0]))
+    assert op.command()[1] == pytest.approx(p.v_max)
+    a = math.radians(60)
+    op.perceive(_obs([math.sin(a), 0.0, math.cos(a)]))
+    assert op.command()[1] == pytest.approx(p.slow_fraction * p.v_max)
+    op.perceive(_obs(None, dets=()))  # no opening in view: red-out
+    speeds = [op.command()[1] for _ in range(int(p.retract_time / 0.05) + 2)]
+    assert speeds[0] == -p.retract_speed and speeds[-1] >= 0
+
+
+def test_joystick_pulls_back_farther_after_repeated_sticking():
+    p = JoystickParams(reaction_delay=0.0, motor_noise=0.0, motor_noise_floor=0.0, stuck_time=0.5, retract_time=0.5)
+    dt = 0.05
+    op = JoystickOperator(p, dt, np.random.default_rng(0))
+    op.perceive(_obs([0.0, 0.0, 1.0]))
+
+    def stuck_then_count():
+        for _ in range(int(0.5 / dt) + 1):
+            op.command()
+            op.feedback(p.v_max * dt, 0.0)
+        n = 0
+        while op.command()[1] < 0:
+            n += 1
+        return n
+
+    first, second = stuck_then_count(), stuck_then_count()
+    assert second > first > 0
+
+
+# ------------------------------------------------------------------- wall and kinematics
+def test_wall_rule_never_lets_the_body_deeper_than_allowed(airway, rng):
+    spec = RobotSpec.default()
+    st = InsertionStage(spec)
+    mon = ContactMonitor(airway, spec.plant.rod_radius)
+    q = spec.zero()
+    for _ in range(40):
+        c_now = float(mon.clearance(st.backbone_world(q, 8)).min())
+        q_cmd = spec.clip(q + rng.normal(scale=0.004, size=spec.nq))
+        q, moved = _wall_blocks(st, mon, spec, q, q_cmd, 0.01, c_now, 0.001, 8)
+        c = float(mon.clearance(st.backbone_world(q, 8)).min())
+        assert c >= min(-0.001, c_now) - 1e-12
+        assert 0.0 <= moved <= 0.01 + 1e-12
+
+
+def test_tangent_jacobian_predicts_small_tangent_changes(rng):
+    spec = RobotSpec.default()
+    for _ in range(5):
+        q = random_q(spec, rng) * 0.5
+        J = _tangent_jacobian(spec, q)
+        dq = rng.normal(scale=1e-7, size=spec.nq)  # second-order terms ~2e-10
+        _, R0 = backbone(spec, q, 1, frames=True)
+        _, R1 = backbone(spec, q + dq, 1, frames=True)
+        np.testing.assert_allclose(R1[-1][:, 2] - R0[-1][:, 2], J @ dq, atol=1e-9, rtol=0)
+
+
+# ------------------------------------------------------------------- trials and files
+def test_targets_are_resolved_and_checked(airway):
+    assert len(resolve_targets(airway, "all")) == 18
+    assert resolve_targets(airway, "RB1, LB6") == ["RB1", "LB6"]
+    with pytest.raises(ValueError, match="unknown targets"):
+        resolve_targets(airway, "RB11")
+
+
+@pytest.mark.parametrize("mode", ["assisted", "joystick"])
+def test_short_trial_records_and_logs_are_consistent(airway, mode):
+    spec = RobotSpec.default()
+    cfg = NavigationConfig(**FAST)
+    r = navigate_target(airway, spec, "RB1", mode, config=cfg, seed=3)
+    rec, log = r.record, r.log
+    assert set(rec) >= {"name", "reached", "wall_contacts", "time_s", "path_length_m", "min_clearance_m"}
+    N = len(log["t"])
+    assert N == int(round(cfg.time_limit / cfg.dt)) + 1 and not rec["reached"]
+    assert log["q"].shape == (N, spec.nq) and log["base"].shape == (N, 4, 4)
+    assert log["backbone"].shape == (N, spec.n_segments * cfg.contact_points_per_segment, 3)
+    assert np.all(spec.within_limits(log["q"]))
+    # the recorded metrics are the ones of the recorded body, against the whole tree
+    clear = airway.signed_distance(log["backbone"]) - spec.plant.rod_radius
+    np.testing.assert_allclose(log["clearance"], clear.min(axis=1), atol=1e-12)
+    assert rec["min_clearance_m"] == pytest.approx(float(clear.min()), abs=1e-12)
+    tip = log["backbone"][:, -1]
+    assert rec["path_length_m"] == pytest.approx(float(np.linalg.norm(np.diff(tip, axis=0), axis=1).sum()), rel=1e-9)
+    # the base moves along the trail: rotations stay orthonormal, the base only advances in the trachea here
+    R = log["base"][:, :3, :3]
+    np.testing.assert_allclose(np.einsum("nji,njk->nik", R, R), np.broadcast_to(np.eye(3), R.shape), atol=1e-9)
+    # the same seed reproduces the trial exactly
+    r2 = navigate_target(airway, spec, "RB1", mode, config=cfg, seed=3)
+    np.testing.assert_array_equal(r2.log["q"], log["q"])
+
+
+def test_run_navigation_writes_the_result_files(airway, tmp_path):
+    spec = RobotSpec.default()
+    out = tmp_path / "nav"
+    s = run_navigation(airway, spec, out, mode="joystick", targets="RB1,LB6", seed=1,
+                       config=NavigationConfig(**FAST), progress=False, gif=False)
+    data = json.loads((out / "summary.json").read_text())
+    assert data == json.loads(json.dumps(s))
+    assert [t["name"] for t in data["targets"]] == ["RB1", "LB6"]
+    for t in data["targets"]:
+        for k in ("name", "reached", "wall_contacts", "time_s", "path_length_m", "min_clearance_m"):
+            assert k in t
+        with np.load(out / f"{t['name']}.npz") as z:
+            assert {"t", "q", "base", "backbone", "body_radius"} <= set(z.files)
+            assert float(z["body_radius"]) == spec.plant.rod_radius
+    assert (out / "phantom.json").exists() and (out / "paths.png").stat().st_size > 0
+    assert (out / "camera_frames.png").exists()
+    assert not list(out.glob("*.tmp*"))
+    assert data["totals"]["n_targets"] == 2
+    with pytest.raises(ValueError, match="joystick"):
+        run_navigation(airway, spec, None, mode="joystick", task="clearance", targets="RB1", progress=False)
+
+
+def test_summary_and_table():
+    recs = [
+        {"name": "a", "reached": True, "wall_contacts": 1, "time_s": 50.0, "path_length_m": 0.5, "min_clearance_m": -0.001},
+        {"name": "b", "reached": False, "wall_contacts": 3, "time_s": 120.0, "path_length_m": 0.4, "min_clearance_m": 0.002},
+    ]
+    t = summarize(recs)
+    assert t["reached"] == 1 and t["wall_contacts_mean"] == 2.0
+    assert t["wall_contacts_std"] == pytest.approx(math.sqrt(2.0))
+    assert t["time_s_mean_reached"] == 50.0 and t["min_clearance_m"] == -0.001
+    rows = [{"label": "joystick", "mode": "joystick", "task": None, "totals": t},
+            {"label": "assisted-balanced", "mode": "assisted", "task": "balanced", "totals": t}]
+    table = study_table(rows)
+    assert "| joystick | 2.0 +- 1.4 | 1/2 |" in table and "7.4 +- 2.0" in table
+
+
+def test_cli_navigate_rejects_bad_targets_and_joystick_tasks(tmp_path):
+    from cwbc_cli.main import cli
+
+    runner = CliRunner()
+    res = runner.invoke(cli, ["broncho", "navigate", "--targets", "XX9", "--out", str(tmp_path / "x")])
+    assert res.exit_code != 0 and "unknown targets" in res.output
+    res = runner.invoke(cli, ["broncho", "navigate", "--mode", "joystick", "--task", "advance", "--out", str(tmp_path / "y")])
+    assert res.exit_code != 0 and "joystick" in res.output
+    res = runner.invoke(cli, ["broncho", "navigate", "--help"])
+    assert res.exit_code == 0 and "--task" in res.output and "summary.json" in res.output
