@@ -128,18 +128,23 @@ class Trail:
             self._cache = (np.array(self._p), np.array(self._s))
         return self._cache
 
-    def extend(self, point: Any) -> bool:
-        """Append ``point`` if it is at least ``spacing`` from the last point and *ahead*: within
-        ``max_turn_deg`` of the direction the trail ends in (the last ``end_window`` m).  A tip
-        that swings sideways or pulls back does not draw the path the shaft will follow (a
-        zig-zag trail would swing the base).  Returns whether it was appended."""
+    def extend(self, point: Any, heading: Any = None) -> bool:
+        """Append ``point`` if it is at least ``spacing`` from the last point and *ahead*: the
+        step makes less than ``max_turn_deg`` with ``heading`` (the leader's own direction, e.g.
+        the tip tangent; default: the direction the trail ends in, over its last ``end_window``
+        m).  A tip that swings sideways or pulls back does not draw the path the shaft will
+        follow (a zig-zag trail would swing the base).  Returns whether it was appended."""
         p = _vec3(point, "trail point")
         step = p - self._p[-1]
         d = float(np.linalg.norm(step))
         if d < self.spacing:
             return False
-        end = self.tangent(self.length, 0.5 * self.end_window)
-        if float(step @ end) < math.cos(math.radians(self.max_turn_deg)) * d:
+        if heading is None:
+            h = self.tangent(self.length, 0.5 * self.end_window)
+        else:
+            h = _vec3(heading, "heading")
+            h = h / max(float(np.linalg.norm(h)), 1e-300)
+        if float(step @ h) < math.cos(math.radians(self.max_turn_deg)) * d:
             return False
         self._p.append(p.copy())
         self._s.append(self._s[-1] + d)
@@ -258,9 +263,10 @@ class InsertionStage:
             return self.to_world(x), np.einsum("ij,mjk->mik", self.R, R)
         return self.to_world(model_backbone(self.spec, q, points_per_segment))
 
-    def record_tip(self, tip_world: Any) -> None:
-        """The leader: extend the trail with the tip position."""
-        self.trail.extend(tip_world)
+    def record_tip(self, tip_world: Any, tip_tangent: Any = None) -> None:
+        """The leader: extend the trail with the tip position when the tip moved ahead along its
+        own tangent (``tip_tangent``, world; default: along the trail's end)."""
+        self.trail.extend(tip_world, tip_tangent)
 
 
 @dataclass

@@ -231,7 +231,9 @@ class NavigationConfig:
     is pulled toward the lumen's centre [0.004 m].  goal_hold / goal_tau : seconds without a chosen
     opening before the roadmap's direction is used [1.0], and the goal's low-pass time constant
     [0.5].  rate_limit : the task manager's actuation rate limit [0.01 m/s; the tip moves ~13 mm
-    per mm of base cable].  wall_grid_spacing : of the roadmap wall's grid [0.0015 m].
+    per mm of base cable].  distal_shape_scale : the shape term's weight on the distal segment,
+    which carries the planned path's turn toward the goal (the tip's heading) [3.0].
+    wall_grid_spacing : of the roadmap wall's grid [0.0015 m].
     samples / horizon : MPPI [500, 10].  camera_fov_deg / image_size : tip camera [100 degrees,
     128 px].  monocular : parameters of :class:`cwbc.broncho.camera.MonocularDepth` [None: its
     defaults].  joystick : :class:`JoystickParams`.  release : contact hysteresis [5e-4 m].
@@ -253,6 +255,7 @@ class NavigationConfig:
     goal_hold: float = 1.0
     goal_tau: float = 0.5
     rate_limit: float = 0.01
+    distal_shape_scale: float = 10.0
     wall_grid_spacing: float = 0.0015
     samples: int = 500
     horizon: int = 10
@@ -269,7 +272,7 @@ class NavigationConfig:
         for name in ("dt", "time_limit", "camera_period", "lookahead", "final_approach",
                      "reach_fraction", "camera_fov_deg", "wall_grid_spacing", "goal_hold", "goal_tau", "rate_limit"):
             object.__setattr__(self, name, check_number(getattr(self, name), name, strict=True))
-        for name in ("clearance_extra", "release", "tip_lead", "max_penetration", "centre_clearance"):
+        for name in ("clearance_extra", "release", "tip_lead", "max_penetration", "centre_clearance", "distal_shape_scale"):
             object.__setattr__(self, name, check_number(getattr(self, name), name))
         a = check_number(self.max_selection_angle_deg, "max_selection_angle_deg", strict=True)
         if a > 180:
@@ -559,7 +562,8 @@ def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "a
     T = cfg.horizon
     if mode == "assisted":
         ts = TASK_SETTINGS[task]
-        weights = CostWeights(clearance=body_r + cfg.clearance_extra)
+        weights = CostWeights(clearance=body_r + cfg.clearance_extra,
+                              segment_shape_scale=tuple([1.0] * (spec.n_segments - 1) + [cfg.distal_shape_scale]))
         mppi = MPPI(spec, MPPIConfig(samples=cfg.samples, horizon=T, dt=cfg.dt, seed=s_ctrl), weights)
         settings = ModeSettings(clearance_extra=0.0015, rate_limit=cfg.rate_limit)
         manager = TaskManager(spec, weights, settings, dt=cfg.dt, modes=ts["modes"])
@@ -694,7 +698,8 @@ def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "a
         log["speed"].append(adv / cfg.dt)
         log["goal"].append(goal.copy())
         q = plant.apply(q_new, cfg.dt)
-        stage.record_tip(stage.backbone_world(q, 1)[-1])
+        Xn, Rn = stage.backbone_world(q, 1, frames=True)
+        stage.record_tip(Xn[-1], Rn[-1][:, 2])
 
     rec = {
         "name": target,
