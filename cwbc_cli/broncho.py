@@ -153,7 +153,23 @@ def study_cmd(targets, seed, phantom_seed, phantom_path, jobs, time_limit, sampl
     airway, info = _phantom(phantom_path, phantom_seed)
     cfg = _config(time_limit, samples)
     try:
-        run_study(airway, spec, out_dir, targets=targets, seed=seed, config=cfg, jobs=jobs, phantom_info=info)
+        study = run_study(airway, spec, out_dir, targets=targets, seed=seed, config=cfg, jobs=jobs, phantom_info=info)
     except ValueError as exc:
         raise click.ClickException(str(exc)) from None
-    click.echo(open(f"{out_dir}/study.md").read())
+    click.echo(study["table"])
+
+
+@broncho.command("table")
+@click.argument("study_dir", type=click.Path(file_okay=False, exists=True))
+def table_cmd(study_dir):
+    """Rebuild STUDY_DIR/study.md, study.json and modes.png from the summary.json of the run folders
+    in it (joystick, assisted-balanced, assisted-clearance, assisted-advance), e.g. after
+    re-running one of them with `cwbc broncho navigate --out STUDY_DIR/<run>`.
+    """
+    from cwbc.broncho.navigation import study_from_dirs
+
+    try:
+        study = study_from_dirs(study_dir)
+    except ValueError as exc:
+        raise click.ClickException(str(exc)) from None
+    click.echo(study["table"])

@@ -49,6 +49,18 @@ def test_trail_only_grows_ahead():
     assert tr.length > L + 0.08
 
 
+def test_trail_follows_the_leaders_heading():
+    """With the tip's heading given, a step along it is taken even where the trail ended pointing
+    elsewhere (a tip that turned in place), and a step against it never is."""
+    tr = Trail([[0, 0, 0], [0, 0, 0.1]], spacing=1e-3, max_turn_deg=45.0)
+    side = np.array([1.0, 0.0, 0.0])
+    assert not tr.extend([0.002, 0, 0.1])  # sideways relative to the trail's end ...
+    assert tr.extend([0.002, 0, 0.1], heading=side)  # ... but along a tip that now points sideways
+    assert not tr.extend([0.0, 0, 0.1], heading=side)  # back against the heading
+    with pytest.raises(ValueError, match="heading"):
+        tr.extend([0.01, 0, 0.1], heading=[np.nan, 0, 0])
+
+
 def test_transport_frame_is_the_minimal_rotation(rng):
     R = frame_from_tangent([0, 0, 1])
     for _ in range(20):

@@ -25,6 +25,7 @@ from cwbc.broncho.navigation import (
     navigate_target,
     resolve_targets,
     run_navigation,
+    study_from_dirs,
     study_table,
     summarize,
 )
@@ -234,7 +235,7 @@ def test_short_trial_records_and_logs_are_consistent(airway, mode):
 
 def test_run_navigation_writes_the_result_files(airway, tmp_path):
     spec = RobotSpec.default()
-    out = tmp_path / "nav"
+    out = tmp_path / "study" / "joystick"
     s = run_navigation(airway, spec, out, mode="joystick", targets="RB1,LB6", seed=1,
                        config=NavigationConfig(**FAST), progress=False, gif=False)
     data = json.loads((out / "summary.json").read_text())
@@ -250,6 +251,13 @@ def test_run_navigation_writes_the_result_files(airway, tmp_path):
     assert (out / "camera_frames.png").exists()
     assert not list(out.glob("*.tmp*"))
     assert data["totals"]["n_targets"] == 2
+    # the study table is rebuilt from the run folders it finds
+    study = study_from_dirs(tmp_path / "study")
+    assert [r["label"] for r in study["runs"]] == ["joystick"]
+    assert (tmp_path / "study" / "study.md").read_text() == study["table"]
+    (out / "summary.json").write_text("{not json")
+    with pytest.raises(ValueError, match="not valid JSON"):
+        study_from_dirs(tmp_path / "study")
     with pytest.raises(ValueError, match="joystick"):
         run_navigation(airway, spec, None, mode="joystick", task="clearance", targets="RB1", progress=False)
 
@@ -279,3 +287,16 @@ def test_cli_navigate_rejects_bad_targets_and_joystick_tasks(tmp_path):
     assert res.exit_code != 0 and "joystick" in res.output
     res = runner.invoke(cli, ["broncho", "navigate", "--help"])
     assert res.exit_code == 0 and "--task" in res.output and "summary.json" in res.output
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("target", ["RB1", "RB4"])
+def test_assisted_navigation_reaches_a_segmental_target_without_wall_contact(airway, target):
+    """The whole pipeline (camera, monocular depth, lumen detection, planned path, whole-body MPPI
+    with the route's wall, insertion stage) reaches the target with the body clear of the wall;
+    the metrics are the plant's own body against the whole tree."""
+    r = navigate_target(airway, RobotSpec.default(), target, "assisted", config=NavigationConfig(), seed=0)
+    assert r.record["reached"]
+    assert r.record["wall_contacts"] == 0
+    tip = r.log["backbone"][-1, -1]
+    assert np.linalg.norm(tip - airway.target(target).point) <= 0.5 * airway.branch(target).radius[-1]

@@ -975,6 +975,46 @@ def study_table(rows: Sequence[Mapping[str, Any]]) -> str:
     return "\n".join(lines) + ("\n\n" + "\n".join(f"- {n}" for n in notes) if notes else "") + "\n"
 
 
+def study_from_dirs(out_dir: str | os.PathLike[str], runs: Sequence[tuple[str, str]] = STUDY_RUNS) -> dict[str, Any]:
+    """Rebuild ``DIR/study.md``, ``study.json`` and ``modes.png`` from the ``summary.json`` of each
+    run folder already in ``DIR`` (for example after re-running one mode with
+    ``cwbc broncho navigate --out DIR/<run>``).  Runs without a summary are skipped; a summary
+    whose mode or task does not match its folder is an error."""
+    out = Path(out_dir)
+    rows = []
+    for mode, task in runs:
+        label = mode if mode == "joystick" else f"assisted-{task}"
+        f = out / label / "summary.json"
+        if not f.exists():
+            continue
+        try:
+            s = json.loads(f.read_text())
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{f}: not valid JSON ({exc})") from None
+        if s.get("format") != "cwbc-navigation" or s.get("mode") != mode or (mode == "assisted" and s.get("task") != task):
+            raise ValueError(f"{f}: expected a cwbc-navigation summary of {mode}{'/' + task if mode == 'assisted' else ''}")
+        rows.append({"label": label, "mode": mode, "task": task if mode == "assisted" else None, "totals": s["totals"],
+                     "seed": s.get("seed"), "phantom": s.get("phantom")})
+    if not rows:
+        raise ValueError(f"no run summaries under {out} (expected {', '.join(m if m == 'joystick' else 'assisted-' + t for m, t in runs)})")
+    return _write_study(out, rows)
+
+
+def _write_study(out: Path, rows: list[dict[str, Any]], seed: int | None = None,
+                 phantom_info: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    from .figures import plot_mode_table
+
+    table = study_table(rows)
+    study = {"format": "cwbc-navigation-study", "version": 1, "seed": seed if seed is not None else rows[0].get("seed"),
+             "phantom": dict(phantom_info or rows[0].get("phantom") or {}), "runs": rows, "paper": dict(PAPER),
+             "table": table}
+    out.mkdir(parents=True, exist_ok=True)
+    plot_mode_table(rows, out / "modes.png")
+    write_text_atomic(out / "study.md", table)
+    write_text_atomic(out / "study.json", json.dumps(study, indent=2) + "\n")
+    return study
+
+
 def run_study(airway: Airway, spec: RobotSpec, out_dir: str | os.PathLike[str], targets: str | Sequence[str] = "all",
               seed: int = 0, config: NavigationConfig | None = None, jobs: int = 1, progress: bool = True,
               runs: Sequence[tuple[str, str]] = STUDY_RUNS, phantom_info: Mapping[str, Any] | None = None) -> dict[str, Any]:
@@ -988,13 +1028,4 @@ def run_study(airway: Airway, spec: RobotSpec, out_dir: str | os.PathLike[str], 
         s = run_navigation(airway, spec, out / label, mode=mode, task=task, targets=targets, seed=seed, config=config,
                            jobs=jobs, progress=progress, phantom_info=phantom_info)
         rows.append({"label": label, "mode": mode, "task": task if mode == "assisted" else None, "totals": s["totals"]})
-    from .figures import plot_mode_table
-
-    table = study_table(rows)
-    study = {"format": "cwbc-navigation-study", "version": 1, "seed": int(seed), "phantom": dict(phantom_info or {}),
-             "runs": rows, "paper": {k: v for k, v in PAPER.items()}}
-    out.mkdir(parents=True, exist_ok=True)
-    plot_mode_table(rows, out / "modes.png")
-    write_text_atomic(out / "study.md", table)
-    write_text_atomic(out / "study.json", json.dumps(study, indent=2) + "\n")
-    return study
+    return _write_study(out, rows, seed=int(seed), phantom_info=phantom_info)
