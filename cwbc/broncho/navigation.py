@@ -232,7 +232,10 @@ class NavigationConfig:
     opening before the roadmap's direction is used [1.0], and the goal's low-pass time constant
     [0.5].  rate_limit : the task manager's actuation rate limit [0.01 m/s; the tip moves ~13 mm
     per mm of base cable].  distal_shape_scale : the shape term's weight on the distal segment,
-    which carries the planned path's turn toward the goal (the tip's heading) [3.0].
+    which carries the planned path's turn toward the goal (the tip's heading) [10.0].
+    clearance_mode_extra : what the clearance task adds to the barrier (the task manager's
+    ``clearance_extra``) [0.0005 m: the segmental bronchi leave only 2-6 mm per side; 1.5 mm made
+    the barrier infeasible there, +129 % contacts in the study].
     wall_grid_spacing : of the roadmap wall's grid [0.0015 m].
     samples / horizon : MPPI [500, 10].  camera_fov_deg / image_size : tip camera [100 degrees,
     128 px].  monocular : parameters of :class:`cwbc.broncho.camera.MonocularDepth` [None: its
@@ -256,6 +259,7 @@ class NavigationConfig:
     goal_tau: float = 0.5
     rate_limit: float = 0.01
     distal_shape_scale: float = 10.0
+    clearance_mode_extra: float = 0.0005
     wall_grid_spacing: float = 0.0015
     samples: int = 500
     horizon: int = 10
@@ -272,7 +276,8 @@ class NavigationConfig:
         for name in ("dt", "time_limit", "camera_period", "lookahead", "final_approach",
                      "reach_fraction", "camera_fov_deg", "wall_grid_spacing", "goal_hold", "goal_tau", "rate_limit"):
             object.__setattr__(self, name, check_number(getattr(self, name), name, strict=True))
-        for name in ("clearance_extra", "release", "tip_lead", "max_penetration", "centre_clearance", "distal_shape_scale"):
+        for name in ("clearance_extra", "release", "tip_lead", "max_penetration", "centre_clearance", "distal_shape_scale",
+                     "clearance_mode_extra"):
             object.__setattr__(self, name, check_number(getattr(self, name), name))
         a = check_number(self.max_selection_angle_deg, "max_selection_angle_deg", strict=True)
         if a > 180:
@@ -565,7 +570,7 @@ def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "a
         weights = CostWeights(clearance=body_r + cfg.clearance_extra,
                               segment_shape_scale=tuple([1.0] * (spec.n_segments - 1) + [cfg.distal_shape_scale]))
         mppi = MPPI(spec, MPPIConfig(samples=cfg.samples, horizon=T, dt=cfg.dt, seed=s_ctrl), weights)
-        settings = ModeSettings(clearance_extra=0.0015, rate_limit=cfg.rate_limit)
+        settings = ModeSettings(clearance_extra=cfg.clearance_mode_extra, rate_limit=cfg.rate_limit)
         manager = TaskManager(spec, weights, settings, dt=cfg.dt, modes=ts["modes"])
         ctrl: Any = ManagedController(mppi, manager)
         policy: InsertionPolicy = ts["insertion"]
