@@ -79,7 +79,7 @@ from ..io import save_npz_atomic, write_text_atomic
 from ..model import backbone as model_backbone
 from ..robot import RobotSpec
 from ..control.obstacles import SDFObstacle as _SDFObstacle
-from .airway import Airway
+from .airway import TARGET_NAMES, Airway
 from .insertion import ContactMonitor, InsertionStage
 
 __all__ = [
@@ -97,7 +97,6 @@ __all__ = [
 ]
 
 MODES = ("assisted", "joystick")
-E_Z = np.array([0.0, 0.0, 1.0])
 TASKS = ("balanced", "clearance", "advance")
 
 
@@ -803,8 +802,6 @@ def _branch_at(airway: Airway, p: np.ndarray, names: Sequence[str]) -> str:
             best, bd = n, d
     return best
 
-
-from .airway import TARGET_NAMES  # noqa: E402
 
 TARGET_INDEX = {n: i for i, n in enumerate(TARGET_NAMES)}
 
