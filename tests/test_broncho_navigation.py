@@ -69,6 +69,10 @@ def test_joystick_params_and_policy_validation():
         InsertionPolicy(turn_angle_deg=90.0)
     with pytest.raises(ValueError, match="min_fraction"):
         InsertionPolicy(min_fraction=1.5)
+    with pytest.raises(ValueError, match="back_off_speed"):
+        InsertionPolicy(back_off_speed=0.0)
+    with pytest.raises(ValueError, match="stuck_time"):
+        InsertionPolicy(stuck_time=float("nan"))
 
 
 def test_insertion_policy_slows_near_the_wall_and_in_turns():

@@ -132,6 +132,8 @@ class InsertionPolicy:
         if f > 1:
             raise ValueError(f"min_fraction must be in (0, 1], got {f}")
         object.__setattr__(self, "min_fraction", f)
+        for name in ("stuck_time", "back_off_time", "back_off_speed"):
+            object.__setattr__(self, name, check_number(getattr(self, name), name, strict=True))
 
     def speed(self, clearance: float, cos_angle: float) -> float:
         fc = min(1.0, max(self.min_fraction, clearance / self.slow_clearance))
