@@ -19,7 +19,9 @@ from cwbc.broncho.navigation import (
     JoystickParams,
     NavigationConfig,
     Observation,
+    TASK_SETTINGS,
     RouteGuide,
+    _shield,
     _tangent_jacobian,
     _wall_blocks,
     navigate_target,
@@ -29,6 +31,7 @@ from cwbc.broncho.navigation import (
     study_table,
     summarize,
 )
+from cwbc.control import ModeSettings
 from cwbc.model import backbone
 from cwbc.robot import RobotSpec
 
@@ -190,6 +193,63 @@ def test_wall_rule_never_lets_the_body_deeper_than_allowed(airway, rng):
         c = float(mon.clearance(st.backbone_world(q, 8)).min())
         assert c >= min(-0.001, c_now) - 1e-12
         assert 0.0 <= moved <= 0.01 + 1e-12
+
+
+def _roadmap_clearance(stage, wall, spec, q, advance, pps=10):
+    P, R = stage.predict([advance])
+    X = P[0] + backbone(spec, q, pps) @ R[0].T
+    return float(np.min(wall(X))) - spec.plant.rod_radius
+
+
+def test_shield_never_brings_the_body_closer_to_the_roadmap_wall_than_allowed(airway, rng):
+    spec = RobotSpec.default()
+    wall = airway.sdf_grid(airway.path_to("RB1"))
+    st = InsertionStage(spec)
+    q, dt, margin = spec.zero(), 0.05, 5e-4
+    scaled = 0
+    for _ in range(60):
+        q_cmd = spec.clip(q + rng.normal(scale=0.003, size=spec.nq))
+        v = float(rng.uniform(-0.01, 0.02))
+        c_now = _roadmap_clearance(st, wall, spec, q, 0.0)
+        q_s, v_s = _shield(st, wall, spec, q, q_cmd, v, dt, spec.plant.rod_radius, margin, 10)
+        assert _roadmap_clearance(st, wall, spec, q_s, v_s * dt) >= min(margin, c_now) - 1e-12
+        # the step is a fraction of the command: the actuation on the segment q -> q_cmd, the
+        # insertion v, v/2 or 0
+        a = np.linalg.lstsq((q_cmd - q)[:, None], q_s - q, rcond=None)[0][0] if np.any(q_cmd != q) else 0.0
+        np.testing.assert_allclose(q_s, q + a * (q_cmd - q), atol=1e-15)
+        assert any(abs(v_s - f * v) < 1e-15 for f in (1.0, 0.5, 0.0))
+        scaled += not (np.array_equal(q_s, q_cmd) and v_s == v)
+        q = q_s
+        st.advance(v_s * dt)
+        st.record_tip(st.backbone_world(q, 1)[-1])
+    assert scaled > 0  # the random walk did meet the wall, so the filter was exercised
+
+
+def test_shield_passes_a_safe_step_and_holds_back_one_into_the_wall(airway):
+    spec = RobotSpec.default()
+    wall = airway.sdf_grid(airway.path_to("RB1"))
+    st = InsertionStage(spec)
+    q = spec.zero()
+    small = q.copy()
+    small[1] = 1e-4
+    q_s, v_s = _shield(st, wall, spec, q, small, 0.01, 0.05, spec.plant.rod_radius, 5e-4, 10)
+    np.testing.assert_array_equal(q_s, small)
+    assert v_s == 0.01
+    hard = q.copy()
+    hard[1::3] = spec.q_max[1::3]  # every segment bent fully the same way: into the trachea's wall
+    assert _roadmap_clearance(st, wall, spec, hard, 0.0) < 0
+    q_s, v_s = _shield(st, wall, spec, q, hard, 0.01, 0.05, spec.plant.rod_radius, 5e-4, 10)
+    assert not np.array_equal(q_s, hard)
+    assert _roadmap_clearance(st, wall, spec, q_s, v_s * 0.05) >= 5e-4
+
+
+def test_task_settings_are_valid_and_trade_as_documented():
+    for name, ts in TASK_SETTINGS.items():
+        ModeSettings(**dict(ts.get("manager", {})))  # accepted by the task manager
+        assert isinstance(ts["insertion"], InsertionPolicy), name
+    bal, adv, clr = (TASK_SETTINGS[k]["insertion"] for k in ("balanced", "advance", "clearance"))
+    assert adv.v_max > bal.v_max and adv.slow_clearance < bal.slow_clearance
+    assert clr.slow_clearance > bal.slow_clearance and clr.v_max <= bal.v_max
 
 
 def test_tangent_jacobian_predicts_small_tangent_changes(rng):

@@ -36,7 +36,13 @@ perception -> planned path -> whole-body MPPI with the airway wall as obstacle -
 * a :class:`cwbc.control.TaskManager` applies the task (balanced, clearance, advance) to the MPPI
   weights and caps the actuation rate (``rate_limit``); the insertion speed follows the task's
   :class:`InsertionPolicy`: full speed where the body has room and the tip is aligned with the
-  goal, slower near the wall and in turns, backing off when stuck.
+  goal, slower near the wall and in turns, backing off when stuck;
+* a safety filter (:func:`_shield`) checks the MPPI's command and the insertion against the same
+  roadmap wall before they are sent: of the command scaled by 1, 1/2, 1/4, 0 and the insertion
+  by 1, 1/2, 0 it sends the step with the most progress that keeps the body ``shield_margin``
+  (0.5 mm; plus the clearance task's extra) from the wall, or at least no closer than it is.
+  MPPI's barrier is a cost, so a sampled command can still graze the wall; the filter is what
+  turns grazes into zero contacts (measured: 9 contacts on LB1+2 without it, 0 with it).
 
 Joystick only
 -------------
@@ -143,11 +149,16 @@ class InsertionPolicy:
 
 
 #: The assisted tasks: what the task manager does to the MPPI (``clearance_extra`` m added to the
-#: barrier, weight multipliers; see cwbc.control.task_manager) and the insertion policy.
+#: barrier and the safety filter's margin, weight multipliers; see cwbc.control.task_manager), the
+#: insertion policy, and ``manager``: ModeSettings fields for this robot in the airway.  Advance
+#: keeps the balanced weights (the task manager's default x0.02 on the shape term lets the body cut
+#: the airway's corners) and advances by speed: the full actuation rate, 20 mm/s insertion, slowing
+#: only within 1 mm of the wall and in turns beyond 75 degrees.
 TASK_SETTINGS: dict[str, dict[str, Any]] = {
     "balanced": {"modes": (), "insertion": InsertionPolicy()},
     "clearance": {"modes": ("clearance",), "insertion": InsertionPolicy(slow_clearance=0.004)},
-    "advance": {"modes": ("advance",), "insertion": InsertionPolicy(slow_clearance=0.001, turn_angle_deg=75.0)},
+    "advance": {"modes": ("advance",), "insertion": InsertionPolicy(v_max=0.02, slow_clearance=0.001, turn_angle_deg=75.0),
+                "manager": {"advance_tip_scale": 1.0, "advance_shape_scale": 1.0, "advance_u_scale": 1.0}},
 }
 
 
@@ -241,7 +252,9 @@ class NavigationConfig:
     samples / horizon : MPPI [500, 10].  camera_fov_deg / image_size : tip camera [100 degrees,
     128 px].  monocular : parameters of :class:`cwbc.broncho.camera.MonocularDepth` [None: its
     defaults].  joystick : :class:`JoystickParams`.  release : contact hysteresis [5e-4 m].
-    max_penetration : the wall's give before it stops the body [0.001 m].
+    max_penetration : the wall's give before it stops the body [0.001 m].  shield_margin : the
+    assisted mode's safety filter keeps the body this far from the roadmap's wall (see
+    :func:`_shield`) [0.0005 m; None: no filter].
     contact_points_per_segment : sampling of the metrics [10].  log_frames : camera frames kept
     for the figure [8].
     """
@@ -270,6 +283,7 @@ class NavigationConfig:
     joystick: JoystickParams = JoystickParams()
     release: float = 5e-4
     max_penetration: float = 0.001
+    shield_margin: float | None = 0.0005
     contact_points_per_segment: int = 10
     log_frames: int = 8
 
@@ -280,6 +294,8 @@ class NavigationConfig:
         for name in ("clearance_extra", "release", "tip_lead", "max_penetration", "centre_clearance", "distal_shape_scale",
                      "clearance_mode_extra"):
             object.__setattr__(self, name, check_number(getattr(self, name), name))
+        if self.shield_margin is not None:
+            object.__setattr__(self, "shield_margin", check_number(self.shield_margin, "shield_margin"))
         a = check_number(self.max_selection_angle_deg, "max_selection_angle_deg", strict=True)
         if a > 180:
             raise ValueError(f"max_selection_angle_deg must be in (0, 180], got {a}")
@@ -571,10 +587,13 @@ def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "a
         weights = CostWeights(clearance=body_r + cfg.clearance_extra,
                               segment_shape_scale=tuple([1.0] * (spec.n_segments - 1) + [cfg.distal_shape_scale]))
         mppi = MPPI(spec, MPPIConfig(samples=cfg.samples, horizon=T, dt=cfg.dt, seed=s_ctrl), weights)
-        settings = ModeSettings(clearance_extra=cfg.clearance_mode_extra, rate_limit=cfg.rate_limit)
+        settings = ModeSettings(clearance_extra=cfg.clearance_mode_extra, rate_limit=cfg.rate_limit,
+                                **dict(ts.get("manager", {})))
         manager = TaskManager(spec, weights, settings, dt=cfg.dt, modes=ts["modes"])
         ctrl: Any = ManagedController(mppi, manager)
         policy: InsertionPolicy = ts["insertion"]
+        shield = None if cfg.shield_margin is None else (
+            cfg.shield_margin + (cfg.clearance_mode_extra if "clearance" in ts["modes"] else 0.0))
         operator = None
     else:
         ctrl = JacobianPD(spec, PDConfig(dt=cfg.dt, horizon=T, kp=0.8 / cfg.dt))  # 80 % of the error per step
@@ -657,15 +676,18 @@ def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "a
             if backing > 0:  # backing off after being stuck
                 backing -= cfg.dt
                 v = -policy.back_off_speed
-            path = plan_path(tip, tip_t, goal, cfg.lookahead, n=20)
             s_i = _arc_lengths(x_b)
             # where the base will be at each step of the horizon (it moves along the trail)
             steps = (np.arange(1, T + 1) * cfg.dt) * v
             P_t, R_t = stage.predict(steps)
             # follow the leader: the desired body lies along "current body, then the planned path",
-            # at the rest length plus the tip lead, slid forward by the insertion over the horizon
-            curve = np.concatenate([stage.p[None], stage.to_world(x_b), path[1:]])
+            # at the rest length plus the tip lead, slid forward by the insertion over the horizon;
+            # the path is long enough for that even when the body is shorter than its rest length
+            # (a curve cut short would let the body shrink: the trail then stops growing)
             L_ref = spec.rest_length + cfg.tip_lead
+            reach = max(cfg.lookahead, L_ref + max(float(steps.max()), 0.0) - float(s_i[-1]) + 0.005)
+            path = plan_path(tip, tip_t, goal, reach, n=max(20, int(math.ceil(20 * reach / cfg.lookahead))))
+            curve = np.concatenate([stage.p[None], stage.to_world(x_b), path[1:]])
             s_ref = s_i * (L_ref / s_i[-1])
             shape_w = _curve_at(curve, s_ref[None, :] + np.maximum(steps, 0.0)[:, None])  # (T, m, 3)
             tip_w = shape_w[:, -1, :]
@@ -677,6 +699,8 @@ def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "a
             shape_ref = np.einsum("tmj,tjk->tmk", shape_w - P_t[:, None, :], R_t)  # each step's base frame
             tip_ref = np.einsum("tj,tjk->tk", tip_w - P_t, R_t)
             q_cmd = ctrl.step(q, tip_ref, shape_ref=shape_ref, obstacles=MovingWall(wall, P_t, R_t))
+            if shield is not None:
+                q_cmd, v = _shield(stage, wall, spec, q, spec.clip(q_cmd), v, cfg.dt, body_r, shield, mppi.pps)
         else:
             omega, v = operator.command()
             # the joystick bends the tip: a tangent rate about the camera's x / y axes, resolved
@@ -770,6 +794,27 @@ def _tangent_jacobian(spec: RobotSpec, q: np.ndarray, h: float = 1e-6) -> np.nda
     _, R = model_backbone(spec, Q, 1, frames=True)
     t = R[:, -1, :, 2]
     return ((t[:nq] - t[nq:]) / (2 * h)).T
+
+
+def _shield(stage: InsertionStage, wall: Any, spec: RobotSpec, q: np.ndarray, q_cmd: np.ndarray, v: float,
+            dt: float, body_r: float, margin: float, pps: int) -> tuple[np.ndarray, float]:
+    """The assisted mode's safety filter on the MPPI's output: the step with the most progress
+    -- of the commanded actuation change scaled by 1, 1/2, 1/4, 0 and the insertion by 1, 1/2,
+    0 -- that keeps the body ``margin`` from the roadmap's wall, or at least does not bring it
+    closer than it is now.  Uses only what the controller knows (the roadmap's wall ``wall``,
+    the kinematic model), like the MPPI itself; returns (actuation, insertion speed)."""
+    fa = np.array([1.0, 0.5, 0.25, 0.0])
+    fv = np.array([1.0, 0.5, 0.0]) if v > 0 else np.array([1.0, 0.0])
+    A, V = np.meshgrid(fa, fv)  # rows: insertion fraction; within a row, the actuation fraction
+    A, V = A.ravel(), V.ravel()
+    Q = q + A[:, None] * (q_cmd - q)[None]
+    P, R = stage.predict(V * v * dt)
+    X = P[:, None, :] + np.einsum("nmj,nij->nmi", model_backbone(spec, Q, pps), R)
+    c = np.asarray(wall(X.reshape(-1, 3))).reshape(X.shape[:2]).min(axis=1) - body_r
+    c_now = c[-1]  # nothing changed (actuation 0, insertion 0)
+    ok = c >= min(margin, c_now)
+    i = int(np.argmax(ok))  # the first: most insertion, then most actuation change
+    return Q[i], float(V[i] * v)
 
 
 def _wall_blocks(stage: InsertionStage, monitor: ContactMonitor, spec: RobotSpec, q: np.ndarray, q_cmd: np.ndarray,
