@@ -156,7 +156,7 @@ class InsertionPolicy:
 #: only within 1 mm of the wall and in turns beyond 75 degrees.
 TASK_SETTINGS: dict[str, dict[str, Any]] = {
     "balanced": {"modes": (), "insertion": InsertionPolicy()},
-    "clearance": {"modes": ("clearance",), "insertion": InsertionPolicy(slow_clearance=0.004)},
+    "clearance": {"modes": ("clearance",), "insertion": InsertionPolicy(slow_clearance=0.004), "shield_extra": 0.0005},
     "advance": {"modes": ("advance",), "insertion": InsertionPolicy(v_max=0.02, slow_clearance=0.001, turn_angle_deg=75.0),
                 "manager": {"advance_tip_scale": 1.0, "advance_shape_scale": 1.0, "advance_u_scale": 1.0}},
 }
@@ -592,8 +592,7 @@ def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "a
         manager = TaskManager(spec, weights, settings, dt=cfg.dt, modes=ts["modes"])
         ctrl: Any = ManagedController(mppi, manager)
         policy: InsertionPolicy = ts["insertion"]
-        shield = None if cfg.shield_margin is None else (
-            cfg.shield_margin + (cfg.clearance_mode_extra if "clearance" in ts["modes"] else 0.0))
+        shield = None if cfg.shield_margin is None else cfg.shield_margin + float(ts.get("shield_extra", 0.0))
         operator = None
     else:
         ctrl = JacobianPD(spec, PDConfig(dt=cfg.dt, horizon=T, kp=0.8 / cfg.dt))  # 80 % of the error per step
