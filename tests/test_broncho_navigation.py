@@ -23,6 +23,7 @@ from cwbc.broncho.navigation import (
     RouteGuide,
     _shield,
     _tangent_jacobian,
+    paired,
     _wall_blocks,
     navigate_target,
     resolve_targets,
@@ -339,6 +340,23 @@ def test_summary_and_table():
             {"label": "assisted-balanced", "mode": "assisted", "task": "balanced", "totals": t}]
     table = study_table(rows)
     assert "| joystick | 2.0 +- 1.4 | 1/2 |" in table and "7.4 +- 2.0" in table
+
+
+def test_paired_comparison_uses_only_targets_both_modes_reached():
+    def rec(name, reached, t, c):
+        return {"name": name, "reached": reached, "wall_contacts": 0, "time_s": t, "path_length_m": 0.1, "min_clearance_m": c}
+
+    fast = [rec("a", True, 20.0, 0.001), rec("b", True, 30.0, 0.001), rec("c", False, 100.0, 0.0)]
+    slow = [rec("a", True, 40.0, 0.002), rec("b", True, 60.0, 0.002), rec("c", True, 90.0, 0.002)]
+    p = paired(fast, slow)
+    assert p["both_reached"] == 2 and p["n_common"] == 3
+    assert p["time_change"] == pytest.approx(50.0 / 100.0 - 1.0)  # c is left out: only slow reached it
+    assert p["mean_min_clearance_m"] == pytest.approx((2.0 / 3.0 * 1e-3, 2e-3))
+    assert paired(fast, [rec("z", True, 1.0, 0.0)])["time_change"] is None
+    t = summarize(slow)
+    rows = [{"label": "assisted-balanced", "mode": "assisted", "task": "balanced", "totals": t, "targets": slow},
+            {"label": "assisted-advance", "mode": "assisted", "task": "advance", "totals": summarize(fast), "targets": fast}]
+    assert "advance vs balanced, target by target: time -50 % on the 2 targets both reached" in study_table(rows)
 
 
 def test_cli_navigate_rejects_bad_targets_and_joystick_tasks(tmp_path):

@@ -137,10 +137,11 @@ def write_run_gif(airway: Airway, result: Any, path: str | os.PathLike[str], n_f
 
 
 def plot_mode_table(rows: Sequence[dict[str, Any]], path: str | os.PathLike[str], dpi: int = 110) -> Path:
-    """Bar charts of contacts per trial, targets reached and time per mode (``rows``: one dict per
-    mode with ``label`` and the ``totals`` of its summary)."""
-    fig = _figure((12, 4))
-    axes = fig.subplots(1, 3)
+    """Bar charts of contacts per trial, targets reached, time and the smallest body-to-wall
+    clearance per mode (``rows``: one dict per mode with ``label`` and the ``totals`` of its
+    summary)."""
+    fig = _figure((15, 4))
+    axes = fig.subplots(1, 4)
     labels = [r["label"] for r in rows]
     x = np.arange(len(rows))
     tot = [r["totals"] for r in rows]
@@ -152,6 +153,10 @@ def plot_mode_table(rows: Sequence[dict[str, Any]], path: str | os.PathLike[str]
     axes[2].bar(x, [t["time_s_mean_reached"] or 0 for t in tot], yerr=[t["time_s_std_reached"] or 0 for t in tot],
                 color="tab:blue", capsize=4)
     axes[2].set_title("time to target, s (reached trials)")
+    mc = [1e3 * t["min_clearance_m"] for t in tot]
+    axes[3].bar(x, mc, color=["tab:purple" if v >= 0 else "tab:red" for v in mc])
+    axes[3].axhline(0.0, color="k", lw=0.8)
+    axes[3].set_title("smallest clearance, mm (< 0: in the wall)", fontsize=10)
     for ax in axes:
         ax.set_xticks(x)
         ax.set_xticklabels(labels, rotation=20, fontsize=8)

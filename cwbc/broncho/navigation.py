@@ -996,6 +996,26 @@ def _fmt(mean: float | None, std: float | None, digits: int = 1) -> str:
     return f"{mean:.{digits}f} +- {std:.{digits}f}" if std is not None else f"{mean:.{digits}f}"
 
 
+def _brief(records: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    keys = ("name", "reached", "wall_contacts", "time_s", "min_clearance_m")
+    return [{k: r[k] for k in keys} for r in records]
+
+
+def paired(a: Sequence[Mapping[str, Any]], b: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Compare two runs target by target: on the targets both reached, the total time of ``a``
+    relative to ``b`` (``time_change``, a fraction), and over all common targets the mean of each
+    trial's smallest clearance (m).  Means over different sets of reached targets mislead when
+    one mode fails on the hard targets the other reaches slowly."""
+    ra, rb = {r["name"]: r for r in a}, {r["name"]: r for r in b}
+    common = [n for n in ra if n in rb]
+    both = [n for n in common if ra[n]["reached"] and rb[n]["reached"]]
+    ta, tb = sum(ra[n]["time_s"] for n in both), sum(rb[n]["time_s"] for n in both)
+    return {"both_reached": len(both), "n_common": len(common),
+            "time_change": (ta / tb - 1.0) if both and tb > 0 else None,
+            "mean_min_clearance_m": (float(np.mean([ra[n]["min_clearance_m"] for n in common])) if common else None,
+                                     float(np.mean([rb[n]["min_clearance_m"] for n in common])) if common else None)}
+
+
 def study_table(rows: Sequence[Mapping[str, Any]]) -> str:
     """A markdown table of the study (ours beside the paper's)."""
     lines = ["| mode | wall contacts / trial | reached | time to target (s) | min clearance (mm) | paper contacts | paper reached | paper time (s) |",
@@ -1020,6 +1040,17 @@ def study_table(rows: Sequence[Mapping[str, Any]]) -> str:
     if bal and ("assisted", "advance") in by and bal["time_s_mean_reached"] and by[("assisted", "advance")]["time_s_mean_reached"]:
         a = by[("assisted", "advance")]["time_s_mean_reached"]
         notes.append(f"advance vs balanced: time {100 * (a / bal['time_s_mean_reached'] - 1):+.0f} % (paper -10 %)")
+    recs = {(r["mode"], r["task"]): r.get("targets") for r in rows}
+    base = recs.get(("assisted", "balanced"))
+    for task in ("clearance", "advance"):
+        other = recs.get(("assisted", task))
+        if base and other:
+            pr = paired(other, base)
+            ch = pr["time_change"]
+            ca, cb = pr["mean_min_clearance_m"]
+            notes.append(f"{task} vs balanced, target by target: time {'-' if ch is None else f'{100 * ch:+.0f} %'} on the "
+                         f"{pr['both_reached']} targets both reached; mean smallest clearance per trial {1e3 * ca:.2f} vs "
+                         f"{1e3 * cb:.2f} mm")
     return "\n".join(lines) + ("\n\n" + "\n".join(f"- {n}" for n in notes) if notes else "") + "\n"
 
 
@@ -1042,7 +1073,7 @@ def study_from_dirs(out_dir: str | os.PathLike[str], runs: Sequence[tuple[str, s
         if s.get("format") != "cwbc-navigation" or s.get("mode") != mode or (mode == "assisted" and s.get("task") != task):
             raise ValueError(f"{f}: expected a cwbc-navigation summary of {mode}{'/' + task if mode == 'assisted' else ''}")
         rows.append({"label": label, "mode": mode, "task": task if mode == "assisted" else None, "totals": s["totals"],
-                     "seed": s.get("seed"), "phantom": s.get("phantom")})
+                     "seed": s.get("seed"), "phantom": s.get("phantom"), "targets": _brief(s["targets"])})
     if not rows:
         raise ValueError(f"no run summaries under {out} (expected {', '.join(m if m == 'joystick' else 'assisted-' + t for m, t in runs)})")
     return _write_study(out, rows)
@@ -1075,5 +1106,6 @@ def run_study(airway: Airway, spec: RobotSpec, out_dir: str | os.PathLike[str], 
         label = mode if mode == "joystick" else f"assisted-{task}"
         s = run_navigation(airway, spec, out / label, mode=mode, task=task, targets=targets, seed=seed, config=config,
                            jobs=jobs, progress=progress, phantom_info=phantom_info)
-        rows.append({"label": label, "mode": mode, "task": task if mode == "assisted" else None, "totals": s["totals"]})
+        rows.append({"label": label, "mode": mode, "task": task if mode == "assisted" else None, "totals": s["totals"],
+                     "targets": _brief(s["targets"])})
     return _write_study(out, rows, seed=int(seed), phantom_info=phantom_info)
