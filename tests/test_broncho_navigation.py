@@ -24,6 +24,7 @@ from cwbc.broncho.navigation import (
     _shield,
     _tangent_jacobian,
     paired,
+    with_extension_limit,
     _wall_blocks,
     navigate_target,
     resolve_targets,
@@ -242,6 +243,21 @@ def test_shield_passes_a_safe_step_and_holds_back_one_into_the_wall(airway):
     q_s, v_s = _shield(st, wall, spec, q, hard, 0.01, 0.05, spec.plant.rod_radius, 5e-4, 10)
     assert not np.array_equal(q_s, hard)
     assert _roadmap_clearance(st, wall, spec, q_s, v_s * 0.05) >= 5e-4
+
+
+def test_extension_limit_narrows_only_the_extensions():
+    spec = RobotSpec.default()
+    assert with_extension_limit(spec, None) is spec
+    nav = with_extension_limit(spec, 0.01)
+    ext = np.arange(spec.nq) % 3 == 0
+    np.testing.assert_array_equal(nav.q_max[ext], np.minimum(spec.q_max[ext], 0.01))
+    np.testing.assert_array_equal(nav.q_min[ext], np.maximum(spec.q_min[ext], -0.01))
+    np.testing.assert_array_equal(nav.q_max[~ext], spec.q_max[~ext])  # bending untouched
+    np.testing.assert_array_equal(nav.q_min[~ext], spec.q_min[~ext])
+    wide = with_extension_limit(spec, 1.0)  # never widens the robot's own bounds
+    np.testing.assert_array_equal(wide.q_max, spec.q_max)
+    with pytest.raises(ValueError, match="extension_limit"):
+        NavigationConfig(extension_limit=0.0)
 
 
 def test_task_settings_are_valid_and_trade_as_documented():

@@ -254,7 +254,8 @@ class NavigationConfig:
     defaults].  joystick : :class:`JoystickParams`.  release : contact hysteresis [5e-4 m].
     max_penetration : the wall's give before it stops the body [0.001 m].  shield_margin : the
     assisted mode's safety filter keeps the body this far from the roadmap's wall (see
-    :func:`_shield`) [0.0005 m; None: no filter].
+    :func:`_shield`) [0.0005 m; None: no filter].  extension_limit : the segments' extension
+    bounds in the airway, +- this (see :func:`with_extension_limit`) [0.01 m; None: the robot's].
     contact_points_per_segment : sampling of the metrics [10].  log_frames : camera frames kept
     for the figure [8].
     """
@@ -284,6 +285,7 @@ class NavigationConfig:
     release: float = 5e-4
     max_penetration: float = 0.001
     shield_margin: float | None = 0.0005
+    extension_limit: float | None = 0.01
     contact_points_per_segment: int = 10
     log_frames: int = 8
 
@@ -296,6 +298,8 @@ class NavigationConfig:
             object.__setattr__(self, name, check_number(getattr(self, name), name))
         if self.shield_margin is not None:
             object.__setattr__(self, "shield_margin", check_number(self.shield_margin, "shield_margin"))
+        if self.extension_limit is not None:
+            object.__setattr__(self, "extension_limit", check_number(self.extension_limit, "extension_limit", strict=True))
         a = check_number(self.max_selection_angle_deg, "max_selection_angle_deg", strict=True)
         if a > 180:
             raise ValueError(f"max_selection_angle_deg must be in (0, 180], got {a}")
@@ -560,6 +564,7 @@ def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "a
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
     if task not in TASKS:
         raise ValueError(f"task must be one of {', '.join(TASKS)}, got {task!r}")
+    spec = with_extension_limit(spec, cfg.extension_limit)
     tgt = airway.target(target)
     ss = np.random.SeedSequence([int(seed), TARGET_INDEX.get(target, 99)])
     s_ctrl, s_cam, s_op = (int(c.generate_state(1)[0]) for c in ss.spawn(3))
@@ -793,6 +798,19 @@ def _tangent_jacobian(spec: RobotSpec, q: np.ndarray, h: float = 1e-6) -> np.nda
     _, R = model_backbone(spec, Q, 1, frames=True)
     t = R[:, -1, :, 2]
     return ((t[:nq] - t[nq:]) / (2 * h)).T
+
+
+def with_extension_limit(spec: RobotSpec, limit: float | None) -> RobotSpec:
+    """``spec`` with every segment's extension bounds narrowed to ``[-limit, limit]`` (m; None:
+    unchanged).  In the airway the insertion stage keeps the base ``min_lead`` behind the trail's
+    end; a body shortened below that by its extensions stops drawing the trail and the insertion
+    deadlocks (measured: dL at -30 mm on LB6 and LB10), so navigation drives the robot with little
+    extension."""
+    if limit is None:
+        return spec
+    segs = tuple(dataclasses.replace(g, dl_limits=(max(g.dl_limits[0], -limit), min(g.dl_limits[1], limit)))
+                 for g in spec.segments)
+    return dataclasses.replace(spec, segments=segs)
 
 
 def _shield(stage: InsertionStage, wall: Any, spec: RobotSpec, q: np.ndarray, q_cmd: np.ndarray, v: float,
