@@ -42,7 +42,10 @@ perception -> planned path -> whole-body MPPI with the airway wall as obstacle -
   by 1, 1/2, 0 it sends the step with the most progress that keeps the body ``shield_margin``
   (0.5 mm; plus the clearance task's extra) from the wall, or at least no closer than it is.
   MPPI's barrier is a cost, so a sampled command can still graze the wall; the filter is what
-  turns grazes into zero contacts (measured: 9 contacts on LB1+2 without it, 0 with it).
+  turns grazes into zero contacts (measured: 9 contacts on LB1+2 without it, 0 with it);
+* the segments' extensions are limited to ``extension_limit`` (10 mm,
+  :func:`with_extension_limit`): the planned path always reaches the full body length, and a body
+  shortened below the stage's lead would stop drawing the trail.
 
 Joystick only
 -------------
