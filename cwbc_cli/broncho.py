@@ -61,8 +61,8 @@ def _nav_options(f):
                      help="Use this phantom.json instead of building one.")(f)
     f = click.option("--jobs", type=int, default=1, show_default=True, help="Parallel trials (joblib processes; -1 = all cores).")(f)
     f = click.option("--time-limit", type=click.FloatRange(min=0, min_open=True), default=None,
-                     help="Simulated seconds before a trial fails (default 150).")(f)
-    f = click.option("--samples", type=click.IntRange(min=2), default=None, help="MPPI samples (default 1000).")(f)
+                     help="Simulated seconds before a trial fails (default 100).")(f)
+    f = click.option("--samples", type=click.IntRange(min=2), default=None, help="MPPI samples (default 500).")(f)
     f = click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True, help="Result folder.")(f)
     return f
 

@@ -375,6 +375,14 @@ def test_paired_comparison_uses_only_targets_both_modes_reached():
     assert "advance vs balanced, target by target: time -50 % on the 2 targets both reached" in study_table(rows)
 
 
+def test_cli_help_states_the_configs_defaults():
+    from cwbc_cli.main import cli
+
+    out = CliRunner().invoke(cli, ["broncho", "navigate", "--help"]).output
+    cfg = NavigationConfig()
+    assert f"(default {cfg.samples})" in out and f"(default {cfg.time_limit:g})" in out
+
+
 def test_cli_navigate_rejects_bad_targets_and_joystick_tasks(tmp_path):
     from cwbc_cli.main import cli
 
