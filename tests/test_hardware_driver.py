@@ -430,3 +430,26 @@ def test_limits_disagreement_is_caught_by_the_robot(tmp_path):
     sets = np.array(emu.received_sets)
     assert sets[:-1, 1].max() <= 0.015 < sets[-1, 1]  # the refused one is the first beyond 0.015
     assert np.all(emu.q <= 0.015 + 1e-12)
+
+
+def test_interrupts_during_a_session_are_deferred_to_safe_points():
+    """Ctrl-C / SIGTERM set a flag instead of raising inside a wait (where a KeyboardInterrupt can
+    leave a threading lock held and deadlock the STOP); ``check`` raises at a safe point, and the
+    previous handlers come back afterwards."""
+    import os
+    import signal as _signal
+
+    from cwbc.hardware.runner import _Interrupts
+
+    before = _signal.getsignal(_signal.SIGINT)
+    intr = _Interrupts().install()
+    try:
+        intr.check()  # nothing pending: no exception
+        os.kill(os.getpid(), _signal.SIGINT)
+        time.sleep(0.01)  # the handler runs in the main thread between bytecodes
+        assert intr.hit
+        with pytest.raises(KeyboardInterrupt):
+            intr.check()
+    finally:
+        intr.restore()
+    assert _signal.getsignal(_signal.SIGINT) is before

@@ -32,6 +32,8 @@ arrival -> the resulting SET written), ``controller`` (time in ``step``).
 from __future__ import annotations
 
 import math
+import signal
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 from typing import Any, Optional
@@ -242,6 +244,36 @@ def run_on_port(
     return run_robot(ser, spec, controller, reference, config, log=log, meta={"port": port, "baud": baud, **(meta or {})})
 
 
+class _Interrupts:
+    """Ctrl-C and SIGTERM during a session become a flag that the loop checks at safe points
+    (:meth:`check` raises ``KeyboardInterrupt`` there).  A ``KeyboardInterrupt`` raised
+    asynchronously inside ``threading.Event.wait`` can leave the event's internal lock held; the
+    STOP that follows would then deadlock on it (seen as a hung ``run-robot`` after Ctrl-C).  Only
+    the main thread can install signal handlers; elsewhere this does nothing."""
+
+    def __init__(self) -> None:
+        self.hit = False
+        self._old: dict[int, Any] = {}
+
+    def _handler(self, signum: int, frame: Any) -> None:
+        self.hit = True
+
+    def install(self) -> "_Interrupts":
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, self._handler)
+        return self
+
+    def check(self) -> None:
+        if self.hit:
+            raise KeyboardInterrupt
+
+    def restore(self) -> None:
+        for sig, handler in self._old.items():
+            signal.signal(sig, handler)
+        self._old.clear()
+
+
 def run_robot(
     ser: Any,
     spec: RobotSpec,
@@ -294,6 +326,7 @@ def run_robot(
     reason, message = "COMPLETED", "run completed"
     hello = None
     t_loop0 = t_end = None
+    intr = _Interrupts().install()
     try:
         # ------------------------------------------------------------ handshake
         to = config.handshake_timeout_s
@@ -301,6 +334,7 @@ def run_robot(
             hello = link.hello(timeout=to)
         except LinkError as exc:
             raise _Refuse(str(exc)) from None
+        intr.check()
         log.event("hello", version=hello.version, n_actuators=hello.n_actuators, firmware=hello.firmware)
         if hello.version != P.PROTOCOL_VERSION:
             raise _Refuse(f"robot speaks protocol version {hello.version}; this host speaks {P.PROTOCOL_VERSION}")
@@ -313,7 +347,9 @@ def run_robot(
         if not link.request(P.Reset(), "RESET", to):
             raise _Refuse(f"robot did not acknowledge RESET within {to:g} s")
         t_reset = log.now()
+        intr.check()
         st = link.wait_state(to, newer_than=t_reset)
+        intr.check()
         if st is None:
             raise _Refuse(f"no STATE with {spec.nq} values within {to:g} s after RESET")
         late = [f for f in link.faults if f[0] >= t_reset]
@@ -341,6 +377,7 @@ def run_robot(
             wait = t_sched - log.now()
             if wait > 0 and link.stopped.wait(wait):
                 break
+            intr.check()
             if link.stopped.is_set():
                 break
             t_start = log.now()
@@ -413,6 +450,7 @@ def run_robot(
         stop_acked = link.wait_stop_ack(0.3)
         link.disarm()
         link.close()
+        intr.restore()
     if t_end is None:
         t_end = log.now()
     cycles = len(rec_t)
