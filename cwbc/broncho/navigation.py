@@ -1065,7 +1065,7 @@ def study_table(rows: Sequence[Mapping[str, Any]]) -> str:
     base = recs.get(("assisted", "balanced"))
     for task in ("clearance", "advance"):
         other = recs.get(("assisted", task))
-        if base and other:
+        if base and other and paired(other, base)["n_common"]:
             pr = paired(other, base)
             ch = pr["time_change"]
             ca, cb = pr["mean_min_clearance_m"]
