@@ -1065,8 +1065,8 @@ def study_table(rows: Sequence[Mapping[str, Any]]) -> str:
     base = recs.get(("assisted", "balanced"))
     for task in ("clearance", "advance"):
         other = recs.get(("assisted", task))
-        if base and other and paired(other, base)["n_common"]:
-            pr = paired(other, base)
+        pr = paired(other, base) if base and other else None
+        if pr and pr["n_common"]:
             ch = pr["time_change"]
             ca, cb = pr["mean_min_clearance_m"]
             notes.append(f"{task} vs balanced, target by target: time {'-' if ch is None else f'{100 * ch:+.0f} %'} on the "
