@@ -21,6 +21,8 @@ from cwbc.broncho.navigation import (
     Observation,
     TASK_SETTINGS,
     RouteGuide,
+    _clearance_gradient,
+    _min_lead,
     _shield,
     _tangent_jacobian,
     paired,
@@ -57,6 +59,7 @@ def airway():
     ("samples", 1, "samples"),
     ("clearance_extra", float("nan"), "clearance_extra"),
     ("reach_fraction", 0.0, "reach_fraction"),
+    ("min_lead", -0.01, "min_lead"),
 ])
 def test_navigation_config_rejects_bad_values(field, value, match):
     with pytest.raises(ValueError, match=match):
@@ -203,28 +206,99 @@ def _roadmap_clearance(stage, wall, spec, q, advance, pps=10):
     return float(np.min(wall(X))) - spec.plant.rod_radius
 
 
-def test_shield_never_brings_the_body_closer_to_the_roadmap_wall_than_allowed(airway, rng):
+@pytest.mark.parametrize("repair", [None, 5e-4])
+def test_shield_never_brings_the_body_closer_to_the_roadmap_wall_than_allowed(airway, rng, repair):
     spec = RobotSpec.default()
     wall = airway.sdf_grid(airway.path_to("RB1"))
     st = InsertionStage(spec)
     q, dt, margin = spec.zero(), 0.05, 5e-4
-    scaled = 0
+    scaled = repaired = 0
     for _ in range(60):
         q_cmd = spec.clip(q + rng.normal(scale=0.003, size=spec.nq))
         v = float(rng.uniform(-0.01, 0.02))
         c_now = _roadmap_clearance(st, wall, spec, q, 0.0)
-        q_s, v_s = _shield(st, wall, spec, q, q_cmd, v, dt, spec.plant.rod_radius, margin, 10)
-        assert _roadmap_clearance(st, wall, spec, q_s, v_s * dt) >= min(margin, c_now) - 1e-12
+        q_s, v_s = _shield(st, wall, spec, q, q_cmd, v, dt, spec.plant.rod_radius, margin, 10, repair=repair)
+        c_new = _roadmap_clearance(st, wall, spec, q_s, v_s * dt)
+        assert c_new >= min(margin, c_now) - 1e-12
         # the step is a fraction of the command: the actuation on the segment q -> q_cmd, the
-        # insertion v, v/2 or 0
+        # insertion v, v/2 or 0 -- or, with repair, a step of at most `repair` per entry that
+        # gives a body within the margin more room, without insertion
         a = np.linalg.lstsq((q_cmd - q)[:, None], q_s - q, rcond=None)[0][0] if np.any(q_cmd != q) else 0.0
-        np.testing.assert_allclose(q_s, q + a * (q_cmd - q), atol=1e-15)
-        assert any(abs(v_s - f * v) < 1e-15 for f in (1.0, 0.5, 0.0))
+        if np.allclose(q_s, q + a * (q_cmd - q), atol=1e-15) and 0.0 <= a <= 1.0 + 1e-12:
+            assert any(abs(v_s - f * v) < 1e-15 for f in (1.0, 0.5, 0.0))
+        else:
+            assert repair is not None
+            assert v_s == 0.0 and c_now < margin and c_new > c_now
+            assert np.abs(q_s - q).max() <= repair + 1e-15
+            repaired += 1
         scaled += not (np.array_equal(q_s, q_cmd) and v_s == v)
         q = q_s
         st.advance(v_s * dt)
         st.record_tip(st.backbone_world(q, 1)[-1])
     assert scaled > 0  # the random walk did meet the wall, so the filter was exercised
+
+
+def _at_the_wall(st, wall, spec, target_clearance):
+    """A bend of every segment the same way (into the trachea's wall), scaled by bisection until
+    the body is ``target_clearance`` from the roadmap's wall."""
+    hard = spec.zero()
+    hard[1::3] = spec.q_max[1::3]
+    lo, hi = 0.0, 1.0
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if _roadmap_clearance(st, wall, spec, mid * hard, 0.0) > target_clearance else (lo, mid)
+    return lo * hard, hard
+
+
+def test_shield_repair_frees_a_body_the_filter_would_freeze(airway):
+    spec = RobotSpec.default()
+    wall = airway.sdf_grid(airway.path_to("RB1"))
+    st = InsertionStage(spec)
+    r = spec.plant.rod_radius
+    q, hard = _at_the_wall(st, wall, spec, 2e-4)  # inside the 0.5 mm margin
+    c_now = _roadmap_clearance(st, wall, spec, q, 0.0)
+    assert 1e-4 < c_now < 5e-4
+    # a command further into the wall: without repair the filter can only stand still
+    q_s, v_s = _shield(st, wall, spec, q, hard, 0.01, 0.05, r, 5e-4, 10)
+    np.testing.assert_array_equal(q_s, q)
+    assert v_s == 0.0
+    # with repair it steps the actuation away from the wall, by at most the repair step
+    q_s, v_s = _shield(st, wall, spec, q, hard, 0.01, 0.05, r, 5e-4, 10, repair=5e-4)
+    assert v_s == 0.0
+    assert 0 < np.abs(q_s - q).max() <= 5e-4 + 1e-15
+    assert _roadmap_clearance(st, wall, spec, q_s, 0.0) > c_now
+    # the bend that pushed it there is (partly) undone: the gradient points against it
+    assert np.all((q_s - q)[1::3] <= 1e-15) and np.any((q_s - q)[1::3] < 0)
+    # and a body with room is not "repaired": the command passes unchanged
+    q_far, _ = _at_the_wall(st, wall, spec, 5e-3)
+    small = q_far.copy()
+    small[1] -= 1e-4
+    q_s, v_s = _shield(st, wall, spec, q_far, small, 0.01, 0.05, r, 5e-4, 10, repair=5e-4)
+    np.testing.assert_array_equal(q_s, small)
+
+
+def test_clearance_gradient_matches_the_change_of_the_smallest_clearance(airway, rng):
+    spec = RobotSpec.default()
+    wall = airway.sdf_grid(airway.path_to("RB1"))
+    st = InsertionStage(spec)
+    r = spec.plant.rod_radius
+    q, _ = _at_the_wall(st, wall, spec, 1e-3)
+    g = _clearance_gradient(st, wall, spec, q, r, 10)
+    assert np.all(np.isfinite(g)) and np.linalg.norm(g) > 0
+    # a small step along +g gains room, along -g loses it, at the rate |g|^2 (to first order)
+    h = 2e-5 / np.linalg.norm(g)
+    up = _roadmap_clearance(st, wall, spec, q + h * g, 0.0)
+    down = _roadmap_clearance(st, wall, spec, q - h * g, 0.0)
+    c0 = _roadmap_clearance(st, wall, spec, q, 0.0)
+    assert down < c0 < up
+    assert (up - down) / (2 * h) == pytest.approx(float(g @ g), rel=0.3)
+
+
+def test_min_lead_is_the_shortest_body_by_default():
+    spec = RobotSpec.default()
+    assert _min_lead(spec, NavigationConfig()) == pytest.approx(spec.rest_length - 3 * 0.01)
+    assert _min_lead(spec, NavigationConfig(extension_limit=None)) == pytest.approx(0.5 * spec.rest_length)
+    assert _min_lead(spec, NavigationConfig(min_lead=0.05)) == 0.05
 
 
 def test_shield_passes_a_safe_step_and_holds_back_one_into_the_wall(airway):

@@ -42,7 +42,12 @@ perception -> planned path -> whole-body MPPI with the airway wall as obstacle -
   by 1, 1/2, 0 it sends the step with the most progress that keeps the body ``shield_margin``
   (0.5 mm; plus the clearance task's extra) from the wall, or at least no closer than it is.
   MPPI's barrier is a cost, so a sampled command can still graze the wall; the filter is what
-  turns grazes into zero contacts (measured: 9 contacts on LB1+2 without it, 0 with it);
+  turns grazes into zero contacts (measured: 9 contacts on LB1+2 without it, 0 with it).  When
+  only standing still passes, the filter steps the actuation up the gradient of the body's
+  clearance instead (a body within the margin would otherwise freeze there), and a held-back
+  insertion counts as stuck, so the stage backs off and tries again;
+* the insertion stage keeps the base at least the shortest body length behind the trail's end
+  (``min_lead``), so pushing the base cannot fold the body behind a tip that does not advance;
 * the segments' extensions are limited to ``extension_limit`` (10 mm,
   :func:`with_extension_limit`): the planned path always reaches the full body length, and a body
   shortened below the stage's lead would stop drawing the trail.
@@ -118,7 +123,7 @@ class InsertionPolicy:
     clip((cos a - cos(turn_angle)) / (1 - cos(turn_angle)), min_fraction, 1)`` (a the angle between
     the tip tangent and the goal direction): slow down near the wall and while the tip turns.
     When the insertion could not move for ``stuck_time`` (the wall blocks it, see
-    :func:`_wall_blocks`, or the tip does not lead), the stage backs off at ``back_off_speed`` for
+    :func:`_wall_blocks`, the safety filter holds it back, or the tip does not lead), the stage backs off at ``back_off_speed`` for
     ``back_off_time`` and the controller tries again from there.
     """
 
@@ -259,6 +264,12 @@ class NavigationConfig:
     assisted mode's safety filter keeps the body this far from the roadmap's wall (see
     :func:`_shield`) [0.0005 m; None: no filter].  extension_limit : the segments' extension
     bounds in the airway, +- this (see :func:`with_extension_limit`) [0.01 m; None: the robot's].
+    min_lead : the insertion stage keeps the base this far behind the trail's end (see
+    :class:`~cwbc.broncho.insertion.InsertionStage`) [None: the shortest the body can be, the rest
+    length less ``extension_limit`` per segment, 120 mm on the default robot; half the rest length
+    without an extension limit].  With half the rest length the stage could push the base to
+    75 mm behind a tip that did not advance, and the 150 mm body folded into an S or a loop
+    between them (seen at the turn from LMB into LUL).
     contact_points_per_segment : sampling of the metrics [10].  log_frames : camera frames kept
     for the figure [8].
     """
@@ -289,6 +300,7 @@ class NavigationConfig:
     max_penetration: float = 0.001
     shield_margin: float | None = 0.0005
     extension_limit: float | None = 0.01
+    min_lead: float | None = None
     contact_points_per_segment: int = 10
     log_frames: int = 8
 
@@ -303,6 +315,8 @@ class NavigationConfig:
             object.__setattr__(self, "shield_margin", check_number(self.shield_margin, "shield_margin"))
         if self.extension_limit is not None:
             object.__setattr__(self, "extension_limit", check_number(self.extension_limit, "extension_limit", strict=True))
+        if self.min_lead is not None:
+            object.__setattr__(self, "min_lead", check_number(self.min_lead, "min_lead"))
         a = check_number(self.max_selection_angle_deg, "max_selection_angle_deg", strict=True)
         if a > 180:
             raise ValueError(f"max_selection_angle_deg must be in (0, 180], got {a}")
@@ -579,7 +593,7 @@ def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "a
     end_r = float(airway.branch(tgt.branch).radius[-1])
     reach_r = cfg.reach_fraction * end_r
 
-    stage = InsertionStage(spec)
+    stage = InsertionStage(spec, min_lead=_min_lead(spec, cfg))
     plant = NominalPlant(spec)
     q = spec.zero()
     plant.reset(q)
@@ -706,8 +720,10 @@ def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "a
             shape_ref = np.einsum("tmj,tjk->tmk", shape_w - P_t[:, None, :], R_t)  # each step's base frame
             tip_ref = np.einsum("tj,tjk->tk", tip_w - P_t, R_t)
             q_cmd = ctrl.step(q, tip_ref, shape_ref=shape_ref, obstacles=MovingWall(wall, P_t, R_t))
+            v_req = v  # what the policy asked for: the filter holding it back is being stuck too
             if shield is not None:
-                q_cmd, v = _shield(stage, wall, spec, q, spec.clip(q_cmd), v, cfg.dt, body_r, shield, mppi.pps)
+                q_cmd, v = _shield(stage, wall, spec, q, spec.clip(q_cmd), v, cfg.dt, body_r, shield, mppi.pps,
+                                   repair=cfg.rate_limit * cfg.dt)
         else:
             omega, v = operator.command()
             # the joystick bends the tip: a tangent rate about the camera's x / y axes, resolved
@@ -726,7 +742,7 @@ def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "a
                                 pps_c)
         if operator is not None:
             operator.feedback(v * cfg.dt, adv)
-        elif v > 0 and adv < 0.25 * v * cfg.dt:
+        elif v_req > 0 and adv < 0.25 * v_req * cfg.dt:
             stuck += cfg.dt  # the insertion could not move (wall, or a tip that does not lead)
             if stuck >= policy.stuck_time:
                 backing, stuck = policy.back_off_time, 0.0
@@ -782,6 +798,16 @@ class MovingWall(_SDFObstacle):
         return np.asarray(self.fn(w)).reshape(p.shape[:-1])
 
 
+def _min_lead(spec: RobotSpec, cfg: NavigationConfig) -> float:
+    """How far the insertion stage keeps the base behind the trail's end (m): ``cfg.min_lead``,
+    or by default the shortest the body can be (the rest length less ``extension_limit`` per
+    segment; half the rest length without a limit)."""
+    if cfg.min_lead is not None:
+        return cfg.min_lead
+    if cfg.extension_limit is None:
+        return 0.5 * spec.rest_length
+    return max(0.0, spec.rest_length - spec.n_segments * cfg.extension_limit)
+
 
 def _grad(fn: Any, p: np.ndarray, h: float = 5e-4) -> np.ndarray:
     """Unit gradient of a scalar field at ``p`` (central differences; zero vector if flat)."""
@@ -817,24 +843,62 @@ def with_extension_limit(spec: RobotSpec, limit: float | None) -> RobotSpec:
 
 
 def _shield(stage: InsertionStage, wall: Any, spec: RobotSpec, q: np.ndarray, q_cmd: np.ndarray, v: float,
-            dt: float, body_r: float, margin: float, pps: int) -> tuple[np.ndarray, float]:
+            dt: float, body_r: float, margin: float, pps: int, repair: float | None = None) -> tuple[np.ndarray, float]:
     """The assisted mode's safety filter on the MPPI's output: the step with the most progress
     -- of the commanded actuation change scaled by 1, 1/2, 1/4, 0 and the insertion by 1, 1/2,
     0 -- that keeps the body ``margin`` from the roadmap's wall, or at least does not bring it
     closer than it is now.  Uses only what the controller knows (the roadmap's wall ``wall``,
-    the kinematic model), like the MPPI itself; returns (actuation, insertion speed)."""
+    the kinematic model), like the MPPI itself; returns (actuation, insertion speed).
+
+    repair : when only standing still passes (every fraction of the command brings a body that
+    is already within ``margin`` closer), step the actuation up the gradient of the body's
+    (soft) smallest clearance instead, by at most ``repair`` per entry (m), if that gives it more
+    room (see :func:`_clearance_gradient`).  Without it the body freezes there: the MPPI keeps
+    sampling commands toward the goal, each of which the filter holds back (measured: LB4, LB5,
+    LB6 stood still from 60-75 s until the time limit)."""
     fa = np.array([1.0, 0.5, 0.25, 0.0])
     fv = np.array([1.0, 0.5, 0.0]) if v > 0 else np.array([1.0, 0.0])
     A, V = np.meshgrid(fa, fv)  # rows: insertion fraction; within a row, the actuation fraction
     A, V = A.ravel(), V.ravel()
     Q = q + A[:, None] * (q_cmd - q)[None]
-    P, R = stage.predict(V * v * dt)
-    X = P[:, None, :] + np.einsum("nmj,nij->nmi", model_backbone(spec, Q, pps), R)
-    c = np.asarray(wall(X.reshape(-1, 3))).reshape(X.shape[:2]).min(axis=1) - body_r
+    c = _roadmap_clearances(stage, wall, spec, Q, V * v * dt, body_r, pps).min(axis=1)
     c_now = c[-1]  # nothing changed (actuation 0, insertion 0)
     ok = c >= min(margin, c_now)
     i = int(np.argmax(ok))  # the first: most insertion, then most actuation change
+    if repair is not None and i == len(ok) - 1 and c_now < margin:
+        g = _clearance_gradient(stage, wall, spec, q, body_r, pps)
+        gmax = float(np.abs(g).max())
+        if gmax > 0:
+            Qr = spec.clip(q + np.array([1.0, 0.5, 0.25])[:, None] * (repair / gmax) * g[None])
+            cr = _roadmap_clearances(stage, wall, spec, Qr, np.zeros(3), body_r, pps).min(axis=1)
+            better = cr > c_now
+            if better.any():
+                return Qr[int(np.argmax(better))], 0.0
     return Q[i], float(V[i] * v)
+
+
+def _roadmap_clearances(stage: InsertionStage, wall: Any, spec: RobotSpec, Q: np.ndarray, advances: np.ndarray,
+                        body_r: float, pps: int) -> np.ndarray:
+    """Clearance (m) of the body surface from the roadmap's wall at each backbone point, for
+    actuations ``Q (n, nq)`` with the base advanced by ``advances (n,)`` m: ``(n, m)``."""
+    P, R = stage.predict(advances)
+    X = P[:, None, :] + np.einsum("nmj,nij->nmi", model_backbone(spec, Q, pps), R)
+    return np.asarray(wall(X.reshape(-1, 3))).reshape(X.shape[:2]) - body_r
+
+
+def _clearance_gradient(stage: InsertionStage, wall: Any, spec: RobotSpec, q: np.ndarray, body_r: float, pps: int,
+                        h: float = 1e-4, tau: float = 3e-4) -> np.ndarray:
+    """Gradient over the actuation (central differences, step ``h`` m) of the body's soft
+    smallest clearance from the roadmap's wall, ``-tau log sum exp(-c_j / tau)`` over the
+    backbone points (tau 0.3 mm: the points within about a millimetre of the closest count)."""
+    nq = spec.nq
+    E = h * np.eye(nq)
+    Q = spec.clip(np.concatenate([q + E, q - E]))
+    step = (Q[:nq] - Q[nq:]).diagonal()
+    c = _roadmap_clearances(stage, wall, spec, Q, np.zeros(2 * nq), body_r, pps)
+    lo = c.min(axis=1, keepdims=True)
+    soft = lo[:, 0] - tau * np.log(np.exp(-(c - lo) / tau).sum(axis=1))
+    return np.where(step > 0, (soft[:nq] - soft[nq:]) / np.where(step > 0, step, 1.0), 0.0)
 
 
 def _wall_blocks(stage: InsertionStage, monitor: ContactMonitor, spec: RobotSpec, q: np.ndarray, q_cmd: np.ndarray,
