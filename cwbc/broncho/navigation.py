@@ -123,8 +123,9 @@ class InsertionPolicy:
     clip((cos a - cos(turn_angle)) / (1 - cos(turn_angle)), min_fraction, 1)`` (a the angle between
     the tip tangent and the goal direction): slow down near the wall and while the tip turns.
     When the insertion could not move for ``stuck_time`` (the wall blocks it, see
-    :func:`_wall_blocks`, the safety filter holds it back, or the tip does not lead), the stage backs off at ``back_off_speed`` for
-    ``back_off_time`` and the controller tries again from there.
+    :func:`_wall_blocks`, the safety filter holds it back, or the tip does not lead), the stage
+    backs off at ``back_off_speed`` for ``back_off_time`` and the controller tries again from
+    there.
     """
 
     v_max: float = 0.015
@@ -743,7 +744,7 @@ def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "a
         if operator is not None:
             operator.feedback(v * cfg.dt, adv)
         elif v_req > 0 and adv < 0.25 * v_req * cfg.dt:
-            stuck += cfg.dt  # the insertion could not move (wall, or a tip that does not lead)
+            stuck += cfg.dt  # the insertion could not move (wall, filter, or a tip that does not lead)
             if stuck >= policy.stuck_time:
                 backing, stuck = policy.back_off_time, 0.0
         else:
