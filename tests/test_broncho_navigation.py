@@ -212,7 +212,7 @@ def test_shield_never_brings_the_body_closer_to_the_roadmap_wall_than_allowed(ai
     wall = airway.sdf_grid(airway.path_to("RB1"))
     st = InsertionStage(spec)
     q, dt, margin = spec.zero(), 0.05, 5e-4
-    scaled = repaired = 0
+    scaled = 0
     for _ in range(60):
         q_cmd = spec.clip(q + rng.normal(scale=0.003, size=spec.nq))
         v = float(rng.uniform(-0.01, 0.02))
@@ -230,7 +230,6 @@ def test_shield_never_brings_the_body_closer_to_the_roadmap_wall_than_allowed(ai
             assert repair is not None
             assert v_s == 0.0 and c_now < margin and c_new > c_now
             assert np.abs(q_s - q).max() <= repair + 1e-15
-            repaired += 1
         scaled += not (np.array_equal(q_s, q_cmd) and v_s == v)
         q = q_s
         st.advance(v_s * dt)
@@ -480,3 +479,22 @@ def test_assisted_navigation_reaches_a_segmental_target_without_wall_contact(air
     assert r.record["wall_contacts"] == 0
     tip = r.log["backbone"][-1, -1]
     assert np.linalg.norm(tip - airway.target(target).point) <= 0.5 * airway.branch(target).radius[-1]
+
+
+def test_route_fit_example_runs_and_reports_the_lingula_as_marginal():
+    """examples/broncho_route_fit.py backs a README claim: the centreline fit reaches LB4 with a
+    smallest clearance within a millimetre of zero (neither clearly free nor deep in the wall)."""
+    import pathlib
+    import subprocess
+    import sys
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, str(root / "examples" / "broncho_route_fit.py"), "LB4"],
+                         capture_output=True, text=True, check=True, timeout=300).stdout
+    last = [ln for ln in out.splitlines() if "smallest clearance along the route" in ln]
+    assert len(last) == 1
+    worst_mm = float(last[0].split("route ")[1].split(" mm")[0])
+    assert -1.0 < worst_mm < 1.0
+    # every fitted body along the way was reported, tip positions increasing
+    tips = [float(ln.split("tip at")[1].split("mm")[0]) for ln in out.splitlines() if ln.startswith("  tip at")]
+    assert len(tips) > 40 and tips == sorted(tips)
