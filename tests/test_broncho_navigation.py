@@ -22,6 +22,7 @@ from cwbc.broncho.navigation import (
     TASK_SETTINGS,
     RouteGuide,
     _clearance_gradient,
+    _heading_reference,
     _min_lead,
     _shield,
     _tangent_jacobian,
@@ -60,6 +61,7 @@ def airway():
     ("clearance_extra", float("nan"), "clearance_extra"),
     ("reach_fraction", 0.0, "reach_fraction"),
     ("min_lead", -0.01, "min_lead"),
+    ("heading_length", -0.01, "heading_length"),
 ])
 def test_navigation_config_rejects_bad_values(field, value, match):
     with pytest.raises(ValueError, match=match):
@@ -293,6 +295,35 @@ def test_clearance_gradient_matches_the_change_of_the_smallest_clearance(airway,
     assert (up - down) / (2 * h) == pytest.approx(float(g @ g), rel=0.3)
 
 
+def test_heading_reference_ends_at_the_tip_reference_pointing_along_the_goal():
+    """A straight reference along z with the goal along x: the last ``length`` of it bends onto
+    the line through the tip reference along x; the rest is unchanged; length 0 changes nothing."""
+    m, L, length = 301, 0.15, 0.03
+    s_ref = np.linspace(0.0, L, m)
+    T = 3
+    shape_w = np.zeros((T, m, 3))
+    shape_w[:, :, 2] = s_ref + 0.002 * np.arange(T)[:, None]  # slid forward over the horizon
+    tip_w = shape_w[:, -1, :] + np.array([0.001, 0.0, 0.0])  # a centred tip reference
+    goal = np.array([1.0, 0.0, 0.0])
+    out = _heading_reference(shape_w, tip_w, s_ref, goal, length)
+    assert out.shape == shape_w.shape
+    np.testing.assert_allclose(out[:, -1], tip_w, atol=1e-15)
+    far = s_ref[-1] - s_ref >= length
+    np.testing.assert_array_equal(out[:, far], shape_w[:, far])
+    end = out[:, -1] - out[:, -2]
+    end /= np.linalg.norm(end, axis=1, keepdims=True)
+    assert np.all(np.degrees(np.arccos(end @ goal)) < 3.0)  # the reference ends pointing along the goal
+    plain = shape_w[:, -1] - shape_w[:, -2]
+    assert np.all(np.abs(plain @ goal) < 1e-12)  # (the plain one points along z)
+    # in between, a point moves toward the goal line by its weight 1 - ds / length
+    i = int(np.searchsorted(s_ref, L - 0.5 * length))
+    ds = s_ref[-1] - s_ref[i]
+    w = 1.0 - ds / length
+    assert 0.4 < w < 0.6
+    np.testing.assert_allclose(out[:, i], (1.0 - w) * shape_w[:, i] + w * (tip_w - ds * goal), atol=1e-15)
+    np.testing.assert_array_equal(_heading_reference(shape_w, tip_w, s_ref, goal, 0.0), shape_w)
+
+
 def test_min_lead_is_the_shortest_body_by_default():
     spec = RobotSpec.default()
     assert _min_lead(spec, NavigationConfig()) == pytest.approx(spec.rest_length - 3 * 0.01)
@@ -469,7 +500,7 @@ def test_cli_navigate_rejects_bad_targets_and_joystick_tasks(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("target", ["RB1", "RB4"])
+@pytest.mark.parametrize("target", ["RB1", "RB4", "LB4"])
 def test_assisted_navigation_reaches_a_segmental_target_without_wall_contact(airway, target):
     """The whole pipeline (camera, monocular depth, lumen detection, planned path, whole-body MPPI
     with the route's wall, insertion stage) reaches the target with the body clear of the wall;

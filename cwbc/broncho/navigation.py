@@ -27,6 +27,10 @@ perception -> planned path -> whole-body MPPI with the airway wall as obstacle -
   at the backbone's arc lengths scaled to the rest length plus ``tip_lead``, slid forward by the
   insertion over the horizon; the tip reference is its last point, pulled up the roadmap's
   wall-distance gradient when the tip has less than ``centre_clearance`` of room;
+* retrying after a back-off (below), for ``heading_hold`` (15 s) the last ``heading_length``
+  (30 mm) of the shape reference is turned onto the line through the tip reference along the
+  goal direction: the retry asks the tip to point at the chosen lumen, which the plain
+  reference does not;
 * the base moves along the trail over the horizon (:meth:`InsertionStage.predict`): references
   and obstacle are expressed in each step's base frame (:class:`MovingWall`);
 * the obstacle is the lumen wall of the route's branches from the roadmap (the other branches are
@@ -271,6 +275,16 @@ class NavigationConfig:
     without an extension limit].  With half the rest length the stage could push the base to
     75 mm behind a tip that did not advance, and the 150 mm body folded into an S or a loop
     between them (seen at the turn from LMB into LUL).
+    heading_length / heading_hold : after the insertion has been stuck and backed off, the retry
+    aims the tip at the chosen lumen: for ``heading_hold`` seconds after each back-off [15 s; 0:
+    never] the last ``heading_length`` of the shape reference is laid along the goal direction,
+    ending at the tip reference (see :func:`_heading_reference`) [0.03 m; 0: never].  The plain
+    follow-the-leader reference asks for almost no turn (it follows the current body, and the tip
+    reference lies a few millimetres ahead along the tip's own tangent): in the sharp turn into
+    the lingula the distal segment curled instead of turning, and every retry did the same (LB4
+    failed on every seed).  Asking for the heading all the time is worse: from the main bronchus
+    the tip turned toward the right upper lobe's opening before reaching it and stalled at its
+    wall (RB1-RB3 failed on both seeds).
     contact_points_per_segment : sampling of the metrics [10].  log_frames : camera frames kept
     for the figure [8].
     """
@@ -302,6 +316,8 @@ class NavigationConfig:
     shield_margin: float | None = 0.0005
     extension_limit: float | None = 0.01
     min_lead: float | None = None
+    heading_length: float = 0.03
+    heading_hold: float = 15.0
     contact_points_per_segment: int = 10
     log_frames: int = 8
 
@@ -310,7 +326,7 @@ class NavigationConfig:
                      "reach_fraction", "camera_fov_deg", "wall_grid_spacing", "goal_hold", "goal_tau", "rate_limit"):
             object.__setattr__(self, name, check_number(getattr(self, name), name, strict=True))
         for name in ("clearance_extra", "release", "tip_lead", "max_penetration", "centre_clearance", "distal_shape_scale",
-                     "clearance_mode_extra"):
+                     "clearance_mode_extra", "heading_length", "heading_hold"):
             object.__setattr__(self, name, check_number(getattr(self, name), name))
         if self.shield_margin is not None:
             object.__setattr__(self, "shield_margin", check_number(self.shield_margin, "shield_margin"))
@@ -558,6 +574,24 @@ def _curve_at(points: np.ndarray, s: np.ndarray) -> np.ndarray:
     return np.stack([np.interp(s, S, points[:, k]) for k in range(3)], axis=-1)
 
 
+def _heading_reference(shape_w: np.ndarray, tip_w: np.ndarray, s_ref: np.ndarray, goal: np.ndarray,
+                       length: float) -> np.ndarray:
+    """The shape reference with its distal part turned toward the goal direction.
+
+    shape_w (T, m, 3) the reference points of each horizon step (world), tip_w (T, 3) the tip
+    references, s_ref (m,) the points' arc lengths along the reference, goal (3,) a unit direction.
+    A point ``ds = s_ref[-1] - s_ref[i]`` behind the tip is moved toward the straight line through
+    the tip reference along ``goal`` (the point ``tip_w - ds goal``), with weight
+    ``1 - ds / length`` (0 beyond ``length``): the reference ends at the tip reference, pointing
+    along ``goal``.  ``length`` 0 returns ``shape_w`` unchanged.  Returns (T, m, 3)."""
+    if length <= 0:
+        return shape_w
+    ds = s_ref[-1] - s_ref  # (m,)
+    w = np.clip(1.0 - ds / length, 0.0, 1.0)[None, :, None]
+    line = tip_w[:, None, :] - ds[None, :, None] * np.asarray(goal, dtype=float)[None, None, :]
+    return (1.0 - w) * shape_w + w * line
+
+
 def _arc_lengths(x: np.ndarray) -> np.ndarray:
     """Arc length from the base (origin of the base frame) to each backbone point (m,)."""
     pts = np.concatenate([np.zeros((1, 3)), x])
@@ -631,7 +665,7 @@ def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "a
     frames: list[dict[str, Any]] = []
     goal = stage.direction.copy()
     reached = False
-    stuck = backing = t_seen = 0.0
+    stuck = backing = t_seen = heading_until = 0.0
     t = 0.0
     tip_path = 0.0
     last_tip = None
@@ -718,6 +752,9 @@ def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "a
             c_tip = float(wall(tip)) - body_r
             if c_tip < cfg.centre_clearance:
                 tip_w = tip_w + (cfg.centre_clearance - c_tip) * _grad(wall, tip)
+            # retrying after a back-off: the distal part of the reference points along the goal
+            if t < heading_until:
+                shape_w = _heading_reference(shape_w, tip_w, s_ref, goal, cfg.heading_length)
             shape_ref = np.einsum("tmj,tjk->tmk", shape_w - P_t[:, None, :], R_t)  # each step's base frame
             tip_ref = np.einsum("tj,tjk->tk", tip_w - P_t, R_t)
             q_cmd = ctrl.step(q, tip_ref, shape_ref=shape_ref, obstacles=MovingWall(wall, P_t, R_t))
@@ -747,6 +784,7 @@ def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "a
             stuck += cfg.dt  # the insertion could not move (wall, filter, or a tip that does not lead)
             if stuck >= policy.stuck_time:
                 backing, stuck = policy.back_off_time, 0.0
+                heading_until = t + policy.back_off_time + cfg.heading_hold  # the retry aims the tip
         else:
             stuck = 0.0
         log["speed"].append(adv / cfg.dt)
