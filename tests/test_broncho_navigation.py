@@ -21,6 +21,7 @@ from cwbc.broncho.navigation import (
     Observation,
     TASK_SETTINGS,
     RouteGuide,
+    _centring,
     _clearance_gradient,
     _heading_reference,
     _min_lead,
@@ -62,6 +63,7 @@ def airway():
     ("reach_fraction", 0.0, "reach_fraction"),
     ("min_lead", -0.01, "min_lead"),
     ("heading_length", -0.01, "heading_length"),
+    ("trail_centring", -0.01, "trail_centring"),
 ])
 def test_navigation_config_rejects_bad_values(field, value, match):
     with pytest.raises(ValueError, match=match):
@@ -322,6 +324,27 @@ def test_heading_reference_ends_at_the_tip_reference_pointing_along_the_goal():
     assert 0.4 < w < 0.6
     np.testing.assert_allclose(out[:, i], (1.0 - w) * shape_w[:, i] + w * (tip_w - ds * goal), atol=1e-15)
     np.testing.assert_array_equal(_heading_reference(shape_w, tip_w, s_ref, goal, 0.0), shape_w)
+
+
+def test_centring_gives_a_point_near_the_wall_the_room_asked_for(airway):
+    """A point 1 mm (body surface) from the trachea's wall is moved up the wall distance's
+    gradient by the missing room: afterwards it has the room asked for (to the grid's accuracy);
+    a point with more room than asked for is not moved."""
+    wall = airway.sdf_grid(["trachea"])
+    r = 0.0085
+    tr = airway.branch("trachea")
+    centre = tr.points[len(tr.points) // 2]
+    R = float(tr.radius[len(tr.points) // 2])
+    side = np.cross(tr.direction, [1.0, 0.0, 0.0])
+    side /= np.linalg.norm(side)
+    p = centre + (R - r - 0.001) * side  # 1 mm of room
+    assert float(wall(p)) - r == pytest.approx(0.001, abs=2e-4)
+    off = _centring(wall, p, r, 0.003)
+    assert float(off @ side) < 0  # toward the axis
+    assert np.linalg.norm(off) == pytest.approx(0.003 - (float(wall(p)) - r), abs=1e-12)  # by the missing room
+    assert float(wall(p + off)) - r == pytest.approx(0.003, abs=3e-4)
+    np.testing.assert_array_equal(_centring(wall, centre, r, 0.003), np.zeros(3))
+    np.testing.assert_array_equal(_centring(wall, p, r, 0.0), np.zeros(3))
 
 
 def test_min_lead_is_the_shortest_body_by_default():

@@ -50,6 +50,9 @@ perception -> planned path -> whole-body MPPI with the airway wall as obstacle -
   only standing still passes, the filter steps the actuation up the gradient of the body's
   clearance instead (a body within the margin would otherwise freeze there), and a held-back
   insertion counts as stuck, so the stage backs off and tries again;
+* the tip positions that draw the trail (the path the base will follow) are pulled toward the
+  lumen's centre when they have less than ``trail_centring`` (3 mm) of room from the roadmap's
+  wall, so the shaft does not ride along the wall where the tip passed close to it;
 * the insertion stage keeps the base at least the shortest body length behind the trail's end
   (``min_lead``), so pushing the base cannot fold the body behind a tip that does not advance;
 * the segments' extensions are limited to ``extension_limit`` (10 mm,
@@ -285,6 +288,11 @@ class NavigationConfig:
     failed on every seed).  Asking for the heading all the time is worse: from the main bronchus
     the tip turned toward the right upper lobe's opening before reaching it and stalled at its
     wall (RB1-RB3 failed on both seeds).
+    trail_centring : the assisted mode records the tip's position for the trail (the path the
+    base will follow) pulled up the roadmap wall's gradient until it has this much room (m), when
+    it has less [0.003 m; 0: the tip's raw position].  The shaft follows the trail: where the tip
+    passed close to the wall, the base later carried the proximal segment into the filter's
+    margin and the insertion was held back (LB5, seed 0: stuck 15 mm short from 80 s on).
     contact_points_per_segment : sampling of the metrics [10].  log_frames : camera frames kept
     for the figure [8].
     """
@@ -318,6 +326,7 @@ class NavigationConfig:
     min_lead: float | None = None
     heading_length: float = 0.03
     heading_hold: float = 15.0
+    trail_centring: float = 0.003
     contact_points_per_segment: int = 10
     log_frames: int = 8
 
@@ -326,7 +335,7 @@ class NavigationConfig:
                      "reach_fraction", "camera_fov_deg", "wall_grid_spacing", "goal_hold", "goal_tau", "rate_limit"):
             object.__setattr__(self, name, check_number(getattr(self, name), name, strict=True))
         for name in ("clearance_extra", "release", "tip_lead", "max_penetration", "centre_clearance", "distal_shape_scale",
-                     "clearance_mode_extra", "heading_length", "heading_hold"):
+                     "clearance_mode_extra", "heading_length", "heading_hold", "trail_centring"):
             object.__setattr__(self, name, check_number(getattr(self, name), name))
         if self.shield_margin is not None:
             object.__setattr__(self, "shield_margin", check_number(self.shield_margin, "shield_margin"))
@@ -749,9 +758,7 @@ def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "a
             tip_w = shape_w[:, -1, :]
             # centring: a tip with less than ``centre_clearance`` of room is pulled up the wall
             # distance's gradient (the roadmap's), by the missing room
-            c_tip = float(wall(tip)) - body_r
-            if c_tip < cfg.centre_clearance:
-                tip_w = tip_w + (cfg.centre_clearance - c_tip) * _grad(wall, tip)
+            tip_w = tip_w + _centring(wall, tip, body_r, cfg.centre_clearance)
             # retrying after a back-off: the distal part of the reference points along the goal
             if t < heading_until:
                 shape_w = _heading_reference(shape_w, tip_w, s_ref, goal, cfg.heading_length)
@@ -791,7 +798,10 @@ def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "a
         log["goal"].append(goal.copy())
         q = plant.apply(q_new, cfg.dt)
         Xn, Rn = stage.backbone_world(q, 1, frames=True)
-        stage.record_tip(Xn[-1], Rn[-1][:, 2])
+        tip_rec = Xn[-1]
+        if mode == "assisted" and cfg.trail_centring > 0:  # the shaft's path keeps some room
+            tip_rec = tip_rec + _centring(wall, tip_rec, body_r, cfg.trail_centring)
+        stage.record_tip(tip_rec, Rn[-1][:, 2])
 
     rec = {
         "name": target,
@@ -855,6 +865,16 @@ def _grad(fn: Any, p: np.ndarray, h: float = 5e-4) -> np.ndarray:
     g = (v[:3] - v[3:]) / (2 * h)
     n = float(np.linalg.norm(g))
     return g / n if n > 1e-12 else np.zeros(3)
+
+
+def _centring(wall: Any, p: np.ndarray, body_r: float, room: float) -> np.ndarray:
+    """The offset (3,) that gives a point with less than ``room`` of body clearance from the
+    roadmap's wall ``wall`` that much room, to first order: up the wall distance's gradient by
+    the missing room (zero when the point has the room)."""
+    c = float(wall(p)) - body_r
+    if c >= room:
+        return np.zeros(3)
+    return (room - c) * _grad(wall, p)
 
 
 def _tangent_jacobian(spec: RobotSpec, q: np.ndarray, h: float = 1e-6) -> np.ndarray:
