@@ -27,7 +27,7 @@ perception -> planned path -> whole-body MPPI with the airway wall as obstacle -
   at the backbone's arc lengths scaled to the rest length plus ``tip_lead``, slid forward by the
   insertion over the horizon; the tip reference is its last point, pulled up the roadmap's
   wall-distance gradient when the tip has less than ``centre_clearance`` of room;
-* retrying after a back-off (below), for ``heading_hold`` (15 s) the last ``heading_length``
+* during a back-off (below) and for ``heading_hold`` (15 s) after it, the last ``heading_length``
   (30 mm) of the shape reference is turned onto the line through the tip reference along the
   goal direction: the retry asks the tip to point at the chosen lumen, which the plain
   reference does not;
@@ -279,8 +279,8 @@ class NavigationConfig:
     75 mm behind a tip that did not advance, and the 150 mm body folded into an S or a loop
     between them (seen at the turn from LMB into LUL).
     heading_length / heading_hold : after the insertion has been stuck and backed off, the retry
-    aims the tip at the chosen lumen: for ``heading_hold`` seconds after each back-off [15 s; 0:
-    never] the last ``heading_length`` of the shape reference is laid along the goal direction,
+    aims the tip at the chosen lumen: during each back-off and for ``heading_hold`` seconds after
+    it [15 s] the last ``heading_length`` of the shape reference is laid along the goal direction,
     ending at the tip reference (see :func:`_heading_reference`) [0.03 m; 0: never].  The plain
     follow-the-leader reference asks for almost no turn (it follows the current body, and the tip
     reference lies a few millimetres ahead along the tip's own tangent): in the sharp turn into
