@@ -64,10 +64,17 @@ def _nav_options(f):
                      help="Simulated seconds before a trial fails (default 100).")(f)
     f = click.option("--samples", type=click.IntRange(min=2), default=None, help="MPPI samples (default 500).")(f)
     f = click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True, help="Result folder.")(f)
+    f = click.option("--plant", type=click.Choice(["nominal", "cosserat"]), default="nominal", show_default=True,
+                     help="The robot's true body: the kinematic model (the controller's own) or the Cosserat rod "
+                          "(material, tendon coupling and gravity of the robot description; the patient supine).")(f)
+    f = click.option("--no-shape-feedback", is_flag=True,
+                     help="Assisted mode: do not correct the model with the measured shape (matters with --plant cosserat).")(f)
+    f = click.option("--no-safety-filter", is_flag=True,
+                     help="Assisted mode: send the MPPI's command without the safety filter (an ablation).")(f)
     return f
 
 
-def _config(time_limit, samples):
+def _config(time_limit, samples, plant="nominal", no_shape_feedback=False, no_safety_filter=False):
     from cwbc.broncho.navigation import NavigationConfig
 
     kw = {}
@@ -75,6 +82,10 @@ def _config(time_limit, samples):
         kw["time_limit"] = time_limit
     if samples is not None:
         kw["samples"] = samples
+    kw["plant"] = plant
+    kw["shape_feedback"] = not no_shape_feedback
+    if no_safety_filter:
+        kw["shield_margin"] = None
     try:
         return NavigationConfig(**kw)
     except ValueError as exc:
@@ -103,7 +114,7 @@ def _detector(kind: str, model: str | None):
 @_nav_options
 @robot_option
 def navigate_cmd(mode, task, detector_kind, detector_model, no_gif, targets, seed, phantom_seed, phantom_path, jobs,
-                 time_limit, samples, out_dir, robot_path):
+                 time_limit, samples, out_dir, plant, no_shape_feedback, no_safety_filter, robot_path):
     """Navigate the robot to the phantom's segmental targets and write DIR/summary.json (one record
     per target: reached, wall_contacts, time_s, path_length_m, min_clearance_m), DIR/phantom.json,
     DIR/<target>.npz (t, q, base, backbone, body_radius, ...), DIR/paths.png, DIR/camera_frames.png
@@ -114,6 +125,7 @@ def navigate_cmd(mode, task, detector_kind, detector_model, no_gif, targets, see
       cwbc broncho navigate --mode assisted --targets all --seed 0 --jobs 2 --out results/nav-assisted
       cwbc broncho navigate --mode joystick --targets all --seed 0 --jobs 2 --out results/nav-joystick
       cwbc broncho navigate --mode assisted --task clearance --targets RB1,LB6 --out results/nav-clear
+      cwbc broncho navigate --mode assisted --plant cosserat --targets all --jobs 2 --out results/nav-cosserat
     """
     from cwbc.broncho.navigation import run_navigation
 
@@ -121,7 +133,7 @@ def navigate_cmd(mode, task, detector_kind, detector_model, no_gif, targets, see
         raise click.BadParameter("the joystick mode has no task manager; leave --task at balanced", param_hint="--task")
     spec = load_robot(robot_path)
     airway, info = _phantom(phantom_path, phantom_seed)
-    cfg = _config(time_limit, samples)
+    cfg = _config(time_limit, samples, plant, no_shape_feedback, no_safety_filter)
     det = _detector(detector_kind, detector_model)
     try:
         s = run_navigation(airway, spec, out_dir, mode=mode, task=task, targets=targets, seed=seed, config=cfg,
@@ -138,7 +150,8 @@ def navigate_cmd(mode, task, detector_kind, detector_model, no_gif, targets, see
 @broncho.command("study")
 @_nav_options
 @robot_option
-def study_cmd(targets, seed, phantom_seed, phantom_path, jobs, time_limit, samples, out_dir, robot_path):
+def study_cmd(targets, seed, phantom_seed, phantom_path, jobs, time_limit, samples, out_dir, plant, no_shape_feedback,
+              no_safety_filter, robot_path):
     """The paper's bronchoscopy table: joystick, assisted (balanced), assisted with the clearance
     task and with the advance task, on the same targets; writes DIR/<run>/ for each, DIR/study.md
     (our numbers beside the paper's), DIR/study.json and DIR/modes.png.
@@ -146,12 +159,13 @@ def study_cmd(targets, seed, phantom_seed, phantom_path, jobs, time_limit, sampl
     \b
     Example:
       cwbc broncho study --targets all --seed 0 --jobs 2 --out results/broncho-study
+      cwbc broncho study --plant cosserat --targets all --seed 0 --jobs 2 --out results/broncho-study-cosserat
     """
     from cwbc.broncho.navigation import run_study
 
     spec = load_robot(robot_path)
     airway, info = _phantom(phantom_path, phantom_seed)
-    cfg = _config(time_limit, samples)
+    cfg = _config(time_limit, samples, plant, no_shape_feedback, no_safety_filter)
     try:
         study = run_study(airway, spec, out_dir, targets=targets, seed=seed, config=cfg, jobs=jobs, phantom_info=info)
     except ValueError as exc:

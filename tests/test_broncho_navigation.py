@@ -14,6 +14,7 @@ from click.testing import CliRunner
 from cwbc.broncho import make_airway
 from cwbc.broncho.insertion import ContactMonitor, InsertionStage
 from cwbc.broncho.navigation import (
+    AirwayPlant,
     InsertionPolicy,
     JoystickOperator,
     JoystickParams,
@@ -21,6 +22,7 @@ from cwbc.broncho.navigation import (
     Observation,
     TASK_SETTINGS,
     RouteGuide,
+    ShapeCorrectedModel,
     _centring,
     _clearance_gradient,
     _heading_reference,
@@ -64,6 +66,10 @@ def airway():
     ("min_lead", -0.01, "min_lead"),
     ("heading_length", -0.01, "heading_length"),
     ("trail_centring", -0.01, "trail_centring"),
+    ("plant", "rigid", "plant"),
+    ("gravity", (0.0, float("nan"), 0.0), "gravity"),
+    ("gravity", (0.0, 9.81), "gravity"),
+    ("shape_feedback", "yes", "shape_feedback"),
 ])
 def test_navigation_config_rejects_bad_values(field, value, match):
     with pytest.raises(ValueError, match=match):
@@ -407,6 +413,108 @@ def test_tangent_jacobian_predicts_small_tangent_changes(rng):
         np.testing.assert_allclose(R1[-1][:, 2] - R0[-1][:, 2], J @ dq, atol=1e-9, rtol=0)
 
 
+# ------------------------------------------------------------------- the plant in the airway
+def test_nominal_airway_plant_is_the_kinematic_model_exactly(rng):
+    spec = RobotSpec.default()
+    st = InsertionStage(spec)
+    st.advance(0.02)
+    plant = AirwayPlant(spec, "nominal")
+    assert plant.is_model
+    for q in random_q(spec, rng, (3,)):
+        X, R = plant.body_world(st, q, 10, frames=True)
+        X0, R0 = st.backbone_world(q, 10, frames=True)
+        np.testing.assert_array_equal(X, X0)
+        np.testing.assert_array_equal(R, R0)
+        np.testing.assert_array_equal(plant.backbone(q, 10, st.R), backbone(spec, q, 10))
+    with pytest.raises(ValueError, match="plant"):
+        AirwayPlant(spec, "rigid")
+    with pytest.raises(ValueError, match="gravity"):
+        AirwayPlant(spec, "cosserat", gravity=(0.0, 1.0))
+
+
+def test_cosserat_airway_plant_sags_toward_the_patients_back_whichever_way_the_base_points():
+    """Gravity is given in the phantom's frame (supine: -y posterior): a straight rod sags toward
+    -y with the base along +z and still toward -y with the base turned; without gravity the
+    straight rod is the model's straight line."""
+    spec = RobotSpec.default()
+    q = spec.zero()
+    st = InsertionStage(spec)
+    still = AirwayPlant(spec, "cosserat", gravity=(0.0, 0.0, 0.0))
+    np.testing.assert_allclose(still.body_world(st, q, 10), st.backbone_world(q, 10), atol=1e-9)
+    plant = AirwayPlant(spec, "cosserat", gravity=(0.0, -9.81, 0.0))
+    for tangent in [(0.0, 0.0, 1.0), (1.0, 0.0, 1.0), (0.0, 0.3, 1.0)]:
+        st = InsertionStage(spec, direction=tangent)
+        X = plant.body_world(st, q, 10)
+        straight = st.backbone_world(q, 10)
+        sag = X[-1] - straight[-1]
+        t = np.asarray(tangent) / np.linalg.norm(tangent)
+        g_perp = np.array([0.0, -1.0, 0.0]) - t * (-t[1])  # gravity's part across the rod
+        assert np.linalg.norm(sag) > 1e-3  # a soft 150 mm rod sags by millimetres
+        cos = float(sag @ g_perp) / (np.linalg.norm(sag) * np.linalg.norm(g_perp))
+        assert cos > 0.99
+        # the tip frame is turned onto the plant's tip tangent
+        _, R = plant.body_world(st, q, 10, frames=True)
+        fine = plant.body_world(st, q, 200)
+        t_fine = fine[-1] - fine[-2]
+        assert float(R[-1][:, 2] @ t_fine / np.linalg.norm(t_fine)) > math.cos(math.radians(1.0))
+        np.testing.assert_allclose(R[-1].T @ R[-1], np.eye(3), atol=1e-12)
+
+
+def test_shape_corrected_model_matches_the_measured_body_and_keeps_the_model_jacobian(rng):
+    spec = RobotSpec.default()
+    plant = AirwayPlant(spec, "cosserat")
+    R = np.eye(3)
+    q = random_q(spec, rng) * 0.3
+    meas = plant.backbone(q, 10, R)
+    model = ShapeCorrectedModel(spec)
+    np.testing.assert_array_equal(model.backbone(q, 10), backbone(spec, q, 10))  # nothing measured yet
+    model.measure(q, meas, 10)
+    np.testing.assert_allclose(model.backbone(q, 10), meas, atol=1e-15)
+    assert np.abs(meas - backbone(spec, q, 10)).max() > 2e-4  # the plant differs from the model
+    dq = 1e-4 * rng.standard_normal((4, spec.nq))
+    np.testing.assert_allclose(model.backbone(q + dq, 10) - model.backbone(q, 10),
+                               backbone(spec, q + dq, 10) - backbone(spec, q, 10), atol=1e-15)
+    # within a control step (0.2 mm of cable) of a measured shape the corrected model is far closer
+    # to the plant than the model alone: the mismatch is nearly constant over a step
+    err_corr, err_model = [], []
+    for q0 in random_q(spec, rng, (4,)) * 0.3:
+        m = ShapeCorrectedModel(spec)
+        m.measure(q0, plant.backbone(q0, 10, R), 10)
+        q2 = spec.clip(q0 + 2e-4 * rng.standard_normal(spec.nq))
+        truth = plant.backbone(q2, 10, R)
+        err_corr.append(np.abs(m.backbone(q2, 10) - truth).max())
+        err_model.append(np.abs(backbone(spec, q2, 10) - truth).max())
+    assert sum(err_corr) < 0.2 * sum(err_model)
+    with pytest.raises(ValueError, match=r"\(30, 3\)"):
+        model.measure(q, meas[:-1], 10)
+    bad = meas.copy()
+    bad[3, 1] = np.nan
+    with pytest.raises(ValueError, match="finite"):
+        model.measure(q, bad, 10)
+
+
+def test_shield_judges_the_step_with_the_body_model_it_is_given(airway):
+    """The filter checks steps with the controller's body model: a body that the corrected model
+    puts inside the margin is held back where the plain model would let it go."""
+    spec = RobotSpec.default()
+    wall = airway.sdf_grid(airway.path_to("RB1"))
+    st = InsertionStage(spec)
+    r = spec.plant.rod_radius
+    q, hard = _at_the_wall(st, wall, spec, 3e-3)  # 3 mm of room by the model
+    step = q + 0.002 * (hard - q)  # a little further into the wall: 0.8 mm closer by the model
+    assert 1.5e-3 < _roadmap_clearance(st, wall, spec, step, 0.0) < 2.5e-3
+    q_s, _ = _shield(st, wall, spec, q, step, 0.0, 0.05, r, 5e-4, 10)
+    np.testing.assert_array_equal(q_s, step)  # the model says there is room
+    shifted = ShapeCorrectedModel(spec)
+    x = backbone(spec, q, 10)
+    # a measured body 2.8 mm nearer the wall (against the wall distance's gradient at the tip)
+    tip = st.to_world(x[-1])
+    g = np.array([float(wall(tip + h)) for h in 1e-4 * np.eye(3)]) - float(wall(tip))
+    shifted.measure(q, x - 2.8e-3 * (st.R.T @ (g / np.linalg.norm(g))), 10)
+    q_s, _ = _shield(st, wall, spec, q, step, 0.0, 0.05, r, 5e-4, 10, body=shifted)
+    assert not np.array_equal(q_s, step)
+
+
 # ------------------------------------------------------------------- trials and files
 def test_targets_are_resolved_and_checked(airway):
     assert len(resolve_targets(airway, "all")) == 18
@@ -522,6 +630,21 @@ def test_cli_navigate_rejects_bad_targets_and_joystick_tasks(tmp_path):
     assert res.exit_code == 0 and "--task" in res.output and "summary.json" in res.output
 
 
+def test_cli_navigate_passes_the_plant_and_the_ablations_to_the_trial(tmp_path):
+    from cwbc_cli.main import cli
+
+    out = tmp_path / "cos"
+    res = CliRunner().invoke(cli, ["broncho", "navigate", "--targets", "RB1", "--time-limit", "0.3", "--samples", "8",
+                                   "--plant", "cosserat", "--no-shape-feedback", "--no-safety-filter", "--no-gif",
+                                   "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    cfg = json.loads((out / "summary.json").read_text())["config"]
+    assert cfg["plant"] == "cosserat" and cfg["shape_feedback"] is False and cfg["shield_margin"] is None
+    assert cfg["gravity"] == [0.0, -9.81, 0.0]
+    res = CliRunner().invoke(cli, ["broncho", "navigate", "--plant", "rigid", "--out", str(tmp_path / "x")])
+    assert res.exit_code != 0 and "nominal" in res.output and "cosserat" in res.output
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("target", ["RB1", "RB4", "LB4"])
 def test_assisted_navigation_reaches_a_segmental_target_without_wall_contact(airway, target):
@@ -533,6 +656,20 @@ def test_assisted_navigation_reaches_a_segmental_target_without_wall_contact(air
     assert r.record["wall_contacts"] == 0
     tip = r.log["backbone"][-1, -1]
     assert np.linalg.norm(tip - airway.target(target).point) <= 0.5 * airway.branch(target).radius[-1]
+
+
+@pytest.mark.slow
+def test_assisted_navigation_with_the_cosserat_plant_reaches_a_target_without_wall_contact(airway):
+    """The plant differs from the controller's model (gravity sag, tendon coupling: millimetres at
+    the tip); with the measured shape's offset the assisted mode still reaches RB1 without contact.
+    The log's backbone is the Cosserat rod's, not the model's."""
+    spec = RobotSpec.default()
+    r = navigate_target(airway, spec, "RB1", "assisted", config=NavigationConfig(plant="cosserat"), seed=0)
+    assert r.record["reached"] and r.record["wall_contacts"] == 0
+    q, X = r.log["q"][-1], r.log["backbone"][-1]
+    base = r.log["base"][-1]
+    model = base[:3, 3] + backbone(with_extension_limit(spec, 0.01), q, 10) @ base[:3, :3].T
+    assert np.abs(X - model).max() > 1e-3
 
 
 def test_route_fit_example_runs_and_reports_the_lingula_as_marginal():

@@ -75,10 +75,17 @@ exact distances, ``contact_points_per_segment`` points per segment): ``reached``
 seconds to reach, or the time limit), ``path_length_m`` (distance travelled by the tip),
 ``min_clearance_m`` (smallest body-surface-to-wall distance).
 
-The plant is the kinematic model (quasi-static).  The wall is rigid to first order: a step that
-would push the body more than ``max_penetration`` (1 mm, the give of the mucosa) into the wall,
-and deeper than it already is, is not taken (:func:`_wall_blocks`); contacts are counted, not
-simulated as forces.
+The plant (:class:`AirwayPlant`, ``NavigationConfig.plant``) is quasi-static: by default the
+kinematic model itself (the controller's own model, so the controller's only errors are the
+roadmap's and the perception's), or the Cosserat rod of :mod:`cwbc.plant.cosserat` (the robot
+description's material and tendon coupling, under gravity with the patient supine): its tip lies
+4-7 mm from the model's.  The metrics, the camera, the trail and the wall see the plant's body.
+The assisted mode measures the body's shape (shape sensing, e.g. a fibre-Bragg or EM-tracked
+bronchoscope) and corrects its model by the measured offset (:class:`ShapeCorrectedModel`,
+``shape_feedback``); the joystick operator sees only the camera.  The wall is rigid to first
+order: a step that would push the body more than ``max_penetration`` (1 mm, the give of the
+mucosa) into the wall, and deeper than it already is, is not taken (:func:`_wall_blocks`);
+contacts are counted, not simulated as forces.
 """
 
 from __future__ import annotations
@@ -105,7 +112,10 @@ from .insertion import ContactMonitor, InsertionStage
 
 __all__ = [
     "MODES",
+    "PLANTS",
     "TASKS",
+    "AirwayPlant",
+    "ShapeCorrectedModel",
     "InsertionPolicy",
     "JoystickParams",
     "NavigationConfig",
@@ -119,6 +129,7 @@ __all__ = [
 
 MODES = ("assisted", "joystick")
 TASKS = ("balanced", "clearance", "advance")
+PLANTS = ("nominal", "cosserat")
 
 
 @dataclass(frozen=True)
@@ -293,6 +304,15 @@ class NavigationConfig:
     it has less [0.003 m; 0: the tip's raw position].  The shaft follows the trail: where the tip
     passed close to the wall, the base later carried the proximal segment into the filter's
     margin and the insertion was held back (LB5, seed 0: stuck 15 mm short from 80 s on).
+    plant : what the robot's body really does, the truth the metrics, the camera and the wall
+    see (:class:`AirwayPlant`) ["nominal": the kinematic model, the controller's own model;
+    "cosserat": the Cosserat rod of :class:`cwbc.plant.CosseratPlant` with the material and
+    tendon coupling of ``spec.plant``, under ``gravity``].  gravity : in the phantom's frame
+    (m/s^2) for the Cosserat plant [(0, -9.81, 0): the patient lies supine, -y is posterior].
+    shape_feedback : the assisted mode measures the body's shape (shape sensing) and adds the
+    offset between the measured and the modelled backbone to the model it predicts with (MPPI
+    and safety filter; offset-free MPC's constant-disturbance estimate) [True; no effect with
+    the nominal plant, whose offset is zero].
     contact_points_per_segment : sampling of the metrics [10].  log_frames : camera frames kept
     for the figure [8].
     """
@@ -327,6 +347,9 @@ class NavigationConfig:
     heading_length: float = 0.03
     heading_hold: float = 15.0
     trail_centring: float = 0.003
+    plant: str = "nominal"
+    gravity: tuple[float, float, float] = (0.0, -9.81, 0.0)
+    shape_feedback: bool = True
     contact_points_per_segment: int = 10
     log_frames: int = 8
 
@@ -356,6 +379,15 @@ class NavigationConfig:
         object.__setattr__(self, "log_frames", check_int(self.log_frames, "log_frames", 0))
         if not isinstance(self.joystick, JoystickParams):
             raise ValueError(f"joystick must be a JoystickParams, got {type(self.joystick).__name__}")
+        if self.plant not in PLANTS:
+            raise ValueError(f"plant must be one of {', '.join(PLANTS)}, got {self.plant!r}")
+        g = np.asarray(self.gravity, dtype=float) if not isinstance(self.gravity, str) else np.array([np.nan])
+        if g.shape != (3,) or not np.all(np.isfinite(g)):
+            raise ValueError(f"gravity must be 3 finite numbers (m/s^2, phantom frame), got {self.gravity!r}")
+        object.__setattr__(self, "gravity", tuple(float(x) for x in g))
+        if not isinstance(self.shape_feedback, (bool, np.bool_)):
+            raise ValueError(f"shape_feedback must be true or false, got {self.shape_feedback!r}")
+        object.__setattr__(self, "shape_feedback", bool(self.shape_feedback))
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -616,7 +648,6 @@ def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "a
     keep_frames : keep up to ``config.log_frames`` camera frames (for figures).
     """
     from ..control import CostWeights, JacobianPD, MPPI, MPPIConfig, ModeSettings, ManagedController, PDConfig, TaskManager
-    from ..plant import NominalPlant
     from .camera import MonocularDepth, PinholeCamera
     from .lumen import ClassicalLumenDetector, plan_path
 
@@ -638,9 +669,10 @@ def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "a
     reach_r = cfg.reach_fraction * end_r
 
     stage = InsertionStage(spec, min_lead=_min_lead(spec, cfg))
-    plant = NominalPlant(spec)
+    plant = AirwayPlant(spec, cfg.plant, cfg.gravity)  # the truth; the controller has the kinematic model
     q = spec.zero()
-    plant.reset(q)
+    # shape sensing: the measured body's offset from the model corrects the controller's model
+    corrected = ShapeCorrectedModel(spec) if cfg.shape_feedback and not plant.is_model else None
     monitor = ContactMonitor(airway, body_r, release=cfg.release)
     camera = PinholeCamera(width=cfg.image_size, height=cfg.image_size, fov_deg=cfg.camera_fov_deg)
     mono = MonocularDepth(**dict(cfg.monocular or {}))
@@ -652,7 +684,7 @@ def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "a
         ts = TASK_SETTINGS[task]
         weights = CostWeights(clearance=body_r + cfg.clearance_extra,
                               segment_shape_scale=tuple([1.0] * (spec.n_segments - 1) + [cfg.distal_shape_scale]))
-        mppi = MPPI(spec, MPPIConfig(samples=cfg.samples, horizon=T, dt=cfg.dt, seed=s_ctrl), weights)
+        mppi = MPPI(spec, MPPIConfig(samples=cfg.samples, horizon=T, dt=cfg.dt, seed=s_ctrl), weights, model=corrected)
         settings = ModeSettings(clearance_extra=cfg.clearance_mode_extra, rate_limit=cfg.rate_limit,
                                 **dict(ts.get("manager", {})))
         manager = TaskManager(spec, weights, settings, dt=cfg.dt, modes=ts["modes"])
@@ -682,7 +714,7 @@ def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "a
     wall_t = time.perf_counter()
     for k in range(n_steps + 1):
         t = k * cfg.dt
-        X, Rs = stage.backbone_world(q, pps_c, frames=True)
+        X, Rs = plant.body_world(stage, q, pps_c, frames=True)
         tip, tip_R = X[-1], Rs[-1]
         if last_tip is not None:
             tip_path += float(np.linalg.norm(tip - last_tip))
@@ -735,7 +767,9 @@ def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "a
                     last_chosen_branch = here
 
         if mode == "assisted":
-            x_b = model_backbone(spec, q, mppi.pps)
+            x_b = plant.backbone(q, mppi.pps, stage.R)  # the body's shape (measured)
+            if corrected is not None:
+                corrected.measure(q, x_b, mppi.pps)
             tip_t = tip_R[:, 2]
             v = policy.speed(float(wall(X).min()) - body_r, float(tip_t @ goal))
             if backing > 0:  # backing off after being stuck
@@ -768,7 +802,7 @@ def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "a
             v_req = v  # what the policy asked for: the filter holding it back is being stuck too
             if shield is not None:
                 q_cmd, v = _shield(stage, wall, spec, q, spec.clip(q_cmd), v, cfg.dt, body_r, shield, mppi.pps,
-                                   repair=cfg.rate_limit * cfg.dt)
+                                   repair=cfg.rate_limit * cfg.dt, body=corrected)
         else:
             omega, v = operator.command()
             # the joystick bends the tip: a tangent rate about the camera's x / y axes, resolved
@@ -784,7 +818,7 @@ def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "a
             dq = Wi * (Jt.T @ np.linalg.solve(G, t_des - t_b))
             q_cmd = q + np.clip(dq, -cfg.joystick.max_step, cfg.joystick.max_step)
         q_new, adv = _wall_blocks(stage, monitor, spec, q, spec.clip(q_cmd), v * cfg.dt, c, cfg.max_penetration,
-                                pps_c)
+                                  pps_c, plant)
         if operator is not None:
             operator.feedback(v * cfg.dt, adv)
         elif v_req > 0 and adv < 0.25 * v_req * cfg.dt:
@@ -796,8 +830,8 @@ def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "a
             stuck = 0.0
         log["speed"].append(adv / cfg.dt)
         log["goal"].append(goal.copy())
-        q = plant.apply(q_new, cfg.dt)
-        Xn, Rn = stage.backbone_world(q, 1, frames=True)
+        q = plant.apply(q_new)
+        Xn, Rn = stage.backbone_world(q, 1, frames=True) if plant.is_model else plant.body_world(stage, q, pps_c, True)
         tip_rec = Xn[-1]
         if mode == "assisted" and cfg.trail_centring > 0:  # the shaft's path keeps some room
             tip_rec = tip_rec + _centring(wall, tip_rec, body_r, cfg.trail_centring)
@@ -845,6 +879,106 @@ class MovingWall(_SDFObstacle):
         else:
             w = self.P[0] + p.reshape(-1, 3) @ self.R[0].T
         return np.asarray(self.fn(w)).reshape(p.shape[:-1])
+
+
+class AirwayPlant:
+    """The robot's body in the airway as the plant makes it: the truth that the metrics, the
+    camera, the wall and the shape sensing see (the controller's model may differ from it).
+
+    spec : RobotSpec; kind : "nominal" (the kinematic model) or "cosserat"
+    (:class:`cwbc.plant.CosseratPlant`: material, tendon coupling and loads from ``spec.plant``);
+    gravity : (3,) m/s^2 in the phantom's frame, turned into the base frame at every call (the
+    base turns as it moves along the trail; the Cosserat plant only).
+
+    The actuation follows the command exactly (:meth:`apply`).  :meth:`backbone` is the static
+    equilibrium in the base frame, :meth:`body_world` the same in the phantom's frame with the
+    frames: the Cosserat solver gives points only, so the tip frame is the model's turned
+    (minimal rotation) onto the plant's tip tangent, taken from the last three points by a
+    second-order one-sided difference (error ~ (kappa ds)^2 / 3, 3 mRad at 20 1/m and 5 mm).
+    """
+
+    def __init__(self, spec: RobotSpec, kind: str = "nominal", gravity: Any = (0.0, -9.81, 0.0)) -> None:
+        if kind not in PLANTS:
+            raise ValueError(f"plant must be one of {', '.join(PLANTS)}, got {kind!r}")
+        self.spec = spec
+        self.kind = kind
+        self.gravity = np.asarray(gravity, dtype=float)
+        if self.gravity.shape != (3,) or not np.all(np.isfinite(self.gravity)):
+            raise ValueError(f"gravity must be 3 finite numbers (m/s^2), got {gravity!r}")
+        if kind == "cosserat":
+            from ..plant import CosseratPlant
+
+            self._rod: Any = CosseratPlant(spec)
+        else:
+            self._rod = None
+        self._memo: dict[Any, np.ndarray] = {}
+
+    @property
+    def is_model(self) -> bool:
+        """True when the plant is the controller's own kinematic model."""
+        return self._rod is None
+
+    def apply(self, q_cmd: Any) -> np.ndarray:
+        """The actuation the robot takes for the command (exactly the command)."""
+        return self.spec.check(q_cmd, "q_cmd").astype(float).copy()
+
+    def backbone(self, q: Any, pps: int, R_base: np.ndarray) -> np.ndarray:
+        """Backbone points ``(m, 3)`` in the base frame for one actuation ``q (nq,)``, with the base
+        turned by ``R_base`` (world_from_base) against gravity."""
+        q = np.asarray(q, dtype=float)
+        if self._rod is None:
+            return model_backbone(self.spec, q, pps)
+        key = (q.tobytes(), np.asarray(R_base, dtype=float).tobytes(), int(pps))
+        x = self._memo.get(key)
+        if x is None:
+            self._rod.set_load(gravity=np.asarray(R_base).T @ self.gravity)
+            x = self._rod.equilibrium(q, pps)
+            if len(self._memo) > 64:
+                self._memo.clear()
+            self._memo[key] = x
+        return x.copy()
+
+    def body_world(self, stage: InsertionStage, q: Any, pps: int, frames: bool = False):
+        """The body at ``q`` with the stage's base pose, in the phantom's frame ``(m, 3)`` (and
+        rotations ``(m, 3, 3)``, world_from_point, when ``frames``)."""
+        if self._rod is None:
+            return stage.backbone_world(q, pps, frames=frames)
+        x = self.backbone(q, pps, stage.R)
+        if not frames:
+            return stage.to_world(x)
+        from .insertion import transport_frame
+
+        _, Rm = model_backbone(self.spec, q, pps, frames=True)
+        t = 3.0 * x[-1] - 4.0 * x[-2] + x[-3]
+        Rm = Rm.copy()
+        Rm[-1] = transport_frame(Rm[-1], t / np.linalg.norm(t))
+        return stage.to_world(x), np.einsum("ij,mjk->mik", stage.R, Rm)
+
+
+class ShapeCorrectedModel:
+    """The kinematic model plus the offset of the measured backbone from it: offset-free MPC's
+    constant-disturbance estimate, with the body's shape measured (shape sensing).
+
+    :meth:`measure` stores ``x_measured - model(q)`` per sampling; :meth:`backbone` adds it to the
+    model at any actuation (the Jacobian is the model's).  A drop-in ``model`` for
+    :class:`cwbc.control.MPPI` and the body model of the safety filter."""
+
+    def __init__(self, spec: RobotSpec) -> None:
+        self.spec = spec
+        self.offset: dict[int, np.ndarray] = {}
+
+    def measure(self, q: Any, x_measured: Any, pps: int) -> None:
+        x = np.asarray(x_measured, dtype=float)
+        m = self.spec.n_segments * int(pps)
+        if x.shape != (m, 3) or not np.all(np.isfinite(x)):
+            raise ValueError(f"measured backbone must be ({m}, 3) finite points for {pps} points per segment, "
+                             f"got shape {x.shape}")
+        self.offset[int(pps)] = x - model_backbone(self.spec, np.asarray(q, dtype=float), int(pps))
+
+    def backbone(self, q: Any, points_per_segment: int) -> np.ndarray:
+        x = model_backbone(self.spec, q, points_per_segment)
+        d = self.offset.get(int(points_per_segment))
+        return x if d is None else x + d
 
 
 def _min_lead(spec: RobotSpec, cfg: NavigationConfig) -> float:
@@ -902,12 +1036,14 @@ def with_extension_limit(spec: RobotSpec, limit: float | None) -> RobotSpec:
 
 
 def _shield(stage: InsertionStage, wall: Any, spec: RobotSpec, q: np.ndarray, q_cmd: np.ndarray, v: float,
-            dt: float, body_r: float, margin: float, pps: int, repair: float | None = None) -> tuple[np.ndarray, float]:
+            dt: float, body_r: float, margin: float, pps: int, repair: float | None = None,
+            body: Any = None) -> tuple[np.ndarray, float]:
     """The assisted mode's safety filter on the MPPI's output: the step with the most progress
     -- of the commanded actuation change scaled by 1, 1/2, 1/4, 0 and the insertion by 1, 1/2,
     0 -- that keeps the body ``margin`` from the roadmap's wall, or at least does not bring it
     closer than it is now.  Uses only what the controller knows (the roadmap's wall ``wall``,
-    the kinematic model), like the MPPI itself; returns (actuation, insertion speed).
+    the kinematic model, or ``body``: a model with ``backbone(Q, pps)`` such as
+    :class:`ShapeCorrectedModel`), like the MPPI itself; returns (actuation, insertion speed).
 
     repair : when only standing still passes (every fraction of the command brings a body that
     is already within ``margin`` closer), step the actuation up the gradient of the body's
@@ -920,16 +1056,16 @@ def _shield(stage: InsertionStage, wall: Any, spec: RobotSpec, q: np.ndarray, q_
     A, V = np.meshgrid(fa, fv)  # rows: insertion fraction; within a row, the actuation fraction
     A, V = A.ravel(), V.ravel()
     Q = q + A[:, None] * (q_cmd - q)[None]
-    c = _roadmap_clearances(stage, wall, spec, Q, V * v * dt, body_r, pps).min(axis=1)
+    c = _roadmap_clearances(stage, wall, spec, Q, V * v * dt, body_r, pps, body).min(axis=1)
     c_now = c[-1]  # nothing changed (actuation 0, insertion 0)
     ok = c >= min(margin, c_now)
     i = int(np.argmax(ok))  # the first: most insertion, then most actuation change
     if repair is not None and i == len(ok) - 1 and c_now < margin:
-        g = _clearance_gradient(stage, wall, spec, q, body_r, pps)
+        g = _clearance_gradient(stage, wall, spec, q, body_r, pps, body=body)
         gmax = float(np.abs(g).max())
         if gmax > 0:
             Qr = spec.clip(q + np.array([1.0, 0.5, 0.25])[:, None] * (repair / gmax) * g[None])
-            cr = _roadmap_clearances(stage, wall, spec, Qr, np.zeros(3), body_r, pps).min(axis=1)
+            cr = _roadmap_clearances(stage, wall, spec, Qr, np.zeros(3), body_r, pps, body).min(axis=1)
             better = cr > c_now
             if better.any():
                 return Qr[int(np.argmax(better))], 0.0
@@ -937,16 +1073,18 @@ def _shield(stage: InsertionStage, wall: Any, spec: RobotSpec, q: np.ndarray, q_
 
 
 def _roadmap_clearances(stage: InsertionStage, wall: Any, spec: RobotSpec, Q: np.ndarray, advances: np.ndarray,
-                        body_r: float, pps: int) -> np.ndarray:
+                        body_r: float, pps: int, body: Any = None) -> np.ndarray:
     """Clearance (m) of the body surface from the roadmap's wall at each backbone point, for
-    actuations ``Q (n, nq)`` with the base advanced by ``advances (n,)`` m: ``(n, m)``."""
+    actuations ``Q (n, nq)`` with the base advanced by ``advances (n,)`` m: ``(n, m)``.  The body
+    is the kinematic model's, or ``body.backbone(Q, pps)``."""
     P, R = stage.predict(advances)
-    X = P[:, None, :] + np.einsum("nmj,nij->nmi", model_backbone(spec, Q, pps), R)
+    x = model_backbone(spec, Q, pps) if body is None else body.backbone(Q, pps)
+    X = P[:, None, :] + np.einsum("nmj,nij->nmi", x, R)
     return np.asarray(wall(X.reshape(-1, 3))).reshape(X.shape[:2]) - body_r
 
 
 def _clearance_gradient(stage: InsertionStage, wall: Any, spec: RobotSpec, q: np.ndarray, body_r: float, pps: int,
-                        h: float = 1e-4, tau: float = 3e-4) -> np.ndarray:
+                        h: float = 1e-4, tau: float = 3e-4, body: Any = None) -> np.ndarray:
     """Gradient over the actuation (central differences, step ``h`` m) of the body's soft
     smallest clearance from the roadmap's wall, ``-tau log sum exp(-c_j / tau)`` over the
     backbone points (tau 0.3 mm: the points within about a millimetre of the closest count)."""
@@ -954,22 +1092,25 @@ def _clearance_gradient(stage: InsertionStage, wall: Any, spec: RobotSpec, q: np
     E = h * np.eye(nq)
     Q = spec.clip(np.concatenate([q + E, q - E]))
     step = (Q[:nq] - Q[nq:]).diagonal()
-    c = _roadmap_clearances(stage, wall, spec, Q, np.zeros(2 * nq), body_r, pps)
+    c = _roadmap_clearances(stage, wall, spec, Q, np.zeros(2 * nq), body_r, pps, body)
     lo = c.min(axis=1, keepdims=True)
     soft = lo[:, 0] - tau * np.log(np.exp(-(c - lo) / tau).sum(axis=1))
     return np.where(step > 0, (soft[:nq] - soft[nq:]) / np.where(step > 0, step, 1.0), 0.0)
 
 
 def _wall_blocks(stage: InsertionStage, monitor: ContactMonitor, spec: RobotSpec, q: np.ndarray, q_cmd: np.ndarray,
-                 advance: float, c_now: float, max_penetration: float, pps: int) -> tuple[np.ndarray, float]:
+                 advance: float, c_now: float, max_penetration: float, pps: int,
+                 plant: AirwayPlant | None = None) -> tuple[np.ndarray, float]:
     """The wall stops the robot: a step (actuation change and insertion) that would push the body
-    more than ``max_penetration`` into the wall, and deeper than it is now, is not taken; the
-    insertion alone, then the actuation change alone, are tried instead.  Advances the stage by
-    what is taken; returns (actuation, insertion distance)."""
+    (the plant's, :class:`AirwayPlant`; default the kinematic model) more than ``max_penetration``
+    into the wall, and deeper than it is now, is not taken; the insertion alone, then the
+    actuation change alone, are tried instead.  Advances the stage by what is taken; returns
+    (actuation, insertion distance)."""
     floor = min(-max_penetration, c_now)
 
     def ok(qq: np.ndarray) -> bool:
-        return float(monitor.clearance(stage.backbone_world(qq, pps)).min()) >= floor
+        X = stage.backbone_world(qq, pps) if plant is None else plant.body_world(stage, qq, pps)
+        return float(monitor.clearance(X).min()) >= floor
 
     saved = (stage.s_base, stage.p.copy(), stage.R.copy(), stage.inserted)
     moved = stage.advance(advance)
