@@ -27,6 +27,7 @@ from cwbc.broncho.navigation import (
     _clearance_gradient,
     _heading_reference,
     _min_lead,
+    _setup,
     _shield,
     _tangent_jacobian,
     paired,
@@ -591,6 +592,13 @@ def test_summary_and_table():
             {"label": "assisted-balanced", "mode": "assisted", "task": "balanced", "totals": t}]
     table = study_table(rows)
     assert "| joystick | 2.0 +- 1.4 | 1/2 |" in table and "7.4 +- 2.0" in table
+    # a run off the default set-up says so after its label
+    assert _setup("assisted", NavigationConfig().to_dict()) == "" and _setup("joystick", None) == ""
+    off = NavigationConfig(plant="cosserat", shape_feedback=False, shield_margin=None).to_dict()
+    assert _setup("assisted", off) == "cosserat plant, no shape feedback, no safety filter"
+    assert _setup("joystick", off) == "cosserat plant"
+    rows[1]["setup"] = _setup("assisted", NavigationConfig(plant="cosserat").to_dict())
+    assert "| assisted-balanced (cosserat plant) | 2.0 +- 1.4 |" in study_table(rows)
 
 
 def test_paired_comparison_uses_only_targets_both_modes_reached():

@@ -1301,8 +1301,23 @@ def paired(a: Sequence[Mapping[str, Any]], b: Sequence[Mapping[str, Any]]) -> di
                                      float(np.mean([rb[n]["min_clearance_m"] for n in common])) if common else None)}
 
 
+def _setup(mode: str, cfg: Mapping[str, Any] | None) -> str:
+    """How a run departs from the default set-up ("" when it does not): the plant, and for the
+    assisted mode the shape feedback and the safety filter."""
+    cfg = cfg or {}
+    plant = cfg.get("plant", "nominal")
+    parts = [] if plant == "nominal" else [f"{plant} plant"]
+    if mode == "assisted":
+        if plant != "nominal" and not cfg.get("shape_feedback", True):
+            parts.append("no shape feedback")
+        if "shield_margin" in cfg and cfg["shield_margin"] is None:
+            parts.append("no safety filter")
+    return ", ".join(parts)
+
+
 def study_table(rows: Sequence[Mapping[str, Any]]) -> str:
-    """A markdown table of the study (ours beside the paper's)."""
+    """A markdown table of the study (ours beside the paper's); a run that departs from the
+    default set-up (plant, shape feedback, safety filter) says so after its label."""
     lines = ["| mode | wall contacts / trial | reached | time to target (s) | min clearance (mm) | paper contacts | paper reached | paper time (s) |",
              "|---|---|---|---|---|---|---|---|"]
     for r in rows:
@@ -1311,7 +1326,8 @@ def study_table(rows: Sequence[Mapping[str, Any]]) -> str:
         pc = _fmt(*p["contacts"]) if p else "-"
         pr = f"{p['reached']}/18" if p else "-"
         pt = _fmt(*p["time_s"], digits=0) if p else "-"
-        lines.append(f"| {r['label']} | {_fmt(t['wall_contacts_mean'], t['wall_contacts_std'])} | {t['reached']}/{t['n_targets']} | "
+        label = r["label"] + (f" ({r['setup']})" if r.get("setup") else "")
+        lines.append(f"| {label} | {_fmt(t['wall_contacts_mean'], t['wall_contacts_std'])} | {t['reached']}/{t['n_targets']} | "
                      f"{_fmt(t['time_s_mean_reached'], t['time_s_std_reached'])} | {t['min_clearance_m'] * 1e3:.1f} | {pc} | {pr} | {pt} |")
     by = {(r["mode"], r["task"]): r["totals"] for r in rows}
     bal = by.get(("assisted", "balanced"))
@@ -1358,7 +1374,8 @@ def study_from_dirs(out_dir: str | os.PathLike[str], runs: Sequence[tuple[str, s
         if s.get("format") != "cwbc-navigation" or s.get("mode") != mode or (mode == "assisted" and s.get("task") != task):
             raise ValueError(f"{f}: expected a cwbc-navigation summary of {mode}{'/' + task if mode == 'assisted' else ''}")
         rows.append({"label": label, "mode": mode, "task": task if mode == "assisted" else None, "totals": s["totals"],
-                     "seed": s.get("seed"), "phantom": s.get("phantom"), "targets": _brief(s["targets"])})
+                     "seed": s.get("seed"), "phantom": s.get("phantom"), "targets": _brief(s["targets"]),
+                     "setup": _setup(mode, s.get("config"))})
     if not rows:
         raise ValueError(f"no run summaries under {out} (expected {', '.join(m if m == 'joystick' else 'assisted-' + t for m, t in runs)})")
     return _write_study(out, rows)
@@ -1392,5 +1409,5 @@ def run_study(airway: Airway, spec: RobotSpec, out_dir: str | os.PathLike[str], 
         s = run_navigation(airway, spec, out / label, mode=mode, task=task, targets=targets, seed=seed, config=config,
                            jobs=jobs, progress=progress, phantom_info=phantom_info)
         rows.append({"label": label, "mode": mode, "task": task if mode == "assisted" else None, "totals": s["totals"],
-                     "targets": _brief(s["targets"])})
+                     "targets": _brief(s["targets"]), "setup": _setup(mode, s.get("config"))})
     return _write_study(out, rows, seed=int(seed), phantom_info=phantom_info)
