@@ -69,6 +69,9 @@ def _nav_options(f):
                           "(material, tendon coupling and gravity of the robot description; the patient supine).")(f)
     f = click.option("--no-shape-feedback", is_flag=True,
                      help="Assisted mode: do not correct the model with the measured shape (matters with --plant cosserat).")(f)
+    f = click.option("--model", "model_path", type=click.Path(exists=True, file_okay=False), default=None,
+                     help="Assisted mode: a trained residual model folder (cwbc train-residual --out DIR) the controller "
+                          "plans with instead of the kinematic model.")(f)
     f = click.option("--no-safety-filter", is_flag=True,
                      help="Assisted mode: send the MPPI's command without the safety filter (an ablation).")(f)
     return f
@@ -114,7 +117,7 @@ def _detector(kind: str, model: str | None):
 @_nav_options
 @robot_option
 def navigate_cmd(mode, task, detector_kind, detector_model, no_gif, targets, seed, phantom_seed, phantom_path, jobs,
-                 time_limit, samples, out_dir, plant, no_shape_feedback, no_safety_filter, robot_path):
+                 time_limit, samples, out_dir, plant, no_shape_feedback, no_safety_filter, model_path, robot_path):
     """Navigate the robot to the phantom's segmental targets and write DIR/summary.json (one record
     per target: reached, wall_contacts, time_s, path_length_m, min_clearance_m), DIR/phantom.json,
     DIR/<target>.npz (t, q, base, backbone, body_radius, ...), DIR/paths.png, DIR/camera_frames.png
@@ -137,7 +140,7 @@ def navigate_cmd(mode, task, detector_kind, detector_model, no_gif, targets, see
     det = _detector(detector_kind, detector_model)
     try:
         s = run_navigation(airway, spec, out_dir, mode=mode, task=task, targets=targets, seed=seed, config=cfg,
-                           jobs=jobs, gif=not no_gif, detector=det, phantom_info=info)
+                           jobs=jobs, gif=not no_gif, detector=det, phantom_info=info, model=model_path)
     except ValueError as exc:
         raise click.ClickException(str(exc)) from None
     t = s["totals"]
@@ -151,7 +154,7 @@ def navigate_cmd(mode, task, detector_kind, detector_model, no_gif, targets, see
 @_nav_options
 @robot_option
 def study_cmd(targets, seed, phantom_seed, phantom_path, jobs, time_limit, samples, out_dir, plant, no_shape_feedback,
-              no_safety_filter, robot_path):
+              no_safety_filter, model_path, robot_path):
     """The paper's bronchoscopy table: joystick, assisted (balanced), assisted with the clearance
     task and with the advance task, on the same targets; writes DIR/<run>/ for each, DIR/study.md
     (our numbers beside the paper's), DIR/study.json and DIR/modes.png.
@@ -167,7 +170,8 @@ def study_cmd(targets, seed, phantom_seed, phantom_path, jobs, time_limit, sampl
     airway, info = _phantom(phantom_path, phantom_seed)
     cfg = _config(time_limit, samples, plant, no_shape_feedback, no_safety_filter)
     try:
-        study = run_study(airway, spec, out_dir, targets=targets, seed=seed, config=cfg, jobs=jobs, phantom_info=info)
+        study = run_study(airway, spec, out_dir, targets=targets, seed=seed, config=cfg, jobs=jobs, phantom_info=info,
+                          model=model_path)
     except ValueError as exc:
         raise click.ClickException(str(exc)) from None
     click.echo(study["table"])

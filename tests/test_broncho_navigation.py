@@ -44,7 +44,7 @@ from cwbc.control import ModeSettings
 from cwbc.model import backbone
 from cwbc.robot import RobotSpec
 
-from .conftest import random_q
+from .conftest import make_spec, random_q
 
 #: A cheap trial: few samples, small images, a few simulated seconds.
 FAST = dict(samples=64, image_size=48, time_limit=1.5, contact_points_per_segment=8)
@@ -494,6 +494,36 @@ def test_shape_corrected_model_matches_the_measured_body_and_keeps_the_model_jac
         model.measure(q, bad, 10)
 
 
+def test_shape_corrected_model_wraps_a_learned_model_of_the_same_robot(rng):
+    spec = with_extension_limit(RobotSpec.default(), 0.01)
+
+    class Scaled:  # a stand-in "learned" model: the kinematic model bent 10 % less
+        def __init__(self, spec):
+            self.spec = spec
+
+        def backbone(self, q, pps):
+            q = np.array(q, dtype=float)
+            q[..., 1::3] *= 0.9
+            q[..., 2::3] *= 0.9
+            return backbone(self.spec, q, pps)
+
+    base = Scaled(RobotSpec.default())  # other limits, same geometry: accepted
+    m = ShapeCorrectedModel(spec, base)
+    q = random_q(spec, rng) * 0.5
+    np.testing.assert_array_equal(m.backbone(q, 10), base.backbone(q, 10))
+    meas = backbone(spec, q, 10)
+    m.measure(q, meas, 10)
+    np.testing.assert_allclose(m.backbone(q, 10), meas, atol=1e-15)
+    q2 = q + 1e-4
+    np.testing.assert_allclose(m.backbone(q2, 10) - m.backbone(q, 10), base.backbone(q2, 10) - base.backbone(q, 10),
+                               atol=1e-15)
+    other = Scaled(make_spec([0.04, 0.05, 0.06]))
+    with pytest.raises(ValueError, match="another robot"):
+        ShapeCorrectedModel(spec, other)
+    with pytest.raises(ValueError, match="backbone"):
+        ShapeCorrectedModel(spec, object())
+
+
 def test_shield_judges_the_step_with_the_body_model_it_is_given(airway):
     """The filter checks steps with the controller's body model: a body that the corrected model
     puts inside the margin is held back where the plain model would let it go."""
@@ -651,6 +681,26 @@ def test_cli_navigate_passes_the_plant_and_the_ablations_to_the_trial(tmp_path):
     assert cfg["gravity"] == [0.0, -9.81, 0.0]
     res = CliRunner().invoke(cli, ["broncho", "navigate", "--plant", "rigid", "--out", str(tmp_path / "x")])
     assert res.exit_code != 0 and "nominal" in res.output and "cosserat" in res.output
+
+
+def test_cli_navigate_plans_with_a_learned_model_and_says_so(tmp_path):
+    """An untrained hybrid model (zero residual: the kinematic ODE in torch) drives a short trial;
+    the summary names it; a model of another robot is refused with the geometry named."""
+    from cwbc.learn import HybridModel
+    from cwbc_cli.main import cli
+
+    HybridModel(RobotSpec.default()).save(tmp_path / "m" / "model.pt")
+    out = tmp_path / "run"
+    args = ["broncho", "navigate", "--targets", "RB1", "--time-limit", "0.3", "--samples", "8", "--no-gif"]
+    res = CliRunner().invoke(cli, args + ["--model", str(tmp_path / "m"), "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    s = json.loads((out / "summary.json").read_text())
+    assert s["controller_model"] == f"learned: {tmp_path / 'm'}"
+    assert _setup("assisted", s["config"], s["controller_model"]) == "learned model"
+    HybridModel(make_spec([0.04, 0.05, 0.06])).save(tmp_path / "other" / "model.pt")
+    res = CliRunner().invoke(cli, args + ["--model", str(tmp_path / "other"), "--out", str(tmp_path / "x")])
+    assert res.exit_code != 0 and "another robot" in res.output
+    assert not (tmp_path / "x" / "summary.json").exists()
 
 
 @pytest.mark.slow

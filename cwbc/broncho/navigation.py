@@ -641,11 +641,15 @@ def _arc_lengths(x: np.ndarray) -> np.ndarray:
 
 def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "assisted", task: str = "balanced",
                     config: NavigationConfig | None = None, seed: int = 0, detector: Any = None,
-                    keep_frames: bool = False) -> TargetResult:
+                    keep_frames: bool = False, model: Any = None) -> TargetResult:
     """Drive the robot from the trachea entrance to ``target``; see the module docstring.
 
     detector : a :class:`~cwbc.broncho.lumen.LumenDetector` (default the classical one).
     keep_frames : keep up to ``config.log_frames`` camera frames (for figures).
+    model : the assisted controller's model of the robot (MPPI and safety filter): None, the
+        kinematic model; or a learned model such as :class:`cwbc.learn.HybridModel` (trained on
+        the plant, e.g. ``cwbc train-residual``) or a path to its folder.  With
+        ``shape_feedback`` it is corrected by the measured shape's offset like the kinematic model.
     """
     from ..control import CostWeights, JacobianPD, MPPI, MPPIConfig, ModeSettings, ManagedController, PDConfig, TaskManager
     from .camera import MonocularDepth, PinholeCamera
@@ -671,8 +675,13 @@ def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "a
     stage = InsertionStage(spec, min_lead=_min_lead(spec, cfg))
     plant = AirwayPlant(spec, cfg.plant, cfg.gravity)  # the truth; the controller has the kinematic model
     q = spec.zero()
+    if isinstance(model, (str, os.PathLike)):
+        from ..sim.runner import _load_model
+
+        model = _load_model(str(model))
     # shape sensing: the measured body's offset from the model corrects the controller's model
-    corrected = ShapeCorrectedModel(spec) if cfg.shape_feedback and not plant.is_model else None
+    feedback = cfg.shape_feedback and not (plant.is_model and model is None)
+    corrected = ShapeCorrectedModel(spec, model) if (feedback or model is not None) else None
     monitor = ContactMonitor(airway, body_r, release=cfg.release)
     camera = PinholeCamera(width=cfg.image_size, height=cfg.image_size, fov_deg=cfg.camera_fov_deg)
     mono = MonocularDepth(**dict(cfg.monocular or {}))
@@ -768,7 +777,7 @@ def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "a
 
         if mode == "assisted":
             x_b = plant.backbone(q, mppi.pps, stage.R)  # the body's shape (measured)
-            if corrected is not None:
+            if feedback:
                 corrected.measure(q, x_b, mppi.pps)
             tip_t = tip_R[:, 2]
             v = policy.speed(float(wall(X).min()) - body_r, float(tip_t @ goal))
@@ -956,16 +965,35 @@ class AirwayPlant:
 
 
 class ShapeCorrectedModel:
-    """The kinematic model plus the offset of the measured backbone from it: offset-free MPC's
+    """A backbone model plus the offset of the measured backbone from it: offset-free MPC's
     constant-disturbance estimate, with the body's shape measured (shape sensing).
 
-    :meth:`measure` stores ``x_measured - model(q)`` per sampling; :meth:`backbone` adds it to the
-    model at any actuation (the Jacobian is the model's).  A drop-in ``model`` for
+    spec : the robot (its limits are the ones MPPI checks); base : the model corrected, an object
+    with ``backbone(q (..., nq), points_per_segment)`` of the same geometry (segment lengths and
+    tendon distances), e.g. a learned :class:`cwbc.learn.HybridModel` [None: the kinematic model].
+    :meth:`measure` stores ``x_measured - base(q)`` per sampling; :meth:`backbone` adds it to the
+    base model at any actuation (the Jacobian is the base model's).  A drop-in ``model`` for
     :class:`cwbc.control.MPPI` and the body model of the safety filter."""
 
-    def __init__(self, spec: RobotSpec) -> None:
+    def __init__(self, spec: RobotSpec, base: Any = None) -> None:
         self.spec = spec
+        if base is not None:
+            if not callable(getattr(base, "backbone", None)):
+                raise ValueError("base model must have a backbone(q, points_per_segment) method (e.g. cwbc.learn.HybridModel)")
+            bspec = getattr(base, "spec", None)
+            if bspec is not None:
+                got = [(g.l0, g.d) for g in bspec.segments]
+                want = [(g.l0, g.d) for g in spec.segments]
+                if got != want:
+                    raise ValueError(f"the learned model describes another robot: segments (l0, d) {got}, "
+                                     f"the navigated robot has {want}")
+        self.base = base
         self.offset: dict[int, np.ndarray] = {}
+
+    def _base(self, q: Any, pps: int) -> np.ndarray:
+        if self.base is None:
+            return model_backbone(self.spec, q, pps)
+        return np.asarray(self.base.backbone(np.asarray(q, dtype=float), pps), dtype=float)
 
     def measure(self, q: Any, x_measured: Any, pps: int) -> None:
         x = np.asarray(x_measured, dtype=float)
@@ -973,10 +1001,10 @@ class ShapeCorrectedModel:
         if x.shape != (m, 3) or not np.all(np.isfinite(x)):
             raise ValueError(f"measured backbone must be ({m}, 3) finite points for {pps} points per segment, "
                              f"got shape {x.shape}")
-        self.offset[int(pps)] = x - model_backbone(self.spec, np.asarray(q, dtype=float), int(pps))
+        self.offset[int(pps)] = x - self._base(q, int(pps))
 
     def backbone(self, q: Any, points_per_segment: int) -> np.ndarray:
-        x = model_backbone(self.spec, q, points_per_segment)
+        x = self._base(q, points_per_segment)
         d = self.offset.get(int(points_per_segment))
         return x if d is None else x + d
 
@@ -1139,8 +1167,13 @@ TARGET_INDEX = {n: i for i, n in enumerate(TARGET_NAMES)}
 
 # ------------------------------------------------------------------------------ many trials
 def _one(airway: Airway, spec: RobotSpec, target: str, mode: str, task: str, config: NavigationConfig,
-         seed: int, keep_frames: bool, detector: Any) -> TargetResult:
-    return navigate_target(airway, spec, target, mode, task, config, seed, detector=detector, keep_frames=keep_frames)
+         seed: int, keep_frames: bool, detector: Any, model: Any = None) -> TargetResult:
+    if model is not None and mode == "assisted":
+        import torch
+
+        torch.set_num_threads(1)  # one trial per core
+    return navigate_target(airway, spec, target, mode, task, config, seed, detector=detector, keep_frames=keep_frames,
+                           model=model)
 
 
 def _mean_std(values: Sequence[float]) -> tuple[float | None, float | None]:
@@ -1191,10 +1224,12 @@ def run_navigation(airway: Airway, spec: RobotSpec, out_dir: str | os.PathLike[s
                    task: str = "balanced", targets: str | Sequence[str] = "all", seed: int = 0,
                    config: NavigationConfig | None = None, jobs: int = 1, progress: bool = True,
                    figures: bool = True, gif: bool = True, detector: Any = None,
-                   phantom_info: Mapping[str, Any] | None = None) -> dict[str, Any]:
+                   phantom_info: Mapping[str, Any] | None = None, model: str | os.PathLike[str] | None = None) -> dict[str, Any]:
     """Run one trial per target (in parallel with joblib when ``jobs`` > 1) and write
     ``DIR/summary.json``, ``DIR/phantom.json``, ``DIR/<name>.npz`` and the figures.  Returns the
-    summary.  Results do not depend on ``jobs``.  ``out_dir=None`` writes nothing."""
+    summary.  Results do not depend on ``jobs``.  ``out_dir=None`` writes nothing.  model : a
+    trained residual model folder for the assisted controller (see :func:`navigate_target`;
+    loaded once per worker)."""
     cfg = NavigationConfig() if config is None else config
     if mode not in MODES:
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
@@ -1205,8 +1240,13 @@ def run_navigation(airway: Airway, spec: RobotSpec, out_dir: str | os.PathLike[s
     if isinstance(jobs, bool) or not isinstance(jobs, (int, np.integer)) or jobs == 0 or jobs < -1:
         raise ValueError(f"jobs must be a positive integer or -1 (all cores), got {jobs!r}")
     names = resolve_targets(airway, targets)
+    if model is not None:
+        from ..sim.runner import _load_model
+
+        model = str(model)
+        ShapeCorrectedModel(with_extension_limit(spec, cfg.extension_limit), _load_model(model))  # fail early
     keep = [i == 0 and figures for i in range(len(names))]
-    tasks = [(airway, spec, n, mode, task, cfg, int(seed), keep[i], detector) for i, n in enumerate(names)]
+    tasks = [(airway, spec, n, mode, task, cfg, int(seed), keep[i], detector, model) for i, n in enumerate(names)]
     if jobs == 1:
         gen = (_one(*a) for a in tasks)
     else:
@@ -1241,6 +1281,7 @@ def run_navigation(airway: Airway, spec: RobotSpec, out_dir: str | os.PathLike[s
         "robot": spec.name,
         "body_radius_m": float(spec.plant.rod_radius),
         "config": cfg.to_dict(),
+        "controller_model": "kinematic" if model is None or mode != "assisted" else f"learned: {model}",
         "targets": records,
         "totals": summarize(records),
     }
@@ -1301,13 +1342,15 @@ def paired(a: Sequence[Mapping[str, Any]], b: Sequence[Mapping[str, Any]]) -> di
                                      float(np.mean([rb[n]["min_clearance_m"] for n in common])) if common else None)}
 
 
-def _setup(mode: str, cfg: Mapping[str, Any] | None) -> str:
+def _setup(mode: str, cfg: Mapping[str, Any] | None, controller_model: str | None = None) -> str:
     """How a run departs from the default set-up ("" when it does not): the plant, and for the
-    assisted mode the shape feedback and the safety filter."""
+    assisted mode the learned model, the shape feedback and the safety filter."""
     cfg = cfg or {}
     plant = cfg.get("plant", "nominal")
     parts = [] if plant == "nominal" else [f"{plant} plant"]
     if mode == "assisted":
+        if controller_model and controller_model != "kinematic":
+            parts.append("learned model")
         if plant != "nominal" and not cfg.get("shape_feedback", True):
             parts.append("no shape feedback")
         if "shield_margin" in cfg and cfg["shield_margin"] is None:
@@ -1375,7 +1418,7 @@ def study_from_dirs(out_dir: str | os.PathLike[str], runs: Sequence[tuple[str, s
             raise ValueError(f"{f}: expected a cwbc-navigation summary of {mode}{'/' + task if mode == 'assisted' else ''}")
         rows.append({"label": label, "mode": mode, "task": task if mode == "assisted" else None, "totals": s["totals"],
                      "seed": s.get("seed"), "phantom": s.get("phantom"), "targets": _brief(s["targets"]),
-                     "setup": _setup(mode, s.get("config"))})
+                     "setup": _setup(mode, s.get("config"), s.get("controller_model"))})
     if not rows:
         raise ValueError(f"no run summaries under {out} (expected {', '.join(m if m == 'joystick' else 'assisted-' + t for m, t in runs)})")
     return _write_study(out, rows)
@@ -1398,16 +1441,18 @@ def _write_study(out: Path, rows: list[dict[str, Any]], seed: int | None = None,
 
 def run_study(airway: Airway, spec: RobotSpec, out_dir: str | os.PathLike[str], targets: str | Sequence[str] = "all",
               seed: int = 0, config: NavigationConfig | None = None, jobs: int = 1, progress: bool = True,
-              runs: Sequence[tuple[str, str]] = STUDY_RUNS, phantom_info: Mapping[str, Any] | None = None) -> dict[str, Any]:
+              runs: Sequence[tuple[str, str]] = STUDY_RUNS, phantom_info: Mapping[str, Any] | None = None,
+              model: str | os.PathLike[str] | None = None) -> dict[str, Any]:
     """The paper's bronchoscopy table: every (mode, task) of ``runs`` on the same targets and seed,
     each into ``DIR/<mode>[-<task>]/`` (see :func:`run_navigation`), plus ``DIR/study.json``,
-    ``DIR/study.md`` (the table beside the paper's) and ``DIR/modes.png``."""
+    ``DIR/study.md`` (the table beside the paper's) and ``DIR/modes.png``.  model : the assisted
+    controller's learned model (folder), see :func:`run_navigation`."""
     out = Path(out_dir)
     rows = []
     for mode, task in runs:
         label = mode if mode == "joystick" else f"assisted-{task}"
         s = run_navigation(airway, spec, out / label, mode=mode, task=task, targets=targets, seed=seed, config=config,
-                           jobs=jobs, progress=progress, phantom_info=phantom_info)
+                           jobs=jobs, progress=progress, phantom_info=phantom_info, model=model)
         rows.append({"label": label, "mode": mode, "task": task if mode == "assisted" else None, "totals": s["totals"],
-                     "targets": _brief(s["targets"]), "setup": _setup(mode, s.get("config"))})
+                     "targets": _brief(s["targets"]), "setup": _setup(mode, s.get("config"), s.get("controller_model"))})
     return _write_study(out, rows, seed=int(seed), phantom_info=phantom_info)
