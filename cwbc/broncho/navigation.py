@@ -82,7 +82,9 @@ description's material and tendon coupling, under gravity with the patient supin
 4-7 mm from the model's.  The metrics, the camera, the trail and the wall see the plant's body.
 The assisted mode measures the body's shape (shape sensing, e.g. a fibre-Bragg or EM-tracked
 bronchoscope) and corrects its model by the measured offset (:class:`ShapeCorrectedModel`,
-``shape_feedback``); the joystick operator sees only the camera.  The wall is rigid to first
+``shape_feedback``); the model can be a learned one (``navigate_target(model=...)``, ``cwbc
+broncho navigate --model DIR``: the paper's residual, trained on the plant with
+``robots/broncho-supine.toml``).  The joystick operator sees only the camera.  The wall is rigid to first
 order: a step that would push the body more than ``max_penetration`` (1 mm, the give of the
 mucosa) into the wall, and deeper than it already is, is not taken (:func:`_wall_blocks`);
 contacts are counted, not simulated as forces.
