@@ -139,7 +139,7 @@ def write_run_gif(airway: Airway, result: Any, path: str | os.PathLike[str], n_f
 def plot_mode_table(rows: Sequence[dict[str, Any]], path: str | os.PathLike[str], dpi: int = 110) -> Path:
     """Bar charts of contacts per trial, targets reached, time and the smallest body-to-wall
     clearance per mode (``rows``: one dict per mode with ``label`` and the ``totals`` of its
-    summary)."""
+    summary, and optionally ``setup``: how the run departs from the default, shown as the title)."""
     fig = _figure((15, 4))
     axes = fig.subplots(1, 4)
     labels = [r["label"] for r in rows]
@@ -161,5 +161,8 @@ def plot_mode_table(rows: Sequence[dict[str, Any]], path: str | os.PathLike[str]
         ax.set_xticks(x)
         ax.set_xticklabels(labels, rotation=20, fontsize=8)
         ax.grid(alpha=0.3, axis="y")
+    setups = sorted({r["setup"] for r in rows if r.get("setup")})
+    if setups:  # a run off the default set-up (plant, learned model, ablations) says so
+        fig.suptitle("; ".join(setups), fontsize=10)
     fig.tight_layout()
     return save_figure(fig, path, dpi)
