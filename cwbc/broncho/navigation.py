@@ -84,10 +84,10 @@ The assisted mode measures the body's shape (shape sensing, e.g. a fibre-Bragg o
 bronchoscope) and corrects its model by the measured offset (:class:`ShapeCorrectedModel`,
 ``shape_feedback``); the model can be a learned one (``navigate_target(model=...)``, ``cwbc
 broncho navigate --model DIR``: the paper's residual, trained on the plant with
-``robots/broncho-supine.toml``).  The joystick operator sees only the camera.  The wall is rigid to first
-order: a step that would push the body more than ``max_penetration`` (1 mm, the give of the
-mucosa) into the wall, and deeper than it already is, is not taken (:func:`_wall_blocks`);
-contacts are counted, not simulated as forces.
+``robots/broncho-supine.toml``).  The joystick operator sees only the camera.  The wall is
+rigid to first order: a step that would push the body more than ``max_penetration`` (1 mm, the
+give of the mucosa) into the wall, and deeper than it already is, is not taken
+(:func:`_wall_blocks`); contacts are counted, not simulated as forces.
 """
 
 from __future__ import annotations
@@ -675,7 +675,7 @@ def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "a
     reach_r = cfg.reach_fraction * end_r
 
     stage = InsertionStage(spec, min_lead=_min_lead(spec, cfg))
-    plant = AirwayPlant(spec, cfg.plant, cfg.gravity)  # the truth; the controller has the kinematic model
+    plant = AirwayPlant(spec, cfg.plant, cfg.gravity)  # the truth; the controller has its own model
     q = spec.zero()
     if isinstance(model, (str, os.PathLike)):
         from ..sim.runner import _load_model
