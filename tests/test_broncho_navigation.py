@@ -747,3 +747,23 @@ def test_route_fit_example_runs_and_reports_the_lingula_as_marginal():
     # every fitted body along the way was reported, tip positions increasing
     tips = [float(ln.split("tip at")[1].split("mm")[0]) for ln in out.splitlines() if ln.startswith("  tip at")]
     assert len(tips) > 40 and tips == sorted(tips)
+
+
+def test_mismatch_example_predicts_a_logged_cosserat_trials_steps(airway, tmp_path):
+    """examples/broncho_mismatch.py backs a README claim (one step of the rod's tip motion is
+    predicted well by the model's Jacobian); its ``predict`` part on a short logged trial."""
+    import pathlib
+    import subprocess
+    import sys
+
+    r = navigate_target(airway, RobotSpec.default(), "RB1", "assisted", config=NavigationConfig(**FAST, plant="cosserat"),
+                        seed=0)
+    np.savez(tmp_path / "RB1.npz", **r.log)
+    root = pathlib.Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, str(root / "examples" / "broncho_mismatch.py"), "predict",
+                          str(tmp_path / "RB1.npz")], capture_output=True, text=True, check=True, timeout=300).stdout
+    line = [ln for ln in out.splitlines() if "kinematic Jacobian" in ln]
+    assert len(line) == 1 and "learned" not in out
+    moved = float(out.split("tip moved ")[1].split(" mm")[0])
+    err = float(line[0].split("error ")[1].split(" mm")[0])
+    assert moved > 0 and 0 <= err < 0.5 * moved
