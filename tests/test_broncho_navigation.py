@@ -767,3 +767,34 @@ def test_mismatch_example_predicts_a_logged_cosserat_trials_steps(airway, tmp_pa
     moved = float(out.split("tip moved ")[1].split(" mm")[0])
     err = float(line[0].split("error ")[1].split(" mm")[0])
     assert moved > 0 and 0 <= err < 0.5 * moved
+
+
+def test_contacts_example_names_the_body_part_and_branch_of_each_contact(airway, tmp_path):
+    """examples/broncho_contacts.py backs the README's reading of the joystick baseline: a made-up
+    log on the trachea's axis with the tip pushed into the wall at one step and a distal-segment
+    point at another is counted as one tip and one segment-3 contact, both in the trachea."""
+    import pathlib
+    import subprocess
+    import sys
+
+    from cwbc.broncho.airway import save_phantom
+
+    save_phantom(airway, tmp_path / "phantom.json")
+    tr = airway.branch("trachea")
+    a, d = tr.points[0], tr.direction
+    side = np.cross(d, [1.0, 0.0, 0.0] if abs(d[0]) < 0.9 else [0.0, 1.0, 0.0])
+    side /= np.linalg.norm(side)
+    n, m = 12, 30
+    X = np.repeat((a + np.outer(np.linspace(0.01, 0.1, m), d))[None], n, axis=0)
+    out = 2.0 * float(tr.radius.max())
+    X[3:5, -1] += out * side  # the tip in the wall at steps 3-4
+    X[8, 25] += out * side  # a distal-segment point (segment 3 of 3) at step 8
+    on = np.zeros(n, bool)
+    on[[3, 4, 8]] = True
+    np.savez(tmp_path / "RB1.npz", backbone=X, in_contact=on, body_radius=np.asarray(0.002), t=np.arange(n) * 0.1)
+    root = pathlib.Path(__file__).resolve().parents[1]
+    res = subprocess.run([sys.executable, str(root / "examples" / "broncho_contacts.py"), str(tmp_path)],
+                         capture_output=True, text=True, check=True, timeout=120).stdout
+    assert "2 contacts in 1 trials" in res
+    assert "segment 3 1 (50 %)" in res and "tip 1 (50 %)" in res
+    assert "tip in: trachea 2" in res and "RB1 trachea 0.3 s" in res

@@ -200,9 +200,10 @@ class JoystickParams:
         crossover model's effective delay; simple visual reaction times are 0.2-0.25 s).
     bandwidth_hz : 1.0 Hz -- first-order low-pass on the joystick deflection: humans track with a
         crossover frequency of about 0.5-1.5 Hz (McRuer & Jex 1967).
-    steer_gain : 1.5 1/s -- bending rate of the tip (rad/s of its tangent) per radian of the
-        lumen's offset from the image centre: a lumen 30 degrees off is turned toward at 45 deg/s,
-        i.e. centred in about 0.7 s, the time scale of the 1 Hz bandwidth (our choice).
+    steer_gain : 0.8 1/s -- bending rate of the tip (rad/s of its tangent) per radian of the
+        lumen's offset from the image centre: a lumen 30 degrees off is turned toward at 24 deg/s,
+        i.e. centred with a time constant of about 1.25 s (our choice; 2.0 1/s, or a camera frame
+        every 0.1 s instead of 0.4 s, did not reach more targets: 0 of 4 tried, as with 0.8).
     damping / max_step : the joystick's bending command is resolved over the segments by damped
         least squares on the tip-tangent Jacobian (damping 0.05 rad, at most 1 mm per actuation
         entry and step), weighted toward the distal segment like a bronchoscope's bending
@@ -217,8 +218,8 @@ class JoystickParams:
         centre, ``slow_fraction`` (0.3) of it beyond 35 degrees (linear in between).
     near_wall_ratio / wall_gain : when the nearest tenth of the image is closer than 0.5 x the
         frame's median depth (a wall close on one side; a scale-free test), the aim moves away from
-        that region's direction by ``wall_gain`` (1.0) x its angular offset: lumen centring.
-    retract_speed / retract_time : the operator pulls back at 5 mm/s for 1.0 s when no opening
+        that region's direction by ``wall_gain`` (0.5) x its angular offset: lumen centring.
+    retract_speed / retract_time : the operator pulls back at 5 mm/s for 2.0 s when no opening
         is in view ("red-out": the wall fills the image; the usual reaction) or the lens touches
         the wall, or after pushing ``stuck_time`` (1.0 s) without the insertion moving; every
         further attempt that sticks (without 2 cm of progress in between) pulls back one

@@ -1,0 +1,72 @@
+"""Where the wall contacts of a navigation run happen: which part of the body, and in which branch.
+
+Backs the README's reading of the joystick baseline ("its first contact is at the carina or in a
+main bronchus ... 57 % at the tip"): for every contact (a rising edge of ``in_contact`` in a
+logged trial ``DIR/<target>.npz`` of ``cwbc broncho navigate``) it finds the backbone point
+nearest the wall (the wall is the phantom's, ``DIR/phantom.json``) and the branch of the route
+the tip is in, and prints the counts and each trial's first contact.
+
+    .venv/bin/python examples/broncho_contacts.py results/broncho-study6/joystick
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+from pathlib import Path
+
+import numpy as np
+
+from cwbc.broncho.airway import load_phantom
+from cwbc.broncho.navigation import TARGET_NAMES, _branch_at
+
+
+def contacts(run: Path, n_segments: int = 3) -> dict:
+    """Counts over the logged trials in ``run``: ``part`` (tip or segment of the nearest point),
+    ``branch`` (where the tip is), ``first`` [(target, branch, t)] and ``trials`` read."""
+    airway = load_phantom(run / "phantom.json")
+    part: collections.Counter = collections.Counter()
+    branch: collections.Counter = collections.Counter()
+    first, trials = [], 0
+    for name in TARGET_NAMES:
+        f = run / f"{name}.npz"
+        if not f.exists():
+            continue
+        trials += 1
+        d = np.load(f)
+        route = airway.path_to(airway.target(name).branch)
+        X, on, r = d["backbone"], d["in_contact"].astype(bool), float(d["body_radius"])
+        m = X.shape[1]
+        edges = np.nonzero(on & ~np.concatenate([[False], on[:-1]]))[0]
+        for k in edges:
+            j = int(np.argmin(airway.signed_distance(X[k]) - r))
+            part["tip" if j == m - 1 else f"segment {min(j * n_segments // m, n_segments - 1) + 1}"] += 1
+            branch[_branch_at(airway, X[k, -1], route)] += 1
+        if len(edges):
+            k = int(edges[0])
+            first.append((name, _branch_at(airway, X[k, -1], route), float(d["t"][k])))
+    if not trials:
+        raise SystemExit(f"no trial logs (<target>.npz) under {run}")
+    return {"part": part, "branch": branch, "first": first, "trials": trials}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("runs", nargs="+", type=Path, help="run folders (summary.json, phantom.json, <target>.npz)")
+    a = ap.parse_args()
+    total: collections.Counter = collections.Counter()
+    for run in a.runs:
+        c = contacts(run)
+        n = sum(c["part"].values())
+        total.update(c["part"])
+        print(f"{run}: {n} contacts in {c['trials']} trials")
+        print("  nearest point: " + ", ".join(f"{k} {v} ({100 * v / max(n, 1):.0f} %)" for k, v in sorted(c["part"].items())))
+        print("  tip in: " + ", ".join(f"{k} {v}" for k, v in c["branch"].most_common()))
+        print("  first contact: " + ", ".join(f"{t} {b} {s:.1f} s" for t, b, s in c["first"]))
+    if len(a.runs) > 1:
+        n = sum(total.values())
+        print("all: " + ", ".join(f"{k} {v} ({100 * v / max(n, 1):.0f} %)" for k, v in sorted(total.items())))
+
+
+if __name__ == "__main__":
+    main()
