@@ -627,6 +627,9 @@ def test_summary_and_table():
     off = NavigationConfig(plant="cosserat", shape_feedback=False, shield_margin=None).to_dict()
     assert _setup("assisted", off) == "cosserat plant, no shape feedback, no safety filter"
     assert _setup("joystick", off) == "cosserat plant"
+    assert _setup("assisted", None, None, {"seed": None, "nominal": True}) == ""  # the nominal tree
+    assert _setup("joystick", off, None, {"seed": 3, "nominal": False}) == "phantom seed 3, cosserat plant"
+    assert _setup("assisted", None, None, {"file": "/data/patient7/phantom.json"}) == "phantom from phantom.json"
     rows[1]["setup"] = _setup("assisted", NavigationConfig(plant="cosserat").to_dict())
     assert "| assisted-balanced (cosserat plant) | 2.0 +- 1.4 |" in study_table(rows)
 

@@ -1345,12 +1345,21 @@ def paired(a: Sequence[Mapping[str, Any]], b: Sequence[Mapping[str, Any]]) -> di
                                      float(np.mean([rb[n]["min_clearance_m"] for n in common])) if common else None)}
 
 
-def _setup(mode: str, cfg: Mapping[str, Any] | None, controller_model: str | None = None) -> str:
-    """How a run departs from the default set-up ("" when it does not): the plant, and for the
-    assisted mode the learned model, the shape feedback and the safety filter."""
+def _setup(mode: str, cfg: Mapping[str, Any] | None, controller_model: str | None = None,
+           phantom: Mapping[str, Any] | None = None) -> str:
+    """How a run departs from the default set-up ("" when it does not): a randomized or loaded
+    phantom (``phantom``: the summary's record of it), the plant, and for the assisted mode the
+    learned model, the shape feedback and the safety filter."""
     cfg = cfg or {}
+    phantom = phantom or {}
     plant = cfg.get("plant", "nominal")
-    parts = [] if plant == "nominal" else [f"{plant} plant"]
+    parts = []
+    if phantom.get("seed") is not None:
+        parts.append(f"phantom seed {phantom['seed']}")
+    elif phantom.get("file"):
+        parts.append(f"phantom from {Path(str(phantom['file'])).name}")
+    if plant != "nominal":
+        parts.append(f"{plant} plant")
     if mode == "assisted":
         if controller_model and controller_model != "kinematic":
             parts.append("learned model")
@@ -1421,7 +1430,7 @@ def study_from_dirs(out_dir: str | os.PathLike[str], runs: Sequence[tuple[str, s
             raise ValueError(f"{f}: expected a cwbc-navigation summary of {mode}{'/' + task if mode == 'assisted' else ''}")
         rows.append({"label": label, "mode": mode, "task": task if mode == "assisted" else None, "totals": s["totals"],
                      "seed": s.get("seed"), "phantom": s.get("phantom"), "targets": _brief(s["targets"]),
-                     "setup": _setup(mode, s.get("config"), s.get("controller_model"))})
+                     "setup": _setup(mode, s.get("config"), s.get("controller_model"), s.get("phantom"))})
     if not rows:
         raise ValueError(f"no run summaries under {out} (expected {', '.join(m if m == 'joystick' else 'assisted-' + t for m, t in runs)})")
     return _write_study(out, rows)
@@ -1457,5 +1466,5 @@ def run_study(airway: Airway, spec: RobotSpec, out_dir: str | os.PathLike[str], 
         s = run_navigation(airway, spec, out / label, mode=mode, task=task, targets=targets, seed=seed, config=config,
                            jobs=jobs, progress=progress, phantom_info=phantom_info, model=model)
         rows.append({"label": label, "mode": mode, "task": task if mode == "assisted" else None, "totals": s["totals"],
-                     "targets": _brief(s["targets"]), "setup": _setup(mode, s.get("config"), s.get("controller_model"))})
+                     "targets": _brief(s["targets"]), "setup": _setup(mode, s.get("config"), s.get("controller_model"), s.get("phantom"))})
     return _write_study(out, rows, seed=int(seed), phantom_info=phantom_info)
