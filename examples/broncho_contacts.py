@@ -6,13 +6,19 @@ logged trial ``DIR/<target>.npz`` of ``cwbc broncho navigate``) it finds the bac
 nearest the wall (the wall is the phantom's, ``DIR/phantom.json``) and the branch of the route
 the tip is in, and prints the counts and each trial's first contact.
 
+With ``--near MM,...`` it also prints, for each run, the share of the time the body is within
+each distance of the wall, over the targets that every run given reached (the README's check of
+what the clearance task keeps beyond its safety filter's margin).
+
     .venv/bin/python examples/broncho_contacts.py results/broncho-study6/joystick
+    .venv/bin/python examples/broncho_contacts.py results/broncho-study6/assisted-{balanced,clearance,advance} --near 1,1.5,2,3
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
+import json
 from pathlib import Path
 
 import numpy as np
@@ -50,9 +56,25 @@ def contacts(run: Path, n_segments: int = 3) -> dict:
     return {"part": part, "branch": branch, "first": first, "trials": trials}
 
 
+def near_wall(runs: list[Path], distances_mm: list[float]) -> tuple[list[str], dict]:
+    """The targets every run reached, and per run the share of their logged steps with the body
+    closer to the wall than each distance (``clearance`` of the logs)."""
+    reached = []
+    for run in runs:
+        summary = json.loads((run / "summary.json").read_text())
+        reached.append({t["name"] for t in summary["targets"] if t["reached"]})
+    common = [n for n in TARGET_NAMES if all(n in r for r in reached)]
+    share = {}
+    for run in runs:
+        c = np.concatenate([np.load(run / f"{n}.npz")["clearance"] for n in common]) if common else np.zeros(0)
+        share[run] = [float(np.mean(c < d * 1e-3)) if c.size else float("nan") for d in distances_mm]
+    return common, share
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("runs", nargs="+", type=Path, help="run folders (summary.json, phantom.json, <target>.npz)")
+    ap.add_argument("--near", default=None, help="distances in mm, e.g. 1,1.5,2,3: time within them of the wall")
     a = ap.parse_args()
     total: collections.Counter = collections.Counter()
     for run in a.runs:
@@ -66,6 +88,12 @@ def main() -> None:
     if len(a.runs) > 1:
         n = sum(total.values())
         print("all: " + ", ".join(f"{k} {v} ({100 * v / max(n, 1):.0f} %)" for k, v in sorted(total.items())))
+    if a.near:
+        dist = [float(x) for x in a.near.split(",")]
+        common, share = near_wall(a.runs, dist)
+        print(f"time within a distance of the wall, over the {len(common)} targets every run reached:")
+        for run, v in share.items():
+            print(f"  {run}: " + ", ".join(f"{d:g} mm {100 * x:.1f} %" for d, x in zip(dist, v)))
 
 
 if __name__ == "__main__":

@@ -794,10 +794,14 @@ def test_contacts_example_names_the_body_part_and_branch_of_each_contact(airway,
     X[8, 25] += out * side  # a distal-segment point (segment 3 of 3) at step 8
     on = np.zeros(n, bool)
     on[[3, 4, 8]] = True
-    np.savez(tmp_path / "RB1.npz", backbone=X, in_contact=on, body_radius=np.asarray(0.002), t=np.arange(n) * 0.1)
+    clearance = np.where(np.arange(n) < 3, 5e-4, 2.5e-3)  # 3 of 12 steps within 1 mm, all within 3 mm
+    np.savez(tmp_path / "RB1.npz", backbone=X, in_contact=on, body_radius=np.asarray(0.002), t=np.arange(n) * 0.1,
+             clearance=clearance)
+    (tmp_path / "summary.json").write_text(json.dumps({"targets": [{"name": "RB1", "reached": True}]}))
     root = pathlib.Path(__file__).resolve().parents[1]
-    res = subprocess.run([sys.executable, str(root / "examples" / "broncho_contacts.py"), str(tmp_path)],
+    res = subprocess.run([sys.executable, str(root / "examples" / "broncho_contacts.py"), str(tmp_path), "--near", "1,3"],
                          capture_output=True, text=True, check=True, timeout=120).stdout
+    assert "over the 1 targets every run reached" in res and "1 mm 25.0 %, 3 mm 100.0 %" in res
     assert "2 contacts in 1 trials" in res
     assert "segment 3 1 (50 %)" in res and "tip 1 (50 %)" in res
     assert "tip in: trachea 2" in res and "RB1 trachea 0.3 s" in res
