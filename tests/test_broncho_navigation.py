@@ -805,3 +805,18 @@ def test_contacts_example_names_the_body_part_and_branch_of_each_contact(airway,
     assert "2 contacts in 1 trials" in res
     assert "segment 3 1 (50 %)" in res and "tip 1 (50 %)" in res
     assert "tip in: trachea 2" in res and "RB1 trachea 0.3 s" in res
+
+
+def test_joystick_variants_example_reports_each_variant():
+    """examples/broncho_joystick_variants.py backs the README's line that a stronger or faster
+    joystick operator does not reach more targets; a 2 s run prints one line per variant."""
+    import pathlib
+    import subprocess
+    import sys
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, str(root / "examples" / "broncho_joystick_variants.py"), "--targets", "RB1",
+                          "--time-limit", "2", "--jobs", "1"], capture_output=True, text=True, check=True, timeout=300).stdout
+    lines = [ln for ln in out.splitlines() if ": reached " in ln]
+    assert [ln.split(":")[0] for ln in lines] == ["default", "steer gain 2.0", "camera 0.1 s", "both", "insertion 8 mm/s"]
+    assert all("reached 0/1 (none)" in ln for ln in lines)  # 2 s: still in the trachea
