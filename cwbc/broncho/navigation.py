@@ -203,7 +203,8 @@ class JoystickParams:
     steer_gain : 0.8 1/s -- bending rate of the tip (rad/s of its tangent) per radian of the
         lumen's offset from the image centre: a lumen 30 degrees off is turned toward at 24 deg/s,
         i.e. centred with a time constant of about 1.25 s (our choice; 2.0 1/s, or a camera frame
-        every 0.1 s instead of 0.4 s, did not reach more targets: 0 of 4 tried, as with 0.8).
+        every 0.1 s instead of 0.4 s, did not reach more targets: 0 of 4 tried, as with 0.8;
+        ``examples/broncho_joystick_variants.py``).
     damping / max_step : the joystick's bending command is resolved over the segments by damped
         least squares on the tip-tangent Jacobian (damping 0.05 rad, at most 1 mm per actuation
         entry and step), weighted toward the distal segment like a bronchoscope's bending
