@@ -76,8 +76,21 @@ def main() -> None:
     ap.add_argument("runs", nargs="+", type=Path, help="run folders (summary.json, phantom.json, <target>.npz)")
     ap.add_argument("--near", default=None, help="distances in mm, e.g. 1,1.5,2,3: time within them of the wall")
     a = ap.parse_args()
+    try:
+        dist = [float(x) for x in a.near.split(",")] if a.near else []
+    except ValueError:
+        ap.error(f"--near must be comma-separated distances in mm, e.g. 1,1.5,2, got {a.near!r}")
+    if any(not d > 0 for d in dist):
+        ap.error(f"--near distances must be > 0 mm, got {a.near!r}")
+    try:
+        _report(a.runs, dist)
+    except (ValueError, OSError, KeyError) as exc:
+        ap.error(str(exc))
+
+
+def _report(runs: list[Path], dist: list[float]) -> None:
     total: collections.Counter = collections.Counter()
-    for run in a.runs:
+    for run in runs:
         c = contacts(run)
         n = sum(c["part"].values())
         total.update(c["part"])
@@ -85,12 +98,11 @@ def main() -> None:
         print("  nearest point: " + ", ".join(f"{k} {v} ({100 * v / max(n, 1):.0f} %)" for k, v in sorted(c["part"].items())))
         print("  tip in: " + ", ".join(f"{k} {v}" for k, v in c["branch"].most_common()))
         print("  first contact: " + ", ".join(f"{t} {b} {s:.1f} s" for t, b, s in c["first"]))
-    if len(a.runs) > 1:
+    if len(runs) > 1:
         n = sum(total.values())
         print("all: " + ", ".join(f"{k} {v} ({100 * v / max(n, 1):.0f} %)" for k, v in sorted(total.items())))
-    if a.near:
-        dist = [float(x) for x in a.near.split(",")]
-        common, share = near_wall(a.runs, dist)
+    if dist:
+        common, share = near_wall(runs, dist)
         print(f"time within a distance of the wall, over the {len(common)} targets every run reached:")
         for run, v in share.items():
             print(f"  {run}: " + ", ".join(f"{d:g} mm {100 * x:.1f} %" for d, x in zip(dist, v)))

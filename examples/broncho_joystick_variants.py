@@ -43,6 +43,12 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=2)
     a = ap.parse_args()
     targets = [t for t in a.targets.split(",") if t]
+    names = {t.name for t in make_airway(None).targets}
+    bad = [t for t in targets if t not in names]
+    if bad or not targets:
+        ap.error(f"--targets: unknown {', '.join(bad) or '(none given)'}; targets: {', '.join(sorted(names))}")
+    if not a.time_limit > 0:
+        ap.error(f"--time-limit must be > 0 s, got {a.time_limit}")
     runs = Parallel(n_jobs=a.jobs, batch_size=1)(delayed(_trial)(v, t, a.time_limit) for v in VARIANTS for t in targets)
     for v in VARIANTS:
         rows = [r for r in runs if r[0] == v]

@@ -820,3 +820,19 @@ def test_joystick_variants_example_reports_each_variant():
     lines = [ln for ln in out.splitlines() if ": reached " in ln]
     assert [ln.split(":")[0] for ln in lines] == ["default", "steer gain 2.0", "camera 0.1 s", "both", "insertion 8 mm/s"]
     assert all("reached 0/1 (none)" in ln for ln in lines)  # 2 s: still in the trachea
+
+
+def test_broncho_examples_refuse_bad_arguments_with_a_message(tmp_path):
+    """The two examples name the bad argument instead of a traceback."""
+    import pathlib
+    import subprocess
+    import sys
+
+    ex = pathlib.Path(__file__).resolve().parents[1] / "examples"
+    cases = [(["broncho_contacts.py", str(tmp_path), "--near", "1,x"], "--near must be comma-separated"),
+             (["broncho_contacts.py", str(tmp_path), "--near", "0"], "--near distances must be > 0"),
+             (["broncho_contacts.py", str(tmp_path / "none")], "phantom.json"),
+             (["broncho_joystick_variants.py", "--targets", "RB99"], "--targets: unknown RB99")]
+    for args, msg in cases:
+        r = subprocess.run([sys.executable, str(ex / args[0]), *args[1:]], capture_output=True, text=True, timeout=120)
+        assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
