@@ -154,3 +154,26 @@ def test_contact_monitor_counts_rising_edges_with_hysteresis():
     assert mon.contacts == 0 and mon.min_clearance == math.inf
     with pytest.raises(ValueError, match="body_radius"):
         ContactMonitor(air, 0.0)
+
+
+def test_trail_behind_the_base_lies_on_the_trail(spec):
+    """The points behind the base are the trail's (on the arc it was drawn along), evenly spaced
+    up to the base, and there are none at the entrance."""
+    rho = 0.2
+    st = InsertionStage(spec, min_lead=0.0)
+    st.trail = Trail(_arc(rho, 1.0))
+    assert st.trail_behind(0.01).shape == (0, 3)  # base at the entrance: nothing behind it
+    st.advance(0.05)
+    P = st.trail_behind(0.012, spacing=0.002)
+    assert P.shape == (6, 3)
+    th = np.linspace(0.05 - 0.012, 0.05, 7)[:-1] / rho
+    want = np.stack([rho * (1 - np.cos(th)), np.zeros_like(th), rho * np.sin(th)], axis=1)
+    np.testing.assert_allclose(P, want, atol=2e-7)  # the trail is a polyline of 1 mm chords
+    # never farther back than the entrance
+    P = st.trail_behind(1.0, spacing=0.01)
+    np.testing.assert_allclose(P[0], [0.0, 0.0, 0.0], atol=1e-15)
+    assert len(P) == 5
+    with pytest.raises(ValueError, match="spacing"):
+        st.trail_behind(0.01, spacing=0.0)
+    with pytest.raises(ValueError, match="length"):
+        st.trail_behind(float("nan"))

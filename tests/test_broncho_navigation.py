@@ -12,7 +12,7 @@ import pytest
 from click.testing import CliRunner
 
 from cwbc.broncho import make_airway
-from cwbc.broncho.insertion import ContactMonitor, InsertionStage
+from cwbc.broncho.insertion import ContactMonitor, InsertionStage, Trail
 from cwbc.broncho.navigation import (
     AirwayPlant,
     InsertionPolicy,
@@ -25,6 +25,8 @@ from cwbc.broncho.navigation import (
     ShapeCorrectedModel,
     _centring,
     _clearance_gradient,
+    _curve_at,
+    _follow_reference,
     _heading_reference,
     _min_lead,
     _setup,
@@ -302,6 +304,38 @@ def test_clearance_gradient_matches_the_change_of_the_smallest_clearance(airway,
     c0 = _roadmap_clearance(st, wall, spec, q, 0.0)
     assert down < c0 < up
     assert (up - down) / (2 * h) == pytest.approx(float(g @ g), rel=0.3)
+
+
+def test_follow_reference_slides_forward_into_the_path_and_back_onto_the_trail():
+    """A body lying on a circular arc its tip drew, the planned path continuing the arc: the
+    reference of a step that inserts by d is the body slid d along the arc, forward into the path
+    or, backing off, back onto the trail behind the base; forward it is the plain "base, body,
+    path" curve as before."""
+    spec = RobotSpec.default()
+    rho, s_base, L = 0.25, 0.1, 0.15
+    arc = lambda s: np.stack([rho * (1 - np.cos(s / rho)), np.zeros_like(s), rho * np.sin(s / rho)], axis=-1)
+    st = InsertionStage(spec, min_lead=0.0)
+    st.trail = Trail(arc(np.linspace(0.0, s_base + L, 5001)))
+    st.advance(s_base)
+    s_i = np.linspace(0.0, L, 301)[1:]  # the body's points' arc lengths from the base
+    x_b = st.to_base(arc(s_base + s_i))
+    path = arc(s_base + L + np.linspace(0.0, 0.04, 81))
+    s_ref = s_i * (L + 0.005) / L  # the reference asks for 5 mm more than the body has
+    for v in (0.012, -0.01):
+        steps = np.arange(1, 11) * 0.05 * v
+        ref = _follow_reference(st, x_b, path, s_ref, steps)
+        assert ref.shape == (10, len(s_i), 3)
+        want = arc(s_base + s_ref[None, :] + steps[:, None])
+        np.testing.assert_allclose(ref, want, atol=2e-6)  # polylines of 30-500 um chords
+        if v > 0:
+            plain = _curve_at(np.concatenate([st.p[None], st.to_world(x_b), path[1:]]), s_ref[None, :] + steps[:, None])
+            np.testing.assert_array_equal(ref, plain)
+    # backing off at the entrance there is no trail behind: the reference stays at the body
+    st0 = InsertionStage(spec, min_lead=0.0)
+    st0.trail = Trail(arc(np.linspace(0.0, L, 3001)))
+    x0 = st0.to_base(arc(s_i))
+    ref = _follow_reference(st0, x0, arc(L + np.linspace(0.0, 0.04, 81)), s_i, -0.005 * np.ones(3))
+    np.testing.assert_allclose(ref, np.broadcast_to(arc(s_i), ref.shape), atol=2e-6)
 
 
 def test_heading_reference_ends_at_the_tip_reference_pointing_along_the_goal():

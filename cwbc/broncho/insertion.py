@@ -247,6 +247,16 @@ class InsertionStage:
         R = np.stack([transport_frame(self.R, self.trail.tangent(float(si), self.tangent_window)) for si in s])
         return P, R
 
+    def trail_behind(self, length: float, spacing: float = 0.002) -> np.ndarray:
+        """The trail the base has come along: points from ``length`` m (at most ``s_base``)
+        behind the base up to, not including, the base, about ``spacing`` m apart, ``(n, 3)``
+        (n = 0 with the base at the entrance).  Backing off, the body slides back onto it."""
+        back = min(check_number(length, "length"), self.s_base)
+        if back < 1e-6:
+            return np.zeros((0, 3))
+        n = max(1, int(math.ceil(back / check_number(spacing, "spacing", strict=True))))
+        return self.trail.at(np.linspace(self.s_base - back, self.s_base, n + 1)[:-1])
+
     def to_world(self, x_base: np.ndarray) -> np.ndarray:
         """Points ``(..., 3)`` in the base frame -> world."""
         return self.p + np.asarray(x_base, dtype=float) @ self.R.T

@@ -26,7 +26,9 @@ perception -> planned path -> whole-body MPPI with the airway wall as obstacle -
 * follow the leader: the shape reference is "the current body, then the planned path", sampled
   at the backbone's arc lengths scaled to the rest length plus ``tip_lead``, slid forward by the
   insertion over the horizon; the tip reference is its last point, pulled up the roadmap's
-  wall-distance gradient when the tip has less than ``centre_clearance`` of room;
+  wall-distance gradient when the tip has less than ``centre_clearance`` of room; backing off,
+  the reference slides back along the body's own path onto the trail behind the base
+  (:func:`_follow_reference`), so a retreat asks for no new shape;
 * during a back-off (below) and for ``heading_hold`` (15 s) after it, the last ``heading_length``
   (30 mm) of the shape reference is turned onto the line through the tip reference along the
   goal direction: the retry asks the tip to point at the chosen lumen, which the plain
@@ -637,6 +639,23 @@ def _heading_reference(shape_w: np.ndarray, tip_w: np.ndarray, s_ref: np.ndarray
     return (1.0 - w) * shape_w + w * line
 
 
+def _follow_reference(stage: InsertionStage, x_b: np.ndarray, path: np.ndarray, s_ref: np.ndarray,
+                      steps: np.ndarray) -> np.ndarray:
+    """The follow-the-leader shape reference of each horizon step, world ``(T, m, 3)``.
+
+    The curve "trail behind the base, base, current body (``x_b (m, 3)``, base frame), planned
+    ``path (n, 3)`` from the tip" is sampled at the arc lengths ``s_ref (m,)`` (from the base)
+    slid by each step's insertion ``steps (T,)`` (m): forward, the body moves on into the path;
+    backing off (negative steps), it slides back along its own path onto the trail it came
+    along, so that a retreat asks for no new shape.  (Without the trail behind the base the
+    reference stayed where the body was while the base pulled back: every retreat the safety
+    filter checked pressed the body toward the wall it was stuck at, and it was refused.)"""
+    tail = stage.trail_behind(0.005 - float(steps.min())) if float(steps.min()) < 0 else np.zeros((0, 3))
+    curve = np.concatenate([tail, stage.p[None], stage.to_world(x_b), path[1:]])
+    behind = float(np.linalg.norm(np.diff(curve[:len(tail) + 1], axis=0), axis=1).sum())
+    return _curve_at(curve, behind + s_ref[None, :] + np.maximum(steps, -behind)[:, None])
+
+
 def _arc_lengths(x: np.ndarray) -> np.ndarray:
     """Arc length from the base (origin of the base frame) to each backbone point (m,)."""
     pts = np.concatenate([np.zeros((1, 3)), x])
@@ -799,9 +818,8 @@ def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "a
             L_ref = spec.rest_length + cfg.tip_lead
             reach = max(cfg.lookahead, L_ref + max(float(steps.max()), 0.0) - float(s_i[-1]) + 0.005)
             path = plan_path(tip, tip_t, goal, reach, n=max(20, int(math.ceil(20 * reach / cfg.lookahead))))
-            curve = np.concatenate([stage.p[None], stage.to_world(x_b), path[1:]])
             s_ref = s_i * (L_ref / s_i[-1])
-            shape_w = _curve_at(curve, s_ref[None, :] + np.maximum(steps, 0.0)[:, None])  # (T, m, 3)
+            shape_w = _follow_reference(stage, x_b, path, s_ref, steps)  # (T, m, 3)
             tip_w = shape_w[:, -1, :]
             # centring: a tip with less than ``centre_clearance`` of room is pulled up the wall
             # distance's gradient (the roadmap's), by the missing room
