@@ -643,6 +643,24 @@ def test_run_navigation_writes_the_result_files(airway, tmp_path):
         run_navigation(airway, spec, None, mode="joystick", task="clearance", targets="RB1", progress=False)
 
 
+def test_run_figures_name_the_set_up(airway, tmp_path, monkeypatch):
+    """paths.png and camera_frames.png of a run off the default set-up name it in their titles
+    (a randomized phantom's seed here), like study.md and modes.png."""
+    import cwbc.broncho.figures as figs
+
+    titles = {}
+    monkeypatch.setattr(figs, "plot_navigation_paths", lambda a, r, path, title="": titles.setdefault("paths", title))
+    monkeypatch.setattr(figs, "plot_camera_frames", lambda f, path, title="": titles.setdefault("frames", title))
+    cfg = NavigationConfig(**{**FAST, "time_limit": 0.2})
+    run_navigation(airway, RobotSpec.default(), tmp_path / "a", targets="RB1", config=cfg, progress=False, gif=False,
+                   phantom_info={"seed": 3, "scale": airway.scale})
+    assert titles["paths"] == "assisted/balanced (phantom seed 3): tip paths"
+    assert titles["frames"] == "assisted/balanced (phantom seed 3), RB1: camera frames"
+    titles.clear()
+    run_navigation(airway, RobotSpec.default(), tmp_path / "b", targets="RB1", config=cfg, progress=False, gif=False)
+    assert titles["paths"] == "assisted/balanced: tip paths"
+
+
 def test_summary_and_table():
     recs = [
         {"name": "a", "reached": True, "wall_contacts": 1, "time_s": 50.0, "path_length_m": 0.5, "min_clearance_m": -0.001},

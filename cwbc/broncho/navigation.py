@@ -1316,10 +1316,12 @@ def run_navigation(airway: Airway, spec: RobotSpec, out_dir: str | os.PathLike[s
         if figures:
             from .figures import plot_camera_frames, plot_navigation_paths, write_run_gif
 
-            plot_navigation_paths(airway, results, out / "paths.png", title=f"{label}: tip paths")
+            setup = _setup(mode, summary["config"], summary["controller_model"], summary["phantom"])
+            named = f"{label} ({setup})" if setup else label
+            plot_navigation_paths(airway, results, out / "paths.png", title=f"{named}: tip paths")
             if results and results[0].frames:
                 plot_camera_frames(results[0].frames, out / "camera_frames.png",
-                                   title=f"{label}, {results[0].record['name']}: camera frames")
+                                   title=f"{named}, {results[0].record['name']}: camera frames")
             if gif and results:
                 write_run_gif(airway, results[0], out / f"{results[0].record['name']}.gif")
         write_text_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
