@@ -146,8 +146,8 @@ class InsertionPolicy:
     the tip tangent and the goal direction): slow down near the wall and while the tip turns.
     When the insertion could not move for ``stuck_time`` (the wall blocks it, see
     :func:`_wall_blocks`, the safety filter holds it back, or the tip does not lead), the stage
-    backs off at ``back_off_speed`` for ``back_off_time`` and the controller tries again from
-    there.
+    backs off at ``back_off_speed`` for ``back_off_time`` (the shape reference sliding back along
+    the body's own path, :func:`_follow_reference`) and the controller tries again from there.
     """
 
     v_max: float = 0.015
