@@ -144,10 +144,11 @@ def navigate_cmd(mode, task, detector_kind, detector_model, no_gif, targets, see
     except ValueError as exc:
         raise click.ClickException(str(exc)) from None
     t = s["totals"]
+    tm = t["time_s_mean_reached"]
     click.echo(f"{mode}{'/' + task if mode == 'assisted' else ''}: reached {t['reached']}/{t['n_targets']}, "
                f"wall contacts {t['wall_contacts_mean']:.2f} +- {t['wall_contacts_std']:.2f} per trial, "
-               f"time {t['time_s_mean_reached'] or float('nan'):.1f} s (reached), "
-               f"min clearance {t['min_clearance_m'] * 1e3:.2f} mm; wrote {out_dir}/summary.json")
+               + (f"time {tm:.1f} s (reached), " if tm is not None else "time - (none reached), ")
+               + f"min clearance {t['min_clearance_m'] * 1e3:.2f} mm; wrote {out_dir}/summary.json")
 
 
 @broncho.command("study")

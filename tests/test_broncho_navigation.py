@@ -731,6 +731,7 @@ def test_cli_navigate_passes_the_plant_and_the_ablations_to_the_trial(tmp_path):
                                    "--plant", "cosserat", "--no-shape-feedback", "--no-safety-filter", "--no-gif",
                                    "--out", str(out)])
     assert res.exit_code == 0, res.output
+    assert "reached 0/1" in res.output and "time - (none reached)" in res.output and "nan" not in res.output
     cfg = json.loads((out / "summary.json").read_text())["config"]
     assert cfg["plant"] == "cosserat" and cfg["shape_feedback"] is False and cfg["shield_margin"] is None
     assert cfg["gravity"] == [0.0, -9.81, 0.0]
