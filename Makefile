@@ -6,6 +6,9 @@ PYTHON ?= python3
 VENV   ?= .venv
 TORCH_SPEC ?= torch==2.13.0
 L4CASADI_SPEC ?= l4casadi==2.0.0
+# l4casadi 2.0.0 builds with the classic scikit-build; 1.0.0 (released after 2026-11) fails
+# to find the library it has just built ("No such file or directory: 'l4casadi/libl4casadi.so'")
+SKBUILD_SPEC ?= scikit-build>=0.17,<1
 export CMAKE_POLICY_VERSION_MINIMUM = 3.5
 
 BIN   := $(VENV)/bin
@@ -20,7 +23,7 @@ $(STAMP): pyproject.toml Makefile
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --upgrade pip
 	$(BIN)/python -m pip install "$(TORCH_SPEC)"
-	$(BIN)/python -m pip install setuptools wheel scikit-build cmake ninja
+	$(BIN)/python -m pip install setuptools wheel "$(SKBUILD_SPEC)" cmake ninja
 	$(BIN)/python -m pip install -e ".[dev]"
 	$(BIN)/python -c "import l4casadi" 2>/dev/null || \
 		$(BIN)/python -m pip install --no-build-isolation "$(L4CASADI_SPEC)"
