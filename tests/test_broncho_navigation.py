@@ -235,14 +235,17 @@ def test_shield_never_brings_the_body_closer_to_the_roadmap_wall_than_allowed(ai
         assert c_new >= min(margin, c_now) - 1e-12
         # the step is a fraction of the command: the actuation on the segment q -> q_cmd, the
         # insertion v, v/2 or 0 -- or, with repair, a step of at most `repair` per entry that
-        # gives a body within the margin more room, without insertion
+        # gives a body within the margin more room, without insertion, or a full retreat
         a = np.linalg.lstsq((q_cmd - q)[:, None], q_s - q, rcond=None)[0][0] if np.any(q_cmd != q) else 0.0
         if np.allclose(q_s, q + a * (q_cmd - q), atol=1e-15) and 0.0 <= a <= 1.0 + 1e-12:
             assert any(abs(v_s - f * v) < 1e-15 for f in (1.0, 0.5, 0.0))
         else:
             assert repair is not None
-            assert v_s == 0.0 and c_now < margin and c_new > c_now
-            assert np.abs(q_s - q).max() <= repair + 1e-15
+            assert np.abs(q_s - q).max() <= max(repair, np.abs(q_cmd - q).max()) + 1e-15
+            if v_s == 0.0:
+                assert c_now < margin and c_new > c_now
+            else:
+                assert v < 0 and v_s == v  # a retreat reshaped to keep the margin
         scaled += not (np.array_equal(q_s, q_cmd) and v_s == v)
         q = q_s
         st.advance(v_s * dt)
@@ -287,6 +290,50 @@ def test_shield_repair_frees_a_body_the_filter_would_freeze(airway):
     small[1] -= 1e-4
     q_s, v_s = _shield(st, wall, spec, q_far, small, 0.01, 0.05, r, 5e-4, 10, repair=5e-4)
     np.testing.assert_array_equal(q_s, small)
+
+
+def test_shield_lets_a_wedged_body_back_off_by_reshaping_it(airway):
+    """A wall that closes in behind the body: every plain retreat comes closer, so without repair
+    the filter can only stand still; with repair it retreats at full speed, the actuation reshaped
+    (by at most the repair step) so that the body keeps the margin."""
+    spec = RobotSpec.default()
+    st = InsertionStage(spec)
+    for _ in range(40):  # 40 mm down a straight trail
+        st.advance(0.001)
+        st.record_tip(st.backbone_world(spec.zero(), 1)[-1] + 0.001 * st.direction)
+    assert st.s_base > 0.02
+    r, margin, dt, v, repair = spec.plant.rod_radius, 5e-4, 0.05, -0.01, 5e-4
+    q = spec.zero()
+    q[4], q[7] = 0.5 * spec.q_max[4], spec.q_max[7]  # the middle and distal segments bent
+    X = st.backbone_world(q, 10)
+    e = X[-1] - st.p
+    e -= (e @ st.direction) * st.direction
+    e /= np.linalg.norm(e)  # toward the bend
+    k = 0.1  # the wall's tilt: 0.1 mm closer per mm of retreat
+
+    def raw(P):
+        return -(np.asarray(P) - st.p) @ e + k * ((np.asarray(P) - st.p) @ st.direction)
+
+    a = r + margin - float(raw(X).min())
+
+    def wall(P):
+        return a + raw(P)
+
+    assert int(np.argmin(wall(X))) == len(X) - 1  # the tip is where the wall is closest
+    c_now = _roadmap_clearance(st, wall, spec, q, 0.0)
+    assert c_now == pytest.approx(margin, abs=1e-12)
+    assert _roadmap_clearance(st, wall, spec, q, v * dt) < margin - 4e-5  # a plain retreat: closer
+    q_s, v_s = _shield(st, wall, spec, q, q, v, dt, r, margin, 10)
+    np.testing.assert_array_equal(q_s, q)
+    assert v_s == 0.0
+    q_s, v_s = _shield(st, wall, spec, q, q, v, dt, r, margin, 10, repair=repair)
+    assert v_s == v
+    assert 0 < np.abs(q_s - q).max() <= repair + 1e-15
+    assert _roadmap_clearance(st, wall, spec, q_s, v * dt) >= margin - 1e-12
+    # forward the wall recedes: the command passes unchanged, repair or not
+    q_f, v_f = _shield(st, wall, spec, q, q, 0.01, dt, r, margin, 10, repair=repair)
+    np.testing.assert_array_equal(q_f, q)
+    assert v_f == 0.01
 
 
 def test_clearance_gradient_matches_the_change_of_the_smallest_clearance(airway, rng):

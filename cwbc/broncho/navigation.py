@@ -1100,7 +1100,14 @@ def _shield(stage: InsertionStage, wall: Any, spec: RobotSpec, q: np.ndarray, q_
     (soft) smallest clearance instead, by at most ``repair`` per entry (m), if that gives it more
     room (see :func:`_clearance_gradient`).  Without it the body freezes there: the MPPI keeps
     sampling commands toward the goal, each of which the filter holds back (measured: LB4, LB5,
-    LB6 stood still from 60-75 s until the time limit)."""
+    LB6 stood still from 60-75 s until the time limit).  Backing off (``v < 0``) with every
+    retreat coming closer, it first (before any step without insertion) tries the retreat with
+    the most clearance, its actuation moved by up to four Gauss-Newton steps on the clearance at
+    the retreated base pose (each entry at most ``repair`` from ``q``, or as far as the
+    command), and sends it if that keeps the body where a plain step must.  Constant-curvature
+    segments cannot slide exactly along their own curve, so a retreat of a body wedged at the
+    margin came out 0.2-0.4 mm closer, and every one was refused (LB4 of
+    randomized phantom 2: from 58 s to the time limit)."""
     fa = np.array([1.0, 0.5, 0.25, 0.0])
     fv = np.array([1.0, 0.5, 0.0]) if v > 0 else np.array([1.0, 0.0])
     A, V = np.meshgrid(fa, fv)  # rows: insertion fraction; within a row, the actuation fraction
@@ -1108,8 +1115,32 @@ def _shield(stage: InsertionStage, wall: Any, spec: RobotSpec, q: np.ndarray, q_
     Q = q + A[:, None] * (q_cmd - q)[None]
     c = _roadmap_clearances(stage, wall, spec, Q, V * v * dt, body_r, pps, body).min(axis=1)
     c_now = c[-1]  # nothing changed (actuation 0, insertion 0)
-    ok = c >= min(margin, c_now)
+    need = min(margin, c_now)
+    ok = c >= need
     i = int(np.argmax(ok))  # the first: most insertion, then most actuation change
+    if repair is not None and v < 0 and not ok[V > 0].any():
+        # backing off, and every retreat comes closer: the segments cannot slide exactly along
+        # their own curve.  Take the best retreat and move its actuation by Gauss-Newton steps
+        # on the clearance at the retreated base pose (with a halving line search), at most
+        # ``repair`` per entry from the current actuation (or as far as the command), until it
+        # keeps ``need``.
+        j = int(np.argmax(np.where(V > 0, c, -np.inf)))
+        qr, cr = Q[j], float(c[j])
+        lo, hi = np.minimum(q - repair, qr), np.maximum(q + repair, qr)
+        for _ in range(4):
+            g = _clearance_gradient(stage, wall, spec, qr, body_r, pps, body=body, advance=v * dt)
+            gg = float(g @ g)
+            if gg <= 0:
+                break
+            step = (need - cr + 1e-5) / gg * g
+            Qn = spec.clip(np.clip(qr + np.array([1.0, 0.5, 0.25])[:, None] * step[None], lo, hi))
+            cn = _roadmap_clearances(stage, wall, spec, Qn, np.full(3, v * dt), body_r, pps, body).min(axis=1)
+            b = int(np.argmax(cn))
+            if cn[b] <= cr:
+                break
+            qr, cr = Qn[b], float(cn[b])
+            if cr >= need:
+                return qr, float(v)
     if repair is not None and i == len(ok) - 1 and c_now < margin:
         g = _clearance_gradient(stage, wall, spec, q, body_r, pps, body=body)
         gmax = float(np.abs(g).max())
@@ -1134,15 +1165,16 @@ def _roadmap_clearances(stage: InsertionStage, wall: Any, spec: RobotSpec, Q: np
 
 
 def _clearance_gradient(stage: InsertionStage, wall: Any, spec: RobotSpec, q: np.ndarray, body_r: float, pps: int,
-                        h: float = 1e-4, tau: float = 3e-4, body: Any = None) -> np.ndarray:
+                        h: float = 1e-4, tau: float = 3e-4, body: Any = None, advance: float = 0.0) -> np.ndarray:
     """Gradient over the actuation (central differences, step ``h`` m) of the body's soft
     smallest clearance from the roadmap's wall, ``-tau log sum exp(-c_j / tau)`` over the
-    backbone points (tau 0.3 mm: the points within about a millimetre of the closest count)."""
+    backbone points (tau 0.3 mm: the points within about a millimetre of the closest count),
+    with the base advanced by ``advance`` m along the trail (negative: backed off)."""
     nq = spec.nq
     E = h * np.eye(nq)
     Q = spec.clip(np.concatenate([q + E, q - E]))
     step = (Q[:nq] - Q[nq:]).diagonal()
-    c = _roadmap_clearances(stage, wall, spec, Q, np.zeros(2 * nq), body_r, pps, body)
+    c = _roadmap_clearances(stage, wall, spec, Q, np.full(2 * nq, float(advance)), body_r, pps, body)
     lo = c.min(axis=1, keepdims=True)
     soft = lo[:, 0] - tau * np.log(np.exp(-(c - lo) / tau).sum(axis=1))
     return np.where(step > 0, (soft[:nq] - soft[nq:]) / np.where(step > 0, step, 1.0), 0.0)
