@@ -647,6 +647,11 @@ def test_short_trial_records_and_logs_are_consistent(airway, mode):
     assert log["q"].shape == (N, spec.nq) and log["base"].shape == (N, 4, 4)
     assert log["backbone"].shape == (N, spec.n_segments * cfg.contact_points_per_segment, 3)
     assert np.all(spec.within_limits(log["q"]))
+    # the insertion made is at most the insertion asked for, in the same direction
+    assert log["speed"].shape == log["speed_request"].shape == (N,)
+    assert np.all(np.abs(log["speed"]) <= np.abs(log["speed_request"]) + 1e-12)
+    assert np.all(log["speed"] * log["speed_request"] >= 0.0)
+    assert np.any(log["speed_request"] != 0.0)
     # the recorded metrics are the ones of the recorded body, against the whole tree
     clear = airway.signed_distance(log["backbone"]) - spec.plant.rod_radius
     np.testing.assert_allclose(log["clearance"], clear.min(axis=1), atol=1e-12)

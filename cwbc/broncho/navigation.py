@@ -734,7 +734,11 @@ def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "a
     pps_c = cfg.contact_points_per_segment
     n_steps = int(round(cfg.time_limit / cfg.dt))
     cam_every = max(1, int(round(cfg.camera_period / cfg.dt)))
-    log: dict[str, list] = {k: [] for k in ("t", "q", "base", "backbone", "clearance", "in_contact", "speed", "goal", "tip")}
+    # speed: the insertion the stage made (m/s); speed_request: what the policy (assisted,
+    # negative while backing off) or the operator (joystick) asked for, before the safety filter
+    # and the wall: where they differ, the step was held back
+    log: dict[str, list] = {k: [] for k in ("t", "q", "base", "backbone", "clearance", "in_contact", "speed",
+                                            "speed_request", "goal", "tip")}
     frames: list[dict[str, Any]] = []
     goal = stage.direction.copy()
     reached = False
@@ -765,10 +769,12 @@ def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "a
         if np.linalg.norm(tip - tgt.point) <= reach_r and airway.signed_distance(tip) > 0:
             reached = True
             log["speed"].append(0.0)
+            log["speed_request"].append(0.0)
             log["goal"].append(goal.copy())
             break
         if k == n_steps:
             log["speed"].append(0.0)
+            log["speed_request"].append(0.0)
             log["goal"].append(goal.copy())
             break
 
@@ -860,6 +866,7 @@ def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "a
         else:
             stuck = 0.0
         log["speed"].append(adv / cfg.dt)
+        log["speed_request"].append(v_req if operator is None else v)
         log["goal"].append(goal.copy())
         q = plant.apply(q_new)
         Xn, Rn = stage.backbone_world(q, 1, frames=True) if plant.is_model else plant.body_world(stage, q, pps_c, True)
