@@ -8,9 +8,10 @@ body's smallest clearance from the airway wall (the whole tree, exact distances)
 fit keeps positive clearance all the way is kinematically passable by follow-the-leader.
 
     .venv/bin/python examples/broncho_route_fit.py LB4 LB5
+    .venv/bin/python examples/broncho_route_fit.py --phantom-seed 2 LB4   # a randomized phantom
 """
 
-import sys
+import argparse
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -21,7 +22,11 @@ from cwbc.broncho.insertion import frame_from_tangent
 from cwbc.broncho.navigation import NavigationConfig, with_extension_limit
 
 PPS = 10  # backbone points per segment
-airway = make_airway(None)  # the nominal phantom of the study
+ap = argparse.ArgumentParser(description="Fit the robot's shape along a route's centreline (follow-the-leader).")
+ap.add_argument("targets", nargs="*", default=["LB4"], help="target names (default LB4)")
+ap.add_argument("--phantom-seed", type=int, default=None, help="a randomized phantom (default: the nominal tree)")
+args = ap.parse_args()
+airway = make_airway(args.phantom_seed)  # the nominal phantom of the study, or a randomized one
 spec = with_extension_limit(RobotSpec.default(), NavigationConfig().extension_limit)
 body_r = spec.plant.rod_radius
 
@@ -30,7 +35,7 @@ def on_line(C, S, s):
     return np.stack([np.interp(s, S, C[:, k]) for k in range(3)], axis=-1)
 
 
-for name in sys.argv[1:] or ["LB4"]:
+for name in args.targets:
     target = airway.target(name)
     route = airway.path_to(target.branch)
     C = np.concatenate([airway.branch(n).points[(i > 0):] for i, n in enumerate(route)])  # the centreline
