@@ -12,23 +12,27 @@ Both start at least 0.025 m from the straight robot's axis.  They pass where a b
 reach the circle would naturally lie, so keeping the 0.02 m clearance requires reshaping the
 body, not only moving the tip.
 
-Representation: plain arrays -- centres ``(..., k, 3)`` and radii ``(k,)`` (metres) -- so the
-runner needs nothing else; :func:`to_controller_obstacles` converts a horizon of centres into
-the controller's obstacle set (``cwbc.control.obstacles.ObstacleSet``, batch shape ``(T,)``).
+The moving spheres are :class:`cwbc.geometry.MovingSpheres` of
+:class:`cwbc.geometry.OscillatingSphere` (re-exported here).  Representation for the runner:
+plain arrays -- centres ``(..., k, 3)`` and radii ``(k,)`` (metres); :func:`to_controller_obstacles`
+converts a horizon of centres into the controller's obstacle set
+(:class:`cwbc.geometry.ObstacleSet`, batch shape ``(T,)``).
 
 Clearance: the distance from the backbone *curve* to the sphere *surfaces*,
 ``min_{points, spheres} (|p - c| - radius)`` (negative inside a sphere), evaluated on a
 densely sampled backbone (the runner uses 50 points per segment, not the controller's cost
-points); the robot's own body radius is not subtracted.
+points); the robot's own body radius is not subtracted.  The distances are
+:func:`cwbc.geometry.sphere_distances`.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Any, Sequence
 
 import numpy as np
+
+from ..geometry import MovingSpheres, ObstacleSet, OscillatingSphere, sphere_distances
 
 __all__ = [
     "OscillatingSphere",
@@ -41,97 +45,6 @@ __all__ = [
 
 #: The paper's safety distance between the backbone and any obstacle surface (m).
 CLEARANCE_THRESHOLD = 0.02
-
-
-def _vec3(value: Any, name: str) -> np.ndarray:
-    arr = np.array(value, dtype=float)
-    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} must be 3 finite numbers (metres), got {value!r}")
-    arr.setflags(write=False)
-    return arr
-
-
-@dataclass(frozen=True)
-class OscillatingSphere:
-    """A sphere whose centre moves as ``center + amplitude sin(2 pi t / period + phase) direction``.
-
-    center, direction : 3-vectors (m; direction is normalised, must lie in the xy-plane so the
-    sphere stays at its height).  amplitude (m) >= 0, period (s) > 0, phase (rad), radius (m) > 0.
-    """
-
-    center: np.ndarray
-    direction: np.ndarray
-    amplitude: float
-    period: float
-    phase: float
-    radius: float
-
-    def __post_init__(self) -> None:
-        c = _vec3(self.center, "center")
-        d = np.array(_vec3(self.direction, "direction"))
-        nd = float(np.linalg.norm(d))
-        if nd == 0:
-            raise ValueError("direction must be a non-zero 3-vector")
-        if abs(d[2]) > 1e-12 * nd:
-            raise ValueError(f"direction must lie in the xy-plane (z component 0), got {d.tolist()}")
-        d = d / nd
-        d.setflags(write=False)
-        for name, lo in (("amplitude", 0.0), ("period", None), ("radius", None)):
-            v = float(getattr(self, name))
-            if not math.isfinite(v) or (v < lo if lo is not None else v <= 0):
-                raise ValueError(f"{name} must be {'>= 0' if lo is not None else '> 0'} and finite, got {v}")
-            object.__setattr__(self, name, v)
-        ph = float(self.phase)
-        if not math.isfinite(ph):
-            raise ValueError(f"phase must be finite, got {self.phase}")
-        object.__setattr__(self, "phase", ph)
-        object.__setattr__(self, "center", c)
-        object.__setattr__(self, "direction", d)
-
-    def centers(self, t: Any) -> np.ndarray:
-        """Centre positions at times ``t (...,)`` -> ``(..., 3)`` (m)."""
-        t = np.asarray(t, dtype=float)
-        s = self.amplitude * np.sin(2 * math.pi * t / self.period + self.phase)
-        return self.center + s[..., None] * self.direction
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "center": self.center.tolist(),
-            "direction": self.direction.tolist(),
-            "amplitude": self.amplitude,
-            "period": self.period,
-            "phase": self.phase,
-            "radius": self.radius,
-        }
-
-
-@dataclass(frozen=True)
-class MovingSpheres:
-    """A set of ``k`` moving spheres; ``centers(t)`` -> ``(..., k, 3)``, ``radius`` -> ``(k,)``."""
-
-    spheres: tuple[OscillatingSphere, ...]
-
-    def __post_init__(self) -> None:
-        sp = tuple(self.spheres)
-        if not sp or not all(isinstance(s, OscillatingSphere) for s in sp):
-            raise ValueError("spheres must be a non-empty sequence of OscillatingSphere")
-        object.__setattr__(self, "spheres", sp)
-
-    @property
-    def k(self) -> int:
-        return len(self.spheres)
-
-    @property
-    def radius(self) -> np.ndarray:
-        """Radii, shape (k,) (m)."""
-        return np.array([s.radius for s in self.spheres])
-
-    def centers(self, t: Any) -> np.ndarray:
-        """Centres at times ``t (...,)`` -> ``(..., k, 3)`` (m)."""
-        return np.stack([s.centers(t) for s in self.spheres], axis=-2)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"spheres": [s.to_dict() for s in self.spheres]}
 
 
 def dynamic_obstacles(rng: np.random.Generator | None = None) -> MovingSpheres:
@@ -158,26 +71,16 @@ def sphere_clearance(points: Any, centers: Any, radius: Any, per_sphere: bool = 
     points : (..., M, 3), centers : (..., k, 3) (same leading dimensions), radius : (k,).
     Returns ``(...,)``, the minimum over points and spheres of ``|p - c| - radius`` (m, negative
     inside a sphere); with ``per_sphere=True`` returns ``(..., k)`` (minimum over points only).
+    The distances are :func:`cwbc.geometry.sphere_distances`.
     """
-    p = np.asarray(points, dtype=float)
-    c = np.asarray(centers, dtype=float)
-    r = np.asarray(radius, dtype=float)
-    if p.ndim < 2 or p.shape[-1] != 3:
-        raise ValueError(f"points must have shape (..., M, 3), got {p.shape}")
-    if c.ndim < 2 or c.shape[-1] != 3 or r.shape != c.shape[-2:-1]:
-        raise ValueError(f"centers must have shape (..., k, 3) and radius (k,), got {c.shape} and {r.shape}")
-    d = np.linalg.norm(p[..., :, None, :] - c[..., None, :, :], axis=-1) - r  # (..., M, k)
-    d = d.min(axis=-2)
+    d = sphere_distances(points, centers, radius).min(axis=-2)  # (..., k)
     return d if per_sphere else d.min(axis=-1)
 
 
-def to_controller_obstacles(centers: Any, radius: Sequence[float]) -> Any:
+def to_controller_obstacles(centers: Any, radius: Sequence[float]) -> ObstacleSet:
     """Convert a horizon of sphere centres into the controller's obstacle set.
 
     centers : (T, k, 3) positions over the controller's horizon; radius : (k,).  Returns a
-    ``cwbc.control.obstacles.ObstacleSet`` with batch shape ``(T,)``.  Imported lazily so this
-    module works without the controller package.
+    :class:`cwbc.geometry.ObstacleSet` with batch shape ``(T,)``.
     """
-    from cwbc.control.obstacles import ObstacleSet  # noqa: PLC0415 (lazy on purpose)
-
     return ObstacleSet.moving_spheres(np.asarray(centers, dtype=float), np.asarray(radius, dtype=float))

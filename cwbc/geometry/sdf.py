@@ -1,0 +1,191 @@
+"""Obstacles given by a signed-distance function, sampled SDF grids, and the one routine that
+takes normals of a signed-distance field.
+
+:class:`SDFObstacle` wraps any vectorized ``fn(points (..., 3)) -> (...)`` (positive in free
+space, metres) so a controller can use it wherever it takes an obstacle set; :class:`GridSDF`
+is a field sampled on a regular grid and evaluated by trilinear interpolation (a callable, so
+``SDFObstacle(grid)`` is an obstacle).
+
+Normals of a field without a closed form are central differences, :func:`fd_normals`, with the
+one step :data:`NORMAL_STEP`.  The shapes with analytic normals (spheres, capsules) use those.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Callable
+
+import numpy as np
+
+from . import _checks
+
+__all__ = ["NORMAL_STEP", "fd_normals", "SDFObstacle", "GridSDF"]
+
+#: Step of the central differences of :func:`fd_normals` (m).  1 um is far below the size of
+#: any feature of the obstacles and airways modelled here (millimetres), so the truncation
+#: error (~ h^2 / r^2, r the radius of curvature) is ~1e-6 relative at r = 1 mm, and far above
+#: rounding: for distances of order 0.1 m the quotient's rounding error is ~ 1e-16 0.1 / h = 1e-11.
+NORMAL_STEP = 1e-6
+
+#: The six offsets ``+h e_x, +h e_y, +h e_z, -h e_x, -h e_y, -h e_z`` (6, 3).
+_STEPS = np.concatenate([np.eye(3), -np.eye(3)]) * NORMAL_STEP
+
+
+def fd_normals(fn: Callable[[np.ndarray], np.ndarray], points: np.ndarray) -> np.ndarray:
+    """Unit normals ``(..., 3)`` of the field ``fn`` at ``points (..., 3)``: the central-difference
+    gradient with step :data:`NORMAL_STEP`, divided by its length.
+
+    ``fn`` is called once, on the ``(..., 6, 3)`` offset points.  The gradient points toward
+    larger values (away from an obstacle; into the lumen for an airway wall whose distance is
+    positive inside).  Where the difference quotient is shorter than 1e-12 (a flat spot, e.g. on
+    a ridge of the field) it is divided by 1e-12 instead, so it stays near zero there.
+    """
+    p = np.asarray(points, dtype=float)
+    dd = fn(p[..., None, :] + _STEPS)  # (..., 6)
+    grad = (dd[..., :3] - dd[..., 3:]) / (2 * NORMAL_STEP)
+    return grad / np.maximum(np.linalg.norm(grad, axis=-1, keepdims=True), 1e-12)
+
+
+class SDFObstacle:
+    """A static obstacle given by any vectorized signed-distance function.
+
+    ``fn(points (..., 3)) -> (...)`` returns the signed distance of each point to the obstacle
+    surface in metres: positive in free space, negative inside the obstacle.  An airway wall,
+    for instance, is "everything outside the lumen": ``fn = lumen radius - distance to the
+    centreline``.  ``fn`` must be vectorized over any leading dimensions (it is called once on
+    all K T predicted points); it should return finite values.
+
+    Usable wherever an :class:`ObstacleSet` is (the controller's ``obstacles`` argument), with
+    ``batch_shape == ()``.
+    """
+
+    batch_shape: tuple[int, ...] = ()
+    is_empty = False
+
+    def __init__(self, fn: Callable[[np.ndarray], np.ndarray], name: str = "sdf") -> None:
+        if not callable(fn):
+            raise ValueError(f"fn must be a callable points (..., 3) -> signed distance (...), got {fn!r}")
+        self.fn = fn
+        self.name = str(name)
+
+    def __repr__(self) -> str:
+        return f"SDFObstacle(name={self.name!r})"
+
+    def signed_distance(self, points: Any) -> np.ndarray:
+        """Signed distance of every point, ``(..., m, 3)`` -> ``(..., m)``."""
+        p = _checks.check_points(points, "points")
+        d = self._signed_distance(p)
+        if not np.all(np.isfinite(d)):
+            raise ValueError(f"{self.name}: the signed-distance function returned NaN or inf")
+        return d
+
+    def distance(self, points: Any) -> np.ndarray:
+        """Signed distance of points ``(..., 3)`` -> ``(...)`` (a single point (3,) gives ``()``)."""
+        p = _checks.check_points(points, "points", min_ndim=1)
+        if p.ndim == 1:
+            return self.signed_distance(p[None])[0]
+        return self.signed_distance(p)
+
+    def normal(self, points: Any) -> np.ndarray:
+        """Unit normals (toward free space) at points ``(..., 3)`` -> ``(..., 3)``, by
+        :func:`fd_normals`."""
+        p = _checks.check_points(points, "points", min_ndim=1)
+        return fd_normals(self._signed_distance, p)
+
+    def linearize(self, points: Any) -> tuple[np.ndarray, np.ndarray]:
+        """First-order model ``d(x) ~ n . x + b`` of the field about points ``(..., 3)``:
+        normals ``n (..., 3)`` (:func:`fd_normals`) and offsets ``b = d(p) - n . p (...)``."""
+        p = _checks.check_points(points, "points", min_ndim=1)
+        d0 = self._signed_distance(p)
+        n = fd_normals(self._signed_distance, p)
+        return n, d0 - np.einsum("...i,...i->...", n, p)
+
+    def min_distance(self, points: Any) -> np.ndarray:
+        """Smallest signed distance over the points, ``(..., m, 3)`` -> ``(...)``."""
+        return self.signed_distance(points).min(axis=-1)
+
+    def _signed_distance(self, p: np.ndarray) -> np.ndarray:
+        d = np.asarray(self.fn(p), dtype=float)
+        if d.shape != p.shape[:-1]:
+            raise ValueError(
+                f"{self.name}: the signed-distance function must map points {p.shape} to shape "
+                f"{p.shape[:-1]}, got {d.shape}"
+            )
+        return d
+
+    def _min_over_points(self, p: np.ndarray) -> np.ndarray:
+        return self._signed_distance(p).min(axis=-1)
+
+
+class GridSDF:
+    """A signed-distance field sampled on a regular grid, evaluated by trilinear interpolation.
+
+    ``origin (3,)`` of node (0, 0, 0), ``spacing`` h (m), ``values (nx, ny, nz)``.  Outside the
+    box the value at the nearest box point minus the distance to the box is returned (a lower
+    bound of the true value for a 1-Lipschitz field whose region of interest lies in the box:
+    conservative for clearance).  Inside, trilinear interpolation of a 1-Lipschitz field errs
+    by at most ``sqrt(3) h / 2``; on a smooth surface (the part a clearance test needs) the
+    error is second order, ~ ``h^2 / (8 r)`` for a surface of radius of curvature r (0.02 mm at
+    h = 1.5 mm, r = 12 mm).  Callable on points ``(..., 3)`` -> ``(...)``.
+    """
+
+    def __init__(self, origin: Any, spacing: float, values: Any) -> None:
+        self.origin = np.asarray(origin, dtype=float).reshape(3)
+        self.spacing = float(spacing)
+        if not (math.isfinite(self.spacing) and self.spacing > 0):
+            raise ValueError(f"spacing must be a finite number > 0 m, got {spacing!r}")
+        self.values = np.ascontiguousarray(values, dtype=float)
+        if self.values.ndim != 3 or min(self.values.shape) < 2:
+            raise ValueError(f"values must be a 3-D grid with >= 2 nodes per axis, got shape {self.values.shape}")
+        self._flat = self.values.reshape(-1)
+        nx, ny, nz = self.values.shape
+        self._strides = np.array([ny * nz, nz, 1])
+        self._hi = self.origin + self.spacing * (np.array(self.values.shape) - 1)
+
+    @classmethod
+    def sample(cls, fn: Callable[[np.ndarray], np.ndarray], lo: Any, hi: Any, spacing: float) -> "GridSDF":
+        """The field ``fn`` (points ``(N, 3)`` -> ``(N,)``) sampled at the nodes ``lo + spacing
+        (i, j, k)`` of the smallest grid with origin ``lo`` that covers the box ``[lo, hi]`` (m);
+        ``fn`` is called once on all nodes."""
+        h = float(spacing)
+        if not (math.isfinite(h) and h > 0):
+            raise ValueError(f"spacing must be a finite number > 0 m, got {spacing!r}")
+        lo = _checks.vec3(lo, "lo")
+        hi = _checks.vec3(hi, "hi")
+        if np.any(hi <= lo):
+            raise ValueError(f"hi must exceed lo on every axis, got lo {lo.tolist()} and hi {hi.tolist()}")
+        n = np.ceil((hi - lo) / h).astype(int) + 1
+        axes = [lo[k] + h * np.arange(n[k]) for k in range(3)]
+        P = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+        values = np.asarray(fn(P), dtype=float).reshape(tuple(n))
+        return cls(lo, h, values)
+
+    def __call__(self, points: Any) -> np.ndarray:
+        p = np.asarray(points, dtype=float)
+        shape = p.shape[:-1]
+        p = p.reshape(-1, 3)
+        pc = np.clip(p, self.origin, self._hi)
+        outside = np.linalg.norm(p - pc, axis=1)
+        g = (pc - self.origin) / self.spacing
+        i = np.minimum(g.astype(np.int64), np.array(self.values.shape) - 2)
+        f = g - i
+        base = i @ self._strides
+        sx, sy, sz = self._strides
+        v = self._flat
+        fx, fy, fz = f[:, 0], f[:, 1], f[:, 2]
+        c00 = v[base] * (1 - fz) + v[base + sz] * fz
+        c01 = v[base + sy] * (1 - fz) + v[base + sy + sz] * fz
+        c10 = v[base + sx] * (1 - fz) + v[base + sx + sz] * fz
+        c11 = v[base + sx + sy] * (1 - fz) + v[base + sx + sy + sz] * fz
+        c0 = c00 * (1 - fy) + c01 * fy
+        c1 = c10 * (1 - fy) + c11 * fy
+        return (c0 * (1 - fx) + c1 * fx - outside).reshape(shape)
+
+    def distance(self, points: Any) -> np.ndarray:
+        """Interpolated signed distance of points ``(..., 3)`` -> ``(...)`` (validated)."""
+        return self(_checks.check_points(points, "points", min_ndim=1))
+
+    def normal(self, points: Any) -> np.ndarray:
+        """Unit normals (toward larger values) at points ``(..., 3)`` -> ``(..., 3)``, by
+        :func:`fd_normals`."""
+        return fd_normals(self, _checks.check_points(points, "points", min_ndim=1))
