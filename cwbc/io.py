@@ -1,16 +1,20 @@
-"""Atomic file writing: a result file is either complete or absent, never half-written."""
+"""Result files: atomic writes (a file is either complete or absent, never half-written) and the one
+JSON conversion every result uses."""
 
 from __future__ import annotations
 
+import dataclasses
 import io
+import json
+import math
 import os
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import Any, Mapping
 
 import numpy as np
 
-__all__ = ["write_text_atomic", "write_bytes_atomic", "save_npz_atomic"]
+__all__ = ["write_text_atomic", "write_bytes_atomic", "save_npz_atomic", "to_jsonable", "write_json_atomic"]
 
 
 def _umask() -> int:
@@ -49,3 +53,36 @@ def save_npz_atomic(path: str | os.PathLike[str], **arrays: Any) -> None:
     buf = io.BytesIO()
     np.savez_compressed(buf, **arrays)
     write_bytes_atomic(path, buf.getvalue())
+
+
+def to_jsonable(obj: Any) -> Any:
+    """Dataclasses, mappings, sequences, numpy arrays and scalars -> JSON-ready Python.
+
+    Non-finite floats (NaN, inf) become None (JSON has no NaN); fields starting with ``_`` are
+    left out; anything else unknown becomes its ``repr``.
+    """
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: to_jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj) if not f.name.startswith("_")}
+    if isinstance(obj, Mapping):
+        return {str(k): to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [to_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return to_jsonable(obj.tolist())
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if isinstance(obj, (int, np.integer)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        f = float(obj)
+        return f if math.isfinite(f) else None
+    if obj is None or isinstance(obj, str):
+        return obj
+    if isinstance(obj, os.PathLike):
+        return os.fspath(obj)
+    return repr(obj)
+
+
+def write_json_atomic(path: str | os.PathLike[str], data: Any, indent: int | None = 2) -> None:
+    """``data`` (through :func:`to_jsonable`) as strict JSON (no NaN) into ``path``, atomically."""
+    write_text_atomic(path, json.dumps(to_jsonable(data), indent=indent, allow_nan=False) + "\n")

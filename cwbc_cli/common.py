@@ -1,10 +1,13 @@
-"""Option parsing shared by the commands."""
+"""Option parsing and terminal output shared by the commands."""
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
+from typing import Iterator
 
 import click
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
 
 from cwbc import RobotSpec
 
@@ -41,3 +44,30 @@ def parse_vector(text: str, n: int, name: str) -> list[float]:
             f"expected {n} comma-separated numbers ([dL, c1, c2] per segment), got {len(vals)}", param_hint=name
         )
     return vals
+
+
+class ProgressBar:
+    """A rich progress bar that the library drives through ``progress(done, total, label)``
+    (:data:`cwbc.experiment.ProgressCallback`): one bar per label, advanced as trials finish."""
+
+    def __init__(self, bar: Progress) -> None:
+        self._bar = bar
+        self._tasks: dict[str, TaskID] = {}
+
+    def __call__(self, done: int, total: int, label: str) -> None:
+        task = self._tasks.get(label)
+        if task is None:
+            task = self._tasks[label] = self._bar.add_task(label, total=total)
+        self._bar.update(task, completed=done, total=total)
+
+
+@contextlib.contextmanager
+def progress_bar(enabled: bool = True) -> Iterator[ProgressBar | None]:
+    """``with progress_bar(not quiet) as progress: library_call(..., progress=progress)``;
+    yields None (no bar) when not enabled."""
+    if not enabled:
+        yield None
+        return
+    with Progress(TextColumn("[bold]{task.description}[/bold]"), BarColumn(), MofNCompleteColumn(),
+                  TimeElapsedColumn()) as bar:
+        yield ProgressBar(bar)

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from .common import load_robot, robot_option
+from .common import load_robot, progress_bar, robot_option
 
 
 @click.command("compare")
@@ -53,11 +53,13 @@ def compare_cmd(scenarios, controllers, trials, seed, jobs, duration, policy_dir
 
     spec = load_robot(robot_path)
     try:
-        res = run_comparison(
-            spec, scenarios, controllers, n_trials=trials, seed=seed, jobs=jobs, out=Path(out_dir), duration=duration,
-            policy_dir=policy_dir, plant_factory=None if plant_kind == "nominal" else PlantFactory(plant_kind),
-            mpc_config=MPCConfig(model=mpc_model, solver=mpc_solver), figures=not no_figures, progress=not quiet,
-        )
+        with progress_bar(not quiet) as progress:
+            res = run_comparison(
+                spec, scenarios, controllers, n_trials=trials, seed=seed, jobs=jobs, out=Path(out_dir),
+                duration=duration, policy_dir=policy_dir,
+                plant_factory=None if plant_kind == "nominal" else PlantFactory(plant_kind),
+                mpc_config=MPCConfig(model=mpc_model, solver=mpc_solver), figures=not no_figures, progress=progress,
+            )
     except ValueError as exc:
         raise click.ClickException(str(exc)) from None
     click.echo(res.markdown())

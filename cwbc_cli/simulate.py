@@ -8,7 +8,7 @@ import click
 
 from cwbc.sim.scenarios import SCENARIO_NAMES
 
-from .common import load_robot, robot_option
+from .common import load_robot, progress_bar, robot_option
 
 
 def _fmt(agg: dict, key: str, scale: float, digits: int) -> str:
@@ -166,11 +166,12 @@ def simulate(scenario, reference_path, trials, seed, jobs, out_dir, robot_path, 
         target = name = scenario or "circle"
     out = Path(out_dir) if out_dir is not None else Path("results") / name
     try:
-        results = run(
-            spec, target, factory, n_trials=trials, seed=seed, jobs=jobs, config=sim_config, out=out,
-            plant_factory=PlantFactory(plant_kind, None if lag_ms is None else lag_ms / 1e3),
-            figures=not no_figures, progress=not quiet, gif=not no_gif,
-        )
+        with progress_bar(not quiet) as progress:
+            results = run(
+                spec, target, factory, n_trials=trials, seed=seed, jobs=jobs, config=sim_config, out=out,
+                plant_factory=PlantFactory(plant_kind, None if lag_ms is None else lag_ms / 1e3),
+                figures=not no_figures, progress=progress, gif=not no_gif,
+            )
     except ValueError as exc:
         raise click.ClickException(str(exc)) from None
     _print_table(results, out)

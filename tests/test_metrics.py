@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import cwbc
-from cwbc.sim.metrics import (
+from cwbc.metrics import (
     aggregate,
     settling_time,
     shape_errors,

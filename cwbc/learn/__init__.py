@@ -12,7 +12,7 @@ Importing this package imports torch; :mod:`.export` also imports l4casadi.
 
 from .anode import HybridBackbone, HybridConfig
 from .dataset import BackboneDataset, check_same_robot, load_dataset, make_dataset, sample_actuation, save_dataset
-from .hybrid import HybridModel
+from .hybrid import HybridModel, load_cached
 from .train import TrainConfig, backbone_errors, evaluate_model, quick_config, train_residual
 
 __all__ = [
@@ -24,6 +24,7 @@ __all__ = [
     "backbone_errors",
     "check_same_robot",
     "evaluate_model",
+    "load_cached",
     "load_dataset",
     "make_dataset",
     "quick_config",

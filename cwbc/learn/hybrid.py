@@ -27,7 +27,7 @@ from ..model.kinematics import check_points_per_segment
 from ..robot import RobotSpec
 from .anode import HybridBackbone, HybridConfig
 
-__all__ = ["HybridModel", "MODEL_FORMAT"]
+__all__ = ["HybridModel", "MODEL_FORMAT", "load_cached"]
 
 MODEL_FORMAT = "cwbc-hybrid-model/1"
 
@@ -157,3 +157,15 @@ class HybridModel:
         spec = RobotSpec.from_toml_string(obj["robot_toml"], source=f"{path}: robot_toml")
         config = HybridConfig.from_dict(obj["config"])
         return cls(spec, config, obj["state_dict"], int(obj["points_per_segment"]), info=obj.get("info", {}))
+
+
+_CACHE: dict[str, HybridModel] = {}
+
+
+def load_cached(path: str | os.PathLike[str]) -> HybridModel:
+    """:meth:`HybridModel.load`, once per process and path: every trial a worker runs shares the
+    model (it is only read)."""
+    key = str(path)
+    if key not in _CACHE:
+        _CACHE[key] = HybridModel.load(key)
+    return _CACHE[key]

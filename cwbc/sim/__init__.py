@@ -16,21 +16,10 @@ from .references import (
     load_csv_reference,
     make_reference,
 )
-from .runner import (
-    Controller,
-    MPPIFactory,
-    NominalPlant,
-    Plant,
-    ScenarioResult,
-    SimConfig,
-    TrialResult,
-    run_scenario,
-    run_trial,
-    run_trials,
-    simulate,
-    trial_seeds,
-    load_config_file,
-)
+from ..plant import NominalPlant, Plant
+from .config import MPPIFactory, SimConfig, load_config_file
+from .runner import ScenarioResult, run_scenario, run_trials, simulate, trial_seeds
+from .trial import TrialResult, run_trial
 from .scenarios import SCENARIO_NAMES, SCENARIOS, Scenario, TrialSetup, file_scenario, get_scenario, resolve_scenarios
 from .teleop import VirtualRobot, VirtualTrajectory, command_complexity, teleop_trial
 
@@ -39,7 +28,7 @@ __all__ = [
     "CLEARANCE_THRESHOLD", "MovingSpheres", "OscillatingSphere", "dynamic_obstacles", "sphere_clearance",
     "TRACKING_KINDS", "AnalyticReference", "ReachabilityReport", "Reference", "SampledReference",
     "check_reachability", "load_csv_reference", "make_reference",
-    "Controller", "MPPIFactory", "NominalPlant", "Plant", "ScenarioResult", "SimConfig", "TrialResult",
+    "MPPIFactory", "NominalPlant", "Plant", "ScenarioResult", "SimConfig", "TrialResult",
     "run_scenario", "run_trial", "run_trials", "simulate", "trial_seeds", "load_config_file",
     "SCENARIO_NAMES", "SCENARIOS", "Scenario", "TrialSetup", "file_scenario", "get_scenario", "resolve_scenarios",
     "VirtualRobot", "VirtualTrajectory", "command_complexity", "teleop_trial",

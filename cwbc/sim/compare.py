@@ -26,7 +26,6 @@ reaching -- final tip and final shape error both <= :data:`SUCCESS_TIP_M`.
 from __future__ import annotations
 
 import collections
-import json
 import math
 import os
 import time
@@ -36,10 +35,29 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from ..io import write_text_atomic
+from .. import experiment
+from ..control import (
+    MPPI,
+    CostWeights,
+    GradientMPC,
+    JacobianPD,
+    MPCConfig,
+    MPCFromMPPI,
+    MPPIConfig,
+    MPPIFromMPC,
+    PDConfig,
+    TipMPPI,
+    load_policy,
+    train_policy,
+)
+from ..experiment import Backend, ProgressCallback
+from ..io import to_jsonable, write_json_atomic, write_text_atomic
+from ..plotting import new_figure, save_png
 from ..robot import RobotSpec
-from .runner import SimConfig, TrialResult, _jsonable, run_trial, trial_seeds
-from .scenarios import Scenario, get_scenario
+from .config import SimConfig
+from .runner import build_and_run, trial_seeds
+from .scenarios import SCENARIOS, Scenario, get_scenario
+from .trial import TrialResult
 
 __all__ = [
     "CONTROLLERS",
@@ -91,8 +109,6 @@ class ComparisonFactory:
             raise ValueError("the policy controller needs policy_dir (a folder written by `cwbc train-policy`)")
 
     def _configs(self, seed: int):
-        from cwbc.control import CostWeights, MPPIConfig  # noqa: PLC0415
-        from cwbc.control.gradient_mpc import MPCConfig  # noqa: PLC0415
 
         mppi = (MPPIConfig() if self.mppi is None else self.mppi).replace(seed=int(seed))
         mpc = MPCConfig() if self.mpc is None else self.mpc
@@ -100,9 +116,6 @@ class ComparisonFactory:
         return mppi, mpc, w
 
     def __call__(self, spec: RobotSpec, seed: int) -> Any:
-        from cwbc.control import MPPI  # noqa: PLC0415
-        from cwbc.control.baselines import JacobianPD, PDConfig, TipMPPI, load_policy  # noqa: PLC0415
-        from cwbc.control.gradient_mpc import GradientMPC, MPCFromMPPI, MPPIFromMPC  # noqa: PLC0415
 
         mppi_cfg, mpc_cfg, w = self._configs(seed)
         if self.name == "mppi":
@@ -120,21 +133,20 @@ class ComparisonFactory:
         return load_policy(self.policy_dir, spec)
 
     def describe(self) -> dict[str, Any]:
-        from cwbc.control.baselines import PDConfig  # noqa: PLC0415
 
         mppi_cfg, mpc_cfg, w = self._configs(0)
         d: dict[str, Any] = {"controller": self.name}
         if self.name in ("mppi", "mppi+mpc", "mpc<-mppi", "tip-mppi"):
-            d["mppi"] = {**_jsonable(mppi_cfg), "seed": "per trial (SeedSequence child)"}
+            d["mppi"] = {**to_jsonable(mppi_cfg), "seed": "per trial (SeedSequence child)"}
         if self.name in ("mpc", "mppi+mpc", "mpc<-mppi"):
-            d["mpc"] = _jsonable(mpc_cfg)
-            d["solver_options"] = _jsonable(mpc_cfg.solver_options())
+            d["mpc"] = to_jsonable(mpc_cfg)
+            d["solver_options"] = to_jsonable(mpc_cfg.solver_options())
         if self.name == "pd":
-            d["pd"] = _jsonable(PDConfig() if self.pd is None else self.pd)
+            d["pd"] = to_jsonable(PDConfig() if self.pd is None else self.pd)
         if self.name == "policy":
             d["policy_dir"] = str(self.policy_dir)
         if self.name != "pd" and self.name != "policy":
-            d["weights"] = _jsonable(w if self.name != "tip-mppi" else _tip_w(w))
+            d["weights"] = to_jsonable(w if self.name != "tip-mppi" else _tip_w(w))
         return d
 
 
@@ -156,15 +168,10 @@ def trial_success(kind: str, metrics: Mapping[str, float]) -> bool:
     return bool(ok)
 
 
-def _one(spec, scenario, factory, plant_factory, config, index, scen_ss, ctrl_seed) -> tuple[TrialResult, dict]:
-    from ..plant import NominalPlant  # noqa: PLC0415
-
-    rng = np.random.default_rng(scen_ss)
-    setup = scenario.trial(spec, rng, config.duration)
-    controller = factory(spec, ctrl_seed)
-    plant = plant_factory(spec) if plant_factory is not None else NominalPlant(spec)
-    res = run_trial(spec, setup, controller, plant, config, index=index)
-    res.params["controller_seed"] = ctrl_seed
+def _one(*args: Any) -> tuple[TrialResult, dict]:
+    """One trial (:func:`cwbc.sim.runner.build_and_run`), its solver status counts, and only the
+    series the comparison's figures need."""
+    res, controller = build_and_run(*args)
     counts = dict(getattr(controller, "status_counts", {}) or {})
     res.arrays = {k: res.arrays[k] for k in ("t", "tip_error", "shape_error", "clearance", "step_time") if k in res.arrays}
     return res, counts
@@ -304,13 +311,9 @@ def _csv(rows: Sequence[Mapping[str, Any]]) -> str:
 
 
 def _figure(scenario: str, per_ctrl: Mapping[str, list[TrialResult]], path: Path) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     has_shape = any("shape_error" in r.arrays for rs in per_ctrl.values() for r in rs)
-    fig, axes = plt.subplots(1, 2 if has_shape else 1, figsize=(11 if has_shape else 6.5, 4), squeeze=False)
+    fig = new_figure((11 if has_shape else 6.5, 4))
+    axes = fig.subplots(1, 2 if has_shape else 1, squeeze=False)
     for ax, key, title in zip(axes[0], ("tip_error", "shape_error"), ("tip error", "shape error")):
         for i, (name, rs) in enumerate(per_ctrl.items()):
             if key not in rs[0].arrays:
@@ -327,11 +330,7 @@ def _figure(scenario: str, per_ctrl: Mapping[str, list[TrialResult]], path: Path
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
     fig.tight_layout()
-    tmp = path.with_suffix(f".{os.getpid()}.tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
+    return save_png(fig, path, dpi=110, tight=False)
 
 
 def run_comparison(
@@ -340,7 +339,7 @@ def run_comparison(
     controllers: Sequence[str] | str = CONTROLLERS,
     n_trials: int = 20,
     seed: int = 0,
-    jobs: int = 1,
+    jobs: int | Backend = 1,
     out: str | os.PathLike[str] | None = None,
     duration: float | None = None,
     policy_dir: str | os.PathLike[str] | None = None,
@@ -350,7 +349,7 @@ def run_comparison(
     mpc_config: Any = None,
     weights: Any = None,
     figures: bool = True,
-    progress: bool = True,
+    progress: ProgressCallback | None = None,
 ) -> ComparisonResult:
     """Run every controller on every scenario's identical trials and tabulate.
 
@@ -359,27 +358,25 @@ def run_comparison(
     ``policy`` controller is asked for without one, a policy is trained with ``policy_config``
     (default :class:`cwbc.control.baselines.PolicyConfig`) into ``OUT/policy`` (``out`` is then
     required) and its training time is part of the table.  jobs : parallel processes (results do
-    not depend on it).  Reachability checks are off (they do not change the controllers' errors).
+    not depend on it) or a :class:`cwbc.experiment.Backend`.  progress : ``progress(done, total,
+    "scenario / controller")``.  Reachability checks are off (they do not change the controllers' errors).
     """
     scen_names = parse_list(scenarios, [*_scenario_names()], "scenario")
     ctrl_names = parse_list(controllers, CONTROLLERS, "controller")
-    if isinstance(n_trials, bool) or not isinstance(n_trials, (int, np.integer)) or n_trials < 1:
-        raise ValueError(f"n_trials must be an integer >= 1, got {n_trials!r}")
-    if isinstance(jobs, bool) or not isinstance(jobs, (int, np.integer)) or jobs == 0 or jobs < -1:
-        raise ValueError(f"jobs must be a positive integer or -1 (all cores), got {jobs!r}")
+    seeds = trial_seeds(seed, n_trials)
+    backend = experiment.get_backend(jobs)
     if duration is not None and not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
         raise ValueError(f"duration must be a positive number of seconds or None, got {duration!r}")
     out_p = None if out is None else Path(out)
     training_note = "none"
     training_record = None
     if "policy" in ctrl_names:
-        from cwbc.control.baselines import load_policy, train_policy  # noqa: PLC0415
 
         if policy_dir is None:
             if out_p is None:
                 raise ValueError("the policy controller needs policy_dir, or out (it is then trained into OUT/policy)")
             policy_dir = out_p / "policy"
-            pol = train_policy(spec, policy_config, out=policy_dir, progress=progress)
+            pol = train_policy(spec, policy_config, out=policy_dir, progress=progress is not None)
         else:
             pol = load_policy(policy_dir, spec)
         tr = pol.training
@@ -392,58 +389,29 @@ def run_comparison(
         policy_dir = str(policy_dir)
 
     config = SimConfig(duration=duration, check_reachability=False)
-    seeds = trial_seeds(seed, int(n_trials))
     rows: list[dict[str, Any]] = []
     all_trials: dict[tuple[str, str], list[TrialResult]] = {}
     per_trial: list[dict[str, Any]] = []
     descriptions = {}
     durations = {}
-    bar = None
-    total = len(scen_names) * len(ctrl_names) * int(n_trials)
-    if progress:
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-        bar = Progress(TextColumn("[bold]compare[/bold] {task.fields[what]}"), BarColumn(), MofNCompleteColumn(),
-                       TimeElapsedColumn())
-        bar.start()
-        task = bar.add_task("compare", total=total, what="")
     t0 = time.perf_counter()
-    try:
-        for sname in scen_names:
-            scenario = get_scenario(sname)
-            durations[sname] = float(duration if duration is not None else scenario.default_duration)
-            figs_in: dict[str, list[TrialResult]] = {}
-            for cname in ctrl_names:
-                factory = ComparisonFactory(cname, mppi_config, mpc_config, None, weights,
-                                            policy_dir if cname == "policy" else None)
-                descriptions[cname] = factory.describe()
-                tasks = [(spec, scenario, factory, plant_factory, config, i, s, c) for i, (s, c) in enumerate(seeds)]
-                if bar is not None:
-                    bar.update(task, what=f"{sname} / {cname}")
-                if jobs == 1:
-                    gen = (_one(*a) for a in tasks)
-                else:
-                    from joblib import Parallel, delayed
-
-                    gen = Parallel(n_jobs=int(jobs), return_as="generator")(delayed(_one)(*a) for a in tasks)
-                results = []
-                for r in gen:
-                    results.append(r)
-                    if bar is not None:
-                        bar.advance(task)
-                results.sort(key=lambda rc: rc[0].index)
-                trials = [r for r, _ in results]
-                counts = [c for _, c in results]
-                all_trials[(sname, cname)] = trials
-                figs_in[cname] = trials
-                rows.append(_row(scenario, cname, trials, counts, training_note if cname == "policy" else "none"))
-                for r, c in results:
-                    per_trial.append({"scenario": sname, "controller": cname, "trial": r.index, "params": r.params,
-                                      "metrics": r.metrics, "success": trial_success(scenario.kind, r.metrics),
-                                      "solver_status_counts": c})
-    finally:
-        if bar is not None:
-            bar.stop()
+    for sname in scen_names:
+        scenario = get_scenario(sname)
+        durations[sname] = float(duration if duration is not None else scenario.default_duration)
+        for cname in ctrl_names:
+            factory = ComparisonFactory(cname, mppi_config, mpc_config, None, weights,
+                                        policy_dir if cname == "policy" else None)
+            descriptions[cname] = factory.describe()
+            tasks = [(spec, scenario, factory, plant_factory, config, i, s, c) for i, (s, c) in enumerate(seeds)]
+            results = experiment.run_map(_one, tasks, backend, progress, label=f"compare {sname} / {cname}")
+            trials = [r for r, _ in results]
+            counts = [c for _, c in results]
+            all_trials[(sname, cname)] = trials
+            rows.append(_row(scenario, cname, trials, counts, training_note if cname == "policy" else "none"))
+            for r, c in results:
+                per_trial.append({"scenario": sname, "controller": cname, "trial": r.index, "params": r.params,
+                                  "metrics": r.metrics, "success": trial_success(scenario.kind, r.metrics),
+                                  "solver_status_counts": c})
     summary: dict[str, Any] = {
         "n_trials": int(n_trials),
         "seed": int(seed),
@@ -452,7 +420,7 @@ def run_comparison(
         "durations_s": durations,
         "plant": "nominal" if plant_factory is None else getattr(plant_factory, "__name__", repr(plant_factory)),
         "wall_time_s": time.perf_counter() - t0,
-        "jobs": int(jobs),
+        "backend": backend.describe(),
         "units": "SI: metres and seconds (keys end in _m or _s); the Markdown table prints mm and ms",
         "definitions": {
             "success": (
@@ -470,6 +438,7 @@ def run_comparison(
         "controllers_config": descriptions,
         "policy_training": training_record,
         "robot": spec.to_dict(),
+        "provenance": experiment.provenance(backend=backend),
     }
     result = ComparisonResult(rows=rows, trials=all_trials, summary=summary)
     if out_p is not None:
@@ -477,7 +446,8 @@ def run_comparison(
         write_text_atomic(out_p / "comparison.md", result.markdown())
         write_text_atomic(out_p / "comparison.csv", _csv(rows))
         payload = {**summary, "rows": rows, "trials": per_trial}
-        write_text_atomic(out_p / "comparison.json", json.dumps(_jsonable(payload), indent=2, allow_nan=False) + "\n")
+        write_json_atomic(out_p / "comparison.json", payload)
+        write_json_atomic(out_p / "provenance.json", summary["provenance"])
         spec.to_toml(out_p / "robot.toml")
         result.out = out_p
         if figures:
@@ -488,7 +458,6 @@ def run_comparison(
 
 
 def _scenario_names() -> tuple[str, ...]:
-    from .scenarios import SCENARIOS  # noqa: PLC0415
 
     return tuple(SCENARIOS)
 

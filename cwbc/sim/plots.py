@@ -11,7 +11,6 @@ Every file is written atomically (temporary file + rename).
 
 from __future__ import annotations
 
-import io
 import os
 import tempfile
 from pathlib import Path
@@ -19,26 +18,11 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from ..io import write_bytes_atomic
+from ..plotting import new_figure as _figure
+from ..plotting import save_png as _save_png
 from ..robot import RobotSpec
 
 __all__ = ["error_over_time", "snapshots", "trial_gif", "scenario_figures"]
-
-
-def _figure(figsize: tuple[float, float]) -> Any:
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=figsize)
-    FigureCanvasAgg(fig)
-    return fig
-
-
-def _save_png(fig: Any, path: Path, dpi: int = 110) -> Path:
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
-    write_bytes_atomic(path, buf.getvalue())
-    return path
 
 
 def _band(ax: Any, t: np.ndarray, series: np.ndarray, color: str, label: str) -> None:

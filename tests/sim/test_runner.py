@@ -131,9 +131,9 @@ def test_control_period_mismatch_is_an_error(spec):
 
 def test_seeds_reproduce_and_differ(spec):
     sc = SCENARIOS["ellipse"]
-    a = run_trials(spec, sc, dls_factory, 2, seed=5, config=FAST, progress=False)
-    b = run_trials(spec, sc, dls_factory, 2, seed=5, config=FAST, progress=False)
-    c = run_trials(spec, sc, dls_factory, 2, seed=6, config=FAST, progress=False)
+    a = run_trials(spec, sc, dls_factory, 2, seed=5, config=FAST)
+    b = run_trials(spec, sc, dls_factory, 2, seed=5, config=FAST)
+    c = run_trials(spec, sc, dls_factory, 2, seed=6, config=FAST)
     for x, y in zip(a, b):
         np.testing.assert_array_equal(x.arrays["q"], y.arrays["q"])
         assert x.params == y.params
@@ -146,8 +146,8 @@ def test_seeds_reproduce_and_differ(spec):
 def test_results_identical_for_jobs_1_and_2(spec):
     sc = SCENARIOS["obstacles"]
     cfg = SimConfig(dt=0.05, duration=0.3, settle_window=0.1, check_reachability=False)
-    a = run_trials(spec, sc, dls_factory, 3, seed=11, jobs=1, config=cfg, progress=False)
-    b = run_trials(spec, sc, dls_factory, 3, seed=11, jobs=2, config=cfg, progress=False)
+    a = run_trials(spec, sc, dls_factory, 3, seed=11, jobs=1, config=cfg)
+    b = run_trials(spec, sc, dls_factory, 3, seed=11, jobs=2, config=cfg)
     assert [r.index for r in b] == [0, 1, 2]
     for x, y in zip(a, b):
         assert x.params == y.params
@@ -160,11 +160,11 @@ def test_results_identical_for_jobs_1_and_2(spec):
 
 
 def test_obstacle_and_reaching_trials_record_their_extras(spec):
-    ob = run_trials(spec, SCENARIOS["obstacles"], dls_factory, 1, config=FAST, progress=False)[0]
+    ob = run_trials(spec, SCENARIOS["obstacles"], dls_factory, 1, config=FAST)[0]
     assert ob.arrays["obstacles"].shape == (10, 2, 3) and ob.arrays["obstacle_radius"].shape == (2,)
     assert ob.arrays["clearance"].shape == (10,)
     assert ob.metrics["min_clearance_m"] == pytest.approx(ob.arrays["clearance"].min())
-    re = run_trials(spec, SCENARIOS["reaching"], dls_factory, 1, config=FAST, progress=False)[0]
+    re = run_trials(spec, SCENARIOS["reaching"], dls_factory, 1, config=FAST)[0]
     a = re.arrays
     assert a["shape_ref"].shape == (30, 3)
     np.testing.assert_allclose(a["tip_ref"], np.broadcast_to(a["shape_ref"][-1], a["tip_ref"].shape), atol=1e-15)
@@ -176,15 +176,17 @@ def test_obstacle_and_reaching_trials_record_their_extras(spec):
 def test_outputs_written_atomically_and_loadable(spec, tmp_path):
     res = run_scenario(
         spec, SCENARIOS["obstacles"], dls_factory, 2, seed=3, config=SimConfig(dt=0.05, duration=0.4),
-        out=tmp_path, figures=False, progress=False,
+        out=tmp_path, figures=False,
     )
     names = sorted(os.listdir(tmp_path))
-    assert names == ["robot.toml", "summary.json", "trial_000.npz", "trial_001.npz", "trials.csv"]  # no temp files
+    assert names == ["provenance.json", "robot.toml", "summary.json", "trial_000.npz", "trial_001.npz", "trials.csv"]  # no temp files
     rows = (tmp_path / "trials.csv").read_text().splitlines()
     assert len(rows) == 3 and rows[0].startswith("trial,tip_rmse_m")
     summary = json.loads((tmp_path / "summary.json").read_text(), parse_constant=lambda c: pytest.fail(c))
     assert summary["n_trials"] == 2 and len(summary["trials"]) == 2
     assert summary["robot"] == spec.to_dict()
+    prov = json.loads((tmp_path / "provenance.json").read_text())
+    assert prov == summary["provenance"] and prov["packages"]["numpy"] == np.__version__
     assert summary["aggregate"]["tip_rmse_m"]["mean"] == pytest.approx(res.aggregate["tip_rmse_m"]["mean"])
     assert summary["trials"][0]["reachability"]["n_unreachable"] == 0
     assert cwbc.RobotSpec.from_toml(tmp_path / "robot.toml") == spec
@@ -199,7 +201,7 @@ def test_outputs_written_atomically_and_loadable(spec, tmp_path):
 
 def test_all_tracking_writes_one_folder_per_scenario(spec, tmp_path):
     simulate(spec, "all-tracking", dls_factory, 1, config=SimConfig(dt=0.05, duration=0.2, check_reachability=False),
-             out=tmp_path, figures=False, progress=False)
+             out=tmp_path, figures=False)
     top = json.loads((tmp_path / "summary.json").read_text())
     assert sorted(top["scenarios"]) == sorted(["circle", "curvy-edge", "ellipse", "butterfly", "helix"])
     for name in top["scenarios"]:
@@ -209,7 +211,7 @@ def test_all_tracking_writes_one_folder_per_scenario(spec, tmp_path):
 def test_figures(spec, tmp_path):
     from cwbc.sim.plots import trial_gif
 
-    res = run_scenario(spec, SCENARIOS["obstacles"], dls_factory, 2, config=FAST, out=tmp_path, progress=False, gif=False)
+    res = run_scenario(spec, SCENARIOS["obstacles"], dls_factory, 2, config=FAST, out=tmp_path, gif=False)
     for p in res.figures:
         assert p.stat().st_size > 10_000 and p.read_bytes()[:4] == b"\x89PNG"
     gif = trial_gif(res.trials[0], tmp_path / "t.gif", frames=4)
@@ -220,7 +222,7 @@ def test_file_scenario(spec, tmp_path):
     p = tmp_path / "ref.csv"
     p.write_text("t,x,y,z\n0,0,0,0.15\n0.5,0.01,0,0.14\n1.0,0.02,0.01,0.13\n")
     sc = file_scenario(p)
-    res = run_trials(spec, sc, dls_factory, 1, config=SimConfig(dt=0.05), progress=False)[0]
+    res = run_trials(spec, sc, dls_factory, 1, config=SimConfig(dt=0.05))[0]
     assert res.arrays["t"][-1] == pytest.approx(1.0)
     np.testing.assert_allclose(res.arrays["tip_ref"][-1], [0.02, 0.01, 0.13])
     assert res.metrics["unreachable_points"] == 0
@@ -229,7 +231,7 @@ def test_file_scenario(spec, tmp_path):
 def test_unreachable_reference_points_are_reported_not_hidden(spec, tmp_path):
     p = tmp_path / "far.csv"
     p.write_text("t,x,y,z\n0,0,0,0.15\n0.5,0,0,0.30\n1.0,0,0,0.15\n")
-    res = run_trials(spec, file_scenario(p), dls_factory, 1, config=SimConfig(dt=0.05), progress=False)[0]
+    res = run_trials(spec, file_scenario(p), dls_factory, 1, config=SimConfig(dt=0.05))[0]
     bad = res.arrays["reference_unreachable"]
     # reachable tips have z <= 0.24 m (fully extended); the line goes up to 0.30 m
     np.testing.assert_array_equal(bad, res.arrays["tip_ref"][:, 2] > 0.24 + 2e-4)
@@ -240,9 +242,9 @@ def test_unreachable_reference_points_are_reported_not_hidden(spec, tmp_path):
 
 def test_bad_runner_arguments(spec):
     with pytest.raises(ValueError, match="n_trials"):
-        run_trials(spec, SCENARIOS["circle"], dls_factory, 0, progress=False)
+        run_trials(spec, SCENARIOS["circle"], dls_factory, 0)
     with pytest.raises(ValueError, match="jobs"):
-        run_trials(spec, SCENARIOS["circle"], dls_factory, 1, jobs=0, progress=False)
+        run_trials(spec, SCENARIOS["circle"], dls_factory, 1, jobs=0)
     with pytest.raises(ValueError, match="seed"):
         trial_seeds(-1, 2)
     with pytest.raises(ValueError, match="SimConfig.dt"):
@@ -259,7 +261,7 @@ def test_real_mppi_short_obstacle_trial(spec):
     from cwbc.sim import MPPIFactory
 
     res = run_trials(spec, SCENARIOS["obstacles"], MPPIFactory(), 1, seed=0,
-                     config=SimConfig(duration=1.0, check_reachability=False), progress=False)[0]
+                     config=SimConfig(duration=1.0, check_reachability=False))[0]
     assert res.arrays["t"].size == 20  # MPPIConfig default dt = 0.05 s
     assert res.metrics["min_clearance_m"] > 0.0
 
@@ -268,8 +270,8 @@ def test_real_mppi_results_identical_for_jobs_1_and_2(spec):
     from cwbc.sim import MPPIFactory
 
     cfg = SimConfig(duration=0.3, check_reachability=False)
-    a = run_trials(spec, SCENARIOS["helix"], MPPIFactory(), 2, seed=9, jobs=1, config=cfg, progress=False)
-    b = run_trials(spec, SCENARIOS["helix"], MPPIFactory(), 2, seed=9, jobs=2, config=cfg, progress=False)
+    a = run_trials(spec, SCENARIOS["helix"], MPPIFactory(), 2, seed=9, jobs=1, config=cfg)
+    b = run_trials(spec, SCENARIOS["helix"], MPPIFactory(), 2, seed=9, jobs=2, config=cfg)
     for x, y in zip(a, b):
         np.testing.assert_array_equal(x.arrays["q"], y.arrays["q"])
     assert a[0].params["controller_seed"] != a[1].params["controller_seed"]
@@ -277,7 +279,7 @@ def test_real_mppi_results_identical_for_jobs_1_and_2(spec):
 
 @pytest.mark.slow
 def test_real_mppi_full_tracking_runs(spec, tmp_path):
-    res = simulate(spec, "all-tracking", None, 2, seed=0, jobs=2, out=tmp_path, progress=False, gif=False)
+    res = simulate(spec, "all-tracking", None, 2, seed=0, jobs=2, out=tmp_path, gif=False)
     for r in res:
         assert r.summary["reachability"]["total_unreachable_points"] == 0
         assert r.aggregate["tip_rmse_m"]["mean"] < 0.02  # a sanity bound, not the project's goal

@@ -23,14 +23,14 @@ def spec():
 @pytest.fixture(scope="module")
 def policy_dir(spec, tmp_path_factory):
     out = tmp_path_factory.mktemp("policy")
-    train_policy(spec, PolicyConfig(iterations=20, n_states=300, batch=32, hidden=(8,)), out=out, progress=False)
+    train_policy(spec, PolicyConfig(iterations=20, n_states=300, batch=32, hidden=(8,)), out=out)
     return out
 
 
 def test_run_comparison_writes_tables_on_identical_trials(spec, policy_dir, tmp_path):
     res = run_comparison(
         spec, "reaching,obstacles", "mppi,mpc,pd,policy", n_trials=2, seed=5, duration=0.3, out=tmp_path,
-        policy_dir=policy_dir, progress=False,
+        policy_dir=policy_dir,
     )
     assert len(res.rows) == 8
     for name in ("comparison.md", "comparison.csv", "comparison.json", "error_reaching.png", "error_obstacles.png"):
@@ -72,9 +72,9 @@ def test_validation(spec):
     with pytest.raises(ValueError, match="policy_dir"):
         ComparisonFactory("policy")
     with pytest.raises(ValueError, match="policy_dir"):
-        run_comparison(spec, "reaching", "policy", n_trials=1, progress=False)
+        run_comparison(spec, "reaching", "policy", n_trials=1)
     with pytest.raises(ValueError, match="unknown scenario"):
-        run_comparison(spec, "spiral", "mppi", n_trials=1, progress=False)
+        run_comparison(spec, "spiral", "mppi", n_trials=1)
 
 
 def test_factories_build_every_controller(spec, policy_dir):

@@ -11,7 +11,7 @@ from cwbc.learn.export import check_export, export_symbolic
 from cwbc.learn.hybrid import HybridModel
 from cwbc.model.symbolic import symbolic_model
 
-from .conftest import TOL, random_q
+from ..conftest import TOL, random_q
 
 #: CasADi (l4casadi) vs torch, values (m) and Jacobians (m/m); the issue asks for 1e-5
 EXPORT_TOL = TOL["casadi_vs_torch"]

@@ -18,7 +18,7 @@ from cwbc.learn.dataset import (
     save_dataset,
 )
 
-from .conftest import TOL, make_spec
+from ..conftest import TOL, make_spec
 
 
 @pytest.mark.parametrize("method", ["lhs", "uniform"])

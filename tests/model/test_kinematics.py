@@ -8,7 +8,7 @@ import pytest
 import cwbc
 from cwbc.model.kinematics import closed_form, integrate_ode
 
-from .conftest import SPECS, TOL, make_spec, random_q
+from ..conftest import SPECS, TOL, make_spec, random_q
 
 
 def planar_arc(l, k, s):

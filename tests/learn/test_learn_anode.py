@@ -13,7 +13,7 @@ from cwbc.learn.anode import HybridBackbone, HybridConfig, _SegmentODE
 from cwbc.learn.hybrid import HybridModel
 from cwbc.model.jacobian import exact_jacobian
 
-from .conftest import SPECS, TOL, random_q
+from ..conftest import SPECS, TOL, random_q
 
 
 @pytest.fixture(autouse=True)

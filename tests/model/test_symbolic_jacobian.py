@@ -10,7 +10,7 @@ import cwbc
 from cwbc.model.jacobian import central_jacobian, exact_jacobian
 from cwbc.model.symbolic import backbone_expr, compile_model, evaluate, symbolic_model
 
-from .conftest import TOL, random_q
+from ..conftest import TOL, random_q
 
 
 def test_numpy_and_casadi_backbone_agree(any_spec, rng):

@@ -13,7 +13,7 @@ from cwbc import RobotSpec
 from cwbc.plant import ActuatorLag, CosseratPlant, SensorNoise
 from cwbc.robot import PlantParams
 
-from .conftest import random_q
+from ..conftest import random_q
 
 G = 9.81
 

@@ -16,7 +16,7 @@ from cwbc.learn.hybrid import HybridModel
 from cwbc.learn.train import TrainConfig, evaluate_model, quick_config, train_residual
 from cwbc_cli.main import cli
 
-from .conftest import make_spec
+from ..conftest import make_spec
 
 
 @pytest.fixture(autouse=True)
