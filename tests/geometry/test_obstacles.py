@@ -1,5 +1,5 @@
-"""Obstacle geometry: signed distances against analytic values, broadcasting over moving
-obstacles, validation."""
+"""Obstacle geometry (cwbc.geometry): signed distances against analytic values, broadcasting
+over moving obstacles, validation."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cwbc.control import Capsule, ObstacleSet, Sphere, as_obstacle_set, point_segment_distance
+from cwbc.geometry import Capsule, ObstacleSet, SDFObstacle, Sphere, as_obstacle_set, point_segment_distance
 
 finite = st.floats(-0.2, 0.2, allow_nan=False)
 vec = st.tuples(finite, finite, finite).map(np.array)
@@ -158,8 +158,6 @@ def test_points_validation():
 
 
 def test_sdf_obstacle_wraps_a_function():
-    from cwbc.control import SDFObstacle
-
     s = Sphere([0.01, 0.0, 0.1], 0.02)
     sdf = SDFObstacle(lambda p: np.linalg.norm(p - s.center, axis=-1) - s.radius, name="ball")
     pts = np.random.default_rng(3).normal(size=(4, 5, 3)) * 0.05
