@@ -152,6 +152,12 @@ class ObstacleSet:
     def is_empty(self) -> bool:
         return len(self) == 0
 
+    @property
+    def capsule_inv_length2(self) -> np.ndarray:
+        """``1 / |b - a|^2`` per capsule, ``(*B, kc)`` (0 for a degenerate capsule): the
+        parameter :func:`~cwbc.geometry.casadi_capsule_distance` takes."""
+        return self._inv_L2
+
     def __repr__(self) -> str:
         return (
             f"ObstacleSet(n_spheres={self.n_spheres}, n_capsules={self.n_capsules}, "

@@ -64,6 +64,7 @@ def test_set_casadi_distance_static_and_moving(rng, tol):
         got = _eval(lambda x, t=t: obs.casadi_distance(x, step=t), pts)  # (3, n)
         np.testing.assert_allclose(got.T, obs.at(t).distances(pts), atol=tol["numpy_vs_casadi_m"])
     assert ObstacleSet.empty().casadi_distance(ca.SX.sym("x", 3, 4)).shape == (0, 4)
+    np.testing.assert_array_equal(obs.capsule_inv_length2, segment_inv_length2(obs.capsule_a, obs.capsule_b))
 
 
 def test_columns_are_built_alone():
