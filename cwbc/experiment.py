@@ -50,9 +50,12 @@ log = logging.getLogger(__name__)
 
 R = TypeVar("R")
 
-#: ``progress(done, total, label)``: called once before the first trial (done = 0) and after each
-#: one; ``label`` names what is being counted (a scenario, a controller, a target list).
-ProgressCallback = Callable[[int, int, str], None]
+class ProgressCallback(Protocol):
+    """``progress(done, total, label, info="")``: called once before the first unit of work
+    (done = 0) and after each one; ``label`` names what is being counted (a scenario, a
+    controller, a target list) and ``info`` is an optional status text (a current loss)."""
+
+    def __call__(self, done: int, total: int, label: str, info: str = "") -> None: ...
 
 
 # ------------------------------------------------------------------------------ validation

@@ -7,7 +7,15 @@ from pathlib import Path
 from typing import Iterator
 
 import click
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TaskID,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
 
 from cwbc import RobotSpec
 
@@ -47,18 +55,18 @@ def parse_vector(text: str, n: int, name: str) -> list[float]:
 
 
 class ProgressBar:
-    """A rich progress bar that the library drives through ``progress(done, total, label)``
-    (:data:`cwbc.experiment.ProgressCallback`): one bar per label, advanced as trials finish."""
+    """A rich progress bar that the library drives through ``progress(done, total, label, info)``
+    (:class:`cwbc.experiment.ProgressCallback`): one bar per label, advanced as work finishes."""
 
     def __init__(self, bar: Progress) -> None:
         self._bar = bar
         self._tasks: dict[str, TaskID] = {}
 
-    def __call__(self, done: int, total: int, label: str) -> None:
+    def __call__(self, done: int, total: int, label: str, info: str = "") -> None:
         task = self._tasks.get(label)
         if task is None:
-            task = self._tasks[label] = self._bar.add_task(label, total=total)
-        self._bar.update(task, completed=done, total=total)
+            task = self._tasks[label] = self._bar.add_task(label, total=total, info="")
+        self._bar.update(task, completed=done, total=total, info=info)
 
 
 @contextlib.contextmanager
@@ -69,5 +77,5 @@ def progress_bar(enabled: bool = True) -> Iterator[ProgressBar | None]:
         yield None
         return
     with Progress(TextColumn("[bold]{task.description}[/bold]"), BarColumn(), MofNCompleteColumn(),
-                  TimeElapsedColumn()) as bar:
+                  TimeElapsedColumn(), TimeRemainingColumn(), TextColumn("{task.fields[info]}")) as bar:
         yield ProgressBar(bar)

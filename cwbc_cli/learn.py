@@ -6,7 +6,7 @@ import json
 
 import click
 
-from .common import load_robot, robot_option
+from .common import load_robot, progress_bar, robot_option
 
 
 @click.command("make-dataset")
@@ -36,7 +36,8 @@ def make_dataset_cmd(plant, n, seed, out, robot_path, points_per_segment, sampli
     from cwbc.learn.dataset import make_dataset, save_dataset
 
     spec = load_robot(robot_path)
-    ds = make_dataset(spec, n, seed, plant, points_per_segment, sampling, progress=not no_progress)
+    with progress_bar(not no_progress) as progress:
+        ds = make_dataset(spec, n, seed, plant, points_per_segment, sampling, progress=progress)
     save_dataset(out, ds)
     click.echo(f"wrote {out}: {ds.n} samples, {ds.m} points each ({plant}, seed {seed})", err=True)
 
@@ -97,7 +98,8 @@ def train_residual_cmd(data_path, out_dir, iterations, seed, quick, batch_size, 
     try:
         cfg = replace(cfg, model=replace(cfg.model, **mupd), **upd)
         data = load_dataset(data_path)
-        result = train_residual(data, out_dir, cfg, resume=resume, progress=not no_progress, threads=threads)
+        with progress_bar(not no_progress) as progress:
+            result = train_residual(data, out_dir, cfg, resume=resume, progress=progress, threads=threads)
     except ValueError as exc:
         raise click.ClickException(str(exc)) from None
     v = result.metrics["validation"]

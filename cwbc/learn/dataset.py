@@ -28,13 +28,15 @@ import os
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
+from ..experiment import ProgressCallback, provenance
 from ..io import save_npz_atomic
 from ..model.kinematics import backbone as kin_backbone
 from ..model.kinematics import check_points_per_segment
+from ..plant import CosseratPlant
 from ..robot import RobotSpec
 
 __all__ = [
@@ -161,16 +163,15 @@ def make_dataset(
     plant: str = "cosserat",
     points_per_segment: int = 10,
     sampling: str = "lhs",
-    progress: bool = True,
+    progress: ProgressCallback | None = None,
     chunk: int = 100,
-    callback: Callable[[int, int], None] | None = None,
 ) -> BackboneDataset:
     """Sample ``n`` actuations (seeded by ``seed``) and evaluate the chosen plant on them.
 
     ``plant="cosserat"``: the Cosserat rod "real robot" (:class:`cwbc.plant.CosseratPlant`,
     ``spec.plant`` gives gravity, load, coupling); ``"nominal"``: the kinematic model.
-    The samples are evaluated in Latin-hypercube order with warm starts; a progress bar is
-    shown when ``progress``.
+    The samples are evaluated in Latin-hypercube order with warm starts, ``chunk`` at a time;
+    ``progress(done, total, "make-dataset (PLANT)")`` is called after each chunk.
     """
     if plant not in PLANTS:
         raise ValueError(f"plant must be one of {PLANTS}, got {plant!r}")
@@ -184,43 +185,19 @@ def make_dataset(
     if plant == "nominal":
         evaluate = lambda qq: kin_backbone(spec, qq, pps)  # noqa: E731
     else:
-        from ..plant import CosseratPlant
-
         cp = CosseratPlant(spec, points_per_segment=pps)
         evaluate = cp.equilibrium
-    with _progress(progress, f"make-dataset ({plant})", q.shape[0]) as advance:
-        for start in range(0, q.shape[0], chunk):
-            stop = min(start + chunk, q.shape[0])
-            bb[start:stop] = evaluate(q[start:stop])
-            advance(stop - start)
-            if callback is not None:
-                callback(stop, q.shape[0])
-    meta = {"plant": plant, "seed": int(seed), "sampling": sampling, "n": int(q.shape[0]), "generator": "cwbc make-dataset"}
+    label = f"make-dataset ({plant})"
+    if progress is not None:
+        progress(0, q.shape[0], label)
+    for start in range(0, q.shape[0], chunk):
+        stop = min(start + chunk, q.shape[0])
+        bb[start:stop] = evaluate(q[start:stop])
+        if progress is not None:
+            progress(stop, q.shape[0], label)
+    meta = {"plant": plant, "seed": int(seed), "sampling": sampling, "n": int(q.shape[0]), "generator": "cwbc make-dataset",
+            "provenance": provenance()}
     return BackboneDataset(q, bb, pps, spec, spec.to_toml_string(), meta)
-
-
-class _progress:
-    """A rich progress bar (or nothing) as a context manager yielding ``advance(k)``."""
-
-    def __init__(self, enabled: bool, label: str, total: int) -> None:
-        self.enabled, self.label, self.total = enabled, label, total
-        self._bar = None
-
-    def __enter__(self):
-        if not self.enabled:
-            return lambda k: None
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn, TimeRemainingColumn
-
-        self._bar = Progress("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
-                             TimeElapsedColumn(), TimeRemainingColumn(), transient=False)
-        self._bar.__enter__()
-        task = self._bar.add_task(self.label, total=self.total)
-        return lambda k: self._bar.advance(task, k)
-
-    def __exit__(self, *exc):
-        if self._bar is not None:
-            self._bar.__exit__(*exc)
-        return False
 
 
 # ------------------------------------------------------------------------------ file I/O

@@ -216,7 +216,6 @@ def export_symbolic(model: HybridModel, points_per_segment: int | None = None, m
     a0 = (q - ca.DM(q_mid)) / ca.DM(q_half)
     z = ca.vertcat(ca.DM.zeros(3, 1), ca.reshape(ca.DM.eye(3), 9, 1), a0)
     s0: Any = 0
-    l_ref = module.l_ref
     rows = []
     for i, seg in enumerate(spec.segments):
         l = seg.l0 + q[3 * i]

@@ -37,11 +37,14 @@ from typing import Any, Callable, Mapping
 import numpy as np
 import torch
 
-from ..io import write_bytes_atomic, write_text_atomic
+from ..experiment import ProgressCallback
+from ..io import write_bytes_atomic, write_json_atomic, write_text_atomic
+from ..plotting import new_figure, save_png
 from ..model.kinematics import backbone as kin_backbone
 from .anode import HybridBackbone, HybridConfig
 from .dataset import BackboneDataset, check_same_robot
 from .hybrid import HybridModel
+from .threads import torch_threads
 
 __all__ = [
     "TrainConfig",
@@ -230,7 +233,7 @@ def train_residual(
     out_dir: str | os.PathLike[str],
     config: TrainConfig | None = None,
     resume: bool = False,
-    progress: bool = True,
+    progress: ProgressCallback | None = None,
     threads: int | None = None,
     stop_after: int | None = None,
     on_eval: Callable[[dict[str, float]], None] | None = None,
@@ -244,7 +247,10 @@ def train_residual(
     config : TrainConfig (default: the paper's settings).
     resume : continue from ``out_dir/checkpoint.pt`` (must have the same config, except
         ``iterations``, and the same data); without it an existing checkpoint is an error.
-    threads : torch intra-op threads for this process (None: leave as is).
+    progress : ``progress(iteration, iterations, "train-residual", info)`` after every iteration
+        (info: the running loss and the last validation error).
+    threads : torch intra-op threads while training (None: leave as is); the previous count is
+        restored on return.
     stop_after : raise ``KeyboardInterrupt`` after this many iterations of this call (to test
         interruption; the checkpoint and model are written first).
     on_eval : called with each history record.
@@ -252,8 +258,19 @@ def train_residual(
     cfg = config or TrainConfig()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    if threads is not None:
-        torch.set_num_threads(int(threads))
+    with torch_threads(threads):
+        return _train(data, out, cfg, resume, progress, stop_after, on_eval)
+
+
+def _train(
+    data: BackboneDataset,
+    out: Path,
+    cfg: TrainConfig,
+    resume: bool,
+    progress: ProgressCallback | None,
+    stop_after: int | None,
+    on_eval: Callable[[dict[str, float]], None] | None,
+) -> TrainResult:
     dtype = torch.float32 if cfg.dtype == "float32" else torch.float64
     spec = data.spec
     pps = data.points_per_segment
@@ -409,7 +426,7 @@ def train_residual(
         },
         "units": "m",
     }
-    write_text_atomic(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
+    write_json_atomic(out / "metrics.json", metrics)
     _write_history(out / "history.csv", history)
     try:
         plot_learning_curve(history, metrics, out / "learning_curve.png")
@@ -432,13 +449,9 @@ def _write_history(path: Path, history: list[dict[str, float]]) -> None:
 
 def plot_learning_curve(history: list[dict[str, float]], metrics: dict[str, Any], path: Path) -> None:
     """Training and validation mean backbone error (mm, log scale) against iterations."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     it = [r["iteration"] for r in history]
-    fig, ax = plt.subplots(figsize=(7, 4.2))
+    fig = new_figure((7, 4.2))
+    ax = fig.subplots()
     tr = [(r["iteration"], r["train_mean_m"] * 1e3) for r in history if r["train_mean_m"] is not None]
     ax.semilogy([a for a, _ in tr], [b for _, b in tr], label="train (minibatch mean, running)")
     ax.semilogy(it, [r["val_mean_m"] * 1e3 for r in history], label="validation (hybrid)")
@@ -452,38 +465,27 @@ def plot_learning_curve(history: list[dict[str, float]], metrics: dict[str, Any]
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    plt.close(fig)
-    write_bytes_atomic(path, buf.getvalue())
+    save_png(fig, path, dpi=110, tight=False)
 
 
 class _Bar:
-    """rich progress bar with the current loss, or nothing."""
+    """Reports the iteration, the running loss and the last validation error to ``progress``."""
 
-    def __init__(self, enabled: bool, total: int, start: int) -> None:
-        self.enabled, self.total, self.start = enabled, total, start
-        self._p = None
+    def __init__(self, progress: ProgressCallback | None, total: int, start: int) -> None:
+        self.progress, self.total, self.start = progress, total, start
         self._note = ""
 
-    def __enter__(self):
-        if self.enabled:
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
-            self._p = Progress("train-residual", BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                               TimeRemainingColumn(), TextColumn("{task.fields[info]}"))
-            self._p.__enter__()
-            self._task = self._p.add_task("train", total=self.total, completed=self.start, info="")
+    def __enter__(self) -> "_Bar":
+        if self.progress is not None:
+            self.progress(self.start, self.total, "train-residual")
         return self
 
     def update(self, it: int, mean_m: float) -> None:
-        if self._p is not None:
-            self._p.update(self._task, completed=it, info=f"loss {mean_m * 1e3:.3f} mm/pt  {self._note}")
+        if self.progress is not None:
+            self.progress(it, self.total, "train-residual", f"loss {mean_m * 1e3:.3f} mm/pt  {self._note}")
 
     def note(self, text: str) -> None:
         self._note = text
 
-    def __exit__(self, *exc):
-        if self._p is not None:
-            self._p.__exit__(*exc)
+    def __exit__(self, *exc: Any) -> bool:
         return False

@@ -4,14 +4,16 @@
 
 from __future__ import annotations
 
+import functools
 import time
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 
 from ..robot import RobotSpec
 from .jacobian import central_jacobian, exact_jacobian
 from .kinematics import backbone
+from .symbolic import compile_model
 
 __all__ = ["median_time", "benchmark_model"]
 
@@ -30,14 +32,14 @@ def median_time(fn: Callable[[], object], repeats: int = 50, warmup: int = 3) ->
 
 def benchmark_model(
     spec: RobotSpec | None = None, points_per_segment: int = 10, repeats: int = 30, seed: int = 0
-) -> list[dict]:
+) -> list[dict[str, Any]]:
     """Time the closed form (1 / 1,000 / 10,000 configurations), the ODE at ds = 1e-3 and the
     central / exact / compiled-exact Jacobian of one configuration.
 
     Returns rows ``{"case", "batch", "median_ms", "p90_ms", "target_ms"}`` (target None when
     the project sets none).
     """
-    from .symbolic import compile_model
+
 
     spec = spec or RobotSpec.default()
     rng = np.random.default_rng(seed)
@@ -46,13 +48,13 @@ def benchmark_model(
     m = spec.n_segments * pps
     rows = []
 
-    def add(case, batch, fn, target=None, reps=repeats):
+    def add(case: str, batch: int, fn: Callable[[], object], target: float | None = None, reps: int = repeats) -> None:
         med, p90 = median_time(fn, reps)
         rows.append({"case": case, "batch": batch, "median_ms": med * 1e3, "p90_ms": p90 * 1e3, "target_ms": target})
 
     for n in (1, 1_000, 10_000):
         target = 20.0 if n == 10_000 else None
-        add(f"closed-form backbone ({m} points)", n, lambda n=n: backbone(spec, q[:n], pps), target)
+        add(f"closed-form backbone ({m} points)", n, functools.partial(backbone, spec, q[:n], pps), target)
     add(f"ODE backbone ds=1e-3 ({m} points)", 1, lambda: backbone(spec, q[0], pps, method="ode"))
     add(f"ODE backbone ds=1e-3 ({m} points)", 1_000, lambda: backbone(spec, q[:1000], pps, method="ode"), reps=5)
     jac = f"Jacobian ({3 * m} x {spec.nq})"

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 
@@ -49,7 +49,7 @@ def demo_configurations(spec: RobotSpec, seed: int = 0) -> dict[str, np.ndarray]
     return confs
 
 
-def run_model_demo(spec: RobotSpec, out: Path, echo: Callable[[str], None] = print) -> dict:
+def run_model_demo(spec: RobotSpec, out: Path, echo: Callable[[str], None] = print) -> dict[str, Any]:
     """Evaluate the demo configurations with both models, compare Jacobians, write
     ``out/shapes.png``, ``out/model_demo.json`` and ``out/robot.toml``; return the summary."""
     out = Path(out)

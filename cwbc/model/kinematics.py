@@ -25,7 +25,7 @@ and the last point is the tip.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal, overload
 
 import numpy as np
 
@@ -225,7 +225,7 @@ def integrate_ode(
     p = np.zeros(batch + (3,))
     R = np.broadcast_to(np.eye(3), batch + (3, 3)).copy()
     pts = np.empty(batch + (spec.n_segments, pps, 3))
-    rots = np.empty(batch + (spec.n_segments, pps, 3, 3)) if frames else None
+    rots = np.empty(batch + (spec.n_segments, pps, 3, 3) if frames else (0,))
     for i in range(spec.n_segments):
         sub = lengths[..., i] / pps  # (...,) length of each sub-interval
         n_steps = int(np.ceil(np.max(sub, initial=0.0) / ds - 1e-12)) if sub.size else 0
@@ -264,6 +264,29 @@ def _rk4_step(p: np.ndarray, R: np.ndarray, U: np.ndarray, h: np.ndarray) -> tup
     R_new = R + hR / 6.0 * (k1R + 2 * k2R + 2 * k3R + k4R)
     p_new = p + hp / 6.0 * (k1p + 2 * k2p + 2 * k3p + k4p)
     return p_new, R_new
+
+
+@overload
+def backbone(
+    spec: RobotSpec,
+    q: Any,
+    points_per_segment: int = ...,
+    method: str = ...,
+    ds: float = ...,
+    frames: Literal[False] = ...,
+) -> np.ndarray: ...
+
+
+@overload
+def backbone(
+    spec: RobotSpec,
+    q: Any,
+    points_per_segment: int = ...,
+    method: str = ...,
+    ds: float = ...,
+    *,
+    frames: Literal[True],
+) -> tuple[np.ndarray, np.ndarray]: ...
 
 
 def backbone(

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import io
 import os
 from typing import Any, Sequence
 
 import numpy as np
 
-from ..io import write_bytes_atomic
+from ..plotting import new_figure, save_png
 from ..robot import RobotSpec
 from .kinematics import backbone
 
@@ -30,9 +29,6 @@ def plot_backbones(
     """
     import matplotlib
 
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
     qs = np.atleast_2d(spec.validate_q(qs, "qs"))
     pts = backbone(spec, qs, points_per_segment) * 1e3  # (n, m, 3) in mm
     base = np.zeros((qs.shape[0], 1, 3))
@@ -40,11 +36,11 @@ def plot_backbones(
     labels = list(labels) if labels is not None else [f"q[{i}]" for i in range(qs.shape[0])]
     if len(labels) != qs.shape[0]:
         raise ValueError(f"labels must have {qs.shape[0]} entries, got {len(labels)}")
-    fig = plt.figure(figsize=(13, 4.6))
+    fig = new_figure((13, 4.6))
     ax3 = fig.add_subplot(1, 3, 1, projection="3d")
     axxz = fig.add_subplot(1, 3, 2)
     axyz = fig.add_subplot(1, 3, 3)
-    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    colors = matplotlib.rcParams["axes.prop_cycle"].by_key()["color"]
     pps = points_per_segment
     for k, (p, lab) in enumerate(zip(pts, labels)):
         col = colors[k % len(colors)]
@@ -78,7 +74,4 @@ def plot_backbones(
     ax3.legend(loc="upper left", fontsize=8)
     fig.suptitle(title or f"{spec.name}: {spec.n_segments} segments, max length {reach:.0f} mm (segments alternate - / --)")
     fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    plt.close(fig)
-    write_bytes_atomic(path, buf.getvalue())
+    save_png(fig, path, dpi=110, tight=False)

@@ -41,7 +41,7 @@ def test_lhs_is_stratified(spec):
 
 
 def test_nominal_dataset_roundtrip(tmp_path, spec):
-    ds = make_dataset(spec, 20, seed=5, plant="nominal", points_per_segment=4, progress=False)
+    ds = make_dataset(spec, 20, seed=5, plant="nominal", points_per_segment=4)
     np.testing.assert_allclose(ds.backbone, cwbc.backbone(spec, ds.q, 4), atol=TOL["analytic_m"])
     path = tmp_path / "d.npz"
     save_dataset(path, ds)
@@ -55,8 +55,8 @@ def test_nominal_dataset_roundtrip(tmp_path, spec):
 
 
 def test_cosserat_dataset_and_seed(tmp_path, spec):
-    a = make_dataset(spec, 8, seed=1, plant="cosserat", points_per_segment=3, progress=False)
-    b = make_dataset(spec, 8, seed=1, plant="cosserat", points_per_segment=3, progress=False)
+    a = make_dataset(spec, 8, seed=1, plant="cosserat", points_per_segment=3)
+    b = make_dataset(spec, 8, seed=1, plant="cosserat", points_per_segment=3)
     np.testing.assert_array_equal(a.q, b.q)
     np.testing.assert_allclose(a.backbone, b.backbone, atol=1e-12)
     err = np.linalg.norm(a.backbone - cwbc.backbone(spec, a.q, 3), axis=-1)
@@ -65,7 +65,7 @@ def test_cosserat_dataset_and_seed(tmp_path, spec):
 
 def test_other_robot_roundtrip(tmp_path):
     spec = make_spec([0.06, 0.045], name="two")
-    ds = make_dataset(spec, 6, seed=0, plant="nominal", points_per_segment=2, progress=False)
+    ds = make_dataset(spec, 6, seed=0, plant="nominal", points_per_segment=2)
     save_dataset(tmp_path / "two.npz", ds)
     back = load_dataset(tmp_path / "two.npz")
     assert back.spec == spec and back.q.shape == (6, 6) and back.backbone.shape == (6, 4, 3)
@@ -126,7 +126,7 @@ def test_not_a_dataset(tmp_path):
 
 def test_different_robot_is_refused(tmp_path, spec):
     other = make_spec([0.05, 0.05, 0.05], name="other")  # same sizes, other limits
-    ds = make_dataset(other, 4, seed=0, plant="nominal", points_per_segment=2, progress=False)
+    ds = make_dataset(other, 4, seed=0, plant="nominal", points_per_segment=2)
     save_dataset(tmp_path / "o.npz", ds)
     with pytest.raises(ValueError, match=r"different robot \('other'\).*segments\[0\]\.dl_limits"):
         load_dataset(tmp_path / "o.npz", spec=spec)
@@ -146,6 +146,6 @@ def test_dataset_constructor_validates(spec):
 @pytest.mark.parametrize("kwargs, match", [({"n": 0}, "n "), ({"plant": "rigid"}, "plant"), ({"seed": -1}, "seed"),
                                            ({"sampling": "sobol"}, "sampling")])
 def test_make_dataset_errors(spec, kwargs, match):
-    args = {"n": 3, "seed": 0, "plant": "nominal", "progress": False, **kwargs}
+    args = {"n": 3, "seed": 0, "plant": "nominal", **kwargs}
     with pytest.raises(ValueError, match=match):
         make_dataset(spec, **args)

@@ -29,7 +29,7 @@ def _few_threads():
 
 @pytest.fixture(scope="module")
 def small_data():
-    return make_dataset(RobotSpec.default(), 48, seed=3, plant="cosserat", points_per_segment=4, progress=False)
+    return make_dataset(RobotSpec.default(), 48, seed=3, plant="cosserat", points_per_segment=4)
 
 
 def test_quick_pipeline_cli(tmp_path):
@@ -75,7 +75,7 @@ def test_quick_pipeline_cli(tmp_path):
 
 def test_quick_training_improves_on_training_data(small_data, tmp_path):
     cfg = dataclasses.replace(quick_config(0), iterations=60, lr=3e-3)
-    res = train_residual(small_data, tmp_path / "m", cfg, progress=False)
+    res = train_residual(small_data, tmp_path / "m", cfg)
     assert res.history[0]["iteration"] == 0 and res.history[0]["train_mean_m"] is None  # the untrained model
     nominal_val = res.metrics["validation"]["nominal"]["mean_m"]  # closed form, float64
     assert res.history[0]["val_mean_m"] == pytest.approx(nominal_val, rel=1e-3)
@@ -87,19 +87,19 @@ def test_quick_training_improves_on_training_data(small_data, tmp_path):
 
 def test_interrupted_training_resumes_bit_for_bit(small_data, tmp_path):
     cfg = dataclasses.replace(quick_config(7), iterations=30, eval_every=5, checkpoint_every=10)
-    full = train_residual(small_data, tmp_path / "full", cfg, progress=False)
+    full = train_residual(small_data, tmp_path / "full", cfg)
     with pytest.raises(KeyboardInterrupt):
-        train_residual(small_data, tmp_path / "cut", cfg, progress=False, stop_after=13)
+        train_residual(small_data, tmp_path / "cut", cfg, stop_after=13)
     # the interrupted run left a usable model and a checkpoint at the iteration it reached
     assert (tmp_path / "cut" / "model.pt").is_file()
     ck = torch.load(tmp_path / "cut" / "checkpoint.pt", weights_only=True)
     assert ck["iteration"] == 13
     HybridModel.load(tmp_path / "cut").backbone(small_data.q[:2])
     with pytest.raises(ValueError, match="resume"):
-        train_residual(small_data, tmp_path / "cut", cfg, progress=False)
+        train_residual(small_data, tmp_path / "cut", cfg)
     with pytest.raises(ValueError, match="different training config"):
-        train_residual(small_data, tmp_path / "cut", dataclasses.replace(cfg, lr=1e-2), resume=True, progress=False)
-    resumed = train_residual(small_data, tmp_path / "cut", cfg, resume=True, progress=False)
+        train_residual(small_data, tmp_path / "cut", dataclasses.replace(cfg, lr=1e-2), resume=True)
+    resumed = train_residual(small_data, tmp_path / "cut", cfg, resume=True)
     key = lambda hist: [(h["iteration"], h["train_loss_m"], h["val_mean_m"]) for h in hist]  # noqa: E731
     assert key(resumed.history) == key(full.history)  # exactly the same run (not only close)
     q = small_data.q[:5]
@@ -109,17 +109,17 @@ def test_interrupted_training_resumes_bit_for_bit(small_data, tmp_path):
 def test_resume_refuses_other_data(small_data, tmp_path):
     cfg = dataclasses.replace(quick_config(0), iterations=10)
     with pytest.raises(KeyboardInterrupt):
-        train_residual(small_data, tmp_path / "m", cfg, progress=False, stop_after=3)
+        train_residual(small_data, tmp_path / "m", cfg, stop_after=3)
     other = small_data.subset(np.arange(40))
     with pytest.raises(ValueError, match="different data"):
-        train_residual(other, tmp_path / "m", cfg, resume=True, progress=False)
+        train_residual(other, tmp_path / "m", cfg, resume=True)
 
 
 def test_seeds_reproduce_and_differ(small_data, tmp_path):
     cfg = dataclasses.replace(quick_config(1), iterations=5, eval_every=5)
-    a = train_residual(small_data, tmp_path / "a", cfg, progress=False)
-    b = train_residual(small_data, tmp_path / "b", cfg, progress=False)
-    c = train_residual(small_data, tmp_path / "c", dataclasses.replace(cfg, seed=2), progress=False)
+    a = train_residual(small_data, tmp_path / "a", cfg)
+    b = train_residual(small_data, tmp_path / "b", cfg)
+    c = train_residual(small_data, tmp_path / "c", dataclasses.replace(cfg, seed=2))
     q = small_data.q[:4]
     np.testing.assert_array_equal(a.model.backbone(q), b.model.backbone(q))
     assert not np.array_equal(a.model.backbone(q), c.model.backbone(q))
@@ -127,9 +127,9 @@ def test_seeds_reproduce_and_differ(small_data, tmp_path):
 
 def test_model_for_another_robot_is_refused(small_data, tmp_path):
     cfg = dataclasses.replace(quick_config(0), iterations=3, eval_every=3)
-    train_residual(small_data, tmp_path / "m", cfg, progress=False)
+    train_residual(small_data, tmp_path / "m", cfg)
     other = make_spec([0.04, 0.04, 0.04], name="smaller")
-    ds = make_dataset(other, 5, seed=0, plant="nominal", points_per_segment=4, progress=False)
+    ds = make_dataset(other, 5, seed=0, plant="nominal", points_per_segment=4)
     save_dataset(tmp_path / "other.npz", ds)
     model = HybridModel.load(tmp_path / "m")
     with pytest.raises(ValueError, match=r"different robot \('smaller'\).*segments\[0\]\.l0 = 0.04 instead of 0.05"):
@@ -177,9 +177,9 @@ def test_help_has_examples():
 @pytest.mark.slow
 def test_medium_training_beats_nominal_by_3x(tmp_path):
     """A few minutes: 800 Cosserat samples, a 64-64 network, 600 iterations."""
-    data = make_dataset(RobotSpec.default(), 800, seed=11, plant="cosserat", progress=False)
+    data = make_dataset(RobotSpec.default(), 800, seed=11, plant="cosserat")
     cfg = dataclasses.replace(quick_config(0), iterations=600, batch_size=128, eval_every=100, checkpoint_every=300,
                               model=dataclasses.replace(quick_config().model, hidden=(64, 64)))
-    res = train_residual(data, tmp_path / "m", cfg, progress=False)
+    res = train_residual(data, tmp_path / "m", cfg)
     v = res.metrics["validation"]
     assert v["mean_error_ratio"] > 3.0, v
