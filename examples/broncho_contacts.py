@@ -1,14 +1,14 @@
 """Where the wall contacts of a navigation run happen: which part of the body, and in which branch.
 
-Backs the README's reading of the joystick baseline ("its first contact is at the carina or in a
-main bronchus ... 57 % at the tip"): for every contact (a rising edge of ``in_contact`` in a
-logged trial ``DIR/<target>.npz`` of ``cwbc broncho navigate``) it finds the backbone point
-nearest the wall (the wall is the phantom's, ``DIR/phantom.json``) and the branch of the route
-the tip is in, and prints the counts and each trial's first contact.
+Backs the reading of the joystick baseline in docs/results/bronchoscopy.md ("its first contact is
+at the carina or in a main bronchus ... 57 % at the tip"): for every contact (a rising edge of
+``in_contact`` in a logged trial ``DIR/<target>.npz`` of ``cwbc broncho navigate``) it finds the
+backbone point nearest the wall (the wall is the phantom's, ``DIR/phantom.json``) and the branch of
+the route the tip is in, and prints the counts and each trial's first contact.
 
 With ``--near MM,...`` it also prints, for each run, the share of the time the body is within
-each distance of the wall, over the targets that every run given reached (the README's check of
-what the clearance task keeps beyond its safety filter's margin).
+each distance of the wall, over the targets that every run given reached (the check, in
+docs/results/bronchoscopy.md, of what the clearance task keeps beyond its safety filter's margin).
 
     .venv/bin/python examples/broncho_contacts.py results/broncho-study6/joystick
     .venv/bin/python examples/broncho_contacts.py results/broncho-study6/assisted-{balanced,clearance,advance} --near 1,1.5,2,3

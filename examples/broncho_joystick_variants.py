@@ -1,4 +1,4 @@
-"""Does a stronger or faster joystick operator reach more targets?  The README's check.
+"""Does a stronger or faster joystick operator reach more targets?  A check of docs/results/bronchoscopy.md.
 
 Runs the joystick mode (nominal phantom, seed 0) on a few targets with the default operator
 (:class:`cwbc.broncho.navigation.JoystickParams`) and four variants: a steering gain of 2.0

@@ -1,6 +1,6 @@
 """Which part of the Cosserat plant's mismatch costs the assisted navigation, and is it prediction?
 
-Backs two README claims ("Beyond the nominal set-up"):
+Backs two claims of docs/results/bronchoscopy-set-ups.md ("The learned model does not recover it"):
 
 1. ``isolate``: the assisted mode (balanced, seed 0) on one target with the Cosserat plant under
    gravity alone (no tendon coupling) and under the tendon coupling alone (no gravity), beside

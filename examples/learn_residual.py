@@ -4,7 +4,7 @@
 
 Samples 600 Cosserat equilibria, trains the ANODE residual for 400 iterations (a few minutes on
 two cores), prints nominal vs hybrid errors on held-out samples, and checks the CasADi export.
-The full run is `cwbc train-residual` (see the README).
+The full run is `cwbc train-residual` (see docs/howto/learned-residual.md).
 """
 
 import sys

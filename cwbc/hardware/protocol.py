@@ -1,4 +1,4 @@
-"""Wire protocol v1 between the host and a continuum robot (see ``docs/protocol.md``).
+"""Wire protocol v1 between the host and a continuum robot (see ``docs/reference/protocol.md``).
 
 Every frame is one ASCII line ``BODY*CRC\\n``.  ``BODY`` is comma-separated fields, the first
 the message type; ``CRC`` is the CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, no reflection,
