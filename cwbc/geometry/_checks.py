@@ -3,10 +3,11 @@ accepted shape or range, never a traceback from deep inside numpy."""
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
+
+from .._checks import check_range
 
 
 def vec3(value: Any, name: str) -> np.ndarray:
@@ -25,15 +26,7 @@ def vec3(value: Any, name: str) -> np.ndarray:
 
 def radius(value: Any, name: str) -> float:
     """``value`` as a finite float >= 0 (metres)."""
-    try:
-        r = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number of metres, got {value!r}") from None
-    if not math.isfinite(r):
-        raise ValueError(f"{name} must be finite, got {value!r}")
-    if r < 0:
-        raise ValueError(f"{name} must be >= 0 m, got {r}")
-    return r
+    return check_range(value, name, 0.0, unit="m")
 
 
 def check_points(points: Any, name: str, min_ndim: int = 2) -> np.ndarray:

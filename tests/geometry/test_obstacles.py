@@ -122,11 +122,11 @@ def test_as_obstacle_set_accepts_shapes_and_lists():
 @pytest.mark.parametrize(
     "make, match",
     [
-        (lambda: Sphere([0, 0, 0], -0.01), "radius must be >= 0"),
+        (lambda: Sphere([0, 0, 0], -0.01), "radius must be a finite number >= 0 m"),
         (lambda: Sphere([0, np.nan, 0], 0.01), "NaN"),
         (lambda: Sphere([0, 0], 0.01), r"shape \(3,\)"),
         (lambda: Capsule([0, 0, 0], [0, 0, np.inf], 0.01), "NaN or inf"),
-        (lambda: Capsule([0, 0, 0], [0, 0, 1], -1), "radius must be >= 0"),
+        (lambda: Capsule([0, 0, 0], [0, 0, 1], -1), "radius must be a finite number >= 0 m"),
         (lambda: ObstacleSet(sphere_centers=np.zeros((2, 3)), sphere_radii=[0.1]), r"shape \(2,\)"),
         (lambda: ObstacleSet(sphere_centers=np.zeros((2, 3)), sphere_radii=[0.1, -0.1]), ">= 0"),
         (lambda: ObstacleSet(sphere_centers=np.zeros((2, 2)), sphere_radii=[0.1, 0.1]), r"\(\*B, k, 3\)"),
