@@ -15,7 +15,9 @@ True
 the bounds at run time; ``ctrl.last_info`` holds the diagnostics of the last step.
 """
 
-from .costs import CostWeights, LinearizedCost, horizon_cost, obstacle_penalty, tip_nullspace_projector
+from .interface import ControlInfo, Controller
+from .costs import CostWeights, horizon_cost, obstacle_penalty, tip_nullspace_projector
+from .linearized_cost import LinearizedCost
 from .mppi import MPPI, ROLLOUTS, MPPIConfig, StepInfo
 from .gradient_mpc import GradientMPC, MPCConfig, MPCFromMPPI, MPPIFromMPC
 from .baselines import JacobianPD, PDConfig, TipMPPI, PolicyConfig, LearnedPolicy, train_policy, load_policy
@@ -23,6 +25,8 @@ from .obstacles import Capsule, ObstacleSet, SDFObstacle, Sphere, as_obstacle_se
 from .task_manager import MODES, Change, Command, ManagedController, ModeSettings, TaskManager, parse_command
 
 __all__ = [
+    "Controller",
+    "ControlInfo",
     "MPPI",
     "MPPIConfig",
     "StepInfo",

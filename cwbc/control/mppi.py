@@ -29,45 +29,35 @@ actuation *is* the state, so a perturbed set-point is directly a perturbed shape
 clamp into the actuation box is exact (no integration of increments that could leave the
 box).  The noise is time-correlated: independent N(0, sigma^2) values at ``noise_knots``
 knots over the horizon, linearly interpolated in between and renormalized so every step has
-standard deviation sigma.  With 2 knots a candidate has 18 random numbers instead of T nq =
-90: the samples cover the space more densely and drawing them (the dominant cost of a step)
-is 5x cheaper.  Default sigma = 3e-4 m in every entry: 1 mm of base cable moves the tip about
-13 mm, so sigma is a ~4 mm tip perturbation, the order of the tip motion per control step on
-the paper's references.  The paper's covariance 5e-5 I (sigma = 7.1 mm, half the +-15 mm cable
-range) explores the whole workspace and cannot resolve a millimetre: with it, plain MPPI on
-the circle reference never leaves the straight pose (every perturbed sample is worse than the
-nominal one).
+standard deviation sigma.  With 2 knots a candidate has 2 nq random numbers instead of T nq:
+the samples cover the space more densely and drawing them (the dominant cost of a step) is
+cheaper.  sigma is chosen on the scale of the tip motion per control step (1 mm of base
+cable moves the tip about 13 mm, so the default 3e-4 m is a ~4 mm tip perturbation), not on
+the scale of the workspace: a sigma that explores the whole workspace cannot resolve a
+millimetre.
 
-**The guide.**  Plain MPPI (``lq_guide = 0``, the paper's algorithm) tracks the circle
-reference with a steady-state error of 2-5 mm (best setting found: 3 knots, 2.5 mm): with
-K = 1000 samples in 18-90 dimensions the weighted mean improves the plan only partly each
-step and the moving reference keeps ahead of it.  Under the first-order model the
-obstacle-free objective is an exact quadratic in the sequence, so its box-constrained
-minimum costs one 90 x 90 Cholesky solve plus a few active-set corrections (~0.1 ms).
-Three quarters of the samples (``lq_guide = 0.75``) are drawn around that minimum, the rest
-around the shifted plan; the importance weights then choose between
+**The guide.**  Under the first-order model the obstacle-free objective is an exact quadratic
+in the sequence, so its box-constrained minimum costs one (T nq) x (T nq) Cholesky solve plus
+a few active-set corrections.  A fraction ``lq_guide`` of the samples is drawn around that
+minimum, the rest around the shifted plan; the importance weights then choose between
 "continue the previous plan" and "the model optimum", and obstacles (absent from the guide)
 are still handled by the sampling: when the guide's neighbourhood violates the clearance the
-barrier gives it zero weight.  Measured on the circle (r = 0.04 m, period 4 s, dt = 0.05 s,
-5 seeds): steady-state mean error 0.16 mm with the guide vs 5.3 mm without (same noise).
-The split was chosen on tracking and on a moving-obstacle circle: 0.5, 0.75 and 0.9 track the
-free circle equally well; with two moving spheres 0.75 tracked best (steady-state 1.5-1.9 mm
-vs 1.6-5.5 mm at 0.5 and 1.9-2.9 mm at 0.9, clearance 0.0198-0.0200 m for all) and the
-step is cheaper the more samples sit around the guide (their costs need no arrays).
+barrier gives it zero weight.  Without obstacles the costs of the samples around the guide
+need no (K, T, nq) arrays (an exact quadratic in their offset), so the step is cheaper the
+more samples sit there.
 
 **Trust region.**  The Jacobian is taken at the current actuation only; ``max_step`` bounds
 how far step t of a sequence may move from it (``(t + 1) max_step`` per entry, default 2 mm),
-so the linear prediction stays accurate.  Without it the first step from the straight pose
-toward the circle (45 mm away) jumps several millimetres of cable and lands 17 mm from its
-prediction; with it, reaching past a sphere keeps the predicted and the real clearance within
-about 0.1 mm (the barrier holds 0.0199-0.0201 m for a 0.02 m clearance).  Give the barrier a
-margin of that size (``clearance = 0.021`` for a hard 0.02 m) where the clearance is a
-requirement.
+so the linear prediction stays accurate and the clearance the barrier predicts is the one the
+robot gets, to about 0.1 mm.  Give the barrier a margin of that size (``clearance = 0.021``
+for a hard 0.02 m) where the clearance is a requirement.
 
 **Control-cost term.**  ``control_cost = gamma`` adds the MPPI term
 ``gamma lambda (u - q)^T Sigma^-1 eps`` with the passive action "hold the current actuation";
-measured on the circle (plain MPPI, 3 knots) it makes tracking worse (steady-state 6.7 mm vs
-2.5 mm), so it is off by default.
+it is off by default (on this robot it makes tracking worse).
+
+The measurements behind these defaults (plain MPPI against the guide, the split, sigma, the
+trust region, the control-cost term) are in ``docs/concepts/control-notes.md``.
 """
 
 from __future__ import annotations
@@ -81,19 +71,13 @@ from typing import Any, Mapping
 import numpy as np
 
 from .._checks import check_int, check_number, config_from_dict
-
 from ..model.jacobian import DEFAULT_EPS
 from ..model.kinematics import backbone, check_points_per_segment
 from ..robot import RobotSpec
-from .costs import (
-    CostWeights,
-    LinearizedCost,
-    horizon_cost,
-    tip_nullspace_projector,
-    validate_shape_ref,
-    validate_tip_ref,
-)
-from .obstacles import ObstacleSet, as_obstacle_set
+from .costs import CostWeights, horizon_cost, tip_nullspace_projector
+from .interface import ControlInfo, _Bounds, _LastInfo, _Weights
+from .linearized_cost import LinearizedCost
+from .validation import validate_instance, validate_seed, validate_step
 
 __all__ = ["MPPIConfig", "MPPI", "StepInfo", "ROLLOUTS"]
 
@@ -115,8 +99,8 @@ class MPPIConfig:
     noise_sigma : float or sequence
         Standard deviation of the actuation perturbation per step, metres: one number for every
         entry, three numbers for the ``[dL, c1, c2]`` of every segment, or nq numbers.
-        Default 3e-4 m (see the module docstring; the paper's covariance 5e-5 I is sigma =
-        7.1e-3 m and does not track on this robot).
+        Default 3e-4 m (the paper's covariance 5e-5 I is sigma = 7.1e-3 m; see the module
+        docstring for the choice).
     noise_knots : int
         Independent noise values per sequence, spread over the horizon and linearly
         interpolated (1 = one offset for the whole sequence, ``horizon`` = white noise).
@@ -144,7 +128,7 @@ class MPPIConfig:
         its minimum is one small linear solve; sampling around it as well lets the importance
         weights pick between "continue the previous plan" and "jump to the model optimum"
         (obstacles and bounds are still handled by the sampling).  0 gives plain MPPI.
-        Default 0.75 (see the module docstring for the measurements).
+        Default 0.75 (measured in ``docs/concepts/control-notes.md``).
     guide_noise_scale : float
         Noise of the samples around the LQ minimizer, as a multiple of ``noise_sigma`` (> 0):
         that centre is already accurate, so small perturbations refine it while the samples
@@ -200,9 +184,7 @@ class MPPIConfig:
             raise ValueError(f"noise_knots must be in [1, horizon = {self.horizon}], got {knots}")
         object.__setattr__(self, "noise_knots", knots)
         object.__setattr__(self, "dt", check_number(self.dt, "dt", strict=True))
-        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
-            raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
-        object.__setattr__(self, "seed", int(self.seed))
+        object.__setattr__(self, "seed", validate_seed(self.seed))
         if self.rollout not in ROLLOUTS:
             raise ValueError(f"rollout must be one of {ROLLOUTS}, got {self.rollout!r}")
         object.__setattr__(self, "points_per_segment", check_points_per_segment(self.points_per_segment))
@@ -254,22 +236,21 @@ class MPPIConfig:
         return config_from_dict(cls, data, "MPPI")
 
 
-@dataclass(frozen=True)
-class StepInfo:
-    """Diagnostics of the last :meth:`MPPI.step`.
+@dataclass(frozen=True, kw_only=True)
+class StepInfo(ControlInfo):
+    """Diagnostics of the last :meth:`MPPI.step` (a :class:`~cwbc.control.ControlInfo`).
 
-    cost_min: smallest sampled cost; cost_nominal: cost of the warm-start plan (NaN when it is
-    not sampled); ess: effective sample size ``1 / sum w^2`` (1..K); entropy: of the
-    importance weights, nats (0..log K); t_step_s / t_jacobian_s: wall time of the whole step
-    and of the Jacobian + backbone update, s; predicted_tip (T, 3): the tip along the new plan
-    under the rollout model.
+    cost (= cost_min): smallest sampled cost; status: always "ok"; cost_nominal: cost of the
+    warm-start plan (NaN when it is not sampled); ess: effective sample size ``1 / sum w^2``
+    (1..K); entropy: of the importance weights, nats (0..log K); t_step_s / t_jacobian_s: wall
+    time of the whole step and of the Jacobian + backbone update, s; predicted_tip (T, 3): the
+    tip along the new plan under the rollout model.
     """
 
     cost_min: float
     cost_nominal: float
     ess: float
     entropy: float
-    t_step_s: float
     t_jacobian_s: float
     predicted_tip: np.ndarray
 
@@ -290,8 +271,8 @@ def _knot_weights(T: int, n_knots: int) -> np.ndarray:
     return W / np.linalg.norm(W, axis=1, keepdims=True)
 
 
-class MPPI:
-    """Shape-aware whole-body MPPI controller.
+class MPPI(_Bounds, _Weights, _LastInfo):
+    """Shape-aware whole-body MPPI controller (a :class:`~cwbc.control.Controller`).
 
     Parameters
     ----------
@@ -306,13 +287,13 @@ class MPPI:
     Use :meth:`step` once per control period.  :meth:`set_weights` and :meth:`set_bounds`
     change the objective and the actuation bounds between steps without rebuilding; the
     warm start is kept.  :meth:`reset` forgets the plan and restarts the random stream.
+    :attr:`info` (:class:`StepInfo`) describes the last step.
     """
 
     def __init__(
         self, spec: RobotSpec, config: MPPIConfig | None = None, weights: CostWeights | None = None, model: Any = None
     ):
-        if not isinstance(spec, RobotSpec):
-            raise ValueError(f"spec must be a RobotSpec, got {type(spec).__name__}")
+        validate_instance(spec, RobotSpec, "spec")
         if model is not None:
             if not callable(getattr(model, "backbone", None)):
                 raise ValueError("model must have a backbone(q, points_per_segment) method (e.g. cwbc.learn.HybridModel)")
@@ -323,10 +304,8 @@ class MPPI:
         self._backbone = self._kinematic_backbone if model is None else model.backbone
         config = MPPIConfig() if config is None else config
         weights = CostWeights() if weights is None else weights
-        if not isinstance(config, MPPIConfig):
-            raise ValueError(f"config must be an MPPIConfig, got {type(config).__name__}")
-        if not isinstance(weights, CostWeights):
-            raise ValueError(f"weights must be a CostWeights, got {type(weights).__name__}")
+        validate_instance(config, MPPIConfig, "config")
+        validate_instance(weights, CostWeights, "weights")
         self.spec = spec
         self.config = config
         weights.point_scale(spec.n_segments, config.points_per_segment)  # validates segment_shape_scale
@@ -337,8 +316,7 @@ class MPPI:
         self._sigma = config.sigma_vector(spec)
         self._W = _knot_weights(T, config.noise_knots)
         self._white = config.noise_knots == T
-        self._lo = np.array(spec.q_min, dtype=float)
-        self._hi = np.array(spec.q_max, dtype=float)
+        self._init_bounds()
         # sample groups: [0, n_warm) around the shifted plan, [n_warm, K) around the LQ minimizer
         n_guide = int(round(K * config.lq_guide))
         if config.lq_guide > 0:
@@ -361,41 +339,17 @@ class MPPI:
             self._inv_var = np.where(self._sigma > 0, 1.0 / self._sigma**2, 0.0)
         self._set_flat_bounds()
         self._reach = None if config.max_step is None else (np.arange(1, T + 1) * config.max_step)[:, None]
-        self.last_info: StepInfo | None = None
+        self.info: StepInfo | None = None
         self.reset()
 
     # ----------------------------------------------------------------- state
     def reset(self, seed: int | None = None) -> None:
         """Forget the warm-start plan and restart the random stream from ``seed`` (default: the
         config's seed), so a reset controller repeats its first run exactly."""
-        s = self.config.seed if seed is None else seed
-        if isinstance(s, bool) or not isinstance(s, (int, np.integer)) or s < 0:
-            raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
-        self._rng = np.random.Generator(np.random.SFC64(int(s)))
+        s = self.config.seed if seed is None else validate_seed(seed)
+        self._rng = np.random.Generator(np.random.SFC64(s))
         self._plan: np.ndarray | None = None
-        self.last_info = None
-
-    @property
-    def weights(self) -> CostWeights:
-        return self._weights
-
-    def set_weights(self, weights: CostWeights | None = None, **changes: Any) -> CostWeights:
-        """Replace the cost weights (a :class:`CostWeights`) or change some of them by name
-        (``set_weights(w_tip=200, clearance=0.03)``); validated; takes effect at the next step.
-        Returns the weights now in use."""
-        if weights is not None and not isinstance(weights, CostWeights):
-            raise ValueError(f"weights must be a CostWeights, got {type(weights).__name__}")
-        new = weights if weights is not None else self._weights
-        if changes:
-            new = new.replace(**changes)
-        new.point_scale(self.spec.n_segments, self.pps)  # segment_shape_scale must match the robot
-        self._weights = new
-        return new
-
-    @property
-    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """Run-time actuation bounds ``(q_min, q_max)``, each (nq,) (copies)."""
-        return self._lo.copy(), self._hi.copy()
+        self.info = None
 
     @property
     def max_step(self) -> float | None:
@@ -414,32 +368,10 @@ class MPPI:
             raise ValueError(f"max_step must be a positive number of metres per step or None, got {max_step!r}")
         self._reach = (np.arange(1, self.config.horizon + 1) * v)[:, None]
 
-    def set_bounds(self, q_min: Any = None, q_max: Any = None) -> None:
-        """Narrow the actuation bounds at run time (``None`` = the robot's limit on that side).
-
-        Both must be (nq,), finite, ``q_min <= q_max`` (equal freezes an entry), and inside
-        the robot's hardware limits; otherwise ``ValueError``.  The warm-start plan is clamped
-        into the new bounds; commands are clamped too, so a command can jump when the current
-        actuation lies outside the new bounds (rate limiting is the caller's job).
-        """
-        spec = self.spec
-        lo = spec.q_min.copy() if q_min is None else spec.validate_q(q_min, "q_min").copy()
-        hi = spec.q_max.copy() if q_max is None else spec.validate_q(q_max, "q_max").copy()
-        if lo.shape != (spec.nq,) or hi.shape != (spec.nq,):
-            raise ValueError(f"q_min and q_max must have shape ({spec.nq},), got {lo.shape} and {hi.shape}")
-        spec.check(lo, "q_min")
-        spec.check(hi, "q_max")
-        bad = np.flatnonzero(lo > hi)
-        if bad.size:
-            j = int(bad[0])
-            raise ValueError(
-                f"q_min[{j}] ({spec.q_labels()[j]}) = {lo[j]:.6g} m is above q_max[{j}] = {hi[j]:.6g} m; "
-                f"bounds must satisfy q_min <= q_max"
-            )
-        self._lo, self._hi = lo, hi
+    def _bounds_changed(self) -> None:
         self._set_flat_bounds()
         if self._plan is not None:
-            np.clip(self._plan, lo, hi, out=self._plan)
+            np.clip(self._plan, self._lo, self._hi, out=self._plan)
 
     def _set_flat_bounds(self) -> None:
         T = self.config.horizon
@@ -489,22 +421,6 @@ class MPPI:
         self._plan = np.vstack([arr[:1], arr[:-1]]) if T > 1 else arr.copy()
 
     # ------------------------------------------------------------------ step
-    def _validate(self, q: Any, tip_ref: Any, shape_ref: Any, obstacles: Any):
-        spec, T = self.spec, self.config.horizon
-        q = spec.validate_q(q, "q")
-        if q.shape != (spec.nq,):
-            raise ValueError(f"q must have shape ({spec.nq},) (one actuation vector), got {q.shape}")
-        q = np.clip(spec.check(q, "q", tol=1e-9), spec.q_min, spec.q_max)
-        ref = validate_tip_ref(tip_ref, T)
-        sref = validate_shape_ref(shape_ref, T, self.m)
-        obs = as_obstacle_set(obstacles)
-        if obs is not None and obs.batch_shape not in ((), (T,)):
-            raise ValueError(
-                f"obstacles must be static (batch shape ()) or given per horizon step (batch shape "
-                f"({T},)), got batch shape {obs.batch_shape}"
-            )
-        return q, ref, sref, obs
-
     def step(self, q: Any, tip_ref: Any, shape_ref: Any = None, obstacles: Any = None) -> np.ndarray:
         """One control step.
 
@@ -527,7 +443,7 @@ class MPPI:
         q_next : array (nq,), the command, inside the robot's limits and the run-time bounds.
         """
         t_start = time.perf_counter()
-        q, ref, sref, obs = self._validate(q, tip_ref, shape_ref, obstacles)
+        q, ref, sref, obs = validate_step(self.spec, q, tip_ref, shape_ref, obstacles, self.config.horizon, self.m)
         cfg, spec = self.config, self.spec
         K, T, nq = cfg.samples, cfg.horizon, spec.nq
         lo, hi = self._step_bounds(q)  # (T, nq)
@@ -635,7 +551,8 @@ class MPPI:
             pred_tip = x0[-1] + (plan - q) @ J[-3:].T
         else:
             pred_tip = self._backbone(plan, self.pps)[:, -1, :]
-        self.last_info = StepInfo(
+        self.info = StepInfo(
+            cost=s_min,
             cost_min=s_min,
             cost_nominal=float(S[0]) if cfg.include_nominal and nw > 0 else float("nan"),
             ess=ess,
