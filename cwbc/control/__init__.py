@@ -19,7 +19,7 @@ from .interface import ControlInfo, Controller
 from .costs import CostWeights, horizon_cost, obstacle_penalty, tip_nullspace_projector
 from .linearized_cost import LinearizedCost
 from .mppi import MPPI, ROLLOUTS, MPPIConfig, StepInfo
-from .gradient_mpc import GradientMPC, MPCConfig, MPCFromMPPI, MPPIFromMPC
+from .gradient_mpc import GradientMPC, MPCConfig, MPCFromMPPI, MPCStepInfo, MPPIFromMPC
 from .baselines import JacobianPD, PDConfig, TipMPPI, PolicyConfig, LearnedPolicy, train_policy, load_policy
 from .obstacles import Capsule, ObstacleSet, SDFObstacle, Sphere, as_obstacle_set, point_segment_distance
 from .task_manager import MODES, Change, Command, ManagedController, ModeSettings, TaskManager, parse_command
@@ -44,6 +44,7 @@ __all__ = [
     "point_segment_distance",
     "GradientMPC",
     "MPCConfig",
+    "MPCStepInfo",
     "MPCFromMPPI",
     "MPPIFromMPC",
     "JacobianPD",

@@ -1,0 +1,201 @@
+"""Settings, step diagnostics and constants of the gradient MPC (:mod:`cwbc.control.gradient_mpc`)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import numpy as np
+
+from ..._checks import check_int, check_number, config_from_dict
+from ...model.kinematics import check_points_per_segment
+from ..interface import ControlInfo
+from ..validation import validate_seed
+
+__all__ = [
+    "MPCConfig",
+    "MPCStepInfo",
+    "MPC_MODELS",
+    "MPC_SOLVERS",
+    "OBSTACLE_MODES",
+    "OBJ_SCALE",
+    "SUCCESS_STATUSES",
+]
+
+MPC_MODELS = ("nonlinear", "linear")
+MPC_SOLVERS = ("ipopt", "sqp")
+OBSTACLE_MODES = ("soft", "hard")
+#: The NLP objective is the cost times this factor (variables in mm, see the module docstring).
+OBJ_SCALE = 100.0
+_MM = 1e3  # decision variables in millimetres
+#: Solver return statuses counted as converged.
+SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level", "SOLVED")
+
+
+@dataclass(frozen=True)
+class MPCConfig:
+    """Settings of :class:`GradientMPC` (validated at construction).
+
+    Parameters
+    ----------
+    horizon : int
+        T (paper: 10).
+    dt : float
+        Control period the references are sampled at, s (documentation for the runner, as in
+        :class:`~cwbc.control.MPPIConfig`).
+    model : "nonlinear" | "linear"
+        Exact symbolic backbone, or the Jacobian-linear model MPPI uses.
+    solver : "ipopt" | "sqp"
+        IPOPT (interior point, exact Hessian, MUMPS), or CasADi's ``sqpmethod`` with the
+        ``qrqp`` QP solver (exact Hessian, no convexification: a non-convex QP is reported as
+        a failed status; at most 200 qrqp iterations per QP).  SQP suits the linear model
+        without obstacles (a convex QP, solved in one iteration); use IPOPT with the nonlinear
+        model (its exact Hessian is indefinite) and with obstacles (qrqp's active set on the
+        clearance rows is slow).  ``docs/concepts/control-notes.md`` has the measurements.
+    points_per_segment : int
+        Backbone points per segment in the cost and the clearance constraints.
+    max_iter : int
+        Iteration limit per solve.
+    tol : float
+        Convergence tolerance (IPOPT ``tol``; SQP ``tol_du`` and ``tol_pr``), on the scaled
+        problem.
+    obstacle_mode : "soft" | "hard"
+        Clearance as a constraint with an L1/L2-priced slack per step (always feasible), or as
+        a hard constraint.
+    max_step : float, None or "auto"
+        Trust region, m: step t stays within ``(t + 1) max_step`` of the current actuation.
+        "auto": 2e-3 with the linear model (as MPPI), none with the nonlinear one.
+    warm_start : bool
+        Start every solve from the shifted previous primal and dual solution (and IPOPT's
+        ``warm_start_init_point``); False starts from "hold q" with zero multipliers.
+    mu_init : float
+        IPOPT's initial barrier parameter (small because the starts are warm; 0.1 is IPOPT's
+        cold default).
+    seed : int
+        Accepted for interface compatibility with the seeded controllers (the solver is
+        deterministic).
+    """
+
+    horizon: int = 10
+    dt: float = 0.05
+    model: str = "nonlinear"
+    solver: str = "ipopt"
+    points_per_segment: int = 10
+    max_iter: int = 100
+    tol: float = 1e-8
+    obstacle_mode: str = "soft"
+    max_step: Any = "auto"
+    warm_start: bool = True
+    mu_init: float = 1e-4
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "horizon", check_int(self.horizon, "horizon"))
+        object.__setattr__(self, "dt", check_number(self.dt, "dt", strict=True))
+        if self.model not in MPC_MODELS:
+            raise ValueError(f"model must be one of {MPC_MODELS}, got {self.model!r}")
+        if self.solver not in MPC_SOLVERS:
+            raise ValueError(f"solver must be one of {MPC_SOLVERS}, got {self.solver!r}")
+        object.__setattr__(self, "points_per_segment", check_points_per_segment(self.points_per_segment))
+        object.__setattr__(self, "max_iter", check_int(self.max_iter, "max_iter"))
+        object.__setattr__(self, "tol", check_number(self.tol, "tol", strict=True))
+        if self.obstacle_mode not in OBSTACLE_MODES:
+            raise ValueError(f"obstacle_mode must be one of {OBSTACLE_MODES}, got {self.obstacle_mode!r}")
+        ms = self.max_step
+        if isinstance(ms, str):
+            if ms != "auto":
+                raise ValueError(f"max_step must be a positive number of metres, None or 'auto', got {ms!r}")
+        elif ms is not None:
+            v = float(ms) if not isinstance(ms, bool) and isinstance(ms, (int, float)) else None
+            if v is None:
+                raise ValueError(f"max_step must be a positive number of metres, None or 'auto', got {ms!r}")
+            object.__setattr__(self, "max_step", None if v == math.inf else check_number(v, "max_step", strict=True))
+        if not isinstance(self.warm_start, (bool, np.bool_)):
+            raise ValueError(f"warm_start must be true or false, got {self.warm_start!r}")
+        object.__setattr__(self, "mu_init", check_number(self.mu_init, "mu_init", strict=True))
+        validate_seed(self.seed)
+
+    @property
+    def trust_region(self) -> float | None:
+        """``max_step`` resolved ("auto" -> 2e-3 m for the linear model, None for the nonlinear)."""
+        if self.max_step == "auto":
+            return 2e-3 if self.model == "linear" else None
+        return self.max_step
+
+    def replace(self, **changes: Any) -> "MPCConfig":
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        if d["max_step"] is None:
+            d["max_step"] = math.inf
+        return d
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> "MPCConfig":
+        return config_from_dict(cls, data, "MPC")
+
+    def solver_options(self) -> dict[str, Any]:
+        """The options handed to ``casadi.nlpsol`` (reported with the timings)."""
+        if self.solver == "ipopt":
+            opts: dict[str, Any] = {
+                "print_time": False,
+                "error_on_fail": False,
+                "ipopt.print_level": 0,
+                "ipopt.sb": "yes",
+                "ipopt.max_iter": self.max_iter,
+                "ipopt.tol": self.tol,
+                "ipopt.acceptable_tol": 1e-6,
+                "ipopt.nlp_scaling_method": "none",
+                "ipopt.mu_init": self.mu_init,
+                "ipopt.linear_solver": "mumps",
+            }
+            if self.warm_start:
+                opts.update({
+                    "ipopt.warm_start_init_point": "yes",
+                    "ipopt.warm_start_bound_push": 1e-9,
+                    "ipopt.warm_start_bound_frac": 1e-9,
+                    "ipopt.warm_start_slack_bound_push": 1e-9,
+                    "ipopt.warm_start_slack_bound_frac": 1e-9,
+                    "ipopt.warm_start_mult_bound_push": 1e-9,
+                })
+            return opts
+        qp_opts = {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False,
+                   "max_iter": 200}
+        return {
+            "qpsol": "qrqp",
+            "qpsol_options": qp_opts,
+            "hessian_approximation": "exact",
+            "max_iter": self.max_iter,
+            "tol_du": self.tol,
+            "tol_pr": self.tol,
+            "print_header": False,
+            "print_iteration": False,
+            "print_status": False,
+            "print_time": False,
+            "error_on_fail": False,
+        }
+
+
+@dataclass(frozen=True, kw_only=True)
+class MPCStepInfo(ControlInfo):
+    """Diagnostics of the last :meth:`GradientMPC.step` (a :class:`~cwbc.control.ControlInfo`).
+
+    status : solver return status; success : it counts as converged (:data:`SUCCESS_STATUSES`);
+    iterations; cost : the objective (unscaled, same units as
+    :func:`~cwbc.control.horizon_cost`) at the solution; t_step_s : the whole step; t_solve_s :
+    the solver call; max_slack_m : largest
+    clearance slack (0 when the clearance holds or there is no obstacle); predicted_tip (T, 3)
+    along the new plan under the model; fallback : the solver returned no usable point and
+    the shifted previous plan was used.
+    """
+
+    success: bool
+    iterations: int
+    t_solve_s: float
+    max_slack_m: float
+    predicted_tip: np.ndarray
+    fallback: bool = False
+

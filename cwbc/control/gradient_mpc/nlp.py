@@ -1,0 +1,165 @@
+"""The gradient MPC's parametric NLP (CasADi) and its solver, built once per robot, settings and
+obstacle structure (see :mod:`cwbc.control.gradient_mpc`).
+
+Shapes: T horizon, nq actuation size, m backbone points, ks spheres, kc capsules.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from ...model.symbolic import backbone_expr
+from ...robot import RobotSpec
+from .config import _MM, OBJ_SCALE, MPCConfig
+
+__all__: list[str] = []
+
+
+@dataclass
+class _Solver:
+    solver: ca.Function
+    n_u: int
+    n_s: int  # slack variables (0 or T)
+    g_block: int  # constraint rows per horizon step
+    n_p: int
+    layout: dict[str, slice]
+    cost_fn: ca.Function  # (z, p) -> unscaled cost
+    tip_fn: ca.Function  # (z, p) -> (T, 3) predicted tips
+
+
+def _sphere_dist(x: Any, c: Any, r: Any) -> Any:
+    d = x - c
+    return ca.sqrt(ca.dot(d, d) + 1e-18) - r
+
+
+def _capsule_dist(x: Any, a: Any, b: Any, inv_l2: Any, r: Any) -> Any:
+    ab = b - a
+    t = ca.fmin(ca.fmax(ca.dot(x - a, ab) * inv_l2, 0.0), 1.0)
+    d = x - a - t * ab
+    return ca.sqrt(ca.dot(d, d) + 1e-18) - r
+
+
+@functools.lru_cache(maxsize=32)
+def _build(spec: RobotSpec, cfg: MPCConfig, ks: int, kc: int, sdf: bool) -> _Solver:
+    """Build the parametric NLP and its solver for one obstacle structure (cached)."""
+    return _build_nlp(spec, cfg, ks, kc, sdf, None)
+
+
+def _build_nlp(spec: RobotSpec, cfg: MPCConfig, ks: int, kc: int, sdf: bool, model: Any) -> _Solver:
+    """The NLP with the closed-form backbone (SX graph), or with ``model.backbone`` (a
+    ``casadi.Function q (nq,) -> x (3m,)``, e.g. the exported learned hybrid; MX graph)."""
+    T, nq, pps = cfg.horizon, spec.nq, cfg.points_per_segment
+    m = spec.n_segments * pps
+    SX = ca.SX if model is None else ca.MX
+    layout: dict[str, slice] = {}
+    parts: list[Any] = []
+
+    def par(name: str, n: int) -> Any:
+        start = sum(p.numel() for p in parts)
+        s = SX.sym(name, n)
+        parts.append(s)
+        layout[name] = slice(start, start + n)
+        return s
+
+    q0 = par("q0", nq)
+    tip_ref = ca.reshape(par("tip_ref", 3 * T), 3, T)
+    shape_ref = ca.reshape(par("shape_ref", 3 * m * T), 3 * m, T)
+    w = par("w", 7)  # w_tip, w_shape/m, w_u, w_term, w_posture, w_obs, 1/ramp
+    M = ca.reshape(par("M", 9), 3, 3)
+    ps = par("point_scale", m)
+    P = ca.reshape(par("P", nq * nq), nq, nq)
+    q_rest = par("q_rest", nq)
+    cl = par("clearance", 1)
+    if cfg.model == "linear":
+        x0 = par("x0", 3 * m)
+        J = ca.reshape(par("J", 3 * m * nq), 3 * m, nq)
+    if ks:
+        sc = ca.reshape(par("sph_c", 3 * ks * T), 3 * ks, T)
+        sr = par("sph_r", ks)
+    if kc:
+        ca_ = ca.reshape(par("cap_a", 3 * kc * T), 3 * kc, T)
+        cb_ = ca.reshape(par("cap_b", 3 * kc * T), 3 * kc, T)
+        cinv = ca.reshape(par("cap_inv", kc * T), kc, T)
+        cr = par("cap_r", kc)
+    if sdf:
+        hn = ca.reshape(par("sdf_n", 3 * m * T), 3 * m, T)  # unit normals per point
+        hb = ca.reshape(par("sdf_b", m * T), m, T)  # d(xb) - n . xb
+    p = ca.vertcat(*parts)
+
+    Z = SX.sym("Z", nq * T)  # mm
+    U = ca.reshape(Z, nq, T) / _MM  # metres, one column per step
+    has_obs = bool(ks or kc or sdf)
+    n_s = T if (has_obs and cfg.obstacle_mode == "soft") else 0
+    S = SX.sym("S", n_s)  # mm
+    w_tip, w_sh, w_u, w_term, w_post, w_obs, inv_ramp = (w[i] for i in range(7))
+    ps3 = ca.reshape(ca.repmat(ps.T, 3, 1), 3 * m, 1)  # per coordinate, point by point
+
+    cost = 0
+    g = []
+    tips = []
+    q_prev = q0
+    for t in range(T):
+        ut = U[:, t]
+        if cfg.model == "linear":
+            xt = x0 + J @ (ut - q0)  # (3m,)
+        else:
+            xt = ca.reshape(backbone_expr(spec, ut, pps).T, 3 * m, 1) if model is None else model.backbone(ut)
+        tip_t = xt[3 * m - 3 :]
+        tips.append(tip_t.T)
+        e = tip_t - tip_ref[:, t]
+        eMe = ca.dot(e, M @ e)
+        r = xt - shape_ref[:, t]
+        du = ut - q_prev
+        pr = P @ (ut - q_rest)
+        cost += w_tip * eMe + w_sh * ca.dot(ps3 * r, r) + w_u * ca.dot(du, du) + w_post * ca.dot(pr, pr)
+        if t == T - 1:
+            cost += w_term * eMe
+        q_prev = ut
+        if has_obs:
+            pts = [xt[3 * i : 3 * i + 3] for i in range(m)]
+            rows = []
+            for i, x in enumerate(pts):
+                for j in range(ks):
+                    rows.append(_sphere_dist(x, sc[3 * j : 3 * j + 3, t], sr[j]))
+                for j in range(kc):
+                    rows.append(_capsule_dist(x, ca_[3 * j : 3 * j + 3, t], cb_[3 * j : 3 * j + 3, t], cinv[j, t], cr[j]))
+                if sdf:
+                    rows.append(ca.dot(hn[3 * i : 3 * i + 3, t], x) + hb[i, t])
+            gt = _MM * (ca.vertcat(*rows) - cl)
+            if n_s:
+                gt = gt + S[t]
+                sm = S[t] / _MM * inv_ramp
+                cost += w_obs * (sm + sm * sm)
+            g.append(gt)
+    z = ca.vertcat(Z, S)
+    gg = ca.vertcat(*g) if g else SX(0, 1)
+    nlp = {"x": z, "p": p, "f": OBJ_SCALE * cost, "g": gg}
+    name = f"cwbc_mpc_{cfg.model}_{cfg.solver}_{ks}_{kc}_{int(sdf)}"
+    solver = ca.nlpsol(name, "ipopt" if cfg.solver == "ipopt" else "sqpmethod", nlp, cfg.solver_options())
+    g_block = int(gg.numel()) // T if g else 0
+    return _Solver(
+        solver=solver,
+        n_u=nq * T,
+        n_s=n_s,
+        g_block=g_block,
+        n_p=int(p.numel()),
+        layout=layout,
+        cost_fn=ca.Function("mpc_cost", [z, p], [cost]),
+        tip_fn=ca.Function("mpc_tips", [z, p], [ca.vertcat(*tips)]),
+    )
+
+
+def _shift(v: np.ndarray, block: int) -> np.ndarray:
+    """Shift a per-step vector (T blocks of ``block`` entries) one block forward, repeating the last."""
+    if block == 0 or v.size == 0:
+        return v.copy()
+    b = v.reshape(-1, block)
+    out = np.empty_like(b)
+    out[:-1] = b[1:]
+    out[-1] = b[-1]
+    return out.reshape(-1)
