@@ -20,7 +20,8 @@ from .costs import CostWeights, horizon_cost, obstacle_penalty, tip_nullspace_pr
 from .linearized_cost import LinearizedCost
 from .mppi import MPPI, ROLLOUTS, MPPIConfig, StepInfo
 from .gradient_mpc import GradientMPC, MPCConfig, MPCFromMPPI, MPCStepInfo, MPPIFromMPC
-from .baselines import JacobianPD, PDConfig, TipMPPI, PolicyConfig, LearnedPolicy, train_policy, load_policy
+from .baselines import JacobianPD, PDConfig, PDStepInfo, TipMPPI
+from .policy import LearnedPolicy, PolicyConfig, load_policy, train_policy
 from .obstacles import Capsule, ObstacleSet, SDFObstacle, Sphere, as_obstacle_set, point_segment_distance
 from .task_manager import MODES, Change, Command, ManagedController, ModeSettings, TaskManager, parse_command
 
@@ -49,6 +50,7 @@ __all__ = [
     "MPPIFromMPC",
     "JacobianPD",
     "PDConfig",
+    "PDStepInfo",
     "TipMPPI",
     "PolicyConfig",
     "LearnedPolicy",
