@@ -1,10 +1,17 @@
-"""Controllers: the whole-body objective, obstacle geometry and the MPPI solver.
+"""Controllers: one interface, the whole-body objective, MPPI, the gradient MPC, the baselines
+and the task manager.
+
+Every controller is a :class:`Controller` (``reset(seed=None)``, ``step(q, tip_ref,
+shape_ref=None, obstacles=None) -> q_next`` inside its bounds, ``info``: a
+:class:`ControlInfo` of the last step).
 
 >>> import numpy as np
 >>> from cwbc import RobotSpec, tip
->>> from cwbc.control import MPPI, MPPIConfig, CostWeights, Sphere
+>>> from cwbc.control import MPPI, MPPIConfig, Controller, CostWeights, Sphere
 >>> spec = RobotSpec.default()
 >>> ctrl = MPPI(spec, MPPIConfig(seed=1), CostWeights())
+>>> isinstance(ctrl, Controller)
+True
 >>> q = spec.zero()
 >>> for _ in range(30):  # reach a point, keeping 2 cm from a sphere
 ...     q = ctrl.step(q, tip_ref=[0.04, 0.0, 0.13], obstacles=[Sphere([0.0, 0.05, 0.1], 0.01)])
@@ -12,7 +19,12 @@
 True
 
 ``ctrl.set_weights(w_tip=...)`` and ``ctrl.set_bounds(q_min, q_max)`` change the objective and
-the bounds at run time; ``ctrl.last_info`` holds the diagnostics of the last step.
+the bounds at run time; ``ctrl.info`` holds the diagnostics of the last step.
+
+Modules: :mod:`.interface` (the protocol and the info), :mod:`.validation` (inputs, bounds),
+:mod:`.costs` and :mod:`.linearized_cost` (the objective), :mod:`.mppi`, :mod:`.gradient_mpc`
+(with the MPPI/MPC pairs), :mod:`.baselines` and :mod:`.policy` (the comparison baselines),
+:mod:`.modes` and :mod:`.task_manager` (online re-weighting).
 """
 
 from .interface import ControlInfo, Controller
@@ -23,7 +35,8 @@ from .gradient_mpc import GradientMPC, MPCConfig, MPCFromMPPI, MPCStepInfo, MPPI
 from .baselines import JacobianPD, PDConfig, PDStepInfo, TipMPPI
 from .policy import LearnedPolicy, PolicyConfig, load_policy, train_policy
 from .obstacles import Capsule, ObstacleSet, SDFObstacle, Sphere, as_obstacle_set, point_segment_distance
-from .task_manager import MODES, Change, Command, ManagedController, ModeSettings, TaskManager, parse_command
+from .modes import MODES, Change, Command, ModeSettings
+from .task_manager import ManagedController, ManagedStepInfo, TaskManager
 
 __all__ = [
     "Controller",
@@ -60,7 +73,7 @@ __all__ = [
     "Change",
     "Command",
     "ManagedController",
+    "ManagedStepInfo",
     "ModeSettings",
     "TaskManager",
-    "parse_command",
 ]

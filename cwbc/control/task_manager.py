@@ -29,9 +29,9 @@ most ``speed * rate_limit * dt`` per step, ``speed`` a fraction of the hardware 
 (0.4) with clearance (the smallest wins when both are on).  With this robot and controller the
 time to reach a target is set by how fast the actuation may move (the tip-tracking weights
 already dominate the objective), so "direct progress" means: the operator unlocks the full rate.
-The controller plans inside the position bounds; the filter clips its command into the rate
-window.  (Handing the rate window to MPPI as its bounds was tried: a box that tight distorts the
-LQ guide, and the shape stopped converging -- 6.4 mm shape error left on a distal bend.)
+The controller plans inside the position bounds; the filter scales its command into the rate
+window (a box as tight as the rate window would distort MPPI's LQ guide; see
+``docs/concepts/control-notes.md``).
 
 Composition: multipliers multiply, the clearance adds, bounds intersect (free widens only its
 own segments); a segment cannot be free and stiff at once (rejected).
@@ -45,48 +45,32 @@ the bounds in effect.  Because those bounds move no faster than the command may,
 command is always within reach of the new box: no step ever exceeds the rate limit, and no
 command ever leaves the bounds, which never leave the robot's hardware limits.
 
-Changes arrive as :class:`Command` objects -- parsed from a text line (:func:`parse_command`,
-scripts and the keyboard), from a JSON object (:func:`command_from_json`, a stream of JSON
-lines on stdin) -- through one entry point, :meth:`TaskManager.submit`.  Every change is
-validated (unknown mode, negative weight, bounds outside the hardware limits, a zero direction,
-conflicting segments: rejected with a reason, state unchanged) and logged with its time
-(:attr:`TaskManager.history`).
-
-Command text (one per line; segments are numbered from 1 at the base; ``#`` starts a comment):
-
-    mode balanced                     # exactly these modes (comma-separated), none = balanced
-    mode clearance,advance
-    enable clearance | disable advance | toggle clearance
-    enable directional 1 0 0          # direction x, y, z (normalized)
-    enable segment-free 2             # segments (1-based), comma-separated
-    enable segment-stiff 1,2
-    set w_tip=200 clearance=0.03      # base weights (CostWeights fields)
-    bounds MIN1,..,MINnq MAX1,..,MAXnq   # base bounds (m), inside the hardware limits
-    jog 2 c1 +3                       # virtual robot (tele-operation): segment, axis dL|c1|c2, steps
-    key w                             # a keyboard key, through the keyboard map
-    home | quit
-
-JSON lines: ``{"cmd": "enable", "mode": "directional", "direction": [1, 0, 0]}``,
-``{"cmd": "mode", "modes": ["clearance"]}``, ``{"cmd": "set", "weights": {"w_tip": 200}}``,
-``{"cmd": "bounds", "q_min": [...], "q_max": [...]}``, ``{"cmd": "jog", "segment": 2,
-"axis": "c1", "steps": 3}``, ``{"cmd": "key", "key": "w"}``, or ``{"text": "enable clearance"}``;
-an optional ``"t"`` (s) schedules it.
+Changes arrive as :class:`~cwbc.control.modes.Command` objects through one entry point,
+:meth:`TaskManager.submit` (the text and JSON forms, and the keyboard, are parsed by
+:mod:`cwbc.teleop.commands`).  Every change is validated (unknown mode, negative weight, bounds
+outside the hardware limits, a zero direction, conflicting segments: rejected with a reason,
+state unchanged) and logged with its time (:attr:`TaskManager.history`).
 
 Shapes: nq actuation size.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import json
 import math
-from dataclasses import dataclass, field
+import time
+from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
 from ..robot import RobotSpec
 from .costs import CostWeights
+from .interface import ControlInfo, Controller, _LastInfo
+from .modes import ACTIONS, AXES, COMPOSABLE_MODES, MODES, Change, Command, ModeSettings
+from .validation import validate_bounds, validate_instance, validate_number, validate_q
+
+# TRANSITIONAL (delete with the file once cwbc/teleop/operators.py imports cwbc.teleop.commands)
+from ._command_language_compat import KEYMAP, KeyState, command_from_json, key_command, parse_command  # noqa: F401
 
 __all__ = [
     "MODES",
@@ -97,389 +81,10 @@ __all__ = [
     "Change",
     "TaskManager",
     "ManagedController",
-    "parse_command",
-    "command_from_json",
-    "KEYMAP",
-    "KeyState",
-    "key_command",
+    "ManagedStepInfo",
 ]
 
-#: The named modes (``balanced`` = none of the others active).
-MODES = ("balanced", "clearance", "advance", "directional", "segment-free", "segment-stiff")
-_COMPOSABLE = MODES[1:]
-#: Command actions.  Task-manager actions change weights and bounds; ``jog``/``home``/``quit``
-#: are for the tele-operation loop (the task manager ignores them).
-ACTIONS = ("mode", "enable", "disable", "toggle", "set", "bounds", "jog", "home", "quit", "noop")
-_MANAGER_ACTIONS = ("mode", "enable", "disable", "toggle", "set", "bounds")
-#: Actuation axes of a segment, in the order of q: [dL, c1, c2].
-AXES = ("dL", "c1", "c2")
 
-
-def _num(v: Any, name: str, lo: float | None = None, hi: float | None = None, open_lo: bool = False) -> float:
-    if isinstance(v, bool):
-        raise ValueError(f"{name} must be a number, got {v!r}")
-    try:
-        f = float(v)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number, got {v!r}") from None
-    if not math.isfinite(f):
-        raise ValueError(f"{name} must be finite, got {v!r}")
-    if lo is not None and (f < lo or (open_lo and f == lo)):
-        raise ValueError(f"{name} must be {'>' if open_lo else '>='} {lo}, got {f}")
-    if hi is not None and f > hi:
-        raise ValueError(f"{name} must be <= {hi}, got {f}")
-    return f
-
-
-@dataclass(frozen=True)
-class ModeSettings:
-    """What each mode does and how fast changes happen (see the module table).  SI units.
-
-    rate_limit : largest change of any actuation entry per second (m/s, default 0.05 = the
-        hardware host's default ``--max-rate``); no command ever moves more than
-        ``rate_limit * dt`` per step.  balanced_speed / advance_speed / clearance_speed : the
-        speed cap of each mode as a fraction of ``rate_limit``.  transition_time : seconds a
-        weight change takes (> 0).
-    """
-
-    clearance_extra: float = 0.01
-    clearance_obs_scale: float = 10.0
-    advance_tip_scale: float = 3.0
-    advance_shape_scale: float = 0.02
-    advance_u_scale: float = 0.2
-    directional_along: float = 2.0
-    directional_across: float = 0.2
-    free_shape_scale: float = 0.0
-    stiff_shape_scale: float = 5.0
-    stiff_range_fraction: float = 0.2
-    transition_time: float = 0.5
-    rate_limit: float = 0.05
-    balanced_speed: float = 0.5
-    advance_speed: float = 1.0
-    clearance_speed: float = 0.4
-
-    def __post_init__(self) -> None:
-        for f in dataclasses.fields(self):
-            object.__setattr__(self, f.name, _num(getattr(self, f.name), f"ModeSettings.{f.name}", 0.0))
-        if self.stiff_range_fraction > 1:
-            raise ValueError(f"ModeSettings.stiff_range_fraction must be in [0, 1], got {self.stiff_range_fraction}")
-        for name in ("balanced_speed", "advance_speed", "clearance_speed"):
-            v = getattr(self, name)
-            if not 0 < v <= 1:
-                raise ValueError(f"ModeSettings.{name} is a fraction of rate_limit in (0, 1], got {v}")
-        for name in ("transition_time", "rate_limit", "clearance_obs_scale", "advance_tip_scale"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"ModeSettings.{name} must be > 0, got {getattr(self, name)}")
-
-    def to_dict(self) -> dict[str, float]:
-        return dataclasses.asdict(self)
-
-
-@dataclass(frozen=True)
-class Command:
-    """One operator or script command (see the module docstring for the text form).
-
-    action : one of :data:`ACTIONS`.  modes : mode names (mode/enable/disable/toggle).
-    direction : (3,) for ``directional``.  segments : 0-based segment indices.  weights : base
-    weight changes (``set``).  q_min / q_max : base bounds (``bounds``).  segment, axis, steps :
-    a jog of the virtual robot (axis 0 dL, 1 c1, 2 c2).  source : who sent it; text : as typed.
-    """
-
-    action: str
-    modes: tuple[str, ...] = ()
-    direction: tuple[float, float, float] | None = None
-    segments: tuple[int, ...] = ()
-    weights: Mapping[str, Any] = field(default_factory=dict)
-    q_min: tuple[float, ...] | None = None
-    q_max: tuple[float, ...] | None = None
-    segment: int = 0
-    axis: int = 0
-    steps: float = 0.0
-    source: str = "api"
-    text: str = ""
-
-    def __post_init__(self) -> None:
-        if self.action not in ACTIONS:
-            raise ValueError(f"unknown command {self.action!r}; accepted: {', '.join(ACTIONS)}")
-        for m in self.modes:
-            if m not in MODES:
-                raise ValueError(f"unknown mode {m!r}; accepted: {', '.join(MODES)}")
-        if self.action in ("enable", "disable", "toggle") and len(self.modes) != 1:
-            raise ValueError(f"{self.action} takes exactly one mode, got {list(self.modes)}")
-        if self.action in ("enable", "toggle") and self.modes == ("balanced",):
-            raise ValueError("balanced is the absence of other modes: use 'mode balanced'")
-        if self.direction is not None:
-            d = tuple(_num(v, "direction") for v in self.direction)
-            if len(d) != 3:
-                raise ValueError(f"direction must have 3 entries (x, y, z), got {len(d)}")
-            object.__setattr__(self, "direction", d)
-        if self.action == "jog":
-            if self.axis not in (0, 1, 2):
-                raise ValueError(f"jog axis must be one of {AXES}, got index {self.axis}")
-            object.__setattr__(self, "steps", _num(self.steps, "jog steps"))
-        if not self.text:
-            object.__setattr__(self, "text", self.describe())
-
-    @property
-    def for_manager(self) -> bool:
-        """True when the task manager handles it (weights, modes, bounds)."""
-        return self.action in _MANAGER_ACTIONS
-
-    def describe(self) -> str:
-        a = self.action
-        if a == "mode":
-            return "mode " + (",".join(self.modes) or "balanced")
-        if a in ("enable", "disable", "toggle"):
-            extra = ""
-            if self.direction is not None:
-                extra = " " + " ".join(f"{v:g}" for v in self.direction)
-            if self.segments:
-                extra += " " + ",".join(str(s + 1) for s in self.segments)
-            return f"{a} {self.modes[0]}{extra}"
-        if a == "set":
-            return "set " + " ".join(f"{k}={v}" for k, v in self.weights.items())
-        if a == "bounds":
-            return "bounds " + ",".join(f"{v:g}" for v in self.q_min or ()) + " " + ",".join(f"{v:g}" for v in self.q_max or ())
-        if a == "jog":
-            return f"jog {self.segment + 1} {AXES[self.axis]} {self.steps:+g}"
-        return a
-
-    def to_json(self) -> dict[str, Any]:
-        """A JSON object that :func:`command_from_json` reads back."""
-        d: dict[str, Any] = {"cmd": self.action}
-        if self.action == "mode":
-            d["modes"] = list(self.modes)
-        elif self.modes:
-            d["mode"] = self.modes[0]
-        if self.direction is not None:
-            d["direction"] = list(self.direction)
-        if self.segments:
-            d["segments"] = [s + 1 for s in self.segments]
-        if self.weights:
-            d["weights"] = dict(self.weights)
-        if self.q_min is not None:
-            d["q_min"] = list(self.q_min)
-            d["q_max"] = list(self.q_max or ())
-        if self.action == "jog":
-            d.update(segment=self.segment + 1, axis=AXES[self.axis], steps=self.steps)
-        return d
-
-
-@dataclass(frozen=True)
-class Change:
-    """A logged change: time (s), the command text, its source, whether it was accepted (else
-    the reason), and the active modes afterwards."""
-
-    t: float
-    text: str
-    source: str
-    accepted: bool
-    reason: str = ""
-    modes: tuple[str, ...] = ()
-    kind: str = "manager"  # manager (weights, modes, bounds), virtual (jog/home), session (quit)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"t": round(self.t, 6), "text": self.text, "source": self.source, "accepted": self.accepted,
-                "reason": self.reason, "modes": list(self.modes) or ["balanced"], "kind": self.kind}
-
-
-# ----------------------------------------------------------------------------- parsing
-def _segments(text: str) -> tuple[int, ...]:
-    try:
-        vals = [int(s) for s in text.replace(" ", ",").split(",") if s]
-    except ValueError:
-        raise ValueError(f"segments must be integers (1 = base), got {text!r}") from None
-    if not vals:
-        raise ValueError("give at least one segment (1 = base)")
-    if any(v < 1 for v in vals):
-        raise ValueError(f"segments are numbered from 1 at the base, got {vals}")
-    return tuple(sorted({v - 1 for v in vals}))
-
-
-def _floats(text: str, name: str) -> tuple[float, ...]:
-    try:
-        return tuple(float(v) for v in text.replace(" ", ",").split(",") if v)
-    except ValueError:
-        raise ValueError(f"{name} must be comma-separated numbers, got {text!r}") from None
-
-
-def _axis(v: Any) -> int:
-    if isinstance(v, str) and v in AXES:
-        return AXES.index(v)
-    if isinstance(v, (int, np.integer)) and not isinstance(v, bool) and 0 <= int(v) < 3:
-        return int(v)
-    raise ValueError(f"axis must be one of {', '.join(AXES)}, got {v!r}")
-
-
-def parse_command(text: str, source: str = "script") -> Command:
-    """Parse one command line (module docstring grammar) into a :class:`Command`;
-    ``ValueError`` naming what is wrong."""
-    raw = text.split("#", 1)[0].strip()
-    if not raw:
-        return Command("noop", source=source, text="")
-    parts = raw.split()
-    a = parts[0].lower()
-    rest = parts[1:]
-    if a == "mode":
-        if not rest:
-            raise ValueError("mode needs a name, e.g. 'mode balanced' or 'mode clearance,advance'")
-        names = tuple(n for n in ",".join(rest).split(",") if n)
-        names = tuple(n for n in names if n != "balanced")
-        return Command("mode", modes=names, source=source, text=raw)
-    if a in ("enable", "disable", "toggle"):
-        if not rest:
-            raise ValueError(f"{a} needs a mode name ({', '.join(_COMPOSABLE)})")
-        mode = rest[0]
-        direction = None
-        segs: tuple[int, ...] = ()
-        args = rest[1:]
-        if mode == "directional" and a != "disable":
-            vals = _floats(" ".join(args), "direction")
-            if len(vals) != 3:
-                raise ValueError("directional needs a direction: 'enable directional X Y Z'")
-            direction = vals  # type: ignore[assignment]
-        elif mode in ("segment-free", "segment-stiff") and a != "disable":
-            segs = _segments(" ".join(args))
-        elif mode in ("segment-free", "segment-stiff") and args:
-            segs = _segments(" ".join(args))
-        elif args:
-            raise ValueError(f"{a} {mode} takes no arguments, got {' '.join(args)!r}")
-        return Command(a, modes=(mode,), direction=direction, segments=segs, source=source, text=raw)
-    if a == "set":
-        if not rest:
-            raise ValueError("set needs NAME=VALUE pairs, e.g. 'set w_tip=200'")
-        w: dict[str, float] = {}
-        for item in rest:
-            k, sep, v = item.partition("=")
-            if not sep:
-                raise ValueError(f"set expects NAME=VALUE, got {item!r}")
-            w[k] = _num(v, k)
-        return Command("set", weights=w, source=source, text=raw)
-    if a == "bounds":
-        if len(rest) != 2:
-            raise ValueError("bounds expects two comma-separated vectors: 'bounds MIN1,...,MINn MAX1,...,MAXn'")
-        return Command("bounds", q_min=_floats(rest[0], "q_min"), q_max=_floats(rest[1], "q_max"), source=source, text=raw)
-    if a == "jog":
-        if len(rest) != 3:
-            raise ValueError("jog expects SEGMENT AXIS STEPS, e.g. 'jog 2 c1 +3'")
-        seg = _segments(rest[0])
-        if len(seg) != 1:
-            raise ValueError("jog moves one segment")
-        return Command("jog", segment=seg[0], axis=_axis(rest[1]), steps=_num(rest[2], "jog steps"), source=source, text=raw)
-    if a == "key":
-        if len(rest) != 1 or len(rest[0]) != 1:
-            raise ValueError("key expects one character, e.g. 'key w'")
-        cmd = key_command(rest[0], KeyState(), source=source)
-        if cmd is None:
-            raise ValueError(f"key {rest[0]!r} is not in the keyboard map")
-        return cmd
-    if a in ("home", "quit", "noop"):
-        if rest:
-            raise ValueError(f"{a} takes no arguments")
-        return Command(a, source=source, text=raw)
-    raise ValueError(f"unknown command {a!r}; accepted: mode, enable, disable, toggle, set, bounds, jog, key, home, quit")
-
-
-def command_from_json(obj: Any, source: str = "stdin") -> tuple[float | None, Command]:
-    """A JSON object (or its text) -> ``(t or None, Command)``; ``ValueError`` when malformed."""
-    if isinstance(obj, (str, bytes)):
-        try:
-            obj = json.loads(obj)
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"not valid JSON: {exc}") from None
-    if not isinstance(obj, Mapping):
-        raise ValueError(f"a command must be a JSON object, got {type(obj).__name__}")
-    t = obj.get("t")
-    if t is not None:
-        t = _num(t, "t", 0.0)
-    if "text" in obj:
-        return t, parse_command(str(obj["text"]), source)
-    a = obj.get("cmd")
-    if not isinstance(a, str):
-        raise ValueError('a command object needs "cmd" (e.g. {"cmd": "enable", "mode": "clearance"}) or "text"')
-    known = {"t", "cmd", "mode", "modes", "direction", "segments", "weights", "q_min", "q_max", "segment", "axis", "steps", "key"}
-    unknown = set(obj) - known
-    if unknown:
-        raise ValueError(f"unknown field(s) {sorted(unknown)} in command; accepted: {sorted(known)}")
-    try:
-        if a == "mode":
-            modes = obj.get("modes", obj.get("mode", []))
-            if isinstance(modes, str):
-                modes = [modes]
-            return t, Command("mode", modes=tuple(m for m in modes if m != "balanced"), source=source)
-        if a in ("enable", "disable", "toggle"):
-            segs = obj.get("segments", ())
-            if isinstance(segs, int):
-                segs = [segs]
-            if any(isinstance(s, bool) or not isinstance(s, int) or s < 1 for s in segs):
-                raise ValueError(f"segments are integers numbered from 1 at the base, got {segs}")
-            d = obj.get("direction")
-            return t, Command(a, modes=(str(obj.get("mode")),), direction=None if d is None else tuple(d),
-                              segments=tuple(sorted({s - 1 for s in segs})), source=source)
-        if a == "set":
-            w = obj.get("weights")
-            if not isinstance(w, Mapping) or not w:
-                raise ValueError('set needs "weights": {"name": value, ...}')
-            return t, Command("set", weights={str(k): _num(v, str(k)) for k, v in w.items()}, source=source)
-        if a == "bounds":
-            return t, Command("bounds", q_min=tuple(float(v) for v in obj["q_min"]),
-                              q_max=tuple(float(v) for v in obj["q_max"]), source=source)
-        if a == "jog":
-            seg = obj.get("segment")
-            if isinstance(seg, bool) or not isinstance(seg, int) or seg < 1:
-                raise ValueError(f"jog segment must be an integer >= 1 (1 = base), got {seg!r}")
-            return t, Command("jog", segment=seg - 1, axis=_axis(obj.get("axis")), steps=obj.get("steps", 1), source=source)
-        if a == "key":
-            k = obj.get("key")
-            cmd = key_command(k, KeyState(), source=source) if isinstance(k, str) and len(k) == 1 else None
-            if cmd is None:
-                raise ValueError(f"key {k!r} is not in the keyboard map")
-            return t, cmd
-        return t, Command(a, source=source)
-    except (KeyError, TypeError) as exc:
-        raise ValueError(f"malformed {a} command: {exc}") from None
-
-
-# ----------------------------------------------------------------------------- keyboard
-#: Keyboard map.  Virtual robot: 1-9 select the segment, w/s bend (c1 +/-), a/d bend (c2 +/-),
-#: r/f extend/retract (dL), h home.  Modes: c clearance, v advance, X/Y/Z directional along an
-#: axis, F / S segment-free / -stiff for the selected segment (all toggles), b balanced.  q quits.
-KEYMAP: Mapping[str, str] = {
-    "w": "jog c1 +1", "s": "jog c1 -1", "a": "jog c2 -1", "d": "jog c2 +1", "r": "jog dL +1", "f": "jog dL -1",
-    "h": "home", "c": "toggle clearance", "v": "toggle advance", "b": "mode balanced",
-    "X": "toggle directional 1 0 0", "Y": "toggle directional 0 1 0", "Z": "toggle directional 0 0 1",
-    "F": "toggle segment-free", "S": "toggle segment-stiff", "q": "quit",
-}
-
-
-@dataclass
-class KeyState:
-    """Keyboard-side state: the selected segment (0-based)."""
-
-    segment: int = 0
-
-
-def key_command(key: str, state: KeyState, source: str = "keyboard", n_segments: int = 9) -> Command | None:
-    """One key press -> a Command (or None: a segment selection, or an unmapped key)."""
-    if key.isdigit() and key != "0":
-        if int(key) <= n_segments:
-            state.segment = int(key) - 1
-        return None
-    spec = KEYMAP.get(key)
-    if spec is None:
-        return None
-    parts = spec.split()
-    if parts[0] == "jog":
-        return Command("jog", segment=state.segment, axis=AXES.index(parts[1]), steps=float(parts[2]), source=source,
-                       text=f"key {key}: jog {state.segment + 1} {parts[1]} {parts[2]}")
-    if parts[-1] in ("segment-free", "segment-stiff"):
-        return Command(parts[0], modes=(parts[1],), segments=(state.segment,), source=source,
-                       text=f"key {key}: {spec} {state.segment + 1}")
-    cmd = parse_command(spec, source)
-    return dataclasses.replace(cmd, text=f"key {key}: {spec}")
-
-
-# ----------------------------------------------------------------------------- manager
 def _blend_weights(a: CostWeights, b: CostWeights, alpha: float, n_segments: int) -> CostWeights:
     """Convex combination ``(1 - alpha) a + alpha b`` of two weight sets (valid by convexity)."""
     if alpha >= 1.0:
@@ -530,31 +135,28 @@ class TaskManager:
         modes: Iterable[str] = (),
         on_change: Callable[[Change], None] | None = None,
     ) -> None:
-        if not isinstance(spec, RobotSpec):
-            raise ValueError(f"spec must be a RobotSpec, got {type(spec).__name__}")
+        validate_instance(spec, RobotSpec, "spec")
         self.spec = spec
         self.base_weights = CostWeights() if weights is None else weights
-        if not isinstance(self.base_weights, CostWeights):
-            raise ValueError(f"weights must be a CostWeights, got {type(weights).__name__}")
+        validate_instance(self.base_weights, CostWeights, "weights")
         self.base_weights.point_scale(spec.n_segments, 1)
         self.settings = ModeSettings() if settings is None else settings
-        if not isinstance(self.settings, ModeSettings):
-            raise ValueError(f"settings must be a ModeSettings, got {type(settings).__name__}")
-        self.dt = _num(dt, "dt", 0.0, open_lo=True)
+        validate_instance(self.settings, ModeSettings, "settings")
+        self.dt = validate_number(dt, "dt", 0.0, open_lo=True)
         self.max_step = self.settings.rate_limit * self.dt
         self.on_change = on_change
         self.history: list[Change] = []
         if base_bounds is None:
             self.base_lo, self.base_hi = spec.q_min.copy(), spec.q_max.copy()
         else:
-            self.base_lo, self.base_hi = self._check_bounds(base_bounds[0], base_bounds[1])
+            self.base_lo, self.base_hi = validate_bounds(spec, base_bounds[0], base_bounds[1])
         self._active: dict[str, dict[str, Any]] = {}
         for m in modes:
             if m == "balanced":
                 continue
             if m in ("directional", "segment-free", "segment-stiff"):
                 raise ValueError(f"mode {m!r} needs arguments; submit it as a command (e.g. 'enable {m} ...')")
-            if m not in _COMPOSABLE:
+            if m not in COMPOSABLE_MODES:
                 raise ValueError(f"unknown mode {m!r}; accepted: {', '.join(MODES)}")
             self._active[m] = {}
         self.t = 0.0
@@ -572,7 +174,7 @@ class TaskManager:
     @property
     def modes(self) -> tuple[str, ...]:
         """Active modes (empty = balanced), in the canonical order of :data:`MODES`."""
-        return tuple(m for m in _COMPOSABLE if m in self._active)
+        return tuple(m for m in COMPOSABLE_MODES if m in self._active)
 
     @property
     def mode_label(self) -> str:
@@ -623,20 +225,6 @@ class TaskManager:
             self._start_bounds_transition(self._b_to)
 
     # ------------------------------------------------------------------ composition
-    def _check_bounds(self, q_min: Any, q_max: Any) -> tuple[np.ndarray, np.ndarray]:
-        spec = self.spec
-        lo = spec.validate_q(q_min, "q_min").astype(float).copy()
-        hi = spec.validate_q(q_max, "q_max").astype(float).copy()
-        if lo.shape != (spec.nq,) or hi.shape != (spec.nq,):
-            raise ValueError(f"q_min and q_max must have {spec.nq} entries each, got {lo.size} and {hi.size}")
-        spec.check(lo, "q_min")
-        spec.check(hi, "q_max")
-        bad = np.flatnonzero(lo > hi)
-        if bad.size:
-            j = int(bad[0])
-            raise ValueError(f"q_min[{j}] ({spec.q_labels()[j]}) = {lo[j]:.6g} m is above q_max[{j}] = {hi[j]:.6g} m")
-        return lo, hi
-
     def _compose(self, active: Mapping[str, Mapping[str, Any]]) -> tuple[CostWeights, np.ndarray, np.ndarray]:
         """Target weights and bounds of a set of active modes."""
         s, w, spec = self.settings, self.base_weights, self.spec
@@ -720,22 +308,16 @@ class TaskManager:
             change = Change(t, cmd.text, cmd.source, True, "", self.modes, kind)
         except ValueError as exc:
             change = Change(t, getattr(cmd, "text", repr(cmd)), getattr(cmd, "source", "?"), False, str(exc), self.modes)
+        return self.record(change)
+
+    def record(self, change: Change) -> Change:
+        """Log ``change`` in :attr:`history` and pass it to ``on_change``; returns it.  For
+        changes decided outside the manager (a command that did not parse, a jog of the virtual
+        robot) so that one log holds them all."""
         self.history.append(change)
         if self.on_change is not None:
             self.on_change(change)
         return change
-
-    def submit_text(self, text: str, t: float | None = None, q: Any = None, source: str = "api") -> Change:
-        """Parse and submit one command line; a parse error is a rejected change."""
-        try:
-            cmd = parse_command(text, source)
-        except ValueError as exc:
-            change = Change(self.t if t is None else float(t), text.strip(), source, False, str(exc), self.modes)
-            self.history.append(change)
-            if self.on_change is not None:
-                self.on_change(change)
-            return change
-        return self.submit(cmd, t, q)
 
     def set_modes(self, *modes: str, t: float | None = None) -> None:
         """Convenience: ``mode`` command; ``ValueError`` if rejected."""
@@ -782,7 +364,7 @@ class TaskManager:
         if q is None:
             q_arr = self._prev_cmd if self._prev_cmd is not None else 0.5 * (self.lo + self.hi)
         else:
-            q_arr = np.clip(self.spec.check(q, "q", tol=1e-9), self.spec.q_min, self.spec.q_max)
+            q_arr = validate_q(self.spec, q)
         a = cmd.action
         new = {k: dict(v) for k, v in self._active.items()}
         if a == "mode":
@@ -818,7 +400,7 @@ class TaskManager:
             self.base_weights = self.base_weights.replace(**dict(cmd.weights))  # validates (>= 0, known)
             self.base_weights.point_scale(self.spec.n_segments, 1)
         elif a == "bounds":
-            self.base_lo, self.base_hi = self._check_bounds(cmd.q_min, cmd.q_max)
+            self.base_lo, self.base_hi = validate_bounds(self.spec, cmd.q_min, cmd.q_max)
         free = set(new.get("segment-free", {}).get("segments", ()))
         stiff = set(new.get("segment-stiff", {}).get("segments", ()))
         both = free & stiff
@@ -881,7 +463,7 @@ class TaskManager:
         big = float(np.abs(d).max())
         # scale the whole step (not entry by entry): the command moves along the controller's
         # direction, only slower -- clipping entries separately bends the path it checked for
-        # obstacles (measured: 13.7 mm clearance left of 20 mm when it did)
+        # obstacles
         out = prev + d * (cap / big) if big > cap else u.copy()
         np.clip(out, prev - cap, prev + cap, out=out)  # round-off
         np.clip(out, self.lo, self.hi, out=out)
@@ -907,18 +489,35 @@ class TaskManager:
         }
 
 
-class ManagedController:
+@dataclass(frozen=True, kw_only=True)
+class ManagedStepInfo(ControlInfo):
+    """Diagnostics of the last :meth:`ManagedController.step`: ``t_step_s`` the whole step
+    (manager and controller), ``cost`` and ``status`` the controller's; ``controller`` the
+    controller's own info (None when it reports none), ``modes`` the active modes, ``step_cap_m``
+    the largest change of any entry the filter let through (m), ``raw_command`` (nq,) the
+    controller's command before the filter."""
+
+    controller: ControlInfo | None
+    modes: tuple[str, ...]
+    step_cap_m: float
+    raw_command: np.ndarray
+
+
+class ManagedController(_LastInfo):
     """A controller with a task manager attached: every :meth:`step` advances the manager by one
     period, pushes its weights and bounds into the controller, runs it, and filters the command.
 
-    It has the controller protocol (``step``, ``reset``, ``config``), so the simulation runner and
-    the live loop use it like any controller.  ``manager.dt`` must equal the controller's
-    ``config.dt`` when it has one.
+    It is a :class:`~cwbc.control.Controller` itself, so the simulation runner and the live loop
+    use it like any controller; ``config`` is the controller's.  ``manager.dt`` must equal the
+    controller's ``config.dt`` when it has one.  :attr:`info` is a :class:`ManagedStepInfo`.
     """
 
-    def __init__(self, controller: Any, manager: TaskManager) -> None:
-        if not hasattr(controller, "step"):
-            raise ValueError("controller must have a step(q, tip_ref, shape_ref=None, obstacles=None) method")
+    def __init__(self, controller: Controller, manager: TaskManager) -> None:
+        if not isinstance(controller, Controller):
+            raise ValueError(
+                "controller must be a cwbc.control.Controller: step(q, tip_ref, shape_ref=None, obstacles=None), "
+                f"reset(seed=None) and info; got {type(controller).__name__}"
+            )
         dt = getattr(getattr(controller, "config", None), "dt", None)
         if dt is not None and abs(float(dt) - manager.dt) > 1e-12:
             raise ValueError(f"the task manager runs at dt = {manager.dt} s but the controller at {dt} s; make them equal")
@@ -927,18 +526,20 @@ class ManagedController:
         self.config = getattr(controller, "config", None)
         self._started = False
         self.last_raw: np.ndarray | None = None
+        self.info: ManagedStepInfo | None = None
 
-    def reset(self) -> None:
-        if hasattr(self.controller, "reset"):
-            self.controller.reset()
+    def reset(self, seed: int | None = None) -> None:
+        """Reset the controller (``seed`` passed on); the manager restarts at the next step's
+        actuation."""
+        self.controller.reset(seed)
         self._started = False
+        self.info = None
 
     def _trust_region(self, cap: float) -> None:
         """Plan at the speed the filter lets through.  MPPI's trust region (``config.max_step``
         per horizon step) is lowered to the speed cap: a plan checked for obstacles at 2 mm per
-        step but executed at 1.25 mm leaves the path that was checked (measured: 14 mm clearance
-        left of 20 mm on a return past a sphere).  Controllers without ``set_max_step`` are
-        left alone."""
+        step but executed more slowly leaves the path that was checked.  Controllers without
+        ``set_max_step`` are left alone."""
         c = self.controller
         ms = getattr(self.config, "max_step", None)
         if ms is None or not hasattr(c, "set_max_step"):
@@ -949,6 +550,7 @@ class ManagedController:
             self._reach_step = step
 
     def step(self, q: Any, tip_ref: Any, shape_ref: Any = None, obstacles: Any = None) -> np.ndarray:
+        t0 = time.perf_counter()
         m = self.manager
         if not self._started:
             m.reset(q, m.t)
@@ -958,4 +560,15 @@ class ManagedController:
         self._trust_region(m.step_cap)
         u = self.controller.step(q, tip_ref, shape_ref=shape_ref, obstacles=obstacles)
         self.last_raw = np.asarray(u, dtype=float)
-        return m.filter(u)
+        out = m.filter(u)
+        inner = self.controller.info
+        self.info = ManagedStepInfo(
+            t_step_s=time.perf_counter() - t0,
+            cost=math.nan if inner is None else inner.cost,
+            status="ok" if inner is None else inner.status,
+            controller=inner,
+            modes=m.modes,
+            step_cap_m=m.step_cap,
+            raw_command=self.last_raw,
+        )
+        return out
