@@ -10,7 +10,7 @@ from cwbc.control import MPPI, CostWeights, MPPIConfig, ObstacleSet, SDFObstacle
 from cwbc.control.costs import tip_nullspace_projector
 from cwbc.control.gradient_mpc import GradientMPC, MPCConfig, MPCFromMPPI, MPPIFromMPC
 
-from .conftest import SPECS
+from ..conftest import SPECS
 
 TARGET = np.array([0.04, 0.0, 0.13])
 
@@ -53,7 +53,7 @@ def test_objective_equals_horizon_cost(spec, shape):
         U[None], q, X[None], ref, w, shape_ref=sref, current_backbone=backbone(spec, q, 10),
         q_rest=0.5 * (spec.q_min + spec.q_max), posture_projector=tip_nullspace_projector(J[-3:]), points_per_segment=10,
     )
-    assert ctrl.last_info.cost == pytest.approx(float(S[0]), rel=1e-9, abs=1e-15)
+    assert ctrl.info.cost == pytest.approx(float(S[0]), rel=1e-9, abs=1e-15)
 
 
 @pytest.mark.parametrize("name", ["one", "five-unequal"])
@@ -80,7 +80,7 @@ def test_clearance_constraint_keeps_the_body_away(spec):
         q = ctrl.step(q, [0.0, 0.05, 0.1], obstacles=[sphere])  # the target is inside the sphere
         dense = backbone(spec, q, 50)
         dmin = min(dmin, float(sphere.signed_distance(dense).min()))
-        assert ctrl.last_info.success, ctrl.last_info.status
+        assert ctrl.info.success, ctrl.info.status
     assert dmin >= 0.02 - 5e-4
 
 
@@ -114,7 +114,7 @@ def test_warm_start_needs_fewer_iterations(spec):
         n = []
         for k in range(20):
             q = ctrl.step(q, refs[k : k + 10])
-            n.append(ctrl.last_info.iterations)
+            n.append(ctrl.info.iterations)
         its[warm] = float(np.mean(n[3:]))
     assert its[True] < its[False]
 

@@ -11,18 +11,10 @@ import torch
 from cwbc import RobotSpec, backbone, tip
 from cwbc.control import MPPIConfig, Sphere
 from cwbc.control._policy_torch import torch_backbone
-from cwbc.control.baselines import (
-    JacobianPD,
-    LearnedPolicy,
-    PDConfig,
-    PolicyConfig,
-    TipMPPI,
-    load_policy,
-    tip_only_weights,
-    train_policy,
-)
+from cwbc.control.baselines import JacobianPD, PDConfig, TipMPPI, tip_only_weights
+from cwbc.control.policy import LearnedPolicy, PolicyConfig, load_policy, train_policy
 
-from .conftest import SPECS, random_q
+from ..conftest import SPECS, random_q
 
 TARGET = np.array([0.04, 0.0, 0.13])
 TINY = dict(iterations=30, n_states=400, batch=64, hidden=(16,))

@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 import cwbc
 from cwbc.control import MPPI, CostWeights, MPPIConfig, ObstacleSet, Sphere
 
-from .conftest import SPECS, random_q
+from ..conftest import SPECS, random_q
 
 SMALL = dict(samples=128, horizon=6)
 
@@ -116,7 +116,7 @@ def test_reaches_a_feasible_static_target_sub_millimetre(spec, trial):
     errs, _, ctrl = reach(spec, target, MPPIConfig(seed=trial), steps=40)
     assert errs[-1] < 1e-3, f"final tip error {errs[-1] * 1e3:.3f} mm"
     assert np.all(errs[-5:] < 1e-3)  # and it stays there
-    info = ctrl.last_info
+    info = ctrl.info
     assert 1.0 <= info.ess <= ctrl.config.samples
     assert 0.0 <= info.entropy <= np.log(ctrl.config.samples) + 1e-12
     assert info.t_step_s > info.t_jacobian_s > 0
@@ -317,7 +317,7 @@ def test_guide_shortcut_equals_the_general_path(spec, rng):
         qa = a.step(qa, target)
         qb = b.step(qb, target, obstacles=[far])
         np.testing.assert_allclose(qa, qb, rtol=0, atol=1e-12)
-        np.testing.assert_allclose(a.last_info.cost_min, b.last_info.cost_min, rtol=1e-9)
+        np.testing.assert_allclose(a.info.cost_min, b.info.cost_min, rtol=1e-9)
 
 
 def test_directional_tip_metric_ignores_errors_across_the_direction(spec):
@@ -404,8 +404,6 @@ def test_mppi_plans_with_a_given_model(spec):
 
 
 def test_model_must_match_the_robot(spec):
-    from .conftest import SPECS
-
     with pytest.raises(ValueError, match="different robot"):
         MPPI(spec, MPPIConfig(**SMALL), model=_SaggingModel(SPECS["three-unequal"]))
     with pytest.raises(ValueError, match="backbone"):

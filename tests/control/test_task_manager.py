@@ -13,18 +13,10 @@ from hypothesis import strategies as st
 
 from cwbc import RobotSpec
 from cwbc.control import MPPI, CostWeights, MPPIConfig
-from cwbc.control.task_manager import (
-    Command,
-    KeyState,
-    ManagedController,
-    ModeSettings,
-    TaskManager,
-    command_from_json,
-    key_command,
-    parse_command,
-)
+from cwbc.control.task_manager import Command, ManagedController, ModeSettings, TaskManager
+from cwbc.teleop.commands import KeyState, command_from_json, key_command, parse_command, submit_text
 
-from .conftest import SPECS
+from ..conftest import SPECS
 
 SPEC = RobotSpec.default()
 DT = 0.05
@@ -82,10 +74,10 @@ def test_keyboard_map_selects_segments_and_toggles_modes():
 def test_changes_are_validated_and_logged_with_time():
     seen = []
     tm = TaskManager(SPEC, dt=DT, on_change=seen.append)
-    ok = tm.submit_text("enable clearance", t=0.5)
-    bad_w = tm.submit_text("set w_tip=-1", t=0.6)
-    bad_b = tm.submit_text("bounds " + ",".join(["-0.1"] * 9) + " " + ",".join(["0.1"] * 9), t=0.7)
-    bad_seg = tm.submit_text("enable segment-free 4", t=0.8)
+    ok = submit_text(tm, "enable clearance", t=0.5)
+    bad_w = submit_text(tm, "set w_tip=-1", t=0.6)
+    bad_b = submit_text(tm, "bounds " + ",".join(["-0.1"] * 9) + " " + ",".join(["0.1"] * 9), t=0.7)
+    bad_seg = submit_text(tm, "enable segment-free 4", t=0.8)
     assert ok.accepted and ok.t == 0.5 and ok.modes == ("clearance",)
     assert not bad_w.accepted and ">= 0" in bad_w.reason
     assert not bad_b.accepted and "outside its limits" in bad_b.reason
@@ -233,7 +225,7 @@ def test_mode_changes_never_jump_or_leave_the_limits(events, raw_seed, amp, q0, 
         by_step.setdefault(k, []).append(text)
     for k in range(60):
         for text in by_step.get(k, []):
-            tm.submit_text(text, t=k * DT, q=prev)
+            submit_text(tm, text, t=k * DT, q=prev)
         _, lo, hi = tm.update(k * DT)
         assert np.all(lo >= spec.q_min) and np.all(hi <= spec.q_max) and np.all(lo <= hi)
         out = tm.filter(np.asarray(raw[k]))
@@ -260,7 +252,7 @@ def test_managed_mppi_keeps_the_invariants_through_mode_changes(name):
     x_ref = backbone(spec, target, 10)
     for k in range(40):
         if k in script:
-            assert tm.submit_text(script[k], t=k * DT, q=q).accepted
+            assert submit_text(tm, script[k], t=k * DT, q=q).accepted
         q = mc.step(q, x_ref[-1], shape_ref=x_ref)
         assert np.all(np.abs(q - prev) <= tm.max_step + 1e-12)
         spec.check(q, "q")
@@ -293,7 +285,7 @@ def test_mppi_under_random_mode_changes_never_jumps_or_leaves_the_limits(events,
     q = SPEC.zero()
     for k in range(30):
         for text in by_step.get(k, []):
-            tm.submit_text(text, t=k * DT, q=q)
+            submit_text(tm, text, t=k * DT, q=q)
         q_new = mc.step(q, x_ref[-1], shape_ref=x_ref)
         assert np.all(np.abs(q_new - q) <= tm.max_step + 1e-12)
         lo, hi = tm.bounds
