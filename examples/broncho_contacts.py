@@ -23,8 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from cwbc.broncho.airway import load_phantom
-from cwbc.broncho.navigation import TARGET_NAMES, _branch_at
+from cwbc.broncho.airway import TARGET_NAMES, load_phantom
+from cwbc.broncho.navigation.perception import _branch_at
 
 
 def contacts(run: Path, n_segments: int = 3) -> dict:

@@ -14,34 +14,30 @@ from click.testing import CliRunner
 from cwbc.broncho import make_airway
 from cwbc.broncho.insertion import ContactMonitor, InsertionStage, Trail
 from cwbc.broncho.navigation import (
+    TASK_SETTINGS,
     AirwayPlant,
     InsertionPolicy,
     JoystickOperator,
     JoystickParams,
     NavigationConfig,
     Observation,
-    TASK_SETTINGS,
     RouteGuide,
     ShapeCorrectedModel,
-    _centring,
-    _clearance_gradient,
-    _curve_at,
-    _follow_reference,
-    _heading_reference,
-    _min_lead,
-    _setup,
-    _shield,
-    _tangent_jacobian,
-    paired,
-    with_extension_limit,
-    _wall_blocks,
     navigate_target,
+    paired,
     resolve_targets,
     run_navigation,
     study_from_dirs,
     study_table,
     summarize,
+    with_extension_limit,
 )
+from cwbc.broncho.navigation.assisted import _centring, _curve_at, _follow_reference, _heading_reference
+from cwbc.broncho.navigation.config import _min_lead
+from cwbc.broncho.navigation.joystick import _tangent_jacobian
+from cwbc.broncho.navigation.plant import _wall_blocks
+from cwbc.broncho.navigation.safety import _clearance_gradient, _shield
+from cwbc.broncho.navigation.study import _setup
 from cwbc.control import ModeSettings
 from cwbc.model import backbone
 from cwbc.robot import RobotSpec

@@ -1,0 +1,200 @@
+"""Settings of a navigation trial: the modes, tasks and plants, :class:`NavigationConfig`, and the
+robot limits and the insertion stage's lead the settings imply (SI units)."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ..._checks import check_int, check_number
+from ...robot import RobotSpec
+from .joystick import JoystickParams
+
+__all__ = ["MODES", "TASKS", "PLANTS", "NavigationConfig", "check_mode_task", "with_extension_limit"]
+
+MODES = ("assisted", "joystick")
+
+
+TASKS = ("balanced", "clearance", "advance")
+
+
+PLANTS = ("nominal", "cosserat")
+
+
+def check_mode_task(mode: str, task: str) -> None:
+    """ValueError naming the accepted values unless ``mode`` is one of :data:`MODES` and ``task``
+    one of :data:`TASKS`."""
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+    if task not in TASKS:
+        raise ValueError(f"task must be one of {', '.join(TASKS)}, got {task!r}")
+
+
+@dataclass(frozen=True)
+class NavigationConfig:
+    """Settings of a navigation trial (SI units; defaults in brackets).
+
+    dt : control period [0.05 s].  time_limit : a trial that has not reached its target after
+    this many simulated seconds fails [100 s].  camera_period : seconds between camera frames
+    [0.4 s].  lookahead : length of the planned path [0.04 m].  final_approach : within this
+    distance of the target the desired direction is the target itself [0.06 m].
+    max_selection_angle_deg [50].  reach_fraction : reached when the tip is within this fraction
+    of the target branch's end radius of the target point [0.5].  clearance_extra : the assisted
+    barrier keeps every cost point ``body_radius + clearance_extra`` from the roadmap's wall
+    [0.001 m; CostWeights' own 1 mm margin adds to it].  tip_lead : the shape reference's length
+    beyond the rest length [0.008 m].  centre_clearance : below this much room the tip reference
+    is pulled toward the lumen's centre [0.004 m].  goal_hold / goal_tau : seconds without a chosen
+    opening before the roadmap's direction is used [1.0], and the goal's low-pass time constant
+    [0.5].  rate_limit : the task manager's actuation rate limit [0.01 m/s; the tip moves ~13 mm
+    per mm of base cable].  distal_shape_scale : the shape term's weight on the distal segment,
+    which carries the planned path's turn toward the goal (the tip's heading) [10.0].
+    clearance_mode_extra : what the clearance task adds to the barrier (the task manager's
+    ``clearance_extra``) [0.0005 m: the segmental bronchi leave only 2-6 mm per side, and 1.5 mm
+    makes the barrier infeasible there (+129 % contacts in the study)].
+    wall_grid_spacing : of the roadmap wall's grid [0.0015 m].
+    samples / horizon : MPPI [500, 10].  camera_fov_deg / image_size : tip camera [100 degrees,
+    128 px].  monocular : parameters of :class:`cwbc.broncho.camera.MonocularDepth` [None: its
+    defaults].  joystick : :class:`JoystickParams`.  release : contact hysteresis [5e-4 m].
+    max_penetration : the wall's give before it stops the body [0.001 m].  shield_margin : the
+    assisted mode's safety filter keeps the body this far from the roadmap's wall (see
+    :func:`~cwbc.broncho.navigation.safety._shield`) [0.0005 m; None: no filter].  extension_limit : the segments' extension
+    bounds in the airway, +- this (see :func:`with_extension_limit`) [0.01 m; None: the robot's].
+    min_lead : the insertion stage keeps the base this far behind the trail's end (see
+    :class:`~cwbc.broncho.insertion.InsertionStage`) [None: the shortest the body can be, the rest
+    length less ``extension_limit`` per segment, 120 mm on the default robot; half the rest length
+    without an extension limit].  Half the rest length would let the stage push the base to 75 mm
+    behind a tip that does not advance, folding the 150 mm body into an S or a loop between them
+    (at the turn from LMB into LUL).
+    heading_length / heading_hold : after the insertion has been stuck and backed off, the retry
+    aims the tip at the chosen lumen: during each back-off and for ``heading_hold`` seconds after
+    it [15 s] the last ``heading_length`` of the shape reference is laid along the goal direction,
+    ending at the tip reference (see :func:`~cwbc.broncho.navigation.assisted._heading_reference`)
+    [0.03 m; 0: never].  The plain follow-the-leader reference asks for almost no turn (it follows
+    the current body, and the tip reference lies a few millimetres ahead along the tip's own
+    tangent): in the sharp turn into the lingula the distal segment curls instead of turning, and
+    every retry does the same (LB4 fails on every seed with ``heading_length`` 0).  The heading
+    is asked for only while retrying because asking for it all the time turns the tip toward the
+    right upper lobe's opening from the main bronchus, before reaching it, and it stalls at its
+    wall (RB1-RB3 fail on both seeds).
+    trail_centring : the assisted mode records the tip's position for the trail (the path the
+    base will follow) pulled up the roadmap wall's gradient until it has this much room (m), when
+    it has less [0.003 m; 0: the tip's raw position].  The shaft follows the trail: on a raw trail,
+    where the tip passes close to the wall the base later carries the proximal segment into the
+    filter's margin and the insertion is held back (LB5, seed 0: stuck 15 mm short from 80 s on).
+    plant : what the robot's body really does, the truth the metrics, the camera and the wall
+    see (:class:`~cwbc.broncho.navigation.plant.AirwayPlant`) ["nominal": the kinematic model, the controller's own model;
+    "cosserat": the Cosserat rod of :class:`cwbc.plant.CosseratPlant` with the material and
+    tendon coupling of ``spec.plant``, under ``gravity``].  gravity : in the phantom's frame
+    (m/s^2) for the Cosserat plant [(0, -9.81, 0): the patient lies supine, -y is posterior].
+    shape_feedback : the assisted mode measures the body's shape (shape sensing) and adds the
+    offset between the measured and the modelled backbone to the model it predicts with (MPPI
+    and safety filter; offset-free MPC's constant-disturbance estimate) [True; no effect with
+    the nominal plant, whose offset is zero].
+    contact_points_per_segment : sampling of the metrics [10].  log_frames : camera frames kept
+    for the figure [8].
+    """
+
+    dt: float = 0.05
+    time_limit: float = 100.0
+    camera_period: float = 0.4
+    lookahead: float = 0.04
+    final_approach: float = 0.06
+    max_selection_angle_deg: float = 50.0
+    reach_fraction: float = 0.5
+    clearance_extra: float = 0.001
+    tip_lead: float = 0.008
+    centre_clearance: float = 0.004
+    goal_hold: float = 1.0
+    goal_tau: float = 0.5
+    rate_limit: float = 0.01
+    distal_shape_scale: float = 10.0
+    clearance_mode_extra: float = 0.0005
+    wall_grid_spacing: float = 0.0015
+    samples: int = 500
+    horizon: int = 10
+    camera_fov_deg: float = 100.0
+    image_size: int = 128
+    monocular: Mapping[str, Any] | None = None
+    joystick: JoystickParams = JoystickParams()
+    release: float = 5e-4
+    max_penetration: float = 0.001
+    shield_margin: float | None = 0.0005
+    extension_limit: float | None = 0.01
+    min_lead: float | None = None
+    heading_length: float = 0.03
+    heading_hold: float = 15.0
+    trail_centring: float = 0.003
+    plant: str = "nominal"
+    gravity: tuple[float, float, float] = (0.0, -9.81, 0.0)
+    shape_feedback: bool = True
+    contact_points_per_segment: int = 10
+    log_frames: int = 8
+
+    def __post_init__(self) -> None:
+        for name in ("dt", "time_limit", "camera_period", "lookahead", "final_approach",
+                     "reach_fraction", "camera_fov_deg", "wall_grid_spacing", "goal_hold", "goal_tau", "rate_limit"):
+            object.__setattr__(self, name, check_number(getattr(self, name), name, strict=True))
+        for name in ("clearance_extra", "release", "tip_lead", "max_penetration", "centre_clearance", "distal_shape_scale",
+                     "clearance_mode_extra", "heading_length", "heading_hold", "trail_centring"):
+            object.__setattr__(self, name, check_number(getattr(self, name), name))
+        if self.shield_margin is not None:
+            object.__setattr__(self, "shield_margin", check_number(self.shield_margin, "shield_margin"))
+        if self.extension_limit is not None:
+            object.__setattr__(self, "extension_limit", check_number(self.extension_limit, "extension_limit", strict=True))
+        if self.min_lead is not None:
+            object.__setattr__(self, "min_lead", check_number(self.min_lead, "min_lead"))
+        a = check_number(self.max_selection_angle_deg, "max_selection_angle_deg", strict=True)
+        if a > 180:
+            raise ValueError(f"max_selection_angle_deg must be in (0, 180], got {a}")
+        object.__setattr__(self, "max_selection_angle_deg", a)
+        if self.camera_period < self.dt - 1e-12:
+            raise ValueError(f"camera_period ({self.camera_period} s) must be >= dt ({self.dt} s)")
+        object.__setattr__(self, "samples", check_int(self.samples, "samples", 2))
+        object.__setattr__(self, "horizon", check_int(self.horizon, "horizon", 1))
+        object.__setattr__(self, "image_size", check_int(self.image_size, "image_size", 16))
+        object.__setattr__(self, "contact_points_per_segment", check_int(self.contact_points_per_segment, "contact_points_per_segment", 2))
+        object.__setattr__(self, "log_frames", check_int(self.log_frames, "log_frames", 0))
+        if not isinstance(self.joystick, JoystickParams):
+            raise ValueError(f"joystick must be a JoystickParams, got {type(self.joystick).__name__}")
+        if self.plant not in PLANTS:
+            raise ValueError(f"plant must be one of {', '.join(PLANTS)}, got {self.plant!r}")
+        g = np.asarray(self.gravity, dtype=float) if not isinstance(self.gravity, str) else np.array([np.nan])
+        if g.shape != (3,) or not np.all(np.isfinite(g)):
+            raise ValueError(f"gravity must be 3 finite numbers (m/s^2, phantom frame), got {self.gravity!r}")
+        object.__setattr__(self, "gravity", tuple(float(x) for x in g))
+        if not isinstance(self.shape_feedback, (bool, np.bool_)):
+            raise ValueError(f"shape_feedback must be true or false, got {self.shape_feedback!r}")
+        object.__setattr__(self, "shape_feedback", bool(self.shape_feedback))
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["monocular"] = dict(self.monocular) if self.monocular else None
+        return d
+
+
+def with_extension_limit(spec: RobotSpec, limit: float | None) -> RobotSpec:
+    """``spec`` with every segment's extension bounds narrowed to ``[-limit, limit]`` (m; None:
+    unchanged).  In the airway the insertion stage keeps the base ``min_lead`` behind the trail's
+    end; a body shortened below that by its extensions stops drawing the trail and the insertion
+    deadlocks (measured: dL at -30 mm on LB6 and LB10), so navigation drives the robot with little
+    extension."""
+    if limit is None:
+        return spec
+    segs = tuple(dataclasses.replace(g, dl_limits=(max(g.dl_limits[0], -limit), min(g.dl_limits[1], limit)))
+                 for g in spec.segments)
+    return dataclasses.replace(spec, segments=segs)
+
+
+def _min_lead(spec: RobotSpec, cfg: NavigationConfig) -> float:
+    """How far the insertion stage keeps the base behind the trail's end (m): ``cfg.min_lead``,
+    or by default the shortest the body can be (the rest length less ``extension_limit`` per
+    segment; half the rest length without a limit)."""
+    if cfg.min_lead is not None:
+        return cfg.min_lead
+    if cfg.extension_limit is None:
+        return 0.5 * spec.rest_length
+    return max(0.0, spec.rest_length - spec.n_segments * cfg.extension_limit)

@@ -1,0 +1,232 @@
+"""One navigation trial: the closed loop of perception, the assisted controller (or the joystick
+operator), the safety filter, the wall and the insertion stage, from the trachea entrance to one
+target, with its record and log (:func:`run_trial`)."""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ...control import MPPI, CostWeights, JacobianPD, ManagedController, ModeSettings, MPPIConfig, PDConfig, TaskManager
+from ...robot import RobotSpec
+from ..airway import Airway
+from ..camera import MonocularDepth, PinholeCamera
+from ..insertion import ContactMonitor, InsertionStage
+from ..lumen import ClassicalLumenDetector
+from .assisted import TASK_SETTINGS, InsertionPolicy, MovingWall, _centring, follow_the_leader
+from .config import NavigationConfig, _min_lead, check_mode_task, with_extension_limit
+from .joystick import JoystickOperator, TipSteering
+from .perception import Perception, RouteGuide, _branch_at
+from .plant import AirwayPlant, ShapeCorrectedModel, _wall_blocks
+from .safety import _shield
+
+__all__ = ["TargetResult", "run_trial"]
+
+
+@dataclass
+class TargetResult:
+    """One trial's record (the summary entry) and its log."""
+
+    record: dict[str, Any]
+    log: dict[str, np.ndarray]
+    frames: list[dict[str, Any]] = field(default_factory=list)
+
+
+def run_trial(airway: Airway, spec: RobotSpec, target: str, mode: str, task: str, config: NavigationConfig | None,
+              seeds: tuple[int, int, int], detector: Any = None, keep_frames: bool = False,
+              model: Any = None) -> TargetResult:
+    """Drive the robot from the trachea entrance to ``target``; see :mod:`cwbc.broncho.navigation`.
+
+    seeds : the trial's random streams (controller, camera, operator), e.g. from
+        :func:`cwbc.broncho.navigation.study.trial_seeds`.
+    detector : a :class:`~cwbc.broncho.lumen.LumenDetector` (default the classical one).
+    keep_frames : keep up to ``config.log_frames`` camera frames (for figures).
+    model : the assisted controller's model of the robot (MPPI and safety filter): None, the
+        kinematic model; or a learned model such as :class:`cwbc.learn.HybridModel` (trained on
+        the plant, e.g. ``cwbc train-residual``) or a path to its folder.  With
+        ``shape_feedback`` it is corrected by the measured shape's offset like the kinematic model.
+    """
+    cfg = NavigationConfig() if config is None else config
+    check_mode_task(mode, task)
+    spec = with_extension_limit(spec, cfg.extension_limit)
+    tgt = airway.target(target)
+    s_ctrl, s_cam, s_op = seeds
+    rng_op = np.random.default_rng(s_op)
+
+    body_r = float(spec.plant.rod_radius)
+    route = airway.path_to(tgt.branch)
+    guide = RouteGuide(airway, target, cfg.final_approach)
+    end_r = float(airway.branch(tgt.branch).radius[-1])
+    reach_r = cfg.reach_fraction * end_r
+
+    stage = InsertionStage(spec, min_lead=_min_lead(spec, cfg))
+    plant = AirwayPlant(spec, cfg.plant, cfg.gravity)  # the truth; the controller has its own model
+    q = spec.zero()
+    if isinstance(model, (str, os.PathLike)):
+        from ...sim.runner import _load_model
+
+        model = _load_model(str(model))
+    # shape sensing: the measured body's offset from the model corrects the controller's model
+    feedback = cfg.shape_feedback and not (plant.is_model and model is None)
+    corrected = ShapeCorrectedModel(spec, model) if (feedback or model is not None) else None
+    monitor = ContactMonitor(airway, body_r, release=cfg.release)
+    camera = PinholeCamera(width=cfg.image_size, height=cfg.image_size, fov_deg=cfg.camera_fov_deg)
+    mono = MonocularDepth(**dict(cfg.monocular or {}))
+    perception = Perception(airway, camera, mono, detector or ClassicalLumenDetector(), s_cam, cfg.max_selection_angle_deg)
+
+    wall = airway.sdf_grid(route, spacing=cfg.wall_grid_spacing)  # the roadmap's wall along the route
+    T = cfg.horizon
+    if mode == "assisted":
+        ts = TASK_SETTINGS[task]
+        weights = CostWeights(clearance=body_r + cfg.clearance_extra,
+                              segment_shape_scale=tuple([1.0] * (spec.n_segments - 1) + [cfg.distal_shape_scale]))
+        mppi = MPPI(spec, MPPIConfig(samples=cfg.samples, horizon=T, dt=cfg.dt, seed=s_ctrl), weights, model=corrected)
+        settings = ModeSettings(clearance_extra=cfg.clearance_mode_extra, rate_limit=cfg.rate_limit,
+                                **dict(ts.get("manager", {})))
+        manager = TaskManager(spec, weights, settings, dt=cfg.dt, modes=ts["modes"])
+        ctrl: Any = ManagedController(mppi, manager)
+        policy: InsertionPolicy = ts["insertion"]
+        shield = None if cfg.shield_margin is None else cfg.shield_margin + float(ts.get("shield_extra", 0.0))
+        operator = None
+    else:
+        ctrl = JacobianPD(spec, PDConfig(dt=cfg.dt, horizon=T, kp=0.8 / cfg.dt))  # 80 % of the error per step
+        operator = JoystickOperator(cfg.joystick, cfg.dt, rng_op)
+        steering = TipSteering(spec, cfg.joystick, cfg.dt)
+        policy = None
+
+    pps_c = cfg.contact_points_per_segment
+    n_steps = int(round(cfg.time_limit / cfg.dt))
+    cam_every = max(1, int(round(cfg.camera_period / cfg.dt)))
+    # speed: the insertion the stage made (m/s); speed_request: what the policy (assisted,
+    # negative while backing off) or the operator (joystick) asked for, before the safety filter
+    # and the wall: where they differ, the step was held back
+    log: dict[str, list] = {k: [] for k in ("t", "q", "base", "backbone", "clearance", "in_contact", "speed",
+                                            "speed_request", "goal", "tip")}
+    frames: list[dict[str, Any]] = []
+    goal = stage.direction.copy()
+    reached = False
+    stuck = backing = t_seen = heading_until = 0.0
+    t = 0.0
+    tip_path = 0.0
+    last_tip = None
+    last_chosen_branch = None
+    wall_t = time.perf_counter()
+    for k in range(n_steps + 1):
+        t = k * cfg.dt
+        X, Rs = plant.body_world(stage, q, pps_c, frames=True)
+        tip, tip_R = X[-1], Rs[-1]
+        if last_tip is not None:
+            tip_path += float(np.linalg.norm(tip - last_tip))
+        last_tip = tip
+        c = monitor.update(X)
+        p_b, R_b = stage.pose()
+        Tb = np.eye(4)
+        Tb[:3, :3], Tb[:3, 3] = R_b, p_b
+        log["t"].append(t)
+        log["q"].append(q.copy())
+        log["base"].append(Tb)
+        log["backbone"].append(X)
+        log["clearance"].append(c)
+        log["in_contact"].append(monitor.in_contact)
+        log["tip"].append(tip)
+        if np.linalg.norm(tip - tgt.point) <= reach_r and airway.signed_distance(tip) > 0:
+            reached = True
+            log["speed"].append(0.0)
+            log["speed_request"].append(0.0)
+            log["goal"].append(goal.copy())
+            break
+        if k == n_steps:
+            log["speed"].append(0.0)
+            log["speed_request"].append(0.0)
+            log["goal"].append(goal.copy())
+            break
+
+        # perception at the camera rate
+        if k % cam_every == 0:
+            desired = guide.desired(tip)
+            noise = (rng_op, cfg.joystick.perception_noise_px) if mode == "joystick" else None
+            obs = perception.observe(t, tip, tip_R, desired, pixel_noise=noise)
+            # the chosen lumen's bearing; with no opening in view toward the route the previous
+            # goal is kept for ``goal_hold`` s (the roadmap's straight line to the next branch
+            # cuts corners), then the roadmap's direction is used until an opening is seen again
+            new_goal = None
+            if obs.goal_world is not None:
+                new_goal, t_seen = obs.goal_world, t
+            elif t - t_seen > cfg.goal_hold:
+                new_goal = desired
+            if new_goal is not None:  # low-pass (time constant goal_tau): one noisy frame does not swing the tip
+                a = 1.0 - math.exp(-cfg.camera_period / cfg.goal_tau) if mode == "assisted" else 1.0
+                goal = (1.0 - a) * goal + a * new_goal
+                goal /= np.linalg.norm(goal)
+            if operator is not None:
+                operator.perceive(obs)
+            if keep_frames and len(frames) < cfg.log_frames:
+                here = _branch_at(airway, tip, route)
+                if here != last_chosen_branch or k == 0:
+                    frames.append({"t": t, "branch": here, "intensity": obs.frame.intensity, "estimate": obs.estimate,
+                                   "detections": obs.detections, "chosen": obs.chosen})
+                    last_chosen_branch = here
+
+        if mode == "assisted":
+            x_b = plant.backbone(q, mppi.pps, stage.R)  # the body's shape (measured)
+            if feedback:
+                corrected.measure(q, x_b, mppi.pps)
+            tip_t = tip_R[:, 2]
+            v = policy.speed(float(wall(X).min()) - body_r, float(tip_t @ goal))
+            if backing > 0:  # backing off after being stuck
+                backing -= cfg.dt
+                v = -policy.back_off_speed
+            # follow the leader over the horizon; retrying after a back-off, the tip points at the goal
+            tip_ref, shape_ref, P_t, R_t = follow_the_leader(stage, spec, cfg, wall, x_b, tip, tip_t, goal, v, body_r,
+                                                             heading=t < heading_until)
+            q_cmd = ctrl.step(q, tip_ref, shape_ref=shape_ref, obstacles=MovingWall(wall, P_t, R_t))
+            v_req = v  # what the policy asked for: the filter holding it back is being stuck too
+            if shield is not None:
+                q_cmd, v = _shield(stage, wall, spec, q, spec.clip(q_cmd), v, cfg.dt, body_r, shield, mppi.pps,
+                                   repair=cfg.rate_limit * cfg.dt, body=corrected)
+        else:
+            omega, v = operator.command()
+            # the joystick bends the tip only (no shape, no wall: no whole-body awareness)
+            q_cmd = steering.command(q, R_b, tip_R, omega)
+        q_new, adv = _wall_blocks(stage, monitor, spec, q, spec.clip(q_cmd), v * cfg.dt, c, cfg.max_penetration,
+                                  pps_c, plant)
+        if operator is not None:
+            operator.feedback(v * cfg.dt, adv)
+        elif v_req > 0 and adv < 0.25 * v_req * cfg.dt:
+            stuck += cfg.dt  # the insertion could not move (wall, filter, or a tip that does not lead)
+            if stuck >= policy.stuck_time:
+                backing, stuck = policy.back_off_time, 0.0
+                heading_until = t + policy.back_off_time + cfg.heading_hold  # the retry aims the tip
+        else:
+            stuck = 0.0
+        log["speed"].append(adv / cfg.dt)
+        log["speed_request"].append(v_req if operator is None else v)
+        log["goal"].append(goal.copy())
+        q = plant.apply(q_new)
+        Xn, Rn = stage.backbone_world(q, 1, frames=True) if plant.is_model else plant.body_world(stage, q, pps_c, True)
+        tip_rec = Xn[-1]
+        if mode == "assisted" and cfg.trail_centring > 0:  # the shaft's path keeps some room
+            tip_rec = tip_rec + _centring(wall, tip_rec, body_r, cfg.trail_centring)
+        stage.record_tip(tip_rec, Rn[-1][:, 2])
+
+    rec = {
+        "name": target,
+        "reached": bool(reached),
+        "wall_contacts": int(monitor.contacts),
+        "time_s": float(t),
+        "path_length_m": float(tip_path),
+        "min_clearance_m": float(monitor.min_clearance),
+        "final_tip_error_m": float(np.linalg.norm(log["tip"][-1] - tgt.point)),
+        "steps": len(log["t"]),
+        "wall_time_s": time.perf_counter() - wall_t,
+        "route": route,
+    }
+    arrays = {k: np.asarray(v) for k, v in log.items()}
+    arrays["body_radius"] = np.asarray(body_r)
+    arrays["target_point"] = np.asarray(tgt.point)
+    return TargetResult(rec, arrays, frames)

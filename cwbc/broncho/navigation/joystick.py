@@ -1,0 +1,212 @@
+"""The joystick-only mode: the human operator model (:class:`JoystickParams`,
+:class:`JoystickOperator`) and the bending command it gives, resolved over the segments like a
+bronchoscope's bending section (:class:`TipSteering`)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..._checks import check_number
+from ...model import backbone as model_backbone
+from ...robot import RobotSpec
+from .perception import Observation
+
+__all__ = ["JoystickParams", "JoystickOperator", "TipSteering"]
+
+
+@dataclass(frozen=True)
+class JoystickParams:
+    """The human operator model of the joystick-only mode (SI units).
+
+    reaction_delay : 0.25 s -- visuo-motor delay of a human in compensatory tracking, 0.2-0.3 s
+        (McRuer & Jex, "A review of quasi-linear pilot models", IEEE Trans. HFE 8(3), 1967: the
+        crossover model's effective delay; simple visual reaction times are 0.2-0.25 s).
+    bandwidth_hz : 1.0 Hz -- first-order low-pass on the joystick deflection: humans track with a
+        crossover frequency of about 0.5-1.5 Hz (McRuer & Jex 1967).
+    steer_gain : 0.8 1/s -- bending rate of the tip (rad/s of its tangent) per radian of the
+        lumen's offset from the image centre: a lumen 30 degrees off is turned toward at 24 deg/s,
+        i.e. centred with a time constant of about 1.25 s (our choice: a gain of 2.0 1/s, or a
+        camera frame every 0.1 s, reaches no more targets than 0.8 does, see
+        ``examples/broncho_joystick_variants.py``).
+    damping / max_step : the joystick's bending command is resolved over the segments by damped
+        least squares on the tip-tangent Jacobian (damping 0.05 rad, at most 1 mm per actuation
+        entry and step), weighted toward the distal segment like a bronchoscope's bending
+        section: each segment is ``proximal_mobility`` (0.3) times as mobile as the next one.
+    motor_noise : 0.15 -- signal-dependent motor noise, the standard deviation of the deflection
+        noise as a fraction of the deflection (Harris & Wolpert, Nature 394, 1998: noise grows
+        with the command; 10-20 % is typical of hand movements), plus ``motor_noise_floor``
+        0.02 rad/s of constant tremor-like noise.
+    perception_noise_px : 2.0 px -- error of the operator's estimate of the lumen centre.
+    v_max : 0.015 m/s -- insertion speed with the lumen centred (same as the assisted mode's).
+    centred_deg / off_deg : full insertion speed with the lumen within 15 degrees of the image
+        centre, ``slow_fraction`` (0.3) of it beyond 35 degrees (linear in between).
+    near_wall_ratio / wall_gain : when the nearest tenth of the image is closer than 0.5 x the
+        frame's median depth (a wall close on one side; a scale-free test), the aim moves away from
+        that region's direction by ``wall_gain`` (0.5) x its angular offset: lumen centring.
+    retract_speed / retract_time : the operator pulls back at 5 mm/s for 2.0 s when no opening
+        is in view ("red-out": the wall fills the image; the usual reaction) or the lens touches
+        the wall, or after pushing ``stuck_time`` (1.0 s) without the insertion moving; every
+        further attempt that sticks (without 2 cm of progress in between) pulls back one
+        ``retract_time`` longer, up to 4x.
+    """
+
+    reaction_delay: float = 0.25
+    bandwidth_hz: float = 1.0
+    steer_gain: float = 0.8
+    motor_noise: float = 0.15
+    motor_noise_floor: float = 0.02
+    damping: float = 0.05
+    max_step: float = 0.001
+    proximal_mobility: float = 0.3
+    perception_noise_px: float = 2.0
+    v_max: float = 0.015
+    centred_deg: float = 15.0
+    off_deg: float = 35.0
+    slow_fraction: float = 0.3
+    retract_speed: float = 0.005
+    retract_time: float = 2.0
+    stuck_time: float = 1.0
+    near_wall_ratio: float = 0.5
+    wall_gain: float = 0.5
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            object.__setattr__(self, f.name, check_number(getattr(self, f.name), f"JoystickParams.{f.name}"))
+        if self.bandwidth_hz <= 0:
+            raise ValueError(f"JoystickParams.bandwidth_hz must be > 0, got {self.bandwidth_hz}")
+        if not self.centred_deg < self.off_deg < 90:
+            raise ValueError("JoystickParams needs 0 <= centred_deg < off_deg < 90")
+        for name in ("slow_fraction",):
+            if not 0 < getattr(self, name) <= 1:
+                raise ValueError(f"JoystickParams.{name} must be in (0, 1], got {getattr(self, name)}")
+
+
+class JoystickOperator:
+    """The human operator of the joystick-only mode (see :class:`JoystickParams`).
+
+    Each camera frame gives a perceived offset of the chosen lumen from the image centre; the
+    operator's deflection ``omega = steer_gain * offset`` (bending rate about the camera's x / y
+    axes, rad/s) reaches the joystick ``reaction_delay`` later, through a first-order low-pass of
+    ``bandwidth_hz``, with signal-dependent motor noise.  :meth:`command` returns the bending
+    rate and the insertion speed for this control step.
+    """
+
+    def __init__(self, params: JoystickParams, dt: float, rng: np.random.Generator) -> None:
+        self.p = params
+        self.dt = float(dt)
+        self.rng = rng
+        n = max(0, int(round(params.reaction_delay / self.dt)))
+        self._queue: deque = deque([(np.zeros(2), 0.0)] * n)
+        self._lat = np.zeros(2)
+        self._alpha = 1.0 - math.exp(-2.0 * math.pi * params.bandwidth_hz * self.dt)
+        self._intent = (np.zeros(2), 0.0)
+        self._retract_left = 0.0
+        self._stuck = 0.0
+        self._attempts = 0
+        self._progress = 0.0
+        self._t = 0.0
+
+    def perceive(self, obs: Observation) -> None:
+        """Update the operator's intent from a camera frame."""
+        p = self.p
+        frame = obs.frame
+        if not frame.inside:
+            self._retract_left = p.retract_time
+            self._intent = (np.zeros(2), 0.0)
+            return
+        if not obs.detections:  # "red-out": no opening in view, the wall fills the image
+            self._retract_left = p.retract_time
+        if obs.goal_world is None:
+            self._intent = (np.zeros(2), p.slow_fraction * p.v_max)
+            return
+        g = frame.pose.rotation.T @ obs.goal_world  # camera frame
+        off = np.array([math.atan2(g[0], g[2]), math.atan2(g[1], g[2])])
+        # the wall that looks close (the nearest tenth of the image, much nearer than the
+        # frame's median) pushes the aim away from it: lumen centring as a human does it
+        est = obs.estimate
+        near = est <= np.quantile(est, 0.1)
+        if float(np.median(est[near])) < p.near_wall_ratio * float(np.median(est)):
+            K = frame.camera.K
+            vv, uu = np.nonzero(near)
+            wall_off = np.array([math.atan((uu.mean() - K[0, 2]) / K[0, 0]), math.atan((vv.mean() - K[1, 2]) / K[1, 1])])
+            off = off - p.wall_gain * wall_off
+        ang = math.degrees(math.acos(max(-1.0, min(1.0, g[2]))))
+        f = 1.0 if ang <= p.centred_deg else (
+            p.slow_fraction if ang >= p.off_deg else
+            1.0 - (1.0 - p.slow_fraction) * (ang - p.centred_deg) / (p.off_deg - p.centred_deg))
+        self._intent = (p.steer_gain * off, f * p.v_max)  # (tangent rate about camera x/y, rad/s; m/s)
+
+    def feedback(self, commanded: float, moved: float) -> None:
+        """What the operator sees of the insertion: pushing without moving for ``stuck_time``
+        (the view does not change, the shaft resists) makes them pull back."""
+        if commanded > 0 and moved < 0.25 * commanded:
+            self._stuck += self.dt
+        else:
+            self._stuck = 0.0
+        if self._stuck >= self.p.stuck_time and self._retract_left <= 0:
+            # each further attempt that sticks pulls back farther (up to 4x) before the next try
+            self._attempts = min(self._attempts + 1, 4)
+            self._retract_left = self.p.retract_time * self._attempts
+            self._stuck = 0.0
+        elif moved > 0 and self._retract_left <= 0 and self._stuck == 0.0:
+            self._progress += moved
+            if self._progress > 0.02:  # 2 cm of progress: the obstacle is behind
+                self._attempts, self._progress = 0, 0.0
+
+    def command(self) -> tuple[np.ndarray, float]:
+        p = self.p
+        self._t += self.dt
+        self._queue.append((self._intent[0].copy(), self._intent[1]))
+        lat, v = self._queue.popleft()
+        self._lat += self._alpha * (lat - self._lat)
+        noise = self.rng.standard_normal(2) * (p.motor_noise * np.abs(self._lat) + p.motor_noise_floor)
+        out = self._lat + noise
+        if self._retract_left > 0:
+            self._retract_left -= self.dt
+            return out, -p.retract_speed
+        return out, v
+
+
+class TipSteering:
+    """What the joystick's bending command does to the robot: a tip-tangent rate ``omega`` about
+    the camera's x / y axes (rad/s), resolved over all segments by damped least squares on the
+    tip-tangent Jacobian (:func:`_tangent_jacobian`), each segment ``proximal_mobility`` times as
+    mobile as the next one (a bronchoscope's bending section: mostly the distal segment), at most
+    ``max_step`` per actuation entry and step.  No shape, no wall: no whole-body awareness."""
+
+    def __init__(self, spec: RobotSpec, params: JoystickParams, dt: float) -> None:
+        self.spec = spec
+        self.p = params
+        self.dt = dt
+        mobility = params.proximal_mobility ** np.arange(spec.n_segments - 1, -1, -1.0)  # base ... tip = 1
+        self.weights = np.repeat(mobility, 3)
+
+    def command(self, q: np.ndarray, R_b: np.ndarray, tip_R: np.ndarray, omega: np.ndarray) -> np.ndarray:
+        """The actuation command ``(nq,)`` for the bending rate ``omega (2,)``, from actuation ``q``
+        with the base rotation ``R_b`` and the tip frame ``tip_R`` (world_from_tip)."""
+        p = self.p
+        t_b = R_b.T @ tip_R[:, 2]
+        turn = R_b.T @ (tip_R[:, 0] * omega[0] + tip_R[:, 1] * omega[1]) * self.dt
+        t_des = t_b + turn
+        t_des /= np.linalg.norm(t_des)
+        Jt = _tangent_jacobian(self.spec, q)
+        Wi = self.weights
+        G = (Jt * Wi) @ Jt.T + p.damping**2 * np.eye(3)
+        dq = Wi * (Jt.T @ np.linalg.solve(G, t_des - t_b))
+        return q + np.clip(dq, -p.max_step, p.max_step)
+
+
+def _tangent_jacobian(spec: RobotSpec, q: np.ndarray, h: float = 1e-6) -> np.ndarray:
+    """d(tip tangent, base frame)/dq (3, nq) by central differences (one batch of 2 nq tips)."""
+    nq = spec.nq
+    Q = np.repeat(q[None], 2 * nq, axis=0)
+    Q[np.arange(nq), np.arange(nq)] += h
+    Q[nq + np.arange(nq), np.arange(nq)] -= h
+    _, R = model_backbone(spec, Q, 1, frames=True)
+    t = R[:, -1, :, 2]
+    return ((t[:nq] - t[nq:]) / (2 * h)).T

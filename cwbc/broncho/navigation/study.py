@@ -1,0 +1,368 @@
+"""Many trials: one per target of a run (seeding, the parallel map, the result files, the
+totals), and the study, the paper's bronchoscopy table over the modes and tasks."""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ...io import save_npz_atomic, write_text_atomic
+from ...robot import RobotSpec
+from .. import figures as _figures
+from ..airway import TARGET_NAMES, Airway
+from .config import NavigationConfig, check_mode_task, with_extension_limit
+from .episode import TargetResult, run_trial
+from .plant import ShapeCorrectedModel
+
+__all__ = [
+    "TARGET_INDEX",
+    "PAPER",
+    "STUDY_RUNS",
+    "trial_seeds",
+    "navigate_target",
+    "summarize",
+    "resolve_targets",
+    "run_navigation",
+    "paired",
+    "study_table",
+    "study_from_dirs",
+    "run_study",
+]
+
+TARGET_INDEX = {n: i for i, n in enumerate(TARGET_NAMES)}
+
+
+def trial_seeds(seed: int, target: str) -> tuple[int, int, int]:
+    """The random streams of one trial, (controller, camera, operator) seeds: three children of
+    ``SeedSequence([seed, index of target in TARGET_NAMES])`` (index 99 for another name), so
+    that a trial's result depends only on the run's seed and its target, not on the other
+    targets, their order or the number of workers."""
+    ss = np.random.SeedSequence([int(seed), TARGET_INDEX.get(target, 99)])
+    s_ctrl, s_cam, s_op = (int(c.generate_state(1)[0]) for c in ss.spawn(3))
+    return s_ctrl, s_cam, s_op
+
+
+def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "assisted", task: str = "balanced",
+                    config: NavigationConfig | None = None, seed: int = 0, detector: Any = None,
+                    keep_frames: bool = False, model: Any = None) -> TargetResult:
+    """Drive the robot from the trachea entrance to ``target``; see :mod:`cwbc.broncho.navigation`.
+
+    The trial's random streams come from ``seed`` and the target (:func:`trial_seeds`).
+
+    detector : a :class:`~cwbc.broncho.lumen.LumenDetector` (default the classical one).
+    keep_frames : keep up to ``config.log_frames`` camera frames (for figures).
+    model : the assisted controller's model of the robot (MPPI and safety filter): None, the
+        kinematic model; or a learned model such as :class:`cwbc.learn.HybridModel` (trained on
+        the plant, e.g. ``cwbc train-residual``) or a path to its folder.  With
+        ``shape_feedback`` it is corrected by the measured shape's offset like the kinematic model.
+    """
+    return run_trial(airway, spec, target, mode, task, config, trial_seeds(seed, target), detector=detector,
+                     keep_frames=keep_frames, model=model)
+
+
+# ------------------------------------------------------------------------------ many trials
+def _one(airway: Airway, spec: RobotSpec, target: str, mode: str, task: str, config: NavigationConfig,
+         seed: int, keep_frames: bool, detector: Any, model: Any = None) -> TargetResult:
+    if model is not None and mode == "assisted":
+        import torch
+
+        torch.set_num_threads(1)  # one trial per core
+    return navigate_target(airway, spec, target, mode, task, config, seed, detector=detector, keep_frames=keep_frames,
+                           model=model)
+
+
+def _mean_std(values: Sequence[float]) -> tuple[float | None, float | None]:
+    if not values:
+        return None, None
+    a = np.asarray(values, dtype=float)
+    return float(a.mean()), float(a.std(ddof=1)) if a.size > 1 else 0.0
+
+
+def summarize(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Totals over the trials: targets reached, contacts per trial (mean, std over all trials),
+    time (mean, std over the reached ones), the smallest clearance."""
+    contacts = [r["wall_contacts"] for r in records]
+    times = [r["time_s"] for r in records if r["reached"]]
+    cm, cs = _mean_std(contacts)
+    tm, tsd = _mean_std(times)
+    return {
+        "n_targets": len(records),
+        "reached": int(sum(bool(r["reached"]) for r in records)),
+        "wall_contacts_mean": cm,
+        "wall_contacts_std": cs,
+        "wall_contacts_total": int(sum(contacts)),
+        "time_s_mean_reached": tm,
+        "time_s_std_reached": tsd,
+        "path_length_m_mean": _mean_std([r["path_length_m"] for r in records])[0],
+        "min_clearance_m": float(min(r["min_clearance_m"] for r in records)) if records else None,
+    }
+
+
+def resolve_targets(airway: Airway, targets: str | Sequence[str]) -> list[str]:
+    """``"all"`` or names (a sequence, or one comma-separated string) -> target names, checked."""
+    if isinstance(targets, str):
+        names = [t.strip() for t in targets.split(",") if t.strip()]
+    else:
+        names = [str(t) for t in targets]
+    if names == ["all"]:
+        return [t.name for t in airway.targets]
+    if not names:
+        raise ValueError("targets must be 'all' or a list of target names")
+    known = {t.name for t in airway.targets}
+    bad = [n for n in names if n not in known]
+    if bad:
+        raise ValueError(f"unknown targets {bad}; accepted: 'all' or {', '.join(sorted(known))}")
+    return names
+
+
+def run_navigation(airway: Airway, spec: RobotSpec, out_dir: str | os.PathLike[str] | None, mode: str = "assisted",
+                   task: str = "balanced", targets: str | Sequence[str] = "all", seed: int = 0,
+                   config: NavigationConfig | None = None, jobs: int = 1, progress: bool = True,
+                   figures: bool = True, gif: bool = True, detector: Any = None,
+                   phantom_info: Mapping[str, Any] | None = None, model: str | os.PathLike[str] | None = None) -> dict[str, Any]:
+    """Run one trial per target (in parallel with joblib when ``jobs`` > 1) and write
+    ``DIR/summary.json``, ``DIR/phantom.json``, ``DIR/<name>.npz`` and the figures.  Returns the
+    summary.  Results do not depend on ``jobs``.  ``out_dir=None`` writes nothing.  model : a
+    trained residual model folder for the assisted controller (see :func:`navigate_target`;
+    loaded once per worker)."""
+    cfg = NavigationConfig() if config is None else config
+    check_mode_task(mode, task)
+    if mode == "joystick" and task != "balanced":
+        raise ValueError("the joystick mode has no task manager: task must be 'balanced'")
+    if isinstance(jobs, bool) or not isinstance(jobs, (int, np.integer)) or jobs == 0 or jobs < -1:
+        raise ValueError(f"jobs must be a positive integer or -1 (all cores), got {jobs!r}")
+    names = resolve_targets(airway, targets)
+    if model is not None:
+        from ...sim.runner import _load_model
+
+        model = str(model)
+        ShapeCorrectedModel(with_extension_limit(spec, cfg.extension_limit), _load_model(model))  # fail early
+    keep = [i == 0 and figures for i in range(len(names))]
+    tasks = [(airway, spec, n, mode, task, cfg, int(seed), keep[i], detector, model) for i, n in enumerate(names)]
+    if jobs == 1:
+        gen = (_one(*a) for a in tasks)
+    else:
+        from joblib import Parallel, delayed
+
+        gen = Parallel(n_jobs=int(jobs), return_as="generator")(delayed(_one)(*a) for a in tasks)
+    results: list[TargetResult] = []
+    label = f"{mode}" + (f"/{task}" if mode == "assisted" else "")
+    if progress:
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+        with Progress(TextColumn(f"[bold]navigate[/bold] {label}"), BarColumn(), MofNCompleteColumn(),
+                      TimeElapsedColumn(), TextColumn("{task.fields[last]}")) as bar:
+            job = bar.add_task(label, total=len(tasks), last="")
+            for r in gen:
+                results.append(r)
+                rec = r.record
+                bar.update(job, advance=1, last=f"{rec['name']}: {'reached' if rec['reached'] else 'NOT reached'}, "
+                                                f"{rec['wall_contacts']} contacts, {rec['time_s']:.1f} s")
+    else:
+        results = list(gen)
+    order = {n: i for i, n in enumerate(names)}
+    results.sort(key=lambda r: order[r.record["name"]])
+    records = [r.record for r in results]
+    summary = {
+        "format": "cwbc-navigation",
+        "version": 1,
+        "mode": mode,
+        "task": task if mode == "assisted" else None,
+        "seed": int(seed),
+        "phantom": dict(phantom_info or {"scale": airway.scale}),
+        "robot": spec.name,
+        "body_radius_m": float(spec.plant.rod_radius),
+        "config": cfg.to_dict(),
+        "controller_model": "kinematic" if model is None or mode != "assisted" else f"learned: {model}",
+        "targets": records,
+        "totals": summarize(records),
+    }
+    if out_dir is not None:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        airway.save(out / "phantom.json")
+        for r in results:
+            save_npz_atomic(out / f"{r.record['name']}.npz", **r.log)
+        if figures:
+            setup = _setup(mode, summary["config"], summary["controller_model"], summary["phantom"])
+            named = f"{label} ({setup})" if setup else label
+            _figures.plot_navigation_paths(airway, results, out / "paths.png", title=f"{named}: tip paths")
+            if results and results[0].frames:
+                _figures.plot_camera_frames(results[0].frames, out / "camera_frames.png",
+                                   title=f"{named}, {results[0].record['name']}: camera frames")
+            if gif and results:
+                _figures.write_run_gif(airway, results[0], out / f"{results[0].record['name']}.gif")
+        write_text_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+# ------------------------------------------------------------------------------ the study
+#: The paper's Table (Kasaei et al. 2025, bronchoscopy experiment): contacts per trial (mean, std),
+#: targets reached of 18, time (mean, std) in seconds; the modes' relative changes vs balanced.
+PAPER = {
+    "joystick": {"contacts": (7.4, 2.0), "reached": 12, "time_s": (61.0, 8.0)},
+    "assisted": {"contacts": (2.3, 1.1), "reached": 18, "time_s": (54.0, 6.0)},
+    "clearance_vs_balanced_contacts": -0.30,
+    "advance_vs_balanced_time": -0.10,
+}
+
+STUDY_RUNS = (("joystick", "balanced"), ("assisted", "balanced"), ("assisted", "clearance"), ("assisted", "advance"))
+
+
+def _run_dir(mode: str, task: str) -> str:
+    """The folder of one (mode, task) run in a study: ``joystick`` or ``assisted-<task>``."""
+    return mode if mode == "joystick" else f"assisted-{task}"
+
+
+def _fmt(mean: float | None, std: float | None, digits: int = 1) -> str:
+    if mean is None:
+        return "-"
+    return f"{mean:.{digits}f} +- {std:.{digits}f}" if std is not None else f"{mean:.{digits}f}"
+
+
+def _brief(records: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    keys = ("name", "reached", "wall_contacts", "time_s", "min_clearance_m")
+    return [{k: r[k] for k in keys} for r in records]
+
+
+def paired(a: Sequence[Mapping[str, Any]], b: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Compare two runs target by target: on the targets both reached, the total time of ``a``
+    relative to ``b`` (``time_change``, a fraction), and over all common targets the mean of each
+    trial's smallest clearance (m).  Means over different sets of reached targets mislead when
+    one mode fails on the hard targets the other reaches slowly."""
+    ra, rb = {r["name"]: r for r in a}, {r["name"]: r for r in b}
+    common = [n for n in ra if n in rb]
+    both = [n for n in common if ra[n]["reached"] and rb[n]["reached"]]
+    ta, tb = sum(ra[n]["time_s"] for n in both), sum(rb[n]["time_s"] for n in both)
+    return {"both_reached": len(both), "n_common": len(common),
+            "time_change": (ta / tb - 1.0) if both and tb > 0 else None,
+            "mean_min_clearance_m": (float(np.mean([ra[n]["min_clearance_m"] for n in common])) if common else None,
+                                     float(np.mean([rb[n]["min_clearance_m"] for n in common])) if common else None)}
+
+
+def _setup(mode: str, cfg: Mapping[str, Any] | None, controller_model: str | None = None,
+           phantom: Mapping[str, Any] | None = None) -> str:
+    """How a run departs from the default set-up ("" when it does not): a randomized or loaded
+    phantom (``phantom``: the summary's record of it), the plant, and for the assisted mode the
+    learned model, the shape feedback and the safety filter."""
+    cfg = cfg or {}
+    phantom = phantom or {}
+    plant = cfg.get("plant", "nominal")
+    parts = []
+    if phantom.get("seed") is not None:
+        parts.append(f"phantom seed {phantom['seed']}")
+    elif phantom.get("file"):
+        parts.append(f"phantom from {Path(str(phantom['file'])).name}")
+    if plant != "nominal":
+        parts.append(f"{plant} plant")
+    if mode == "assisted":
+        if controller_model and controller_model != "kinematic":
+            parts.append("learned model")
+        if plant != "nominal" and not cfg.get("shape_feedback", True):
+            parts.append("no shape feedback")
+        if "shield_margin" in cfg and cfg["shield_margin"] is None:
+            parts.append("no safety filter")
+    return ", ".join(parts)
+
+
+def study_table(rows: Sequence[Mapping[str, Any]]) -> str:
+    """A markdown table of the study (ours beside the paper's); a run that departs from the
+    default set-up (plant, shape feedback, safety filter) says so after its label."""
+    lines = ["| mode | wall contacts / trial | reached | time to target (s) | min clearance (mm) | paper contacts | paper reached | paper time (s) |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        t = r["totals"]
+        p = PAPER["joystick"] if r["mode"] == "joystick" else (PAPER["assisted"] if r["task"] == "balanced" else None)
+        pc = _fmt(*p["contacts"]) if p else "-"
+        pr = f"{p['reached']}/18" if p else "-"
+        pt = _fmt(*p["time_s"], digits=0) if p else "-"
+        label = r["label"] + (f" ({r['setup']})" if r.get("setup") else "")
+        lines.append(f"| {label} | {_fmt(t['wall_contacts_mean'], t['wall_contacts_std'])} | {t['reached']}/{t['n_targets']} | "
+                     f"{_fmt(t['time_s_mean_reached'], t['time_s_std_reached'])} | {t['min_clearance_m'] * 1e3:.1f} | {pc} | {pr} | {pt} |")
+    by = {(r["mode"], r["task"]): r["totals"] for r in rows}
+    bal = by.get(("assisted", "balanced"))
+    notes = []
+    if bal and ("assisted", "clearance") in by and bal["wall_contacts_mean"]:
+        c = by[("assisted", "clearance")]["wall_contacts_mean"]
+        notes.append(f"clearance vs balanced: contacts {100 * (c / bal['wall_contacts_mean'] - 1):+.0f} % (paper -30 %)")
+    elif bal and ("assisted", "clearance") in by:
+        c = by[("assisted", "clearance")]["wall_contacts_mean"]
+        notes.append(f"clearance vs balanced: contacts {c:.2f} vs {bal['wall_contacts_mean']:.2f} per trial (paper -30 %)")
+    if bal and ("assisted", "advance") in by and bal["time_s_mean_reached"] and by[("assisted", "advance")]["time_s_mean_reached"]:
+        a = by[("assisted", "advance")]["time_s_mean_reached"]
+        notes.append(f"advance vs balanced: time {100 * (a / bal['time_s_mean_reached'] - 1):+.0f} % (paper -10 %)")
+    recs = {(r["mode"], r["task"]): r.get("targets") for r in rows}
+    base = recs.get(("assisted", "balanced"))
+    for task in ("clearance", "advance"):
+        other = recs.get(("assisted", task))
+        pr = paired(other, base) if base and other else None
+        if pr and pr["n_common"]:
+            ch = pr["time_change"]
+            ca, cb = pr["mean_min_clearance_m"]
+            notes.append(f"{task} vs balanced, target by target: time {'-' if ch is None else f'{100 * ch:+.0f} %'} on the "
+                         f"{pr['both_reached']} targets both reached; mean smallest clearance per trial {1e3 * ca:.2f} vs "
+                         f"{1e3 * cb:.2f} mm")
+    return "\n".join(lines) + ("\n\n" + "\n".join(f"- {n}" for n in notes) if notes else "") + "\n"
+
+
+def study_from_dirs(out_dir: str | os.PathLike[str], runs: Sequence[tuple[str, str]] = STUDY_RUNS) -> dict[str, Any]:
+    """Rebuild ``DIR/study.md``, ``study.json`` and ``modes.png`` from the ``summary.json`` of each
+    run folder already in ``DIR`` (for example after re-running one mode with
+    ``cwbc broncho navigate --out DIR/<run>``).  Runs without a summary are skipped; a summary
+    whose mode or task does not match its folder is an error."""
+    out = Path(out_dir)
+    rows = []
+    for mode, task in runs:
+        label = _run_dir(mode, task)
+        f = out / label / "summary.json"
+        if not f.exists():
+            continue
+        try:
+            s = json.loads(f.read_text())
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{f}: not valid JSON ({exc})") from None
+        if s.get("format") != "cwbc-navigation" or s.get("mode") != mode or (mode == "assisted" and s.get("task") != task):
+            raise ValueError(f"{f}: expected a cwbc-navigation summary of {mode}{'/' + task if mode == 'assisted' else ''}")
+        rows.append({"label": label, "mode": mode, "task": task if mode == "assisted" else None, "totals": s["totals"],
+                     "seed": s.get("seed"), "phantom": s.get("phantom"), "targets": _brief(s["targets"]),
+                     "setup": _setup(mode, s.get("config"), s.get("controller_model"), s.get("phantom"))})
+    if not rows:
+        raise ValueError(f"no run summaries under {out} (expected {', '.join(_run_dir(m, t) for m, t in runs)})")
+    return _write_study(out, rows)
+
+
+def _write_study(out: Path, rows: list[dict[str, Any]], seed: int | None = None,
+                 phantom_info: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    table = study_table(rows)
+    study = {"format": "cwbc-navigation-study", "version": 1, "seed": seed if seed is not None else rows[0].get("seed"),
+             "phantom": dict(phantom_info or rows[0].get("phantom") or {}), "runs": rows, "paper": dict(PAPER),
+             "table": table}
+    out.mkdir(parents=True, exist_ok=True)
+    _figures.plot_mode_table(rows, out / "modes.png")
+    write_text_atomic(out / "study.md", table)
+    write_text_atomic(out / "study.json", json.dumps(study, indent=2) + "\n")
+    return study
+
+
+def run_study(airway: Airway, spec: RobotSpec, out_dir: str | os.PathLike[str], targets: str | Sequence[str] = "all",
+              seed: int = 0, config: NavigationConfig | None = None, jobs: int = 1, progress: bool = True,
+              runs: Sequence[tuple[str, str]] = STUDY_RUNS, phantom_info: Mapping[str, Any] | None = None,
+              model: str | os.PathLike[str] | None = None) -> dict[str, Any]:
+    """The paper's bronchoscopy table: every (mode, task) of ``runs`` on the same targets and seed,
+    each into ``DIR/<mode>[-<task>]/`` (see :func:`run_navigation`), plus ``DIR/study.json``,
+    ``DIR/study.md`` (the table beside the paper's) and ``DIR/modes.png``.  model : the assisted
+    controller's learned model (folder), see :func:`run_navigation`."""
+    out = Path(out_dir)
+    rows = []
+    for mode, task in runs:
+        label = _run_dir(mode, task)
+        s = run_navigation(airway, spec, out / label, mode=mode, task=task, targets=targets, seed=seed, config=config,
+                           jobs=jobs, progress=progress, phantom_info=phantom_info, model=model)
+        rows.append({"label": label, "mode": mode, "task": task if mode == "assisted" else None, "totals": s["totals"],
+                     "targets": _brief(s["targets"]), "setup": _setup(mode, s.get("config"), s.get("controller_model"), s.get("phantom"))})
+    return _write_study(out, rows, seed=int(seed), phantom_info=phantom_info)
