@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import cwbc
-from cwbc.sim.references import (
+from cwbc.references import (
     DEFAULT_DURATION,
     PARAM_RANGES,
     TIMING,
@@ -216,7 +216,7 @@ def test_reachability_bad_input(spec):
 
 def test_analytic_reference_is_frozen():
     ref = AnalyticReference(kind="circle", params={"r": 0.03})
-    with pytest.raises(Exception):
+    with pytest.raises(AttributeError):  # frozen dataclass
         ref.duration = 3.0  # type: ignore[misc]
     with pytest.raises(TypeError):
         ref.params["r"] = 0.05  # type: ignore[index]
