@@ -1,4 +1,4 @@
-"""Controllers for the hardware loop, built by name (imports of cwbc.control are lazy).
+"""Controllers for the hardware loop, built by name.
 
 Any object with ``step(q (nq,), tip_ref (T, 3), shape_ref=None, obstacles=None) -> (nq,)``
 works; ``reset()`` is called before a run when it exists and ``config.horizon`` (if present)
@@ -13,10 +13,12 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import time
 from typing import Any
 
 import numpy as np
 
+from ..control import MPPI, ControlInfo, MPPIConfig
 from ..robot import RobotSpec
 
 __all__ = ["CONTROLLERS", "make_controller", "HoldController", "controller_horizon"]
@@ -25,12 +27,26 @@ CONTROLLERS = ("mppi", "hold", "python:MODULE:FACTORY")
 
 
 class HoldController:
-    """Returns the measured actuation unchanged (the robot holds still)."""
+    """Returns the measured actuation unchanged (the robot holds still).
+
+    A :class:`cwbc.control.Controller`: ``info`` is None before the first step and after
+    :meth:`reset`, then a :class:`cwbc.control.ControlInfo` with the step's time
+    (no objective: ``cost`` NaN)."""
 
     horizon = 1
 
-    def step(self, q, tip_ref, shape_ref=None, obstacles=None):
-        return np.array(q, dtype=float)
+    def __init__(self) -> None:
+        self.info: ControlInfo | None = None
+
+    def reset(self, seed: int | None = None) -> None:
+        """Forget the last step's info; ``seed`` is accepted and unused (nothing is random)."""
+        self.info = None
+
+    def step(self, q: Any, tip_ref: Any, shape_ref: Any = None, obstacles: Any = None) -> np.ndarray:
+        t0 = time.perf_counter()
+        out = np.array(q, dtype=float)
+        self.info = ControlInfo(t_step_s=time.perf_counter() - t0)
+        return out
 
 
 def controller_horizon(ctrl: Any, default: int = 10) -> int:
@@ -52,10 +68,6 @@ def make_controller(name: str, spec: RobotSpec, dt: float, options: dict[str, An
             raise ValueError(f"controller 'hold' takes no options, got {sorted(options)}")
         return HoldController()
     if name == "mppi":
-        try:
-            from ..control import MPPI, MPPIConfig  # type: ignore[attr-defined]
-        except ImportError as exc:
-            raise ValueError(f"controller 'mppi' needs cwbc.control.MPPI, which cannot be imported: {exc}") from None
         fields = {f.name for f in dataclasses.fields(MPPIConfig)}
         unknown = set(options) - fields
         if unknown:

@@ -8,7 +8,7 @@ valid frame arrived for the watchdog period (it then holds position and refuses 
 ``RESET``).  Behind the protocol runs a plant: the measured actuation follows the setpoint
 through a first-order actuator lag (time constant ``lag_s``) with optional sensor noise; the
 ``SHAPE`` frames carry the nominal backbone (``plant="nominal"``) or the Cosserat rod's
-(``plant="cosserat"``, needs :mod:`cwbc.plant`).
+(``plant="cosserat"``, :class:`cwbc.plant.CosseratPlant`).
 
 Faults are injected on demand: ``drop`` (probability that a frame in either direction is lost),
 ``corrupt`` (probability that an outgoing frame has one byte changed or is truncated),
@@ -40,10 +40,12 @@ import threading
 import time
 import tty
 from dataclasses import asdict, dataclass
-from typing import Any, Optional
+from typing import Any
 
 import numpy as np
 
+from ..model import backbone
+from ..plant import CosseratPlant
 from ..robot import RobotSpec
 from . import protocol as P
 
@@ -59,7 +61,7 @@ def _prob(v: float, name: str) -> float:
     return v
 
 
-def _opt_nonneg(v: Optional[float], name: str) -> Optional[float]:
+def _opt_nonneg(v: float | None, name: str) -> float | None:
     if v is None:
         return None
     v = float(v)
@@ -88,12 +90,12 @@ class EmulatorConfig:
     drop: float = 0.0
     corrupt: float = 0.0
     delay_ms: float = 0.0
-    freeze_after_s: Optional[float] = None
-    fault_after_s: Optional[float] = None
-    nak_after_s: Optional[float] = None
-    n_actuators: Optional[int] = None
+    freeze_after_s: float | None = None
+    fault_after_s: float | None = None
+    nak_after_s: float | None = None
+    n_actuators: int | None = None
     firmware: str = "cwbc-emulator"
-    wire_baud: Optional[float] = None
+    wire_baud: float | None = None
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -128,8 +130,8 @@ class _Transport:
 
     def __init__(self, link: str) -> None:
         self.kind = "pty" if link == "pty" else "socket"
-        self._client: Optional[socket.socket] = None
-        self._server: Optional[socket.socket] = None
+        self._client: socket.socket | None = None
+        self._server: socket.socket | None = None
         self._master = self._slave = -1
         if link == "pty":
             self._master, self._slave = os.openpty()
@@ -239,11 +241,11 @@ class RobotEmulator:
         self._reader = P.FrameReader()
         self._lock = threading.Lock()
         self._stop_evt = threading.Event()
-        self._thread: Optional[threading.Thread] = None
+        self._thread: threading.Thread | None = None
         self.q = np.zeros(spec.nq)
         self.setpoint = np.zeros(spec.nq)
         self.estop = False
-        self.fault: Optional[str] = None
+        self.fault: str | None = None
         self.frozen = False
         self._inject: list[tuple[str, str]] = []
         self._nak_pending = False
@@ -257,23 +259,14 @@ class RobotEmulator:
         self.received_sets: collections.deque[tuple[float, ...]] = collections.deque(maxlen=200000)
         self.counters = collections.Counter()
         self._t0 = time.monotonic()
-        self._t_first: Optional[float] = None
+        self._t_first: float | None = None
         self._state_seq = 0
 
     # ------------------------------------------------------------------ plant
     def _make_shape_fn(self, plant: str):
         if plant == "nominal":
-            from ..model import backbone
-
             pps = self.config.points_per_segment
             return lambda q: backbone(self.spec, q, points_per_segment=pps)
-        try:
-            from ..plant import CosseratPlant  # type: ignore[attr-defined]
-        except ImportError as exc:
-            raise ValueError(
-                f"plant 'cosserat' needs the Cosserat rod model (cwbc.plant), which cannot be imported ({exc}); "
-                "use plant 'nominal'"
-            ) from None
         rod = CosseratPlant(self.spec, points_per_segment=self.config.points_per_segment)
         rod.equilibrium(self.spec.zero())  # build (and compile) the solver now, not mid-run
         return lambda q: rod.equilibrium(q)
@@ -286,7 +279,7 @@ class RobotEmulator:
             self.q = self.q + (self.setpoint - self.q) * (1.0 - math.exp(-dt / tau))
 
     # ------------------------------------------------------------------ control
-    def start(self) -> "RobotEmulator":
+    def start(self) -> RobotEmulator:
         if self._thread is not None:
             raise RuntimeError("emulator already started")
         self._t0 = time.monotonic()
@@ -300,13 +293,13 @@ class RobotEmulator:
             self._thread.join(timeout)
         self._transport.close()
 
-    def __enter__(self) -> "RobotEmulator":
+    def __enter__(self) -> RobotEmulator:
         return self.start()
 
     def __exit__(self, *exc: Any) -> None:
         self.stop()
 
-    def serve(self, duration: Optional[float] = None, on_port=None) -> dict[str, int]:
+    def serve(self, duration: float | None = None, on_port=None) -> dict[str, int]:
         """Run in the foreground until ``duration`` seconds passed (None: until Ctrl-C or
         SIGTERM raised as KeyboardInterrupt); ``on_port(port)`` is called once it listens.
         Returns the counters."""

@@ -22,9 +22,10 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 import numpy as np
+import serial
 
 from . import protocol as P
 
@@ -42,8 +43,6 @@ def open_port(port: str, baud: int = P.DEFAULT_BAUD, timeout: float = 0.005):
     """Open a device path (``/dev/ttyACM0``, ``/dev/pts/3``) or any pyserial URL (``loop://``,
     ``socket://127.0.0.1:5555``) as a raw 8N1 serial port; input left over from earlier is
     discarded."""
-    import serial  # pyserial; imported here so the protocol module works without it
-
     try:
         ser = serial.serial_for_url(port, baudrate=int(baud), timeout=timeout, write_timeout=1.0)
     except (serial.SerialException, ValueError, OSError) as exc:
@@ -154,13 +153,13 @@ class RobotLink:
         self._slock = threading.Lock()
         self._cv = threading.Condition(self._slock)
         self._alive = threading.Event()
-        self._thread: Optional[threading.Thread] = None
+        self._thread: threading.Thread | None = None
         self.stopped = threading.Event()  # set once STOP was sent (no SET afterwards)
-        self.stop_info: Optional[StopInfo] = None
+        self.stop_info: StopInfo | None = None
         self._armed = False
-        self._state: Optional[StateSample] = None
-        self._shape: Optional[tuple[float, np.ndarray]] = None
-        self._hello: Optional[P.HelloReply] = None
+        self._state: StateSample | None = None
+        self._shape: tuple[float, np.ndarray] | None = None
+        self._hello: P.HelloReply | None = None
         self._acks: dict[Any, float] = {}
         self._sent_at: dict[int, float] = {}
         self.rtts: list[float] = []
@@ -175,7 +174,7 @@ class RobotLink:
         self._last_set = 0.0
         self._seq = 0
         self._stop_acked = threading.Event()
-        self._base_transit: Optional[float] = None
+        self._base_transit: float | None = None
         self._base_t = 0.0
         self._last_t_ms = 0
         #: Extra transit of the newest STATE over the smallest seen (s); see :meth:`_track_delay`.
@@ -183,7 +182,7 @@ class RobotLink:
         self.state_delays: list[float] = []
 
     # ------------------------------------------------------------------ lifecycle
-    def start(self) -> "RobotLink":
+    def start(self) -> RobotLink:
         self._alive.set()
         self._thread = threading.Thread(target=self._read_loop, name="cwbc-link-reader", daemon=True)
         self._thread.start()
@@ -233,7 +232,7 @@ class RobotLink:
         with self._wlock:
             return self._write(raw)
 
-    def send_set(self, values: np.ndarray) -> Optional[int]:
+    def send_set(self, values: np.ndarray) -> int | None:
         """Send ``SET`` with already guarded ``values (nq,)``; returns its seq, or None (nothing
         written) when the robot was stopped."""
         seq = self.next_seq()
@@ -287,11 +286,11 @@ class RobotLink:
         return self._stop_acked.is_set()
 
     # ------------------------------------------------------------------ queries
-    def latest_state(self) -> Optional[StateSample]:
+    def latest_state(self) -> StateSample | None:
         with self._slock:
             return self._state
 
-    def latest_shape(self) -> Optional[tuple[float, np.ndarray]]:
+    def latest_shape(self) -> tuple[float, np.ndarray] | None:
         """``(t_rx, points (m, 3))`` of the newest SHAPE, or None."""
         with self._slock:
             return self._shape
@@ -306,7 +305,7 @@ class RobotLink:
                 self._cv.wait(left)
             return True
 
-    def wait_state(self, timeout: float, newer_than: float = -1.0) -> Optional[StateSample]:
+    def wait_state(self, timeout: float, newer_than: float = -1.0) -> StateSample | None:
         ok = self.wait_for(lambda: self._state is not None and self._state.t_rx > newer_than, timeout)
         return self._state if ok else None
 
@@ -325,7 +324,7 @@ class RobotLink:
         self.send(msg)
         return self.wait_for(lambda: key in self._acks, timeout)
 
-    def ping(self, timeout: float = 0.5) -> Optional[float]:
+    def ping(self, timeout: float = 0.5) -> float | None:
         """Round-trip time of a PING (s), or None when no ACK came within ``timeout``."""
         seq = self.next_seq()
         t = self.log.now()
@@ -336,7 +335,7 @@ class RobotLink:
     # ------------------------------------------------------------------ reader thread
     def _on_frame(self, t: float, raw: bytes, msg: P.Message) -> None:
         self.log.rx(t, raw)
-        stop: Optional[tuple[str, str]] = None
+        stop: tuple[str, str] | None = None
         with self._cv:
             if isinstance(msg, P.State):
                 if len(msg.values) != self.nq:

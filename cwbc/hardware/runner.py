@@ -31,20 +31,24 @@ arrival -> the resulting SET written), ``controller`` (time in ``step``).
 
 from __future__ import annotations
 
+import json
 import math
 import signal
 import threading
 import time
 from dataclasses import asdict, dataclass, field
-from typing import Any, Optional
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
+from ..io import write_text_atomic
 from ..model import tip as model_tip
+from ..references import TRACKING_KINDS, load_csv_reference, make_reference
 from ..robot import RobotSpec
 from . import protocol as P
-from .controllers import controller_horizon
-from .link import LinkError, RobotLink, RunLog, StateSample, open_port
+from .controllers import controller_horizon, make_controller
+from .link import LinkError, RobotLink, RunLog, open_port
 from .safety import CommandGuard, UnsafeCommand
 
 __all__ = ["RunConfig", "RunResult", "EXIT_CODES", "run_robot", "run_on_port", "run_session", "make_run_reference", "tip_error_stats"]
@@ -91,9 +95,9 @@ class RunConfig:
     """
 
     rate_hz: float = 100.0
-    duration_s: Optional[float] = None
+    duration_s: float | None = None
     stale_s: float = 0.2
-    stall_s: Optional[float] = None
+    stall_s: float | None = None
     max_rate: float = 0.05
     handshake_timeout_s: float = 2.0
     strict_limits: bool = False
@@ -179,12 +183,10 @@ def tip_error_stats(spec: RobotSpec, t: np.ndarray, q: np.ndarray, tip_ref: np.n
 
     The first cycle is left out: its measurement precedes every command (the simulation's
     series, :mod:`cwbc.sim.runner`, likewise starts after the first command)."""
-    from ..model import tip
-
     if len(t) < 2:
         return {}
     t, q, tip_ref = t[1:], q[1:], tip_ref[1:]
-    e = np.linalg.norm(tip(spec, q) - tip_ref, axis=-1)
+    e = np.linalg.norm(model_tip(spec, q) - tip_ref, axis=-1)
     ss = e[t >= settle_s]
     out = {
         "tip_rmse_mm": float(np.sqrt(np.mean(e**2)) * 1e3),
@@ -258,7 +260,7 @@ class _Interrupts:
     def _handler(self, signum: int, frame: Any) -> None:
         self.hit = True
 
-    def install(self) -> "_Interrupts":
+    def install(self) -> _Interrupts:
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 self._old[sig] = signal.signal(sig, self._handler)
@@ -285,7 +287,7 @@ def run_robot(
 ) -> RunResult:
     """One hardware session on an open pyserial port ``ser`` (see the module docstring).
 
-    ``controller``: any object with ``step``; ``reference``: a :class:`cwbc.sim.references.Reference`
+    ``controller``: any object with ``step``; ``reference``: a :class:`cwbc.references.Reference`
     (or anything with ``positions(t) -> (..., 3)``) -- its time 0 is the first cycle.
     """
     log = log or RunLog(None)
@@ -322,7 +324,7 @@ def run_robot(
     sense_to_set: list[float] = []
     periods: list[float] = []
     overruns = 0
-    guard: Optional[CommandGuard] = None
+    guard: CommandGuard | None = None
     reason, message = "COMPLETED", "run completed"
     hello = None
     t_loop0 = t_end = None
@@ -497,10 +499,8 @@ class _Refuse(Exception):
 
 def make_run_reference(scenario: str | None = None, csv_path: Any = None, seed: int = 0, duration: float | None = None) -> Any:
     """The tip reference of a hardware run: one of the paper's tracking references
-    (``cwbc.sim.references.TRACKING_KINDS``, parameters drawn from ``seed``) or a CSV file
+    (``cwbc.references.TRACKING_KINDS``, parameters drawn from ``seed``) or a CSV file
     (``t,x,y,z``).  Exactly one of ``scenario`` and ``csv_path`` must be given."""
-    from ..sim.references import TRACKING_KINDS, load_csv_reference, make_reference
-
     if (scenario is None) == (csv_path is None):
         raise ValueError("give exactly one of a scenario (e.g. 'circle') and a reference CSV file")
     if csv_path is not None:
@@ -522,12 +522,6 @@ def run_session(
 ) -> tuple[RunResult, Any]:
     """Build the controller by name, :func:`run_on_port`, and write the summary next to the log
     (``<log>.summary.json``, atomically).  Returns the result and the summary path (or None)."""
-    import json
-    from pathlib import Path
-
-    from ..io import write_text_atomic
-    from .controllers import make_controller
-
     ctrl = make_controller(controller_name, spec, config.dt, controller_options)
     res = run_on_port(
         port, spec, ctrl, reference, config, baud=baud, log_path=log_path,
