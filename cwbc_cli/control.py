@@ -1,5 +1,5 @@
 """``cwbc control``: live tele-operated shape tracking with the task manager (see
-:mod:`cwbc.sim.live`)."""
+:mod:`cwbc.teleop`)."""
 
 from __future__ import annotations
 
@@ -10,6 +10,22 @@ import time
 from pathlib import Path
 
 import click
+from rich.console import Console
+from rich.table import Table
+
+from cwbc.control import MPPI, CostWeights, ModeSettings, MPPIConfig, TaskManager
+from cwbc.plant import PlantFactory
+from cwbc.teleop import (
+    JsonLinesOperator,
+    KeyboardOperator,
+    LiveConfig,
+    LiveView,
+    ScriptOperator,
+    TextDisplay,
+    motion_report,
+    run_control,
+    run_control_on_robot,
+)
 
 from .common import load_robot, robot_option
 
@@ -80,11 +96,6 @@ def control_cmd(plant_name, operator_name, script_path, mode, robot_path, durati
       cwbc emulate-robot --link pty &   cwbc control --plant robot:/dev/pts/5
       cwbc replay runs/modes.jsonl
     """
-    from cwbc.control import CostWeights, MPPI, MPPIConfig
-    from cwbc.control.task_manager import ModeSettings, TaskManager
-    from cwbc.sim.live import LiveConfig, LiveView, TextDisplay, motion_report, run_control, run_control_on_robot
-    from cwbc.sim.operators import JsonLinesOperator, KeyboardOperator, ScriptOperator
-
     spec = load_robot(robot_path)
     dt = 1.0 / rate_hz
     if operator_name.startswith("script:"):
@@ -131,8 +142,6 @@ def control_cmd(plant_name, operator_name, script_path, mode, robot_path, durati
         if robot_port is not None:
             res = run_control_on_robot(robot_port, spec, operator, controller, manager, config, log_path, display, baud=baud)
         else:
-            from cwbc.plant import PlantFactory
-
             plant = PlantFactory(plant_name, None if lag_ms is None else lag_ms / 1e3)(spec)
             res = run_control(spec, plant, operator, controller, manager, config, log_path, display, plant_name)
     except ValueError as exc:
@@ -151,9 +160,6 @@ def control_cmd(plant_name, operator_name, script_path, mode, robot_path, durati
 
 
 def _print(s: dict, report: list, log_path) -> None:
-    from rich.console import Console
-    from rich.table import Table
-
     console = Console(width=max(Console().width, 110))
 
     def mm(key):

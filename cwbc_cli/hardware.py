@@ -1,4 +1,5 @@
-"""``cwbc run-robot``, ``cwbc emulate-robot`` and ``cwbc replay`` (see :mod:`cwbc.hardware`)."""
+"""``cwbc run-robot``, ``cwbc emulate-robot`` and ``cwbc replay`` (see :mod:`cwbc.hardware` and
+:mod:`cwbc.teleop.replay`)."""
 
 from __future__ import annotations
 
@@ -10,9 +11,15 @@ from pathlib import Path
 
 import click
 
+from cwbc.hardware.emulator import EmulatorConfig, RobotEmulator
+from cwbc.hardware.runner import RunConfig, make_run_reference, run_session
+from cwbc.references import TRACKING_KINDS
+from cwbc.sim.teleop_report import replay_control
+from cwbc.teleop.replay import CONTROL_LOG_KIND, log_kind, replay
+
 from .common import load_robot, robot_option
 
-_SCENARIOS = ("circle", "curvy-edge", "ellipse", "butterfly", "helix")
+_SCENARIOS = TRACKING_KINDS
 
 
 def _sigterm_as_interrupt() -> None:
@@ -67,8 +74,6 @@ def run_robot_cmd(port, baud, robot_path, scenario, reference_path, seed, contro
       cwbc run-robot --port socket://127.0.0.1:5555 --reference path.csv --log run.jsonl
       cwbc replay run.jsonl
     """
-    from cwbc.hardware.runner import RunConfig, make_run_reference, run_session
-
     spec = load_robot(robot_path)
     if scenario is None and reference_path is None:
         scenario = "circle"
@@ -158,8 +163,6 @@ def emulate_robot_cmd(robot_path, plant, link, drop, corrupt, delay_ms, freeze_a
       cwbc emulate-robot --freeze-after 3          # telemetry stops after 3 s
       cwbc emulate-robot --n-actuators 6           # wrong actuator count: host must refuse
     """
-    from cwbc.hardware.emulator import EmulatorConfig, RobotEmulator
-
     spec = load_robot(robot_path)
     if plant == "cosserat" and shape_hz == 0:
         shape_hz = 20.0
@@ -196,12 +199,10 @@ def replay_cmd(log, out_dir, as_json):
       cwbc replay runs/run-robot-20260101-120000.jsonl
       cwbc replay run.jsonl --out figs/ --json
     """
-    from cwbc.hardware.replay import replay
-
     p = Path(log)
     out = Path(out_dir) if out_dir else p.with_name(p.stem + "_replay")
     try:
-        stats = replay(p, out)
+        stats = replay_control(p, out) if log_kind(p) == CONTROL_LOG_KIND else replay(p, out)
     except ValueError as exc:
         raise click.UsageError(str(exc)) from None
     if as_json:

@@ -6,7 +6,7 @@
 
 from .metrics import aggregate, settling_time, shape_errors, tip_errors, timing_metrics, tracking_metrics
 from .obstacles import CLEARANCE_THRESHOLD, MovingSpheres, OscillatingSphere, dynamic_obstacles, sphere_clearance
-from .references import (
+from ..references import (
     TRACKING_KINDS,
     AnalyticReference,
     ReachabilityReport,
@@ -21,7 +21,9 @@ from .config import MPPIFactory, SimConfig, load_config_file
 from .runner import ScenarioResult, run_scenario, run_trials, simulate, trial_seeds
 from .trial import TrialResult, run_trial
 from .scenarios import SCENARIO_NAMES, SCENARIOS, Scenario, TrialSetup, file_scenario, get_scenario, resolve_scenarios
-from .teleop import VirtualRobot, VirtualTrajectory, command_complexity, teleop_trial
+from ..teleop import VirtualRobot, VirtualTrajectory, command_complexity
+from .scenarios import teleop_trial
+from .teleop_report import replay_control
 
 __all__ = [
     "aggregate", "settling_time", "shape_errors", "tip_errors", "timing_metrics", "tracking_metrics",
@@ -31,5 +33,5 @@ __all__ = [
     "MPPIFactory", "NominalPlant", "Plant", "ScenarioResult", "SimConfig", "TrialResult",
     "run_scenario", "run_trial", "run_trials", "simulate", "trial_seeds", "load_config_file",
     "SCENARIO_NAMES", "SCENARIOS", "Scenario", "TrialSetup", "file_scenario", "get_scenario", "resolve_scenarios",
-    "VirtualRobot", "VirtualTrajectory", "command_complexity", "teleop_trial",
+    "VirtualRobot", "VirtualTrajectory", "command_complexity", "teleop_trial", "replay_control",
 ]

@@ -1,13 +1,15 @@
 """Scenario registry: what one trial of each simulation task looks like.
 
 =============  ===========================================================================
-circle, ...    tracking of one of the paper's references (:mod:`cwbc.sim.references`) with
+circle, ...    tracking of one of the paper's references (:mod:`cwbc.references`) with
                random parameters, from the straight robot, 10 s
 obstacles      tracking a circle of radius 0.05 m at z = 0.13 m (10 s) while two spheres
                oscillate (:func:`cwbc.sim.obstacles.dynamic_obstacles`), random phases
 reaching       a constant target: the tip and the full backbone of a random feasible
                configuration (uniform in the middle :data:`REACH_FRACTION` of every actuation
                range), from the straight robot, 3 s
+teleop         tele-operated shape tracking: a random operator drives a virtual robot
+               (:mod:`cwbc.teleop`), the robot tracks its present tip and backbone, 10 s
 all-tracking   the five tracking scenarios one after the other
 file           a user reference from CSV (:func:`file_scenario`)
 =============  ===========================================================================
@@ -18,18 +20,18 @@ from the Generator it is given (one per trial, see :mod:`cwbc.sim.runner`).
 
 from __future__ import annotations
 
+import functools
 import math
 import os
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
-from typing import Any, Callable, Mapping
+from typing import Any
 
 import numpy as np
 
 from ..model import backbone, tip
-from ..robot import RobotSpec
-from .obstacles import MovingSpheres, dynamic_obstacles
-from .references import (
+from ..references import (
     DEFAULT_DURATION,
     TRACKING_KINDS,
     Reference,
@@ -37,6 +39,12 @@ from .references import (
     load_csv_reference,
     make_reference,
 )
+from ..robot import RobotSpec
+from ..teleop.complexity import teleop_metrics
+from ..teleop.operators import RandomOperator, RandomOperatorModel, ScriptOperator
+from ..teleop.virtual import VirtualRobot, virtual_trajectory
+from .obstacles import MovingSpheres, dynamic_obstacles
+from .teleop_report import teleop_report
 
 __all__ = [
     "TrialSetup",
@@ -46,6 +54,8 @@ __all__ = [
     "REACH_FRACTION",
     "REACH_DURATION",
     "OBSTACLE_CIRCLE_RADIUS",
+    "TELEOP_DURATION",
+    "teleop_trial",
     "get_scenario",
     "resolve_scenarios",
     "file_scenario",
@@ -57,6 +67,8 @@ REACH_FRACTION = 0.6
 REACH_DURATION = 3.0
 #: Radius of the circle tracked in the dynamic-obstacle scenario (m).
 OBSTACLE_CIRCLE_RADIUS = 0.05
+#: Default length of a tele-operation trial (s).
+TELEOP_DURATION = 10.0
 
 
 @dataclass(frozen=True)
@@ -77,7 +89,7 @@ class TrialSetup:
     obstacles: MovingSpheres | None = None
     params: Mapping[str, Any] = field(default_factory=dict)
     kind: str = "tracking"
-    # optional hooks (tele-operation, :mod:`cwbc.sim.teleop`): a time-varying shape reference
+    # optional hooks (tele-operation, :func:`teleop_trial`): a time-varying shape reference
     # with ``backbones(spec, t (n,), pps) -> (n, m, 3)``; ``preview=False`` hands the controller
     # only the references at the present time (held over its horizon), never the future;
     # ``metrics_hook(arrays, metrics) -> dict`` adds per-trial metrics.
@@ -157,16 +169,31 @@ def _reaching_make(spec: RobotSpec, rng: np.random.Generator, duration: float) -
     )
 
 
+def teleop_trial(spec: RobotSpec, rng: np.random.Generator, duration: float = TELEOP_DURATION,
+                 model: RandomOperatorModel = RandomOperatorModel(), script: str | None = None) -> TrialSetup:
+    """One tele-operation trial: a random operator (or a ``script`` text) drives the virtual
+    robot; the trial's reference is its tip and backbone, seen only at the present time
+    (``preview=False``: the current backbone and tip, held over the controller's horizon).
+    Per-trial metrics add the command complexity and efficiency of :mod:`cwbc.teleop.complexity`."""
+    if script is not None:
+        op: Any = ScriptOperator(text=script)
+        params: dict[str, Any] = {"operator": "script"}
+    else:
+        op = RandomOperator(spec, rng, duration, model)
+        params = {"operator": "random", **op.params}
+    params["n_commands"] = len(op.items)
+    params["script"] = "".join(f"{t:.3f} {c.describe()}\n" for t, c in op.items)
+    vr = VirtualRobot(spec, jog_c=model.jog_c, jog_dl=model.jog_dl)
+    traj = virtual_trajectory(spec, op.items, duration + 1.0, robot=vr, params={"operator": params["operator"]})
+    return TrialSetup(
+        scenario="teleop", reference=traj, q0=spec.zero(), duration=duration, params=params, kind="teleop",
+        shape_reference=traj, preview=False,
+        metrics_hook=functools.partial(teleop_metrics, length=float(sum(s.l0 for s in spec.segments))),
+    )
+
+
 def _teleop_make(spec: RobotSpec, rng: np.random.Generator, duration: float) -> TrialSetup:
-    from .teleop import teleop_trial  # noqa: PLC0415  (teleop imports this module)
-
     return teleop_trial(spec, rng, duration)
-
-
-def _teleop_report(*args: Any) -> Any:
-    from .teleop import teleop_report  # noqa: PLC0415
-
-    return teleop_report(*args)
 
 
 SCENARIOS: Mapping[str, Scenario] = MappingProxyType(
@@ -181,9 +208,9 @@ SCENARIOS: Mapping[str, Scenario] = MappingProxyType(
             "reach the tip and backbone of a random feasible configuration", _reaching_make,
         ),
         "teleop": Scenario(
-            "teleop", "teleop", 10.0,
-            "track the tip and backbone of a virtual robot driven by a random operator (cwbc.sim.teleop)",
-            _teleop_make, _teleop_report,
+            "teleop", "teleop", TELEOP_DURATION,
+            "track the tip and backbone of a virtual robot driven by a random operator (cwbc.teleop)",
+            _teleop_make, teleop_report,
         ),
     }
 )
@@ -208,7 +235,7 @@ def resolve_scenarios(name: str) -> list[Scenario]:
 
 def file_scenario(path: str | os.PathLike[str]) -> Scenario:
     """A tracking scenario from a CSV reference (``t,x,y,z``; see
-    :func:`cwbc.sim.references.load_csv_reference`); its duration is the file's time span.
+    :func:`cwbc.references.load_csv_reference`); its duration is the file's time span.
     Every trial is the same reference (only the controller's seed differs)."""
     ref = load_csv_reference(path)
 

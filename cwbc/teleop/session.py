@@ -13,15 +13,19 @@ One cycle ``k`` at ``t_k = k dt`` (the same order as the simulation runner):
    tip and shape errors are measured there.
 
 Plants: any object with the plant protocol (``nominal``, ``cosserat``) via :func:`run_control`,
-or a real robot (or the emulator) on a serial port via :func:`run_control_on_robot`, which
-runs the same cycle inside the hardware host loop (:func:`cwbc.hardware.runner.run_robot`:
-handshake, stale-telemetry watchdog, command guard, STOP at the end).
+or a real robot (or the emulator) on a serial port via
+:func:`cwbc.teleop.on_robot.run_control_on_robot`, which runs the same cycle inside the
+hardware host loop (:func:`cwbc.hardware.runner.run_robot`: handshake, stale-telemetry
+watchdog, command guard, STOP at the end).  Displays (:mod:`cwbc.teleop.display`) get the
+session's state at ``display_period``.
 
 Log (JSON lines, kind ``control``): ``header`` (robot TOML, configuration, operator, task
 manager), ``command`` (every change with time, source, accepted / reason), ``cycle`` (t, q,
 q_cmd, tip, tip_ref, backbone, shape_ref, modes, errors, clearance, controller ms), ``end``
-(summary).  :func:`replay_control` turns it into figures and a GIF.  Hardware runs write the
-hardware host's ``run-robot`` log, with the tele-operation commands as ``command`` events.
+(summary).  :func:`cwbc.teleop.replay.load_control_log` reads it back and
+:func:`cwbc.sim.teleop_report.replay_control` turns it into figures and a GIF.  Hardware runs
+write the hardware host's ``run-robot`` log, with the tele-operation commands as ``command``
+events.
 """
 
 from __future__ import annotations
@@ -29,21 +33,19 @@ from __future__ import annotations
 import json
 import math
 import os
-import sys
 import time
-from dataclasses import asdict, dataclass, field
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Sequence, TextIO
+from typing import Any
 
 import numpy as np
 
-from ..control.task_manager import Change, ManagedController, TaskManager
-from ..io import write_text_atomic
+from ..control import Change, ManagedController, Sphere, TaskManager
 from ..robot import RobotSpec
-from .teleop import VirtualRobot
+from .virtual import VirtualRobot
 
-__all__ = ["LiveConfig", "LiveResult", "run_control", "run_control_on_robot", "load_control_log", "replay_control",
-           "LOG_KIND", "TextDisplay", "LiveView", "motion_report", "metrics_from_arrays"]
+__all__ = ["LiveConfig", "LiveResult", "run_control", "LOG_KIND", "motion_report", "metrics_from_arrays"]
 
 #: ``kind`` of a ``cwbc control`` log header.
 LOG_KIND = "control"
@@ -140,82 +142,6 @@ def _json_default(o: Any) -> Any:
     return str(o)
 
 
-class TextDisplay:
-    """A live text panel: tip and shape error, active mode, clearance, loop rate, the last
-    command.  On a terminal it redraws in place (ANSI); otherwise it prints one line per refresh."""
-
-    HELP = ("keys: 1-9 segment | w/s a/d bend | r/f extend | h home | c clearance | v advance | "
-            "X/Y/Z directional | F/S free/stiff | b balanced | q quit")
-
-    def __init__(self, stream: TextIO | None = None) -> None:
-        self.stream = sys.stdout if stream is None else stream
-        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
-        self._first = True
-
-    def show(self, s: dict[str, Any]) -> None:
-        mode = s["mode"] + (" (changing)" if s.get("transition") else "")
-        clr = "" if s.get("clearance") is None else f"  min clearance {s['clearance'] * 1e3:6.1f} mm"
-        lines = [
-            f"cwbc control  t = {s['t']:7.2f} s  rate {s['rate_hz']:5.1f} Hz  controller {s['ctrl_ms']:5.2f} ms",
-            f"mode: {mode}",
-            f"tip error {s['tip_error'] * 1e3:7.2f} mm  shape error {s['shape_error'] * 1e3:7.2f} mm{clr}",
-            "virtual q [mm]: " + " ".join(f"{v * 1e3:+5.1f}" for v in s["q_virtual"]),
-            f"segment {s.get('segment', 0) + 1} selected   last: {s.get('last', '')}",
-        ]
-        if self.tty:
-            out = ("\x1b[H\x1b[2J" if self._first else "\x1b[H") + "\n".join(l + "\x1b[K" for l in lines) + "\n" + self.HELP + "\x1b[K\n"
-            self._first = False
-        else:
-            out = f"t={s['t']:.2f}s mode={s['mode']} tip={s['tip_error'] * 1e3:.2f}mm shape={s['shape_error'] * 1e3:.2f}mm\n"
-        self.stream.write(out)
-        self.stream.flush()
-
-
-class LiveView:
-    """A live 3D view (matplotlib window): the virtual robot's backbone (green, dashed), the
-    controlled robot's (blue), the obstacles.  Needs a display: ``ValueError`` without one
-    (``require_display=False`` draws off-screen, for tests).  ``show`` has the display protocol."""
-
-    def __init__(self, obstacles: Sequence[tuple[tuple[float, float, float], float]] = (), require_display: bool = True) -> None:
-        if require_display and sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-            raise ValueError("the live 3D view needs a display (DISPLAY is not set); run without --view")
-        import matplotlib.pyplot as plt
-
-        self.plt = plt
-        if require_display:
-            plt.ion()
-        self.fig = plt.figure("cwbc control", figsize=(5, 5))
-        self.ax = self.fig.add_subplot(1, 1, 1, projection="3d")
-        mm = 1e3
-        for c, r in obstacles:
-            u, v = np.meshgrid(np.linspace(0, 2 * np.pi, 16), np.linspace(0, np.pi, 9))
-            self.ax.plot_surface((c[0] + r * np.cos(u) * np.sin(v)) * mm, (c[1] + r * np.sin(u) * np.sin(v)) * mm,
-                                 (c[2] + r * np.cos(v)) * mm, color="m", alpha=0.3, lw=0)
-        (self.virtual,) = self.ax.plot([], [], [], "g--", lw=2, label="virtual robot")
-        (self.body,) = self.ax.plot([], [], [], color="tab:blue", lw=3, label="robot")
-        self.ax.set_xlim(-90, 90)
-        self.ax.set_ylim(-90, 90)
-        self.ax.set_zlim(0, 180)
-        self.ax.set_xlabel("x [mm]")
-        self.ax.set_ylabel("y [mm]")
-        self.ax.set_zlabel("z [mm]")
-        self.ax.legend(loc="upper left", fontsize=7)
-        self.frames = 0
-
-    def show(self, s: dict[str, Any]) -> None:
-        for line, pts in ((self.virtual, s["shape_ref"]), (self.body, s["backbone"])):
-            p = np.vstack([np.zeros((1, 3)), pts]) * 1e3
-            line.set_data(p[:, 0], p[:, 1])
-            line.set_3d_properties(p[:, 2])
-        self.ax.set_title(f"t = {s['t']:.1f} s  mode {s['mode']}  tip {s['tip_error'] * 1e3:.1f} mm", fontsize=8)
-        self.fig.canvas.draw_idle()
-        self.fig.canvas.flush_events()
-        self.frames += 1
-
-    def close(self) -> None:
-        self.plt.close(self.fig)
-
-
 def _sphere_distance(bb: np.ndarray, obstacles: Sequence[tuple[tuple[float, float, float], float]]) -> float | None:
     if not obstacles:
         return None
@@ -238,8 +164,6 @@ class _Session:
         self.pps = config.points_per_segment
         self.obstacles = None
         if config.obstacles:
-            from ..control import Sphere
-
             self.obstacles = [Sphere(list(c), r) for c, r in config.obstacles]
         self.quit = False
         self.rec: dict[str, list[Any]] = {k: [] for k in (
@@ -433,228 +357,6 @@ def run_control(
             close()
     return LiveResult(sess.arrays(), list(manager.history), stats, reason, 0 if reason in ("COMPLETED", "QUIT") else 130,
                       None if log_path is None else Path(log_path))
-
-
-class _HardwareAdapter:
-    """The session as a controller for the hardware host loop: it ignores the host's reference and
-    runs the tele-operation cycle on the measured actuation."""
-
-    def __init__(self, sess: _Session, spec: RobotSpec, dt: float) -> None:
-        self.sess, self.spec, self.dt = sess, spec, dt
-        self.config = sess.managed.config
-        self.k = 0
-        self.pending: tuple[float, np.ndarray, np.ndarray] | None = None
-
-    def reset(self) -> None:
-        self.sess.managed.reset()
-        self.k = 0
-
-    def step(self, q: Any, tip_ref: Any, shape_ref: Any = None, obstacles: Any = None) -> np.ndarray:
-        from ..model import backbone
-
-        q = np.asarray(q, dtype=float)
-        t = self.k * self.dt
-        if self.pending is not None:  # record the previous cycle with the actuation measured now
-            t_prev, q_prev, u_prev = self.pending
-            self.sess.record(t, q, u_prev, backbone(self.spec, q, self.sess.pps))
-        u = self.sess.control(t, q)
-        if self.sess.quit:
-            raise KeyboardInterrupt  # the host loop sends STOP and writes its log
-        self.pending = (t, q, u)
-        self.k += 1
-        return u
-
-    def positions(self, t: Any) -> np.ndarray:
-        tip = self.sess.virtual.tip()
-        return np.broadcast_to(tip, np.shape(t) + (3,)).copy()
-
-
-def run_control_on_robot(
-    port: str,
-    spec: RobotSpec,
-    operator: Any,
-    controller: Any,
-    manager: TaskManager,
-    config: LiveConfig = LiveConfig(),
-    log_path: str | os.PathLike[str] | None = None,
-    display: Any = None,
-    baud: int | None = None,
-    max_rate: float | None = None,
-) -> LiveResult:
-    """Tele-operate a robot (or ``cwbc emulate-robot``) on ``port`` through the hardware host
-    (wire protocol v1).  The log is the host's ``run-robot`` log (``cwbc replay`` reads it) with
-    a ``teleop`` header entry and the tele-operation ``command`` events.  The actuation is the
-    robot's measurement; shapes are the nominal model of it (no shape sensing assumed)."""
-    from ..hardware import protocol as P
-    from ..hardware.link import RunLog
-    from ..hardware.runner import RunConfig
-
-    rl = RunLog(log_path)
-
-    class _Bridge(_Log):
-        def __init__(self) -> None:
-            self.path = rl.path
-            self._fh = None
-
-        def event(self, name: str, **data: Any) -> None:
-            if name == "header":  # the host writes its own header; keep ours as an event
-                name = "teleop_header"
-            if name != "cycle":
-                rl.event(name, **data)
-
-        def close(self) -> None:
-            pass
-
-    sess = _Session(spec, operator, controller, manager, config, _Bridge(), display, f"robot:{port}")
-    adapter = _HardwareAdapter(sess, spec, config.dt)
-    duration = _duration(config, operator)
-    rc = RunConfig(rate_hz=1.0 / config.dt, duration_s=duration, max_rate=max_rate or manager.settings.rate_limit,
-                   stale_s=max(0.2, 3 * config.dt))
-    t0 = time.perf_counter()
-    res = _run_on_port_with_log(port, spec, adapter, rc, baud or P.DEFAULT_BAUD, rl)
-    wall = time.perf_counter() - t0
-    reason = res.stop_reason
-    if reason == "INTERRUPTED" and sess.quit:
-        reason = "QUIT"
-    stats = sess.stats(wall)
-    stats.update({"stop_reason": reason, "hardware": res.summary()})
-    close = getattr(operator, "close", None)
-    if close is not None:
-        close()
-    code = 0 if reason in ("COMPLETED", "QUIT") else res.exit_code
-    return LiveResult(sess.arrays(), list(manager.history), stats, reason, code, None if log_path is None else Path(log_path))
-
-
-def _run_on_port_with_log(port: str, spec: RobotSpec, adapter: _HardwareAdapter, rc: Any, baud: int, rl: Any) -> Any:
-    from ..hardware.link import LinkError, open_port
-    from ..hardware.runner import EXIT_CODES, RunResult, run_robot
-
-    try:
-        ser = open_port(port, baud)
-    except LinkError as exc:
-        rl.event("header", kind="run-robot", version=1, robot_toml=spec.to_toml_string(), config=rc.to_dict(), port=port)
-        rl.event("end", stop_reason="LINK", message=str(exc), exit_code=EXIT_CODES["LINK"])
-        rl.close()
-        return RunResult("LINK", str(exc), EXIT_CODES["LINK"])
-    return run_robot(ser, spec, adapter, adapter, rc, log=rl, meta={"port": port, "baud": baud, "teleop": True})
-
-
-# ----------------------------------------------------------------------------- replay
-def load_control_log(path: str | os.PathLike[str]) -> tuple[dict[str, Any], RobotSpec, dict[str, np.ndarray], list[dict[str, Any]], dict[str, Any] | None]:
-    """Parse a ``cwbc control`` log -> ``(header, spec, arrays, commands, end)``.  A truncated last
-    line (a crash) is skipped.  ``ValueError`` if it is not a control log."""
-    path = Path(path)
-    try:
-        lines = path.read_text(encoding="utf-8").splitlines()
-    except FileNotFoundError:
-        raise ValueError(f"log {path} does not exist") from None
-    recs = []
-    for line in lines:
-        try:
-            r = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if isinstance(r, dict):
-            recs.append(r)
-    header = next((r for r in recs if r.get("event") == "header"), None)
-    if header is None or header.get("kind") != LOG_KIND:
-        raise ValueError(f"{path}: not a `cwbc control` log (no header with kind '{LOG_KIND}')")
-    spec = RobotSpec.from_toml_string(header["robot_toml"], source=f"{path}: header")
-    cyc = [r for r in recs if r.get("event") == "cycle"]
-    if not cyc:
-        raise ValueError(f"{path}: the log has no control cycles")
-    labels: list[str] = []
-    for r in cyc:
-        if r["modes"] not in labels:
-            labels.append(r["modes"])
-    a = {k: np.array([r[k] for r in cyc], dtype=float) for k in
-         ("t", "q", "q_cmd", "tip", "tip_ref", "backbone", "shape_ref", "q_virtual", "tip_error", "shape_error", "ctrl_ms")}
-    if any(r.get("clearance") is not None for r in cyc):
-        a["clearance"] = np.array([np.nan if r.get("clearance") is None else r["clearance"] for r in cyc], dtype=float)
-    a["mode_index"] = np.array([labels.index(r["modes"]) for r in cyc])
-    header["mode_labels"] = labels
-    commands = [r for r in recs if r.get("event") == "command"]
-    end = next((r for r in recs if r.get("event") == "end"), None)
-    return header, spec, a, commands, end
-
-
-@dataclass
-class _TrialView:
-    """What :mod:`cwbc.sim.plots` draws (``arrays`` with t, tip, tip_ref, backbone, shape_ref)."""
-
-    arrays: dict[str, np.ndarray]
-    index: int = 0
-    scenario: str = "control"
-    metrics: dict[str, float] = field(default_factory=dict)
-
-
-def replay_control(log_path: str | os.PathLike[str], out_dir: str | os.PathLike[str], gif: bool = True) -> dict[str, Any]:
-    """Figures (``errors.png`` with the mode changes marked, ``actuation.png``, ``snapshots.png``),
-    ``replay.gif`` and ``replay.json`` from a control log into ``out_dir``; returns the statistics
-    (with ``figures``)."""
-    from .plots import _figure, _save_png, snapshots, trial_gif
-
-    header, spec, a, commands, end = load_control_log(log_path)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    stats = metrics_from_arrays(a, spec)
-    stats.update({"cycles": int(a["t"].size), "log": str(log_path), "plant": header.get("plant"),
-                  "operator": header.get("operator"), "modes_used": header["mode_labels"],
-                  "commands": len(commands), "rejected": sum(1 for c in commands if not c.get("accepted")),
-                  "complete": end is not None, "stop_reason": (end or {}).get("stop_reason"),
-                  "stop": {"reason": (end or {}).get("stop_reason"), "message": "control session"}, "bad_frames": 0,
-                  "loop_rate_hz": ((end or {}).get("summary") or {}).get("loop_rate_hz") or 0.0})
-    if a["t"].size > 1:
-        from .teleop import command_complexity
-
-        L = float(sum(s.l0 for s in spec.segments))
-        cx = command_complexity(a["shape_ref"], float(np.median(np.diff(a["t"]))), L)
-        stats["complexity_C"] = cx["C"]
-        e = max(0.5 * (stats["final_tip_error_m"] + stats["final_shape_error_m"]), 1e-4)
-        stats["eta"] = 1.0 / (e * cx["C"])
-    figs: list[str] = []
-    mode_changes = [c for c in commands if c.get("accepted") and c.get("kind") == "manager"]
-    panels = [("tip_error", "tip error [mm]"), ("shape_error", "shape error [mm]")]
-    if "clearance" in a:
-        panels.append(("clearance", "min clearance [mm]"))
-    fig = _figure((8, 2.3 * len(panels) + 0.6))
-    axes = fig.subplots(len(panels), 1, sharex=True, squeeze=False)[:, 0]
-    for ax, (key, label) in zip(axes, panels):
-        ax.plot(a["t"], a[key] * 1e3, lw=1.2)
-        ax.set_ylabel(label)
-        ax.grid(alpha=0.3)
-        for c in mode_changes:
-            ax.axvline(c["t"], color="tab:orange", ls="--", lw=0.8)
-    for c in mode_changes:
-        axes[0].text(c["t"], axes[0].get_ylim()[1], " " + str(c["text"]), rotation=90, va="top", fontsize=6, color="tab:orange")
-    axes[-1].set_xlabel("time [s]")
-    axes[0].set_title(f"{Path(log_path).name}: plant {header.get('plant')}, operator {header.get('operator')} (dashed: mode changes)", fontsize=9)
-    figs.append(str(_save_png(fig, out / "errors.png")))
-    fig = _figure((11, 2.2 * spec.n_segments))
-    axs = fig.subplots(spec.n_segments, 3, sharex=True, squeeze=False)
-    labels = spec.q_labels()
-    for j in range(spec.nq):
-        ax = axs[j // 3][j % 3]
-        ax.plot(a["t"], a["q_virtual"][:, j] * 1e3, "g--", lw=1, label="virtual")
-        ax.plot(a["t"], a["q_cmd"][:, j] * 1e3, lw=1, label="command")
-        ax.axhline(spec.q_min[j] * 1e3, color="0.6", lw=0.6)
-        ax.axhline(spec.q_max[j] * 1e3, color="0.6", lw=0.6)
-        ax.set_ylabel(f"{labels[j]} [mm]", fontsize=8)
-    axs[0][0].legend(fontsize=7)
-    figs.append(str(_save_png(fig, out / "actuation.png")))
-    view = _TrialView({"t": a["t"], "tip": a["tip"], "tip_ref": a["tip_ref"], "backbone": a["backbone"],
-                       "shape_ref": a["shape_ref"], "tip_error": a["tip_error"]})
-    obs = (header.get("config") or {}).get("obstacles") or []
-    if obs:  # static spheres, drawn in every frame
-        centers = np.array([c for c, _ in obs], dtype=float)
-        view.arrays["obstacles"] = np.broadcast_to(centers, (a["t"].size, *centers.shape))
-        view.arrays["obstacle_radius"] = np.array([r for _, r in obs], dtype=float)
-    figs.append(str(snapshots(view, out / "snapshots.png", title=f"{Path(log_path).name}")))
-    if gif:
-        figs.append(str(trial_gif(view, out / "replay.gif", frames=30)))
-    stats["figures"] = figs
-    write_text_atomic(out / "replay.json", json.dumps(stats, indent=2, default=str) + "\n")
-    return stats
 
 
 # ----------------------------------------------------------------------------- per-motion report

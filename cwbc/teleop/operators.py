@@ -2,33 +2,39 @@
 
 Every operator has ``poll(t) -> list[Command]`` (the commands due at time ``t`` seconds since
 the start, oldest first), ``close()`` and a ``name``.  The commands are
-:class:`cwbc.control.task_manager.Command` objects: jogs of the virtual robot and task-manager
+:class:`cwbc.control.Command` objects: jogs of the virtual robot and task-manager
 changes alike, so the tele-operation loop handles a keyboard, a script and a JSON stream the
 same way.
 
 * :class:`ScriptOperator` -- a command file: one ``TIME COMMAND`` per line (seconds, command
-  text of :func:`cwbc.control.task_manager.parse_command`), ``#`` comments; reproducible.
+  text of :func:`cwbc.teleop.commands.parse_command`), ``#`` comments; reproducible.
 * :class:`RandomOperator` -- a random operator model for trials (its parameters in the class
   docstring), drawn from an explicit Generator; it produces a script.
 * :class:`JsonLinesOperator` -- JSON objects, one per line, from a text stream (stdin) read on
   a background thread; an optional ``"t"`` schedules a command, otherwise it applies at once.
 * :class:`KeyboardOperator` -- key presses from a terminal (cbreak mode, non-blocking), mapped
-  through :data:`cwbc.control.task_manager.KEYMAP`.
+  through :data:`cwbc.teleop.commands.KEYMAP`.
 """
 
 from __future__ import annotations
 
 import os
 import queue
+import select
+import sys
+import termios
 import threading
+import tty
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol, Sequence, TextIO, runtime_checkable
+from typing import Protocol, TextIO, runtime_checkable
 
 import numpy as np
 
-from ..control.task_manager import Command, KeyState, command_from_json, key_command, parse_command
+from ..control import Command
 from ..robot import RobotSpec
+from .commands import KeyState, command_from_json, key_command, parse_command
 
 __all__ = [
     "Operator",
@@ -122,7 +128,7 @@ class ScriptOperator(_Timed):
         super().__init__(parse_script(text, src))
         self.text = text
 
-    def without_modes(self) -> "ScriptOperator":
+    def without_modes(self) -> ScriptOperator:
         """The same script with every task-manager command removed (a balanced baseline)."""
         op = ScriptOperator.__new__(ScriptOperator)
         _Timed.__init__(op, [(t, c) for t, c in self.items if not c.for_manager])
@@ -209,13 +215,11 @@ class JsonLinesOperator:
     """
 
     def __init__(self, stream: TextIO | None = None, quit_on_eof: bool = False) -> None:
-        import sys
-
         self.stream = sys.stdin if stream is None else stream
         self.name = "stdin"
         self.quit_on_eof = quit_on_eof
         self.errors: list[tuple[int, str]] = []
-        self._q: "queue.Queue[tuple[float | None, Command]]" = queue.Queue()
+        self._q: queue.Queue[tuple[float | None, Command]] = queue.Queue()
         self._pending: list[tuple[float, Command]] = []
         self.eof = False
         self._thread = threading.Thread(target=self._read, name="cwbc-jsonl", daemon=True)
@@ -271,10 +275,6 @@ class KeyboardOperator:
     """
 
     def __init__(self, fd: int | None = None, n_segments: int = 9) -> None:
-        import sys
-        import termios
-        import tty
-
         self.fd = sys.stdin.fileno() if fd is None else int(fd)
         if not os.isatty(self.fd):
             raise ValueError("the keyboard operator needs an interactive terminal (stdin is not a tty); "
@@ -291,8 +291,6 @@ class KeyboardOperator:
         return self.state.segment
 
     def poll(self, t: float) -> list[Command]:
-        import select
-
         out: list[Command] = []
         while True:
             r, _, _ = select.select([self.fd], [], [], 0)
@@ -313,8 +311,6 @@ class KeyboardOperator:
         return out
 
     def close(self) -> None:
-        import termios
-
         try:
             termios.tcsetattr(self.fd, termios.TCSADRAIN, self._saved)
         except termios.error:

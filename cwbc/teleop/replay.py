@@ -1,4 +1,6 @@
-"""Read a ``cwbc run-robot`` log and turn it into figures and a summary.
+"""Read the logs of a session back: a ``cwbc run-robot`` log as figures and a summary, and a
+``cwbc control`` log as arrays (:func:`load_control_log`; its figures:
+:func:`cwbc.sim.teleop_report.replay_control`).  :func:`log_kind` tells them apart.
 
 The log is JSON lines (see :class:`cwbc.hardware.link.RunLog`): a ``header`` event with the
 robot description and the configuration, every frame sent (``tx``) and received (``rx``,
@@ -24,11 +26,15 @@ from typing import Any
 
 import numpy as np
 
+from ..hardware import protocol as P
+from ..hardware.runner import measured_tip_stats, tip_error_stats
 from ..io import write_text_atomic
+from ..model import tip
+from ..plotting import new_figure, save_png
 from ..robot import RobotSpec
-from . import protocol as P
+from .session import LOG_KIND as CONTROL_LOG_KIND
 
-__all__ = ["RunLogData", "load_log", "replay", "LOG_KIND"]
+__all__ = ["RunLogData", "load_log", "replay", "LOG_KIND", "CONTROL_LOG_KIND", "log_kind", "load_control_log"]
 
 #: ``kind`` field of a run-robot log header.
 LOG_KIND = "run-robot"
@@ -156,8 +162,6 @@ def _ref_at(d: RunLogData, t: np.ndarray) -> np.ndarray:
 
 
 def _stats(d: RunLogData) -> dict[str, Any]:
-    from .runner import measured_tip_stats, tip_error_stats
-
     settle = float(d.header.get("config", {}).get("settle_s", 2.0))
     out: dict[str, Any] = {
         "cycles": int(d.t.size),
@@ -185,8 +189,9 @@ def _stats(d: RunLogData) -> dict[str, Any]:
     return out
 
 
-def _header_kind(path: str | os.PathLike[str]) -> str | None:
-    """``kind`` of the log's header record (first line that parses), or None."""
+def log_kind(path: str | os.PathLike[str]) -> str | None:
+    """``kind`` of the log's header record (first line that parses): :data:`LOG_KIND` for a
+    run-robot log, :data:`CONTROL_LOG_KIND` for a ``cwbc control`` log; None if there is none."""
     try:
         with open(path, encoding="utf-8") as fh:
             for line in fh:
@@ -203,18 +208,10 @@ def _header_kind(path: str | os.PathLike[str]) -> str | None:
 
 def replay(log_path: str | os.PathLike[str], out_dir: str | os.PathLike[str]) -> dict[str, Any]:
     """Figures and ``replay.json`` from a run-robot log into ``out_dir``; returns the statistics
-    (with ``figures``: the PNG paths written)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from ..model import tip
-
-    if _header_kind(log_path) == "control":  # a `cwbc control` log: its own figures (cwbc.sim.live)
-        from ..sim.live import replay_control
-
-        return replay_control(log_path, out_dir)
+    (with ``figures``: the PNG paths written).  ``ValueError`` for any other log (a ``cwbc
+    control`` log: :func:`cwbc.sim.teleop_report.replay_control`)."""
+    if log_kind(log_path) == CONTROL_LOG_KIND:
+        raise ValueError(f"{log_path} is a `cwbc control` log: cwbc.sim.teleop_report.replay_control makes its figures")
     d = load_log(log_path)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -226,19 +223,15 @@ def replay(log_path: str | os.PathLike[str], out_dir: str | os.PathLike[str]) ->
         stop_t = d.stop["t"] - t0
     reason = d.stop.get("reason") if d.stop else "?"
 
-    def save(fig, name: str) -> None:
-        p = out / name
-        tmp = out / f".{name}.tmp.png"
-        fig.savefig(tmp, dpi=110, bbox_inches="tight")
-        os.replace(tmp, p)
-        plt.close(fig)
-        figs.append(str(p))
+    def save(fig: Any, name: str) -> None:
+        figs.append(str(save_png(fig, out / name, dpi=110)))
 
     title = f"{Path(log_path).name}: {d.spec.name}, stop {reason}"
     if d.t.size:
         tips = tip(d.spec, d.q)
         err = np.linalg.norm(tips - d.ref, axis=-1) * 1e3
-        fig, ax = plt.subplots(figsize=(8, 3.5))
+        fig = new_figure((8, 3.5))
+        ax = fig.subplots()
         ax.plot(d.t, err, lw=1, label="model tip of measured actuation")
         if d.shape_t.size:
             e_sh = np.linalg.norm(d.shape_tip - _ref_at(d, d.shape_t), axis=-1) * 1e3
@@ -254,7 +247,7 @@ def replay(log_path: str | os.PathLike[str], out_dir: str | os.PathLike[str]) ->
         ax.grid(alpha=0.3)
         save(fig, "tip_error.png")
 
-        fig = plt.figure(figsize=(10, 4.5))
+        fig = new_figure((10, 4.5))
         ax1 = fig.add_subplot(1, 2, 1)
         ax1.plot(d.ref[:, 0] * 1e3, d.ref[:, 1] * 1e3, "k--", lw=1, label="reference")
         ax1.plot(tips[:, 0] * 1e3, tips[:, 1] * 1e3, lw=1, label="measured tip")
@@ -275,7 +268,9 @@ def replay(log_path: str | os.PathLike[str], out_dir: str | os.PathLike[str]) ->
 
     if d.set_q.size or d.state_q.size:
         nseg = d.spec.n_segments
-        fig, axes = plt.subplots(nseg, 3, figsize=(11, 2.2 * nseg), sharex=True, squeeze=False, layout="constrained")
+        fig = new_figure((11, 2.2 * nseg))
+        fig.set_layout_engine("constrained")
+        axes = fig.subplots(nseg, 3, sharex=True, squeeze=False)
         labels = d.spec.q_labels()
         for j in range(d.spec.nq):
             ax = axes[j // 3][j % 3]
@@ -295,7 +290,8 @@ def replay(log_path: str | os.PathLike[str], out_dir: str | os.PathLike[str]) ->
         save(fig, "actuation.png")
 
     if d.t.size > 1:
-        fig, axes = plt.subplots(1, 3, figsize=(12, 3.2))
+        fig = new_figure((12, 3.2))
+        axes = fig.subplots(1, 3)
         axes[0].hist(np.diff(d.t) * 1e3, bins=50)
         axes[0].set_xlabel("cycle period (ms)")
         axes[1].hist(d.ctrl_ms[np.isfinite(d.ctrl_ms)], bins=50)
@@ -311,3 +307,42 @@ def replay(log_path: str | os.PathLike[str], out_dir: str | os.PathLike[str]) ->
     stats["figures"] = figs
     write_text_atomic(out / "replay.json", json.dumps(stats, indent=2, default=str) + "\n")
     return stats
+
+
+# ----------------------------------------------------------------------------- control logs
+def load_control_log(path: str | os.PathLike[str]) -> tuple[dict[str, Any], RobotSpec, dict[str, np.ndarray], list[dict[str, Any]], dict[str, Any] | None]:
+    """Parse a ``cwbc control`` log -> ``(header, spec, arrays, commands, end)``.  A truncated last
+    line (a crash) is skipped.  ``ValueError`` if it is not a control log."""
+    path = Path(path)
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except FileNotFoundError:
+        raise ValueError(f"log {path} does not exist") from None
+    recs = []
+    for line in lines:
+        try:
+            r = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(r, dict):
+            recs.append(r)
+    header = next((r for r in recs if r.get("event") == "header"), None)
+    if header is None or header.get("kind") != CONTROL_LOG_KIND:
+        raise ValueError(f"{path}: not a `cwbc control` log (no header with kind '{CONTROL_LOG_KIND}')")
+    spec = RobotSpec.from_toml_string(header["robot_toml"], source=f"{path}: header")
+    cyc = [r for r in recs if r.get("event") == "cycle"]
+    if not cyc:
+        raise ValueError(f"{path}: the log has no control cycles")
+    labels: list[str] = []
+    for r in cyc:
+        if r["modes"] not in labels:
+            labels.append(r["modes"])
+    a = {k: np.array([r[k] for r in cyc], dtype=float) for k in
+         ("t", "q", "q_cmd", "tip", "tip_ref", "backbone", "shape_ref", "q_virtual", "tip_error", "shape_error", "ctrl_ms")}
+    if any(r.get("clearance") is not None for r in cyc):
+        a["clearance"] = np.array([np.nan if r.get("clearance") is None else r["clearance"] for r in cyc], dtype=float)
+    a["mode_index"] = np.array([labels.index(r["modes"]) for r in cyc])
+    header["mode_labels"] = labels
+    commands = [r for r in recs if r.get("event") == "command"]
+    end = next((r for r in recs if r.get("event") == "end"), None)
+    return header, spec, a, commands, end

@@ -1,0 +1,122 @@
+"""A live session on a robot (or ``cwbc emulate-robot``) through the hardware host.
+
+:func:`run_control_on_robot` runs the cycle of :mod:`cwbc.teleop.session` inside the hardware
+host loop (:func:`cwbc.hardware.runner.run_robot`: wire protocol v1, handshake, stale-telemetry
+watchdog, command guard, STOP at the end): the session acts as the host's controller
+(:class:`_HardwareAdapter`) on the measured actuation, and its log events go into the host's
+``run-robot`` log.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..control import TaskManager
+from ..hardware import protocol as P
+from ..hardware.link import LinkError, RunLog, open_port
+from ..hardware.runner import EXIT_CODES, RunConfig, RunResult, run_robot
+from ..model import backbone
+from ..robot import RobotSpec
+from .session import LiveConfig, LiveResult, _duration, _Log, _Session
+
+__all__ = ["run_control_on_robot"]
+
+
+class _HardwareAdapter:
+    """The session as a controller for the hardware host loop: it ignores the host's reference and
+    runs the tele-operation cycle on the measured actuation."""
+
+    def __init__(self, sess: _Session, spec: RobotSpec, dt: float) -> None:
+        self.sess, self.spec, self.dt = sess, spec, dt
+        self.config = sess.managed.config
+        self.k = 0
+        self.pending: tuple[float, np.ndarray, np.ndarray] | None = None
+
+    def reset(self) -> None:
+        self.sess.managed.reset()
+        self.k = 0
+
+    def step(self, q: Any, tip_ref: Any, shape_ref: Any = None, obstacles: Any = None) -> np.ndarray:
+        q = np.asarray(q, dtype=float)
+        t = self.k * self.dt
+        if self.pending is not None:  # record the previous cycle with the actuation measured now
+            t_prev, q_prev, u_prev = self.pending
+            self.sess.record(t, q, u_prev, backbone(self.spec, q, self.sess.pps))
+        u = self.sess.control(t, q)
+        if self.sess.quit:
+            raise KeyboardInterrupt  # the host loop sends STOP and writes its log
+        self.pending = (t, q, u)
+        self.k += 1
+        return u
+
+    def positions(self, t: Any) -> np.ndarray:
+        tip = self.sess.virtual.tip()
+        return np.broadcast_to(tip, np.shape(t) + (3,)).copy()
+
+
+def run_control_on_robot(
+    port: str,
+    spec: RobotSpec,
+    operator: Any,
+    controller: Any,
+    manager: TaskManager,
+    config: LiveConfig = LiveConfig(),
+    log_path: str | os.PathLike[str] | None = None,
+    display: Any = None,
+    baud: int | None = None,
+    max_rate: float | None = None,
+) -> LiveResult:
+    """Tele-operate a robot (or ``cwbc emulate-robot``) on ``port`` through the hardware host
+    (wire protocol v1).  The log is the host's ``run-robot`` log (``cwbc replay`` reads it) with
+    a ``teleop`` header entry and the tele-operation ``command`` events.  The actuation is the
+    robot's measurement; shapes are the nominal model of it (no shape sensing assumed)."""
+    rl = RunLog(log_path)
+
+    class _Bridge(_Log):
+        def __init__(self) -> None:
+            self.path = rl.path
+            self._fh = None
+
+        def event(self, name: str, **data: Any) -> None:
+            if name == "header":  # the host writes its own header; keep ours as an event
+                name = "teleop_header"
+            if name != "cycle":
+                rl.event(name, **data)
+
+        def close(self) -> None:
+            pass
+
+    sess = _Session(spec, operator, controller, manager, config, _Bridge(), display, f"robot:{port}")
+    adapter = _HardwareAdapter(sess, spec, config.dt)
+    duration = _duration(config, operator)
+    rc = RunConfig(rate_hz=1.0 / config.dt, duration_s=duration, max_rate=max_rate or manager.settings.rate_limit,
+                   stale_s=max(0.2, 3 * config.dt))
+    t0 = time.perf_counter()
+    res = _run_on_port_with_log(port, spec, adapter, rc, baud or P.DEFAULT_BAUD, rl)
+    wall = time.perf_counter() - t0
+    reason = res.stop_reason
+    if reason == "INTERRUPTED" and sess.quit:
+        reason = "QUIT"
+    stats = sess.stats(wall)
+    stats.update({"stop_reason": reason, "hardware": res.summary()})
+    close = getattr(operator, "close", None)
+    if close is not None:
+        close()
+    code = 0 if reason in ("COMPLETED", "QUIT") else res.exit_code
+    return LiveResult(sess.arrays(), list(manager.history), stats, reason, code, None if log_path is None else Path(log_path))
+
+
+def _run_on_port_with_log(port: str, spec: RobotSpec, adapter: _HardwareAdapter, rc: Any, baud: int, rl: Any) -> Any:
+    try:
+        ser = open_port(port, baud)
+    except LinkError as exc:
+        rl.event("header", kind="run-robot", version=1, robot_toml=spec.to_toml_string(), config=rc.to_dict(), port=port)
+        rl.event("end", stop_reason="LINK", message=str(exc), exit_code=EXIT_CODES["LINK"])
+        rl.close()
+        return RunResult("LINK", str(exc), EXIT_CODES["LINK"])
+    return run_robot(ser, spec, adapter, adapter, rc, log=rl, meta={"port": port, "baud": baud, "teleop": True})
