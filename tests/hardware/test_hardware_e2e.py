@@ -18,7 +18,7 @@ import pytest
 
 from cwbc import RobotSpec
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 CWBC = [sys.executable, "-m", "cwbc_cli.main"]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
 
@@ -61,7 +61,7 @@ def run_robot(port, *args, timeout=90):
 def test_mppi_tracks_a_circle_through_the_emulator_like_in_simulation(tmp_path):
     from cwbc.control import MPPI, MPPIConfig
     from cwbc.hardware.runner import make_run_reference
-    from cwbc.sim.runner import SimConfig, run_trial
+    from cwbc.sim import SimConfig, run_trial
     from cwbc.sim.scenarios import TrialSetup
 
     duration, rate = 4.0, 100.0
@@ -115,7 +115,7 @@ def test_mppi_tracks_a_circle_through_the_emulator_like_in_simulation(tmp_path):
 def test_fault_exit_codes_through_the_cli(tmp_path, emu_args, code, words):
     emu = Emulator("--link", "socket://127.0.0.1:0", *emu_args)
     try:
-        res = run_robot(emu.port, "--controller", "python:tests.test_hardware_driver:make_dls", "--duration", "5",
+        res = run_robot(emu.port, "--controller", "python:tests.hardware.test_hardware_driver:make_dls", "--duration", "5",
                         "--log", str(tmp_path / "r.jsonl"), timeout=60)
     finally:
         emu.close()
@@ -151,7 +151,7 @@ def test_csv_reference_and_usage_errors(tmp_path):
     csv.write_text("t,x,y,z\n" + "".join(f"{a},{0.01 * a},0.0,{0.149 - 0.005 * a}\n" for a in t))
     emu = Emulator("--link", "socket://127.0.0.1:0")
     try:
-        res = run_robot(emu.port, "--reference", str(csv), "--controller", "python:tests.test_hardware_driver:make_dls",
+        res = run_robot(emu.port, "--reference", str(csv), "--controller", "python:tests.hardware.test_hardware_driver:make_dls",
                         "--log", str(tmp_path / "r.jsonl"), "--stale-ms", "500", timeout=60)
         assert res.returncode == 0, res.stderr
         s = json.loads(res.stdout)

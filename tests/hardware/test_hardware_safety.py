@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 from cwbc.hardware import protocol as P
 from cwbc.hardware.safety import CommandGuard, UnsafeCommand
 
-from .conftest import SPECS, random_q
+from ..conftest import SPECS, random_q
 
 wild = st.floats(allow_nan=True, allow_infinity=True, width=64)
 tame = st.floats(min_value=-0.2, max_value=0.2)

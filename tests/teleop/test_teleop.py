@@ -19,11 +19,24 @@ from cwbc.control.task_manager import Command, TaskManager
 from cwbc.model import backbone
 from cwbc.plant import NominalPlant
 from cwbc.sim import SimConfig, run_trial, simulate
-from cwbc.sim.live import LiveConfig, load_control_log, motion_report, replay_control, run_control
-from cwbc.sim.operators import JsonLinesOperator, RandomOperator, ScriptOperator, parse_script
-from cwbc.sim.teleop import ERROR_RESOLUTION, VirtualRobot, command_complexity, teleop_trial, virtual_trajectory
+from cwbc.sim.scenarios import teleop_trial
+from cwbc.sim.teleop_report import replay_control
+from cwbc.teleop import (
+    ERROR_RESOLUTION,
+    JsonLinesOperator,
+    LiveConfig,
+    RandomOperator,
+    ScriptOperator,
+    VirtualRobot,
+    command_complexity,
+    load_control_log,
+    motion_report,
+    parse_script,
+    run_control,
+    virtual_trajectory,
+)
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SPEC = RobotSpec.default()
 L = sum(s.l0 for s in SPEC.segments)
 
@@ -220,7 +233,7 @@ def test_live_3d_view_draws_off_screen():
     import matplotlib
 
     matplotlib.use("Agg")
-    from cwbc.sim.live import LiveView
+    from cwbc.teleop import LiveView
 
     view = LiveView(MODES_OBSTACLE, require_display=False)
     ctrl = MPPI(SPEC, MPPIConfig(seed=0, samples=64), CostWeights())

@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 
 from cwbc.hardware import protocol as P
 
+
 # ---------------------------------------------------------------------------- CRC
 def test_crc_check_value():
     # the catalogue check value of CRC-16/CCITT-FALSE

@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 from cwbc.hardware import protocol as P
 
-FW = Path(__file__).resolve().parents[1] / "examples" / "firmware" / "cwbc_robot"
+FW = Path(__file__).resolve().parents[2] / "examples" / "firmware" / "cwbc_robot"
 GXX = shutil.which("g++")
 pytestmark = pytest.mark.skipif(GXX is None, reason="g++ not found: the firmware host test needs a C++ compiler")
 

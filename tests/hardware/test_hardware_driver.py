@@ -14,10 +14,10 @@ from cwbc import RobotSpec, jacobian, tip
 from cwbc.hardware import protocol as P
 from cwbc.hardware.emulator import EmulatorConfig, RobotEmulator
 from cwbc.hardware.link import RobotLink, RunLog, open_port
-from cwbc.hardware.replay import load_log, replay
 from cwbc.hardware.runner import EXIT_CODES, RunConfig, run_on_port
+from cwbc.teleop.replay import load_log, replay
 
-from .conftest import make_spec
+from ..conftest import make_spec
 
 SPEC = RobotSpec.default()
 
@@ -38,7 +38,7 @@ class DLSController:
 
 
 def make_dls(spec, dt):
-    """Factory for ``--controller python:tests.test_hardware_driver:make_dls``."""
+    """Factory for ``--controller python:tests.hardware.test_hardware_driver:make_dls``."""
     return DLSController(spec)
 
 
@@ -59,7 +59,7 @@ class Faulty(DLSController):
 
 
 def circle(duration=2.0, r=0.04):
-    from cwbc.sim.references import make_reference
+    from cwbc.references import make_reference
 
     return make_reference("circle", None, duration=duration, r=r)
 
@@ -363,7 +363,7 @@ def test_shape_feedback_corrects_the_measured_tip_on_the_cosserat_emulator():
     """The Cosserat emulator sags under gravity: SHAPE frames show the real tip several mm off
     the nominal model.  With --shape-feedback the measured tip error drops well below that."""
     pytest.importorskip("cwbc.plant")
-    spec = RobotSpec.from_toml(__import__("pathlib").Path(__file__).resolve().parents[1] / "robots" / "default.toml")
+    spec = RobotSpec.from_toml(__import__("pathlib").Path(__file__).resolve().parents[2] / "robots" / "default.toml")
     out = {}
     for fb in (False, True):
         emu = RobotEmulator(spec, EmulatorConfig(plant="cosserat", shape_hz=50, lag_s=0.0)).start()
@@ -453,3 +453,25 @@ def test_interrupts_during_a_session_are_deferred_to_safe_points():
     finally:
         intr.restore()
     assert _signal.getsignal(_signal.SIGINT) is before
+
+
+def test_hold_controller_is_a_controller():
+    from cwbc.control import ControlInfo, Controller
+    from cwbc.hardware.controllers import make_controller
+
+    ctrl = make_controller("hold", SPEC, 0.01)
+    assert isinstance(ctrl, Controller)
+    assert ctrl.info is None
+    q = np.linspace(-0.01, 0.01, SPEC.nq)
+    out = ctrl.step(q, np.zeros((1, 3)))
+    assert np.array_equal(out, q) and out is not q
+    assert isinstance(ctrl.info, ControlInfo) and ctrl.info.t_step_s >= 0 and np.isnan(ctrl.info.cost)
+    ctrl.reset(seed=3)
+    assert ctrl.info is None
+
+
+def test_a_control_log_is_not_replayed_as_a_run_robot_log(tmp_path):
+    log = tmp_path / "control.jsonl"
+    log.write_text(json.dumps({"event": "header", "kind": "control"}) + "\n", encoding="utf-8")
+    with pytest.raises(ValueError, match="cwbc control"):
+        replay(log, tmp_path / "out")
