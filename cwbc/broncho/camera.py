@@ -78,7 +78,8 @@ from typing import Any, Iterable
 import numpy as np
 
 from .._checks import check_int, check_range
-from .airway import Airway, _cone_arrays, _union_sd
+from .airway import Airway
+from .airway.sdf import _cone_arrays, _union_sd
 
 __all__ = [
     "PinholeCamera",

@@ -1,0 +1,195 @@
+"""Signed distances of the lumen: round cones (:func:`round_cone_sd`), their union evaluated over
+spatially sorted chunks against only the cones that can be nearest (exact), and the field
+sampled on a grid for fast trilinear lookups (:class:`GridSDF`).  Ordinary signed distances here
+are negative inside a cone; :meth:`cwbc.broncho.airway.Airway.signed_distance` flips the sign
+(positive inside the lumen)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+__all__ = ["round_cone_sd", "GridSDF"]
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a = np.ascontiguousarray(a, dtype=float)
+    a.setflags(write=False)
+    return a
+
+
+def _cone_arrays(a: np.ndarray, b: np.ndarray, r1: np.ndarray, r2: np.ndarray) -> dict[str, np.ndarray]:
+    """Precompute the shape-only terms of round cones ``(S,)``; degenerate ones (one end
+    sphere inside the other, or zero length) become spheres of the larger end."""
+    ba = b - a
+    l2 = np.einsum("si,si->s", ba, ba)
+    rr = r1 - r2
+    a2 = l2 - rr * rr
+    degenerate = a2 <= 1e-12 * np.maximum(l2, 1e-300)
+    cone = ~degenerate
+    big_is_b = r2 > r1
+    sph_c = np.where(big_is_b[:, None], b, a)[degenerate]
+    sph_r = np.maximum(r1, r2)[degenerate]
+    a, ba, l2, rr, a2, r1, r2 = a[cone], ba[cone], l2[cone], rr[cone], a2[cone], r1[cone], r2[cone]
+    lo = np.minimum(a - r1[:, None], a + ba - r2[:, None])
+    hi = np.maximum(a + r1[:, None], a + ba + r2[:, None])
+    return {
+        "lo": _frozen(lo.reshape(-1, 3)),
+        "hi": _frozen(hi.reshape(-1, 3)),
+        "a": _frozen(a),
+        "ba": _frozen(ba),
+        "l2": _frozen(l2),
+        "il2": _frozen(1.0 / l2),
+        "rr": _frozen(rr),
+        "a2": _frozen(a2),
+        "r1": _frozen(r1),
+        "r2": _frozen(r2),
+        "aba": _frozen(np.einsum("si,si->s", a, ba)),
+        "aa": _frozen(np.einsum("si,si->s", a, a)),
+        "k0": _frozen(np.sign(rr) * rr * rr),
+        "sph_c": _frozen(sph_c.reshape(-1, 3)),
+        "sph_r": _frozen(sph_r),
+    }
+
+
+def _cones_sd(p: np.ndarray, c: Mapping[str, np.ndarray]) -> np.ndarray:
+    """Ordinary signed distances (negative inside) of points ``p (N, 3)`` to each round cone,
+    ``(N, S)``; exact (I. Quilez's closed form of the round cone, one square root per pair)."""
+    pp = np.einsum("ni,ni->n", p, p)[:, None]
+    y = p @ c["ba"].T - c["aba"]  # (p - a) . (b - a)
+    pa2 = pp - 2.0 * (p @ c["a"].T) + c["aa"]  # |p - a|^2
+    l2 = c["l2"]
+    x2 = l2 * (l2 * pa2 - y * y)  # |(p - a) l2 - (b - a) y|^2
+    np.maximum(x2, 0.0, out=x2)
+    z = y - l2
+    y2 = y * y * l2
+    z2 = z * z * l2
+    k = c["k0"] * x2
+    a2 = c["a2"]
+    il2 = c["il2"]
+    near_b = np.sign(z) * a2 * z2 > k  # closest to the end sphere at b
+    near_a = ~near_b & (np.sign(y) * a2 * y2 < k)  # closest to the end sphere at a
+    side = ~(near_b | near_a)  # closest to the lateral surface
+    arg = np.where(near_b, x2 + z2, np.where(near_a, x2 + y2, x2 * (a2 * il2)))
+    np.sqrt(arg, out=arg)
+    arg += np.where(side, y * c["rr"], 0.0)
+    arg *= il2
+    arg -= np.where(near_b, c["r2"], c["r1"])
+    return arg
+
+
+def round_cone_sd(points: Any, a: Any, b: Any, r1: float, r2: float) -> np.ndarray:
+    """Ordinary signed distance (negative inside, metres) from ``points (..., 3)`` to the round
+    cone with end centres ``a``, ``b`` (3,) and end radii ``r1``, ``r2`` (> 0); shape ``(...)``."""
+    p = _points(points)
+    a = np.asarray(a, dtype=float).reshape(1, 3)
+    b = np.asarray(b, dtype=float).reshape(1, 3)
+    c = _cone_arrays(a, b, np.array([float(r1)]), np.array([float(r2)]))
+    flat = p.reshape(-1, 3)
+    return _union_sd(flat, c).reshape(p.shape[:-1])
+
+
+_CONE_KEYS = ("a", "ba", "l2", "il2", "rr", "a2", "r1", "r2", "aba", "aa", "k0")
+
+
+def _spread3(v: np.ndarray) -> np.ndarray:
+    """Spread the low 10 bits of ``v`` to every third bit (Morton code helper)."""
+    v = v & 0x3FF
+    v = (v | (v << 16)) & 0x30000FF
+    v = (v | (v << 8)) & 0x300F00F
+    v = (v | (v << 4)) & 0x30C30C3
+    return (v | (v << 2)) & 0x9249249
+
+
+def _union_sd(flat: np.ndarray, c: Mapping[str, np.ndarray], chunk: int = 512) -> np.ndarray:
+    """min over the cones and spheres of ``c`` of the ordinary signed distance, ``(N,)``; exact.
+
+    Points are put in Morton (Z-curve) order and processed in spatially compact chunks; for
+    each chunk only the cones whose bounding box is within ``U = min_j sd_j(centre) + chunk
+    radius`` of the chunk's box are evaluated (the union's distance is 1-Lipschitz, so no other
+    cone can be the minimum).  Every chunk is one vectorized expression."""
+    n = flat.shape[0]
+    out = np.full(n, np.inf)
+    ns = c["l2"].shape[0]
+    if ns and n <= chunk:
+        out = _cones_sd(flat, c).min(axis=1)
+    elif ns:
+        lo, hi = flat.min(axis=0), flat.max(axis=0)
+        q = ((flat - lo) * (1023.0 / np.maximum(hi - lo, 1e-12))).astype(np.int64)
+        order = np.argsort(_spread3(q[:, 0]) | (_spread3(q[:, 1]) << 1) | (_spread3(q[:, 2]) << 2), kind="stable")
+        ps = flat[order]
+        res = np.empty(n)
+        for i in range(0, n, chunk):
+            p = ps[i : i + chunk]
+            plo, phi = p.min(axis=0), p.max(axis=0)
+            ctr = 0.5 * (plo + phi)
+            u = _cones_sd(ctr[None], c)[0].min() + 0.5 * float(np.linalg.norm(phi - plo))
+            gap = np.maximum(np.maximum(c["lo"] - phi, plo - c["hi"]), 0.0)
+            keep = np.einsum("si,si->s", gap, gap) <= u * u if u > 0 else np.all(gap == 0.0, axis=1)
+            sub = {k: c[k][keep] for k in _CONE_KEYS}
+            res[i : i + chunk] = _cones_sd(p, sub).min(axis=1)
+        out[order] = res
+    if c["sph_r"].shape[0]:
+        d = np.linalg.norm(flat[:, None, :] - c["sph_c"][None], axis=-1) - c["sph_r"]
+        out = np.minimum(out, d.min(axis=1))
+    return out
+
+
+def _points(points: Any) -> np.ndarray:
+    try:
+        p = np.asarray(points, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError("points must be an array of numbers with shape (..., 3) (metres)") from None
+    if p.ndim < 1 or p.shape[-1] != 3:
+        raise ValueError(f"points must have shape (..., 3) (metres), got shape {p.shape}")
+    if not np.all(np.isfinite(p)):
+        raise ValueError("points contain NaN or inf")
+    return p
+
+
+class GridSDF:
+    """A signed-distance field sampled on a regular grid, evaluated by trilinear interpolation.
+
+    ``origin (3,)`` of node (0, 0, 0), ``spacing`` h (m), ``values (nx, ny, nz)``.  Outside the
+    box the value at the nearest box point minus the distance to the box is returned (a lower
+    bound of the true value for a 1-Lipschitz field whose region of interest lies in the box:
+    conservative for clearance).  Inside, trilinear interpolation of a 1-Lipschitz field errs
+    by at most ``sqrt(3) h / 2``; on the smooth lumen wall (the part a clearance test needs) the
+    error is second order, ~ ``h^2 / (8 r)`` for a tube of radius r (0.02 mm at h = 1.5 mm,
+    r = 12 mm); the ridge on a tube's axis is under-estimated (conservative).
+    Callable on points ``(..., 3)`` -> ``(...)``.
+    """
+
+    def __init__(self, origin: Any, spacing: float, values: Any) -> None:
+        self.origin = np.asarray(origin, dtype=float).reshape(3)
+        self.spacing = float(spacing)
+        self.values = np.ascontiguousarray(values, dtype=float)
+        if self.values.ndim != 3 or min(self.values.shape) < 2:
+            raise ValueError(f"values must be a 3-D grid with >= 2 nodes per axis, got shape {self.values.shape}")
+        self._flat = self.values.reshape(-1)
+        nx, ny, nz = self.values.shape
+        self._strides = np.array([ny * nz, nz, 1])
+        self._hi = self.origin + self.spacing * (np.array(self.values.shape) - 1)
+
+    def __call__(self, points: Any) -> np.ndarray:
+        p = np.asarray(points, dtype=float)
+        shape = p.shape[:-1]
+        p = p.reshape(-1, 3)
+        pc = np.clip(p, self.origin, self._hi)
+        outside = np.linalg.norm(p - pc, axis=1)
+        g = (pc - self.origin) / self.spacing
+        i = np.minimum(g.astype(np.int64), np.array(self.values.shape) - 2)
+        f = g - i
+        base = i @ self._strides
+        sx, sy, sz = self._strides
+        v = self._flat
+        fx, fy, fz = f[:, 0], f[:, 1], f[:, 2]
+        c00 = v[base] * (1 - fz) + v[base + sz] * fz
+        c01 = v[base + sy] * (1 - fz) + v[base + sy + sz] * fz
+        c10 = v[base + sx] * (1 - fz) + v[base + sx + sz] * fz
+        c11 = v[base + sx + sy] * (1 - fz) + v[base + sx + sy + sz] * fz
+        c0 = c00 * (1 - fy) + c01 * fy
+        c1 = c10 * (1 - fy) + c11 * fy
+        return (c0 * (1 - fx) + c1 * fx - outside).reshape(shape)
