@@ -7,12 +7,16 @@ temporary file renamed into place.
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
+from ..model import backbone as model_backbone
+from ..robot import RobotSpec
 from .airway import VIEWS, Airway, draw_tree, save_figure
+from .camera import PinholeCamera, camera_pose_from_tip, render_depth
 
 __all__ = ["plot_navigation_paths", "plot_camera_frames", "write_run_gif", "plot_mode_table"]
 
@@ -92,10 +96,6 @@ def write_run_gif(airway: Airway, result: Any, path: str | os.PathLike[str], n_f
     """An animated GIF of one trial: the robot's body and trail in the tree (anterior view) and the
     tip camera's view, ``n_frames`` evenly spaced steps.  Written atomically."""
     from matplotlib.animation import PillowWriter
-
-    from ..model import backbone as model_backbone
-    from ..robot import RobotSpec
-    from .camera import PinholeCamera, camera_pose_from_tip, render_depth
 
     spec = RobotSpec.default() if spec is None else spec
     camera = PinholeCamera() if camera is None else camera

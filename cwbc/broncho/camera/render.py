@@ -1,26 +1,5 @@
-"""A pinhole camera at the robot's tip: depth and shaded images of the airway lumen, and a
-simulated monocular depth estimator.
-
-Frames and conventions (metres, radians inside, degrees in ``fov_deg``)
------------------------------------------------------------------------
-*Camera frame* (OpenCV): x right, y down, z forward along the optical axis.  Pixels are
-``(u, v)`` = (column, row) with pixel centres at integer coordinates, so the principal point
-``(cx, cy) = ((W - 1) / 2, (H - 1) / 2)`` is the image centre.  Square pixels: ``fx = fy =
-(W / 2) / tan(fov / 2)`` with ``fov`` the *horizontal* field of view measured between the
-outer pixel edges; the vertical field of view follows from the aspect ratio.  The default
-100 degrees is our choice inside the 90-120 degree range of video bronchoscopes (early fibre
-bronchoscopes were specified with 80 degrees).
-
-*Pose*: :class:`CameraPose` holds the camera centre ``position`` (world) and ``rotation`` =
-world_from_camera, whose columns are the camera x, y, z axes in the world frame.
-:func:`camera_pose_from_tip` puts the camera on a robot tip frame: the robot's backbone runs
-along its local z axis (DESIGN.md), so the optical axis is the backbone tangent.
-
-*Depth* is **z-depth** (the distance along the optical axis, ``z`` in the camera frame), not the
-range along the ray: ``range = depth / ray_z``.  :meth:`PinholeCamera.back_project` inverts
-:meth:`PinholeCamera.project` with it.  ``far`` is a far *plane*: a ray that does not meet
-the wall at a depth ``<= far`` has ``hit = False`` and depth ``far``; hits closer than
-``near`` (the lens touching the wall) are reported at ``near``.
+"""Rendering the lumen seen by the tip camera: z-depth, hit mask and the shaded endoscope image
+(:func:`render_depth`, :class:`DepthFrame`), and the wall's normals (:func:`sdf_normals`).
 
 Rendering
 ---------
@@ -50,260 +29,33 @@ The shaded ``intensity`` imitates an endoscope with the light at the lens: Lambe
 1, clipped and gamma-encoded (exponent 1/1.5, our choice: milder than sRGB's 1/2.2, so that
 the openings stay dark).  Walls far away, and the open lumen beyond ``far``, are dark: the
 openings of the next bronchi are the dark blobs.
-
-Monocular depth model
----------------------
-:class:`MonocularDepth` imitates a learned single-image depth network: its output is right
-only up to an unknown global scale.  A :meth:`~MonocularDepth.sequence` (one per video / trial)
-draws ``log(scale)`` uniformly in ``log(scale_range)``; before every frame after the first the
-log-scale takes a gaussian random-walk step of standard deviation ``scale_drift`` (reflected
-at the ends of the range).  A frame's estimate is::
-
-    estimate = scale * gaussian_filter(depth, blur_sigma_px) * exp(noise_rel * n)
-
-with ``n`` unit-variance gaussian noise, white (``noise_corr_px = 0``) or smoothed by a gaussian of
-``noise_corr_px`` pixels and rescaled back to unit variance (default 2 px: errors of learned
-estimators are spatially correlated).  The median of ``estimate / depth`` is therefore the
-hidden ``scale`` (for smooth depth), the relative noise about ``noise_rel``, and the estimate is
-always positive and finite.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass
-from functools import cached_property
-from typing import Any, Iterable
+from typing import Any
 
 import numpy as np
 
-from .._checks import check_int, check_range
-from .airway import Airway
-from .airway.sdf import _cone_arrays, _union_sd
+from ..._checks import check_int, check_range
+from ..airway import Airway
+from ..airway.sdf import _cone_arrays, _union_sd
+from .pinhole import CameraPose, PinholeCamera, _finite_array, _readonly
 
-__all__ = [
-    "PinholeCamera",
-    "CameraPose",
-    "camera_pose_from_tip",
-    "DepthFrame",
-    "render_depth",
-    "sdf_normals",
-    "MonocularDepth",
-    "MonocularDepthSequence",
-    "RENDER_METHODS",
-]
+__all__ = ["RENDER_METHODS", "DepthFrame", "render_depth", "sdf_normals"]
 
 #: Ray casting methods of :func:`render_depth`.
 RENDER_METHODS = ("analytic", "sphere")
 
 _GAMMA = 1.0 / 1.5  # display gamma exponent of the shaded image (our choice: the openings stay dark)
+
+
 _EXPOSURE_PERCENTILE = 99.0  # auto-exposure: this percentile of the wall pixels maps to 1
-_ORTHO_TOL = 1e-6  # ||R^T R - I|| accepted for a rotation
 
 
-def _readonly(a: np.ndarray) -> np.ndarray:
-    a = np.ascontiguousarray(a)
-    a.setflags(write=False)
-    return a
-
-
-def _finite_array(x: Any, name: str, shape_desc: str) -> np.ndarray:
-    try:
-        a = np.asarray(x, dtype=float)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be numbers with shape {shape_desc}") from None
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"{name} contains NaN or inf")
-    return a
-
-
-# ------------------------------------------------------------------------------- camera
-@dataclass(frozen=True)
-class PinholeCamera:
-    """Pinhole intrinsics.  ``width``, ``height``: pixels (integers >= 8); ``fov_deg``:
-    horizontal field of view in degrees, in (1, 170); ``near``, ``far``: depth range in metres,
-    ``0 < near < far`` (``far`` is the far plane, see the module docstring)."""
-
-    width: int = 128
-    height: int = 128
-    fov_deg: float = 100.0
-    near: float = 1e-3
-    far: float = 0.25
-
-    def __post_init__(self) -> None:
-        for name in ("width", "height"):
-            object.__setattr__(self, name, check_int(getattr(self, name), f"PinholeCamera.{name}", 8, unit="pixels"))
-        fov = check_range(self.fov_deg, "PinholeCamera.fov_deg", 1.0, 170.0, lo_open=True, hi_open=True,
-                          unit="degrees")
-        near = check_range(self.near, "PinholeCamera.near", 0.0, lo_open=True, unit="m (and < far)")
-        far = check_range(self.far, "PinholeCamera.far", near, lo_open=True, unit="m (far > near)")
-        object.__setattr__(self, "fov_deg", fov)
-        object.__setattr__(self, "near", near)
-        object.__setattr__(self, "far", far)
-
-    @property
-    def focal(self) -> float:
-        """Focal length in pixels (``fx = fy``)."""
-        return 0.5 * self.width / math.tan(0.5 * math.radians(self.fov_deg))
-
-    @property
-    def principal_point(self) -> tuple[float, float]:
-        """``(cx, cy)`` in pixels: the image centre."""
-        return 0.5 * (self.width - 1), 0.5 * (self.height - 1)
-
-    @property
-    def vertical_fov_deg(self) -> float:
-        return math.degrees(2.0 * math.atan(0.5 * self.height / self.focal))
-
-    @property
-    def K(self) -> np.ndarray:
-        """(3, 3) intrinsic matrix (OpenCV convention)."""
-        f = self.focal
-        cx, cy = self.principal_point
-        return np.array([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])
-
-    @cached_property
-    def _grid(self) -> np.ndarray:
-        """(H, W, 3) ``(x/z, y/z, 1)`` of every pixel centre, read-only."""
-        f = self.focal
-        cx, cy = self.principal_point
-        u = (np.arange(self.width) - cx) / f
-        v = (np.arange(self.height) - cy) / f
-        g = np.empty((self.height, self.width, 3))
-        g[..., 0] = u[None, :]
-        g[..., 1] = v[:, None]
-        g[..., 2] = 1.0
-        return _readonly(g)
-
-    @cached_property
-    def _rays(self) -> np.ndarray:
-        g = self._grid
-        return _readonly(g / np.linalg.norm(g, axis=-1, keepdims=True))
-
-    def rays(self) -> np.ndarray:
-        """(H, W, 3) unit ray directions through the pixel centres, camera frame (cached, read-only)."""
-        return self._rays
-
-    def project(self, points_cam: Any) -> tuple[np.ndarray, np.ndarray]:
-        """Camera-frame points ``(..., 3)`` -> pixels ``(..., 2)`` as ``(u, v)`` and z-depth ``(...)``.
-        Points with ``z <= 0`` (at or behind the camera) get NaN pixels."""
-        p = _finite_array(points_cam, "points_cam", "(..., 3)")
-        if p.ndim < 1 or p.shape[-1] != 3:
-            raise ValueError(f"points_cam must have shape (..., 3), got {p.shape}")
-        z = p[..., 2]
-        f = self.focal
-        cx, cy = self.principal_point
-        with np.errstate(divide="ignore", invalid="ignore"):
-            zi = np.where(z > 0, 1.0 / np.where(z > 0, z, 1.0), np.nan)
-        uv = np.stack([f * p[..., 0] * zi + cx, f * p[..., 1] * zi + cy], axis=-1)
-        return uv, z.copy()
-
-    def back_project(self, depth: Any, pixels: Any = None) -> np.ndarray:
-        """z-depth -> camera-frame points.  ``depth (H, W)`` -> ``(H, W, 3)``; or, with
-        ``pixels (n, 2)`` as ``(u, v)`` (any real values), ``depth (n,)`` -> ``(n, 3)``."""
-        d = _finite_array(depth, "depth", "(H, W) or (n,)")
-        if pixels is None:
-            if d.shape != (self.height, self.width):
-                raise ValueError(f"depth must have shape (H, W) = ({self.height}, {self.width}), got {d.shape}")
-            return self._grid * d[..., None]
-        px = _finite_array(pixels, "pixels", "(n, 2)")
-        if px.ndim != 2 or px.shape[1] != 2:
-            raise ValueError(f"pixels must have shape (n, 2) as (u, v), got {px.shape}")
-        if d.shape != (px.shape[0],):
-            raise ValueError(f"with pixels (n, 2), depth must have shape (n,) = ({px.shape[0]},), got {d.shape}")
-        f = self.focal
-        cx, cy = self.principal_point
-        return np.stack([(px[:, 0] - cx) / f * d, (px[:, 1] - cy) / f * d, d], axis=-1)
-
-
-def _check_rotation(R: Any, name: str) -> np.ndarray:
-    R = _finite_array(R, name, "(3, 3)")
-    if R.shape != (3, 3):
-        raise ValueError(f"{name} must have shape (3, 3), got {R.shape}")
-    err = float(np.linalg.norm(R.T @ R - np.eye(3)))
-    if err > _ORTHO_TOL:
-        raise ValueError(f"{name} must be orthonormal (||R^T R - I|| = {err:.3g} > {_ORTHO_TOL:g})")
-    if np.linalg.det(R) <= 0:
-        raise ValueError(f"{name} must be a proper rotation (det = +1), got det = {np.linalg.det(R):.6g}")
-    U, _, Vt = np.linalg.svd(R)  # nearest rotation: removes the rounding left by the tolerance
-    return U @ Vt
-
-
-@dataclass(frozen=True, eq=False)
-class CameraPose:
-    """Camera centre ``position (3,)`` (world, metres) and ``rotation (3, 3)`` = world_from_camera
-    (columns: camera x, y, z axes in the world frame; orthonormal, det +1, checked)."""
-
-    position: np.ndarray
-    rotation: np.ndarray
-
-    def __post_init__(self) -> None:
-        p = _finite_array(self.position, "CameraPose.position", "(3,)")
-        if p.shape != (3,):
-            raise ValueError(f"CameraPose.position must have shape (3,), got {p.shape}")
-        object.__setattr__(self, "position", _readonly(p.copy()))
-        object.__setattr__(self, "rotation", _readonly(_check_rotation(self.rotation, "CameraPose.rotation")))
-
-    @property
-    def axis(self) -> np.ndarray:
-        """The optical axis (camera z) in the world frame."""
-        return self.rotation[:, 2].copy()
-
-    def to_camera(self, points_world: Any) -> np.ndarray:
-        """World points ``(..., 3)`` -> camera frame ``(..., 3)``."""
-        p = _finite_array(points_world, "points_world", "(..., 3)")
-        if p.ndim < 1 or p.shape[-1] != 3:
-            raise ValueError(f"points_world must have shape (..., 3), got {p.shape}")
-        return (p - self.position) @ self.rotation
-
-    def to_world(self, points_cam: Any) -> np.ndarray:
-        """Camera-frame points ``(..., 3)`` -> world ``(..., 3)``."""
-        p = _finite_array(points_cam, "points_cam", "(..., 3)")
-        if p.ndim < 1 or p.shape[-1] != 3:
-            raise ValueError(f"points_cam must have shape (..., 3), got {p.shape}")
-        return p @ self.rotation.T + self.position
-
-    @classmethod
-    def look_at(cls, position: Any, target: Any, up: Any = None) -> "CameraPose":
-        """The camera at ``position`` looking at ``target`` (world points), with the image's up
-        direction (-y) as close as possible to ``up`` (default: world +y, the phantom's anterior,
-        or world -z when looking along y)."""
-        p = _finite_array(position, "position", "(3,)").reshape(-1)
-        t = _finite_array(target, "target", "(3,)").reshape(-1)
-        if p.shape != (3,) or t.shape != (3,):
-            raise ValueError("position and target must be 3 numbers each")
-        z = t - p
-        n = np.linalg.norm(z)
-        if n < 1e-12:
-            raise ValueError("target must differ from position")
-        z = z / n
-        if up is None:
-            up = np.array([0.0, 1.0, 0.0]) if abs(z[1]) < 0.9 else np.array([0.0, 0.0, -1.0])
-        upv = _finite_array(up, "up", "(3,)").reshape(-1)
-        y = -(upv - (upv @ z) * z)
-        if upv.shape != (3,) or np.linalg.norm(y) < 1e-9:
-            raise ValueError(f"up must be 3 numbers not parallel to the viewing direction, got {up!r}")
-        y /= np.linalg.norm(y)
-        x = np.cross(y, z)
-        return cls(p, np.stack([x, y, z], axis=1))
-
-
-def camera_pose_from_tip(tip_position: Any, tip_rotation: Any, offset: float = 0.0) -> CameraPose:
-    """Camera at the robot tip, ``offset`` metres ahead along the tip tangent.
-
-    The optical axis is the tip frame's z axis (the backbone tangent: the third column of the
-    rotations from ``cwbc.model.kinematics.backbone(spec, q, frames=True)``); camera x and y
-    are the tip frame's x and y, so ``rotation = tip_rotation``.
-    """
-    R = _check_rotation(tip_rotation, "tip_rotation")
-    p = _finite_array(tip_position, "tip_position", "(3,)")
-    if p.shape != (3,):
-        raise ValueError(f"tip_position must have shape (3,), got {p.shape}")
-    off = check_range(offset, "offset", unit="m")
-    return CameraPose(p + off * R[:, 2], R)
-
-
-# ------------------------------------------------------------------------------- render
 @dataclass(frozen=True, eq=False)
 class DepthFrame:
     """One rendered frame.  ``depth (H, W)``: true z-depth, metres (``far`` where ``hit`` is
@@ -656,115 +408,3 @@ def sdf_normals(airway: Airway, points: Any, branches: Iterable[str] | None = No
     br = None if branches is None else list(branches)
     flat = p.reshape(-1, 3)
     return _sdf_grad(lambda q: airway.signed_distance(q, br), flat, float(h)).reshape(p.shape)
-
-
-# ---------------------------------------------------------------------------- monocular
-@dataclass(frozen=True)
-class MonocularDepth:
-    """Simulated monocular (learned, single-image) depth estimate: right up to an unknown,
-    slowly drifting global scale, blurred and noisy (see the module docstring).
-
-    scale_range : (lo, hi), 0 < lo <= hi: the per-sequence scale is log-uniform in it.
-    blur_sigma_px : gaussian blur of the depth, pixels, >= 0 (scipy.ndimage.gaussian_filter).
-    noise_rel : relative (multiplicative, log-normal) noise, standard deviation, in [0, 1).
-    noise_corr_px : correlation length of the noise, pixels, >= 0 (0 = white noise).
-    scale_drift : standard deviation of the per-frame random-walk step of log(scale), in [0, 1).
-    """
-
-    scale_range: tuple[float, float] = (0.5, 2.0)
-    blur_sigma_px: float = 1.5
-    noise_rel: float = 0.05
-    noise_corr_px: float = 2.0
-    scale_drift: float = 0.02
-
-    def __post_init__(self) -> None:
-        sr = self.scale_range
-        try:
-            lo, hi = (float(v) for v in sr)
-        except (TypeError, ValueError):
-            raise ValueError(f"MonocularDepth.scale_range must be two numbers (lo, hi), got {sr!r}") from None
-        if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= hi):
-            raise ValueError(f"MonocularDepth.scale_range must be finite with 0 < lo <= hi, got {sr!r}")
-        object.__setattr__(self, "scale_range", (lo, hi))
-        big = 1e3
-        for name, top, top_open in (("blur_sigma_px", big, False), ("noise_rel", 1.0, True),
-                                    ("noise_corr_px", big, False), ("scale_drift", 1.0, True)):
-            v = check_range(getattr(self, name), f"MonocularDepth.{name}", 0.0, top, hi_open=top_open)
-            object.__setattr__(self, name, v)
-
-    def sequence(self, seed: int | np.random.Generator | np.random.SeedSequence) -> "MonocularDepthSequence":
-        """A new sequence (one video): draws its hidden scale from ``seed`` (an int >= 0, a
-        ``numpy.random.SeedSequence`` or a ``Generator``, which is then used, not copied)."""
-        if isinstance(seed, np.random.Generator):
-            gen = seed
-        elif isinstance(seed, np.random.SeedSequence):
-            gen = np.random.default_rng(seed)
-        elif isinstance(seed, (int, np.integer)) and not isinstance(seed, bool) and seed >= 0:
-            gen = np.random.default_rng(int(seed))
-        else:
-            raise ValueError(f"seed must be an integer >= 0, a SeedSequence or a numpy Generator, got {seed!r}")
-        return MonocularDepthSequence(self, gen)
-
-
-class MonocularDepthSequence:
-    """The state of one simulated monocular-depth video: its Generator and the current hidden
-    ``scale`` (exposed for tests and diagnostics only: a navigator must not read it)."""
-
-    def __init__(self, model: MonocularDepth, gen: np.random.Generator) -> None:
-        self.model = model
-        self._gen = gen
-        lo, hi = model.scale_range
-        self._llo, self._lhi = math.log(lo), math.log(hi)
-        self._log_scale = float(gen.uniform(self._llo, self._lhi)) if hi > lo else self._llo
-        self.frames = 0
-        self._noise_norm: float | None = None
-
-    @property
-    def scale(self) -> float:
-        """The scale used for the latest estimate (before the first: the one the first will use)."""
-        return math.exp(self._log_scale)
-
-    def _step_scale(self) -> None:
-        m = self.model
-        if m.scale_drift > 0:
-            v = self._log_scale + float(self._gen.normal(0.0, m.scale_drift))
-            span = self._lhi - self._llo
-            if span <= 0:
-                v = self._llo
-            else:  # reflect into [lo, hi]
-                v = (v - self._llo) % (2 * span)
-                v = self._llo + (v if v <= span else 2 * span - v)
-            self._log_scale = v
-
-    def _smooth_noise(self, shape: tuple[int, int]) -> np.ndarray:
-        from scipy.ndimage import gaussian_filter
-
-        n = self._gen.standard_normal(shape)
-        s = self.model.noise_corr_px
-        if s <= 0:
-            return n
-        if self._noise_norm is None:  # the exact std of filtered unit white noise (away from borders)
-            size = 2 * int(math.ceil(4 * s)) + 1
-            delta = np.zeros((size, size))
-            delta[size // 2, size // 2] = 1.0
-            k = gaussian_filter(delta, s, mode="constant")
-            self._noise_norm = float(np.sqrt(np.sum(k * k)))
-        return gaussian_filter(n, s, mode="reflect") / self._noise_norm
-
-    def estimate(self, frame: DepthFrame) -> np.ndarray:
-        """(H, W) estimated depth (positive, finite) of ``frame``; advances the sequence."""
-        from scipy.ndimage import gaussian_filter
-
-        if not isinstance(frame, DepthFrame):
-            raise ValueError(f"frame must be a DepthFrame, got {type(frame).__name__}")
-        if self.frames > 0:
-            self._step_scale()
-        self.frames += 1
-        m = self.model
-        d = np.asarray(frame.depth, dtype=float)
-        if m.blur_sigma_px > 0:
-            d = gaussian_filter(d, m.blur_sigma_px, mode="nearest")
-        est = self.scale * d
-        if m.noise_rel > 0:
-            est = est * np.exp(m.noise_rel * self._smooth_noise(d.shape))
-        return np.maximum(est, np.finfo(float).tiny)
