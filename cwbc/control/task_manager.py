@@ -69,9 +69,6 @@ from .interface import ControlInfo, Controller, _LastInfo
 from .modes import ACTIONS, AXES, COMPOSABLE_MODES, MODES, Change, Command, ModeSettings
 from .validation import validate_bounds, validate_instance, validate_number, validate_q
 
-# TRANSITIONAL (delete with the file once cwbc/teleop/operators.py imports cwbc.teleop.commands)
-from ._command_language_compat import KEYMAP, KeyState, command_from_json, key_command, parse_command  # noqa: F401
-
 __all__ = [
     "MODES",
     "ACTIONS",
