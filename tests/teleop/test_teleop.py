@@ -14,8 +14,7 @@ import numpy as np
 import pytest
 
 from cwbc import RobotSpec
-from cwbc.control import MPPI, CostWeights, MPPIConfig
-from cwbc.control.task_manager import Command, TaskManager
+from cwbc.control import MPPI, Command, CostWeights, MPPIConfig, TaskManager
 from cwbc.model import backbone
 from cwbc.plant import NominalPlant
 from cwbc.sim import SimConfig, run_trial, simulate
