@@ -25,7 +25,7 @@ from cwbc.broncho import (
 )
 from cwbc.control import SDFObstacle
 
-from .conftest import TOL
+from ..conftest import TOL
 
 EXACT = 1e-12  # closed-form distances (m), see TOL["analytic_m"]
 

@@ -35,7 +35,7 @@ from cwbc.broncho.lumen import (
     select_detection,
 )
 
-from .conftest import TOL
+from ..conftest import TOL
 
 EXACT = 1e-12  # closed-form geometry (m, unit vectors)
 
@@ -450,10 +450,10 @@ class FakeSession:
         self.seen = None
 
     def get_inputs(self):
-        class I:
+        class Input:
             name = "images"
 
-        return [I()]
+        return [Input()]
 
     def run(self, names, feeds):
         self.seen = feeds

@@ -11,9 +11,8 @@ import pytest
 from cwbc.broncho import Airway, Branch
 from cwbc.broncho.insertion import ContactMonitor, InsertionStage, Trail, frame_from_tangent, transport_frame
 from cwbc.model import backbone
-from cwbc.robot import RobotSpec
 
-from .conftest import TOL
+from ..conftest import TOL
 
 
 def _arc(radius: float, angle: float, n: int = 2001) -> np.ndarray:

@@ -22,7 +22,7 @@ from cwbc.broncho.camera import (
 )
 from cwbc.model.kinematics import backbone
 
-from .conftest import TOL, random_q
+from ..conftest import TOL, random_q
 
 
 def _tube(a, b, r1, r2, name="t"):

@@ -1,0 +1,92 @@
+"""The joystick operator model: reaction delay and low-pass, insertion speed, pulling back; the
+tip-tangent Jacobian its bending command is resolved with."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from cwbc.broncho.navigation import JoystickOperator, JoystickParams, Observation
+from cwbc.broncho.navigation.joystick import _tangent_jacobian
+from cwbc.model import backbone
+from cwbc.robot import RobotSpec
+
+from ..conftest import random_q
+
+
+class _Frame:
+    def __init__(self, cam_R, inside=True):
+        from cwbc.broncho.camera import CameraPose, PinholeCamera
+
+        self.inside = inside
+        self.pose = CameraPose(np.zeros(3), cam_R)
+        self.camera = PinholeCamera(width=32, height=32)
+
+
+def _obs(goal, dets=("d",), est=None):
+    est = np.ones((32, 32)) if est is None else est
+    return Observation(0.0, _Frame(np.eye(3)), est, list(dets), None, None if goal is None else np.asarray(goal, float),
+                       np.array([0.0, 0.0, 1.0]))
+
+
+def test_joystick_command_arrives_after_the_reaction_delay_through_the_low_pass():
+    p = JoystickParams(reaction_delay=0.3, bandwidth_hz=1.0, motor_noise=0.0, motor_noise_floor=0.0,
+                       perception_noise_px=0.0)
+    dt = 0.05
+    op = JoystickOperator(p, dt, np.random.default_rng(0))
+    g = np.array([math.sin(0.2), 0.0, math.cos(0.2)])  # lumen 0.2 rad to the right
+    op.perceive(_obs(g))
+    out = [op.command()[0][0] for _ in range(60)]
+    delay = int(round(0.3 / dt))
+    assert all(o == 0.0 for o in out[:delay])
+    assert out[delay] > 0
+    # first-order response toward steer_gain * 0.2 with the time constant 1 / (2 pi f)
+    target = p.steer_gain * 0.2
+    alpha = 1 - math.exp(-2 * math.pi * 1.0 * dt)
+    want = [target * (1 - (1 - alpha) ** (k + 1)) for k in range(60 - delay)]
+    np.testing.assert_allclose(out[delay:], want, rtol=1e-12)
+
+
+def test_joystick_insertion_slows_with_an_off_centre_lumen_and_retracts_on_red_out():
+    p = JoystickParams(reaction_delay=0.0, motor_noise=0.0, motor_noise_floor=0.0)
+    op = JoystickOperator(p, 0.05, np.random.default_rng(0))
+    op.perceive(_obs([0.0, 0.0, 1.0]))
+    assert op.command()[1] == pytest.approx(p.v_max)
+    a = math.radians(60)
+    op.perceive(_obs([math.sin(a), 0.0, math.cos(a)]))
+    assert op.command()[1] == pytest.approx(p.slow_fraction * p.v_max)
+    op.perceive(_obs(None, dets=()))  # no opening in view: red-out
+    speeds = [op.command()[1] for _ in range(int(p.retract_time / 0.05) + 2)]
+    assert speeds[0] == -p.retract_speed and speeds[-1] >= 0
+
+
+def test_joystick_pulls_back_farther_after_repeated_sticking():
+    p = JoystickParams(reaction_delay=0.0, motor_noise=0.0, motor_noise_floor=0.0, stuck_time=0.5, retract_time=0.5)
+    dt = 0.05
+    op = JoystickOperator(p, dt, np.random.default_rng(0))
+    op.perceive(_obs([0.0, 0.0, 1.0]))
+
+    def stuck_then_count():
+        for _ in range(int(0.5 / dt) + 1):
+            op.command()
+            op.feedback(p.v_max * dt, 0.0)
+        n = 0
+        while op.command()[1] < 0:
+            n += 1
+        return n
+
+    first, second = stuck_then_count(), stuck_then_count()
+    assert second > first > 0
+
+
+def test_tangent_jacobian_predicts_small_tangent_changes(rng):
+    spec = RobotSpec.default()
+    for _ in range(5):
+        q = random_q(spec, rng) * 0.5
+        J = _tangent_jacobian(spec, q)
+        dq = rng.normal(scale=1e-7, size=spec.nq)  # second-order terms ~2e-10
+        _, R0 = backbone(spec, q, 1, frames=True)
+        _, R1 = backbone(spec, q + dq, 1, frames=True)
+        np.testing.assert_allclose(R1[-1][:, 2] - R0[-1][:, 2], J @ dq, atol=1e-9, rtol=0)
