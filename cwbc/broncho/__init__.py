@@ -1,10 +1,14 @@
 """Bronchoscopy application.
 
-* :mod:`cwbc.broncho.airway` -- the procedural airway phantom (round-cone lumen, 18 targets);
-* :mod:`cwbc.broncho.camera` -- the tip camera's depth rendering and a simulated monocular depth;
-* :mod:`cwbc.broncho.lumen` -- lumen detection, back-projection, centreline estimate, path;
+* :mod:`cwbc.broncho.airway` -- the procedural airway phantom (anatomy tables, generation, the
+  tree with its round-cone lumen and signed distance, the figure; 18 targets);
+* :mod:`cwbc.broncho.camera` -- the tip camera: pinhole model, depth rendering, a simulated
+  monocular depth;
+* :mod:`cwbc.broncho.lumen` -- lumen detectors (classical, ONNX), back-projection, centreline
+  estimate, path;
 * :mod:`cwbc.broncho.insertion` -- the follow-the-leader insertion stage and wall contacts;
-* :mod:`cwbc.broncho.navigation` -- joystick vs assisted navigation trials and the study;
+* :mod:`cwbc.broncho.navigation` -- joystick vs assisted navigation trials and the study (config,
+  perception, joystick operator, assisted policy, safety filter, plant, episode, study);
 * :mod:`cwbc.broncho.figures` -- their figures.
 
 >>> from cwbc.broncho import make_airway
