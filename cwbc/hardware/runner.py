@@ -233,9 +233,11 @@ def run_on_port(
     baud: int = P.DEFAULT_BAUD,
     log_path: Any = None,
     meta: dict[str, Any] | None = None,
+    log: RunLog | None = None,
 ) -> RunResult:
-    """Open ``port`` (device path or pyserial URL) and :func:`run_robot` on it."""
-    log = RunLog(log_path)
+    """Open ``port`` (device path or pyserial URL) and :func:`run_robot` on it.  The log goes to
+    ``log_path``, or into ``log`` when the caller has opened it already."""
+    log = RunLog(log_path) if log is None else log
     try:
         ser = open_port(port, baud)
     except LinkError as exc:

@@ -18,8 +18,8 @@ import numpy as np
 
 from ..control import TaskManager
 from ..hardware import protocol as P
-from ..hardware.link import LinkError, RunLog, open_port
-from ..hardware.runner import EXIT_CODES, RunConfig, RunResult, run_robot
+from ..hardware.link import RunLog
+from ..hardware.runner import RunConfig, run_on_port
 from ..model import backbone
 from ..robot import RobotSpec
 from .session import LiveConfig, LiveResult, _duration, _Log, _Session
@@ -97,7 +97,7 @@ def run_control_on_robot(
     rc = RunConfig(rate_hz=1.0 / config.dt, duration_s=duration, max_rate=max_rate or manager.settings.rate_limit,
                    stale_s=max(0.2, 3 * config.dt))
     t0 = time.perf_counter()
-    res = _run_on_port_with_log(port, spec, adapter, rc, baud or P.DEFAULT_BAUD, rl)
+    res = run_on_port(port, spec, adapter, adapter, rc, baud=baud or P.DEFAULT_BAUD, log=rl, meta={"teleop": True})
     wall = time.perf_counter() - t0
     reason = res.stop_reason
     if reason == "INTERRUPTED" and sess.quit:
@@ -109,14 +109,3 @@ def run_control_on_robot(
         close()
     code = 0 if reason in ("COMPLETED", "QUIT") else res.exit_code
     return LiveResult(sess.arrays(), list(manager.history), stats, reason, code, None if log_path is None else Path(log_path))
-
-
-def _run_on_port_with_log(port: str, spec: RobotSpec, adapter: _HardwareAdapter, rc: Any, baud: int, rl: Any) -> Any:
-    try:
-        ser = open_port(port, baud)
-    except LinkError as exc:
-        rl.event("header", kind="run-robot", version=1, robot_toml=spec.to_toml_string(), config=rc.to_dict(), port=port)
-        rl.event("end", stop_reason="LINK", message=str(exc), exit_code=EXIT_CODES["LINK"])
-        rl.close()
-        return RunResult("LINK", str(exc), EXIT_CODES["LINK"])
-    return run_robot(ser, spec, adapter, adapter, rc, log=rl, meta={"port": port, "baud": baud, "teleop": True})
