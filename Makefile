@@ -15,7 +15,7 @@ BIN   := $(VENV)/bin
 STAMP := $(VENV)/.cwbc-setup-stamp
 DEMO_OUT ?= results/demo
 
-.PHONY: setup demo test test-slow test-all bench clean
+.PHONY: setup demo test test-slow test-all lint format bench clean
 
 setup: $(STAMP)
 
@@ -35,6 +35,17 @@ demo: setup
 
 test: setup
 	$(BIN)/python -m pytest -q
+
+# ruff (lint and format check) over the code, mypy (strict on the physics and control layers; see pyproject.toml)
+LINT_PATHS := cwbc cwbc_cli tests examples benchmarks
+lint: setup
+	$(BIN)/ruff check $(LINT_PATHS)
+	$(BIN)/ruff format --check $(LINT_PATHS)
+	$(BIN)/mypy
+
+format: setup
+	$(BIN)/ruff check --fix $(LINT_PATHS)
+	$(BIN)/ruff format $(LINT_PATHS)
 
 test-slow: setup
 	$(BIN)/python -m pytest -q -m slow

@@ -31,6 +31,7 @@ __all__ = [
     "tracking_metrics",
     "settling_time",
     "timing_metrics",
+    "distribution",
     "aggregate",
 ]
 
@@ -112,6 +113,20 @@ def timing_metrics(step_times: Any) -> dict[str, float]:
     """Median and 95th percentile of controller times per step: (N,) s -> ``{median, p95}`` s."""
     s = _series(step_times, "step_times")
     return {"median": float(np.median(s)), "p95": float(np.percentile(s, 95))}
+
+
+def distribution(x: Any, scale: float = 1.0) -> dict[str, float]:
+    """``{n, median, p95, max}`` of a sample ``x (N,)`` (times, latencies), each times ``scale``
+    (e.g. 1e3 for ms); ``{"n": 0}`` for an empty sample."""
+    a = np.asarray(x, dtype=float)
+    if a.size == 0:
+        return {"n": 0}
+    return {
+        "n": int(a.size),
+        "median": float(np.median(a) * scale),
+        "p95": float(np.percentile(a, 95) * scale),
+        "max": float(a.max() * scale),
+    }
 
 
 def aggregate(records: Iterable[Mapping[str, Any]]) -> dict[str, dict[str, float]]:

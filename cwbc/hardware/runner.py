@@ -31,7 +31,6 @@ arrival -> the resulting SET written), ``controller`` (time in ``step``).
 
 from __future__ import annotations
 
-import json
 import math
 import signal
 import threading
@@ -42,7 +41,9 @@ from typing import Any
 
 import numpy as np
 
-from ..io import write_text_atomic
+from .. import metrics as M
+from ..control import Controller
+from ..io import write_json_atomic
 from ..model import tip as model_tip
 from ..references import TRACKING_KINDS, load_csv_reference, make_reference
 from ..robot import RobotSpec
@@ -166,38 +167,34 @@ def _ref_fn(reference: Any):
 
 
 def _pct(x: list[float] | np.ndarray, scale: float = 1e3) -> dict[str, float]:
-    a = np.asarray(x, dtype=float)
-    if a.size == 0:
-        return {"n": 0}
-    return {
-        "n": int(a.size),
-        "median": float(np.median(a) * scale),
-        "p95": float(np.percentile(a, 95) * scale),
-        "max": float(a.max() * scale),
-    }
+    """:func:`cwbc.metrics.distribution` of ``x`` (s) in ms."""
+    return M.distribution(x, scale)
+
+
+def _mm(stats: dict[str, float], prefix: str, settle_s: float | None = None) -> dict[str, Any]:
+    """The run-wide and steady-state keys of :func:`cwbc.metrics.tracking_metrics` in mm
+    (steady-state keys only where a sample lies after the window)."""
+    out: dict[str, Any] = {f"{prefix}_{k}_mm": stats[k] * 1e3 for k in ("rmse", "mean", "max")}
+    if settle_s is not None:
+        out["settle_s"] = float(settle_s)
+    if math.isfinite(stats["ss_mean"]):
+        out[f"{prefix}_ss_mean_mm"] = stats["ss_mean"] * 1e3
+        out[f"{prefix}_ss_max_mm"] = stats["ss_max"] * 1e3
+    return out
 
 
 def tip_error_stats(spec: RobotSpec, t: np.ndarray, q: np.ndarray, tip_ref: np.ndarray, settle_s: float) -> dict[str, Any]:
     """Tip error of measured actuation ``q (N, nq)`` against ``tip_ref (N, 3)`` at times ``t (N,)``
-    (nominal kinematics), in millimetres: rmse, mean, max and steady-state mean/max (t >= settle_s).
+    (nominal kinematics), in millimetres: rmse, mean, max and steady-state mean/max (t >= settle_s),
+    computed by :mod:`cwbc.metrics` like the simulation's.
 
     The first cycle is left out: its measurement precedes every command (the simulation's
-    series, :mod:`cwbc.sim.runner`, likewise starts after the first command)."""
+    series, :mod:`cwbc.sim.trial`, likewise starts after the first command)."""
     if len(t) < 2:
         return {}
     t, q, tip_ref = t[1:], q[1:], tip_ref[1:]
-    e = np.linalg.norm(model_tip(spec, q) - tip_ref, axis=-1)
-    ss = e[t >= settle_s]
-    out = {
-        "tip_rmse_mm": float(np.sqrt(np.mean(e**2)) * 1e3),
-        "tip_mean_mm": float(e.mean() * 1e3),
-        "tip_max_mm": float(e.max() * 1e3),
-        "settle_s": float(settle_s),
-    }
-    if ss.size:
-        out["tip_ss_mean_mm"] = float(ss.mean() * 1e3)
-        out["tip_ss_max_mm"] = float(ss.max() * 1e3)
-    return out
+    e = M.tip_errors(model_tip(spec, q), tip_ref)
+    return _mm(M.tracking_metrics(t, e, settle_s), "tip", settle_s)
 
 
 def measured_tip_stats(t: np.ndarray, shape_tip: np.ndarray, tip_ref: np.ndarray, settle_s: float) -> dict[str, Any]:
@@ -210,18 +207,8 @@ def measured_tip_stats(t: np.ndarray, shape_tip: np.ndarray, tip_ref: np.ndarray
     ok = np.all(np.isfinite(shape_tip), axis=-1)
     if not ok.any():
         return {}
-    e = np.linalg.norm(shape_tip[ok] - tip_ref[ok], axis=-1)
-    ss = e[t[ok] >= settle_s]
-    out = {
-        "shape_frames": int(ok.sum()),
-        "shape_tip_rmse_mm": float(np.sqrt(np.mean(e**2)) * 1e3),
-        "shape_tip_mean_mm": float(e.mean() * 1e3),
-        "shape_tip_max_mm": float(e.max() * 1e3),
-    }
-    if ss.size:
-        out["shape_tip_ss_mean_mm"] = float(ss.mean() * 1e3)
-        out["shape_tip_ss_max_mm"] = float(ss.max() * 1e3)
-    return out
+    e = M.tip_errors(shape_tip[ok], np.asarray(tip_ref, dtype=float)[ok])
+    return {"shape_frames": int(ok.sum()), **_mm(M.tracking_metrics(np.asarray(t)[ok], e, settle_s), "shape_tip")}
 
 
 def run_on_port(
@@ -281,7 +268,7 @@ class _Interrupts:
 def run_robot(
     ser: Any,
     spec: RobotSpec,
-    controller: Any,
+    controller: Controller,
     reference: Any,
     config: RunConfig = RunConfig(),
     log: RunLog | None = None,
@@ -289,9 +276,15 @@ def run_robot(
 ) -> RunResult:
     """One hardware session on an open pyserial port ``ser`` (see the module docstring).
 
-    ``controller``: any object with ``step``; ``reference``: a :class:`cwbc.references.Reference`
-    (or anything with ``positions(t) -> (..., 3)``) -- its time 0 is the first cycle.
+    ``controller``: a :class:`cwbc.control.Controller`; ``reference``: a
+    :class:`cwbc.references.Reference` (or anything with ``positions(t) -> (..., 3)``) -- its time
+    0 is the first cycle.
     """
+    if not isinstance(controller, Controller):
+        raise ValueError(
+            f"controller must be a cwbc.control.Controller (reset(seed=None), step(q, tip_ref, shape_ref=None, "
+            f"obstacles=None), info), got {type(controller).__name__}"
+        )
     log = log or RunLog(None)
     ref = _ref_fn(reference)
     duration = config.duration_s if config.duration_s is not None else getattr(reference, "duration", None)
@@ -368,8 +361,7 @@ def run_robot(
             )
         except ValueError as exc:
             raise _Refuse(str(exc)) from None
-        if hasattr(controller, "reset"):
-            controller.reset()
+        controller.reset()
         # ------------------------------------------------------------ loop
         link.arm()
         t_loop0 = log.now()
@@ -532,5 +524,5 @@ def run_session(
     summary_path = None
     if log_path is not None:
         summary_path = Path(str(log_path) + ".summary.json")
-        write_text_atomic(summary_path, json.dumps(res.summary(), indent=2, default=str) + "\n")
+        write_json_atomic(summary_path, res.summary())
     return res, summary_path

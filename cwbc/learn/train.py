@@ -26,7 +26,6 @@ from __future__ import annotations
 import copy
 import csv
 import io
-import json
 import math
 import os
 import time
@@ -39,8 +38,8 @@ import torch
 
 from ..experiment import ProgressCallback
 from ..io import write_bytes_atomic, write_json_atomic, write_text_atomic
-from ..plotting import new_figure, save_png
 from ..model.kinematics import backbone as kin_backbone
+from ..plotting import new_figure, save_png
 from .anode import HybridBackbone, HybridConfig
 from .dataset import BackboneDataset, check_same_robot
 from .hybrid import HybridModel
@@ -338,7 +337,7 @@ def _train(
                  "meta": data.meta},
         "val_indices": val_idx.tolist(),
     }
-    write_text_atomic(out / "config.json", json.dumps(config_record, indent=2) + "\n")
+    write_json_atomic(out / "config.json", config_record)
 
     def checkpoint(it: int, elapsed: float) -> None:
         _save_torch(ckpt_path, {

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
-from ..io import write_text_atomic
+from ..io import write_json_atomic
 from ..robot import RobotSpec
 from .jacobian import central_jacobian, exact_jacobian
 from .kinematics import backbone
@@ -75,7 +74,7 @@ def run_model_demo(spec: RobotSpec, out: Path, echo: Callable[[str], None] = pri
     png = out / "shapes.png"
     plot_backbones(spec, qs, png, labels=names, title=f"cwbc demo: {spec.name} backbones (closed form)")
     summary = {"robot": spec.to_dict(), "points_per_segment": 10, "ode_ds_m": 1e-3, "configurations": rows}
-    write_text_atomic(out / "model_demo.json", json.dumps(summary, indent=2))
+    write_json_atomic(out / "model_demo.json", summary)
     spec.to_toml(out / "robot.toml")
     echo(f"wrote {png}, {out / 'model_demo.json'}, {out / 'robot.toml'}")
     return summary

@@ -4,8 +4,8 @@
 >>> # simulate(RobotSpec.default(), "circle", n_trials=2, out="results/circle")  # MPPI by default
 """
 
-from .metrics import aggregate, settling_time, shape_errors, tip_errors, timing_metrics, tracking_metrics
-from .obstacles import CLEARANCE_THRESHOLD, MovingSpheres, OscillatingSphere, dynamic_obstacles, sphere_clearance
+from ..metrics import aggregate, settling_time, shape_errors, timing_metrics, tip_errors, tracking_metrics
+from ..plant import NominalPlant, Plant
 from ..references import (
     TRACKING_KINDS,
     AnalyticReference,
@@ -16,14 +16,22 @@ from ..references import (
     load_csv_reference,
     make_reference,
 )
-from ..plant import NominalPlant, Plant
-from .config import MPPIFactory, SimConfig, load_config_file
-from .runner import ScenarioResult, run_scenario, run_trials, simulate, trial_seeds
-from .trial import TrialResult, run_trial
-from .scenarios import SCENARIO_NAMES, SCENARIOS, Scenario, TrialSetup, file_scenario, get_scenario, resolve_scenarios
 from ..teleop import VirtualRobot, VirtualTrajectory, command_complexity
-from .scenarios import teleop_trial
+from .config import MPPIFactory, SimConfig, load_config_file
+from .obstacles import CLEARANCE_THRESHOLD, MovingSpheres, OscillatingSphere, dynamic_obstacles, sphere_clearance
+from .runner import ScenarioResult, run_scenario, run_trials, simulate, trial_seeds
+from .scenarios import (
+    SCENARIO_NAMES,
+    SCENARIOS,
+    Scenario,
+    TrialSetup,
+    file_scenario,
+    get_scenario,
+    resolve_scenarios,
+    teleop_trial,
+)
 from .teleop_report import replay_control
+from .trial import TrialResult, run_trial
 
 __all__ = [
     "aggregate", "settling_time", "shape_errors", "tip_errors", "timing_metrics", "tracking_metrics",

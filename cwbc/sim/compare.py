@@ -50,6 +50,8 @@ from ..control import (
     load_policy,
     train_policy,
 )
+from ..control.baselines import tip_only_weights
+from ..control.gradient_mpc import SUCCESS_STATUSES
 from ..experiment import Backend, ProgressCallback
 from ..io import to_jsonable, write_json_atomic, write_text_atomic
 from ..plotting import new_figure, save_png
@@ -146,14 +148,8 @@ class ComparisonFactory:
         if self.name == "policy":
             d["policy_dir"] = str(self.policy_dir)
         if self.name != "pd" and self.name != "policy":
-            d["weights"] = to_jsonable(w if self.name != "tip-mppi" else _tip_w(w))
+            d["weights"] = to_jsonable(w if self.name != "tip-mppi" else tip_only_weights(w))
         return d
-
-
-def _tip_w(w: Any) -> Any:
-    from cwbc.control.baselines import tip_only_weights  # noqa: PLC0415
-
-    return tip_only_weights(w)
 
 
 def trial_success(kind: str, metrics: Mapping[str, float]) -> bool:
@@ -211,7 +207,6 @@ def _row(scenario: Scenario, name: str, trials: list[TrialResult], counts: list[
     status: collections.Counter[str] = collections.Counter()
     for c in counts:
         status.update(c)
-    from cwbc.control.gradient_mpc import SUCCESS_STATUSES  # noqa: PLC0415
 
     n_fail = sum(v for k, v in status.items() if k not in SUCCESS_STATUSES)
     success = [trial_success(scenario.kind, r.metrics) for r in trials]
@@ -361,7 +356,7 @@ def run_comparison(
     not depend on it) or a :class:`cwbc.experiment.Backend`.  progress : ``progress(done, total,
     "scenario / controller")``.  Reachability checks are off (they do not change the controllers' errors).
     """
-    scen_names = parse_list(scenarios, [*_scenario_names()], "scenario")
+    scen_names = parse_list(scenarios, [*tuple(SCENARIOS)], "scenario")
     ctrl_names = parse_list(controllers, CONTROLLERS, "controller")
     seeds = trial_seeds(seed, n_trials)
     backend = experiment.get_backend(jobs)
@@ -376,7 +371,7 @@ def run_comparison(
             if out_p is None:
                 raise ValueError("the policy controller needs policy_dir, or out (it is then trained into OUT/policy)")
             policy_dir = out_p / "policy"
-            pol = train_policy(spec, policy_config, out=policy_dir, progress=progress is not None)
+            pol = train_policy(spec, policy_config, out=policy_dir, progress=progress)
         else:
             pol = load_policy(policy_dir, spec)
         tr = pol.training
@@ -432,7 +427,7 @@ def run_comparison(
             "steady": f"samples with t >= {config.settle_window} s",
             "settling time": f"earliest time after which the error stays <= {config.settle_threshold} m (never: not settled)",
             "step time": "wall time of controller.step, pooled over all steps of all trials (median, 95th percentile)",
-            "solver failures": "MPC solves whose status is not one of " + ", ".join(_success_statuses()),
+            "solver failures": "MPC solves whose status is not one of " + ", ".join(SUCCESS_STATUSES),
             "identical trials": "trial i of a scenario has the same reference, obstacles, target and seed for every controller",
         },
         "controllers_config": descriptions,
@@ -455,14 +450,3 @@ def run_comparison(
                 per = {c: all_trials[(sname, c)] for c in ctrl_names}
                 result.figures.append(_figure(sname, per, out_p / f"error_{sname}.png"))
     return result
-
-
-def _scenario_names() -> tuple[str, ...]:
-
-    return tuple(SCENARIOS)
-
-
-def _success_statuses() -> tuple[str, ...]:
-    from cwbc.control.gradient_mpc import SUCCESS_STATUSES  # noqa: PLC0415
-
-    return SUCCESS_STATUSES

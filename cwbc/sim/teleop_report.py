@@ -12,7 +12,6 @@ and the figures of a recorded live session.
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -21,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from ..io import write_text_atomic
+from ..io import write_json_atomic
 from ..plotting import new_figure, save_png
 from ..teleop.complexity import COMPLEXITY_DEFINITION, ERROR_RESOLUTION, command_complexity
 from ..teleop.replay import load_control_log
@@ -149,5 +148,5 @@ def replay_control(log_path: str | os.PathLike[str], out_dir: str | os.PathLike[
     if gif:
         figs.append(str(trial_gif(view, out / "replay.gif", frames=30)))
     stats["figures"] = figs
-    write_text_atomic(out / "replay.json", json.dumps(stats, indent=2, default=str) + "\n")
+    write_json_atomic(out / "replay.json", stats)
     return stats

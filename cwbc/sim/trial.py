@@ -17,17 +17,18 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
 from .. import metrics as M
+from ..control import Controller
 from ..io import to_jsonable
-from ..plant import NominalPlant
+from ..plant import NominalPlant, Plant
+from ..references import check_reachability
 from ..robot import RobotSpec
 from .config import SimConfig
 from .obstacles import sphere_clearance, to_controller_obstacles
-from .references import check_reachability
 from .scenarios import TrialSetup
 
 __all__ = ["TrialResult", "run_trial"]
@@ -48,14 +49,16 @@ class TrialResult:
     reference: dict[str, Any] = field(default_factory=dict)
 
 
-def _controller_attr(controller: Any, name: str) -> Any:
+def _config_value(controller: Controller, name: str) -> Any:
+    """A setting of the controller's ``config`` dataclass (dt, horizon, points per segment), or
+    None when the controller has no config or the config does not set it."""
     cfg = getattr(controller, "config", None)
     return getattr(cfg, name, None) if cfg is not None else None
 
 
-def _controller_pps(controller: Any) -> int | None:
+def _controller_pps(controller: Controller) -> int | None:
     for name in ("points_per_segment", "pps"):
-        v = _controller_attr(controller, name)
+        v = _config_value(controller, name)
         if v is not None:
             return int(v)
     return None
@@ -64,8 +67,8 @@ def _controller_pps(controller: Any) -> int | None:
 def run_trial(
     spec: RobotSpec,
     setup: TrialSetup,
-    controller: Any,
-    plant: Any = None,
+    controller: Controller,
+    plant: Plant | None = None,
     config: SimConfig = SimConfig(),
     index: int = 0,
 ) -> TrialResult:
@@ -76,17 +79,20 @@ def run_trial(
     ``backbone (N, m, 3)``, ``step_time (N,)`` and, where present, ``shape_ref (m, 3)``,
     ``shape_error (N,)``, ``obstacles (N, k, 3)``, ``obstacle_radius (k,)``, ``clearance (N,)``.
     """
-    if not hasattr(controller, "step"):
-        raise ValueError(f"controller must have a step(q, tip_ref, shape_ref=None, obstacles=None) method, got {controller!r}")
+    if not isinstance(controller, Controller):
+        raise ValueError(
+            f"controller must be a cwbc.control.Controller (reset(seed=None), step(q, tip_ref, shape_ref=None, "
+            f"obstacles=None), info), got {type(controller).__name__}"
+        )
     plant = NominalPlant(spec, config.points_per_segment) if plant is None else plant
-    ctrl_dt = _controller_attr(controller, "dt")
+    ctrl_dt = _config_value(controller, "dt")
     dt = config.dt if config.dt is not None else (float(ctrl_dt) if ctrl_dt is not None else 0.05)
     if ctrl_dt is not None and abs(float(ctrl_dt) - dt) > 1e-12:
         raise ValueError(
             f"control period mismatch: the simulation runs at dt = {dt} s but the controller's config.dt = "
             f"{ctrl_dt} s; set them equal (e.g. dt in the [mppi] table of the config file)"
         )
-    horizon = _controller_attr(controller, "horizon")
+    horizon = _config_value(controller, "horizon")
     T = int(horizon) if horizon is not None else config.horizon
     duration = setup.duration
     n = int(round(duration / dt))
@@ -98,8 +104,8 @@ def run_trial(
     ctrl_pps = _controller_pps(controller) or pps
     shape_ref_ctrl = setup.shape_ref(spec, ctrl_pps)
     shape_ref_rec = setup.shape_ref(spec, pps)
-    shape_seq = getattr(setup, "shape_reference", None)  # time-varying shape reference (teleop)
-    preview = bool(getattr(setup, "preview", True))
+    shape_seq = setup.shape_reference  # time-varying shape reference (teleop)
+    preview = bool(setup.preview)
     if shape_seq is not None:
         shape_all_ctrl = np.asarray(shape_seq.backbones(spec, t_all, ctrl_pps), dtype=float)
         shape_ref_rec = np.asarray(shape_seq.backbones(spec, t_all[1 : n + 1], pps), dtype=float)
@@ -107,11 +113,6 @@ def run_trial(
     if obs is not None:
         centers_all = obs.centers(t_all)  # (n+T+1, k, 3)
         radius = obs.radius
-        try:
-            to_controller_obstacles(centers_all[1 : 1 + T], radius)
-            convert: Callable[[np.ndarray], Any] = lambda c: to_controller_obstacles(c, radius)  # noqa: E731
-        except ImportError:  # controller package absent: plain arrays
-            convert = lambda c: {"centers": c, "radius": radius}  # noqa: E731
 
     nq = spec.nq
     q_rec = np.empty((n, nq))
@@ -121,8 +122,7 @@ def run_trial(
     step_time = np.empty(n)
     clearance = np.empty(n) if obs is not None else None
 
-    if hasattr(controller, "reset"):
-        controller.reset()
+    controller.reset()
     plant.reset(np.asarray(setup.q0, dtype=float))
     bb0 = np.asarray(plant.backbone(pps), dtype=float)
     q = np.asarray(setup.q0, dtype=float).copy()
@@ -131,7 +131,7 @@ def run_trial(
         tip_ref = ref_all[k + 1 : k + 1 + T] if preview else ref_all[k]
         if shape_seq is not None:
             shape_ref_ctrl = shape_all_ctrl[k + 1 : k + 1 + T] if preview else shape_all_ctrl[k]
-        obstacles = convert(centers_all[k + 1 : k + 1 + T]) if obs is not None else None
+        obstacles = to_controller_obstacles(centers_all[k + 1 : k + 1 + T], radius) if obs is not None else None
         t0 = time.perf_counter()
         q_cmd = controller.step(q, tip_ref, shape_ref=shape_ref_ctrl, obstacles=obstacles)
         step_time[k] = time.perf_counter() - t0
@@ -190,7 +190,7 @@ def run_trial(
         arrays["clearance"] = clearance
         metrics["min_clearance_m"] = float(clearance.min())
         metrics["clearance_violations"] = int(np.sum(clearance < config.clearance_threshold))
-    hook = getattr(setup, "metrics_hook", None)
+    hook = setup.metrics_hook
     if hook is not None:
         metrics.update(hook(arrays, metrics))
     reach = None

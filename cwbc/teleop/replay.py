@@ -28,7 +28,7 @@ import numpy as np
 
 from ..hardware import protocol as P
 from ..hardware.runner import measured_tip_stats, tip_error_stats
-from ..io import write_text_atomic
+from ..io import write_json_atomic
 from ..model import tip
 from ..plotting import new_figure, save_png
 from ..robot import RobotSpec
@@ -305,7 +305,7 @@ def replay(log_path: str | os.PathLike[str], out_dir: str | os.PathLike[str]) ->
         save(fig, "timing.png")
 
     stats["figures"] = figs
-    write_text_atomic(out / "replay.json", json.dumps(stats, indent=2, default=str) + "\n")
+    write_json_atomic(out / "replay.json", stats)
     return stats
 
 

@@ -30,6 +30,10 @@ class DLSController:
     def __init__(self, spec=SPEC, damping=1e-6):
         self.spec = spec
         self.damping = damping
+        self.info = None
+
+    def reset(self, seed=None):
+        pass
 
     def step(self, q, tip_ref, shape_ref=None, obstacles=None):
         J = jacobian(self.spec, q, method="central")[-3:]

@@ -21,7 +21,7 @@ from cwbc.sim import (
     simulate,
     trial_seeds,
 )
-from cwbc.sim.references import make_reference
+from cwbc.references import make_reference
 from cwbc.sim.scenarios import TrialSetup
 
 FAST = SimConfig(dt=0.05, duration=0.5, check_reachability=False)
@@ -34,8 +34,9 @@ class DLS:
         self.spec, self.gain, self.damping = spec, gain, damping
         self.rng = np.random.default_rng(seed)
         self.resets = 0
+        self.info = None
 
-    def reset(self):
+    def reset(self, seed=None):
         self.resets += 1
 
     def step(self, q, tip_ref, shape_ref=None, obstacles=None):
@@ -53,11 +54,16 @@ def dls_factory(spec, seed):
 class Hold:
     """Never moves."""
 
+    info = None
+
+    def reset(self, seed=None):
+        pass
+
     def step(self, q, tip_ref, shape_ref=None, obstacles=None):
         return np.array(q, dtype=float)
 
 
-class BadController:
+class BadController(Hold):
     def __init__(self, value):
         self.value = value
 
@@ -115,6 +121,15 @@ def test_dls_tracking_converges_and_records_shapes(spec):
 def test_bad_controller_output_is_an_error_not_clipped(spec, value):
     with pytest.raises(ValueError, match="step 0"):
         run_trial(spec, _setup(spec), BadController(value), config=FAST)
+
+
+def test_an_object_that_is_not_a_controller_is_refused(spec):
+    class StepOnly:  # no reset, no info
+        def step(self, q, tip_ref, shape_ref=None, obstacles=None):
+            return q
+
+    with pytest.raises(ValueError, match="must be a cwbc.control.Controller"):
+        run_trial(spec, _setup(spec), StepOnly(), config=FAST)
 
 
 def test_control_period_mismatch_is_an_error(spec):

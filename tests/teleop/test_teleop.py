@@ -133,6 +133,10 @@ class _Spy:
 
     def __init__(self):
         self.tip_refs, self.shape_refs = [], []
+        self.info = None
+
+    def reset(self, seed=None):
+        pass
 
     def step(self, q, tip_ref, shape_ref=None, obstacles=None):
         self.tip_refs.append(np.array(tip_ref))
@@ -152,7 +156,7 @@ def test_controller_sees_only_the_present_virtual_shape():
 
 
 def test_teleop_scenario_under_2mm_and_eta_in_summary(tmp_path):
-    res = simulate(SPEC, "teleop", n_trials=2, seed=0, out=tmp_path, config=SimConfig(duration=6.0), progress=False, gif=False)[0]
+    res = simulate(SPEC, "teleop", n_trials=2, seed=0, out=tmp_path, config=SimConfig(duration=6.0), gif=False)[0]
     for r in res.trials:
         assert r.metrics["final_tip_error_m"] < 2e-3 and r.metrics["final_shape_error_m"] < 2e-3
         assert r.metrics["complexity_C"] > 1
