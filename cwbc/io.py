@@ -14,7 +14,23 @@ from typing import Any, Mapping
 
 import numpy as np
 
-__all__ = ["write_text_atomic", "write_bytes_atomic", "save_npz_atomic", "to_jsonable", "write_json_atomic"]
+__all__ = ["read_text", "write_text_atomic", "write_bytes_atomic", "save_npz_atomic", "to_jsonable", "write_json_atomic"]
+
+
+def read_text(path: str | os.PathLike[str], what: str = "file") -> str:
+    """The UTF-8 text of ``path``; a missing, unreadable or non-UTF-8 file raises ``ValueError``
+    naming ``what`` and the path (input files never end in a traceback)."""
+    path = Path(path)
+    try:
+        return path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ValueError(f"{what} {path} does not exist") from None
+    except IsADirectoryError:
+        raise ValueError(f"{what} {path} is a folder, not a file") from None
+    except UnicodeDecodeError:
+        raise ValueError(f"{path}: not a UTF-8 text file") from None
+    except OSError as exc:
+        raise ValueError(f"{what} {path} cannot be read: {exc.strerror}") from None
 
 
 def _umask() -> int:

@@ -57,6 +57,7 @@ from typing import Any
 import numpy as np
 from scipy.optimize import least_squares
 
+from .io import read_text
 from .model import jacobian, tip
 from .robot import RobotSpec
 
@@ -325,12 +326,7 @@ def load_csv_reference(path: str | os.PathLike[str]) -> SampledReference:
     so that the first row is at 0 s.  Errors name the file and the offending line.
     """
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ValueError(f"reference file {path} does not exist") from None
-    except UnicodeDecodeError:
-        raise ValueError(f"{path}: not a UTF-8 text file") from None
+    text = read_text(path, "reference file")
     rows = list(csv.reader(text.splitlines()))
     # skip blank lines but keep line numbers (1-based)
     numbered = [(i + 1, r) for i, r in enumerate(rows) if r and any(c.strip() for c in r)]

@@ -39,7 +39,6 @@ from __future__ import annotations
 import math
 import os
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
@@ -51,7 +50,7 @@ except ModuleNotFoundError:  # pragma: no cover - Python 3.10
 
 import tomli_w
 
-from .io import write_text_atomic
+from .io import read_text, write_text_atomic
 
 __all__ = ["SegmentSpec", "PlantParams", "RobotSpec", "TENDON_ANGLES", "as_actuation"]
 
@@ -432,14 +431,7 @@ class RobotSpec:
     @classmethod
     def from_toml(cls, path: str | os.PathLike[str]) -> "RobotSpec":
         """Load a robot description file (see ``robots/default.toml``)."""
-        path = Path(path)
-        try:
-            text = path.read_text(encoding="utf-8")
-        except FileNotFoundError:
-            raise ValueError(f"robot description {path} does not exist") from None
-        except UnicodeDecodeError:
-            raise ValueError(f"{path}: not a UTF-8 text file") from None
-        return cls.from_toml_string(text, source=str(path))
+        return cls.from_toml_string(read_text(path, "robot description"), source=str(path))
 
     def to_toml_string(self) -> str:
         """The description as TOML text (loads back with :meth:`from_toml_string` to an equal spec)."""

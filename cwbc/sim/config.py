@@ -8,14 +8,13 @@ import math
 import os
 import sys
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
 import tomli_w
 
 from ..control import MPPI, CostWeights, MPPIConfig
-from ..io import to_jsonable
+from ..io import read_text, to_jsonable
 from ..metrics import DEFAULT_SETTLE_THRESHOLD, DEFAULT_SETTLE_WINDOW
 from ..robot import RobotSpec
 from .obstacles import CLEARANCE_THRESHOLD
@@ -172,10 +171,7 @@ def load_config_file(path: str | os.PathLike[str] | None, sim_overrides: Mapping
     src = "defaults"
     if path is not None:
         src = str(path)
-        try:
-            text = Path(path).read_text(encoding="utf-8")
-        except FileNotFoundError:
-            raise ValueError(f"config file {path} does not exist") from None
+        text = read_text(path, "config file")
         try:
             data = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:
