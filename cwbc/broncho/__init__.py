@@ -24,12 +24,13 @@ from .airway import (
     DEFAULT_SCALE,
     LEVELS,
     TARGET_NAMES,
-    export_phantom,
     Airway,
     Branch,
+    GridSDF,
     Level,
     PhantomConfig,
     Target,
+    export_phantom,
     level_of,
     load_phantom,
     make_airway,
@@ -37,7 +38,6 @@ from .airway import (
     round_cone_sd,
     save_phantom,
     scale_for_robot,
-    GridSDF,
 )
 from .camera import CameraPose, DepthFrame, MonocularDepth, PinholeCamera, camera_pose_from_tip, render_depth
 from .insertion import ContactMonitor, InsertionStage, Trail

@@ -65,7 +65,7 @@ consecutive points the lumen is a *round cone* (the convex hull of the two end s
 a capsule whose radius varies linearly).  The lumen is the union of all round cones.
 :meth:`Airway.signed_distance` returns the distance to the lumen **wall**, **positive
 inside the lumen**, zero on the wall, negative in the tissue -- the convention an
-:class:`~cwbc.control.SDFObstacle` needs for the wall (positive = free space).  It is
+:class:`~cwbc.geometry.SDFObstacle` needs for the wall (positive = free space).  It is
 ``max_i (-sd_i)`` over the round cones' ordinary signed distances ``sd_i`` (negative
 inside): exact outside the lumen and a lower bound of the true clearance inside where
 cones overlap (never over-estimates clearance).
@@ -83,6 +83,7 @@ JSON), :mod:`~cwbc.broncho.airway.sdf` (round cones, their union, the sampled gr
 :mod:`~cwbc.broncho.airway.plot` (the figure).
 """
 
+from ...geometry import GridSDF
 from .anatomy import (
     BRANCH_TABLE,
     DEFAULT_SCALE,
@@ -95,7 +96,7 @@ from .anatomy import (
 )
 from .generate import export_phantom, make_airway
 from .plot import VIEWS, draw_tree, plot_airway, save_figure
-from .sdf import GridSDF, round_cone_sd
+from .sdf import round_cone_sd
 from .tree import Airway, Branch, Target, load_phantom, save_phantom
 
 __all__ = [

@@ -1,8 +1,8 @@
-"""Signed distances of the lumen: round cones (:func:`round_cone_sd`), their union evaluated over
-spatially sorted chunks against only the cones that can be nearest (exact), and the field
-sampled on a grid for fast trilinear lookups (:class:`GridSDF`).  Ordinary signed distances here
-are negative inside a cone; :meth:`cwbc.broncho.airway.Airway.signed_distance` flips the sign
-(positive inside the lumen)."""
+"""Signed distances of the lumen: round cones (:func:`round_cone_sd`) and their union, evaluated
+over spatially sorted chunks against only the cones that can be nearest (exact).  Ordinary signed
+distances here are negative inside a cone; :meth:`cwbc.broncho.airway.Airway.signed_distance`
+flips the sign (positive inside the lumen), and :meth:`~cwbc.broncho.airway.Airway.sdf_grid`
+samples it on a :class:`cwbc.geometry.GridSDF` for fast trilinear lookups."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["round_cone_sd", "GridSDF"]
+__all__ = ["round_cone_sd"]
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:
@@ -147,49 +147,3 @@ def _points(points: Any) -> np.ndarray:
     if not np.all(np.isfinite(p)):
         raise ValueError("points contain NaN or inf")
     return p
-
-
-class GridSDF:
-    """A signed-distance field sampled on a regular grid, evaluated by trilinear interpolation.
-
-    ``origin (3,)`` of node (0, 0, 0), ``spacing`` h (m), ``values (nx, ny, nz)``.  Outside the
-    box the value at the nearest box point minus the distance to the box is returned (a lower
-    bound of the true value for a 1-Lipschitz field whose region of interest lies in the box:
-    conservative for clearance).  Inside, trilinear interpolation of a 1-Lipschitz field errs
-    by at most ``sqrt(3) h / 2``; on the smooth lumen wall (the part a clearance test needs) the
-    error is second order, ~ ``h^2 / (8 r)`` for a tube of radius r (0.02 mm at h = 1.5 mm,
-    r = 12 mm); the ridge on a tube's axis is under-estimated (conservative).
-    Callable on points ``(..., 3)`` -> ``(...)``.
-    """
-
-    def __init__(self, origin: Any, spacing: float, values: Any) -> None:
-        self.origin = np.asarray(origin, dtype=float).reshape(3)
-        self.spacing = float(spacing)
-        self.values = np.ascontiguousarray(values, dtype=float)
-        if self.values.ndim != 3 or min(self.values.shape) < 2:
-            raise ValueError(f"values must be a 3-D grid with >= 2 nodes per axis, got shape {self.values.shape}")
-        self._flat = self.values.reshape(-1)
-        nx, ny, nz = self.values.shape
-        self._strides = np.array([ny * nz, nz, 1])
-        self._hi = self.origin + self.spacing * (np.array(self.values.shape) - 1)
-
-    def __call__(self, points: Any) -> np.ndarray:
-        p = np.asarray(points, dtype=float)
-        shape = p.shape[:-1]
-        p = p.reshape(-1, 3)
-        pc = np.clip(p, self.origin, self._hi)
-        outside = np.linalg.norm(p - pc, axis=1)
-        g = (pc - self.origin) / self.spacing
-        i = np.minimum(g.astype(np.int64), np.array(self.values.shape) - 2)
-        f = g - i
-        base = i @ self._strides
-        sx, sy, sz = self._strides
-        v = self._flat
-        fx, fy, fz = f[:, 0], f[:, 1], f[:, 2]
-        c00 = v[base] * (1 - fz) + v[base + sz] * fz
-        c01 = v[base + sy] * (1 - fz) + v[base + sy + sz] * fz
-        c10 = v[base + sx] * (1 - fz) + v[base + sx + sz] * fz
-        c11 = v[base + sx + sy] * (1 - fz) + v[base + sx + sy + sz] * fz
-        c0 = c00 * (1 - fy) + c01 * fy
-        c1 = c10 * (1 - fy) + c11 * fy
-        return (c0 * (1 - fx) + c1 * fx - outside).reshape(shape)

@@ -14,10 +14,10 @@ from typing import Any
 
 import numpy as np
 
-from ...control.obstacles import SDFObstacle
+from ...geometry import GridSDF, SDFObstacle
 from ...io import write_text_atomic
 from .anatomy import DEFAULT_SCALE
-from .sdf import GridSDF, _cone_arrays, _frozen, _points, _union_sd
+from .sdf import _cone_arrays, _frozen, _points, _union_sd
 
 __all__ = ["Branch", "Target", "Airway", "save_phantom", "load_phantom"]
 
@@ -256,7 +256,7 @@ class Airway:
         return -_union_sd(p.reshape(-1, 3), c).reshape(p.shape[:-1])
 
     def wall_obstacle(self, branches: Iterable[str] | None = None, name: str = "airway wall") -> Any:
-        """The lumen wall as a :class:`cwbc.control.SDFObstacle` (positive = inside the lumen =
+        """The lumen wall as a :class:`cwbc.geometry.SDFObstacle` (positive = inside the lumen =
         free space); ``branches`` as in :meth:`signed_distance` (decided here, once)."""
         c = self._subset(branches)
 
@@ -269,8 +269,8 @@ class Airway:
     def sdf_grid(self, branches: Iterable[str] | None = None, spacing: float = 0.0015, margin: float = 0.01) -> GridSDF:
         """The signed distance of :meth:`signed_distance` (``branches`` as there) sampled on a
         regular grid over the lumen's bounding box plus ``margin``, for fast trilinear lookups
-        (:class:`GridSDF`).  Building it evaluates every grid node once (about 1 s for one route
-        at the default 1.5 mm)."""
+        (:class:`cwbc.geometry.GridSDF`).  Building it evaluates every grid node once (about 1 s
+        for one route at the default 1.5 mm)."""
         h = float(spacing)
         if not (math.isfinite(h) and h > 0):
             raise ValueError(f"spacing must be a finite number > 0 m, got {spacing!r}")

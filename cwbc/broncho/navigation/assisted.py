@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from ..._checks import check_number
-from ...control.obstacles import SDFObstacle as _SDFObstacle
+from ...geometry import SDFObstacle as _SDFObstacle
 from ...robot import RobotSpec
 from ..insertion import InsertionStage
 from ..lumen import plan_path

@@ -52,15 +52,9 @@ def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "a
                     keep_frames: bool = False, model: Any = None) -> TargetResult:
     """Drive the robot from the trachea entrance to ``target``; see :mod:`cwbc.broncho.navigation`.
 
-    The trial's random streams come from ``seed`` and the target (:func:`trial_seeds`).
-
-    detector : a :class:`~cwbc.broncho.lumen.LumenDetector` (default the classical one).
-    keep_frames : keep up to ``config.log_frames`` camera frames (for figures).
-    model : the assisted controller's model of the robot (MPPI and safety filter): None, the
-        kinematic model; or a learned model such as :class:`cwbc.learn.HybridModel` (trained on
-        the plant, e.g. ``cwbc train-residual``) or a path to its folder.  With
-        ``shape_feedback`` it is corrected by the measured shape's offset like the kinematic model.
-    """
+    One trial of :func:`~cwbc.broncho.navigation.episode.run_trial` (which describes
+    ``detector``, ``keep_frames`` and ``model``) with its random streams drawn from ``seed`` and
+    the target (:func:`trial_seeds`)."""
     return run_trial(airway, spec, target, mode, task, config, trial_seeds(seed, target), detector=detector,
                      keep_frames=keep_frames, model=model)
 
