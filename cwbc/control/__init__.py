@@ -34,7 +34,7 @@ from .mppi import MPPI, ROLLOUTS, MPPIConfig, StepInfo
 from .gradient_mpc import GradientMPC, MPCConfig, MPCFromMPPI, MPCStepInfo, MPPIFromMPC
 from .baselines import JacobianPD, PDConfig, PDStepInfo, TipMPPI
 from .policy import LearnedPolicy, PolicyConfig, load_policy, train_policy
-from .obstacles import Capsule, ObstacleSet, SDFObstacle, Sphere, as_obstacle_set, point_segment_distance
+from ..geometry import Capsule, ObstacleSet, SDFObstacle, Sphere, as_obstacle_set, point_segment_distance
 from .modes import MODES, Change, Command, ModeSettings
 from .task_manager import ManagedController, ManagedStepInfo, TaskManager
 

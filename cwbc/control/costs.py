@@ -43,7 +43,7 @@ The cost of one candidate is
   It applies only when no shape reference is given: a desired backbone already fixes the
   redundant directions, and a posture pull would fight it.
 * **obstacle barrier.**  ``d`` is the signed distance of a backbone point to the obstacle
-  surfaces (see :mod:`cwbc.control.obstacles`) and ``O_t`` the obstacles at step t.  The
+  surfaces (see :mod:`cwbc.geometry`) and ``O_t`` the obstacles at step t.  The
   paper imposes ``w_obs = 1e5`` "whenever any backbone point is within the clearance"; we
   apply the barrier to the smallest distance over the points of a step, ``v = clearance -
   min_i d_{t,i}``:
@@ -64,7 +64,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from .obstacles import ObstacleSet
+from ..geometry import ObstacleSet
 from .validation import validate_shape_ref, validate_tip_ref
 
 __all__ = [

@@ -9,8 +9,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.linalg import get_lapack_funcs
 
+from ..geometry import ObstacleSet, min_expanded_sphere_distance
 from .costs import CostWeights, obstacle_penalty, tip_nullspace_projector
-from .obstacles import ObstacleSet
 
 __all__ = ["LinearizedCost"]
 
@@ -320,13 +320,7 @@ class LinearizedCost:
                     pc = (Dt.reshape(T * K, nq) @ G).reshape(T, K, ms)
                     pc += x0 @ cj
                     cc = float(cj @ cj)
-                pc *= -2.0
-                pc += pp
-                d = pc.min(axis=-1)  # (T, k)
-                d += cc
-                np.maximum(d, 0.0, out=d)
-                np.sqrt(d, out=d)
-                d -= obs.sphere_radii[j]
+                d = min_expanded_sphere_distance(pc, pp, cc, obs.sphere_radii[j])  # (T, k)
                 np.minimum(dmin, d, out=dmin)
         return obstacle_penalty(dmin, self.weights).sum(axis=0)
 

@@ -12,8 +12,8 @@ from typing import Any
 
 import numpy as np
 
+from ..geometry import as_obstacle_set
 from ..robot import RobotSpec
-from .obstacles import as_obstacle_set
 
 __all__ = [
     "validate_instance",

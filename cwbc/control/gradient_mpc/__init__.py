@@ -17,7 +17,7 @@ with a slack ``s_t`` per step priced ``w_obs (s_t / ramp + (s_t / ramp)^2)`` -- 
 ramp of the MPPI barrier, an exact L1 penalty: when the clearance can be kept the slack is
 zero ("soft", default); ``obstacle_mode="hard"`` drops the slack (infeasible when an obstacle
 sweeps over the robot).  Sphere and capsule distances are written in CasADi (parameters: their
-positions at every horizon step); an :class:`~cwbc.control.obstacles.SDFObstacle` (any numpy
+positions at every horizon step); an :class:`~cwbc.geometry.SDFObstacle` (any numpy
 signed-distance function) is linearized each step at the warm-start backbone: the constraint
 becomes ``d(xb) + n . (x - xb) >= clearance`` with ``n`` its central-difference gradient.
 

@@ -12,12 +12,12 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from ...geometry import ObstacleSet, SDFObstacle
 from ...model.kinematics import backbone
 from ...model.symbolic import symbolic_model
 from ...robot import RobotSpec
 from ..costs import CostWeights, tip_nullspace_projector
 from ..interface import _Bounds, _LastInfo, _Weights
-from ..obstacles import ObstacleSet, SDFObstacle
 from ..validation import validate_instance, validate_seed, validate_step
 from .config import _MM, SUCCESS_STATUSES, MPCConfig, MPCStepInfo
 from .nlp import _build, _build_nlp, _shift, _Solver
@@ -168,21 +168,16 @@ class GradientMPC(_Bounds, _Weights, _LastInfo):
             if obs.n_capsules:
                 a = np.broadcast_to(obs.capsule_a, (T, obs.n_capsules, 3))
                 b = np.broadcast_to(obs.capsule_b, (T, obs.n_capsules, 3))
-                inv = np.broadcast_to(obs._inv_L2, (T, obs.n_capsules))
+                inv = np.broadcast_to(obs.capsule_inv_length2, (T, obs.n_capsules))
                 p[L["cap_a"]] = a.reshape(-1)
                 p[L["cap_b"]] = b.reshape(-1)
                 p[L["cap_inv"]] = inv.reshape(-1)
                 p[L["cap_r"]] = obs.capsule_radii
         elif isinstance(obs, SDFObstacle):
             xb = self._backbones(guess)  # (T, m, 3) at the warm start
-            h = 1e-6
-            steps = np.concatenate([np.eye(3), -np.eye(3)]) * h
-            d0 = obs._signed_distance(xb)  # (T, m)
-            dd = obs._signed_distance(xb[:, :, None, :] + steps)  # (T, m, 6)
-            grad = (dd[..., :3] - dd[..., 3:]) / (2 * h)
-            n = grad / np.maximum(np.linalg.norm(grad, axis=-1, keepdims=True), 1e-12)
-            p[L["sdf_n"]] = n.reshape(-1)
-            p[L["sdf_b"]] = (d0 - np.einsum("tmi,tmi->tm", n, xb)).reshape(-1)
+            nrm, off = obs.linearize(xb)  # (T, m, 3), (T, m): d(x) ~ nrm . x + off
+            p[L["sdf_n"]] = nrm.reshape(-1)
+            p[L["sdf_b"]] = off.reshape(-1)
         return p
 
     def step(

@@ -13,6 +13,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from ...geometry.symbolic import casadi_capsule_distance, casadi_plane_distance, casadi_sphere_distance
 from ...model.symbolic import backbone_expr
 from ...robot import RobotSpec
 from .config import _MM, OBJ_SCALE, MPCConfig
@@ -30,18 +31,6 @@ class _Solver:
     layout: dict[str, slice]
     cost_fn: ca.Function  # (z, p) -> unscaled cost
     tip_fn: ca.Function  # (z, p) -> (T, 3) predicted tips
-
-
-def _sphere_dist(x: Any, c: Any, r: Any) -> Any:
-    d = x - c
-    return ca.sqrt(ca.dot(d, d) + 1e-18) - r
-
-
-def _capsule_dist(x: Any, a: Any, b: Any, inv_l2: Any, r: Any) -> Any:
-    ab = b - a
-    t = ca.fmin(ca.fmax(ca.dot(x - a, ab) * inv_l2, 0.0), 1.0)
-    d = x - a - t * ab
-    return ca.sqrt(ca.dot(d, d) + 1e-18) - r
 
 
 @functools.lru_cache(maxsize=32)
@@ -125,11 +114,12 @@ def _build_nlp(spec: RobotSpec, cfg: MPCConfig, ks: int, kc: int, sdf: bool, mod
             rows = []
             for i, x in enumerate(pts):
                 for j in range(ks):
-                    rows.append(_sphere_dist(x, sc[3 * j : 3 * j + 3, t], sr[j]))
+                    rows.append(casadi_sphere_distance(x, sc[3 * j : 3 * j + 3, t], sr[j]))
                 for j in range(kc):
-                    rows.append(_capsule_dist(x, ca_[3 * j : 3 * j + 3, t], cb_[3 * j : 3 * j + 3, t], cinv[j, t], cr[j]))
+                    a, b = ca_[3 * j : 3 * j + 3, t], cb_[3 * j : 3 * j + 3, t]
+                    rows.append(casadi_capsule_distance(x, a, b, cinv[j, t], cr[j]))
                 if sdf:
-                    rows.append(ca.dot(hn[3 * i : 3 * i + 3, t], x) + hb[i, t])
+                    rows.append(casadi_plane_distance(x, hn[3 * i : 3 * i + 3, t], hb[i, t]))
             gt = _MM * (ca.vertcat(*rows) - cl)
             if n_s:
                 gt = gt + S[t]
