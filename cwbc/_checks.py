@@ -4,11 +4,17 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
+
 __all__ = ["check_range", "check_number", "check_int", "config_from_dict"]
+
+_C = TypeVar("_C", bound="DataclassInstance")
 
 
 def _accepted(lo: float, hi: float, lo_open: bool, hi_open: bool, unit: str) -> str:
@@ -24,6 +30,8 @@ def _accepted(lo: float, hi: float, lo_open: bool, hi_open: bool, unit: str) -> 
     return f"{rng} {unit}" if unit else rng
 
 
+# The checks take whatever a TOML file or a caller passed as ``value`` (anything ``float()`` accepts
+# is a number) and refuse the rest with a message naming the field.
 def check_range(value: Any, name: str, lo: float = -math.inf, hi: float = math.inf, lo_open: bool = False,
                 hi_open: bool = False, *, unit: str = "") -> float:
     """``value`` as a finite float in the range from ``lo`` to ``hi`` (each end excluded when its
@@ -58,7 +66,7 @@ def check_number(value: Any, name: str, lo: float = 0.0, strict: bool = False) -
     return check_range(value, name, lo, math.inf, lo_open=strict)
 
 
-def check_int(value: Any, name: str, lo: int = 1, *, unit: str = "") -> int:
+def check_int(value: object, name: str, lo: int = 1, *, unit: str = "") -> int:
     """``value`` as an integer ``>= lo`` (bools refused; numpy integers accepted), else
     ``ValueError`` naming ``name`` and the bound (with ``unit``, if given)."""
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lo:
@@ -66,7 +74,7 @@ def check_int(value: Any, name: str, lo: int = 1, *, unit: str = "") -> int:
     return int(value)
 
 
-def config_from_dict(cls: type, data: Mapping[str, Any], what: str) -> Any:
+def config_from_dict(cls: type[_C], data: Mapping[str, Any], what: str) -> _C:
     """Build the dataclass ``cls`` from ``data``, refusing unknown keys (``what`` names the settings)."""
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = set(data) - names

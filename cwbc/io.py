@@ -9,10 +9,12 @@ import json
 import math
 import os
 import tempfile
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 __all__ = ["read_text", "write_text_atomic", "write_bytes_atomic", "save_npz_atomic", "to_jsonable", "write_json_atomic"]
 
@@ -64,14 +66,15 @@ def write_text_atomic(path: str | os.PathLike[str], text: str) -> None:
     write_bytes_atomic(path, text.encode("utf-8"))
 
 
-def save_npz_atomic(path: str | os.PathLike[str], **arrays: Any) -> None:
+def save_npz_atomic(path: str | os.PathLike[str], **arrays: ArrayLike) -> None:
     """``numpy.savez_compressed`` into ``path`` atomically."""
     buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
+    # the stub reads a ``**dict`` of arrays as possibly filling the keyword ``allow_pickle: bool``
+    np.savez_compressed(buf, **arrays)  # type: ignore[arg-type]
     write_bytes_atomic(path, buf.getvalue())
 
 
-def to_jsonable(obj: Any) -> Any:
+def to_jsonable(obj: object) -> Any:
     """Dataclasses, mappings, sequences, numpy arrays and scalars -> JSON-ready Python.
 
     Non-finite floats (NaN, inf) become None (JSON has no NaN); fields starting with ``_`` are
@@ -99,6 +102,6 @@ def to_jsonable(obj: Any) -> Any:
     return repr(obj)
 
 
-def write_json_atomic(path: str | os.PathLike[str], data: Any, indent: int | None = 2) -> None:
+def write_json_atomic(path: str | os.PathLike[str], data: object, indent: int | None = 2) -> None:
     """``data`` (through :func:`to_jsonable`) as strict JSON (no NaN) into ``path``, atomically."""
     write_text_atomic(path, json.dumps(to_jsonable(data), indent=indent, allow_nan=False) + "\n")

@@ -19,9 +19,11 @@ Definitions (``e_k`` the tip error after the ``k``-th command, at time ``t_k``, 
 from __future__ import annotations
 
 import math
-from typing import Any, Iterable, Mapping
+from collections.abc import Iterable, Mapping
+from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 __all__ = [
     "DEFAULT_SETTLE_WINDOW",
@@ -41,7 +43,7 @@ DEFAULT_SETTLE_WINDOW = 2.0
 DEFAULT_SETTLE_THRESHOLD = 2e-3
 
 
-def _series(e: Any, name: str) -> np.ndarray:
+def _series(e: ArrayLike, name: str) -> np.ndarray:
     e = np.asarray(e, dtype=float)
     if e.ndim != 1 or e.size == 0:
         raise ValueError(f"{name} must be a non-empty 1-D array, got shape {e.shape}")
@@ -50,7 +52,7 @@ def _series(e: Any, name: str) -> np.ndarray:
     return e
 
 
-def tip_errors(tip: Any, tip_ref: Any) -> np.ndarray:
+def tip_errors(tip: ArrayLike, tip_ref: ArrayLike) -> np.ndarray:
     """Euclidean tip error per step: tip (N, 3), tip_ref (N, 3) -> (N,) metres."""
     a = np.asarray(tip, dtype=float)
     b = np.asarray(tip_ref, dtype=float)
@@ -59,7 +61,7 @@ def tip_errors(tip: Any, tip_ref: Any) -> np.ndarray:
     return np.linalg.norm(a - b, axis=-1)
 
 
-def shape_errors(backbone: Any, shape_ref: Any) -> np.ndarray:
+def shape_errors(backbone: ArrayLike, shape_ref: ArrayLike) -> np.ndarray:
     """Mean pointwise distance between backbones: backbone (N, m, 3), shape_ref (m, 3) or
     (N, m, 3) -> (N,) metres."""
     x = np.asarray(backbone, dtype=float)
@@ -71,7 +73,7 @@ def shape_errors(backbone: Any, shape_ref: Any) -> np.ndarray:
     return np.linalg.norm(x - r, axis=-1).mean(axis=-1)
 
 
-def tracking_metrics(t: Any, err: Any, settle_window: float = DEFAULT_SETTLE_WINDOW) -> dict[str, float]:
+def tracking_metrics(t: ArrayLike, err: ArrayLike, settle_window: float = DEFAULT_SETTLE_WINDOW) -> dict[str, float]:
     """RMSE, mean, max over the run and steady-state mean, max after ``settle_window`` seconds.
 
     t : (N,) sample times (s), err : (N,) errors (m).  Steady-state values are NaN when no sample
@@ -91,7 +93,7 @@ def tracking_metrics(t: Any, err: Any, settle_window: float = DEFAULT_SETTLE_WIN
     }
 
 
-def settling_time(t: Any, err: Any, threshold: float = DEFAULT_SETTLE_THRESHOLD) -> float:
+def settling_time(t: ArrayLike, err: ArrayLike, threshold: float = DEFAULT_SETTLE_THRESHOLD) -> float:
     """Earliest ``t_j`` with ``err[k] <= threshold`` for all ``k >= j``; NaN if ``err[-1] > threshold``.
 
     t : (N,) s, err : (N,) m, threshold in m.
@@ -109,13 +111,13 @@ def settling_time(t: Any, err: Any, threshold: float = DEFAULT_SETTLE_THRESHOLD)
     return math.nan if last == e.size - 1 else float(t[last + 1])
 
 
-def timing_metrics(step_times: Any) -> dict[str, float]:
+def timing_metrics(step_times: ArrayLike) -> dict[str, float]:
     """Median and 95th percentile of controller times per step: (N,) s -> ``{median, p95}`` s."""
     s = _series(step_times, "step_times")
     return {"median": float(np.median(s)), "p95": float(np.percentile(s, 95))}
 
 
-def distribution(x: Any, scale: float = 1.0) -> dict[str, float]:
+def distribution(x: ArrayLike, scale: float = 1.0) -> dict[str, float]:
     """``{n, median, p95, max}`` of a sample ``x (N,)`` (times, latencies), each times ``scale``
     (e.g. 1e3 for ms); ``{"n": 0}`` for an empty sample."""
     a = np.asarray(x, dtype=float)

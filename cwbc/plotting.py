@@ -6,14 +6,17 @@ from __future__ import annotations
 import io
 import os
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 from .io import write_bytes_atomic
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 __all__ = ["new_figure", "save_png"]
 
 
-def new_figure(figsize: tuple[float, float]) -> Any:
+def new_figure(figsize: tuple[float, float]) -> Figure:
     """A ``matplotlib.figure.Figure`` on its own Agg canvas (no pyplot, no global backend)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -23,7 +26,7 @@ def new_figure(figsize: tuple[float, float]) -> Any:
     return fig
 
 
-def save_png(fig: Any, path: str | os.PathLike[str], dpi: int = 110, tight: bool = True) -> Path:
+def save_png(fig: Figure, path: str | os.PathLike[str], dpi: int = 110, tight: bool = True) -> Path:
     """Write ``fig`` as a PNG into ``path`` atomically; returns the path."""
     path = Path(path)
     buf = io.BytesIO()

@@ -55,6 +55,7 @@ from types import MappingProxyType
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy.optimize import least_squares
 
 from .io import read_text
@@ -171,11 +172,11 @@ class Reference:
     name: str
     duration: float
 
-    def positions(self, t: Any) -> np.ndarray:  # pragma: no cover - interface
+    def positions(self, t: ArrayLike) -> np.ndarray:  # pragma: no cover - interface
         """Reference tip positions at times ``t (...,)`` -> ``(..., 3)`` in metres."""
         raise NotImplementedError
 
-    def __call__(self, t: Any) -> np.ndarray:
+    def __call__(self, t: ArrayLike) -> np.ndarray:
         return self.positions(t)
 
     def sample(self, dt: float, duration: float | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -243,7 +244,7 @@ class AnalyticReference(Reference):
     def name(self) -> str:  # type: ignore[override]
         return self.kind
 
-    def positions(self, t: Any) -> np.ndarray:
+    def positions(self, t: ArrayLike) -> np.ndarray:
         """Positions ``(..., 3)`` (m) at times ``t (...,)`` (s); ``t`` is clamped to ``[0, duration]``."""
         t = np.clip(np.asarray(t, dtype=float), 0.0, self.duration)
         return self._fn(t, self.params)
@@ -286,7 +287,7 @@ class SampledReference(Reference):
     def duration(self) -> float:  # type: ignore[override]
         return float(self.times[-1])
 
-    def positions(self, t: Any) -> np.ndarray:
+    def positions(self, t: ArrayLike) -> np.ndarray:
         """Linear interpolation of the samples at ``t (...,)`` -> ``(..., 3)``."""
         t = np.asarray(t, dtype=float)
         flat = t.ravel()
@@ -440,7 +441,7 @@ def _batched_lm(
 
 def check_reachability(
     spec: RobotSpec,
-    points: Any,
+    points: ArrayLike,
     tol: float = 2e-4,
     n_starts: int = 4,
     iters: int = 40,
@@ -486,7 +487,8 @@ def check_reachability(
         p = pts[i]
 
         def fun(q: np.ndarray, p: np.ndarray = p) -> np.ndarray:
-            return tip(spec, q) - p
+            miss: np.ndarray = tip(spec, q) - p
+            return miss
 
         def jac(q: np.ndarray) -> np.ndarray:
             return jacobian(spec, q, points_per_segment=1)[-3:, :]

@@ -38,10 +38,12 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 try:  # Python >= 3.11
     import tomllib
@@ -62,6 +64,7 @@ _ROBOT_KEYS = {"name", "segments", "plant"}
 
 
 def _finite_float(value: Any, field_name: str) -> float:
+    # value: whatever a TOML table or a caller passed; anything float() accepts is a number
     try:
         out = float(value)
     except (TypeError, ValueError):
@@ -71,7 +74,7 @@ def _finite_float(value: Any, field_name: str) -> float:
     return out
 
 
-def _limits(value: Any, field_name: str) -> tuple[float, float]:
+def _limits(value: object, field_name: str) -> tuple[float, float]:
     if isinstance(value, (str, bytes)) or not isinstance(value, Sequence) or len(value) != 2:
         raise ValueError(f"{field_name} must be a pair (lo, hi) of numbers in metres, got {value!r}")
     lo = _finite_float(value[0], f"{field_name}[0]")
@@ -127,7 +130,7 @@ class SegmentSpec:
         return self.l0 + self.dl_limits[1]
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any], where: str = "segment") -> "SegmentSpec":
+    def from_dict(cls, data: Mapping[str, Any], where: str = "segment") -> SegmentSpec:
         if not isinstance(data, Mapping):
             raise ValueError(f"{where} must be a table with keys {sorted(_SEGMENT_KEYS)}, got {data!r}")
         unknown = set(data) - _SEGMENT_KEYS
@@ -152,7 +155,7 @@ class SegmentSpec:
         }
 
 
-def _vec3(value: Any, field_name: str) -> tuple[float, float, float]:
+def _vec3(value: object, field_name: str) -> tuple[float, float, float]:
     if isinstance(value, (str, bytes)) or not isinstance(value, Sequence) or len(value) != 3:
         raise ValueError(f"{field_name} must be a list of 3 numbers, got {value!r}")
     return tuple(_finite_float(v, f"{field_name}[{i}]") for i, v in enumerate(value))  # type: ignore[return-value]
@@ -221,7 +224,7 @@ class PlantParams:
         }
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any], where: str = "plant") -> "PlantParams":
+    def from_dict(cls, data: Mapping[str, Any], where: str = "plant") -> PlantParams:
         if not isinstance(data, Mapping):
             raise ValueError(f"{where} must be a table, got {data!r}")
         keys = set(cls.__dataclass_fields__)
@@ -269,7 +272,7 @@ class RobotSpec:
 
     # ------------------------------------------------------------------ basics
     @classmethod
-    def default(cls) -> "RobotSpec":
+    def default(cls) -> RobotSpec:
         """The robot of Kasaei et al. (2025): 3 segments, l0 = 0.05 m, d = 0.0075 m,
         dL in [-0.03, 0.03] m, c1, c2 in [-0.015, 0.015] m."""
         seg = SegmentSpec(l0=0.05, d=0.0075, dl_limits=(-0.03, 0.03), c_limits=(-0.015, 0.015))
@@ -318,7 +321,7 @@ class RobotSpec:
         return np.zeros(self.nq)
 
     # -------------------------------------------------------------- validation
-    def validate_q(self, q: Any, name: str = "q") -> np.ndarray:
+    def validate_q(self, q: ArrayLike, name: str = "q") -> np.ndarray:
         """Return ``q`` as a float array of shape (..., nq) or raise ``ValueError``.
 
         Checks the last dimension and that every entry is finite; does not check
@@ -326,7 +329,7 @@ class RobotSpec:
         """
         return as_actuation(q, self.nq, name)
 
-    def check(self, q: Any, name: str = "q", tol: float = 0.0) -> np.ndarray:
+    def check(self, q: ArrayLike, name: str = "q", tol: float = 0.0) -> np.ndarray:
         """Validate ``q (..., nq)`` and raise ``ValueError`` if any entry is outside
         ``[q_min - tol, q_max + tol]``, naming the first offending entry and its range."""
         q = self.validate_q(q, name)
@@ -343,22 +346,22 @@ class RobotSpec:
             )
         return q
 
-    def within_limits(self, q: Any) -> np.ndarray:
+    def within_limits(self, q: ArrayLike) -> np.ndarray:
         """Boolean array (...,) telling which configurations are inside the limits."""
         q = self.validate_q(q)
         return np.all((q >= self._q_min) & (q <= self._q_max), axis=-1)
 
-    def clip(self, q: Any, name: str = "q") -> np.ndarray:
+    def clip(self, q: ArrayLike, name: str = "q") -> np.ndarray:
         """Validate ``q (..., nq)`` (shape, finiteness) and clamp it into the limits."""
         q = self.validate_q(q, name)
         return np.clip(q, self._q_min, self._q_max)
 
-    def lengths(self, q: Any) -> np.ndarray:
+    def lengths(self, q: ArrayLike) -> np.ndarray:
         """Segment lengths ``l0 + dL``, shape (..., n_segments)."""
         q = self.validate_q(q)
         return self.l0 + q[..., 0::3]
 
-    def curvatures(self, q: Any) -> np.ndarray:
+    def curvatures(self, q: ArrayLike) -> np.ndarray:
         """Body-frame curvature ``(ux, uy, 0)`` of each segment, shape (..., n_segments, 3), 1/m."""
         q = self.validate_q(q)
         l = self.l0 + q[..., 0::3]
@@ -369,7 +372,7 @@ class RobotSpec:
         return u
 
     # ------------------------------------------------------------ tendon space
-    def to_tendons(self, q: Any) -> np.ndarray:
+    def to_tendons(self, q: ArrayLike) -> np.ndarray:
         """Actuation ``q (..., nq)`` -> tendon displacements ``(..., n_segments, 3)`` in metres.
 
         ``t[..., i, j]`` is the length change of tendon ``j`` (at angle
@@ -380,7 +383,7 @@ class RobotSpec:
         dl, c1, c2 = qs[..., 0:1], qs[..., 1:2], qs[..., 2:3]
         return dl - (c1 * np.cos(TENDON_ANGLES) + c2 * np.sin(TENDON_ANGLES))
 
-    def from_tendons(self, t: Any) -> np.ndarray:
+    def from_tendons(self, t: ArrayLike) -> np.ndarray:
         """Tendon displacements ``(..., n_segments, 3)`` -> actuation ``q (..., nq)``; exact inverse
         of :meth:`to_tendons`."""
         t = np.asarray(t, dtype=float)
@@ -400,7 +403,7 @@ class RobotSpec:
         return {"name": self.name, "segments": [s.to_dict() for s in self.segments], "plant": self.plant.to_dict()}
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any], source: str = "robot description") -> "RobotSpec":
+    def from_dict(cls, data: Mapping[str, Any], source: str = "robot description") -> RobotSpec:
         if not isinstance(data, Mapping):
             raise ValueError(f"{source}: expected a table, got {type(data).__name__}")
         unknown = set(data) - _ROBOT_KEYS
@@ -421,7 +424,7 @@ class RobotSpec:
         return cls(segments=segs, name=name, plant=plant)
 
     @classmethod
-    def from_toml_string(cls, text: str, source: str = "<string>") -> "RobotSpec":
+    def from_toml_string(cls, text: str, source: str = "<string>") -> RobotSpec:
         try:
             data = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:
@@ -429,7 +432,7 @@ class RobotSpec:
         return cls.from_dict(data, source=source)
 
     @classmethod
-    def from_toml(cls, path: str | os.PathLike[str]) -> "RobotSpec":
+    def from_toml(cls, path: str | os.PathLike[str]) -> RobotSpec:
         """Load a robot description file (see ``robots/default.toml``)."""
         return cls.from_toml_string(read_text(path, "robot description"), source=str(path))
 
@@ -471,7 +474,7 @@ class RobotSpec:
         write_text_atomic(path, self.to_toml_string())
 
 
-def as_actuation(q: Any, nq: int, name: str = "q") -> np.ndarray:
+def as_actuation(q: ArrayLike, nq: int, name: str = "q") -> np.ndarray:
     """Convert ``q`` to a float64 array of shape (..., nq); raise ``ValueError`` naming ``name``
     when the last dimension is not ``nq`` or an entry is NaN/inf."""
     try:
