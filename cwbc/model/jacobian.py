@@ -6,9 +6,8 @@ so a Jacobian has shape ``(..., 3m, nq)`` with ``m = n_segments * points_per_seg
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ..robot import RobotSpec
 from .kinematics import backbone, check_points_per_segment
@@ -24,7 +23,7 @@ DEFAULT_EPS = 1e-6
 
 def central_jacobian(
     spec: RobotSpec,
-    q: Any,
+    q: ArrayLike,
     points_per_segment: int = 10,
     eps: float = DEFAULT_EPS,
     method: str = "closed-form",
@@ -47,7 +46,7 @@ def central_jacobian(
     return np.swapaxes(flat[..., :nq, :] - flat[..., nq:, :], -1, -2) * (0.5 / eps)
 
 
-def exact_jacobian(spec: RobotSpec, q: Any, points_per_segment: int = 10, compiled: bool = False) -> np.ndarray:
+def exact_jacobian(spec: RobotSpec, q: ArrayLike, points_per_segment: int = 10, compiled: bool = False) -> np.ndarray:
     """Exact Jacobian of the closed-form backbone from CasADi's algorithmic differentiation.
 
     q: (..., nq) -> J: (..., 3m, nq).  ``compiled=True`` uses the C-compiled model.
@@ -60,7 +59,7 @@ def exact_jacobian(spec: RobotSpec, q: Any, points_per_segment: int = 10, compil
 
 def jacobian(
     spec: RobotSpec,
-    q: Any,
+    q: ArrayLike,
     points_per_segment: int = 10,
     method: str = "central",
     eps: float = DEFAULT_EPS,

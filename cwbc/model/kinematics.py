@@ -25,9 +25,10 @@ and the last point is the tip.
 
 from __future__ import annotations
 
-from typing import Any, Literal, overload
+from typing import Literal, overload
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ..robot import RobotSpec
 
@@ -42,7 +43,7 @@ __all__ = [
 
 METHODS = ("closed-form", "ode")
 
-def check_points_per_segment(points_per_segment: Any) -> int:
+def check_points_per_segment(points_per_segment: object) -> int:
     if isinstance(points_per_segment, bool) or not isinstance(points_per_segment, (int, np.integer)):
         raise ValueError(f"points_per_segment must be an integer >= 1, got {points_per_segment!r}")
     if points_per_segment < 1:
@@ -161,7 +162,7 @@ def _chain(p_loc: np.ndarray, R_loc: np.ndarray) -> tuple[np.ndarray, np.ndarray
 
 
 def closed_form(
-    spec: RobotSpec, q: Any, points_per_segment: int = 10, frames: bool = False
+    spec: RobotSpec, q: ArrayLike, points_per_segment: int = 10, frames: bool = False
 ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """Closed-form constant-curvature backbone.
 
@@ -198,7 +199,7 @@ def _chain_points(p_loc: np.ndarray, R_end: np.ndarray) -> np.ndarray:
 
 def integrate_ode(
     spec: RobotSpec,
-    q: Any,
+    q: ArrayLike,
     points_per_segment: int = 10,
     ds: float = 1e-3,
     frames: bool = False,
@@ -269,7 +270,7 @@ def _rk4_step(p: np.ndarray, R: np.ndarray, U: np.ndarray, h: np.ndarray) -> tup
 @overload
 def backbone(
     spec: RobotSpec,
-    q: Any,
+    q: ArrayLike,
     points_per_segment: int = ...,
     method: str = ...,
     ds: float = ...,
@@ -280,7 +281,7 @@ def backbone(
 @overload
 def backbone(
     spec: RobotSpec,
-    q: Any,
+    q: ArrayLike,
     points_per_segment: int = ...,
     method: str = ...,
     ds: float = ...,
@@ -291,7 +292,7 @@ def backbone(
 
 def backbone(
     spec: RobotSpec,
-    q: Any,
+    q: ArrayLike,
     points_per_segment: int = 10,
     method: str = "closed-form",
     ds: float = 1e-3,
@@ -325,6 +326,6 @@ def backbone(
     raise ValueError(f"method must be one of {METHODS}, got {method!r}")
 
 
-def tip(spec: RobotSpec, q: Any, method: str = "closed-form", ds: float = 1e-3) -> np.ndarray:
+def tip(spec: RobotSpec, q: ArrayLike, method: str = "closed-form", ds: float = 1e-3) -> np.ndarray:
     """Tip position, shape (..., 3)."""
     return backbone(spec, q, points_per_segment=1, method=method, ds=ds)[..., -1, :]

@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import os
-from typing import Any, Sequence
+from collections.abc import Sequence
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ..plotting import new_figure, save_png
 from ..robot import RobotSpec
@@ -16,7 +17,7 @@ __all__ = ["plot_backbones"]
 
 def plot_backbones(
     spec: RobotSpec,
-    qs: Any,
+    qs: ArrayLike,
     path: str | os.PathLike[str],
     labels: Sequence[str] | None = None,
     points_per_segment: int = 20,

@@ -28,6 +28,7 @@ from typing import Any
 
 import casadi as ca
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ..robot import RobotSpec
 from .kinematics import check_points_per_segment
@@ -192,7 +193,7 @@ def _compile_cached(
     return tuple(ca.external(fn.name(), str(lib)) for fn in functions)
 
 
-def evaluate(func: ca.Function, spec: RobotSpec, q: Any) -> np.ndarray:
+def evaluate(func: ca.Function, spec: RobotSpec, q: ArrayLike) -> np.ndarray:
     """Evaluate a CasADi function ``q (nq,) -> (r, c)`` over any batch ``q (..., nq)``.
 
     Returns an array of shape ``(..., r, c)``; a batch is evaluated by one mapped call.
