@@ -87,7 +87,7 @@ def train_policy_cmd(out_dir, iterations, n_states, batch, seed, obstacle, robot
       cwbc train-policy --out results/policy_small --iterations 500 --n-states 5000
       cwbc train-policy --out results/policy_obs --obstacle 0.0,0.04,0.1,0.01
     """
-    from cwbc.control.baselines import PolicyConfig, train_policy
+    from cwbc.control import PolicyConfig, train_policy
 
     spec = load_robot(robot_path)
     kw = {k: v for k, v in {"iterations": iterations, "n_states": n_states, "batch": batch}.items() if v is not None}
@@ -98,7 +98,8 @@ def train_policy_cmd(out_dir, iterations, n_states, batch, seed, obstacle, robot
             raise click.BadParameter(f"expected x,y,z,radius in metres, got {obstacle!r}", param_hint="--obstacle") from None
     try:
         cfg = PolicyConfig(seed=seed, **kw)
-        pol = train_policy(spec, cfg, out=Path(out_dir), progress=not quiet)
+        with progress_bar(not quiet) as progress:
+            pol = train_policy(spec, cfg, out=Path(out_dir), progress=progress)
     except ValueError as exc:
         raise click.ClickException(str(exc)) from None
     tr = pol.training

@@ -25,9 +25,9 @@ from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from .._checks import check_int, check_number
+from ..experiment import ProgressCallback
 from ..io import write_text_atomic
 from ..model.kinematics import backbone, check_points_per_segment
 from ..robot import RobotSpec
@@ -342,7 +342,7 @@ def train_policy(
     spec: RobotSpec,
     config: PolicyConfig | None = None,
     out: str | os.PathLike[str] | None = None,
-    progress: bool = True,
+    progress: ProgressCallback | None = None,
 ) -> LearnedPolicy:
     """Train the end-to-end policy through the differentiable kinematic model.
 
@@ -352,9 +352,14 @@ def train_policy(
     (+ w_obs max(0, clearance - d(x(a), sphere))^2)``.  With ``out``, the policy is saved there
     together with ``history.csv`` (loss per logged iteration).  The training record
     (:class:`PolicyTraining`: data size, samples seen, wall time) is ``policy.training``.
+    ``progress`` (a :class:`cwbc.experiment.ProgressCallback`) is called as
+    ``progress(done, total, "train-policy", "loss ...")`` before the first iteration and after
+    each one.  The loop runs on one torch thread (small tensors: one thread is ~10x faster than
+    two contending); the caller's thread count is restored after it.
     """
     import torch
 
+    from ..learn.threads import torch_threads
     from ._policy_torch import torch_backbone
 
     cfg = PolicyConfig() if config is None else config
@@ -395,16 +400,11 @@ def train_policy(
     obs = None if cfg.obstacle is None else torch.as_tensor(cfg.obstacle, dtype=dt_)
     mm2 = 1e6
     history: list[dict[str, float]] = []
-    bar = None
-    if progress:
-        bar = Progress(TextColumn("[bold]train-policy[/bold]"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                       TextColumn("{task.fields[loss]}"))
-        bar.start()
-        task = bar.add_task("train", total=cfg.iterations, loss="")
     loss_v = math.nan
-    n_threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # small tensors: one thread is ~10x faster than two contending
-    try:
+    label = "train-policy"
+    if progress is not None:
+        progress(0, cfg.iterations, label, "")
+    with torch_threads(1):
         for it in range(cfg.iterations):
             lr = cfg.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * it / cfg.iterations)))
             for g in opt.param_groups:
@@ -432,12 +432,8 @@ def train_policy(
                     "lr": lr,
                     "time_s": time.perf_counter() - t_start,
                 })
-            if bar is not None:
-                bar.update(task, advance=1, loss=f"loss {loss_v:.3g}")
-    finally:
-        torch.set_num_threads(n_threads)
-        if bar is not None:
-            bar.stop()
+            if progress is not None:
+                progress(it + 1, cfg.iterations, label, f"loss {loss_v:.3g}")
     train_time = time.perf_counter() - t_start
     # validation on fresh pairs (one step from q toward q*): how far the policy gets
     vrng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 1]))

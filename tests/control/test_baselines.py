@@ -83,7 +83,7 @@ def test_tip_mppi_has_only_tip_terms_and_drops_obstacles(spec):
 def tiny_policy(tmp_path_factory):
     spec = RobotSpec.default()
     out = tmp_path_factory.mktemp("policy")
-    pol = train_policy(spec, PolicyConfig(seed=1, **TINY), out=out, progress=False)
+    pol = train_policy(spec, PolicyConfig(seed=1, **TINY), out=out)
     return spec, pol, out
 
 
@@ -116,11 +116,16 @@ def test_policy_roundtrip_bounds_and_numpy_forward(tiny_policy):
     np.testing.assert_allclose(pol._forward_np(x), y, atol=1e-12)
 
 
-def test_policy_training_is_seeded(tiny_policy):
+def test_policy_training_is_seeded_and_reports_progress(tiny_policy):
     spec, pol, _ = tiny_policy
-    again = train_policy(spec, PolicyConfig(seed=1, **TINY), progress=False)
+    calls = []
+    threads = torch.get_num_threads()
+    again = train_policy(spec, PolicyConfig(seed=1, **TINY), progress=lambda *a: calls.append(a))
     for k, v in pol.net.state_dict().items():
         assert torch.equal(v, again.net.state_dict()[k])
+    assert [c[:3] for c in calls] == [(i, 30, "train-policy") for i in range(31)]
+    assert calls[-1][3].startswith("loss ")
+    assert torch.get_num_threads() == threads  # set for the loop, restored after it
 
 
 def test_policy_validation(tmp_path, spec):
@@ -135,5 +140,5 @@ def test_policy_validation(tmp_path, spec):
 
 
 def test_policy_with_obstacle_term_trains(spec):
-    pol = train_policy(spec, PolicyConfig(obstacle=(0.0, 0.04, 0.1, 0.01), **TINY), progress=False)
+    pol = train_policy(spec, PolicyConfig(obstacle=(0.0, 0.04, 0.1, 0.01), **TINY))
     assert isinstance(pol, LearnedPolicy) and np.isfinite(pol.training.final_loss)

@@ -35,7 +35,7 @@ SMALL = {"samples": 64, "horizon": 6}
 @pytest.fixture(scope="module")
 def policy():
     cfg = PolicyConfig(hidden=(8,), n_states=200, iterations=3, batch=16, horizon=6)
-    return train_policy(SPEC, cfg, progress=False)
+    return train_policy(SPEC, cfg)
 
 
 def _mpc() -> GradientMPC:
