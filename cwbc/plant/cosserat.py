@@ -45,6 +45,7 @@ from typing import Any
 
 import casadi as ca
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ..model.kinematics import check_points_per_segment
 from ..robot import RobotSpec
@@ -110,7 +111,7 @@ def build_solver(spec: RobotSpec, points_per_segment: int = 10, steps_per_point:
     u_star, vz_star = [], []
     for i in range(nseg):
         extra_u = ca.SX.zeros(3, 1)
-        compress = 0
+        compress: Any = 0  # a CasADi expression once a distal segment adds to it
         for k in range(i + 1, nseg):
             extra_u += u_kin[k]
             compress += EI * ca.sqrt(u_kin[k][0] ** 2 + u_kin[k][1] ** 2 + 1e-300) / spec.segments[k].d
@@ -119,7 +120,7 @@ def build_solver(spec: RobotSpec, points_per_segment: int = 10, steps_per_point:
     L_total = sum(lengths)
     f = rho * A * g  # weight per unit reference length (world frame)
 
-    def rhs(s_glob, p, R, m, i):
+    def rhs(s_glob: Any, p: Any, R: Any, m: Any, i: int) -> tuple[Any, Any, Any]:
         n = F_tip + f * (L_total - s_glob)
         u = u_star[i] + Kbt_inv @ (R.T @ m)
         v = ca.vertcat(0, 0, vz_star[i]) + Kse_inv @ (R.T @ n)
@@ -131,7 +132,7 @@ def build_solver(spec: RobotSpec, points_per_segment: int = 10, steps_per_point:
     p = ca.SX.zeros(3, 1)
     R = ca.SX.eye(3)
     m = m0
-    s_glob = 0
+    s_glob: Any = 0  # arc length from the base: a CasADi expression of the segment lengths
     pts = []
     for i in range(nseg):
         h = lengths[i] / (pps * steps)
@@ -188,7 +189,7 @@ class CosseratPlant:
         self.last_residual = 0.0
 
     # -------------------------------------------------------------- configuration
-    def set_load(self, gravity: Any = None, tip_force: Any = None, tip_moment: Any = None) -> None:
+    def set_load(self, gravity: ArrayLike | None = None, tip_force: ArrayLike | None = None, tip_moment: ArrayLike | None = None) -> None:
         """Change gravity (m/s^2), tip force (N) or tip moment (N m), world frame; None keeps."""
         for k, v in enumerate((gravity, tip_force, tip_moment)):
             if v is None:
@@ -235,13 +236,13 @@ class CosseratPlant:
         return bool(np.all(np.isfinite(res)) and np.abs(res).max() <= 1e-8)
 
     @staticmethod
-    def _run(solver: CosseratSolver, guess: np.ndarray, P: np.ndarray):
+    def _run(solver: CosseratSolver, guess: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         m0, pts = solver.rootfinder(guess, P)
         m0 = np.asarray(m0).ravel()
         res = np.asarray(solver.shoot(m0, P)[0]).ravel()
         return m0, np.asarray(pts).ravel(), res
 
-    def equilibrium(self, q: Any, points_per_segment: int | None = None) -> np.ndarray:
+    def equilibrium(self, q: ArrayLike, points_per_segment: int | None = None) -> np.ndarray:
         """Backbone at static equilibrium for ``q (..., nq)`` -> ``(..., m, 3)`` (warm-started
         sample to sample)."""
         pps = self.points_per_segment if points_per_segment is None else check_points_per_segment(points_per_segment)
@@ -253,11 +254,11 @@ class CosseratPlant:
         return out.reshape(q.shape[:-1] + out.shape[1:])
 
     # ------------------------------------------------------------- plant protocol
-    def reset(self, q0: Any) -> None:
+    def reset(self, q0: ArrayLike) -> None:
         self.q = self.spec.check(q0, "q0").astype(float).copy()
         self._points.clear()
 
-    def apply(self, q_cmd: Any, dt: float) -> np.ndarray:
+    def apply(self, q_cmd: ArrayLike, dt: float) -> np.ndarray:
         self.q = self.spec.check(q_cmd, "q_cmd").astype(float).copy()
         self._points.clear()
         return self.q.copy()

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
 
 from ..robot import RobotSpec
 from .cosserat import CosseratPlant
 from .nominal import NominalPlant
+from .protocol import Plant
 from .wrappers import ActuatorLag
 
 __all__ = ["PlantFactory", "PLANT_KINDS"]
@@ -39,6 +39,6 @@ class PlantFactory:
     def __name__(self) -> str:  # shown in summary.json
         return self.kind if self.lag_tau is None else f"{self.kind}+lag({self.lag_tau:g} s)"
 
-    def __call__(self, spec: RobotSpec) -> Any:
+    def __call__(self, spec: RobotSpec) -> Plant:
         plant = (CosseratPlant if self.kind == "cosserat" else NominalPlant)(spec, self.points_per_segment)
         return plant if self.lag_tau is None else ActuatorLag(plant, self.lag_tau)

@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ..model import backbone as model_backbone
 from ..model.kinematics import check_points_per_segment
@@ -25,10 +24,10 @@ class NominalPlant:
         self.points_per_segment = check_points_per_segment(points_per_segment)
         self.q = spec.zero()
 
-    def reset(self, q0: Any) -> None:
+    def reset(self, q0: ArrayLike) -> None:
         self.q = self.spec.check(q0, "q0").astype(float).copy()
 
-    def apply(self, q_cmd: Any, dt: float) -> np.ndarray:
+    def apply(self, q_cmd: ArrayLike, dt: float) -> np.ndarray:
         self.q = self.spec.check(q_cmd, "q_cmd").astype(float).copy()
         return self.q.copy()
 

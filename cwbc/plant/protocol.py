@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Protocol, runtime_checkable
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 __all__ = ["Plant"]
 
@@ -18,8 +19,8 @@ class Plant(Protocol):
     backbone (``m = n_segments * points_per_segment``, the plant's own default when None).
     """
 
-    def reset(self, q0: np.ndarray) -> None: ...
+    def reset(self, q0: ArrayLike) -> None: ...
 
-    def apply(self, q_cmd: np.ndarray, dt: float) -> np.ndarray: ...
+    def apply(self, q_cmd: ArrayLike, dt: float) -> np.ndarray: ...
 
     def backbone(self, points_per_segment: int | None = None) -> np.ndarray: ...

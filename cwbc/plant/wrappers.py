@@ -8,11 +8,26 @@ Both wrap an object with the plant protocol (``reset(q0)``, ``apply(q_cmd, dt) -
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Protocol
 
 import numpy as np
+from numpy.typing import ArrayLike
+
+from ..robot import RobotSpec
+from .protocol import Plant
 
 __all__ = ["ActuatorLag", "SensorNoise"]
+
+
+class _RobotPlant(Plant, Protocol):
+    """A plant that also says which robot it is and its default backbone sampling (what the
+    wrappers pass on)."""
+
+    @property
+    def spec(self) -> RobotSpec: ...
+
+    @property
+    def points_per_segment(self) -> int: ...
 
 
 class ActuatorLag:
@@ -23,7 +38,7 @@ class ActuatorLag:
     convex combination of the current state and the command, it stays inside them too.
     """
 
-    def __init__(self, plant: Any, tau: float) -> None:
+    def __init__(self, plant: _RobotPlant, tau: float) -> None:
         tau = float(tau)
         if not math.isfinite(tau) or tau <= 0:
             raise ValueError(f"tau (actuator time constant) must be > 0 s, got {tau}")
@@ -36,11 +51,11 @@ class ActuatorLag:
     def points_per_segment(self) -> int:
         return self.plant.points_per_segment
 
-    def reset(self, q0: Any) -> None:
+    def reset(self, q0: ArrayLike) -> None:
         self.q = self.spec.check(q0, "q0").astype(float).copy()
         self.plant.reset(self.q)
 
-    def apply(self, q_cmd: Any, dt: float) -> np.ndarray:
+    def apply(self, q_cmd: ArrayLike, dt: float) -> np.ndarray:
         q_cmd = self.spec.check(q_cmd, "q_cmd")
         dt = float(dt)
         if not math.isfinite(dt) or dt <= 0:
@@ -62,7 +77,7 @@ class SensorNoise:
     only through the given ``numpy.random.Generator``.
     """
 
-    def __init__(self, plant: Any, rng: np.random.Generator, sigma_q: float = 0.0, sigma_backbone: float = 0.0) -> None:
+    def __init__(self, plant: _RobotPlant, rng: np.random.Generator, sigma_q: float = 0.0, sigma_backbone: float = 0.0) -> None:
         for name, v in (("sigma_q", sigma_q), ("sigma_backbone", sigma_backbone)):
             if not math.isfinite(float(v)) or float(v) < 0:
                 raise ValueError(f"{name} must be >= 0 m, got {v}")
@@ -78,10 +93,10 @@ class SensorNoise:
     def points_per_segment(self) -> int:
         return self.plant.points_per_segment
 
-    def reset(self, q0: Any) -> None:
+    def reset(self, q0: ArrayLike) -> None:
         self.plant.reset(q0)
 
-    def apply(self, q_cmd: Any, dt: float) -> np.ndarray:
+    def apply(self, q_cmd: ArrayLike, dt: float) -> np.ndarray:
         q = self.plant.apply(q_cmd, dt)
         return q + self.sigma_q * self.rng.standard_normal(q.shape)
 
