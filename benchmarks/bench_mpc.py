@@ -7,7 +7,7 @@ nominal plant (q_{k+1} = command), closed loop from the straight robot.
 
 Part 1 -- solve time per configuration (model x solver, warm vs cold start) on the circle
 scenario (random radius/phase per trial, same trials for every row) and on a fixed reaching
-target: median and p95 of the solver call (``last_info.t_solve_s``), iterations, every return
+target: median and p95 of the solver call (``info.t_solve_s``), iterations, every return
 status counted (failures included), tip RMSE.  The issue's target: warm-started solve
 <= 20 ms median at T = 10.
 
@@ -41,12 +41,18 @@ def _setups(spec, name, n, duration, seed=0):
 
 
 class _Recorder:
-    """Wraps a controller; records the MPC part's solve time and iterations per step."""
+    """Wraps a controller (a :class:`cwbc.control.Controller` itself); records the MPC part's
+    solve time and iterations per step."""
 
     def __init__(self, ctrl, mpc):
         self.ctrl, self.mpc = ctrl, mpc
         self.config = ctrl.config
         self.t, self.it = [], []
+
+    @property
+    def info(self):
+        """The wrapped controller's info of the last step."""
+        return self.ctrl.info
 
     def reset(self, seed=None):
         self.ctrl.reset()
@@ -54,8 +60,8 @@ class _Recorder:
     def step(self, q, tip_ref, shape_ref=None, obstacles=None):
         out = self.ctrl.step(q, tip_ref, shape_ref=shape_ref, obstacles=obstacles)
         if self.mpc is not None:
-            self.t.append(self.mpc.last_info.t_solve_s)
-            self.it.append(self.mpc.last_info.iterations)
+            self.t.append(self.mpc.info.t_solve_s)
+            self.it.append(self.mpc.info.iterations)
         return out
 
 

@@ -67,7 +67,7 @@ def run_ours(spec, cfg, weights, steps, warmup):
         dt = time.perf_counter() - t0
         if k >= warmup:
             t_all.append(dt)
-            t_nojac.append(dt - ctrl.last_info.t_jacobian_s)
+            t_nojac.append(dt - ctrl.info.t_jacobian_s)
         errs.append(np.linalg.norm(cwbc.tip(spec, q) - ref[0]))
     return t_all, t_nojac, np.asarray(errs)
 

@@ -26,7 +26,7 @@ from ..model.kinematics import check_points_per_segment
 from ..model.symbolic import symbolic_model
 from ..robot import RobotSpec
 from .costs import CostWeights
-from .interface import ControlInfo, _Bounds, _LastInfo
+from .interface import ControlInfo, _Bounds
 from .mppi import MPPI, MPPIConfig
 from .policy import LearnedPolicy, PolicyConfig, PolicyTraining, load_policy, train_policy
 from .validation import validate_instance, validate_q, validate_seed, validate_tip_ref
@@ -91,7 +91,7 @@ class PDConfig:
             raise ValueError(f"feedforward must be true or false, got {self.feedforward!r}")
 
 
-class JacobianPD(_Bounds, _LastInfo):
+class JacobianPD(_Bounds):
     """Tip-only PD control with damped least squares on the exact tip Jacobian.
 
     Each step: ``e = tip_ref[0] - tip(q)``, ``v = kp dt e + kd (e - e_prev) (+ feedforward)``,

@@ -69,17 +69,6 @@ class Controller(Protocol):
     def step(self, q: Any, tip_ref: Any, shape_ref: Any = None, obstacles: Any = None) -> np.ndarray: ...
 
 
-class _LastInfo:
-    """``last_info``: the former name of ``info``, read-only."""
-
-    info: ControlInfo | None
-
-    @property
-    def last_info(self) -> ControlInfo | None:
-        """The same object as :attr:`info`."""
-        return self.info
-
-
 class _Bounds:
     """Run-time actuation bounds of a controller, inside the robot's hardware limits.
 

@@ -75,7 +75,7 @@ from ..model.jacobian import DEFAULT_EPS
 from ..model.kinematics import backbone, check_points_per_segment
 from ..robot import RobotSpec
 from .costs import CostWeights, horizon_cost, tip_nullspace_projector
-from .interface import ControlInfo, _Bounds, _LastInfo, _Weights
+from .interface import ControlInfo, _Bounds, _Weights
 from .linearized_cost import LinearizedCost
 from .validation import validate_instance, validate_seed, validate_step
 
@@ -271,7 +271,7 @@ def _knot_weights(T: int, n_knots: int) -> np.ndarray:
     return W / np.linalg.norm(W, axis=1, keepdims=True)
 
 
-class MPPI(_Bounds, _Weights, _LastInfo):
+class MPPI(_Bounds, _Weights):
     """Shape-aware whole-body MPPI controller (a :class:`~cwbc.control.Controller`).
 
     Parameters

@@ -31,7 +31,7 @@ from ..experiment import ProgressCallback
 from ..io import write_text_atomic
 from ..model.kinematics import backbone, check_points_per_segment
 from ..robot import RobotSpec
-from .interface import ControlInfo, _Bounds, _LastInfo
+from .interface import ControlInfo, _Bounds
 from .validation import validate_instance, validate_q, validate_seed, validate_shape_ref, validate_tip_ref
 
 __all__ = [
@@ -217,7 +217,7 @@ class PolicyTraining:
         return dataclasses.asdict(self)
 
 
-class LearnedPolicy(_Bounds, _LastInfo):
+class LearnedPolicy(_Bounds):
     """The trained end-to-end policy as a :class:`~cwbc.control.Controller` (numpy in the loop,
     torch weights).
 

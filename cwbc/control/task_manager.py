@@ -65,7 +65,7 @@ import numpy as np
 
 from ..robot import RobotSpec
 from .costs import CostWeights
-from .interface import ControlInfo, Controller, _LastInfo
+from .interface import ControlInfo, Controller
 from .modes import ACTIONS, AXES, COMPOSABLE_MODES, MODES, Change, Command, ModeSettings
 from .validation import validate_bounds, validate_instance, validate_number, validate_q
 
@@ -500,7 +500,7 @@ class ManagedStepInfo(ControlInfo):
     raw_command: np.ndarray
 
 
-class ManagedController(_LastInfo):
+class ManagedController:
     """A controller with a task manager attached: every :meth:`step` advances the manager by one
     period, pushes its weights and bounds into the controller, runs it, and filters the command.
 

@@ -68,9 +68,6 @@ def test_every_controller_is_a_controller_with_info(name, policy):
     assert isinstance(info, ControlInfo)
     assert info.t_step_s > 0 and isinstance(info.status, str) and info.status
     assert math.isfinite(info.cost) if has_cost else math.isnan(info.cost)
-    assert ctrl.last_info is info  # the former name, read-only
-    with pytest.raises(AttributeError):
-        ctrl.last_info = None  # type: ignore[misc]
     ctrl.reset(seed=2)
     assert ctrl.info is None
     with pytest.raises(ValueError, match="seed must be a non-negative integer"):

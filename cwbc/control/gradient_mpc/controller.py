@@ -17,7 +17,7 @@ from ...model.kinematics import backbone
 from ...model.symbolic import symbolic_model
 from ...robot import RobotSpec
 from ..costs import CostWeights, tip_nullspace_projector
-from ..interface import _Bounds, _LastInfo, _Weights
+from ..interface import _Bounds, _Weights
 from ..validation import validate_instance, validate_seed, validate_step
 from .config import _MM, SUCCESS_STATUSES, MPCConfig, MPCStepInfo
 from .nlp import _build, _build_nlp, _shift, _Solver
@@ -25,7 +25,7 @@ from .nlp import _build, _build_nlp, _shift, _Solver
 __all__ = ["GradientMPC"]
 
 
-class GradientMPC(_Bounds, _Weights, _LastInfo):
+class GradientMPC(_Bounds, _Weights):
     """Shape-aware whole-body MPC solved by gradient-based optimization (CasADi + IPOPT / SQP);
     a :class:`~cwbc.control.Controller`.
 

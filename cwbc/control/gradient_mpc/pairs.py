@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from ..costs import CostWeights
-from ..interface import ControlInfo, _LastInfo
+from ..interface import ControlInfo
 from ..mppi import MPPI, StepInfo
 from .config import MPCStepInfo
 from ..validation import validate_instance
@@ -46,7 +46,7 @@ def _fields(info: ControlInfo) -> dict[str, Any]:
     return {f.name: getattr(info, f.name) for f in dataclasses.fields(info)}
 
 
-class _MPPIMPCPair(_LastInfo):
+class _MPPIMPCPair:
     """Shared plumbing of the two MPPI/MPC combinations: both controllers get every reset,
     weight and bound change; solver statuses are the MPC's."""
 
