@@ -142,12 +142,13 @@ def run_map(
     jobs: int | Backend = 1,
     progress: ProgressCallback | None = None,
     label: str = "trials",
+    describe: Callable[[R], str] | None = None,
 ) -> list[R]:
     """``[fn(*t) for t in tasks]``, run on the backend that ``jobs`` names, in task order.
 
     fn and the tasks must be picklable for a multi-process backend (a module-level function and
-    plain data). ``progress(done, total, label)`` is called before the first and after every
-    finished task.
+    plain data). ``progress(done, total, label, info)`` is called before the first and after every
+    finished task, ``info = describe(result)`` of the task that finished (empty without ``describe``).
     """
     backend = get_backend(jobs)
     tasks = list(tasks)
@@ -160,7 +161,7 @@ def run_map(
         out[i] = res
         done += 1
         if progress is not None:
-            progress(done, total, label)
+            progress(done, total, label, describe(res) if describe is not None else "")
     log.debug("run_map: %d tasks on %s", total, backend.describe())
     return out
 

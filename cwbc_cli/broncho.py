@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from .common import load_robot, robot_option
+from .common import load_robot, progress_bar, robot_option
 
 
 @click.group("broncho")
@@ -74,6 +74,7 @@ def _nav_options(f):
                           "plans with instead of the kinematic model.")(f)
     f = click.option("--no-safety-filter", is_flag=True,
                      help="Assisted mode: send the MPPI's command without the safety filter (an ablation).")(f)
+    f = click.option("--quiet", is_flag=True, help="No progress bar.")(f)
     return f
 
 
@@ -117,7 +118,7 @@ def _detector(kind: str, model: str | None):
 @_nav_options
 @robot_option
 def navigate_cmd(mode, task, detector_kind, detector_model, no_gif, targets, seed, phantom_seed, phantom_path, jobs,
-                 time_limit, samples, out_dir, plant, no_shape_feedback, no_safety_filter, model_path, robot_path):
+                 time_limit, samples, out_dir, plant, no_shape_feedback, no_safety_filter, model_path, quiet, robot_path):
     """Navigate the robot to the phantom's segmental targets and write DIR/summary.json (one record
     per target: reached, wall_contacts, time_s, path_length_m, min_clearance_m), DIR/phantom.json,
     DIR/<target>.npz (t, q, base, backbone, body_radius, ...), DIR/paths.png, DIR/camera_frames.png
@@ -139,8 +140,10 @@ def navigate_cmd(mode, task, detector_kind, detector_model, no_gif, targets, see
     cfg = _config(time_limit, samples, plant, no_shape_feedback, no_safety_filter)
     det = _detector(detector_kind, detector_model)
     try:
-        s = run_navigation(airway, spec, out_dir, mode=mode, task=task, targets=targets, seed=seed, config=cfg,
-                           jobs=jobs, gif=not no_gif, detector=det, phantom_info=info, model=model_path)
+        with progress_bar(not quiet) as progress:
+            s = run_navigation(airway, spec, out_dir, mode=mode, task=task, targets=targets, seed=seed, config=cfg,
+                               jobs=jobs, gif=not no_gif, detector=det, phantom_info=info, model=model_path,
+                               progress=progress)
     except ValueError as exc:
         raise click.ClickException(str(exc)) from None
     t = s["totals"]
@@ -155,7 +158,7 @@ def navigate_cmd(mode, task, detector_kind, detector_model, no_gif, targets, see
 @_nav_options
 @robot_option
 def study_cmd(targets, seed, phantom_seed, phantom_path, jobs, time_limit, samples, out_dir, plant, no_shape_feedback,
-              no_safety_filter, model_path, robot_path):
+              no_safety_filter, model_path, quiet, robot_path):
     """The paper's bronchoscopy table: joystick, assisted (balanced), assisted with the clearance
     task and with the advance task, on the same targets; writes DIR/<run>/ for each, DIR/study.md
     (our numbers beside the paper's), DIR/study.json and DIR/modes.png.
@@ -171,8 +174,9 @@ def study_cmd(targets, seed, phantom_seed, phantom_path, jobs, time_limit, sampl
     airway, info = _phantom(phantom_path, phantom_seed)
     cfg = _config(time_limit, samples, plant, no_shape_feedback, no_safety_filter)
     try:
-        study = run_study(airway, spec, out_dir, targets=targets, seed=seed, config=cfg, jobs=jobs, phantom_info=info,
-                          model=model_path)
+        with progress_bar(not quiet) as progress:
+            study = run_study(airway, spec, out_dir, targets=targets, seed=seed, config=cfg, jobs=jobs,
+                              phantom_info=info, model=model_path, progress=progress)
     except ValueError as exc:
         raise click.ClickException(str(exc)) from None
     click.echo(study["table"])

@@ -26,7 +26,7 @@ from ..experiment import Backend, ProgressCallback, provenance
 from ..io import save_npz_atomic, write_json_atomic, write_text_atomic
 from ..plant import NominalPlant
 from ..robot import RobotSpec
-from .config import MPPIFactory, SimConfig, _load_model, config_toml  # noqa: F401 (_load_model: cwbc.broncho)
+from .config import MPPIFactory, SimConfig, config_toml
 from .scenarios import Scenario, resolve_scenarios
 from .trial import TrialResult, run_trial
 

@@ -71,10 +71,14 @@ def test_short_trial_records_and_logs_are_consistent(airway, mode):
 def test_run_navigation_writes_the_result_files(airway, tmp_path):
     spec = RobotSpec.default()
     out = tmp_path / "study" / "joystick"
+    calls = []
     s = run_navigation(airway, spec, out, mode="joystick", targets="RB1,LB6", seed=1,
-                       config=NavigationConfig(**FAST), progress=False, gif=False)
+                       config=NavigationConfig(**FAST), gif=False, progress=lambda *a: calls.append(a))
     data = json.loads((out / "summary.json").read_text())
     assert data == json.loads(json.dumps(s))
+    assert json.loads((out / "provenance.json").read_text()) == data["provenance"]
+    assert calls[0] == (0, 2, "navigate joystick") and [c[0] for c in calls] == [0, 1, 2]
+    assert calls[-1][3].startswith("LB6: ")  # the finished target, reached or not, contacts, time
     assert [t["name"] for t in data["targets"]] == ["RB1", "LB6"]
     for t in data["targets"]:
         for k in ("name", "reached", "wall_contacts", "time_s", "path_length_m", "min_clearance_m"):
@@ -94,7 +98,7 @@ def test_run_navigation_writes_the_result_files(airway, tmp_path):
     with pytest.raises(ValueError, match="not valid JSON"):
         study_from_dirs(tmp_path / "study")
     with pytest.raises(ValueError, match="joystick"):
-        run_navigation(airway, spec, None, mode="joystick", task="clearance", targets="RB1", progress=False)
+        run_navigation(airway, spec, None, mode="joystick", task="clearance", targets="RB1")
 
 
 def test_run_figures_name_the_set_up(airway, tmp_path, monkeypatch):
@@ -106,12 +110,12 @@ def test_run_figures_name_the_set_up(airway, tmp_path, monkeypatch):
     monkeypatch.setattr(figs, "plot_navigation_paths", lambda a, r, path, title="": titles.setdefault("paths", title))
     monkeypatch.setattr(figs, "plot_camera_frames", lambda f, path, title="": titles.setdefault("frames", title))
     cfg = NavigationConfig(**{**FAST, "time_limit": 0.2})
-    run_navigation(airway, RobotSpec.default(), tmp_path / "a", targets="RB1", config=cfg, progress=False, gif=False,
+    run_navigation(airway, RobotSpec.default(), tmp_path / "a", targets="RB1", config=cfg, gif=False,
                    phantom_info={"seed": 3, "scale": airway.scale})
     assert titles["paths"] == "assisted/balanced (phantom seed 3): tip paths"
     assert titles["frames"] == "assisted/balanced (phantom seed 3), RB1: camera frames"
     titles.clear()
-    run_navigation(airway, RobotSpec.default(), tmp_path / "b", targets="RB1", config=cfg, progress=False, gif=False)
+    run_navigation(airway, RobotSpec.default(), tmp_path / "b", targets="RB1", config=cfg, gif=False)
     assert titles["paths"] == "assisted/balanced: tip paths"
 
 

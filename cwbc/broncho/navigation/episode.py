@@ -68,9 +68,9 @@ def run_trial(airway: Airway, spec: RobotSpec, target: str, mode: str, task: str
     plant = AirwayPlant(spec, cfg.plant, cfg.gravity)  # the truth; the controller has its own model
     q = spec.zero()
     if isinstance(model, (str, os.PathLike)):
-        from ...sim.runner import _load_model
+        from ...learn import load_cached
 
-        model = _load_model(str(model))
+        model = load_cached(str(model))
     # shape sensing: the measured body's offset from the model corrects the controller's model
     feedback = cfg.shape_feedback and not (plant.is_model and model is None)
     corrected = ShapeCorrectedModel(spec, model) if (feedback or model is not None) else None

@@ -11,7 +11,9 @@ from typing import Any
 
 import numpy as np
 
-from ...io import save_npz_atomic, write_text_atomic
+from ... import experiment
+from ...experiment import Backend, ProgressCallback
+from ...io import save_npz_atomic, write_json_atomic, write_text_atomic
 from ...robot import RobotSpec
 from .. import figures as _figures
 from ..airway import TARGET_NAMES, Airway
@@ -63,11 +65,18 @@ def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "a
 def _one(airway: Airway, spec: RobotSpec, target: str, mode: str, task: str, config: NavigationConfig,
          seed: int, keep_frames: bool, detector: Any, model: Any = None) -> TargetResult:
     if model is not None and mode == "assisted":
-        import torch
+        from ...learn.threads import torch_threads
 
-        torch.set_num_threads(1)  # one trial per core
+        with torch_threads(1):  # one trial per core; the small networks run fastest on one thread
+            return navigate_target(airway, spec, target, mode, task, config, seed, detector=detector,
+                                   keep_frames=keep_frames, model=model)
     return navigate_target(airway, spec, target, mode, task, config, seed, detector=detector, keep_frames=keep_frames,
                            model=model)
+
+
+def _describe(r: TargetResult) -> str:
+    rec = r.record
+    return f"{rec['name']}: {'reached' if rec['reached'] else 'NOT reached'}, {rec['wall_contacts']} contacts, {rec['time_s']:.1f} s"
 
 
 def _mean_std(values: Sequence[float]) -> tuple[float | None, float | None]:
@@ -116,51 +125,33 @@ def resolve_targets(airway: Airway, targets: str | Sequence[str]) -> list[str]:
 
 def run_navigation(airway: Airway, spec: RobotSpec, out_dir: str | os.PathLike[str] | None, mode: str = "assisted",
                    task: str = "balanced", targets: str | Sequence[str] = "all", seed: int = 0,
-                   config: NavigationConfig | None = None, jobs: int = 1, progress: bool = True,
+                   config: NavigationConfig | None = None, jobs: int | Backend = 1,
+                   progress: ProgressCallback | None = None,
                    figures: bool = True, gif: bool = True, detector: Any = None,
                    phantom_info: Mapping[str, Any] | None = None, model: str | os.PathLike[str] | None = None) -> dict[str, Any]:
-    """Run one trial per target (in parallel with joblib when ``jobs`` > 1) and write
-    ``DIR/summary.json``, ``DIR/phantom.json``, ``DIR/<name>.npz`` and the figures.  Returns the
-    summary.  Results do not depend on ``jobs``.  ``out_dir=None`` writes nothing.  model : a
+    """Run one trial per target through :func:`cwbc.experiment.run_map` (``jobs`` worker
+    processes, or a :class:`cwbc.experiment.Backend`) and write ``DIR/summary.json``,
+    ``DIR/provenance.json``, ``DIR/phantom.json``, ``DIR/<name>.npz`` and the figures.  Returns the
+    summary.  Results do not depend on ``jobs``.  progress : ``progress(done, total, label, info)``
+    after each target (info: reached or not, contacts, time).  ``out_dir=None`` writes nothing.  model : a
     trained residual model folder for the assisted controller (see :func:`navigate_target`;
     loaded once per worker)."""
     cfg = NavigationConfig() if config is None else config
     check_mode_task(mode, task)
     if mode == "joystick" and task != "balanced":
         raise ValueError("the joystick mode has no task manager: task must be 'balanced'")
-    if isinstance(jobs, bool) or not isinstance(jobs, (int, np.integer)) or jobs == 0 or jobs < -1:
-        raise ValueError(f"jobs must be a positive integer or -1 (all cores), got {jobs!r}")
+    backend = experiment.get_backend(jobs)
     names = resolve_targets(airway, targets)
     if model is not None:
-        from ...sim.runner import _load_model
+        from ...learn import load_cached
 
         model = str(model)
-        ShapeCorrectedModel(with_extension_limit(spec, cfg.extension_limit), _load_model(model))  # fail early
+        ShapeCorrectedModel(with_extension_limit(spec, cfg.extension_limit), load_cached(model))  # fail early
     keep = [i == 0 and figures for i in range(len(names))]
     tasks = [(airway, spec, n, mode, task, cfg, int(seed), keep[i], detector, model) for i, n in enumerate(names)]
-    if jobs == 1:
-        gen = (_one(*a) for a in tasks)
-    else:
-        from joblib import Parallel, delayed
-
-        gen = Parallel(n_jobs=int(jobs), return_as="generator")(delayed(_one)(*a) for a in tasks)
-    results: list[TargetResult] = []
     label = f"{mode}" + (f"/{task}" if mode == "assisted" else "")
-    if progress:
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-        with Progress(TextColumn(f"[bold]navigate[/bold] {label}"), BarColumn(), MofNCompleteColumn(),
-                      TimeElapsedColumn(), TextColumn("{task.fields[last]}")) as bar:
-            job = bar.add_task(label, total=len(tasks), last="")
-            for r in gen:
-                results.append(r)
-                rec = r.record
-                bar.update(job, advance=1, last=f"{rec['name']}: {'reached' if rec['reached'] else 'NOT reached'}, "
-                                                f"{rec['wall_contacts']} contacts, {rec['time_s']:.1f} s")
-    else:
-        results = list(gen)
-    order = {n: i for i, n in enumerate(names)}
-    results.sort(key=lambda r: order[r.record["name"]])
+    results: list[TargetResult] = experiment.run_map(_one, tasks, backend, progress, label=f"navigate {label}",
+                                                     describe=_describe)
     records = [r.record for r in results]
     summary = {
         "format": "cwbc-navigation",
@@ -175,6 +166,7 @@ def run_navigation(airway: Airway, spec: RobotSpec, out_dir: str | os.PathLike[s
         "controller_model": "kinematic" if model is None or mode != "assisted" else f"learned: {model}",
         "targets": records,
         "totals": summarize(records),
+        "provenance": experiment.provenance(backend=backend),
     }
     if out_dir is not None:
         out = Path(out_dir)
@@ -191,7 +183,8 @@ def run_navigation(airway: Airway, spec: RobotSpec, out_dir: str | os.PathLike[s
                                    title=f"{named}, {results[0].record['name']}: camera frames")
             if gif and results:
                 _figures.write_run_gif(airway, results[0], out / f"{results[0].record['name']}.gif")
-        write_text_atomic(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+        write_json_atomic(out / "summary.json", summary)
+        write_json_atomic(out / "provenance.json", summary["provenance"])
     return summary
 
 
@@ -339,12 +332,13 @@ def _write_study(out: Path, rows: list[dict[str, Any]], seed: int | None = None,
     out.mkdir(parents=True, exist_ok=True)
     _figures.plot_mode_table(rows, out / "modes.png")
     write_text_atomic(out / "study.md", table)
-    write_text_atomic(out / "study.json", json.dumps(study, indent=2) + "\n")
+    write_json_atomic(out / "study.json", study)
     return study
 
 
 def run_study(airway: Airway, spec: RobotSpec, out_dir: str | os.PathLike[str], targets: str | Sequence[str] = "all",
-              seed: int = 0, config: NavigationConfig | None = None, jobs: int = 1, progress: bool = True,
+              seed: int = 0, config: NavigationConfig | None = None, jobs: int | Backend = 1,
+              progress: ProgressCallback | None = None,
               runs: Sequence[tuple[str, str]] = STUDY_RUNS, phantom_info: Mapping[str, Any] | None = None,
               model: str | os.PathLike[str] | None = None) -> dict[str, Any]:
     """The paper's bronchoscopy table: every (mode, task) of ``runs`` on the same targets and seed,
