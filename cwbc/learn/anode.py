@@ -56,8 +56,9 @@ Shapes: ``q (B, nq)`` tensors; points ``(B, m, 3)``, ``m = n_segments * pps``.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 import torch
@@ -146,7 +147,7 @@ class HybridConfig:
         return d
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> "HybridConfig":
+    def from_dict(cls, data: Mapping[str, Any]) -> HybridConfig:
         keys = {f.name for f in fields(cls)}
         unknown = set(data) - keys
         if unknown:
@@ -175,6 +176,9 @@ class ResidualMLP(nn.Module):
     expects.  The last layer starts at zero, so an untrained model is the kinematic model.
     """
 
+    in_scale: torch.Tensor  # buffers (registered in __init__)
+    out_scale: torch.Tensor
+
     def __init__(self, n_state: int, n_in: int, hidden: tuple[int, ...], negative_slope: float,
                  in_scale: torch.Tensor, out_scale: torch.Tensor) -> None:
         super().__init__()
@@ -194,7 +198,8 @@ class ResidualMLP(nn.Module):
         self.n_state = n_state
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net(x * self.in_scale) * self.out_scale
+        out: torch.Tensor = self.net(x * self.in_scale) * self.out_scale
+        return out
 
 
 def _hat(u: torch.Tensor) -> torch.Tensor:
@@ -239,6 +244,11 @@ class HybridBackbone(nn.Module):
     ``residual=False`` builds the nominal model (``f_theta = 0``) with the same integrator.
     Works in the dtype of its parameters/buffers (``.double()`` for float64).
     """
+
+    q_mid: torch.Tensor  # buffers (registered in __init__): the robot's constants
+    q_half: torch.Tensor
+    l0: torch.Tensor
+    d: torch.Tensor
 
     def __init__(self, spec: RobotSpec, config: HybridConfig | None = None, residual: bool = True) -> None:
         super().__init__()
@@ -292,7 +302,8 @@ class HybridBackbone(nn.Module):
         return kb, int(kb.max().item()) if kb.numel() else 1
 
     # ------------------------------------------------------------------ forward
-    def forward(self, q: torch.Tensor, points_per_segment: int = 10, frames: bool = False):
+    def forward(self, q: torch.Tensor, points_per_segment: int = 10,
+                frames: bool = False) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
         """q (B, nq) -> points (B, m, 3) (and the full states (B, m, D) when ``frames``)."""
         if q.ndim != 2 or q.shape[1] != self.spec.nq:
             raise ValueError(f"q must be a tensor of shape (B, {self.spec.nq}), got {tuple(q.shape)}")

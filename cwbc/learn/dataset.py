@@ -26,6 +26,7 @@ import hashlib
 import json
 import os
 import zipfile
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -84,7 +85,7 @@ class BackboneDataset:
     def m(self) -> int:
         return int(self.backbone.shape[1])
 
-    def subset(self, idx: np.ndarray) -> "BackboneDataset":
+    def subset(self, idx: np.ndarray) -> BackboneDataset:
         return BackboneDataset(self.q[idx], self.backbone[idx], self.points_per_segment, self.spec,
                                self.robot_toml, dict(self.meta))
 
@@ -97,7 +98,7 @@ class BackboneDataset:
         return h.hexdigest()[:16]
 
 
-def _validate_arrays(q: Any, bb: Any, pps: Any, spec: RobotSpec, source: str) -> None:
+def _validate_arrays(q: object, bb: object, pps: object, spec: RobotSpec, source: str) -> None:
     if not isinstance(q, np.ndarray) or q.ndim != 2 or q.shape[1] != spec.nq:
         shape = getattr(q, "shape", None)
         raise ValueError(
@@ -153,7 +154,8 @@ def sample_actuation(spec: RobotSpec, n: int, rng: np.random.Generator, method: 
         unit = rng.random((int(n), spec.nq))
     else:
         raise ValueError(f"sampling method must be one of {SAMPLINGS}, got {method!r}")
-    return spec.q_min + unit * (spec.q_max - spec.q_min)
+    q: np.ndarray = spec.q_min + unit * (spec.q_max - spec.q_min)
+    return q
 
 
 def make_dataset(
@@ -182,6 +184,7 @@ def make_dataset(
     q = sample_actuation(spec, n, rng, sampling)
     m = spec.n_segments * pps
     bb = np.empty((q.shape[0], m, 3))
+    evaluate: Callable[[np.ndarray], np.ndarray]
     if plant == "nominal":
         evaluate = lambda qq: kin_backbone(spec, qq, pps)  # noqa: E731
     else:
@@ -203,7 +206,7 @@ def make_dataset(
 # ------------------------------------------------------------------------------ file I/O
 def save_dataset(path: str | os.PathLike[str], ds: BackboneDataset) -> None:
     """Write ``ds`` to ``path`` (.npz) atomically, with the robot description as TOML text."""
-    arrays: dict[str, Any] = {
+    arrays: dict[str, np.ndarray] = {
         "q": np.asarray(ds.q, dtype=np.float64),
         "backbone": np.asarray(ds.backbone, dtype=np.float64),
         "points_per_segment": np.asarray(ds.points_per_segment, dtype=np.int64),

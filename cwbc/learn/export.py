@@ -28,9 +28,10 @@ from __future__ import annotations
 
 import itertools
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -65,8 +66,9 @@ class SymbolicHybrid:
         return ca.reshape(self.backbone(q), 3, self.m).T
 
 
-def _naive_module(model: HybridModel):
-    """The residual MLP as an l4casadi naive module (pure CasADi graph of the weights)."""
+def _naive_module(model: HybridModel) -> Any:
+    """The residual MLP as an l4casadi naive module (pure CasADi graph of the weights); l4casadi
+    has no type stubs, hence its objects are typed ``Any`` here."""
     from l4casadi.naive import NaiveL4CasADiModule
 
     res = model.module.residual
@@ -79,11 +81,12 @@ def _naive_module(model: HybridModel):
     slope = float(model.config.negative_slope)
     torch_module = res
 
-    class NaiveResidual(NaiveL4CasADiModule):
-        def forward(self, x):  # torch path (not used by the export)
-            return torch_module(x)
+    class NaiveResidual(NaiveL4CasADiModule):  # type: ignore[misc]  # l4casadi: no stubs
+        def forward(self, x: torch.Tensor) -> torch.Tensor:  # torch path (not used by the export)
+            out: torch.Tensor = torch_module(x)
+            return out
 
-        def cs_forward(self, x):
+        def cs_forward(self, x: Any) -> Any:  # x: a CasADi MX (1, n_in)
             h = x * ca.repmat(in_scale, x.shape[0], 1)
             for k, (W, b) in enumerate(weights):
                 h = ca.mtimes(h, W) + ca.repmat(b, h.shape[0], 1)
@@ -120,12 +123,12 @@ def residual_casadi(model: HybridModel, mode: str = "naive", build_dir: str | os
     # l4casadi traces and runs the module in float32; a float32 copy keeps the original intact
     import copy
 
-    module = copy.deepcopy(res).float().eval()
+    module = copy.deepcopy(res).float().eval()  # type: ignore[union-attr]  # a HybridModel always has one
     return l4c.L4CasADi(module, name=name, build_dir=str(build_dir), generate_jac_jac=False,
                         generate_jac_adj1=False)
 
 
-def _rk4(f: Callable, t0: float, y0: Any, f0: Any) -> Any:
+def _rk4(f: Callable[[float, Any], Any], t0: float, y0: Any, f0: Any) -> Any:
     """torchdiffeq's rk4_alt_step_func (3/8 rule) with dt = 1."""
     k1 = f0
     k2 = f(t0 + 1.0 / 3.0, y0 + k1 * (1.0 / 3.0))
@@ -134,7 +137,7 @@ def _rk4(f: Callable, t0: float, y0: Any, f0: Any) -> Any:
     return (k1 + 3 * (k2 + k3) + k4) * 0.125
 
 
-def _integrate(solver: str, max_order: int, f: Callable, y0: Any, n: int) -> list[Any]:
+def _integrate(solver: str, max_order: int, f: Callable[[float, Any], Any], y0: Any, n: int) -> list[Any]:
     """States at tau = 0..n of ``y' = f(tau, y)`` with unit steps, as torchdiffeq computes them."""
     ys = [y0]
     y = y0
@@ -225,7 +228,7 @@ def export_symbolic(model: HybridModel, points_per_segment: int | None = None, m
         n = pps * k
         h = l / (pps * k)
 
-        def rhs(tau: float, zz: Any, U=U, h=h, s0=s0) -> Any:
+        def rhs(tau: float, zz: Any, U: Any = U, h: Any = h, s0: Any = s0) -> Any:
             R = ca.reshape(zz[3:12], 3, 3).T  # row-major storage
             dz = ca.vertcat(R[:, 2], ca.reshape((R @ U).T, 9, 1), ca.MX.zeros(nq, 1))
             if cfg.time_input:

@@ -15,11 +15,13 @@ from __future__ import annotations
 
 import io
 import os
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+from numpy.typing import ArrayLike
 
 from ..io import write_bytes_atomic
 from ..model.jacobian import DEFAULT_EPS
@@ -48,7 +50,7 @@ class HybridModel:
         Largest torch batch per call (memory bound).
     """
 
-    def __init__(self, spec: RobotSpec, config: HybridConfig | None = None, state_dict: dict | None = None,
+    def __init__(self, spec: RobotSpec, config: HybridConfig | None = None, state_dict: Mapping[str, torch.Tensor] | None = None,
                  points_per_segment: int = 10, chunk: int = 8192, info: dict[str, Any] | None = None) -> None:
         self.spec = spec
         self.config = config or HybridConfig()
@@ -80,7 +82,7 @@ class HybridModel:
                 out[a:b] = self.module(torch.from_numpy(np.ascontiguousarray(flat[a:b])), pps).numpy()
         return out
 
-    def backbone(self, q: Any, points_per_segment: int | None = None) -> np.ndarray:
+    def backbone(self, q: ArrayLike, points_per_segment: int | None = None) -> np.ndarray:
         """Backbone points ``(..., m, 3)`` (metres) for actuation ``q (..., nq)``.  Limits are not
         enforced (as :func:`cwbc.backbone`)."""
         pps = self._pps(points_per_segment)
@@ -88,11 +90,11 @@ class HybridModel:
         flat = q.reshape(-1, self.nq)
         return self._eval_flat(flat, pps).reshape(q.shape[:-1] + (self.spec.n_segments * pps, 3))
 
-    def tip(self, q: Any) -> np.ndarray:
+    def tip(self, q: ArrayLike) -> np.ndarray:
         """Tip position ``(..., 3)``."""
         return self.backbone(q, 1)[..., -1, :]
 
-    def jacobian(self, q: Any, points_per_segment: int | None = None, eps: float = DEFAULT_EPS) -> np.ndarray:
+    def jacobian(self, q: ArrayLike, points_per_segment: int | None = None, eps: float = DEFAULT_EPS) -> np.ndarray:
         """Central-difference Jacobian ``(..., 3m, nq)``, rows point by point (x, y, z of point 1,
         ...); the ``2 nq`` perturbed configurations of all ``q`` go through torch as one batch."""
         eps = float(eps)
@@ -104,9 +106,10 @@ class HybridModel:
         delta = np.concatenate([np.eye(nq), -np.eye(nq)]) * eps
         pts = self.backbone(q[..., None, :] + delta, pps)  # (..., 2nq, m, 3)
         flat = pts.reshape(q.shape[:-1] + (2 * nq, -1))
-        return np.swapaxes(flat[..., :nq, :] - flat[..., nq:, :], -1, -2) * (0.5 / eps)
+        J: np.ndarray = np.swapaxes(flat[..., :nq, :] - flat[..., nq:, :], -1, -2) * (0.5 / eps)
+        return J
 
-    def autograd_jacobian(self, q: Any, points_per_segment: int | None = None) -> np.ndarray:
+    def autograd_jacobian(self, q: ArrayLike, points_per_segment: int | None = None) -> np.ndarray:
         """Exact Jacobian ``(3m, nq)`` of one ``q (nq,)`` by torch autograd (for checks)."""
         pps = self._pps(points_per_segment)
         q = self.spec.validate_q(q)
@@ -117,8 +120,8 @@ class HybridModel:
         x = torch.from_numpy(np.repeat(q[None], n_out, axis=0)).requires_grad_(True)
         with torch.enable_grad():
             out = self.module(x, pps).reshape(n_out, n_out)
-            torch.diagonal(out).sum().backward()
-        return x.grad.numpy()
+            torch.diagonal(out).sum().backward()  # type: ignore[no-untyped-call]  # torch leaves it unannotated
+        return x.grad.numpy()  # type: ignore[union-attr]  # set by the backward pass above
 
     # ------------------------------------------------------------------- files
     def to_bytes(self) -> bytes:
@@ -141,7 +144,7 @@ class HybridModel:
         write_bytes_atomic(path, self.to_bytes())
 
     @classmethod
-    def load(cls, path: str | os.PathLike[str]) -> "HybridModel":
+    def load(cls, path: str | os.PathLike[str]) -> HybridModel:
         """Load ``path`` (a ``model.pt`` file or a folder containing one)."""
         path = Path(path)
         if path.is_dir():

@@ -4,7 +4,7 @@ changes process-wide state for good: a caller's own torch work keeps its setting
 from __future__ import annotations
 
 import contextlib
-from typing import Iterator
+from collections.abc import Iterator
 
 import torch
 

@@ -29,9 +29,10 @@ import io
 import math
 import os
 import time
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any, Literal, TypedDict
 
 import numpy as np
 import torch
@@ -57,6 +58,18 @@ __all__ = [
 
 CHECKPOINT_FORMAT = "cwbc-hybrid-checkpoint/1"
 LR_SCHEDULES = ("cosine", "constant")
+
+
+class HistoryRecord(TypedDict):
+    """One validation of the training history (metres, seconds); the training losses are None for
+    the untrained model at iteration 0."""
+
+    iteration: int
+    train_loss_m: float | None
+    train_mean_m: float | None
+    val_mean_m: float
+    lr: float
+    elapsed_s: float
 
 
 @dataclass(frozen=True)
@@ -123,7 +136,7 @@ class TrainConfig:
         return d
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> "TrainConfig":
+    def from_dict(cls, data: Mapping[str, Any]) -> TrainConfig:
         keys = {f.name for f in fields(cls)}
         unknown = set(data) - keys
         if unknown:
@@ -147,7 +160,7 @@ class TrainResult:
     out_dir: Path
     metrics: dict[str, Any]
     model: HybridModel
-    history: list[dict[str, float]]
+    history: list[HistoryRecord]
 
 
 # ------------------------------------------------------------------------------ metrics
@@ -212,7 +225,7 @@ def _lr_at(cfg: TrainConfig, it: int) -> float:
     return cfg.lr_min + 0.5 * (cfg.lr - cfg.lr_min) * (1.0 + math.cos(math.pi * frac))
 
 
-def _save_torch(path: Path, obj: Any) -> None:
+def _save_torch(path: Path, obj: object) -> None:
     buf = io.BytesIO()
     torch.save(obj, buf)
     write_bytes_atomic(path, buf.getvalue())
@@ -235,7 +248,7 @@ def train_residual(
     progress: ProgressCallback | None = None,
     threads: int | None = None,
     stop_after: int | None = None,
-    on_eval: Callable[[dict[str, float]], None] | None = None,
+    on_eval: Callable[[HistoryRecord], None] | None = None,
 ) -> TrainResult:
     """Train ``f_theta`` on ``data`` and write the model folder ``out_dir`` (module docstring).
 
@@ -268,7 +281,7 @@ def _train(
     resume: bool,
     progress: ProgressCallback | None,
     stop_after: int | None,
-    on_eval: Callable[[dict[str, float]], None] | None,
+    on_eval: Callable[[HistoryRecord], None] | None,
 ) -> TrainResult:
     dtype = torch.float32 if cfg.dtype == "float32" else torch.float64
     spec = data.spec
@@ -285,7 +298,7 @@ def _train(
     _init_params(module, gen)
     module = module.to(dtype)
     opt = torch.optim.Adam(module.parameters(), lr=cfg.lr)
-    history: list[dict[str, float]] = []
+    history: list[HistoryRecord] = []
     it0 = 0
     best_val = math.inf
     best_iter = 0
@@ -384,7 +397,7 @@ def _train(
                     module.eval()
                     val = _val_error(module, q_va, bb_va, pps)
                     module.train()
-                    rec = {"iteration": it, "train_loss_m": run_loss / run_n,
+                    rec: HistoryRecord = {"iteration": it, "train_loss_m": run_loss / run_n,
                            "train_mean_m": run_loss / run_n / bb_tr.shape[1], "val_mean_m": val,
                            "lr": _lr_at(cfg, it - 1), "elapsed_s": elapsed0 + time.perf_counter() - t_start}
                     history.append(rec)
@@ -432,21 +445,22 @@ def _train(
     except Exception as exc:  # noqa: BLE001 - a figure must not lose a trained model
         import warnings
 
-        warnings.warn(f"learning curve not written: {exc}")
+        warnings.warn(f"learning curve not written: {exc}", stacklevel=2)
     return TrainResult(out, metrics, model, history)
 
 
-def _write_history(path: Path, history: list[dict[str, float]]) -> None:
+def _write_history(path: Path, history: list[HistoryRecord]) -> None:
     buf = io.StringIO()
     cols = ["iteration", "train_loss_m", "train_mean_m", "val_mean_m", "lr", "elapsed_s"]
     w = csv.DictWriter(buf, fieldnames=cols)
     w.writeheader()
     for r in history:
-        w.writerow({k: r[k] for k in cols})
+        row: Mapping[str, object] = r
+        w.writerow({k: row[k] for k in cols})
     write_text_atomic(path, buf.getvalue())
 
 
-def plot_learning_curve(history: list[dict[str, float]], metrics: dict[str, Any], path: Path) -> None:
+def plot_learning_curve(history: list[HistoryRecord], metrics: dict[str, Any], path: Path) -> None:
     """Training and validation mean backbone error (mm, log scale) against iterations."""
     it = [r["iteration"] for r in history]
     fig = new_figure((7, 4.2))
@@ -474,7 +488,7 @@ class _Bar:
         self.progress, self.total, self.start = progress, total, start
         self._note = ""
 
-    def __enter__(self) -> "_Bar":
+    def __enter__(self) -> _Bar:
         if self.progress is not None:
             self.progress(self.start, self.total, "train-residual")
         return self
@@ -486,5 +500,5 @@ class _Bar:
     def note(self, text: str) -> None:
         self._note = text
 
-    def __exit__(self, *exc: Any) -> bool:
+    def __exit__(self, *exc: object) -> Literal[False]:
         return False
