@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import click
 
+from cwbc.plant import PLANT_KINDS
+
 from .common import load_robot, progress_bar, robot_option
 
 
@@ -64,7 +66,7 @@ def _nav_options(f):
                      help="Simulated seconds before a trial fails (default 100).")(f)
     f = click.option("--samples", type=click.IntRange(min=2), default=None, help="MPPI samples (default 500).")(f)
     f = click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True, help="Result folder.")(f)
-    f = click.option("--plant", type=click.Choice(["nominal", "cosserat"]), default="nominal", show_default=True,
+    f = click.option("--plant", type=click.Choice(PLANT_KINDS), default="nominal", show_default=True,
                      help="The robot's true body: the kinematic model (the controller's own) or the Cosserat rod "
                           "(material, tendon coupling and gravity of the robot description; the patient supine).")(f)
     f = click.option("--no-shape-feedback", is_flag=True,

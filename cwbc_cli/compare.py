@@ -6,6 +6,8 @@ from pathlib import Path
 
 import click
 
+from cwbc.plant import PLANT_KINDS
+
 from .common import load_robot, progress_bar, robot_option
 
 
@@ -25,7 +27,7 @@ from .common import load_robot, progress_bar, robot_option
               help="Model of the gradient MPC.")
 @click.option("--mpc-solver", type=click.Choice(["ipopt", "sqp"]), default="ipopt", show_default=True,
               help="Solver of the gradient MPC.")
-@click.option("--plant", "plant_kind", type=click.Choice(["nominal", "cosserat"]), default="nominal", show_default=True,
+@click.option("--plant", "plant_kind", type=click.Choice(PLANT_KINDS), default="nominal", show_default=True,
               help="The simulated robot.")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default="results/compare", show_default=True,
               help="Output folder.")

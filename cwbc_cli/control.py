@@ -14,7 +14,7 @@ from rich.console import Console
 from rich.table import Table
 
 from cwbc.control import MPPI, CostWeights, ModeSettings, MPPIConfig, TaskManager
-from cwbc.plant import PlantFactory
+from cwbc.plant import PLANT_KINDS, PlantFactory
 from cwbc.teleop import (
     JsonLinesOperator,
     KeyboardOperator,
@@ -116,7 +116,7 @@ def control_cmd(plant_name, operator_name, script_path, mode, robot_path, durati
             raise click.UsageError("--lag-ms is for simulated plants")
         if no_realtime:
             raise click.UsageError("a real robot runs in real time; drop --no-realtime")
-    elif plant_name not in ("nominal", "cosserat"):
+    elif plant_name not in PLANT_KINDS:
         raise click.BadParameter("choose nominal, cosserat or robot:PORT", param_hint="--plant")
     modes = [m for m in mode.split(",") if m and m != "balanced"]
     try:

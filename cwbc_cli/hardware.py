@@ -13,6 +13,7 @@ import click
 
 from cwbc.hardware.emulator import EmulatorConfig, RobotEmulator
 from cwbc.hardware.runner import RunConfig, make_run_reference, run_session
+from cwbc.plant import PLANT_KINDS
 from cwbc.references import TRACKING_KINDS
 from cwbc.sim.teleop_report import replay_control
 from cwbc.teleop.replay import CONTROL_LOG_KIND, log_kind, replay
@@ -132,7 +133,7 @@ def run_robot_cmd(port, baud, robot_path, scenario, reference_path, seed, contro
 
 @click.command("emulate-robot")
 @robot_option
-@click.option("--plant", type=click.Choice(["nominal", "cosserat"]), default="nominal", show_default=True, help="Plant behind the protocol (cosserat: SHAPE from the Cosserat rod).")
+@click.option("--plant", type=click.Choice(PLANT_KINDS), default="nominal", show_default=True, help="Plant behind the protocol (cosserat: SHAPE from the Cosserat rod).")
 @click.option("--link", default="pty", show_default=True, help="'pty' or socket://HOST:PORT (port 0: any free port).")
 @click.option("--drop", type=click.FloatRange(0, 1), default=0.0, show_default=True, help="Probability a frame (either direction) is lost.")
 @click.option("--corrupt", type=click.FloatRange(0, 1), default=0.0, show_default=True, help="Probability an outgoing frame is corrupted or truncated.")

@@ -6,11 +6,13 @@ import json
 
 import click
 
+from cwbc.plant import PLANT_KINDS
+
 from .common import load_robot, progress_bar, robot_option
 
 
 @click.command("make-dataset")
-@click.option("--plant", type=click.Choice(["cosserat", "nominal"]), default="cosserat", show_default=True,
+@click.option("--plant", type=click.Choice(PLANT_KINDS), default="cosserat", show_default=True,
               help="What produces the backbones: the Cosserat rod 'real robot' or the kinematic model.")
 @click.option("--n", "n", type=click.IntRange(min=1), default=5000, show_default=True, help="Number of samples.")
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Run seed (sampling).")
@@ -168,10 +170,10 @@ def export_model_cmd(model_dir, mode, points_per_segment, build_dir, n_check):
       cwbc export-model --model results/learn/model
       cwbc export-model --model results/learn/model --mode l4casadi --check 3
     """
+    from pathlib import Path
+
     from cwbc.learn.export import check_export, export_symbolic
     from cwbc.learn.hybrid import HybridModel
-
-    from pathlib import Path
 
     if build_dir is None and mode == "l4casadi":
         base = Path(model_dir)

@@ -5,13 +5,13 @@ from __future__ import annotations
 
 import click
 
-from .model_cmds import bench, demo, model
-from .hardware import emulate_robot_cmd, replay_cmd, run_robot_cmd
-from .simulate import simulate
+from .broncho import broncho
 from .compare import compare_cmd, train_policy_cmd
 from .control import control_cmd
+from .hardware import emulate_robot_cmd, replay_cmd, run_robot_cmd
 from .learn import eval_model_cmd, export_model_cmd, make_dataset_cmd, train_residual_cmd
-from .broncho import broncho
+from .model_cmds import bench, demo, model
+from .simulate import simulate
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})

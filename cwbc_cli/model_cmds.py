@@ -77,10 +77,11 @@ def bench_model(robot_path, points_per_segment, repeats, json_path):
       cwbc bench model
       OMP_NUM_THREADS=1 cwbc bench model --repeats 100 --json bench.json
     """
-    from cwbc.io import write_text_atomic
-    from cwbc.model.bench import benchmark_model
     from rich.console import Console
     from rich.table import Table
+
+    from cwbc.io import write_text_atomic
+    from cwbc.model.bench import benchmark_model
 
     spec = load_robot(robot_path)
     rows = benchmark_model(spec, points_per_segment, repeats)

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import click
 
+from cwbc.plant import PLANT_KINDS
 from cwbc.sim.scenarios import SCENARIO_NAMES
 
 from .common import load_robot, progress_bar, robot_option
@@ -104,7 +105,7 @@ def _print_table(results, out_dir: Path | None) -> None:
 @click.option(
     "--plant",
     "plant_kind",
-    type=click.Choice(["nominal", "cosserat"]),
+    type=click.Choice(PLANT_KINDS),
     default="nominal",
     show_default=True,
     help="The simulated robot: the kinematic model, or the Cosserat rod of the robot file's [plant] table.",
@@ -140,7 +141,8 @@ def simulate(scenario, reference_path, trials, seed, jobs, out_dir, robot_path, 
       cwbc simulate --scenario circle --plant cosserat --model results/learn/model --trials 5
     """
     from cwbc.plant import PlantFactory
-    from cwbc.sim import file_scenario, load_config_file, simulate as run
+    from cwbc.sim import file_scenario, load_config_file
+    from cwbc.sim import simulate as run
 
     if reference_path is not None and scenario is not None:
         raise click.UsageError("give either --scenario or --reference, not both")

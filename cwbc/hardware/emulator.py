@@ -45,13 +45,13 @@ from typing import Any
 import numpy as np
 
 from ..model import backbone
-from ..plant import CosseratPlant
+from ..plant import PLANT_KINDS, CosseratPlant
 from ..robot import RobotSpec
 from . import protocol as P
 
 __all__ = ["EmulatorConfig", "RobotEmulator", "PLANTS"]
 
-PLANTS = ("nominal", "cosserat")
+PLANTS = PLANT_KINDS  # the plants by name: cwbc.plant.PLANT_KINDS
 
 
 def _prob(v: float, name: str) -> float:

@@ -37,7 +37,7 @@ from ..experiment import ProgressCallback, provenance
 from ..io import save_npz_atomic
 from ..model.kinematics import backbone as kin_backbone
 from ..model.kinematics import check_points_per_segment
-from ..plant import CosseratPlant
+from ..plant import PLANT_KINDS, CosseratPlant
 from ..robot import RobotSpec
 
 __all__ = [
@@ -51,7 +51,7 @@ __all__ = [
     "SAMPLINGS",
 ]
 
-PLANTS = ("cosserat", "nominal")
+PLANTS = PLANT_KINDS  # the plants by name: cwbc.plant.PLANT_KINDS
 SAMPLINGS = ("lhs", "uniform")
 _REQUIRED = ("q", "backbone", "points_per_segment")
 _OPTIONAL = ("robot_toml", "meta_json")

@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 
 from ..._checks import check_int, check_number
+from ...plant import PLANT_KINDS
 from ...robot import RobotSpec
 from .joystick import JoystickParams
 
@@ -22,7 +23,7 @@ MODES = ("assisted", "joystick")
 TASKS = ("balanced", "clearance", "advance")
 
 
-PLANTS = ("nominal", "cosserat")
+PLANTS = PLANT_KINDS  # the plants by name: cwbc.plant.PLANT_KINDS
 
 
 def check_mode_task(mode: str, task: str) -> None:
