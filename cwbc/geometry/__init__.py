@@ -20,6 +20,7 @@ from .sdf import NORMAL_STEP, GridSDF, SDFObstacle, fd_normals
 from .sets import ObstacleLike, ObstacleSet, as_obstacle_set, min_expanded_sphere_distance
 from .symbolic import (
     SQRT_EPS,
+    CasadiMatrix,
     as_casadi_points,
     casadi_capsule_distance,
     casadi_plane_distance,
@@ -43,6 +44,7 @@ __all__ = [
     "MovingSpheres",
     "OscillatingSphere",
     "SQRT_EPS",
+    "CasadiMatrix",
     "as_casadi_points",
     "casadi_sphere_distance",
     "casadi_capsule_distance",

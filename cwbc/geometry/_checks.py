@@ -3,14 +3,13 @@ accepted shape or range, never a traceback from deep inside numpy."""
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .._checks import check_range
 
 
-def vec3(value: Any, name: str) -> np.ndarray:
+def vec3(value: ArrayLike, name: str) -> np.ndarray:
     """``value`` as a read-only float array of shape (3,) (metres), finite."""
     try:
         arr = np.array(value, dtype=float)
@@ -24,12 +23,12 @@ def vec3(value: Any, name: str) -> np.ndarray:
     return arr
 
 
-def radius(value: Any, name: str) -> float:
+def radius(value: object, name: str) -> float:
     """``value`` as a finite float >= 0 (metres)."""
     return check_range(value, name, 0.0, unit="m")
 
 
-def check_points(points: Any, name: str, min_ndim: int = 2) -> np.ndarray:
+def check_points(points: ArrayLike, name: str, min_ndim: int = 2) -> np.ndarray:
     """``points`` as a finite float array of shape ``(..., m, 3)`` (``(..., 3)`` with ``min_ndim=1``)."""
     try:
         p = np.asarray(points, dtype=float)
@@ -43,7 +42,7 @@ def check_points(points: Any, name: str, min_ndim: int = 2) -> np.ndarray:
     return p
 
 
-def positions(value: Any, name: str) -> np.ndarray:
+def positions(value: ArrayLike, name: str) -> np.ndarray:
     """Obstacle positions ``(*B, k, 3)`` as a finite float array."""
     try:
         arr = np.array(value, dtype=float)
@@ -56,7 +55,7 @@ def positions(value: Any, name: str) -> np.ndarray:
     return arr
 
 
-def radii(value: Any, k: int, name: str) -> np.ndarray:
+def radii(value: ArrayLike, k: int, name: str) -> np.ndarray:
     """One radius per obstacle, ``(k,)`` (a scalar is repeated), finite and >= 0 (metres)."""
     try:
         arr = np.array(value, dtype=float)

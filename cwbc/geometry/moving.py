@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ._checks import vec3
 from .sets import ObstacleSet
@@ -56,7 +57,7 @@ class OscillatingSphere:
         object.__setattr__(self, "center", c)
         object.__setattr__(self, "direction", d)
 
-    def centers(self, t: Any) -> np.ndarray:
+    def centers(self, t: ArrayLike) -> np.ndarray:
         """Centre positions at times ``t (...,)`` -> ``(..., 3)`` (m)."""
         t = np.asarray(t, dtype=float)
         s = self.amplitude * np.sin(2 * math.pi * t / self.period + self.phase)
@@ -94,16 +95,16 @@ class MovingSpheres:
         """Radii, shape (k,) (m)."""
         return np.array([s.radius for s in self.spheres])
 
-    def centers(self, t: Any) -> np.ndarray:
+    def centers(self, t: ArrayLike) -> np.ndarray:
         """Centres at times ``t (...,)`` -> ``(..., k, 3)`` (m)."""
         return np.stack([s.centers(t) for s in self.spheres], axis=-2)
 
-    def at(self, t: Any) -> ObstacleSet:
+    def at(self, t: ArrayLike) -> ObstacleSet:
         """The spheres at times ``t`` (a number, or ``(T,)`` for one position per horizon step)
         as an :class:`ObstacleSet` with batch shape ``t.shape``."""
         return ObstacleSet.moving_spheres(self.centers(t), self.radius)
 
-    def distance(self, points: Any, t: Any) -> np.ndarray:
+    def distance(self, points: ArrayLike, t: ArrayLike) -> np.ndarray:
         """Signed distance of points ``(..., *t.shape, m, 3)`` to the spheres at times ``t``,
         ``(..., *t.shape, m)`` (see :meth:`ObstacleSet.signed_distance`)."""
         return self.at(t).signed_distance(points)

@@ -12,12 +12,12 @@ accepts any leading batch dimensions.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from . import _checks
-from .symbolic import casadi_capsule_distance, casadi_sphere_distance
+from .symbolic import CasadiMatrix, casadi_capsule_distance, casadi_sphere_distance
 
 __all__ = ["Sphere", "Capsule", "point_segment_distance", "segment_inv_length2", "sphere_distances"]
 
@@ -33,20 +33,20 @@ class Sphere:
         object.__setattr__(self, "center", _checks.vec3(self.center, "Sphere.center"))
         object.__setattr__(self, "radius", _checks.radius(self.radius, "Sphere.radius"))
 
-    def signed_distance(self, points: Any) -> np.ndarray:
+    def signed_distance(self, points: ArrayLike) -> np.ndarray:
         """Signed distance from points ``(..., 3)`` to the surface, shape ``(...,)``."""
         p = _checks.check_points(points, "points", min_ndim=1)
         return np.linalg.norm(p - self.center, axis=-1) - self.radius
 
     distance = signed_distance
 
-    def normal(self, points: Any) -> np.ndarray:
+    def normal(self, points: ArrayLike) -> np.ndarray:
         """Outward unit normal ``(p - c) / |p - c|`` at points ``(..., 3)``, shape ``(..., 3)``
         (zero at the centre)."""
         p = _checks.check_points(points, "points", min_ndim=1)
         return _checks.unit(p - self.center)
 
-    def casadi_distance(self, p: Any) -> Any:
+    def casadi_distance(self, p: CasadiMatrix) -> CasadiMatrix:
         """CasADi signed distance of ``p`` (SX/MX/DM, (3, 1) or (3, n)) -> (1, n); see
         :func:`cwbc.geometry.casadi_sphere_distance`."""
         return casadi_sphere_distance(p, self.center, self.radius)
@@ -68,27 +68,27 @@ class Capsule:
         object.__setattr__(self, "b", _checks.vec3(self.b, "Capsule.b"))
         object.__setattr__(self, "radius", _checks.radius(self.radius, "Capsule.radius"))
 
-    def signed_distance(self, points: Any) -> np.ndarray:
+    def signed_distance(self, points: ArrayLike) -> np.ndarray:
         """Signed distance from points ``(..., 3)`` to the surface, shape ``(...,)``."""
         p = _checks.check_points(points, "points", min_ndim=1)
         return point_segment_distance(p, self.a, self.b) - self.radius
 
     distance = signed_distance
 
-    def normal(self, points: Any) -> np.ndarray:
+    def normal(self, points: ArrayLike) -> np.ndarray:
         """Outward unit normal at points ``(..., 3)``: from the closest point of the segment to
         the point, shape ``(..., 3)`` (zero on the segment)."""
         p = _checks.check_points(points, "points", min_ndim=1)
         return _checks.unit(_segment_offset(p, self.a, self.b))
 
-    def casadi_distance(self, p: Any) -> Any:
+    def casadi_distance(self, p: CasadiMatrix) -> CasadiMatrix:
         """CasADi signed distance of ``p`` (SX/MX/DM, (3, 1) or (3, n)) -> (1, n); see
         :func:`cwbc.geometry.casadi_capsule_distance`."""
         inv = float(segment_inv_length2(self.a, self.b))
         return casadi_capsule_distance(p, self.a, self.b, inv, self.radius)
 
 
-def segment_inv_length2(a: Any, b: Any) -> np.ndarray:
+def segment_inv_length2(a: ArrayLike, b: ArrayLike) -> np.ndarray:
     """``1 / |b - a|^2`` of segments ``a``-``b`` ``(..., 3)`` -> ``(...)``, 0 for a degenerate
     segment (``a == b``: its closest point is then ``a``)."""
     ab = np.asarray(b, dtype=float) - np.asarray(a, dtype=float)
@@ -114,7 +114,7 @@ def point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.nd
     return np.linalg.norm(_segment_offset(p, a, b), axis=-1)
 
 
-def sphere_distances(points: Any, centers: Any, radius: Any) -> np.ndarray:
+def sphere_distances(points: ArrayLike, centers: ArrayLike, radius: ArrayLike) -> np.ndarray:
     """Signed distance of every point to every sphere surface, ``|p - c| - radius``.
 
     points : (..., M, 3), centers : (..., k, 3) (leading dimensions broadcast), radius : (k,).

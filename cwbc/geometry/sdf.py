@@ -13,9 +13,10 @@ one step :data:`NORMAL_STEP`.  The shapes with analytic normals (spheres, capsul
 from __future__ import annotations
 
 import math
-from typing import Any, Callable
+from collections.abc import Callable
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from . import _checks
 
@@ -71,7 +72,7 @@ class SDFObstacle:
     def __repr__(self) -> str:
         return f"SDFObstacle(name={self.name!r})"
 
-    def signed_distance(self, points: Any) -> np.ndarray:
+    def signed_distance(self, points: ArrayLike) -> np.ndarray:
         """Signed distance of every point, ``(..., m, 3)`` -> ``(..., m)``."""
         p = _checks.check_points(points, "points")
         d = self._signed_distance(p)
@@ -79,20 +80,20 @@ class SDFObstacle:
             raise ValueError(f"{self.name}: the signed-distance function returned NaN or inf")
         return d
 
-    def distance(self, points: Any) -> np.ndarray:
+    def distance(self, points: ArrayLike) -> np.ndarray:
         """Signed distance of points ``(..., 3)`` -> ``(...)`` (a single point (3,) gives ``()``)."""
         p = _checks.check_points(points, "points", min_ndim=1)
         if p.ndim == 1:
             return self.signed_distance(p[None])[0]
         return self.signed_distance(p)
 
-    def normal(self, points: Any) -> np.ndarray:
+    def normal(self, points: ArrayLike) -> np.ndarray:
         """Unit normals (toward free space) at points ``(..., 3)`` -> ``(..., 3)``, by
         :func:`fd_normals`."""
         p = _checks.check_points(points, "points", min_ndim=1)
         return fd_normals(self._signed_distance, p)
 
-    def linearize(self, points: Any) -> tuple[np.ndarray, np.ndarray]:
+    def linearize(self, points: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
         """First-order model ``d(x) ~ n . x + b`` of the field about points ``(..., 3)``:
         normals ``n (..., 3)`` (:func:`fd_normals`) and offsets ``b = d(p) - n . p (...)``."""
         p = _checks.check_points(points, "points", min_ndim=1)
@@ -100,7 +101,7 @@ class SDFObstacle:
         n = fd_normals(self._signed_distance, p)
         return n, d0 - np.einsum("...i,...i->...", n, p)
 
-    def min_distance(self, points: Any) -> np.ndarray:
+    def min_distance(self, points: ArrayLike) -> np.ndarray:
         """Smallest signed distance over the points, ``(..., m, 3)`` -> ``(...)``."""
         return self.signed_distance(points).min(axis=-1)
 
@@ -129,7 +130,7 @@ class GridSDF:
     h = 1.5 mm, r = 12 mm).  Callable on points ``(..., 3)`` -> ``(...)``.
     """
 
-    def __init__(self, origin: Any, spacing: float, values: Any) -> None:
+    def __init__(self, origin: ArrayLike, spacing: float, values: ArrayLike) -> None:
         self.origin = np.asarray(origin, dtype=float).reshape(3)
         self.spacing = float(spacing)
         if not (math.isfinite(self.spacing) and self.spacing > 0):
@@ -143,7 +144,7 @@ class GridSDF:
         self._hi = self.origin + self.spacing * (np.array(self.values.shape) - 1)
 
     @classmethod
-    def sample(cls, fn: Callable[[np.ndarray], np.ndarray], lo: Any, hi: Any, spacing: float) -> "GridSDF":
+    def sample(cls, fn: Callable[[np.ndarray], np.ndarray], lo: ArrayLike, hi: ArrayLike, spacing: float) -> GridSDF:
         """The field ``fn`` (points ``(N, 3)`` -> ``(N,)``) sampled at the nodes ``lo + spacing
         (i, j, k)`` of the smallest grid with origin ``lo`` that covers the box ``[lo, hi]`` (m);
         ``fn`` is called once on all nodes."""
@@ -160,7 +161,7 @@ class GridSDF:
         values = np.asarray(fn(P), dtype=float).reshape(tuple(n))
         return cls(lo, h, values)
 
-    def __call__(self, points: Any) -> np.ndarray:
+    def __call__(self, points: ArrayLike) -> np.ndarray:
         p = np.asarray(points, dtype=float)
         shape = p.shape[:-1]
         p = p.reshape(-1, 3)
@@ -181,11 +182,11 @@ class GridSDF:
         c1 = c10 * (1 - fy) + c11 * fy
         return (c0 * (1 - fx) + c1 * fx - outside).reshape(shape)
 
-    def distance(self, points: Any) -> np.ndarray:
+    def distance(self, points: ArrayLike) -> np.ndarray:
         """Interpolated signed distance of points ``(..., 3)`` -> ``(...)`` (validated)."""
         return self(_checks.check_points(points, "points", min_ndim=1))
 
-    def normal(self, points: Any) -> np.ndarray:
+    def normal(self, points: ArrayLike) -> np.ndarray:
         """Unit normals (toward larger values) at points ``(..., 3)`` -> ``(..., 3)``, by
         :func:`fd_normals`."""
         return fd_normals(self, _checks.check_points(points, "points", min_ndim=1))

@@ -18,11 +18,14 @@ the gradient MPC (through the CasADi forms of :mod:`.symbolic`, fed with this se
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Any, Iterable, Sequence, Union
+import dataclasses
+from collections.abc import Iterable, Sequence
+from typing import TypeAlias
 
 import casadi as ca
 import numpy as np
+import numpy.typing as npt
+from numpy.typing import ArrayLike
 
 from ._checks import check_points as _check_points
 from ._checks import frozen as _frozen
@@ -31,12 +34,12 @@ from ._checks import radii as _radii
 from ._checks import unit as _unit
 from .primitives import Capsule, Sphere, segment_inv_length2
 from .sdf import SDFObstacle
-from .symbolic import casadi_capsule_distance, casadi_sphere_distance
+from .symbolic import CasadiMatrix, casadi_capsule_distance, casadi_sphere_distance
 
 __all__ = ["ObstacleSet", "ObstacleLike", "as_obstacle_set", "min_expanded_sphere_distance"]
 
 
-def min_expanded_sphere_distance(pc: np.ndarray, pp: Any, cc: Any, radius: float) -> np.ndarray:
+def min_expanded_sphere_distance(pc: np.ndarray, pp: ArrayLike, cc: ArrayLike, radius: float) -> np.ndarray:
     """Smallest signed distance to one sphere over the points, from the expansion
     ``|p - c|^2 = |p|^2 - 2 p.c + |c|^2``: ``sqrt(max(min_m(pp - 2 pc) + cc, 0)) - radius``.
 
@@ -55,7 +58,6 @@ def min_expanded_sphere_distance(pc: np.ndarray, pp: Any, cc: Any, radius: float
     return d
 
 
-@dataclass(frozen=True, eq=False)
 class ObstacleSet:
     """A set of spheres and capsules whose positions may change over a horizon.
 
@@ -72,39 +74,51 @@ class ObstacleSet:
 
     The batch shapes ``B`` of spheres and capsules must broadcast together; the set's
     :attr:`batch_shape` is their broadcast.  An empty set (no obstacle) is allowed and
-    gives ``+inf`` distances.
+    gives ``+inf`` distances.  The set is immutable: its arrays are read-only and assigning an
+    attribute raises :class:`dataclasses.FrozenInstanceError`.
     """
 
-    sphere_centers: np.ndarray | None = None
-    sphere_radii: Any = None
-    capsule_a: np.ndarray | None = None
-    capsule_b: np.ndarray | None = None
-    capsule_radii: Any = None
-    batch_shape: tuple[int, ...] = field(init=False)
+    #: Sphere centres ``(*B, ks, 3)`` and radii ``(ks,)`` (``(0, 3)`` and ``(0,)`` without spheres).
+    sphere_centers: npt.NDArray[np.float64]
+    sphere_radii: npt.NDArray[np.float64]
+    #: Capsule end points ``(*B, kc, 3)`` (broadcast to one shape) and radii ``(kc,)``.
+    capsule_a: npt.NDArray[np.float64]
+    capsule_b: npt.NDArray[np.float64]
+    capsule_radii: npt.NDArray[np.float64]
+    batch_shape: tuple[int, ...]
+    _ab: npt.NDArray[np.float64]  # capsule_b - capsule_a
+    _inv_L2: npt.NDArray[np.float64]  # 1 / |b - a|^2, (*B, kc)
 
-    def __post_init__(self) -> None:
+    def __init__(
+        self,
+        sphere_centers: ArrayLike | None = None,
+        sphere_radii: ArrayLike | None = None,
+        capsule_a: ArrayLike | None = None,
+        capsule_b: ArrayLike | None = None,
+        capsule_radii: ArrayLike | None = None,
+    ) -> None:
         # spheres
-        if self.sphere_centers is None:
-            if self.sphere_radii is not None and np.size(self.sphere_radii) > 0:
+        if sphere_centers is None:
+            if sphere_radii is not None and np.size(sphere_radii) > 0:
                 raise ValueError("sphere_radii given without sphere_centers")
             sc = np.zeros((0, 3))
             sr = np.zeros(0)
         else:
-            sc = _positions(self.sphere_centers, "sphere_centers")
-            if self.sphere_radii is None:
+            sc = _positions(sphere_centers, "sphere_centers")
+            if sphere_radii is None:
                 raise ValueError("sphere_radii is required with sphere_centers (one radius per sphere, metres)")
-            sr = _radii(self.sphere_radii, sc.shape[-2], "sphere_radii")
+            sr = _radii(sphere_radii, sc.shape[-2], "sphere_radii")
         # capsules
-        if self.capsule_a is None and self.capsule_b is None:
-            if self.capsule_radii is not None and np.size(self.capsule_radii) > 0:
+        if capsule_a is None and capsule_b is None:
+            if capsule_radii is not None and np.size(capsule_radii) > 0:
                 raise ValueError("capsule_radii given without capsule_a / capsule_b")
             ca = cb = np.zeros((0, 3))
             cr = np.zeros(0)
         else:
-            if self.capsule_a is None or self.capsule_b is None:
+            if capsule_a is None or capsule_b is None:
                 raise ValueError("capsules need both capsule_a and capsule_b (end points, shape (*B, kc, 3))")
-            ca = _positions(self.capsule_a, "capsule_a")
-            cb = _positions(self.capsule_b, "capsule_b")
+            ca = _positions(capsule_a, "capsule_a")
+            cb = _positions(capsule_b, "capsule_b")
             if ca.shape[-2] != cb.shape[-2]:
                 raise ValueError(
                     f"capsule_a and capsule_b must hold the same number of capsules, "
@@ -118,23 +132,30 @@ class ObstacleSet:
                 ) from None
             ca = np.broadcast_to(ca, bab)
             cb = np.broadcast_to(cb, bab)
-            if self.capsule_radii is None:
+            if capsule_radii is None:
                 raise ValueError("capsule_radii is required with capsules (one radius per capsule, metres)")
-            cr = _radii(self.capsule_radii, ca.shape[-2], "capsule_radii")
+            cr = _radii(capsule_radii, ca.shape[-2], "capsule_radii")
         try:
             batch = np.broadcast_shapes(sc.shape[:-2], ca.shape[:-2])
         except ValueError:
             raise ValueError(
                 f"sphere batch shape {sc.shape[:-2]} and capsule batch shape {ca.shape[:-2]} do not broadcast"
             ) from None
-        object.__setattr__(self, "sphere_centers", _frozen(sc))
-        object.__setattr__(self, "sphere_radii", _frozen(sr))
-        object.__setattr__(self, "capsule_a", _frozen(ca))
-        object.__setattr__(self, "capsule_b", _frozen(cb))
-        object.__setattr__(self, "capsule_radii", _frozen(cr))
-        object.__setattr__(self, "batch_shape", tuple(int(b) for b in batch))
-        object.__setattr__(self, "_ab", _frozen(cb - ca))
-        object.__setattr__(self, "_inv_L2", _frozen(segment_inv_length2(ca, cb)))
+        init = object.__setattr__
+        init(self, "sphere_centers", _frozen(sc))
+        init(self, "sphere_radii", _frozen(sr))
+        init(self, "capsule_a", _frozen(ca))
+        init(self, "capsule_b", _frozen(cb))
+        init(self, "capsule_radii", _frozen(cr))
+        init(self, "batch_shape", tuple(int(b) for b in batch))
+        init(self, "_ab", _frozen(cb - ca))
+        init(self, "_inv_L2", _frozen(segment_inv_length2(ca, cb)))
+
+    def __setattr__(self, name: str, value: object) -> None:
+        raise dataclasses.FrozenInstanceError(f"cannot assign to field {name!r}: an ObstacleSet is immutable")
+
+    def __delattr__(self, name: str) -> None:
+        raise dataclasses.FrozenInstanceError(f"cannot delete field {name!r}: an ObstacleSet is immutable")
 
     # ------------------------------------------------------------------ info
     @property
@@ -166,11 +187,11 @@ class ObstacleSet:
 
     # ---------------------------------------------------------- constructors
     @classmethod
-    def empty(cls) -> "ObstacleSet":
+    def empty(cls) -> ObstacleSet:
         return cls()
 
     @classmethod
-    def from_shapes(cls, shapes: Iterable[Union[Sphere, Capsule]]) -> "ObstacleSet":
+    def from_shapes(cls, shapes: Iterable[Sphere | Capsule]) -> ObstacleSet:
         """A static set (``batch_shape == ()``) from :class:`Sphere` / :class:`Capsule` objects."""
         spheres, capsules = [], []
         for i, s in enumerate(shapes):
@@ -180,7 +201,7 @@ class ObstacleSet:
                 capsules.append(s)
             else:
                 raise ValueError(f"obstacles[{i}] must be a Sphere or a Capsule, got {type(s).__name__}")
-        kw: dict[str, Any] = {}
+        kw: dict[str, np.ndarray] = {}
         if spheres:
             kw["sphere_centers"] = np.stack([s.center for s in spheres])
             kw["sphere_radii"] = np.array([s.radius for s in spheres])
@@ -191,12 +212,12 @@ class ObstacleSet:
         return cls(**kw)
 
     @classmethod
-    def moving_spheres(cls, centers: Any, radii: Any) -> "ObstacleSet":
+    def moving_spheres(cls, centers: ArrayLike, radii: ArrayLike) -> ObstacleSet:
         """Spheres with centres ``(*B, ks, 3)`` (e.g. ``(T, ks, 3)`` over a horizon), radii ``(ks,)``."""
         return cls(sphere_centers=centers, sphere_radii=radii)
 
     # -------------------------------------------------------------- slicing
-    def at(self, index: int) -> "ObstacleSet":
+    def at(self, index: int) -> ObstacleSet:
         """The static set at step ``index`` of the first batch axis (requires ``batch_shape != ()``);
         a set whose arrays are broadcast along that axis is sliced consistently."""
         if not self.batch_shape:
@@ -209,7 +230,7 @@ class ObstacleSet:
             full = np.broadcast_to(arr, self.batch_shape + arr.shape[-2:])
             return full[index]
 
-        kw: dict[str, Any] = {}
+        kw: dict[str, np.ndarray] = {}
         if self.n_spheres:
             kw.update(sphere_centers=take(self.sphere_centers), sphere_radii=self.sphere_radii)
         if self.n_capsules:
@@ -217,7 +238,7 @@ class ObstacleSet:
         return ObstacleSet(**kw)
 
     # ------------------------------------------------------------- distances
-    def distances(self, points: Any) -> np.ndarray:
+    def distances(self, points: ArrayLike) -> np.ndarray:
         """Signed distance of every point to every obstacle.
 
         points: ``(..., m, 3)`` whose leading dimensions broadcast against :attr:`batch_shape`.
@@ -227,7 +248,7 @@ class ObstacleSet:
         self._check_batch(p)
         return self._distances(p)
 
-    def signed_distance(self, points: Any) -> np.ndarray:
+    def signed_distance(self, points: ArrayLike) -> np.ndarray:
         """Signed distance of every point to the set (minimum over obstacles), shape ``(..., m)``.
 
         points: ``(..., m, 3)`` whose leading dimensions broadcast against :attr:`batch_shape`.
@@ -237,11 +258,11 @@ class ObstacleSet:
         self._check_batch(p)
         return self._signed_distance(p)
 
-    def min_distance(self, points: Any) -> np.ndarray:
+    def min_distance(self, points: ArrayLike) -> np.ndarray:
         """Smallest signed distance over the points, shape ``(...)`` for points ``(..., m, 3)``."""
         return self.signed_distance(points).min(axis=-1)
 
-    def distance(self, points: Any) -> np.ndarray:
+    def distance(self, points: ArrayLike) -> np.ndarray:
         """Signed distance of points to the set (minimum over obstacles), ``(..., 3)`` -> ``(...)``.
 
         The same as :meth:`signed_distance` (points ``(..., *B, m, 3)`` for a moving set); a
@@ -253,7 +274,7 @@ class ObstacleSet:
         self._check_batch(p)
         return self._signed_distance(p)
 
-    def normal(self, points: Any) -> np.ndarray:
+    def normal(self, points: ArrayLike) -> np.ndarray:
         """Outward unit normal of the nearest obstacle, points ``(..., *B, m, 3)`` -> same shape.
 
         The gradient of :meth:`signed_distance`, analytic: from a sphere's centre or a capsule's
@@ -274,7 +295,7 @@ class ObstacleSet:
         j = d.argmin(axis=-1)[..., None, None]  # (..., m, 1, 1)
         return _unit(np.take_along_axis(v, j, axis=-2)[..., 0, :])
 
-    def casadi_distance(self, p: Any, step: int = 0) -> Any:
+    def casadi_distance(self, p: CasadiMatrix, step: int = 0) -> CasadiMatrix:
         """CasADi signed distances of points ``p`` (SX/MX/DM, (3, 1) or (3, n)) to every
         obstacle: ``(ks + kc, n)``, spheres first, as :meth:`distances` orders them.
 
@@ -295,7 +316,7 @@ class ObstacleSet:
             return ca.DM(0, p.shape[1] if hasattr(p, "shape") and len(p.shape) == 2 else 1)
         return ca.vertcat(*rows)
 
-    def min_over_points(self, points: Any) -> np.ndarray:
+    def min_over_points(self, points: ArrayLike) -> np.ndarray:
         """Smallest signed distance over the points and obstacles, ``(..., m, 3)`` -> ``(...)``.
 
         The same value as ``signed_distance(points).min(-1)``, computed for speed on large
@@ -329,7 +350,7 @@ class ObstacleSet:
     def _capsules_min_over_points(self, p: np.ndarray) -> np.ndarray:
         """Smallest signed distance to the capsules over the points, ``(..., m, 3)`` -> ``(...)``,
         unchecked (requires capsules)."""
-        out = None
+        out: np.ndarray | None = None
         for j in range(self.n_capsules):  # obstacles are few; points and samples vectorized
             a = self.capsule_a[..., j, None, :]  # (*B, 1, 3)
             ab = self._ab[..., j, None, :]
@@ -339,6 +360,8 @@ class ObstacleSet:
             ap -= t[..., None] * ab
             d = np.sqrt(np.einsum("...i,...i->...", ap, ap).min(axis=-1)) - self.capsule_radii[j]
             out = d if out is None else np.minimum(out, d)
+        if out is None:
+            raise ValueError("the set has no capsule")
         return out
 
     def _check_batch(self, p: np.ndarray) -> None:
@@ -396,8 +419,8 @@ class ObstacleSet:
         return out
 
 
-
-ObstacleLike = Union[None, Sphere, Capsule, ObstacleSet, SDFObstacle, Sequence[Union[Sphere, Capsule]]]
+#: What the controllers take as ``obstacles``: None, a shape, a sequence of shapes, a set or a field.
+ObstacleLike: TypeAlias = None | Sphere | Capsule | ObstacleSet | SDFObstacle | Sequence[Sphere | Capsule]
 
 
 def as_obstacle_set(obstacles: ObstacleLike, name: str = "obstacles") -> ObstacleSet | SDFObstacle | None:
