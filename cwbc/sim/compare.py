@@ -29,15 +29,17 @@ import collections
 import math
 import os
 import time
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
 from .. import experiment
 from ..control import (
     MPPI,
+    Controller,
     CostWeights,
     GradientMPC,
     JacobianPD,
@@ -46,6 +48,7 @@ from ..control import (
     MPPIConfig,
     MPPIFromMPC,
     PDConfig,
+    PolicyConfig,
     TipMPPI,
     load_policy,
     train_policy,
@@ -54,6 +57,7 @@ from ..control.baselines import tip_only_weights
 from ..control.gradient_mpc import SUCCESS_STATUSES
 from ..experiment import Backend, ProgressCallback
 from ..io import to_jsonable, write_json_atomic, write_text_atomic
+from ..plant import Plant
 from ..plotting import new_figure, save_png
 from ..robot import RobotSpec
 from .config import SimConfig
@@ -98,11 +102,11 @@ class ComparisonFactory:
     """
 
     name: str
-    mppi: Any = None
-    mpc: Any = None
-    pd: Any = None
-    weights: Any = None
-    policy_dir: str | None = None
+    mppi: MPPIConfig | None = None
+    mpc: MPCConfig | None = None
+    pd: PDConfig | None = None
+    weights: CostWeights | None = None
+    policy_dir: str | os.PathLike[str] | None = None
 
     def __post_init__(self) -> None:
         if self.name not in CONTROLLERS:
@@ -110,14 +114,14 @@ class ComparisonFactory:
         if self.name == "policy" and self.policy_dir is None:
             raise ValueError("the policy controller needs policy_dir (a folder written by `cwbc train-policy`)")
 
-    def _configs(self, seed: int):
+    def _configs(self, seed: int) -> tuple[MPPIConfig, MPCConfig, CostWeights]:
 
         mppi = (MPPIConfig() if self.mppi is None else self.mppi).replace(seed=int(seed))
         mpc = MPCConfig() if self.mpc is None else self.mpc
         w = CostWeights() if self.weights is None else self.weights
         return mppi, mpc, w
 
-    def __call__(self, spec: RobotSpec, seed: int) -> Any:
+    def __call__(self, spec: RobotSpec, seed: int) -> Controller:
 
         mppi_cfg, mpc_cfg, w = self._configs(seed)
         if self.name == "mppi":
@@ -132,7 +136,7 @@ class ComparisonFactory:
             return JacobianPD(spec, PDConfig() if self.pd is None else self.pd)
         if self.name == "tip-mppi":
             return TipMPPI(spec, mppi_cfg, w)
-        return load_policy(self.policy_dir, spec)
+        return load_policy(self.policy_dir, spec)  # type: ignore[arg-type]  # set for "policy" (__post_init__)
 
     def describe(self) -> dict[str, Any]:
 
@@ -164,7 +168,7 @@ def trial_success(kind: str, metrics: Mapping[str, float]) -> bool:
     return bool(ok)
 
 
-def _one(*args: Any) -> tuple[TrialResult, dict]:
+def _one(*args: Any) -> tuple[TrialResult, dict[str, int]]:
     """One trial (:func:`cwbc.sim.runner.build_and_run`), its solver status counts, and only the
     series the comparison's figures need."""
     res, controller = build_and_run(*args)
@@ -199,7 +203,7 @@ def _stats(vals: Sequence[float]) -> dict[str, Any]:
     }
 
 
-def _row(scenario: Scenario, name: str, trials: list[TrialResult], counts: list[dict], training: str) -> dict[str, Any]:
+def _row(scenario: Scenario, name: str, trials: list[TrialResult], counts: list[dict[str, int]], training: str) -> dict[str, Any]:
     def col(key: str) -> dict[str, Any]:
         return _stats([r.metrics.get(key, math.nan) for r in trials])
 
@@ -236,7 +240,7 @@ def _row(scenario: Scenario, name: str, trials: list[TrialResult], counts: list[
     return row
 
 
-def _fmt(stat: Any, scale: float, digits: int, never: str = "n/a") -> str:
+def _fmt(stat: object, scale: float, digits: int, never: str = "n/a") -> str:
     if not isinstance(stat, Mapping) or stat.get("mean") is None:
         return never if isinstance(stat, Mapping) else "-"
     s = f"{stat['mean'] * scale:.{digits}f} ± {stat['std'] * scale:.{digits}f}"
@@ -338,11 +342,11 @@ def run_comparison(
     out: str | os.PathLike[str] | None = None,
     duration: float | None = None,
     policy_dir: str | os.PathLike[str] | None = None,
-    policy_config: Any = None,
-    plant_factory: Callable[[RobotSpec], Any] | None = None,
-    mppi_config: Any = None,
-    mpc_config: Any = None,
-    weights: Any = None,
+    policy_config: PolicyConfig | None = None,
+    plant_factory: Callable[[RobotSpec], Plant] | None = None,
+    mppi_config: MPPIConfig | None = None,
+    mpc_config: MPCConfig | None = None,
+    weights: CostWeights | None = None,
     figures: bool = True,
     progress: ProgressCallback | None = None,
 ) -> ComparisonResult:

@@ -7,8 +7,9 @@ import dataclasses
 import math
 import os
 import sys
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import tomli_w
@@ -18,6 +19,9 @@ from ..io import read_text, to_jsonable
 from ..metrics import DEFAULT_SETTLE_THRESHOLD, DEFAULT_SETTLE_WINDOW
 from ..robot import RobotSpec
 from .obstacles import CLEARANCE_THRESHOLD
+
+if TYPE_CHECKING:
+    from ..learn import HybridModel
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -91,7 +95,8 @@ class MPPIFactory:
     its model.
     """
 
-    def __init__(self, config: Any = None, weights: Any = None, model_path: str | os.PathLike[str] | None = None) -> None:
+    def __init__(self, config: MPPIConfig | None = None, weights: CostWeights | None = None,
+                 model_path: str | os.PathLike[str] | None = None) -> None:
         self.config = MPPIConfig() if config is None else config
         self.weights = CostWeights() if weights is None else weights
         self.model_path = None if model_path is None else str(model_path)
@@ -102,7 +107,7 @@ class MPPIFactory:
     def dt(self) -> float:
         return float(self.config.dt)
 
-    def __call__(self, spec: RobotSpec, seed: int) -> Any:
+    def __call__(self, spec: RobotSpec, seed: int) -> MPPI:
         cfg = dataclasses.replace(self.config, seed=int(seed)) if _has_field(self.config, "seed") else self.config
         model = None if self.model_path is None else _load_model(self.model_path)
         return MPPI(spec, config=cfg, weights=self.weights, model=model)
@@ -115,18 +120,18 @@ class MPPIFactory:
         return {"controller": "mppi", "model": model, "mppi": mppi, "weights": to_jsonable(self.weights)}
 
 
-def _load_model(path: str) -> Any:
+def _load_model(path: str) -> HybridModel:
     """A trained hybrid model, cached per process (torch is imported only when one is used)."""
     from ..learn import load_cached
 
     return load_cached(path)
 
 
-def _has_field(obj: Any, name: str) -> bool:
+def _has_field(obj: object, name: str) -> bool:
     return dataclasses.is_dataclass(obj) and any(f.name == name for f in dataclasses.fields(obj))
 
 
-def config_toml(controller_factory: Any, config: SimConfig, dt: float | None = None) -> str | None:
+def config_toml(controller_factory: object, config: SimConfig, dt: float | None = None) -> str | None:
     """The run configuration as TOML that ``--config`` / :func:`load_config_file` reads back
     (``[mppi]``, ``[weights]``, ``[sim]``); None when the controller is not an :class:`MPPIFactory`.
     ``dt`` (s), when given, is written as the control period actually used."""

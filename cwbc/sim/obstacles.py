@@ -28,9 +28,9 @@ points); the robot's own body radius is not subtracted.  The distances are
 from __future__ import annotations
 
 import math
-from typing import Any, Sequence
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ..geometry import MovingSpheres, ObstacleSet, OscillatingSphere, sphere_distances
 
@@ -56,16 +56,16 @@ def dynamic_obstacles(rng: np.random.Generator | None = None) -> MovingSpheres:
     return MovingSpheres(
         spheres=(
             OscillatingSphere(
-                center=(0.035, 0.0, 0.06), direction=(0, 1, 0), amplitude=0.03, period=6.0, phase=ph[0], radius=0.01
+                center=(0.035, 0.0, 0.06), direction=(0, 1, 0), amplitude=0.03, period=6.0, phase=ph[0], radius=0.01,  # type: ignore[arg-type]  # any 3-vector: converted by OscillatingSphere
             ),
             OscillatingSphere(
-                center=(-0.04, 0.0, 0.10), direction=(0, 1, 0), amplitude=0.03, period=4.0, phase=ph[1], radius=0.01
+                center=(-0.04, 0.0, 0.10), direction=(0, 1, 0), amplitude=0.03, period=4.0, phase=ph[1], radius=0.01,  # type: ignore[arg-type]  # any 3-vector: converted by OscillatingSphere
             ),
         )
     )
 
 
-def sphere_clearance(points: Any, centers: Any, radius: Any, per_sphere: bool = False) -> np.ndarray:
+def sphere_clearance(points: ArrayLike, centers: ArrayLike, radius: ArrayLike, per_sphere: bool = False) -> np.ndarray:
     """Smallest distance from a set of points to the surfaces of spheres.
 
     points : (..., M, 3), centers : (..., k, 3) (same leading dimensions), radius : (k,).
@@ -73,11 +73,11 @@ def sphere_clearance(points: Any, centers: Any, radius: Any, per_sphere: bool = 
     inside a sphere); with ``per_sphere=True`` returns ``(..., k)`` (minimum over points only).
     The distances are :func:`cwbc.geometry.sphere_distances`.
     """
-    d = sphere_distances(points, centers, radius).min(axis=-2)  # (..., k)
+    d: np.ndarray = sphere_distances(points, centers, radius).min(axis=-2)  # (..., k)
     return d if per_sphere else d.min(axis=-1)
 
 
-def to_controller_obstacles(centers: Any, radius: Sequence[float]) -> ObstacleSet:
+def to_controller_obstacles(centers: ArrayLike, radius: ArrayLike) -> ObstacleSet:
     """Convert a horizon of sphere centres into the controller's obstacle set.
 
     centers : (T, k, 3) positions over the controller's horizon; radius : (k,).  Returns a

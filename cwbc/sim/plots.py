@@ -13,8 +13,9 @@ from __future__ import annotations
 
 import os
 import tempfile
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -22,10 +23,31 @@ from ..plotting import new_figure as _figure
 from ..plotting import save_png as _save_png
 from ..robot import RobotSpec
 
-__all__ = ["error_over_time", "snapshots", "trial_gif", "scenario_figures"]
+if TYPE_CHECKING:
+    from matplotlib.artist import Artist
+    from matplotlib.axes import Axes
+
+__all__ = ["TrialRecord", "error_over_time", "snapshots", "trial_gif", "scenario_figures"]
 
 
-def _band(ax: Any, t: np.ndarray, series: np.ndarray, color: str, label: str) -> None:
+class TrialRecord(Protocol):
+    """What the figures read of a trial: a :class:`~cwbc.sim.trial.TrialResult`, or a view of a
+    recorded session with the same fields."""
+
+    @property
+    def index(self) -> int: ...
+
+    @property
+    def scenario(self) -> str: ...
+
+    @property
+    def arrays(self) -> Mapping[str, np.ndarray]: ...
+
+    @property
+    def metrics(self) -> Mapping[str, float]: ...
+
+
+def _band(ax: Axes, t: np.ndarray, series: np.ndarray, color: str, label: str) -> None:
     mean = series.mean(axis=0)
     std = series.std(axis=0)
     ax.fill_between(t, series.min(axis=0), series.max(axis=0), color=color, alpha=0.12, lw=0, label="min-max")
@@ -34,7 +56,7 @@ def _band(ax: Any, t: np.ndarray, series: np.ndarray, color: str, label: str) ->
 
 
 def error_over_time(
-    trials: Sequence[Any], path: str | os.PathLike[str], title: str = "", settle_threshold: float | None = None
+    trials: Sequence[TrialRecord], path: str | os.PathLike[str], title: str = "", settle_threshold: float | None = None
 ) -> Path:
     """Tip error (and shape error / clearance where present) over time across trials.
 
@@ -78,7 +100,7 @@ def _sphere_mesh(c: np.ndarray, r: float, n: int = 14) -> tuple[np.ndarray, np.n
     return c[0] + r * np.cos(u) * np.sin(v), c[1] + r * np.sin(u) * np.sin(v), c[2] + r * np.cos(v)
 
 
-def _limits(arrays: dict[str, np.ndarray]) -> tuple[np.ndarray, float]:
+def _limits(arrays: Mapping[str, np.ndarray]) -> tuple[np.ndarray, float]:
     pts = [arrays["backbone"].reshape(-1, 3), arrays["tip_ref"], np.zeros((1, 3))]
     if "obstacles" in arrays:
         pts.append(arrays["obstacles"].reshape(-1, 3))
@@ -87,7 +109,8 @@ def _limits(arrays: dict[str, np.ndarray]) -> tuple[np.ndarray, float]:
     return 0.5 * (lo + hi), 0.5 * float(np.max(hi - lo)) * 1.05 + 1e-3
 
 
-def _draw_frame(ax: Any, arrays: dict[str, np.ndarray], k: int, center: np.ndarray, half: float) -> None:
+# ax: a 3D axes (mpl_toolkits.mplot3d), which matplotlib's add_subplot(projection="3d") types as plain Axes
+def _draw_frame(ax: Any, arrays: Mapping[str, np.ndarray], k: int, center: np.ndarray, half: float) -> None:
     mm = 1e3
     ref = arrays["tip_ref"] * mm
     ax.plot(ref[:, 0], ref[:, 1], ref[:, 2], "g--", lw=1.2, label="reference")
@@ -117,7 +140,7 @@ def _draw_frame(ax: Any, arrays: dict[str, np.ndarray], k: int, center: np.ndarr
     ax.set_title(f"t = {arrays['t'][k]:.2f} s, tip error {arrays['tip_error'][k] * mm:.1f} mm", fontsize=8)
 
 
-def snapshots(trial: Any, path: str | os.PathLike[str], n: int = 4, title: str = "") -> Path:
+def snapshots(trial: TrialRecord, path: str | os.PathLike[str], n: int = 4, title: str = "") -> Path:
     """3D snapshots of one trial at ``n`` times: evenly spaced (the last is the end of the run),
     or, for reaching (a fixed target), geometrically spaced so the fast transient is visible."""
     a = trial.arrays
@@ -139,7 +162,7 @@ def snapshots(trial: Any, path: str | os.PathLike[str], n: int = 4, title: str =
     return _save_png(fig, Path(path))
 
 
-def trial_gif(trial: Any, path: str | os.PathLike[str], frames: int = 50, fps: int = 10) -> Path:
+def trial_gif(trial: TrialRecord, path: str | os.PathLike[str], frames: int = 50, fps: int = 10) -> Path:
     """Animated GIF of one trial (``frames`` evenly spaced steps), written atomically."""
     from matplotlib.animation import FuncAnimation, PillowWriter
 
@@ -150,7 +173,7 @@ def trial_gif(trial: Any, path: str | os.PathLike[str], frames: int = 50, fps: i
     fig = _figure((4.2, 4.2))
     ax = fig.add_subplot(1, 1, 1, projection="3d")
 
-    def draw(i: int) -> list[Any]:
+    def draw(i: int) -> list[Artist]:
         ax.cla()
         _draw_frame(ax, a, int(ks[i]), center, half)
         ax.view_init(elev=22, azim=-60 + 40 * i / max(len(ks) - 1, 1))
@@ -172,7 +195,7 @@ def trial_gif(trial: Any, path: str | os.PathLike[str], frames: int = 50, fps: i
 
 
 def scenario_figures(
-    trials: Sequence[Any],
+    trials: Sequence[TrialRecord],
     spec: RobotSpec,
     out: str | os.PathLike[str],
     gif: bool = True,

@@ -14,17 +14,19 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 
 from .. import experiment
 from .. import metrics as M
+from ..control import Controller
 from ..experiment import Backend, ProgressCallback, provenance
 from ..io import save_npz_atomic, write_json_atomic, write_text_atomic
-from ..plant import NominalPlant
+from ..plant import NominalPlant, Plant
 from ..robot import RobotSpec
 from .config import MPPIFactory, SimConfig, config_toml
 from .scenarios import Scenario, resolve_scenarios
@@ -70,13 +72,13 @@ def trial_seeds(seed: int, n_trials: int) -> list[tuple[np.random.SeedSequence, 
 def build_and_run(
     spec: RobotSpec,
     scenario: Scenario,
-    controller_factory: Callable[[RobotSpec, int], Any],
-    plant_factory: Callable[[RobotSpec], Any] | None,
+    controller_factory: Callable[[RobotSpec, int], Controller],
+    plant_factory: Callable[[RobotSpec], Plant] | None,
     config: SimConfig,
     index: int,
     scen_ss: np.random.SeedSequence,
     ctrl_seed: int,
-) -> tuple[TrialResult, Any]:
+) -> tuple[TrialResult, Controller]:
     """Trial ``index``: draw the scenario from ``scen_ss``, build a fresh controller (seed
     ``ctrl_seed``) and plant (default :class:`NominalPlant`), run it; returns the result and the
     controller (for its own statistics)."""
@@ -96,12 +98,12 @@ def _one_trial(*args: Any) -> TrialResult:
 def run_trials(
     spec: RobotSpec,
     scenario: Scenario,
-    controller_factory: Callable[[RobotSpec, int], Any],
+    controller_factory: Callable[[RobotSpec, int], Controller],
     n_trials: int,
     seed: int = 0,
     jobs: int | Backend = 1,
     config: SimConfig = SimConfig(),
-    plant_factory: Callable[[RobotSpec], Any] | None = None,
+    plant_factory: Callable[[RobotSpec], Plant] | None = None,
     progress: ProgressCallback | None = None,
 ) -> list[TrialResult]:
     """Run ``n_trials`` trials of ``scenario`` through :func:`cwbc.experiment.run_map`.
@@ -121,7 +123,7 @@ def run_trials(
 
 
 # --------------------------------------------------------------------------------- outputs
-def _controller_description(controller_factory: Any) -> Any:
+def _controller_description(controller_factory: object) -> Any:
     describe = getattr(controller_factory, "describe", None)
     if callable(describe):
         return describe()
@@ -146,13 +148,13 @@ def _metrics_csv(trials: Sequence[TrialResult]) -> str:
 def run_scenario(
     spec: RobotSpec,
     scenario: Scenario,
-    controller_factory: Callable[[RobotSpec, int], Any],
+    controller_factory: Callable[[RobotSpec, int], Controller],
     n_trials: int,
     seed: int = 0,
     jobs: int | Backend = 1,
     config: SimConfig = SimConfig(),
     out: str | os.PathLike[str] | None = None,
-    plant_factory: Callable[[RobotSpec], Any] | None = None,
+    plant_factory: Callable[[RobotSpec], Plant] | None = None,
     figures: bool = True,
     progress: ProgressCallback | None = None,
     gif: bool = True,
@@ -210,7 +212,7 @@ def run_scenario(
     }
     extra_figures = []
     if getattr(scenario, "report", None) is not None:  # scenario keys and figures (teleop)
-        extra_figures = list(scenario.report(trials, summary, Path(out) if (out is not None and figures) else None) or [])
+        extra_figures = list(scenario.report(trials, summary, Path(out) if (out is not None and figures) else None) or [])  # type: ignore[misc]  # not None: checked above
     result = ScenarioResult(scenario.name, scenario.kind, trials, agg, summary)
     if out is not None:
         out = Path(out)
@@ -236,13 +238,13 @@ def run_scenario(
 def simulate(
     spec: RobotSpec,
     scenario: str | Scenario,
-    controller_factory: Callable[[RobotSpec, int], Any] | None = None,
+    controller_factory: Callable[[RobotSpec, int], Controller] | None = None,
     n_trials: int = 1,
     seed: int = 0,
     jobs: int | Backend = 1,
     config: SimConfig = SimConfig(),
     out: str | os.PathLike[str] | None = None,
-    plant_factory: Callable[[RobotSpec], Any] | None = None,
+    plant_factory: Callable[[RobotSpec], Plant] | None = None,
     figures: bool = True,
     progress: ProgressCallback | None = None,
     gif: bool = True,

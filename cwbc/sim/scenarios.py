@@ -23,10 +23,11 @@ from __future__ import annotations
 import functools
 import math
 import os
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from types import MappingProxyType
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -44,6 +45,7 @@ from ..teleop.complexity import teleop_metrics
 from ..teleop.operators import RandomOperator, RandomOperatorModel, ScriptOperator
 from ..teleop.virtual import VirtualRobot, virtual_trajectory
 from .obstacles import MovingSpheres, dynamic_obstacles
+from .plots import TrialRecord
 from .teleop_report import teleop_report
 
 __all__ = [
@@ -60,6 +62,20 @@ __all__ = [
     "resolve_scenarios",
     "file_scenario",
 ]
+
+class ShapeReference(Protocol):
+    """A time-varying backbone reference (tele-operation: the virtual robot's
+    :class:`~cwbc.teleop.VirtualTrajectory`)."""
+
+    def backbones(self, spec: RobotSpec, t: np.ndarray, points_per_segment: int) -> np.ndarray:
+        """Backbones ``(n, m, 3)`` (m) at times ``t (n,)`` (s)."""
+        ...
+
+
+#: ``metrics_hook(arrays, metrics) -> extra metrics`` of a trial (SI, JSON-ready).
+MetricsHook = Callable[[Mapping[str, np.ndarray], Mapping[str, float]], Mapping[str, float]]
+#: ``report(trials, summary, out_or_None) -> figure paths`` of a scenario (see :class:`Scenario`).
+ScenarioReport = Callable[[Sequence[TrialRecord], dict[str, Any], Path | None], list[Path]]
 
 #: Reaching targets are drawn uniformly from this central fraction of each actuation range.
 REACH_FRACTION = 0.6
@@ -93,9 +109,9 @@ class TrialSetup:
     # with ``backbones(spec, t (n,), pps) -> (n, m, 3)``; ``preview=False`` hands the controller
     # only the references at the present time (held over its horizon), never the future;
     # ``metrics_hook(arrays, metrics) -> dict`` adds per-trial metrics.
-    shape_reference: Any = None
+    shape_reference: ShapeReference | None = None
     preview: bool = True
-    metrics_hook: Any = field(default=None, repr=False)
+    metrics_hook: MetricsHook | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         if self.kind not in ("tracking", "obstacles", "reaching", "teleop"):
@@ -123,7 +139,7 @@ class Scenario:
     make: Callable[[RobotSpec, np.random.Generator, float], TrialSetup] = field(repr=False)
     #: optional ``report(trials, summary, out_or_None) -> [figure paths]``: adds scenario keys to
     #: summary.json before it is written and writes extra figures (tele-operation: efficiency bars)
-    report: Callable[..., Any] | None = field(default=None, repr=False)
+    report: ScenarioReport | None = field(default=None, repr=False)
 
     def trial(self, spec: RobotSpec, rng: np.random.Generator, duration: float | None = None) -> TrialSetup:
         """Draw one trial; ``duration`` (s) overrides the default."""
@@ -176,7 +192,7 @@ def teleop_trial(spec: RobotSpec, rng: np.random.Generator, duration: float = TE
     (``preview=False``: the current backbone and tip, held over the controller's horizon).
     Per-trial metrics add the command complexity and efficiency of :mod:`cwbc.teleop.complexity`."""
     if script is not None:
-        op: Any = ScriptOperator(text=script)
+        op: ScriptOperator | RandomOperator = ScriptOperator(text=script)
         params: dict[str, Any] = {"operator": "script"}
     else:
         op = RandomOperator(spec, rng, duration, model)

@@ -25,12 +25,12 @@ from ..plotting import new_figure, save_png
 from ..teleop.complexity import COMPLEXITY_DEFINITION, ERROR_RESOLUTION, command_complexity
 from ..teleop.replay import load_control_log
 from ..teleop.session import metrics_from_arrays
-from .plots import snapshots, trial_gif
+from .plots import TrialRecord, snapshots, trial_gif
 
 __all__ = ["efficiency_figure", "teleop_report", "replay_control"]
 
 
-def efficiency_figure(trials: Sequence[Any], path: str | Path) -> Path:
+def efficiency_figure(trials: Sequence[TrialRecord], path: str | Path) -> Path:
     """Bar figure of the efficiency eta per trial (like the paper's), with E and C per bar."""
     eta = np.array([r.metrics["eta"] for r in trials])
     C = np.array([r.metrics["complexity_C"] for r in trials])
@@ -41,7 +41,7 @@ def efficiency_figure(trials: Sequence[Any], path: str | Path) -> Path:
     idx = np.arange(len(trials))
     ax.bar(idx, eta, color="tab:green", alpha=0.8)
     for i in idx:
-        ax.text(i, eta[i], f"C={C[i]:.1f}", ha="center", va="bottom", fontsize=7)
+        ax.text(i, eta[i], f"C={C[i]:.1f}", ha="center", va="bottom", fontsize=7)  # type: ignore[arg-type]  # a numpy integer is a number
     ax.set_xticks(idx, [str(r.index) for r in trials])
     ax.set_xlabel("trial")
     ax.set_ylabel("efficiency eta = 1 / (E C)  [1/m]")
@@ -53,7 +53,7 @@ def efficiency_figure(trials: Sequence[Any], path: str | Path) -> Path:
     return save_png(fig, Path(path))
 
 
-def teleop_report(trials: Sequence[Any], summary: dict[str, Any], out: Path | None) -> list[Path]:
+def teleop_report(trials: Sequence[TrialRecord], summary: dict[str, Any], out: Path | None) -> list[Path]:
     """Scenario hook of the runner: adds the efficiency and its definitions to the summary and,
     with ``out``, writes ``efficiency.png``."""
     eta = [float(r.metrics["eta"]) for r in trials]

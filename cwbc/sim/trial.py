@@ -120,7 +120,7 @@ def run_trial(
     tip_rec = np.empty((n, 3))
     bb_rec = np.empty((n, spec.n_segments * pps, 3))
     step_time = np.empty(n)
-    clearance = np.empty(n) if obs is not None else None
+    clearance = np.empty(n)  # filled and recorded only when there are obstacles
 
     controller.reset()
     plant.reset(np.asarray(setup.q0, dtype=float))
