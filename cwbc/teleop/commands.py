@@ -33,10 +33,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Mapping
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ..control.modes import AXES, COMPOSABLE_MODES, Change, Command
 from ..control.task_manager import TaskManager
@@ -72,7 +73,7 @@ def _floats(text: str, name: str) -> tuple[float, ...]:
         raise ValueError(f"{name} must be comma-separated numbers, got {text!r}") from None
 
 
-def _axis(v: Any) -> int:
+def _axis(v: object) -> int:
     if isinstance(v, str) and v in AXES:
         return AXES.index(v)
     if isinstance(v, (int, np.integer)) and not isinstance(v, bool) and 0 <= int(v) < 3:
@@ -106,7 +107,7 @@ def parse_command(text: str, source: str = "script") -> Command:
             vals = _floats(" ".join(args), "direction")
             if len(vals) != 3:
                 raise ValueError("directional needs a direction: 'enable directional X Y Z'")
-            direction = vals  # type: ignore[assignment]
+            direction = vals
         elif mode in ("segment-free", "segment-stiff") and a != "disable":
             segs = _segments(" ".join(args))
         elif mode in ("segment-free", "segment-stiff") and args:
@@ -149,7 +150,7 @@ def parse_command(text: str, source: str = "script") -> Command:
     raise ValueError(f"unknown command {a!r}; accepted: mode, enable, disable, toggle, set, bounds, jog, key, home, quit")
 
 
-def command_from_json(obj: Any, source: str = "stdin") -> tuple[float | None, Command]:
+def command_from_json(obj: object, source: str = "stdin") -> tuple[float | None, Command]:
     """A JSON object (or its text) -> ``(t or None, Command)``; ``ValueError`` when malformed."""
     if isinstance(obj, (str, bytes)):
         try:
@@ -249,7 +250,7 @@ def key_command(key: str, state: KeyState, source: str = "keyboard", n_segments:
 
 
 # ----------------------------------------------------------------------------- task manager
-def submit_text(manager: TaskManager, text: str, t: float | None = None, q: Any = None, source: str = "api") -> Change:
+def submit_text(manager: TaskManager, text: str, t: float | None = None, q: ArrayLike | None = None, source: str = "api") -> Change:
     """Parse one command line and submit it to ``manager`` at time ``t`` (s; default the
     manager's clock) with the current actuation ``q (nq,)`` (see :meth:`TaskManager.submit`).
     A parse error is logged as a rejected change, like a command the manager rejects.

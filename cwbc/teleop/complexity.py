@@ -31,9 +31,9 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 __all__ = ["command_complexity", "teleop_metrics", "ERROR_RESOLUTION", "COMPLEXITY_DEFINITION"]
 
@@ -54,10 +54,11 @@ def _angles(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     na = np.linalg.norm(a, axis=-1)
     nb = np.linalg.norm(b, axis=-1)
     c = np.einsum("...i,...i->...", a, b) / np.maximum(na * nb, 1e-300)
-    return np.arccos(np.clip(c, -1.0, 1.0))
+    ang: np.ndarray = np.arccos(np.clip(c, -1.0, 1.0))
+    return ang
 
 
-def command_complexity(shape_seq: Any, dt: float, length: float) -> dict[str, float]:
+def command_complexity(shape_seq: ArrayLike, dt: float, length: float) -> dict[str, float]:
     """The command complexity of a commanded backbone sequence ``shape_seq (N, m, 3)`` sampled
     every ``dt`` s, for a robot of rest length ``length`` m (module docstring).  Returns
     ``C`` and its terms ``Lambda, Theta, Kappa, Rho``."""

@@ -13,11 +13,17 @@ from __future__ import annotations
 import os
 import sys
 from collections.abc import Sequence
-from typing import Any, TextIO
+from typing import Any, Protocol, TextIO
 
 import numpy as np
 
-__all__ = ["TextDisplay", "LiveView"]
+__all__ = ["Display", "TextDisplay", "LiveView"]
+
+
+class Display(Protocol):
+    """What a live session shows its state on (the module docstring lists the keys of ``s``)."""
+
+    def show(self, s: dict[str, Any]) -> None: ...
 
 
 class TextDisplay:

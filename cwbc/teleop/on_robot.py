@@ -15,13 +15,16 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
-from ..control import TaskManager
+from ..control import Controller, TaskManager
 from ..hardware import protocol as P
 from ..hardware.link import RunLog
 from ..hardware.runner import RunConfig, run_on_port
 from ..model import backbone
 from ..robot import RobotSpec
+from .display import Display
+from .operators import Operator
 from .session import LiveConfig, LiveResult, _duration, _Log, _Session
 
 __all__ = ["run_control_on_robot"]
@@ -41,7 +44,7 @@ class _HardwareAdapter:
         self.sess.managed.reset()
         self.k = 0
 
-    def step(self, q: Any, tip_ref: Any, shape_ref: Any = None, obstacles: Any = None) -> np.ndarray:
+    def step(self, q: ArrayLike, tip_ref: ArrayLike, shape_ref: ArrayLike | None = None, obstacles: object = None) -> np.ndarray:
         q = np.asarray(q, dtype=float)
         t = self.k * self.dt
         if self.pending is not None:  # record the previous cycle with the actuation measured now
@@ -54,7 +57,7 @@ class _HardwareAdapter:
         self.k += 1
         return u
 
-    def positions(self, t: Any) -> np.ndarray:
+    def positions(self, t: ArrayLike) -> np.ndarray:
         tip = self.sess.virtual.tip()
         return np.broadcast_to(tip, np.shape(t) + (3,)).copy()
 
@@ -62,12 +65,12 @@ class _HardwareAdapter:
 def run_control_on_robot(
     port: str,
     spec: RobotSpec,
-    operator: Any,
-    controller: Any,
+    operator: Operator,
+    controller: Controller,
     manager: TaskManager,
     config: LiveConfig = LiveConfig(),
     log_path: str | os.PathLike[str] | None = None,
-    display: Any = None,
+    display: Display | list[Display] | tuple[Display, ...] | None = None,
     baud: int | None = None,
     max_rate: float | None = None,
 ) -> LiveResult:

@@ -125,7 +125,7 @@ class ScriptOperator(_Timed):
         else:
             self.name = "script"
             src = "script"
-        super().__init__(parse_script(text, src))
+        super().__init__(parse_script(text, src))  # type: ignore[arg-type]  # text: read from path, or given
         self.text = text
 
     def without_modes(self) -> ScriptOperator:

@@ -34,15 +34,18 @@ import json
 import math
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ..control import Change, ManagedController, Sphere, TaskManager
+from ..control import Change, Controller, ManagedController, Sphere, TaskManager
+from ..plant import Plant
 from ..robot import RobotSpec
+from .display import Display
+from .operators import Operator
 from .virtual import VirtualRobot
 
 __all__ = ["LiveConfig", "LiveResult", "run_control", "LOG_KIND", "motion_report", "metrics_from_arrays"]
@@ -84,7 +87,7 @@ class LiveConfig:
         for o in self.obstacles:
             try:
                 c, r = o
-                c = tuple(float(v) for v in c)
+                c = tuple(float(v) for v in c)  # type: ignore[assignment]  # any 3 numbers; checked below
                 r = float(r)
             except (TypeError, ValueError):
                 raise ValueError(f"an obstacle is ((x, y, z), radius) in metres, got {o!r}") from None
@@ -132,7 +135,7 @@ class _Log:
             self._fh = None
 
 
-def _json_default(o: Any) -> Any:
+def _json_default(o: object) -> Any:
     if isinstance(o, np.ndarray):
         return np.round(o, 9).tolist()
     if isinstance(o, (np.floating, np.integer)):
@@ -154,17 +157,17 @@ def _sphere_distance(bb: np.ndarray, obstacles: Sequence[tuple[tuple[float, floa
 class _Session:
     """The per-cycle logic shared by the simulated and the hardware loop."""
 
-    def __init__(self, spec: RobotSpec, operator: Any, controller: Any, manager: TaskManager, config: LiveConfig,
-                 log: _Log, display: Any, plant_name: str) -> None:
+    def __init__(self, spec: RobotSpec, operator: Operator, controller: Controller, manager: TaskManager, config: LiveConfig,
+                 log: _Log, display: Display | list[Display] | tuple[Display, ...] | None, plant_name: str) -> None:
         self.spec, self.op, self.cfg, self.log = spec, operator, config, log
-        self.displays = [] if display is None else list(display) if isinstance(display, (list, tuple)) else [display]
+        self.displays: list[Display] = [] if display is None else list(display) if isinstance(display, (list, tuple)) else [display]
         self.manager = manager
         self.managed = ManagedController(controller, manager)
         self.virtual = VirtualRobot(spec, speed=config.virtual_speed)
         self.pps = config.points_per_segment
         self.obstacles = None
         if config.obstacles:
-            self.obstacles = [Sphere(list(c), r) for c, r in config.obstacles]
+            self.obstacles = [Sphere(list(c), r) for c, r in config.obstacles]  # type: ignore[arg-type]  # Sphere converts its centre
         self.quit = False
         self.rec: dict[str, list[Any]] = {k: [] for k in (
             "t", "q", "q_cmd", "q_raw", "tip", "tip_ref", "backbone", "shape_ref", "q_virtual", "tip_error",
@@ -291,14 +294,14 @@ def metrics_from_arrays(a: dict[str, np.ndarray], spec: RobotSpec, max_step: flo
     return s
 
 
-def _cfg_dict(controller: Any) -> Any:
+def _cfg_dict(controller: object) -> Any:
     cfg = getattr(controller, "config", None)
     if cfg is not None and hasattr(cfg, "to_dict"):
         return cfg.to_dict()
     return None
 
 
-def _duration(config: LiveConfig, operator: Any) -> float:
+def _duration(config: LiveConfig, operator: Operator) -> float:
     if config.duration is not None:
         return float(config.duration)
     last = getattr(operator, "last_time", None)
@@ -309,13 +312,13 @@ def _duration(config: LiveConfig, operator: Any) -> float:
 
 def run_control(
     spec: RobotSpec,
-    plant: Any,
-    operator: Any,
-    controller: Any,
+    plant: Plant,
+    operator: Operator,
+    controller: Controller,
     manager: TaskManager,
     config: LiveConfig = LiveConfig(),
     log_path: str | os.PathLike[str] | None = None,
-    display: Any = None,
+    display: Display | list[Display] | tuple[Display, ...] | None = None,
     plant_name: str = "nominal",
 ) -> LiveResult:
     """Run a live session on a simulated plant (see the module docstring); returns a
@@ -360,7 +363,7 @@ def run_control(
 
 
 # ----------------------------------------------------------------------------- per-motion report
-def motion_report(arrays: dict[str, np.ndarray], changes: Sequence[Any], threshold: float = 1e-3) -> list[dict[str, Any]]:
+def motion_report(arrays: dict[str, np.ndarray], changes: Sequence[Change | Mapping[str, Any]], threshold: float = 1e-3) -> list[dict[str, Any]]:
     """Split a session at its virtual-robot commands (jog/home) and report each motion: start
     time, the command, the modes in effect, ``time_to_target_s`` (time from the command until
     the tip error stays <= ``threshold`` m up to the next motion; None if never), the largest

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ..control import Command
 from ..model import backbone as model_backbone
@@ -40,7 +41,7 @@ class VirtualRobot:
     """
 
     def __init__(self, spec: RobotSpec, speed: float = 0.02, jog_c: float = 5e-4, jog_dl: float = 1e-3,
-                 q0: Any = None) -> None:
+                 q0: ArrayLike | None = None) -> None:
         for name, v in (("speed", speed), ("jog_c", jog_c), ("jog_dl", jog_dl)):
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"VirtualRobot {name} must be a positive number (m or m/s), got {v!r}")
@@ -82,8 +83,8 @@ class VirtualTrajectory(Reference):
     time-varying shape reference (``backbones``) for the simulation runner."""
 
     spec: RobotSpec = field(repr=False, default=None)  # type: ignore[assignment]
-    times: np.ndarray = field(default=None, repr=False)  # type: ignore[assignment]
-    q: np.ndarray = field(default=None, repr=False)  # type: ignore[assignment]
+    times: np.ndarray = field(default=None, repr=False)  # type: ignore[arg-type]  # given by virtual_trajectory
+    q: np.ndarray = field(default=None, repr=False)  # type: ignore[arg-type]
     name: str = "teleop"
     params: Mapping[str, Any] = field(default_factory=dict)
 
@@ -91,16 +92,16 @@ class VirtualTrajectory(Reference):
     def duration(self) -> float:  # type: ignore[override]
         return float(self.times[-1])
 
-    def q_at(self, t: Any) -> np.ndarray:
+    def q_at(self, t: ArrayLike) -> np.ndarray:
         t = np.asarray(t, dtype=float)
         flat = t.reshape(-1)
         out = np.stack([np.interp(flat, self.times, self.q[:, j]) for j in range(self.q.shape[1])], axis=-1)
         return out.reshape(t.shape + (self.q.shape[1],))
 
-    def positions(self, t: Any) -> np.ndarray:
+    def positions(self, t: ArrayLike) -> np.ndarray:
         return model_tip(self.spec, self.q_at(t))
 
-    def backbones(self, spec: RobotSpec, t: Any, points_per_segment: int) -> np.ndarray:
+    def backbones(self, spec: RobotSpec, t: ArrayLike, points_per_segment: int) -> np.ndarray:
         """Virtual backbone at times ``t (n,)`` -> ``(n, m, 3)``."""
         return model_backbone(spec, self.q_at(t), points_per_segment)
 
