@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ..control import Controller, TaskManager
+from ..control import ControlInfo, Controller, TaskManager
 from ..hardware import protocol as P
 from ..hardware.link import RunLog
 from ..hardware.runner import RunConfig, run_on_port
@@ -31,8 +31,9 @@ __all__ = ["run_control_on_robot"]
 
 
 class _HardwareAdapter:
-    """The session as a controller for the hardware host loop: it ignores the host's reference and
-    runs the tele-operation cycle on the measured actuation."""
+    """The session as a controller for the hardware host loop (a :class:`cwbc.control.Controller`,
+    which the host requires): it ignores the host's reference and runs the tele-operation cycle on
+    the measured actuation; ``info`` is the managed controller's."""
 
     def __init__(self, sess: _Session, spec: RobotSpec, dt: float) -> None:
         self.sess, self.spec, self.dt = sess, spec, dt
@@ -40,8 +41,12 @@ class _HardwareAdapter:
         self.k = 0
         self.pending: tuple[float, np.ndarray, np.ndarray] | None = None
 
-    def reset(self) -> None:
-        self.sess.managed.reset()
+    @property
+    def info(self) -> ControlInfo | None:
+        return self.sess.managed.info
+
+    def reset(self, seed: int | None = None) -> None:
+        self.sess.managed.reset(seed)
         self.k = 0
 
     def step(self, q: ArrayLike, tip_ref: ArrayLike, shape_ref: ArrayLike | None = None, obstacles: object = None) -> np.ndarray:
