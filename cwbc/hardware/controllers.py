@@ -1,8 +1,8 @@
 """Controllers for the hardware loop, built by name.
 
-Any object with ``step(q (nq,), tip_ref (T, 3), shape_ref=None, obstacles=None) -> (nq,)``
-works; ``reset()`` is called before a run when it exists and ``config.horizon`` (if present)
-sets how many reference points T the loop passes.
+A controller is a :class:`cwbc.control.Controller` (``step(q (nq,), tip_ref (T, 3), shape_ref=None,
+obstacles=None) -> (nq,)``, ``reset(seed=None)``, ``info``); ``reset()`` is called before a run and
+``config.horizon`` (or ``horizon``, if present) sets how many reference points T the loop passes.
 
 Names: ``mppi`` (the whole-body MPPI of :mod:`cwbc.control`, its period set to the loop's),
 ``hold`` (returns the measured actuation: nothing moves -- for link checks), and
@@ -17,8 +17,9 @@ import time
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
-from ..control import MPPI, ControlInfo, MPPIConfig
+from ..control import MPPI, ControlInfo, Controller, MPPIConfig
 from ..robot import RobotSpec
 
 __all__ = ["CONTROLLERS", "make_controller", "HoldController", "controller_horizon"]
@@ -42,14 +43,14 @@ class HoldController:
         """Forget the last step's info; ``seed`` is accepted and unused (nothing is random)."""
         self.info = None
 
-    def step(self, q: Any, tip_ref: Any, shape_ref: Any = None, obstacles: Any = None) -> np.ndarray:
+    def step(self, q: ArrayLike, tip_ref: ArrayLike, shape_ref: ArrayLike | None = None, obstacles: object = None) -> np.ndarray:
         t0 = time.perf_counter()
         out = np.array(q, dtype=float)
         self.info = ControlInfo(t_step_s=time.perf_counter() - t0)
         return out
 
 
-def controller_horizon(ctrl: Any, default: int = 10) -> int:
+def controller_horizon(ctrl: object, default: int = 10) -> int:
     """How many reference points the controller wants: ``config.horizon``, ``horizon``, or ``default``."""
     for obj in (getattr(ctrl, "config", None), ctrl):
         h = getattr(obj, "horizon", None)
@@ -58,7 +59,7 @@ def controller_horizon(ctrl: Any, default: int = 10) -> int:
     return default
 
 
-def make_controller(name: str, spec: RobotSpec, dt: float, options: dict[str, Any] | None = None) -> Any:
+def make_controller(name: str, spec: RobotSpec, dt: float, options: dict[str, Any] | None = None) -> Controller:
     """Build a controller by name (see the module docstring).  ``options`` override fields of
     the controller's config dataclass (``mppi``: e.g. ``{"n_samples": 1000, "horizon": 10}``;
     names are checked against the dataclass and a wrong one is a ``ValueError``)."""
@@ -86,7 +87,7 @@ def make_controller(name: str, spec: RobotSpec, dt: float, options: dict[str, An
         factory = getattr(mod, parts[2], None)
         if factory is None or not callable(factory):
             raise ValueError(f"module {parts[1]!r} has no callable {parts[2]!r}")
-        ctrl = factory(spec, dt, **options)
+        ctrl: Controller = factory(spec, dt, **options)
         if not callable(getattr(ctrl, "step", None)):
             raise ValueError(f"{name} returned {type(ctrl).__name__}, which has no step() method")
         return ctrl

@@ -39,6 +39,7 @@ import socket
 import threading
 import time
 import tty
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -257,13 +258,13 @@ class RobotEmulator:
         self._pending = bytearray()
         self._wire_free = 0.0
         self.received_sets: collections.deque[tuple[float, ...]] = collections.deque(maxlen=200000)
-        self.counters = collections.Counter()
+        self.counters: collections.Counter[str] = collections.Counter()
         self._t0 = time.monotonic()
         self._t_first: float | None = None
         self._state_seq = 0
 
     # ------------------------------------------------------------------ plant
-    def _make_shape_fn(self, plant: str):
+    def _make_shape_fn(self, plant: str) -> Callable[[np.ndarray], np.ndarray]:
         if plant == "nominal":
             pps = self.config.points_per_segment
             return lambda q: backbone(self.spec, q, points_per_segment=pps)
@@ -296,10 +297,10 @@ class RobotEmulator:
     def __enter__(self) -> RobotEmulator:
         return self.start()
 
-    def __exit__(self, *exc: Any) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.stop()
 
-    def serve(self, duration: float | None = None, on_port=None) -> dict[str, int]:
+    def serve(self, duration: float | None = None, on_port: Callable[[str], None] | None = None) -> dict[str, int]:
         """Run in the foreground until ``duration`` seconds passed (None: until Ctrl-C or
         SIGTERM raised as KeyboardInterrupt); ``on_port(port)`` is called once it listens.
         Returns the counters."""

@@ -20,6 +20,7 @@ import json
 import os
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -39,7 +40,7 @@ class LinkError(RuntimeError):
     """The port could not be opened, or the robot did not answer as protocol v1 requires."""
 
 
-def open_port(port: str, baud: int = P.DEFAULT_BAUD, timeout: float = 0.005):
+def open_port(port: str, baud: int = P.DEFAULT_BAUD, timeout: float = 0.005) -> serial.SerialBase:
     """Open a device path (``/dev/ttyACM0``, ``/dev/pts/3``) or any pyserial URL (``loop://``,
     ``socket://127.0.0.1:5555``) as a raw 8N1 serial port; input left over from earlier is
     discarded."""
@@ -99,7 +100,7 @@ class RunLog:
                 self._fh = None
 
 
-def _json_default(o: Any) -> Any:
+def _json_default(o: object) -> Any:
     if isinstance(o, np.ndarray):
         return o.tolist()
     if isinstance(o, (np.floating, np.integer)):
@@ -140,7 +141,7 @@ class RobotLink:
     stall_s : no SET for this long, once armed, stops the robot (a hung controller).
     """
 
-    def __init__(self, ser, nq: int, log: RunLog, stale_s: float = 0.2, stall_s: float = 0.2) -> None:
+    def __init__(self, ser: serial.SerialBase, nq: int, log: RunLog, stale_s: float = 0.2, stall_s: float = 0.2) -> None:
         if not stale_s > 0 or not stall_s > 0:
             raise ValueError(f"stale_s and stall_s must be > 0 s, got {stale_s}, {stall_s}")
         self.ser = ser
@@ -160,7 +161,7 @@ class RobotLink:
         self._state: StateSample | None = None
         self._shape: tuple[float, np.ndarray] | None = None
         self._hello: P.HelloReply | None = None
-        self._acks: dict[Any, float] = {}
+        self._acks: dict[int | str, float] = {}  # ACK seq (SET, PING) or "STOP" / "RESET" -> receive time
         self._sent_at: dict[int, float] = {}
         self.rtts: list[float] = []
         self.n_states = 0
@@ -295,7 +296,7 @@ class RobotLink:
         with self._slock:
             return self._shape
 
-    def wait_for(self, pred, timeout: float) -> bool:
+    def wait_for(self, pred: Callable[[], bool], timeout: float) -> bool:
         end = time.monotonic() + timeout
         with self._cv:
             while not pred():
@@ -317,7 +318,7 @@ class RobotLink:
                 return self._hello  # type: ignore[return-value]
         raise LinkError(f"no HELLO reply within {timeout:g} s: is a protocol-v1 robot on this port?")
 
-    def request(self, msg: P.Message, key: Any, timeout: float) -> bool:
+    def request(self, msg: P.Message, key: int | str, timeout: float) -> bool:
         """Send ``msg`` and wait for ``ACK,<key>``; True when it came in time."""
         with self._slock:
             self._acks.pop(key, None)

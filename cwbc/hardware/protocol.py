@@ -32,8 +32,8 @@ from __future__ import annotations
 
 import binascii
 import math
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
-from typing import Iterator, Sequence, Union
 
 __all__ = [
     "PROTOCOL_VERSION",
@@ -191,7 +191,7 @@ class Reset:
 class Ack:
     """Robot -> host.  ``seq`` is an int for SET/PING, or the string ``"STOP"`` / ``"RESET"``."""
 
-    seq: Union[int, str]
+    seq: int | str
 
     def fields(self) -> list[str]:
         if isinstance(self.seq, str):
@@ -260,7 +260,7 @@ class Fault:
         return ["FAULT", code, _check_text(self.text, "fault text")]
 
 
-Message = Union[Hello, HelloReply, Set, Ping, Stop, Reset, Ack, Nak, State, Shape, Fault]
+Message = Hello | HelloReply | Set | Ping | Stop | Reset | Ack | Nak | State | Shape | Fault
 
 
 # --------------------------------------------------------------------------- encoding

@@ -32,25 +32,32 @@ arrival -> the resulting SET written), ``controller`` (time in ``step``).
 from __future__ import annotations
 
 import math
+import os
 import signal
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from types import FrameType
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .. import metrics as M
 from ..control import Controller
 from ..io import write_json_atomic
 from ..model import tip as model_tip
-from ..references import TRACKING_KINDS, load_csv_reference, make_reference
+from ..references import TRACKING_KINDS, Reference, load_csv_reference, make_reference
 from ..robot import RobotSpec
 from . import protocol as P
 from .controllers import controller_horizon, make_controller
 from .link import LinkError, RobotLink, RunLog, open_port
 from .safety import CommandGuard, UnsafeCommand
+
+if TYPE_CHECKING:
+    import serial
 
 __all__ = ["RunConfig", "RunResult", "EXIT_CODES", "run_robot", "run_on_port", "run_session", "make_run_reference", "tip_error_stats"]
 
@@ -158,7 +165,14 @@ class RunResult:
         return {"stop_reason": self.stop_reason, "message": self.message, "exit_code": self.exit_code, **self.stats}
 
 
-def _ref_fn(reference: Any):
+class TipReference(Protocol):
+    """What a run follows: tip positions ``(..., 3)`` (m) at times ``t (...,)`` (s) from the first
+    cycle (a :class:`cwbc.references.Reference`, or any object with ``positions``)."""
+
+    def positions(self, t: ArrayLike) -> np.ndarray: ...
+
+
+def _ref_fn(reference: TipReference | Callable[[ArrayLike], np.ndarray]) -> Callable[[ArrayLike], np.ndarray]:
     if hasattr(reference, "positions"):
         return reference.positions
     if callable(reference):
@@ -214,11 +228,11 @@ def measured_tip_stats(t: np.ndarray, shape_tip: np.ndarray, tip_ref: np.ndarray
 def run_on_port(
     port: str,
     spec: RobotSpec,
-    controller: Any,
-    reference: Any,
+    controller: Controller,
+    reference: TipReference | Callable[[ArrayLike], np.ndarray],
     config: RunConfig = RunConfig(),
     baud: int = P.DEFAULT_BAUD,
-    log_path: Any = None,
+    log_path: str | os.PathLike[str] | None = None,
     meta: dict[str, Any] | None = None,
     log: RunLog | None = None,
 ) -> RunResult:
@@ -244,9 +258,9 @@ class _Interrupts:
 
     def __init__(self) -> None:
         self.hit = False
-        self._old: dict[int, Any] = {}
+        self._old: dict[int, Any] = {}  # signal -> the handler it had (whatever signal.signal returned)
 
-    def _handler(self, signum: int, frame: Any) -> None:
+    def _handler(self, signum: int, frame: FrameType | None) -> None:
         self.hit = True
 
     def install(self) -> _Interrupts:
@@ -266,10 +280,10 @@ class _Interrupts:
 
 
 def run_robot(
-    ser: Any,
+    ser: serial.SerialBase,
     spec: RobotSpec,
     controller: Controller,
-    reference: Any,
+    reference: TipReference | Callable[[ArrayLike], np.ndarray],
     config: RunConfig = RunConfig(),
     log: RunLog | None = None,
     meta: dict[str, Any] | None = None,
@@ -391,9 +405,10 @@ def run_robot(
             tip_ref = np.asarray(ref(rel + dt * np.arange(1, horizon + 1)), dtype=float)
             sh = link.latest_shape()
             shape_tip = sh[1][-1] if (sh is not None and t_start - sh[0] <= config.stale_s) else None
-            if shape_tip is not None and sh[0] != last_shape_t:  # a new SHAPE: score it at its own time
-                last_shape_t = sh[0]
-                rel_sh = sh[0] - t_loop0
+            # sh is not None whenever shape_tip is (hence the ignores)
+            if shape_tip is not None and sh[0] != last_shape_t:  # type: ignore[index]  # a new SHAPE: score it at its own time
+                last_shape_t = sh[0]  # type: ignore[index]
+                rel_sh = sh[0] - t_loop0  # type: ignore[index]
                 rec_shapes.append((rel_sh, shape_tip, np.asarray(ref(rel_sh), dtype=float)))
             if config.shape_feedback and shape_tip is not None:
                 q_in = np.clip(st.q, spec.q_min, spec.q_max)
@@ -426,7 +441,7 @@ def run_robot(
             rec_q.append(st.q)
             rec_cmd.append(cmd)
             rec_ref.append(np.asarray(ref(rel), dtype=float))
-            extra = {} if shape_tip is None else {"shape_t": round(sh[0] - t_loop0, 6), "shape_tip": shape_tip}
+            extra = {} if shape_tip is None else {"shape_t": round(sh[0] - t_loop0, 6), "shape_tip": shape_tip}  # type: ignore[index]
             if config.shape_feedback:
                 extra["offset"] = offset
             log.event("cycle", t=t_sent, k=k, t_cycle=round(rel, 6), state_seq=st.seq, q=st.q, ref=rec_ref[-1],
@@ -491,7 +506,8 @@ class _Refuse(Exception):
     """Internal: the handshake refused to start."""
 
 
-def make_run_reference(scenario: str | None = None, csv_path: Any = None, seed: int = 0, duration: float | None = None) -> Any:
+def make_run_reference(scenario: str | None = None, csv_path: str | os.PathLike[str] | None = None, seed: int = 0,
+                       duration: float | None = None) -> Reference:
     """The tip reference of a hardware run: one of the paper's tracking references
     (``cwbc.references.TRACKING_KINDS``, parameters drawn from ``seed``) or a CSV file
     (``t,x,y,z``).  Exactly one of ``scenario`` and ``csv_path`` must be given."""
@@ -508,12 +524,12 @@ def run_session(
     port: str,
     spec: RobotSpec,
     controller_name: str,
-    reference: Any,
+    reference: TipReference | Callable[[ArrayLike], np.ndarray],
     config: RunConfig,
     baud: int = P.DEFAULT_BAUD,
-    log_path: Any = None,
+    log_path: str | os.PathLike[str] | None = None,
     controller_options: dict[str, Any] | None = None,
-) -> tuple[RunResult, Any]:
+) -> tuple[RunResult, Path | None]:
     """Build the controller by name, :func:`run_on_port`, and write the summary next to the log
     (``<log>.summary.json``, atomically).  Returns the result and the summary path (or None)."""
     ctrl = make_controller(controller_name, spec, config.dt, controller_options)

@@ -22,9 +22,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ..robot import RobotSpec
 from .protocol import VALUE_DECIMALS
@@ -80,8 +80,8 @@ class CommandGuard:
     """
 
     spec: RobotSpec
-    max_step: Any
-    q_start: Any
+    max_step: float | np.ndarray  # an (nq,) array once constructed
+    q_start: ArrayLike
     strict: bool = False
     limit_tol: float = 1e-6
     start_tol: float = 1e-4
@@ -109,14 +109,14 @@ class CommandGuard:
                 f"the robot reports {self.spec.q_labels()[j]} = {q0[j]:.6g} m, outside its limits "
                 f"[{lo[j]:.6g}, {hi[j]:.6g}] m; move it inside the limits before starting"
             )
-        self._prev = np.clip(q0, lo, hi)
+        self._prev: np.ndarray = np.clip(q0, lo, hi)
 
     @property
     def previous(self) -> np.ndarray:
         """The last command that passed the guard (or the clipped start), shape (nq,)."""
         return self._prev.copy()
 
-    def __call__(self, u: Any) -> np.ndarray:
+    def __call__(self, u: object) -> np.ndarray:
         """Controller output ``u (nq,)`` -> the setpoint to send, shape (nq,).
 
         Raises :class:`UnsafeCommand` for a wrong shape, NaN/inf, or (strict) out-of-limit
@@ -164,7 +164,7 @@ class CommandGuard:
         return {"clipped": self.n_clipped, "rate_limited": self.n_rate_limited, "rejected": self.n_rejected}
 
     @staticmethod
-    def max_step_from_rate(max_rate: Any, dt: float) -> Any:
+    def max_step_from_rate(max_rate: ArrayLike, dt: float) -> np.ndarray:
         """Rate limit in m/s and a cycle period in s -> ``max_step`` in m per cycle."""
         if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
             raise ValueError(f"dt must be a positive number of seconds, got {dt!r}")
