@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -40,13 +41,11 @@ class _HardwareAdapter:
         self.config = sess.managed.config
         self.k = 0
         self.pending: tuple[float, np.ndarray, np.ndarray] | None = None
-
-    @property
-    def info(self) -> ControlInfo | None:
-        return self.sess.managed.info
+        self.info: ControlInfo | None = None
 
     def reset(self, seed: int | None = None) -> None:
         self.sess.managed.reset(seed)
+        self.info = None
         self.k = 0
 
     def step(self, q: ArrayLike, tip_ref: ArrayLike, shape_ref: ArrayLike | None = None, obstacles: object = None) -> np.ndarray:
@@ -56,6 +55,7 @@ class _HardwareAdapter:
             t_prev, q_prev, u_prev = self.pending
             self.sess.record(t, q, u_prev, backbone(self.spec, q, self.sess.pps))
         u = self.sess.control(t, q)
+        self.info = self.sess.managed.info
         if self.sess.quit:
             raise KeyboardInterrupt  # the host loop sends STOP and writes its log
         self.pending = (t, q, u)
@@ -75,7 +75,7 @@ def run_control_on_robot(
     manager: TaskManager,
     config: LiveConfig = LiveConfig(),
     log_path: str | os.PathLike[str] | None = None,
-    display: Display | list[Display] | tuple[Display, ...] | None = None,
+    display: Display | Sequence[Display] | None = None,
     baud: int | None = None,
     max_rate: float | None = None,
 ) -> LiveResult:

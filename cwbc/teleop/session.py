@@ -158,9 +158,9 @@ class _Session:
     """The per-cycle logic shared by the simulated and the hardware loop."""
 
     def __init__(self, spec: RobotSpec, operator: Operator, controller: Controller, manager: TaskManager, config: LiveConfig,
-                 log: _Log, display: Display | list[Display] | tuple[Display, ...] | None, plant_name: str) -> None:
+                 log: _Log, display: Display | Sequence[Display] | None, plant_name: str) -> None:
         self.spec, self.op, self.cfg, self.log = spec, operator, config, log
-        self.displays: list[Display] = [] if display is None else list(display) if isinstance(display, (list, tuple)) else [display]
+        self.displays: list[Display] = [] if display is None else list(display) if isinstance(display, (list, tuple)) else [display]  # type: ignore[list-item]  # a list or tuple of displays, or one
         self.manager = manager
         self.managed = ManagedController(controller, manager)
         self.virtual = VirtualRobot(spec, speed=config.virtual_speed)
@@ -318,7 +318,7 @@ def run_control(
     manager: TaskManager,
     config: LiveConfig = LiveConfig(),
     log_path: str | os.PathLike[str] | None = None,
-    display: Display | list[Display] | tuple[Display, ...] | None = None,
+    display: Display | Sequence[Display] | None = None,
     plant_name: str = "nominal",
 ) -> LiveResult:
     """Run a live session on a simulated plant (see the module docstring); returns a
