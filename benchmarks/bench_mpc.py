@@ -31,7 +31,7 @@ import numpy as np  # noqa: E402
 
 from cwbc import RobotSpec  # noqa: E402
 from cwbc.control import MPPI, MPPIConfig  # noqa: E402
-from cwbc.control.gradient_mpc import GradientMPC, MPCConfig, MPCFromMPPI, MPPIFromMPC, SUCCESS_STATUSES  # noqa: E402
+from cwbc.control.gradient_mpc import SUCCESS_STATUSES, GradientMPC, MPCConfig, MPCFromMPPI, MPPIFromMPC  # noqa: E402
 from cwbc.sim import SimConfig, get_scenario, run_trial, trial_seeds  # noqa: E402
 
 

@@ -27,15 +27,15 @@ Modules: :mod:`.interface` (the protocol and the info), :mod:`.validation` (inpu
 :mod:`.modes` and :mod:`.task_manager` (online re-weighting).
 """
 
-from .interface import ControlInfo, Controller
-from .costs import CostWeights, horizon_cost, obstacle_penalty, tip_nullspace_projector
-from .linearized_cost import LinearizedCost
-from .mppi import MPPI, ROLLOUTS, MPPIConfig, StepInfo
-from .gradient_mpc import GradientMPC, MPCConfig, MPCFromMPPI, MPCStepInfo, MPPIFromMPC
-from .baselines import JacobianPD, PDConfig, PDStepInfo, TipMPPI
-from .policy import LearnedPolicy, PolicyConfig, load_policy, train_policy
 from ..geometry import Capsule, ObstacleSet, SDFObstacle, Sphere, as_obstacle_set, point_segment_distance
+from .baselines import JacobianPD, PDConfig, PDStepInfo, TipMPPI
+from .costs import CostWeights, horizon_cost, obstacle_penalty, tip_nullspace_projector
+from .gradient_mpc import GradientMPC, MPCConfig, MPCFromMPPI, MPCStepInfo, MPPIFromMPC
+from .interface import ControlInfo, Controller
+from .linearized_cost import LinearizedCost
 from .modes import MODES, Change, Command, ModeSettings
+from .mppi import MPPI, ROLLOUTS, MPPIConfig, StepInfo
+from .policy import LearnedPolicy, PolicyConfig, load_policy, train_policy
 from .task_manager import ManagedController, ManagedStepInfo, TaskManager
 
 __all__ = [

@@ -20,8 +20,10 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .._checks import check_int, check_number
+from ..geometry import ObstacleLike
 from ..model.kinematics import check_points_per_segment
 from ..model.symbolic import symbolic_model
 from ..robot import RobotSpec
@@ -117,7 +119,9 @@ class JacobianPD(_Bounds):
         self._e_prev: np.ndarray | None = None
         self.info = None
 
-    def step(self, q: Any, tip_ref: Any, shape_ref: Any = None, obstacles: Any = None) -> np.ndarray:
+    def step(
+        self, q: ArrayLike, tip_ref: ArrayLike, shape_ref: ArrayLike | None = None, obstacles: ObstacleLike = None
+    ) -> np.ndarray:
         t0 = time.perf_counter()
         q = validate_q(self.spec, q)
         ref = validate_tip_ref(tip_ref, None)
@@ -161,7 +165,9 @@ class TipMPPI(MPPI):
             new = new.replace(**changes)
         return super().set_weights(tip_only_weights(new))
 
-    def step(self, q: Any, tip_ref: Any, shape_ref: Any = None, obstacles: Any = None) -> np.ndarray:
+    def step(
+        self, q: ArrayLike, tip_ref: ArrayLike, shape_ref: ArrayLike | None = None, obstacles: ObstacleLike = None
+    ) -> np.ndarray:
         return super().step(q, tip_ref, shape_ref=None, obstacles=None)
 
 

@@ -59,12 +59,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any, Literal, overload
 
 import numpy as np
+from numpy.typing import ArrayLike
 
-from ..geometry import ObstacleSet
+from ..geometry import ObstacleSet, SDFObstacle
 from .validation import validate_shape_ref, validate_tip_ref
 
 __all__ = [
@@ -134,8 +136,8 @@ class CostWeights:
     clearance_margin: float = 0.001
     obstacle_ramp: float = 0.01
     w_posture: float = 1.0
-    tip_metric: Any = None
-    segment_shape_scale: Any = None
+    tip_metric: Sequence[Sequence[float]] | None = None  # 3 x 3 (any array-like); stored as 3 row tuples
+    segment_shape_scale: Sequence[float] | None = None  # stored as a tuple
 
     def __post_init__(self) -> None:
         for name in _WEIGHT_FIELDS:
@@ -193,7 +195,7 @@ class CostWeights:
             )
         return np.repeat(np.asarray(self.segment_shape_scale, dtype=float), points_per_segment)
 
-    def replace(self, **changes: Any) -> "CostWeights":
+    def replace(self, **changes: Any) -> CostWeights:
         """A copy with some fields changed (validated); unknown names raise ``ValueError``."""
         unknown = set(changes) - set(_ALL_FIELDS)
         if unknown:
@@ -210,7 +212,7 @@ class CostWeights:
         return d
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> "CostWeights":
+    def from_dict(cls, data: Mapping[str, Any]) -> CostWeights:
         unknown = set(data) - set(_ALL_FIELDS)
         if unknown:
             raise ValueError(f"unknown weight(s) {sorted(unknown)}; accepted: {list(_ALL_FIELDS)}")
@@ -235,17 +237,52 @@ def obstacle_penalty(dmin: np.ndarray, weights: CostWeights) -> np.ndarray:
     return np.where(v > 0, weights.w_obs * (1.0 + v / weights.obstacle_ramp), 0.0)
 
 
+@overload
 def horizon_cost(
-    U: Any,
-    q_prev: Any,
-    backbones: Any,
-    tip_ref: Any,
+    U: ArrayLike,
+    q_prev: ArrayLike,
+    backbones: ArrayLike,
+    tip_ref: ArrayLike,
     weights: CostWeights,
-    shape_ref: Any = None,
-    current_backbone: Any = None,
-    obstacles: ObstacleSet | None = None,
-    q_rest: Any = None,
-    posture_projector: Any = None,
+    shape_ref: ArrayLike | None = None,
+    current_backbone: ArrayLike | None = None,
+    obstacles: ObstacleSet | SDFObstacle | None = None,
+    q_rest: ArrayLike | None = None,
+    posture_projector: ArrayLike | None = None,
+    points_per_segment: int | None = None,
+    terms: Literal[False] = False,
+) -> np.ndarray: ...
+
+
+@overload
+def horizon_cost(
+    U: ArrayLike,
+    q_prev: ArrayLike,
+    backbones: ArrayLike,
+    tip_ref: ArrayLike,
+    weights: CostWeights,
+    shape_ref: ArrayLike | None = None,
+    current_backbone: ArrayLike | None = None,
+    obstacles: ObstacleSet | SDFObstacle | None = None,
+    q_rest: ArrayLike | None = None,
+    posture_projector: ArrayLike | None = None,
+    points_per_segment: int | None = None,
+    *,
+    terms: Literal[True],
+) -> tuple[np.ndarray, dict[str, np.ndarray]]: ...
+
+
+def horizon_cost(
+    U: ArrayLike,
+    q_prev: ArrayLike,
+    backbones: ArrayLike,
+    tip_ref: ArrayLike,
+    weights: CostWeights,
+    shape_ref: ArrayLike | None = None,
+    current_backbone: ArrayLike | None = None,
+    obstacles: ObstacleSet | SDFObstacle | None = None,
+    q_rest: ArrayLike | None = None,
+    posture_projector: ArrayLike | None = None,
     points_per_segment: int | None = None,
     terms: bool = False,
 ) -> np.ndarray | tuple[np.ndarray, dict[str, np.ndarray]]:
@@ -265,8 +302,7 @@ def horizon_cost(
         ``None`` regularizes toward ``current_backbone``.
     current_backbone : array (m, 3)
         Backbone at ``q_prev``; required when ``shape_ref`` is None and ``w_shape > 0``.
-    obstacles : ObstacleSet, optional
-        Batch shape () or (T,).
+    obstacles : ObstacleSet (batch shape () or (T,)) or SDFObstacle, optional
     q_rest : array (nq,), optional
         Posture reference of the ``w_posture`` term (default zeros).
     posture_projector : array (nq, nq), optional

@@ -27,12 +27,14 @@ from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
+from numpy.typing import ArrayLike
 
+from ..geometry import ObstacleLike
 from ..robot import RobotSpec
 from .costs import CostWeights
 from .validation import validate_bounds, validate_instance
 
-__all__ = ["ControlInfo", "Controller"]
+__all__ = ["ControlInfo", "Controller", "BackboneModel"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -66,7 +68,16 @@ class Controller(Protocol):
 
     def reset(self, seed: int | None = None) -> None: ...
 
-    def step(self, q: Any, tip_ref: Any, shape_ref: Any = None, obstacles: Any = None) -> np.ndarray: ...
+    def step(
+        self, q: ArrayLike, tip_ref: ArrayLike, shape_ref: ArrayLike | None = None, obstacles: ObstacleLike = None
+    ) -> np.ndarray: ...
+
+
+class BackboneModel(Protocol):
+    """A batch backbone model a controller can plan with instead of the kinematic one (e.g.
+    :class:`cwbc.learn.HybridModel`): ``backbone(q (..., nq), points_per_segment) -> (..., m, 3)``."""
+
+    def backbone(self, q: np.ndarray, points_per_segment: int, /) -> np.ndarray: ...
 
 
 class _Bounds:
@@ -89,7 +100,7 @@ class _Bounds:
         """Run-time actuation bounds ``(q_min, q_max)``, each (nq,) (copies)."""
         return self._lo.copy(), self._hi.copy()
 
-    def set_bounds(self, q_min: Any = None, q_max: Any = None) -> None:
+    def set_bounds(self, q_min: ArrayLike | None = None, q_max: ArrayLike | None = None) -> None:
         """Narrow the actuation bounds at run time (``None`` = the robot's limit on that side).
 
         Both must be (nq,), finite, ``q_min <= q_max`` (equal freezes an entry), and inside the

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.linalg import get_lapack_funcs
 
-from ..geometry import ObstacleSet, min_expanded_sphere_distance
+from ..geometry import ObstacleSet, SDFObstacle, min_expanded_sphere_distance
 from .costs import CostWeights, obstacle_penalty, tip_nullspace_projector
 
 __all__ = ["LinearizedCost"]
@@ -52,7 +52,7 @@ class LinearizedCost:
         weights: CostWeights,
         shape_ref: np.ndarray | None = None,
         q_prev: np.ndarray | None = None,
-        obstacles: ObstacleSet | None = None,
+        obstacles: ObstacleSet | SDFObstacle | None = None,
         q_rest: np.ndarray | None = None,
         posture_projector: np.ndarray | None = None,
     ) -> None:
@@ -86,18 +86,13 @@ class LinearizedCost:
         g = w.w_tip * (a_tip @ MJt)  # (T, nq)
         c = w.w_tip * float(np.einsum("ti,ti->", a_tip, Ma))
         if ws > 0:
-            if w.segment_shape_scale is None:
-                Jw = J
-            else:  # per-point multipliers on the rows of every point
-                pps = m // self.n_segments
-                Jw = J * np.repeat(w.point_scale(self.n_segments, pps), 3)[:, None]
+            scale = w.point_scale(self.n_segments, m // self.n_segments)  # per-point multipliers or None
+            Jw = J if scale is None else J * np.repeat(scale, 3)[:, None]  # on the rows of every point
             H = H + ws * (J.T @ Jw)
             if shape_ref is not None:
                 a_sh = (x0 - shape_ref).reshape(T, 3 * m)  # (T, 3m)
                 g = g + ws * (a_sh @ Jw)
-                aw = a_sh if w.segment_shape_scale is None else a_sh * np.repeat(
-                    w.point_scale(self.n_segments, m // self.n_segments), 3
-                )
+                aw = a_sh if scale is None else a_sh * np.repeat(scale, 3)
                 c += ws * float(np.einsum("ti,ti->", a_sh, aw))
         Ht = w.w_term * JtMJt
         gt = w.w_term * (a_tip[-1] @ MJt)
@@ -127,7 +122,9 @@ class LinearizedCost:
         self.lin = lin.reshape(-1)
         self.const = c
         self.w_u = wu
-        self.obstacles = None if obstacles is None or obstacles.is_empty or w.w_obs == 0 else obstacles
+        self.obstacles: ObstacleSet | SDFObstacle | None = (
+            None if obstacles is None or obstacles.is_empty or w.w_obs == 0 else obstacles
+        )
         self._ready = True
 
     def _assemble(self, out: np.ndarray) -> np.ndarray:
@@ -254,6 +251,11 @@ class LinearizedCost:
         X += self.x0.reshape(-1)
         return X.reshape(U.shape[:-1] + (self.m, 3))
 
+    def _obstacles(self) -> ObstacleSet | SDFObstacle:
+        if self.obstacles is None:
+            raise RuntimeError("LinearizedCost has no obstacles (update(..., obstacles=...) with w_obs > 0)")
+        return self.obstacles
+
     def candidate_points(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
         """Indices of the backbone points that may come within the clearance.
 
@@ -269,7 +271,7 @@ class LinearizedCost:
         h = 0.5 * (hi - lo)  # (T, nq)
         centers = (self.x0.reshape(-1) + c @ self.J.T).reshape(T, m, 3)
         rad = np.sqrt(((h @ np.abs(self.J).T).reshape(T, m, 3) ** 2).sum(axis=-1))  # (T, m)
-        d = self.obstacles._signed_distance(centers)  # (T, m)
+        d = self._obstacles()._signed_distance(centers)  # (T, m)
         return np.flatnonzero((d - rad <= self.weights.clearance + self.weights.clearance_margin).any(axis=0))
 
     def obstacle_cost(self, U: np.ndarray) -> np.ndarray:
@@ -279,7 +281,7 @@ class LinearizedCost:
         Sphere distances use ``|p|^2 - 2 p.c + |c|^2`` with ``p.c = x0.c + (J^T c) . D``: one
         (T k, nq) x (nq, 3m) product for ``|p|^2`` and one small batched product per sphere.
         """
-        obs = self.obstacles
+        obs = self._obstacles()
         idx = self.candidate_points(U.min(axis=0), U.max(axis=0))
         K, T, nq = U.shape[0], self.T, self.nq
         if idx.size == 0:

@@ -8,8 +8,9 @@ JSON in the command language of :mod:`cwbc.teleop.commands`.  Shapes: nq actuati
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any
 
 from .validation import validate_number
 
@@ -96,7 +97,7 @@ class Command:
 
     action: str
     modes: tuple[str, ...] = ()
-    direction: tuple[float, float, float] | None = None
+    direction: Sequence[float] | None = None  # 3 numbers; stored as a tuple of 3 floats
     segments: tuple[int, ...] = ()
     weights: Mapping[str, Any] = field(default_factory=dict)
     q_min: tuple[float, ...] | None = None

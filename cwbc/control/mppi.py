@@ -65,17 +65,20 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .._checks import check_int, check_number, config_from_dict
+from ..geometry import ObstacleLike
 from ..model.jacobian import DEFAULT_EPS
 from ..model.kinematics import backbone, check_points_per_segment
 from ..robot import RobotSpec
 from .costs import CostWeights, horizon_cost, tip_nullspace_projector
-from .interface import ControlInfo, _Bounds, _Weights
+from .interface import BackboneModel, ControlInfo, _Bounds, _Weights
 from .linearized_cost import LinearizedCost
 from .validation import validate_instance, validate_seed, validate_step
 
@@ -146,7 +149,7 @@ class MPPIConfig:
     samples: int = 1000
     horizon: int = 10
     temperature: float = 1e-3
-    noise_sigma: Any = 3e-4
+    noise_sigma: float | Sequence[float] = 3e-4
     noise_knots: int = 2
     dt: float = 0.05
     seed: int = 0
@@ -162,16 +165,18 @@ class MPPIConfig:
         object.__setattr__(self, "samples", check_int(self.samples, "samples", 2))
         object.__setattr__(self, "horizon", check_int(self.horizon, "horizon", 1))
         object.__setattr__(self, "temperature", check_number(self.temperature, "temperature", strict=True))
-        sig = self.noise_sigma
-        if isinstance(sig, (int, float, np.floating, np.integer)) and not isinstance(sig, bool):
-            sig = (check_number(sig, "noise_sigma"),)
+        raw = self.noise_sigma
+        sig: tuple[float, ...]
+        bad = f"noise_sigma must be a number or a sequence of numbers (metres), got {raw!r}"
+        if isinstance(raw, bool):
+            raise ValueError(bad)
+        if isinstance(raw, (int, float, np.floating, np.integer)):
+            sig = (check_number(raw, "noise_sigma"),)
         else:
             try:
-                sig = tuple(float(s) for s in sig)
+                sig = tuple(float(s) for s in raw)
             except (TypeError, ValueError):
-                raise ValueError(
-                    f"noise_sigma must be a number or a sequence of numbers (metres), got {self.noise_sigma!r}"
-                ) from None
+                raise ValueError(bad) from None
             if not sig:
                 raise ValueError("noise_sigma must not be empty")
             for i, s in enumerate(sig):
@@ -219,7 +224,7 @@ class MPPIConfig:
             f"noise_sigma has {sig.size} entries; give 1, 3 ([dL, c1, c2] per segment) or nq = {spec.nq}"
         )
 
-    def replace(self, **changes: Any) -> "MPPIConfig":
+    def replace(self, **changes: Any) -> MPPIConfig:
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict[str, Any]:
@@ -232,7 +237,7 @@ class MPPIConfig:
         return d
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> "MPPIConfig":
+    def from_dict(cls, data: Mapping[str, Any]) -> MPPIConfig:
         return config_from_dict(cls, data, "MPPI")
 
 
@@ -291,8 +296,12 @@ class MPPI(_Bounds, _Weights):
     """
 
     def __init__(
-        self, spec: RobotSpec, config: MPPIConfig | None = None, weights: CostWeights | None = None, model: Any = None
-    ):
+        self,
+        spec: RobotSpec,
+        config: MPPIConfig | None = None,
+        weights: CostWeights | None = None,
+        model: BackboneModel | None = None,
+    ) -> None:
         validate_instance(spec, RobotSpec, "spec")
         if model is not None:
             if not callable(getattr(model, "backbone", None)):
@@ -301,7 +310,9 @@ class MPPI(_Bounds, _Weights):
             if mspec is not None and (mspec.segments != spec.segments):
                 raise ValueError("model describes a different robot than spec (segment geometry or limits differ)")
         self.model = model
-        self._backbone = self._kinematic_backbone if model is None else model.backbone
+        self._backbone: Callable[[np.ndarray, int], np.ndarray] = (
+            self._kinematic_backbone if model is None else model.backbone
+        )
         config = MPPIConfig() if config is None else config
         weights = CostWeights() if weights is None else weights
         validate_instance(config, MPPIConfig, "config")
@@ -408,7 +419,7 @@ class MPPI(_Bounds, _Weights):
         """The current plan (T, nq), a copy (``None`` before the first step)."""
         return None if self._plan is None else self._plan.copy()
 
-    def warm_start(self, plan: Any) -> None:
+    def warm_start(self, plan: ArrayLike) -> None:
         """Make ``plan (T, nq)`` the nominal sequence the next :meth:`step` samples around
         (instead of the shifted previous plan), e.g. a gradient MPC's solution.  It is clamped
         into the current bounds."""
@@ -421,7 +432,9 @@ class MPPI(_Bounds, _Weights):
         self._plan = np.vstack([arr[:1], arr[:-1]]) if T > 1 else arr.copy()
 
     # ------------------------------------------------------------------ step
-    def step(self, q: Any, tip_ref: Any, shape_ref: Any = None, obstacles: Any = None) -> np.ndarray:
+    def step(
+        self, q: ArrayLike, tip_ref: ArrayLike, shape_ref: ArrayLike | None = None, obstacles: ObstacleLike = None
+    ) -> np.ndarray:
         """One control step.
 
         Parameters
@@ -489,9 +502,8 @@ class MPPI(_Bounds, _Weights):
             Uf[:nw] += nominal.reshape(-1)
             np.maximum(Uf[:nw], lo.reshape(-1), out=Uf[:nw])
             np.minimum(Uf[:nw], hi.reshape(-1), out=Uf[:nw])
-        delta = None
+        delta = self._zg  # (n_guide, nq) offsets of the guide group, drawn when there is a guide
         if guide is not None:
-            delta = self._zg
             self._rng.standard_normal(out=delta)
             delta *= self._sigma_guide
             if cfg.include_nominal:
@@ -506,7 +518,7 @@ class MPPI(_Bounds, _Weights):
         # evaluate
         S = self._S
         if cfg.rollout == "linear":
-            if fast:
+            if fast and guide is not None:
                 S[:nw] = cost(U[:nw]) if nw > 0 else 0.0
                 S[nw:] = cost.offset_costs(guide, delta)
             else:
@@ -533,7 +545,7 @@ class MPPI(_Bounds, _Weights):
         wts *= -1.0 / cfg.temperature
         np.exp(wts, out=wts)
         wts /= float(wts.sum())
-        if fast:
+        if fast and guide is not None:
             wg = wts[nw:]
             plan = (wts[:nw] @ Uf[:nw]).reshape(T, nq) if nw > 0 else np.zeros((T, nq))
             plan += float(wg.sum()) * guide + wg @ delta

@@ -20,19 +20,25 @@ import json
 import math
 import os
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .._checks import check_int, check_number
 from ..experiment import ProgressCallback
+from ..geometry import ObstacleLike
 from ..io import write_text_atomic
 from ..model.kinematics import backbone, check_points_per_segment
 from ..robot import RobotSpec
 from .interface import ControlInfo, _Bounds
 from .validation import validate_instance, validate_q, validate_seed, validate_shape_ref, validate_tip_ref
+
+if TYPE_CHECKING:
+    import torch
 
 __all__ = [
     "PolicyConfig",
@@ -136,7 +142,7 @@ class PolicyConfig:
         return d
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> "PolicyConfig":
+    def from_dict(cls, data: Mapping[str, Any]) -> PolicyConfig:
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = set(data) - names
         if unknown:
@@ -152,16 +158,20 @@ def _n_inputs(spec: RobotSpec, cfg: PolicyConfig) -> int:
     return spec.nq + 3 * mi + 3 + 3 * mi
 
 
-def _make_net(spec: RobotSpec, cfg: PolicyConfig):
+def _make_net(spec: RobotSpec, cfg: PolicyConfig) -> torch.nn.Sequential:
     import torch
 
-    layers: list[Any] = []
+    layers: list[torch.nn.Module] = []
     n_in = _n_inputs(spec, cfg)
     for h in cfg.hidden:
         layers += [torch.nn.Linear(n_in, h), torch.nn.LeakyReLU(0.01)]
         n_in = h
     layers.append(torch.nn.Linear(n_in, spec.nq))
     return torch.nn.Sequential(*layers).double()
+
+
+#: An array of either library :class:`_Scaler` normalizes: numpy (the controller) or torch (training).
+_Arr = TypeVar("_Arr", np.ndarray, "torch.Tensor")
 
 
 class _Scaler:
@@ -173,12 +183,13 @@ class _Scaler:
         self.length = float(spec.rest_length)
         self.z_mid = np.array([0.0, 0.0, 0.5 * self.length])
 
-    def inputs(self, xp, q, bb, tip_t, shape_t):
-        """Concatenate normalized inputs; xp is numpy or torch (same code path)."""
+    def inputs(self, xp: Any, q: _Arr, bb: _Arr, tip_t: _Arr, shape_t: _Arr) -> _Arr:
+        """Concatenate normalized inputs; ``xp`` is the numpy module or a :class:`_TorchNS`, the
+        arrays numpy or torch accordingly (same code path)."""
         n = q.shape[:-1]
         qn = (q - xp.asarray(self.mid)) / xp.asarray(self.half)
 
-        def f(x):
+        def f(x: _Arr) -> _Arr:
             return ((x - xp.asarray(self.z_mid)) / self.length).reshape(n + (-1,))
 
         return xp.concatenate([qn, f(bb), f(tip_t), f(shape_t)], -1) if xp is np else xp.cat(
@@ -193,10 +204,10 @@ class _TorchNS:
 
         self.torch = torch
 
-    def asarray(self, x):
+    def asarray(self, x: ArrayLike) -> torch.Tensor:
         return self.torch.as_tensor(x, dtype=self.torch.float64)
 
-    def cat(self, xs, dim):
+    def cat(self, xs: list[torch.Tensor], dim: int) -> torch.Tensor:
         return self.torch.cat(xs, dim)
 
 
@@ -273,7 +284,9 @@ class LearnedPolicy(_Bounds):
         x = self._scaler.inputs(np, q, bb[self._idx], tip_target, st[self._idx])
         return self._forward_np(x)
 
-    def step(self, q: Any, tip_ref: Any, shape_ref: Any = None, obstacles: Any = None) -> np.ndarray:
+    def step(
+        self, q: ArrayLike, tip_ref: ArrayLike, shape_ref: ArrayLike | None = None, obstacles: ObstacleLike = None
+    ) -> np.ndarray:
         t0 = time.perf_counter()
         q = validate_q(self.spec, q)
         ref = validate_tip_ref(tip_ref, None)
@@ -421,7 +434,7 @@ def train_policy(
                 loss = loss + mm2 * cfg.w_obs * (torch.clamp(cfg.clearance - d, min=0.0) ** 2).sum(-1)
             loss = loss.mean()
             opt.zero_grad()
-            loss.backward()
+            loss.backward()  # type: ignore[no-untyped-call]  # torch leaves Tensor.backward unannotated
             opt.step()
             loss_v = float(loss.item())
             if it % 100 == 0 or it == cfg.iterations - 1:
@@ -446,8 +459,8 @@ def train_policy(
     near = ~(np.linalg.norm(vqs - vq, axis=1) > 4 * cfg.near_scale * math.sqrt(spec.nq))
     tips = backbone(spec, vqs, 1)[:, -1, :]
     bbsv = backbone(spec, vqs, pps)
-    a = np.stack([policy.act(vq[i], tips[i], bbsv[i] if vus[i] else None) for i in range(len(vq))])
-    err = np.linalg.norm(backbone(spec, a, 1)[:, -1, :] - tips, axis=-1)
+    q_next = np.stack([policy.act(vq[i], tips[i], bbsv[i] if vus[i] else None) for i in range(len(vq))])
+    err = np.linalg.norm(backbone(spec, q_next, 1)[:, -1, :] - tips, axis=-1)
     training.validation = {
         "one_step_tip_error_near_median_m": float(np.median(err[near])) if near.any() else math.nan,
         "one_step_tip_error_far_median_m": float(np.median(err[~near])) if (~near).any() else math.nan,

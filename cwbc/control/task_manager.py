@@ -58,11 +58,14 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Callable, Iterable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
+from ..geometry import ObstacleLike
 from ..robot import RobotSpec
 from .costs import CostWeights
 from .interface import ControlInfo, Controller
@@ -128,7 +131,7 @@ class TaskManager:
         weights: CostWeights | None = None,
         settings: ModeSettings | None = None,
         dt: float = 0.05,
-        base_bounds: tuple[Any, Any] | None = None,
+        base_bounds: tuple[ArrayLike, ArrayLike] | None = None,
         modes: Iterable[str] = (),
         on_change: Callable[[Change], None] | None = None,
     ) -> None:
@@ -208,7 +211,7 @@ class TaskManager:
     def in_transition(self) -> bool:
         return self._alpha_w < 1.0 or self._alpha_b < 1.0
 
-    def reset(self, q0: Any, t: float = 0.0) -> None:
+    def reset(self, q0: ArrayLike, t: float = 0.0) -> None:
         """Start (or restart) at actuation ``q0 (nq,)``: the previous command is ``q0``.  If ``q0``
         lies outside the bounds in effect, they are widened to include it (never beyond the
         hardware limits) and then move toward the target at the rate limit, so the first
@@ -289,7 +292,7 @@ class TaskManager:
         self._start_bounds_transition((lo, hi))
 
     # ------------------------------------------------------------------ commands
-    def submit(self, cmd: Command, t: float | None = None, q: Any = None) -> Change:
+    def submit(self, cmd: Command, t: float | None = None, q: ArrayLike | None = None) -> Change:
         """Validate and apply one command at time ``t`` (s; default the manager's clock) with the
         current actuation ``q (nq,)`` (used by ``segment-stiff``; default the last command).
         Never raises for a bad command: it is rejected, logged with the reason and the state
@@ -322,7 +325,14 @@ class TaskManager:
         if not ch.accepted:
             raise ValueError(ch.reason)
 
-    def enable(self, mode: str, t: float | None = None, q: Any = None, direction: Any = None, segments: Sequence[int] = ()) -> None:
+    def enable(
+        self,
+        mode: str,
+        t: float | None = None,
+        q: ArrayLike | None = None,
+        direction: Sequence[float] | None = None,
+        segments: Sequence[int] = (),
+    ) -> None:
         """Convenience: ``enable`` (segments 0-based here); ``ValueError`` if rejected."""
         ch = self.submit(Command("enable", modes=(mode,), direction=None if direction is None else tuple(direction),
                                  segments=tuple(segments)), t, q)
@@ -357,7 +367,7 @@ class TaskManager:
             return p
         return {}
 
-    def _apply(self, cmd: Command, q: Any) -> None:
+    def _apply(self, cmd: Command, q: ArrayLike | None) -> None:
         if q is None:
             q_arr = self._prev_cmd if self._prev_cmd is not None else 0.5 * (self.lo + self.hi)
         else:
@@ -443,7 +453,7 @@ class TaskManager:
                 np.clip(self.hi, self.lo, self.spec.q_max, out=self.hi)
         return self._w_now, self.lo.copy(), self.hi.copy()
 
-    def filter(self, q_cmd: Any, q_prev: Any = None) -> np.ndarray:
+    def filter(self, q_cmd: ArrayLike, q_prev: ArrayLike | None = None) -> np.ndarray:
         """The command actually sent: the step from the previous command to ``q_cmd (nq,)``
         scaled down (as a whole) so no entry moves more than :attr:`step_cap` (<=
         ``rate_limit * dt``) from the previous command (``q_prev``, default the last
@@ -467,7 +477,7 @@ class TaskManager:
         self._prev_cmd = out.copy()
         return out
 
-    def attach(self, controller: Any) -> None:
+    def attach(self, controller: object) -> None:
         """Push the weights and bounds in effect into ``controller`` (``set_weights``,
         ``set_bounds`` when it has them)."""
         if hasattr(controller, "set_weights"):
@@ -546,7 +556,9 @@ class ManagedController:
             c.set_max_step(step)
             self._reach_step = step
 
-    def step(self, q: Any, tip_ref: Any, shape_ref: Any = None, obstacles: Any = None) -> np.ndarray:
+    def step(
+        self, q: ArrayLike, tip_ref: ArrayLike, shape_ref: ArrayLike | None = None, obstacles: ObstacleLike = None
+    ) -> np.ndarray:
         t0 = time.perf_counter()
         m = self.manager
         if not self._started:

@@ -8,11 +8,12 @@ shape.  Shapes: T horizon, nq actuation size, m backbone points.
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
+from numpy.typing import ArrayLike
 
-from ..geometry import as_obstacle_set
+from ..geometry import ObstacleLike, ObstacleSet, SDFObstacle, as_obstacle_set
 from ..robot import RobotSpec
 
 __all__ = [
@@ -31,8 +32,10 @@ __all__ = [
 #: sit a round-off outside the limits; it is clamped back in.
 Q_TOL = 1e-9
 
+_T = TypeVar("_T")
 
-def validate_instance(value: Any, cls: type, name: str) -> Any:
+
+def validate_instance(value: object, cls: type[_T], name: str) -> _T:
     """``value`` when it is a ``cls``, else ``ValueError`` ("config must be an MPPIConfig, got
     dict")."""
     if not isinstance(value, cls):
@@ -43,7 +46,7 @@ def validate_instance(value: Any, cls: type, name: str) -> Any:
     return value
 
 
-def validate_seed(seed: Any, name: str = "seed") -> int:
+def validate_seed(seed: object, name: str = "seed") -> int:
     """``seed`` as an int >= 0 (numpy integers accepted, bools refused), else ``ValueError``."""
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"{name} must be a non-negative integer, got {seed!r}")
@@ -68,7 +71,7 @@ def validate_number(v: Any, name: str, lo: float | None = None, hi: float | None
     return f
 
 
-def validate_q(spec: RobotSpec, q: Any, name: str = "q") -> np.ndarray:
+def validate_q(spec: RobotSpec, q: ArrayLike, name: str = "q") -> np.ndarray:
     """The applied actuation ``q`` as a float array (nq,) inside the robot's limits.
 
     Entries up to :data:`Q_TOL` outside the limits are clamped in; farther out, a wrong shape
@@ -79,7 +82,9 @@ def validate_q(spec: RobotSpec, q: Any, name: str = "q") -> np.ndarray:
     return np.clip(spec.check(q, name, tol=Q_TOL), spec.q_min, spec.q_max)
 
 
-def validate_bounds(spec: RobotSpec, q_min: Any = None, q_max: Any = None) -> tuple[np.ndarray, np.ndarray]:
+def validate_bounds(
+    spec: RobotSpec, q_min: ArrayLike | None = None, q_max: ArrayLike | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Run-time actuation bounds ``(q_min, q_max)``, each a new float array (nq,).
 
     ``None`` is the robot's limit on that side.  Both must be (nq,), finite, inside the robot's
@@ -101,7 +106,7 @@ def validate_bounds(spec: RobotSpec, q_min: Any = None, q_max: Any = None) -> tu
     return lo, hi
 
 
-def _per_step(ref: Any, T: int | None, point: tuple[int, ...], name: str, accepted: str, meaning: str) -> np.ndarray:
+def _per_step(ref: ArrayLike, T: int | None, point: tuple[int, ...], name: str, accepted: str, meaning: str) -> np.ndarray:
     """``ref`` as a (T, *point) float array; one ``point``-shaped value is held over the horizon
     (T None: any number of steps >= 1, one value becomes (1, *point)).  ``accepted`` spells the
     shapes for the messages, ``meaning`` what the entries are."""
@@ -119,7 +124,7 @@ def _per_step(ref: Any, T: int | None, point: tuple[int, ...], name: str, accept
     return r
 
 
-def validate_tip_ref(tip_ref: Any, T: int | None, name: str = "tip_ref") -> np.ndarray:
+def validate_tip_ref(tip_ref: ArrayLike, T: int | None, name: str = "tip_ref") -> np.ndarray:
     """``tip_ref`` as a (T, 3) float array, metres; a single point (3,) is held over the horizon.
 
     ``T`` None accepts any number of steps >= 1 (a point becomes (1, 3))."""
@@ -130,7 +135,7 @@ def validate_tip_ref(tip_ref: Any, T: int | None, name: str = "tip_ref") -> np.n
     )
 
 
-def validate_shape_ref(shape_ref: Any, T: int | None, m: int, name: str = "shape_ref") -> np.ndarray | None:
+def validate_shape_ref(shape_ref: ArrayLike | None, T: int | None, m: int, name: str = "shape_ref") -> np.ndarray | None:
     """``shape_ref`` as a (T, m, 3) float array (an (m, 3) backbone is held over the horizon), or
     ``None``.  ``T`` None accepts any number of steps >= 1 (a backbone becomes (1, m, 3))."""
     if shape_ref is None:
@@ -142,7 +147,7 @@ def validate_shape_ref(shape_ref: Any, T: int | None, m: int, name: str = "shape
     )
 
 
-def validate_obstacles(obstacles: Any, T: int) -> Any:
+def validate_obstacles(obstacles: ObstacleLike, T: int) -> ObstacleSet | SDFObstacle | None:
     """``obstacles`` (None, Sphere, Capsule, a list of them, ObstacleSet or SDFObstacle) as an
     ObstacleSet, an SDFObstacle or None; an ObstacleSet must be static (batch shape ()) or give
     the obstacles at each horizon step (batch shape (T,))."""
@@ -156,8 +161,8 @@ def validate_obstacles(obstacles: Any, T: int) -> Any:
 
 
 def validate_step(
-    spec: RobotSpec, q: Any, tip_ref: Any, shape_ref: Any, obstacles: Any, T: int, m: int
-) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, Any]:
+    spec: RobotSpec, q: ArrayLike, tip_ref: ArrayLike, shape_ref: ArrayLike | None, obstacles: ObstacleLike, T: int, m: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, ObstacleSet | SDFObstacle | None]:
     """The inputs of a horizon controller's step: ``q (nq,)`` (:func:`validate_q`), ``tip_ref
     (T, 3)``, ``shape_ref (T, m, 3)`` or None, obstacles (:func:`validate_obstacles`)."""
     return (

@@ -12,6 +12,7 @@ import cwbc
 from cwbc.control import CostWeights, LinearizedCost, ObstacleSet, Sphere, horizon_cost, obstacle_penalty
 from cwbc.control.costs import tip_nullspace_projector
 from cwbc.control.validation import validate_shape_ref, validate_tip_ref
+
 from ..conftest import random_q
 
 PPS = 5

@@ -14,7 +14,6 @@ from cwbc.control import (
     Command,
     ControlInfo,
     Controller,
-    CostWeights,
     GradientMPC,
     JacobianPD,
     ManagedController,

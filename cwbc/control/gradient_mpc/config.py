@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -86,7 +87,7 @@ class MPCConfig:
     max_iter: int = 100
     tol: float = 1e-8
     obstacle_mode: str = "soft"
-    max_step: Any = "auto"
+    max_step: float | str | None = "auto"
     warm_start: bool = True
     mu_init: float = 1e-4
     seed: int = 0
@@ -120,11 +121,11 @@ class MPCConfig:
     @property
     def trust_region(self) -> float | None:
         """``max_step`` resolved ("auto" -> 2e-3 m for the linear model, None for the nonlinear)."""
-        if self.max_step == "auto":
+        if isinstance(self.max_step, str):  # "auto" (validated)
             return 2e-3 if self.model == "linear" else None
         return self.max_step
 
-    def replace(self, **changes: Any) -> "MPCConfig":
+    def replace(self, **changes: Any) -> MPCConfig:
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict[str, Any]:
@@ -134,7 +135,7 @@ class MPCConfig:
         return d
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> "MPCConfig":
+    def from_dict(cls, data: Mapping[str, Any]) -> MPCConfig:
         return config_from_dict(cls, data, "MPC")
 
     def solver_options(self) -> dict[str, Any]:

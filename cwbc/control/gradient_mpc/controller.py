@@ -11,8 +11,9 @@ from typing import Any
 
 import casadi as ca
 import numpy as np
+from numpy.typing import ArrayLike
 
-from ...geometry import ObstacleSet, SDFObstacle
+from ...geometry import ObstacleLike, ObstacleSet, SDFObstacle
 from ...model.kinematics import backbone
 from ...model.symbolic import symbolic_model
 from ...robot import RobotSpec
@@ -20,7 +21,7 @@ from ..costs import CostWeights, tip_nullspace_projector
 from ..interface import _Bounds, _Weights
 from ..validation import validate_instance, validate_seed, validate_step
 from .config import _MM, SUCCESS_STATUSES, MPCConfig, MPCStepInfo
-from .nlp import _build, _build_nlp, _shift, _Solver
+from .nlp import SymbolicBackbone, _build, _build_nlp, _shift, _Solver
 
 __all__ = ["GradientMPC"]
 
@@ -48,8 +49,12 @@ class GradientMPC(_Bounds, _Weights):
     """
 
     def __init__(
-        self, spec: RobotSpec, config: MPCConfig | None = None, weights: CostWeights | None = None, model: Any = None
-    ):
+        self,
+        spec: RobotSpec,
+        config: MPCConfig | None = None,
+        weights: CostWeights | None = None,
+        model: SymbolicBackbone | None = None,
+    ) -> None:
         validate_instance(spec, RobotSpec, "spec")
         config = MPCConfig() if config is None else config
         weights = CostWeights() if weights is None else weights
@@ -64,6 +69,7 @@ class GradientMPC(_Bounds, _Weights):
         self._init_bounds()
         tr = config.trust_region
         self._reach = None if tr is None else (np.arange(1, config.horizon + 1) * tr)[:, None]
+        self._model: SymbolicBackbone
         if model is None:
             self._model = symbolic_model(spec, self.pps)
         else:
@@ -135,8 +141,20 @@ class GradientMPC(_Bounds, _Weights):
             return lo.copy(), hi.copy()
         return np.clip(q - self._reach, lo, hi), np.clip(q + self._reach, lo, hi)
 
-    def _params(self, sol: _Solver, q, ref, sref, obs, x_cur, guess) -> np.ndarray:
-        spec, T, m, nq = self.spec, self.config.horizon, self.m, self.spec.nq
+    def _params(
+        self,
+        sol: _Solver,
+        q: np.ndarray,
+        ref: np.ndarray,
+        sref: np.ndarray | None,
+        obs: ObstacleSet | SDFObstacle | None,
+        x_cur: np.ndarray,
+        guess: np.ndarray,
+    ) -> np.ndarray:
+        """The NLP's parameter vector for one step: q (nq,), ref (T, 3), sref (T, m, 3) or None,
+        the obstacles, x_cur (m, 3) the backbone at q, guess (T, nq) the primal start (where an
+        SDF is linearized)."""
+        spec, T, m = self.spec, self.config.horizon, self.m
         w = self._weights
         L = sol.layout
         p = np.zeros(sol.n_p)
@@ -153,11 +171,11 @@ class GradientMPC(_Bounds, _Weights):
         sc = w.point_scale(spec.n_segments, self.pps)
         p[L["point_scale"]] = 1.0 if sc is None else sc
         J = self._model.jacobian(q).full() if (wp > 0 or self.config.model == "linear") else None
-        if wp > 0:
+        if wp > 0 and J is not None:
             p[L["P"]] = tip_nullspace_projector(J[-3:]).reshape(-1, order="F")
             p[L["q_rest"]] = 0.5 * (self._lo + self._hi)
         p[L["clearance"]] = w.clearance + w.clearance_margin
-        if self.config.model == "linear":
+        if self.config.model == "linear" and J is not None:
             p[L["x0"]] = x_cur.reshape(-1)
             p[L["J"]] = J.reshape(-1, order="F")
         if isinstance(obs, ObstacleSet):
@@ -181,7 +199,13 @@ class GradientMPC(_Bounds, _Weights):
         return p
 
     def step(
-        self, q: Any, tip_ref: Any, shape_ref: Any = None, obstacles: Any = None, *, guess: Any = None
+        self,
+        q: ArrayLike,
+        tip_ref: ArrayLike,
+        shape_ref: ArrayLike | None = None,
+        obstacles: ObstacleLike = None,
+        *,
+        guess: ArrayLike | None = None,
     ) -> np.ndarray:
         """One control step; the same arguments as :meth:`cwbc.control.MPPI.step`.
 

@@ -8,17 +8,29 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import casadi as ca
 import numpy as np
 
-from ...geometry.symbolic import casadi_capsule_distance, casadi_plane_distance, casadi_sphere_distance
+from ...geometry.symbolic import CasadiMatrix, casadi_capsule_distance, casadi_plane_distance, casadi_sphere_distance
 from ...model.symbolic import backbone_expr
 from ...robot import RobotSpec
 from .config import _MM, OBJ_SCALE, MPCConfig
 
 __all__: list[str] = []
+
+
+class SymbolicBackbone(Protocol):
+    """A CasADi model of the backbone the MPC can plan with (e.g. the learned hybrid exported by
+    :func:`cwbc.learn.export.export_symbolic`): ``backbone: q (nq,) -> x (3m,)`` point by point
+    and ``jacobian: q -> (3m, nq)``, both ``casadi.Function``."""
+
+    @property
+    def backbone(self) -> ca.Function: ...
+
+    @property
+    def jacobian(self) -> ca.Function: ...
 
 
 @dataclass
@@ -39,45 +51,51 @@ def _build(spec: RobotSpec, cfg: MPCConfig, ks: int, kc: int, sdf: bool) -> _Sol
     return _build_nlp(spec, cfg, ks, kc, sdf, None)
 
 
-def _build_nlp(spec: RobotSpec, cfg: MPCConfig, ks: int, kc: int, sdf: bool, model: Any) -> _Solver:
+def _build_nlp(
+    spec: RobotSpec, cfg: MPCConfig, ks: int, kc: int, sdf: bool, model: SymbolicBackbone | None
+) -> _Solver:
     """The NLP with the closed-form backbone (SX graph), or with ``model.backbone`` (a
     ``casadi.Function q (nq,) -> x (3m,)``, e.g. the exported learned hybrid; MX graph)."""
     T, nq, pps = cfg.horizon, spec.nq, cfg.points_per_segment
     m = spec.n_segments * pps
-    SX = ca.SX if model is None else ca.MX
+    SX: Any = ca.SX if model is None else ca.MX  # one code for both graphs (CasADi types them apart)
     layout: dict[str, slice] = {}
-    parts: list[Any] = []
+    parts: list[CasadiMatrix] = []
 
-    def par(name: str, n: int) -> Any:
+    def par(name: str, n: int) -> CasadiMatrix:
         start = sum(p.numel() for p in parts)
         s = SX.sym(name, n)
         parts.append(s)
         layout[name] = slice(start, start + n)
         return s
 
+    def par_matrix(name: str, rows: int, cols: int) -> CasadiMatrix:
+        """A (rows, cols) parameter, stored column by column."""
+        return ca.reshape(par(name, rows * cols), rows, cols)
+
     q0 = par("q0", nq)
-    tip_ref = ca.reshape(par("tip_ref", 3 * T), 3, T)
-    shape_ref = ca.reshape(par("shape_ref", 3 * m * T), 3 * m, T)
+    tip_ref = par_matrix("tip_ref", 3, T)
+    shape_ref = par_matrix("shape_ref", 3 * m, T)
     w = par("w", 7)  # w_tip, w_shape/m, w_u, w_term, w_posture, w_obs, 1/ramp
-    M = ca.reshape(par("M", 9), 3, 3)
+    M = par_matrix("M", 3, 3)
     ps = par("point_scale", m)
-    P = ca.reshape(par("P", nq * nq), nq, nq)
+    P = par_matrix("P", nq, nq)
     q_rest = par("q_rest", nq)
     cl = par("clearance", 1)
     if cfg.model == "linear":
         x0 = par("x0", 3 * m)
-        J = ca.reshape(par("J", 3 * m * nq), 3 * m, nq)
+        J = par_matrix("J", 3 * m, nq)
     if ks:
-        sc = ca.reshape(par("sph_c", 3 * ks * T), 3 * ks, T)
+        sc = par_matrix("sph_c", 3 * ks, T)
         sr = par("sph_r", ks)
     if kc:
-        ca_ = ca.reshape(par("cap_a", 3 * kc * T), 3 * kc, T)
-        cb_ = ca.reshape(par("cap_b", 3 * kc * T), 3 * kc, T)
-        cinv = ca.reshape(par("cap_inv", kc * T), kc, T)
+        ca_ = par_matrix("cap_a", 3 * kc, T)
+        cb_ = par_matrix("cap_b", 3 * kc, T)
+        cinv = par_matrix("cap_inv", kc, T)
         cr = par("cap_r", kc)
     if sdf:
-        hn = ca.reshape(par("sdf_n", 3 * m * T), 3 * m, T)  # unit normals per point
-        hb = ca.reshape(par("sdf_b", m * T), m, T)  # d(xb) - n . xb
+        hn = par_matrix("sdf_n", 3 * m, T)  # unit normals per point
+        hb = par_matrix("sdf_b", m, T)  # d(xb) - n . xb
     p = ca.vertcat(*parts)
 
     Z = SX.sym("Z", nq * T)  # mm

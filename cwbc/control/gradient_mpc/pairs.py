@@ -7,15 +7,17 @@ import collections
 import dataclasses
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
+from numpy.typing import ArrayLike
 
+from ...geometry import ObstacleLike
 from ..costs import CostWeights
 from ..interface import ControlInfo
 from ..mppi import MPPI, StepInfo
-from .config import MPCStepInfo
 from ..validation import validate_instance
+from .config import MPCStepInfo
 from .controller import GradientMPC
 
 __all__ = ["MPCFromMPPI", "MPPIFromMPC", "MPCFromMPPIInfo", "MPPIFromMPCInfo"]
@@ -41,9 +43,19 @@ class MPPIFromMPCInfo(StepInfo):
     mpc_time_s: float
 
 
+_I = TypeVar("_I", bound=ControlInfo)
+
+
 def _fields(info: ControlInfo) -> dict[str, Any]:
     """The fields of an info dataclass by name (values not copied)."""
     return {f.name: getattr(info, f.name) for f in dataclasses.fields(info)}
+
+
+def _stepped(info: _I | None, name: str) -> _I:
+    """The info a controller's step just set (``RuntimeError`` if the step set none)."""
+    if info is None:
+        raise RuntimeError(f"{name}.step returned without setting its info")
+    return info
 
 
 class _MPPIMPCPair:
@@ -57,7 +69,7 @@ class _MPPIMPCPair:
         self.info: ControlInfo | None = None
 
     @property
-    def status_counts(self) -> collections.Counter:
+    def status_counts(self) -> collections.Counter[str]:
         return self.mpc.status_counts
 
     def reset(self, seed: int | None = None) -> None:
@@ -69,7 +81,7 @@ class _MPPIMPCPair:
         self.mppi.set_weights(weights, **changes)
         return self.mpc.set_weights(weights, **changes)
 
-    def set_bounds(self, q_min: Any = None, q_max: Any = None) -> None:
+    def set_bounds(self, q_min: ArrayLike | None = None, q_max: ArrayLike | None = None) -> None:
         self.mppi.set_bounds(q_min, q_max)
         self.mpc.set_bounds(q_min, q_max)
 
@@ -87,14 +99,16 @@ class MPCFromMPPI(_MPPIMPCPair):
         self.config = mpc.config
         self.mppi_time_s = 0.0
 
-    def step(self, q: Any, tip_ref: Any, shape_ref: Any = None, obstacles: Any = None) -> np.ndarray:
+    def step(
+        self, q: ArrayLike, tip_ref: ArrayLike, shape_ref: ArrayLike | None = None, obstacles: ObstacleLike = None
+    ) -> np.ndarray:
         t0 = time.perf_counter()
         self.mppi.step(q, tip_ref, shape_ref=shape_ref, obstacles=obstacles)
         self.mppi_time_s = time.perf_counter() - t0
         cmd = self.mpc.step(q, tip_ref, shape_ref=shape_ref, obstacles=obstacles, guess=self.mppi.plan)
         self.info = MPCFromMPPIInfo(
-            **{**_fields(self.mpc.info), "t_step_s": time.perf_counter() - t0},
-            mppi=self.mppi.info,
+            **{**_fields(_stepped(self.mpc.info, "mpc")), "t_step_s": time.perf_counter() - t0},
+            mppi=_stepped(self.mppi.info, "mppi"),
             mppi_time_s=self.mppi_time_s,
         )
         return cmd
@@ -114,21 +128,26 @@ class MPPIFromMPC(_MPPIMPCPair):
         self.config = mppi.config
         self.mpc_time_s = 0.0
 
-    def step(self, q: Any, tip_ref: Any, shape_ref: Any = None, obstacles: Any = None) -> np.ndarray:
+    def step(
+        self, q: ArrayLike, tip_ref: ArrayLike, shape_ref: ArrayLike | None = None, obstacles: ObstacleLike = None
+    ) -> np.ndarray:
         t0 = time.perf_counter()
         self.mpc.step(q, tip_ref, shape_ref=shape_ref, obstacles=obstacles)
         self.mpc_time_s = time.perf_counter() - t0
-        self.mppi.warm_start(self.mpc.plan)  # (T, nq) for this step
+        plan = self.mpc.plan  # (T, nq) for this step
+        if plan is None:
+            raise RuntimeError("mpc.step returned without a plan")
+        self.mppi.warm_start(plan)
         cmd = self.mppi.step(q, tip_ref, shape_ref=shape_ref, obstacles=obstacles)
         self.info = MPPIFromMPCInfo(
-            **{**_fields(self.mppi.info), "t_step_s": time.perf_counter() - t0},
-            mpc=self.mpc.info,
+            **{**_fields(_stepped(self.mppi.info, "mppi")), "t_step_s": time.perf_counter() - t0},
+            mpc=_stepped(self.mpc.info, "mpc"),
             mpc_time_s=self.mpc_time_s,
         )
         return cmd
 
 
-def _check_pair(mppi: Any, mpc: Any) -> None:
+def _check_pair(mppi: MPPI, mpc: GradientMPC) -> None:
     validate_instance(mpc, GradientMPC, "mpc")
     if not isinstance(mppi, MPPI):
         raise ValueError(f"mppi must be an MPPI controller, got {type(mppi).__name__}")
