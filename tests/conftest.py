@@ -18,6 +18,10 @@ TOL = {
     "tendon_roundtrip_m": 1e-15,  # q -> tendons -> q (m)
     "backend_agreement": 1e-6,  # numpy / CasADi / torch / l4casadi agreement (m)
     "casadi_vs_torch": 1e-5,  # learned residual exported to CasADi vs torch (values in m, Jacobians)
+    # obstacle geometry (tests/geometry)
+    "same_code_m": 1e-15,  # one distance by two code paths (norm vs einsum sums of squares), ~0.1 m: a few ulp (m)
+    "expanded_sphere_m": 1e-12,  # |p|^2 - 2 p.c + |c|^2 fast path loses ~ eps |p|^2 / d; < 1e-12 m at d >= 1 mm
+    "fitted_order": 0.5,  # fitted convergence order of a sampled grid (distance 2, normals 1) = order +- this
     # tip camera (test_broncho_camera.py)
     "cam_pixel_roundtrip": 1e-9,  # project(back_project(.)) in pixels
     "cam_analytic_depth_rel": 1e-9,  # closed-form ray casting vs closed-form cylinder / sphere hits (relative)

@@ -16,10 +16,7 @@ import cwbc
 from cwbc.geometry import ObstacleSet, Sphere, as_obstacle_set, sphere_distances
 from cwbc.sim.obstacles import dynamic_obstacles, sphere_clearance, to_controller_obstacles
 
-#: metric vs controller distance (m): a few units in the last place of distances of ~0.1 m
-SAME_CODE_M = 1e-15
-#: the expanded-square fast path loses ~ eps |p|^2 / d; at d >= 1 mm that is < 1e-12 m
-EXPANDED_M = 1e-12
+from ..conftest import TOL
 
 
 def _backbones(spec, rng, n, pps):
@@ -35,13 +32,13 @@ def test_metric_and_controller_distance_agree_on_random_backbones(rng, tol):
     metric = sphere_clearance(bb, centers, radius)  # (20,)
     per_sphere = sphere_clearance(bb, centers, radius, per_sphere=True)  # (20, 3)
     controller = to_controller_obstacles(centers, radius)  # batch shape (20,)
-    np.testing.assert_allclose(controller.min_distance(bb), metric, rtol=0, atol=SAME_CODE_M)
-    np.testing.assert_allclose(controller.distances(bb).min(axis=-2), per_sphere, rtol=0, atol=SAME_CODE_M)
+    np.testing.assert_allclose(controller.min_distance(bb), metric, rtol=0, atol=TOL["same_code_m"])
+    np.testing.assert_allclose(controller.distances(bb).min(axis=-2), per_sphere, rtol=0, atol=TOL["same_code_m"])
     far = metric > 1e-3
-    np.testing.assert_allclose(controller.min_over_points(bb)[far], metric[far], rtol=0, atol=EXPANDED_M)
+    np.testing.assert_allclose(controller.min_over_points(bb)[far], metric[far], rtol=0, atol=TOL["expanded_sphere_m"])
     for k in range(3):  # the controller's obstacle argument as the live view passes it: Sphere objects
         static = as_obstacle_set([Sphere(c, r) for c, r in zip(centers[k], radius)])
-        np.testing.assert_allclose(static.min_distance(bb[k]), metric[k], rtol=0, atol=SAME_CODE_M)
+        np.testing.assert_allclose(static.min_distance(bb[k]), metric[k], rtol=0, atol=TOL["same_code_m"])
         x = ca.SX.sym("x", 3, bb.shape[1])
         d = np.array(ca.Function("d", [x], [static.casadi_distance(x)])(bb[k].T))
         np.testing.assert_allclose(d.min(), metric[k], rtol=0, atol=tol["numpy_vs_casadi_m"])
@@ -54,8 +51,8 @@ def test_metric_and_controller_agree_over_a_dynamic_obstacle_run(rng):
     centers = obs.centers(t)  # (40, 2, 3)
     bb = _backbones(spec, rng, 40, 50)
     metric = sphere_clearance(bb, centers, obs.radius)
-    np.testing.assert_allclose(obs.at(t).min_distance(bb), metric, rtol=0, atol=SAME_CODE_M)
-    np.testing.assert_allclose(obs.distance(bb, t).min(axis=-1), metric, rtol=0, atol=SAME_CODE_M)
+    np.testing.assert_allclose(obs.at(t).min_distance(bb), metric, rtol=0, atol=TOL["same_code_m"])
+    np.testing.assert_allclose(obs.distance(bb, t).min(axis=-1), metric, rtol=0, atol=TOL["same_code_m"])
 
 
 def test_sphere_distances_is_the_metric_formula():
@@ -64,4 +61,4 @@ def test_sphere_distances_is_the_metric_formula():
     d = sphere_distances(p, c, [0.01, 0.05])  # (1, 2 points, 2 spheres)
     np.testing.assert_allclose(d, [[[np.hypot(0.05, 0.1) - 0.01, 0.15], [0.04, np.hypot(0.2, 0.1) - 0.05]]], atol=1e-15)
     want = ObstacleSet(sphere_centers=c, sphere_radii=[0.01, 0.05]).distances(p)
-    np.testing.assert_allclose(d, want, rtol=0, atol=SAME_CODE_M)
+    np.testing.assert_allclose(d, want, rtol=0, atol=TOL["same_code_m"])

@@ -3,6 +3,8 @@ over moving obstacles, validation."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -155,6 +157,18 @@ def test_points_validation():
     with pytest.raises(ValueError, match="do not broadcast"):
         obs.signed_distance(np.zeros((2, 3, 4, 3)))  # horizon axis 3 != 5
     assert obs.signed_distance(np.zeros((2, 5, 4, 3))).shape == (2, 5, 4)
+
+
+def test_obstacle_set_is_immutable():
+    obs = ObstacleSet(sphere_centers=[[0.0, 0.0, 0.1]], sphere_radii=[0.01], capsule_a=[[0.0, 0.0, 0.0]],
+                      capsule_b=[[0.0, 0.01, 0.0]], capsule_radii=0.002)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        obs.sphere_radii = np.array([0.02])  # type: ignore[misc]
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        del obs.capsule_a
+    for arr in (obs.sphere_centers, obs.sphere_radii, obs.capsule_a, obs.capsule_b, obs.capsule_radii):
+        assert not arr.flags.writeable
+    np.testing.assert_array_equal(obs.capsule_inv_length2, [1e4])
 
 
 def test_sdf_obstacle_wraps_a_function():

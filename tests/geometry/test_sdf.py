@@ -8,6 +8,8 @@ import pytest
 
 from cwbc.geometry import GridSDF, SDFObstacle, Sphere
 
+from ..conftest import TOL
+
 CENTER = np.array([0.01, -0.005, 0.1])
 RADIUS = 0.012
 LO, HI = CENTER - 0.03, CENTER + 0.03
@@ -31,7 +33,7 @@ def test_grid_reproduces_the_field_at_its_nodes():
 
 def test_grid_distance_converges_at_second_order(rng):
     """Trilinear interpolation of a smooth field errs by O(h^2): the fitted order over
-    h = 4, 2, 1 mm is 2 (within 0.5), and the error at 1 mm is below h^2 / (8 r_min)."""
+    h = 4, 2, 1 mm is 2 (within TOL["fitted_order"]), and the error at 1 mm is below h^2 / (8 r_min)."""
     s = Sphere(CENTER, RADIUS)
     p = _shell_points(rng, 4000)
     err = []
@@ -39,7 +41,7 @@ def test_grid_distance_converges_at_second_order(rng):
         g = GridSDF.sample(s.distance, LO, HI, h)
         err.append(np.abs(g.distance(p) - s.distance(p)).max())
     order = np.polyfit(np.log(SPACINGS), np.log(err), 1)[0]
-    assert abs(order - 2.0) < 0.5, (err, order)
+    assert abs(order - 2.0) < TOL["fitted_order"], (err, order)
     assert err[-1] <= 3 * SPACINGS[-1] ** 2 / (8 * 0.005)  # second derivative <= 1/r, r >= 5 mm
 
 
@@ -52,7 +54,7 @@ def test_grid_is_conservative_outside_its_box(rng):
 
 def test_grid_normals_converge_to_the_analytic_normals(rng):
     """The gradient of a trilinear interpolant converges at first order: the fitted order of
-    the largest normal error over h = 4, 2, 1 mm is 1 (within 0.5)."""
+    the largest normal error over h = 4, 2, 1 mm is 1 (within TOL["fitted_order"])."""
     s = Sphere(CENTER, RADIUS)
     p = _shell_points(rng, 1000)
     err = []
@@ -60,7 +62,7 @@ def test_grid_normals_converge_to_the_analytic_normals(rng):
         n = GridSDF.sample(s.distance, LO, HI, h).normal(p)
         err.append(np.linalg.norm(n - s.normal(p), axis=1).max())
     order = np.polyfit(np.log(SPACINGS), np.log(err), 1)[0]
-    assert abs(order - 1.0) < 0.5, (err, order)
+    assert abs(order - 1.0) < TOL["fitted_order"], (err, order)
     np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-12)
 
 
