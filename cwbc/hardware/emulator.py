@@ -154,10 +154,10 @@ class _Transport:
         else:
             raise ValueError(f"link must be 'pty' or 'socket://HOST:PORT', got {link!r}")
 
-    def wait_fds(self) -> list[Any]:
+    def wait_fds(self) -> list[int | socket.socket]:
         if self.kind == "pty":
             return [self._master]
-        return [self._client] if self._client is not None else [self._server]
+        return [self._client] if self._client is not None else [self._server]  # type: ignore[list-item]  # set for a socket link
 
     def read(self) -> bytes:
         if self.kind == "pty":

@@ -22,7 +22,7 @@ import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -33,6 +33,9 @@ from ..model import tip
 from ..plotting import new_figure, save_png
 from ..robot import RobotSpec
 from .session import LOG_KIND as CONTROL_LOG_KIND
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 __all__ = ["RunLogData", "load_log", "replay", "LOG_KIND", "CONTROL_LOG_KIND", "log_kind", "load_control_log"]
 
@@ -223,7 +226,7 @@ def replay(log_path: str | os.PathLike[str], out_dir: str | os.PathLike[str]) ->
         stop_t = d.stop["t"] - t0
     reason = d.stop.get("reason") if d.stop else "?"
 
-    def save(fig: Any, name: str) -> None:
+    def save(fig: Figure, name: str) -> None:
         figs.append(str(save_png(fig, out / name, dpi=110)))
 
     title = f"{Path(log_path).name}: {d.spec.name}, stop {reason}"

@@ -169,7 +169,7 @@ class _Session:
         if config.obstacles:
             self.obstacles = [Sphere(list(c), r) for c, r in config.obstacles]  # type: ignore[arg-type]  # Sphere converts its centre
         self.quit = False
-        self.rec: dict[str, list[Any]] = {k: [] for k in (
+        self.rec: dict[str, list[np.ndarray]] = {k: [] for k in (
             "t", "q", "q_cmd", "q_raw", "tip", "tip_ref", "backbone", "shape_ref", "q_virtual", "tip_error",
             "shape_error", "clearance", "ctrl_ms", "mode_index")}
         self.mode_labels: list[str] = []
@@ -294,10 +294,11 @@ def metrics_from_arrays(a: dict[str, np.ndarray], spec: RobotSpec, max_step: flo
     return s
 
 
-def _cfg_dict(controller: object) -> Any:
+def _cfg_dict(controller: object) -> dict[str, Any] | None:
     cfg = getattr(controller, "config", None)
     if cfg is not None and hasattr(cfg, "to_dict"):
-        return cfg.to_dict()
+        d: dict[str, Any] = cfg.to_dict()
+        return d
     return None
 
 
