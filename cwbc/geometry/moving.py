@@ -20,12 +20,13 @@ from .sets import ObstacleSet
 __all__ = ["OscillatingSphere", "MovingSpheres"]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, init=False)
 class OscillatingSphere:
     """A sphere whose centre moves as ``center + amplitude sin(2 pi t / period + phase) direction``.
 
-    center, direction : 3-vectors (m; direction is normalised, must lie in the xy-plane so the
-    sphere stays at its height).  amplitude (m) >= 0, period (s) > 0, phase (rad), radius (m) > 0.
+    center, direction : 3-vectors (m; any 3 numbers, stored as read-only float arrays; direction
+    is normalised, must lie in the xy-plane so the sphere stays at its height).  amplitude (m)
+    >= 0, period (s) > 0, phase (rad), radius (m) > 0.
     """
 
     center: np.ndarray
@@ -35,9 +36,11 @@ class OscillatingSphere:
     phase: float
     radius: float
 
-    def __post_init__(self) -> None:
-        c = vec3(self.center, "center")
-        d = np.array(vec3(self.direction, "direction"))
+    def __init__(
+        self, center: ArrayLike, direction: ArrayLike, amplitude: float, period: float, phase: float, radius: float
+    ) -> None:
+        c = vec3(center, "center")
+        d = np.array(vec3(direction, "direction"))
         nd = float(np.linalg.norm(d))
         if nd == 0:
             raise ValueError("direction must be a non-zero 3-vector")
@@ -45,14 +48,14 @@ class OscillatingSphere:
             raise ValueError(f"direction must lie in the xy-plane (z component 0), got {d.tolist()}")
         d = d / nd
         d.setflags(write=False)
-        for name, lo in (("amplitude", 0.0), ("period", None), ("radius", None)):
-            v = float(getattr(self, name))
+        for name, value, lo in (("amplitude", amplitude, 0.0), ("period", period, None), ("radius", radius, None)):
+            v = float(value)
             if not math.isfinite(v) or (v < lo if lo is not None else v <= 0):
                 raise ValueError(f"{name} must be {'>= 0' if lo is not None else '> 0'} and finite, got {v}")
             object.__setattr__(self, name, v)
-        ph = float(self.phase)
+        ph = float(phase)
         if not math.isfinite(ph):
-            raise ValueError(f"phase must be finite, got {self.phase}")
+            raise ValueError(f"phase must be finite, got {phase}")
         object.__setattr__(self, "phase", ph)
         object.__setattr__(self, "center", c)
         object.__setattr__(self, "direction", d)

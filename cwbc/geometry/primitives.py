@@ -22,16 +22,17 @@ from .symbolic import CasadiMatrix, casadi_capsule_distance, casadi_sphere_dista
 __all__ = ["Sphere", "Capsule", "point_segment_distance", "segment_inv_length2", "sphere_distances"]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, init=False)
 class Sphere:
-    """A static sphere: ``center`` (3,) and ``radius`` (>= 0), metres."""
+    """A static sphere: ``center`` (3,) and ``radius`` (>= 0), metres.  ``center`` is any 3
+    numbers, stored as a read-only float array."""
 
     center: np.ndarray
     radius: float
 
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "center", _checks.vec3(self.center, "Sphere.center"))
-        object.__setattr__(self, "radius", _checks.radius(self.radius, "Sphere.radius"))
+    def __init__(self, center: ArrayLike, radius: float) -> None:
+        object.__setattr__(self, "center", _checks.vec3(center, "Sphere.center"))
+        object.__setattr__(self, "radius", _checks.radius(radius, "Sphere.radius"))
 
     def signed_distance(self, points: ArrayLike) -> np.ndarray:
         """Signed distance from points ``(..., 3)`` to the surface, shape ``(...,)``."""
@@ -52,21 +53,22 @@ class Sphere:
         return casadi_sphere_distance(p, self.center, self.radius)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, init=False)
 class Capsule:
     """A static capsule: the set of points within ``radius`` of the segment ``a``-``b``.
 
-    ``a == b`` is allowed (a sphere).  Metres.
+    ``a == b`` is allowed (a sphere).  Metres; ``a`` and ``b`` are any 3 numbers, stored as
+    read-only float arrays.
     """
 
     a: np.ndarray
     b: np.ndarray
     radius: float
 
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "a", _checks.vec3(self.a, "Capsule.a"))
-        object.__setattr__(self, "b", _checks.vec3(self.b, "Capsule.b"))
-        object.__setattr__(self, "radius", _checks.radius(self.radius, "Capsule.radius"))
+    def __init__(self, a: ArrayLike, b: ArrayLike, radius: float) -> None:
+        object.__setattr__(self, "a", _checks.vec3(a, "Capsule.a"))
+        object.__setattr__(self, "b", _checks.vec3(b, "Capsule.b"))
+        object.__setattr__(self, "radius", _checks.radius(radius, "Capsule.radius"))
 
     def signed_distance(self, points: ArrayLike) -> np.ndarray:
         """Signed distance from points ``(..., 3)`` to the surface, shape ``(...,)``."""
