@@ -56,10 +56,10 @@ def dynamic_obstacles(rng: np.random.Generator | None = None) -> MovingSpheres:
     return MovingSpheres(
         spheres=(
             OscillatingSphere(
-                center=(0.035, 0.0, 0.06), direction=(0, 1, 0), amplitude=0.03, period=6.0, phase=ph[0], radius=0.01,  # type: ignore[arg-type]  # any 3-vector: converted by OscillatingSphere
+                center=(0.035, 0.0, 0.06), direction=(0, 1, 0), amplitude=0.03, period=6.0, phase=ph[0], radius=0.01
             ),
             OscillatingSphere(
-                center=(-0.04, 0.0, 0.10), direction=(0, 1, 0), amplitude=0.03, period=4.0, phase=ph[1], radius=0.01,  # type: ignore[arg-type]  # any 3-vector: converted by OscillatingSphere
+                center=(-0.04, 0.0, 0.10), direction=(0, 1, 0), amplitude=0.03, period=4.0, phase=ph[1], radius=0.01
             ),
         )
     )

@@ -167,7 +167,7 @@ class _Session:
         self.pps = config.points_per_segment
         self.obstacles = None
         if config.obstacles:
-            self.obstacles = [Sphere(list(c), r) for c, r in config.obstacles]  # type: ignore[arg-type]  # Sphere converts its centre
+            self.obstacles = [Sphere(list(c), r) for c, r in config.obstacles]
         self.quit = False
         self.rec: dict[str, list[np.ndarray]] = {k: [] for k in (
             "t", "q", "q_cmd", "q_raw", "tip", "tip_ref", "backbone", "shape_ref", "q_virtual", "tip_error",
