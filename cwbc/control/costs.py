@@ -61,13 +61,13 @@ import dataclasses
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Literal, overload
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
 
 from ..geometry import ObstacleSet, SDFObstacle
-from .validation import validate_shape_ref, validate_tip_ref
+from .validation import validate_number, validate_shape_ref, validate_tip_ref
 
 __all__ = [
     "CostWeights",
@@ -141,15 +141,7 @@ class CostWeights:
 
     def __post_init__(self) -> None:
         for name in _WEIGHT_FIELDS:
-            value = getattr(self, name)
-            if isinstance(value, bool):
-                raise ValueError(f"{name} must be a number, got {value!r}")
-            try:
-                v = float(value)
-            except (TypeError, ValueError):
-                raise ValueError(f"{name} must be a number, got {value!r}") from None
-            if not math.isfinite(v):
-                raise ValueError(f"{name} must be finite, got {value!r}")
+            v = validate_number(getattr(self, name), name)
             if v < 0:
                 raise ValueError(f"{name} must be >= 0 (weights cannot be negative), got {v}")
             object.__setattr__(self, name, v)
@@ -237,7 +229,6 @@ def obstacle_penalty(dmin: np.ndarray, weights: CostWeights) -> np.ndarray:
     return np.where(v > 0, weights.w_obs * (1.0 + v / weights.obstacle_ramp), 0.0)
 
 
-@overload
 def horizon_cost(
     U: ArrayLike,
     q_prev: ArrayLike,
@@ -250,42 +241,8 @@ def horizon_cost(
     q_rest: ArrayLike | None = None,
     posture_projector: ArrayLike | None = None,
     points_per_segment: int | None = None,
-    terms: Literal[False] = False,
-) -> np.ndarray: ...
-
-
-@overload
-def horizon_cost(
-    U: ArrayLike,
-    q_prev: ArrayLike,
-    backbones: ArrayLike,
-    tip_ref: ArrayLike,
-    weights: CostWeights,
-    shape_ref: ArrayLike | None = None,
-    current_backbone: ArrayLike | None = None,
-    obstacles: ObstacleSet | SDFObstacle | None = None,
-    q_rest: ArrayLike | None = None,
-    posture_projector: ArrayLike | None = None,
-    points_per_segment: int | None = None,
-    *,
-    terms: Literal[True],
-) -> tuple[np.ndarray, dict[str, np.ndarray]]: ...
-
-
-def horizon_cost(
-    U: ArrayLike,
-    q_prev: ArrayLike,
-    backbones: ArrayLike,
-    tip_ref: ArrayLike,
-    weights: CostWeights,
-    shape_ref: ArrayLike | None = None,
-    current_backbone: ArrayLike | None = None,
-    obstacles: ObstacleSet | SDFObstacle | None = None,
-    q_rest: ArrayLike | None = None,
-    posture_projector: ArrayLike | None = None,
-    points_per_segment: int | None = None,
-    terms: bool = False,
-) -> np.ndarray | tuple[np.ndarray, dict[str, np.ndarray]]:
+    terms: dict[str, np.ndarray] | None = None,
+) -> np.ndarray:
     """Evaluate the objective directly from rolled-out backbones.
 
     Parameters
@@ -310,13 +267,13 @@ def horizon_cost(
         projector at the current actuation, :func:`tip_nullspace_projector`).
     points_per_segment : int, optional
         Points per segment of the backbones; needed only with ``weights.segment_shape_scale``.
-    terms : bool
-        Also return the per-term costs, each (K,).
+    terms : dict, optional
+        Filled with the per-term costs, each (K,), by name: ``tip, shape, smooth, terminal,
+        posture, obstacle`` (they sum to S).
 
     Returns
     -------
-    S : array (K,), and a dict of terms ``tip, shape, smooth, terminal, posture, obstacle``
-    when ``terms=True``.
+    S : array (K,)
     """
     U = np.asarray(U, dtype=float)
     X = np.asarray(backbones, dtype=float)
@@ -362,13 +319,6 @@ def horizon_cost(
     else:
         c_obs = np.zeros(K)
     S = c_tip + c_shape + c_smooth + c_term + c_post + c_obs
-    if terms:
-        return S, {
-            "tip": c_tip,
-            "shape": c_shape,
-            "smooth": c_smooth,
-            "terminal": c_term,
-            "posture": c_post,
-            "obstacle": c_obs,
-        }
+    if terms is not None:
+        terms.update(tip=c_tip, shape=c_shape, smooth=c_smooth, terminal=c_term, posture=c_post, obstacle=c_obs)
     return S

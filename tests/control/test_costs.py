@@ -90,9 +90,10 @@ def test_nonlinear_cost_equals_brute_force(spec, rng, problem, with_shape, shapi
     q_rest = rng.uniform(-1e-3, 1e-3, spec.nq)
     P = tip_nullspace_projector(cwbc.jacobian(spec, q0, PPS)[-3:])
     X = cwbc.backbone(spec, U, PPS)
-    S, terms = horizon_cost(
+    terms: dict[str, np.ndarray] = {}
+    S = horizon_cost(
         U, q0, X, tip_ref, w, shape_ref=shape_ref, current_backbone=cwbc.backbone(spec, q0, PPS),
-        obstacles=obs, q_rest=q_rest, posture_projector=P, points_per_segment=PPS, terms=True,
+        obstacles=obs, q_rest=q_rest, posture_projector=P, points_per_segment=PPS, terms=terms,
     )
     want = brute_force_cost(
         spec, U, q0, tip_ref, w, shape_ref, obs, q_rest, P, lambda q: cwbc.backbone(spec, q, PPS)
