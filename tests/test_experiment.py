@@ -52,7 +52,7 @@ def test_backends_by_jobs_and_progress_calls():
     b = SerialBackend()
     assert get_backend(b) is b
     calls = []
-    out = run_map(pow, [(2, 3), (3, 2), (5, 0)], jobs=b, progress=lambda d, t, label: calls.append((d, t, label)),
+    out = run_map(pow, [(2, 3), (3, 2), (5, 0)], jobs=b, progress=lambda d, t, label, info="": calls.append((d, t, label)),
                   label="powers")
     assert out == [8, 9, 1]
     assert calls == [(0, 3, "powers"), (1, 3, "powers"), (2, 3, "powers"), (3, 3, "powers")]
