@@ -135,7 +135,6 @@ def test_dynamic_obstacles_two_spheres_at_different_heights():
 
 
 def test_obstacle_set_conversion_matches_clearance():
-    pytest.importorskip("cwbc.control.obstacles")
     from cwbc.sim.obstacles import to_controller_obstacles
 
     obs = dynamic_obstacles(np.random.default_rng(1))

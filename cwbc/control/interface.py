@@ -64,7 +64,10 @@ class Controller(Protocol):
     last step or None.
     """
 
-    info: ControlInfo | None
+    @property
+    def info(self) -> ControlInfo | None:
+        """The last step's diagnostics (a :class:`ControlInfo` subclass), None before the first step."""
+        ...
 
     def reset(self, seed: int | None = None) -> None: ...
 
