@@ -36,18 +36,20 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Literal, overload
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .._checks import check_number
 from ..model import backbone as model_backbone
 from ..robot import RobotSpec
+from .airway import Airway
 
 __all__ = ["Trail", "InsertionStage", "ContactMonitor", "transport_frame", "frame_from_tangent"]
 
 
-def _vec3(value: Any, name: str) -> np.ndarray:
+def _vec3(value: ArrayLike, name: str) -> np.ndarray:
     try:
         v = np.asarray(value, dtype=float)
     except (TypeError, ValueError):
@@ -57,7 +59,7 @@ def _vec3(value: Any, name: str) -> np.ndarray:
     return v
 
 
-def frame_from_tangent(t: Any, hint: Any = (1.0, 0.0, 0.0)) -> np.ndarray:
+def frame_from_tangent(t: ArrayLike, hint: ArrayLike = (1.0, 0.0, 0.0)) -> np.ndarray:
     """A rotation (3, 3) whose third column is the unit tangent ``t`` and whose first column is
     ``hint`` made orthogonal to it."""
     z = _vec3(t, "tangent")
@@ -90,7 +92,8 @@ def transport_frame(R: np.ndarray, t_new: np.ndarray) -> np.ndarray:
     out = Rot @ R
     # re-orthonormalize (round-off over thousands of steps)
     u, _, vt = np.linalg.svd(out)
-    return u @ vt
+    R_new: np.ndarray = u @ vt
+    return R_new
 
 
 class Trail:
@@ -101,7 +104,7 @@ class Trail:
     (clamped to ``[0, length]``).
     """
 
-    def __init__(self, points: Any, spacing: float = 1e-3, max_turn_deg: float = 45.0, end_window: float = 0.005) -> None:
+    def __init__(self, points: ArrayLike, spacing: float = 1e-3, max_turn_deg: float = 45.0, end_window: float = 0.005) -> None:
         p = np.asarray(points, dtype=float)
         if p.ndim != 2 or p.shape[1] != 3 or p.shape[0] < 2 or not np.all(np.isfinite(p)):
             raise ValueError(f"trail points must be a finite (n >= 2, 3) array, got shape {p.shape}")
@@ -128,7 +131,7 @@ class Trail:
             self._cache = (np.array(self._p), np.array(self._s))
         return self._cache
 
-    def extend(self, point: Any, heading: Any = None) -> bool:
+    def extend(self, point: ArrayLike, heading: ArrayLike | None = None) -> bool:
         """Append ``point`` if it is at least ``spacing`` from the last point and *ahead*: the
         step makes less than ``max_turn_deg`` with ``heading`` (the leader's own direction, e.g.
         the tip tangent; default: the direction the trail ends in, over its last ``end_window``
@@ -151,13 +154,14 @@ class Trail:
         self._cache = None
         return True
 
-    def at(self, s: Any) -> np.ndarray:
+    def at(self, s: ArrayLike) -> np.ndarray:
         """Points at arc lengths ``s (...)`` -> ``(..., 3)`` (clamped to the trail)."""
         P, S = self._arrays()
         s = np.clip(np.asarray(s, dtype=float), 0.0, S[-1])
         i = np.clip(np.searchsorted(S, s, side="right") - 1, 0, len(S) - 2)
         w = ((s - S[i]) / (S[i + 1] - S[i]))[..., None]
-        return P[i] * (1.0 - w) + P[i + 1] * w
+        points: np.ndarray = P[i] * (1.0 - w) + P[i + 1] * w
+        return points
 
     def tangent(self, s: float, window: float) -> np.ndarray:
         """Unit chord direction from ``s - window`` to ``s + window`` (clamped to the trail)."""
@@ -169,10 +173,11 @@ class Trail:
         if n < 1e-12:
             P = self.points
             d, n = P[-1] - P[0], float(np.linalg.norm(P[-1] - P[0]))
-        return d / n
+        unit: np.ndarray = d / n
+        return unit
 
 
-@dataclass
+@dataclass(init=False)
 class InsertionStage:
     """An insertion stage pushing the active segments along the trail of their tip.
 
@@ -181,30 +186,34 @@ class InsertionStage:
     min_lead : the base stays at least this far (arc length) behind the trail's end, m
         (default ``None`` = half the robot's rest length).
     start : base position at ``s_base = 0`` (default the origin, the trachea entrance), and
-        the robot's initial direction ``direction`` (default +z).
+        the robot's initial direction ``direction`` (default +z); any 3 numbers, stored as
+        float arrays (``direction`` normalized).
     """
 
     spec: RobotSpec
-    tangent_window: float = 0.01
-    min_lead: float | None = None
-    start: Any = (0.0, 0.0, 0.0)
-    direction: Any = (0.0, 0.0, 1.0)
-    s_base: float = field(init=False, default=0.0)
+    tangent_window: float
+    min_lead: float
+    start: np.ndarray
+    direction: np.ndarray
+    s_base: float
 
-    def __post_init__(self) -> None:
-        if not isinstance(self.spec, RobotSpec):
-            raise ValueError(f"spec must be a RobotSpec, got {type(self.spec).__name__}")
-        self.tangent_window = check_number(self.tangent_window, "tangent_window", strict=True)
-        lead = 0.5 * self.spec.rest_length if self.min_lead is None else self.min_lead
+    def __init__(self, spec: RobotSpec, tangent_window: float = 0.01, min_lead: float | None = None,
+                 start: ArrayLike = (0.0, 0.0, 0.0), direction: ArrayLike = (0.0, 0.0, 1.0)) -> None:
+        if not isinstance(spec, RobotSpec):
+            raise ValueError(f"spec must be a RobotSpec, got {type(spec).__name__}")
+        self.spec = spec
+        self.tangent_window = check_number(tangent_window, "tangent_window", strict=True)
+        lead = 0.5 * spec.rest_length if min_lead is None else min_lead
         self.min_lead = check_number(lead, "min_lead")
-        self.start = _vec3(self.start, "start")
-        d = _vec3(self.direction, "direction")
+        self.start = _vec3(start, "start")
+        d = _vec3(direction, "direction")
         if np.linalg.norm(d) < 1e-12:
             raise ValueError("direction must be a non-zero vector")
         self.direction = d / np.linalg.norm(d)
+        self.s_base = 0.0
         self.reset()
 
-    def reset(self, q0: Any = None) -> None:
+    def reset(self, q0: ArrayLike | None = None) -> None:
         """Base at the start, robot straight along ``direction`` (q0 only sets the trail length)."""
         q0 = self.spec.zero() if q0 is None else self.spec.check(q0, "q0")
         L = float(self.spec.lengths(q0).sum())
@@ -237,7 +246,7 @@ class InsertionStage:
         self.inserted += abs(moved)
         return moved
 
-    def predict(self, distances: Any) -> tuple[np.ndarray, np.ndarray]:
+    def predict(self, distances: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
         """Base poses after advancing by each of ``distances (T,)`` (m, from the current pose;
         clamped like :meth:`advance`), without moving: positions (T, 3), rotations (T, 3, 3)."""
         d = np.asarray(distances, dtype=float).reshape(-1)
@@ -259,13 +268,27 @@ class InsertionStage:
 
     def to_world(self, x_base: np.ndarray) -> np.ndarray:
         """Points ``(..., 3)`` in the base frame -> world."""
-        return self.p + np.asarray(x_base, dtype=float) @ self.R.T
+        x_world: np.ndarray = self.p + np.asarray(x_base, dtype=float) @ self.R.T
+        return x_world
 
     def to_base(self, x_world: np.ndarray) -> np.ndarray:
         """Points ``(..., 3)`` in the world -> base frame."""
-        return (np.asarray(x_world, dtype=float) - self.p) @ self.R
+        x_base: np.ndarray = (np.asarray(x_world, dtype=float) - self.p) @ self.R
+        return x_base
 
-    def backbone_world(self, q: Any, points_per_segment: int = 10, frames: bool = False):
+    @overload
+    def backbone_world(self, q: ArrayLike, points_per_segment: int = ..., frames: Literal[False] = ...) -> np.ndarray: ...
+
+    @overload
+    def backbone_world(self, q: ArrayLike, points_per_segment: int = ..., *,
+                       frames: Literal[True]) -> tuple[np.ndarray, np.ndarray]: ...
+
+    @overload
+    def backbone_world(self, q: ArrayLike, points_per_segment: int = ...,
+                       frames: bool = ...) -> np.ndarray | tuple[np.ndarray, np.ndarray]: ...
+
+    def backbone_world(self, q: ArrayLike, points_per_segment: int = 10,
+                       frames: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
         """The active segments' backbone at ``q`` in the world, ``(m, 3)`` (and rotations
         ``(m, 3, 3)`` world_from_point when ``frames``)."""
         if frames:
@@ -273,7 +296,7 @@ class InsertionStage:
             return self.to_world(x), np.einsum("ij,mjk->mik", self.R, R)
         return self.to_world(model_backbone(self.spec, q, points_per_segment))
 
-    def record_tip(self, tip_world: Any, tip_tangent: Any = None) -> None:
+    def record_tip(self, tip_world: ArrayLike, tip_tangent: ArrayLike | None = None) -> None:
         """The leader: extend the trail with the tip position when the tip moved ahead along its
         own tangent (``tip_tangent``, world; default: along the trail's end)."""
         self.trail.extend(tip_world, tip_tangent)
@@ -288,7 +311,7 @@ class ContactMonitor:
     release : clearance above which a contact ends, m (>= 0, default 0.5 mm).
     """
 
-    airway: Any
+    airway: Airway
     body_radius: float
     release: float = 5e-4
     contacts: int = field(init=False, default=0)
@@ -306,7 +329,8 @@ class ContactMonitor:
 
     def clearance(self, points_world: np.ndarray) -> np.ndarray:
         """Clearance of the body surface at each backbone point ``(..., 3)`` -> ``(...)``, m."""
-        return self.airway.signed_distance(points_world) - self.body_radius
+        c: np.ndarray = self.airway.signed_distance(points_world) - self.body_radius
+        return c
 
     def update(self, points_world: np.ndarray) -> float:
         """Check one backbone ``(m, 3)`` (world); returns its smallest clearance (m)."""

@@ -7,9 +7,9 @@ samples it on a :class:`cwbc.geometry.GridSDF` for fast trilinear lookups."""
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 __all__ = ["round_cone_sd"]
 
@@ -72,7 +72,7 @@ def _cones_sd(p: np.ndarray, c: Mapping[str, np.ndarray]) -> np.ndarray:
     near_b = np.sign(z) * a2 * z2 > k  # closest to the end sphere at b
     near_a = ~near_b & (np.sign(y) * a2 * y2 < k)  # closest to the end sphere at a
     side = ~(near_b | near_a)  # closest to the lateral surface
-    arg = np.where(near_b, x2 + z2, np.where(near_a, x2 + y2, x2 * (a2 * il2)))
+    arg: np.ndarray = np.where(near_b, x2 + z2, np.where(near_a, x2 + y2, x2 * (a2 * il2)))
     np.sqrt(arg, out=arg)
     arg += np.where(side, y * c["rr"], 0.0)
     arg *= il2
@@ -80,7 +80,7 @@ def _cones_sd(p: np.ndarray, c: Mapping[str, np.ndarray]) -> np.ndarray:
     return arg
 
 
-def round_cone_sd(points: Any, a: Any, b: Any, r1: float, r2: float) -> np.ndarray:
+def round_cone_sd(points: ArrayLike, a: ArrayLike, b: ArrayLike, r1: float, r2: float) -> np.ndarray:
     """Ordinary signed distance (negative inside, metres) from ``points (..., 3)`` to the round
     cone with end centres ``a``, ``b`` (3,) and end radii ``r1``, ``r2`` (> 0); shape ``(...)``."""
     p = _points(points)
@@ -137,7 +137,7 @@ def _union_sd(flat: np.ndarray, c: Mapping[str, np.ndarray], chunk: int = 512) -
     return out
 
 
-def _points(points: Any) -> np.ndarray:
+def _points(points: ArrayLike) -> np.ndarray:
     try:
         p = np.asarray(points, dtype=float)
     except (TypeError, ValueError):

@@ -120,7 +120,8 @@ class MonocularDepthSequence:
             delta[size // 2, size // 2] = 1.0
             k = gaussian_filter(delta, s, mode="constant")
             self._noise_norm = float(np.sqrt(np.sum(k * k)))
-        return gaussian_filter(n, s, mode="reflect") / self._noise_norm
+        smooth: np.ndarray = gaussian_filter(n, s, mode="reflect") / self._noise_norm
+        return smooth
 
     def estimate(self, frame: DepthFrame) -> np.ndarray:
         """(H, W) estimated depth (positive, finite) of ``frame``; advances the sequence."""

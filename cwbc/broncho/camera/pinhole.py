@@ -28,9 +28,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import cached_property
-from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ..._checks import check_int, check_range
 
@@ -45,7 +45,7 @@ def _readonly(a: np.ndarray) -> np.ndarray:
     return a
 
 
-def _finite_array(x: Any, name: str, shape_desc: str) -> np.ndarray:
+def _finite_array(x: ArrayLike, name: str, shape_desc: str) -> np.ndarray:
     try:
         a = np.asarray(x, dtype=float)
     except (TypeError, ValueError):
@@ -121,7 +121,7 @@ class PinholeCamera:
         """(H, W, 3) unit ray directions through the pixel centres, camera frame (cached, read-only)."""
         return self._rays
 
-    def project(self, points_cam: Any) -> tuple[np.ndarray, np.ndarray]:
+    def project(self, points_cam: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
         """Camera-frame points ``(..., 3)`` -> pixels ``(..., 2)`` as ``(u, v)`` and z-depth ``(...)``.
         Points with ``z <= 0`` (at or behind the camera) get NaN pixels."""
         p = _finite_array(points_cam, "points_cam", "(..., 3)")
@@ -135,14 +135,15 @@ class PinholeCamera:
         uv = np.stack([f * p[..., 0] * zi + cx, f * p[..., 1] * zi + cy], axis=-1)
         return uv, z.copy()
 
-    def back_project(self, depth: Any, pixels: Any = None) -> np.ndarray:
+    def back_project(self, depth: ArrayLike, pixels: ArrayLike | None = None) -> np.ndarray:
         """z-depth -> camera-frame points.  ``depth (H, W)`` -> ``(H, W, 3)``; or, with
         ``pixels (n, 2)`` as ``(u, v)`` (any real values), ``depth (n,)`` -> ``(n, 3)``."""
         d = _finite_array(depth, "depth", "(H, W) or (n,)")
         if pixels is None:
             if d.shape != (self.height, self.width):
                 raise ValueError(f"depth must have shape (H, W) = ({self.height}, {self.width}), got {d.shape}")
-            return self._grid * d[..., None]
+            points: np.ndarray = self._grid * d[..., None]
+            return points
         px = _finite_array(pixels, "pixels", "(n, 2)")
         if px.ndim != 2 or px.shape[1] != 2:
             raise ValueError(f"pixels must have shape (n, 2) as (u, v), got {px.shape}")
@@ -153,8 +154,8 @@ class PinholeCamera:
         return np.stack([(px[:, 0] - cx) / f * d, (px[:, 1] - cy) / f * d, d], axis=-1)
 
 
-def _check_rotation(R: Any, name: str) -> np.ndarray:
-    R = _finite_array(R, name, "(3, 3)")
+def _check_rotation(rotation: ArrayLike, name: str) -> np.ndarray:
+    R = _finite_array(rotation, name, "(3, 3)")
     if R.shape != (3, 3):
         raise ValueError(f"{name} must have shape (3, 3), got {R.shape}")
     err = float(np.linalg.norm(R.T @ R - np.eye(3)))
@@ -163,7 +164,8 @@ def _check_rotation(R: Any, name: str) -> np.ndarray:
     if np.linalg.det(R) <= 0:
         raise ValueError(f"{name} must be a proper rotation (det = +1), got det = {np.linalg.det(R):.6g}")
     U, _, Vt = np.linalg.svd(R)  # nearest rotation: removes the rounding left by the tolerance
-    return U @ Vt
+    nearest: np.ndarray = U @ Vt
+    return nearest
 
 
 @dataclass(frozen=True, eq=False)
@@ -186,22 +188,24 @@ class CameraPose:
         """The optical axis (camera z) in the world frame."""
         return self.rotation[:, 2].copy()
 
-    def to_camera(self, points_world: Any) -> np.ndarray:
+    def to_camera(self, points_world: ArrayLike) -> np.ndarray:
         """World points ``(..., 3)`` -> camera frame ``(..., 3)``."""
         p = _finite_array(points_world, "points_world", "(..., 3)")
         if p.ndim < 1 or p.shape[-1] != 3:
             raise ValueError(f"points_world must have shape (..., 3), got {p.shape}")
-        return (p - self.position) @ self.rotation
+        p_cam: np.ndarray = (p - self.position) @ self.rotation
+        return p_cam
 
-    def to_world(self, points_cam: Any) -> np.ndarray:
+    def to_world(self, points_cam: ArrayLike) -> np.ndarray:
         """Camera-frame points ``(..., 3)`` -> world ``(..., 3)``."""
         p = _finite_array(points_cam, "points_cam", "(..., 3)")
         if p.ndim < 1 or p.shape[-1] != 3:
             raise ValueError(f"points_cam must have shape (..., 3), got {p.shape}")
-        return p @ self.rotation.T + self.position
+        p_world: np.ndarray = p @ self.rotation.T + self.position
+        return p_world
 
     @classmethod
-    def look_at(cls, position: Any, target: Any, up: Any = None) -> CameraPose:
+    def look_at(cls, position: ArrayLike, target: ArrayLike, up: ArrayLike | None = None) -> CameraPose:
         """The camera at ``position`` looking at ``target`` (world points), with the image's up
         direction (-y) as close as possible to ``up`` (default: world +y, the phantom's anterior,
         or world -z when looking along y)."""
@@ -225,7 +229,7 @@ class CameraPose:
         return cls(p, np.stack([x, y, z], axis=1))
 
 
-def camera_pose_from_tip(tip_position: Any, tip_rotation: Any, offset: float = 0.0) -> CameraPose:
+def camera_pose_from_tip(tip_position: ArrayLike, tip_rotation: ArrayLike, offset: float = 0.0) -> CameraPose:
     """Camera at the robot tip, ``offset`` metres ahead along the tip tangent.
 
     The optical axis is the tip frame's z axis (the backbone tangent: the third column of the

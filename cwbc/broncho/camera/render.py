@@ -34,11 +34,11 @@ openings of the next bronchi are the dark blobs.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ..._checks import check_int, check_range
 from ..airway import Airway
@@ -201,7 +201,8 @@ def _pair_intervals(da: np.ndarray, db: np.ndarray, dy: np.ndarray, pc: dict[str
 
     def neg(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:  # the quadratic <= 0 on (lo, hi)
         m = 0.5 * (lo + hi)
-        return ok & (hi > lo) & ((A * m + 2.0 * Bh) * m + C <= 0.0)
+        below: np.ndarray = ok & (hi > lo) & ((A * m + 2.0 * Bh) * m + C <= 0.0)
+        return below
 
     i0, i1, i2 = neg(p0, p1), neg(p1, p2), neg(p2, p3)
     l0 = np.where(i0, p0, np.where(i1, p1, np.where(i2, p2, inf)))
@@ -311,7 +312,8 @@ def _cone_normals(p: np.ndarray, c: _Cones, k: np.ndarray) -> np.ndarray:
     ns = sphi[:, None] * u + cphi[:, None] * radial / np.where(x > 0, x, 1.0)[:, None]
     n = np.where(side[:, None], ns, np.where((y >= yb)[:, None], nb, na))
     nn = np.linalg.norm(n, axis=1, keepdims=True)
-    return n / np.where(nn > 0, nn, 1.0)
+    normals: np.ndarray = n / np.where(nn > 0, nn, 1.0)
+    return normals
 
 
 def render_depth(airway: Airway, camera: PinholeCamera, pose: CameraPose, branches: Iterable[str] | None = None,
@@ -384,7 +386,7 @@ def render_depth(airway: Airway, camera: PinholeCamera, pose: CameraPose, branch
     )
 
 
-def _sdf_grad(fn: Any, p: np.ndarray, h: float) -> np.ndarray:
+def _sdf_grad(fn: Callable[[np.ndarray], np.ndarray], p: np.ndarray, h: float) -> np.ndarray:
     """Unit central-difference gradient of ``fn`` at ``p (N, 3)``."""
     g = np.empty_like(p)
     for i in range(3):
@@ -395,7 +397,7 @@ def _sdf_grad(fn: Any, p: np.ndarray, h: float) -> np.ndarray:
     return g / np.where(n > 0, n, 1.0)
 
 
-def sdf_normals(airway: Airway, points: Any, branches: Iterable[str] | None = None, h: float = 1e-4) -> np.ndarray:
+def sdf_normals(airway: Airway, points: ArrayLike, branches: Iterable[str] | None = None, h: float = 1e-4) -> np.ndarray:
     """Unit wall normals ``(..., 3)`` at ``points (..., 3)``: the normalized central-difference
     gradient (step ``h`` metres) of :meth:`Airway.signed_distance`, which points **into the
     lumen** (the distance grows away from the wall).  Zero where the gradient vanishes."""

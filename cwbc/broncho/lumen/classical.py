@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy import ndimage
 
 from ..._checks import check_int, check_range
@@ -102,9 +102,10 @@ class ClassicalLumenDetector:
         """The normalised-depth thresholds for a frame whose deepest normalised value is ``r_max``."""
         lo = self.min_ratio
         hi = max(lo, lo * (r_max / lo) ** self.top_fraction)
-        return lo * (hi / lo) ** np.linspace(0.0, 1.0, self.n_levels)
+        thresholds: np.ndarray = lo * (hi / lo) ** np.linspace(0.0, 1.0, self.n_levels)
+        return thresholds
 
-    def detect(self, image: Any) -> list[Detection]:
+    def detect(self, image: ArrayLike) -> list[Detection]:
         """Openings in ``image`` ``(H, W)``, a depth estimate of unknown scale (every pixel > 0);
         sorted by score, best first (possibly empty)."""
         d = _as_image(image, "image", positive=True)

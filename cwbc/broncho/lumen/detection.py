@@ -7,9 +7,10 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Protocol, runtime_checkable
+from typing import Protocol, runtime_checkable
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ..._checks import check_range
 
@@ -18,7 +19,7 @@ __all__ = ["Detection", "LumenDetector"]
 _MIN_SIDE = 4  # smallest accepted image side, pixels
 
 
-def _as_image(image: Any, name: str, positive: bool) -> np.ndarray:
+def _as_image(image: ArrayLike, name: str, positive: bool) -> np.ndarray:
     """``image`` as a finite float (H, W) array (and > 0 when ``positive``), else ValueError."""
     try:
         a = np.asarray(image, dtype=float)
@@ -35,7 +36,7 @@ def _as_image(image: Any, name: str, positive: bool) -> np.ndarray:
     return a
 
 
-def _as_vector(v: Any, name: str, n: int = 3, nonzero: bool = False) -> np.ndarray:
+def _as_vector(v: ArrayLike, name: str, n: int = 3, nonzero: bool = False) -> np.ndarray:
     try:
         a = np.asarray(v, dtype=float)
     except (TypeError, ValueError):
@@ -50,10 +51,18 @@ def _as_vector(v: Any, name: str, n: int = 3, nonzero: bool = False) -> np.ndarr
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
-    return v / np.linalg.norm(v)
+    u: np.ndarray = v / np.linalg.norm(v)
+    return u
 
 
-def _intrinsics(K: Any) -> np.ndarray:
+class HasIntrinsics(Protocol):
+    """A camera: anything with a 3x3 intrinsic matrix ``K`` (e.g. :class:`cwbc.broncho.camera.PinholeCamera`)."""
+
+    @property
+    def K(self) -> np.ndarray: ...
+
+
+def _intrinsics(K: ArrayLike | HasIntrinsics) -> np.ndarray:
     """A validated 3x3 intrinsic matrix from ``K`` or from an object's ``.K``."""
     if hasattr(K, "K") and not isinstance(K, np.ndarray):
         K = K.K

@@ -5,12 +5,12 @@ centre (scale-free where the docstrings say so; conventions: see :mod:`cwbc.bron
 from __future__ import annotations
 
 import math
-from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ..._checks import check_int, check_range
-from .detection import Detection, _as_image, _intrinsics, _unit
+from .detection import Detection, HasIntrinsics, _as_image, _intrinsics, _unit
 
 __all__ = ["back_project", "lumen_points", "estimate_centerline", "centerline_direction", "bearing"]
 
@@ -21,10 +21,11 @@ def _pixel_rays(K: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     fy, cy = K[1, 1], K[1, 2]
     y = (v - cy) / fy
     x = (u - cx - s * y) / fx
-    return np.stack([x, y, np.ones_like(x)], axis=-1)
+    rays: np.ndarray = np.stack([x, y, np.ones_like(x)], axis=-1)
+    return rays
 
 
-def back_project(depth: Any, K: Any) -> np.ndarray:
+def back_project(depth: ArrayLike, K: ArrayLike | HasIntrinsics) -> np.ndarray:
     """Camera-frame points ``(H, W, 3)`` of a z-depth image ``(H, W)``: pixel ``(u, v)`` with
     depth ``z`` -> ``z * K^-1 [u, v, 1]`` (so the point's z equals the depth).  Any depth scale
     carries over to the points."""
@@ -32,16 +33,17 @@ def back_project(depth: Any, K: Any) -> np.ndarray:
     k = _intrinsics(K)
     H, W = d.shape
     v, u = np.mgrid[0:H, 0:W].astype(float)
-    return _pixel_rays(k, u, v) * d[..., None]
+    points: np.ndarray = _pixel_rays(k, u, v) * d[..., None]
+    return points
 
 
-def _check_detection(detection: Any) -> Detection:
+def _check_detection(detection: object) -> Detection:
     if not isinstance(detection, Detection):
         raise ValueError(f"detection must be a Detection, got {type(detection).__name__}")
     return detection
 
 
-def lumen_points(depth: Any, K: Any, detection: Detection, quantile: float = 0.5) -> np.ndarray:
+def lumen_points(depth: ArrayLike, K: ArrayLike | HasIntrinsics, detection: Detection, quantile: float = 0.5) -> np.ndarray:
     """The deep points inside a detection's box, ``(n, 3)`` camera frame (same unknown scale as
     ``depth``): the pixels whose centres lie in the box (clipped to the image) with depth at or
     above the box's ``quantile`` depth (``quantile`` in ``[0, 1)``; 0 keeps the whole box)."""
@@ -56,7 +58,8 @@ def lumen_points(depth: Any, K: Any, detection: Detection, quantile: float = 0.5
         raise ValueError(f"detection.box {det.box} holds no pixel of the {H}x{W} depth image")
     pts = back_project(d, K)[r0:r1 + 1, c0:c1 + 1].reshape(-1, 3)
     z = pts[:, 2]
-    return pts[z >= np.quantile(z, q)]
+    deep: np.ndarray = pts[z >= np.quantile(z, q)]
+    return deep
 
 
 def _area_weights(P: np.ndarray) -> np.ndarray:
@@ -69,7 +72,7 @@ def _area_weights(P: np.ndarray) -> np.ndarray:
     return np.minimum(a, 10.0 * med) if med > 0 else np.ones_like(a)
 
 
-def estimate_centerline(depth: Any, K: Any, detection: Detection, n_bins: int = 5,
+def estimate_centerline(depth: ArrayLike, K: ArrayLike | HasIntrinsics, detection: Detection, n_bins: int = 5,
                         quantile: float = 0.5) -> np.ndarray:
     """The visible part of a lumen's centreline toward an opening, ``(k, 3)`` camera-frame points
     ordered from near to far (``1 <= k <= n_bins``; same unknown scale as ``depth``).
@@ -113,7 +116,7 @@ def estimate_centerline(depth: Any, K: Any, detection: Detection, n_bins: int = 
     return np.array(out)
 
 
-def centerline_direction(centerline: Any) -> np.ndarray:
+def centerline_direction(centerline: ArrayLike) -> np.ndarray:
     """Unit direction ``(3,)`` of a centreline ``(k, 3)`` (k >= 2): its principal axis (least
     squares line), oriented from the first point toward the last.  Scale-free."""
     c = np.asarray(centerline, dtype=float)
@@ -125,11 +128,11 @@ def centerline_direction(centerline: Any) -> np.ndarray:
     _, s, vt = np.linalg.svd(x, full_matrices=False)
     if not s[0] > 0:
         raise ValueError("centerline points all coincide; no direction")
-    d = vt[0]
+    d: np.ndarray = vt[0]
     return d if np.dot(d, c[-1] - c[0]) >= 0 else -d
 
 
-def bearing(detection: Detection, K: Any) -> np.ndarray:
+def bearing(detection: Detection, K: ArrayLike | HasIntrinsics) -> np.ndarray:
     """Unit ray ``(3,)`` through the detection's centre pixel, camera frame (scale-free)."""
     det = _check_detection(detection)
     k = _intrinsics(K)

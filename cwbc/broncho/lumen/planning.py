@@ -4,20 +4,29 @@ choice of opening by the route's direction (:func:`select_detection`)."""
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
-from typing import Any
+from collections.abc import Callable, Iterable
+from typing import Protocol
 
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy.interpolate import CubicHermiteSpline, make_interp_spline
 
 from ..._checks import check_int, check_range
-from .detection import Detection, _as_vector, _intrinsics, _unit
+from .detection import Detection, HasIntrinsics, _as_vector, _intrinsics, _unit
 from .geometry import bearing
 
 __all__ = ["plan_path", "select_detection"]
 
 
-def _resample_arclength(f: Any, t0: float, t1: float, n: int, length: float | None = None,
+class HasRotation(Protocol):
+    """A camera pose: anything with a 3x3 ``rotation`` (world_from_camera), e.g.
+    :class:`cwbc.broncho.camera.CameraPose`."""
+
+    @property
+    def rotation(self) -> np.ndarray: ...
+
+
+def _resample_arclength(f: Callable[[np.ndarray], np.ndarray], t0: float, t1: float, n: int, length: float | None = None,
                         extend: np.ndarray | None = None, dense: int = 4000) -> np.ndarray:
     """``n`` points uniform in arc length along the curve ``f(t)``, ``t`` in ``[t0, t1]``; with
     ``length``, the curve is cut at that arc length, or extended straight along ``extend``."""
@@ -31,12 +40,14 @@ def _resample_arclength(f: Any, t0: float, t1: float, n: int, length: float | No
     tq = np.interp(want[inside], s, t)
     out[inside] = f(tq)
     if np.any(~inside):
+        if extend is None:
+            raise ValueError("a length beyond the curve's arc length needs the direction to extend along")
         out[~inside] = p[-1] + (want[~inside] - s[-1])[:, None] * extend[None]
     return out
 
 
-def plan_path(start: Any, start_tangent: Any, goal_direction: Any, length: float, n: int = 20,
-              centerline: Any = None) -> np.ndarray:
+def plan_path(start: ArrayLike, start_tangent: ArrayLike, goal_direction: ArrayLike, length: float, n: int = 20,
+              centerline: ArrayLike | None = None) -> np.ndarray:
     """A smooth tip path ``(n, 3)``, points uniform in arc length, total arc length ``length``.
 
     Without ``centerline``: a cubic Hermite curve (:class:`scipy.interpolate.CubicHermiteSpline`)
@@ -83,10 +94,12 @@ def plan_path(start: Any, start_tangent: Any, goal_direction: Any, length: float
     herm = CubicHermiteSpline([0.0, 1.0], np.stack([np.zeros(3), g]), np.stack([t0, g]))
     unit = _resample_arclength(herm, 0.0, 1.0, n)
     unit_len = float(np.linalg.norm(np.diff(herm(np.linspace(0.0, 1.0, 4000)), axis=0), axis=1).sum())
-    return p0 + (L / unit_len) * unit
+    path: np.ndarray = p0 + (L / unit_len) * unit
+    return path
 
 
-def select_detection(detections: Iterable[Detection], K: Any, pose_rotation: Any, desired_direction_world: Any,
+def select_detection(detections: Iterable[Detection], K: ArrayLike | HasIntrinsics, pose_rotation: ArrayLike | HasRotation,
+                     desired_direction_world: ArrayLike,
                      max_angle_deg: float | None = None) -> Detection | None:
     """The operator's choice: the detection whose bearing, rotated to the world by
     ``pose_rotation`` (3x3 world_from_camera, or an object with ``.rotation``), is closest in

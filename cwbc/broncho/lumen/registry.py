@@ -13,7 +13,7 @@ from .onnx_detector import OnnxLumenDetector
 __all__ = ["make_detector"]
 
 
-_KINDS = {"classical": ClassicalLumenDetector, "onnx": OnnxLumenDetector}
+_KINDS: dict[str, type[LumenDetector]] = {"classical": ClassicalLumenDetector, "onnx": OnnxLumenDetector}
 
 
 def make_detector(kind: str = "classical", **kwargs: Any) -> LumenDetector:
