@@ -36,9 +36,12 @@ from .linearized_cost import LinearizedCost
 from .modes import MODES, Change, Command, ModeSettings
 from .mppi import MPPI, ROLLOUTS, MPPIConfig, StepInfo
 from .policy import LearnedPolicy, PolicyConfig, load_policy, train_policy
+from .registry import CONTROLLER_NAMES, make_controller
 from .task_manager import ManagedController, ManagedStepInfo, TaskManager
 
 __all__ = [
+    "CONTROLLER_NAMES",
+    "make_controller",
     "Controller",
     "ControlInfo",
     "MPPI",

@@ -76,9 +76,20 @@ __all__ = [
     "tip_nullspace_projector",
 ]
 
-_WEIGHT_FIELDS = ("w_tip", "w_shape", "w_u", "w_term", "w_obs", "clearance", "clearance_margin", "obstacle_ramp", "w_posture")
+#: The numeric fields of :class:`CostWeights` (what the task manager blends between modes).
+WEIGHT_FIELDS = (
+    "w_tip",
+    "w_shape",
+    "w_u",
+    "w_term",
+    "w_obs",
+    "clearance",
+    "clearance_margin",
+    "obstacle_ramp",
+    "w_posture",
+)
 _SHAPING_FIELDS = ("tip_metric", "segment_shape_scale")
-_ALL_FIELDS = _WEIGHT_FIELDS + _SHAPING_FIELDS
+_ALL_FIELDS = WEIGHT_FIELDS + _SHAPING_FIELDS
 
 
 @dataclass(frozen=True)
@@ -140,7 +151,7 @@ class CostWeights:
     segment_shape_scale: Sequence[float] | None = None  # stored as a tuple
 
     def __post_init__(self) -> None:
-        for name in _WEIGHT_FIELDS:
+        for name in WEIGHT_FIELDS:
             v = validate_number(getattr(self, name), name)
             if v < 0:
                 raise ValueError(f"{name} must be >= 0 (weights cannot be negative), got {v}")
@@ -151,7 +162,9 @@ class CostWeights:
             try:
                 M = np.array(self.tip_metric, dtype=float)
             except (TypeError, ValueError):
-                raise ValueError(f"tip_metric must be a 3 x 3 matrix of numbers or None, got {self.tip_metric!r}") from None
+                raise ValueError(
+                    f"tip_metric must be a 3 x 3 matrix of numbers or None, got {self.tip_metric!r}"
+                ) from None
             if M.shape != (3, 3) or not np.all(np.isfinite(M)):
                 raise ValueError(f"tip_metric must be a finite 3 x 3 matrix or None, got shape {M.shape}")
             scale = max(float(np.abs(M).max()), 1e-300)
@@ -196,7 +209,7 @@ class CostWeights:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain values (TOML/JSON); the optional shaping fields only when set."""
-        d: dict[str, Any] = {name: getattr(self, name) for name in _WEIGHT_FIELDS}
+        d: dict[str, Any] = {name: getattr(self, name) for name in WEIGHT_FIELDS}
         if self.tip_metric is not None:
             d["tip_metric"] = [list(r) for r in self.tip_metric]
         if self.segment_shape_scale is not None:

@@ -67,7 +67,7 @@ from numpy.typing import ArrayLike
 
 from ..geometry import ObstacleLike
 from ..robot import RobotSpec
-from .costs import CostWeights
+from .costs import WEIGHT_FIELDS, CostWeights
 from .interface import ControlInfo, Controller
 from .modes import ACTIONS, AXES, COMPOSABLE_MODES, MODES, Change, Command, ModeSettings
 from .validation import validate_bounds, validate_instance, validate_number, validate_q
@@ -92,7 +92,7 @@ def _blend_weights(a: CostWeights, b: CostWeights, alpha: float, n_segments: int
     if alpha <= 0.0:
         return a
     d: dict[str, Any] = {}
-    for name in ("w_tip", "w_shape", "w_u", "w_term", "w_obs", "clearance", "clearance_margin", "obstacle_ramp", "w_posture"):
+    for name in WEIGHT_FIELDS:
         d[name] = (1 - alpha) * getattr(a, name) + alpha * getattr(b, name)
     if a.tip_metric is not None or b.tip_metric is not None:
         Ma = np.eye(3) if a.tip_metric is None else np.array(a.tip_metric)
@@ -307,7 +307,9 @@ class TaskManager:
                 self._apply(cmd, q)
             change = Change(t, cmd.text, cmd.source, True, "", self.modes, kind)
         except ValueError as exc:
-            change = Change(t, getattr(cmd, "text", repr(cmd)), getattr(cmd, "source", "?"), False, str(exc), self.modes)
+            change = Change(
+                t, getattr(cmd, "text", repr(cmd)), getattr(cmd, "source", "?"), False, str(exc), self.modes
+            )
         return self.record(change)
 
     def record(self, change: Change) -> Change:
@@ -334,8 +336,16 @@ class TaskManager:
         segments: Sequence[int] = (),
     ) -> None:
         """Convenience: ``enable`` (segments 0-based here); ``ValueError`` if rejected."""
-        ch = self.submit(Command("enable", modes=(mode,), direction=None if direction is None else tuple(direction),
-                                 segments=tuple(segments)), t, q)
+        ch = self.submit(
+            Command(
+                "enable",
+                modes=(mode,),
+                direction=None if direction is None else tuple(direction),
+                segments=tuple(segments),
+            ),
+            t,
+            q,
+        )
         if not ch.accepted:
             raise ValueError(ch.reason)
 
@@ -412,7 +422,9 @@ class TaskManager:
         stiff = set(new.get("segment-stiff", {}).get("segments", ()))
         both = free & stiff
         if both:
-            raise ValueError(f"segment(s) {sorted(s + 1 for s in both)} cannot be free and stiff at once; disable one first")
+            raise ValueError(
+                f"segment(s) {sorted(s + 1 for s in both)} cannot be free and stiff at once; disable one first"
+            )
         self._active = new
         self._retarget()
 
@@ -527,7 +539,9 @@ class ManagedController:
             )
         dt = getattr(getattr(controller, "config", None), "dt", None)
         if dt is not None and abs(float(dt) - manager.dt) > 1e-12:
-            raise ValueError(f"the task manager runs at dt = {manager.dt} s but the controller at {dt} s; make them equal")
+            raise ValueError(
+                f"the task manager runs at dt = {manager.dt} s but the controller at {dt} s; make them equal"
+            )
         self.controller = controller
         self.manager = manager
         self.config = getattr(controller, "config", None)

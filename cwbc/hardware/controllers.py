@@ -4,14 +4,15 @@ A controller is a :class:`cwbc.control.Controller` (``step(q (nq,), tip_ref (T, 
 obstacles=None) -> (nq,)``, ``reset(seed=None)``, ``info``); ``reset()`` is called before a run and
 ``config.horizon`` (or ``horizon``, if present) sets how many reference points T the loop passes.
 
-Names: ``mppi`` (the whole-body MPPI of :mod:`cwbc.control`, its period set to the loop's),
-``hold`` (returns the measured actuation: nothing moves -- for link checks), and
-``python:MODULE:FACTORY`` (``FACTORY(spec, dt)`` returns a controller; for your own code).
+Names: every controller of :data:`cwbc.control.CONTROLLER_NAMES` except ``policy`` (``mppi``,
+``mpc``, ``mppi+mpc``, ``mpc<-mppi``, ``pd``, ``tip-mppi``; built by
+:func:`cwbc.control.make_controller`, their control period set to the loop's), ``hold`` (returns
+the measured actuation: nothing moves -- for link checks), and ``python:MODULE:FACTORY``
+(``FACTORY(spec, dt)`` returns a controller; for your own code).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import importlib
 import time
 from typing import Any
@@ -19,12 +20,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ..control import MPPI, ControlInfo, Controller, MPPIConfig
+from ..control import CONTROLLER_NAMES, ControlInfo, Controller, MPCConfig, MPPIConfig
+from ..control import make_controller as make_named_controller
+from ..control.registry import configured
 from ..robot import RobotSpec
 
 __all__ = ["CONTROLLERS", "make_controller", "HoldController", "controller_horizon"]
 
-CONTROLLERS = ("mppi", "hold", "python:MODULE:FACTORY")
+CONTROLLERS = (*(n for n in CONTROLLER_NAMES if n != "policy"), "hold", "python:MODULE:FACTORY")
 
 
 class HoldController:
@@ -43,7 +46,9 @@ class HoldController:
         """Forget the last step's info; ``seed`` is accepted and unused (nothing is random)."""
         self.info = None
 
-    def step(self, q: ArrayLike, tip_ref: ArrayLike, shape_ref: ArrayLike | None = None, obstacles: object = None) -> np.ndarray:
+    def step(
+        self, q: ArrayLike, tip_ref: ArrayLike, shape_ref: ArrayLike | None = None, obstacles: object = None
+    ) -> np.ndarray:
         t0 = time.perf_counter()
         out = np.array(q, dtype=float)
         self.info = ControlInfo(t_step_s=time.perf_counter() - t0)
@@ -68,14 +73,12 @@ def make_controller(name: str, spec: RobotSpec, dt: float, options: dict[str, An
         if options:
             raise ValueError(f"controller 'hold' takes no options, got {sorted(options)}")
         return HoldController()
-    if name == "mppi":
-        fields = {f.name for f in dataclasses.fields(MPPIConfig)}
-        unknown = set(options) - fields
-        if unknown:
-            raise ValueError(f"unknown MPPI option(s) {sorted(unknown)}; MPPIConfig accepts {sorted(fields)}")
-        if "dt" in fields and "dt" not in options:
-            options["dt"] = float(dt)
-        return MPPI(spec, config=MPPIConfig(**options))
+    if name in CONTROLLERS[:-2]:
+        cfgs: dict[str, Any] = {"mppi": MPPIConfig(dt=float(dt)), "mpc": MPCConfig(dt=float(dt))}
+        cfg = configured(name, options, dt=float(dt))  # the controller's own config, options checked
+        if cfg is not None:
+            cfgs[{"mppi": "mppi", "tip-mppi": "mppi", "mpc": "mpc", "pd": "pd"}[name]] = cfg
+        return make_named_controller(name, spec, **cfgs)
     if name.startswith("python:"):
         parts = name.split(":")
         if len(parts) != 3 or not parts[1] or not parts[2]:

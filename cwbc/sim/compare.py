@@ -38,19 +38,15 @@ import numpy as np
 
 from .. import experiment
 from ..control import (
-    MPPI,
+    CONTROLLER_NAMES,
     Controller,
     CostWeights,
-    GradientMPC,
-    JacobianPD,
     MPCConfig,
-    MPCFromMPPI,
     MPPIConfig,
-    MPPIFromMPC,
     PDConfig,
     PolicyConfig,
-    TipMPPI,
     load_policy,
+    make_controller,
     train_policy,
 )
 from ..control.baselines import tip_only_weights
@@ -75,7 +71,7 @@ __all__ = [
     "parse_list",
 ]
 
-CONTROLLERS = ("mppi", "mpc", "mppi+mpc", "mpc<-mppi", "pd", "tip-mppi", "policy")
+CONTROLLERS = CONTROLLER_NAMES  # the controllers by name: cwbc.control.registry
 #: Error threshold of a successful trial (m).
 SUCCESS_TIP_M = 2e-3
 
@@ -115,31 +111,18 @@ class ComparisonFactory:
             raise ValueError("the policy controller needs policy_dir (a folder written by `cwbc train-policy`)")
 
     def _configs(self, seed: int) -> tuple[MPPIConfig, MPCConfig, CostWeights]:
-
         mppi = (MPPIConfig() if self.mppi is None else self.mppi).replace(seed=int(seed))
         mpc = MPCConfig() if self.mpc is None else self.mpc
         w = CostWeights() if self.weights is None else self.weights
         return mppi, mpc, w
 
     def __call__(self, spec: RobotSpec, seed: int) -> Controller:
-
         mppi_cfg, mpc_cfg, w = self._configs(seed)
-        if self.name == "mppi":
-            return MPPI(spec, mppi_cfg, w)
-        if self.name == "mpc":
-            return GradientMPC(spec, mpc_cfg, w)
-        if self.name == "mppi+mpc":
-            return MPPIFromMPC(MPPI(spec, mppi_cfg, w), GradientMPC(spec, mpc_cfg, w))
-        if self.name == "mpc<-mppi":
-            return MPCFromMPPI(MPPI(spec, mppi_cfg, w), GradientMPC(spec, mpc_cfg, w))
-        if self.name == "pd":
-            return JacobianPD(spec, PDConfig() if self.pd is None else self.pd)
-        if self.name == "tip-mppi":
-            return TipMPPI(spec, mppi_cfg, w)
-        return load_policy(self.policy_dir, spec)  # type: ignore[arg-type]  # set for "policy" (__post_init__)
+        return make_controller(
+            self.name, spec, mppi=mppi_cfg, mpc=mpc_cfg, pd=self.pd, weights=w, policy_dir=self.policy_dir
+        )
 
     def describe(self) -> dict[str, Any]:
-
         mppi_cfg, mpc_cfg, w = self._configs(0)
         d: dict[str, Any] = {"controller": self.name}
         if self.name in ("mppi", "mppi+mpc", "mpc<-mppi", "tip-mppi"):
@@ -159,8 +142,10 @@ class ComparisonFactory:
 def trial_success(kind: str, metrics: Mapping[str, float]) -> bool:
     """The success rule of the module docstring for one trial's metrics."""
     if kind == "reaching":
-        return bool(metrics.get("final_tip_error_m", math.inf) <= SUCCESS_TIP_M
-                    and metrics.get("final_shape_error_m", math.inf) <= SUCCESS_TIP_M)
+        return bool(
+            metrics.get("final_tip_error_m", math.inf) <= SUCCESS_TIP_M
+            and metrics.get("final_shape_error_m", math.inf) <= SUCCESS_TIP_M
+        )
     ss = metrics.get("tip_ss_mean_m", math.nan)
     ok = math.isfinite(ss) and ss <= SUCCESS_TIP_M
     if kind == "obstacles":
@@ -173,7 +158,9 @@ def _one(*args: Any) -> tuple[TrialResult, dict[str, int]]:
     series the comparison's figures need."""
     res, controller = build_and_run(*args)
     counts = dict(getattr(controller, "status_counts", {}) or {})
-    res.arrays = {k: res.arrays[k] for k in ("t", "tip_error", "shape_error", "clearance", "step_time") if k in res.arrays}
+    res.arrays = {
+        k: res.arrays[k] for k in ("t", "tip_error", "shape_error", "clearance", "step_time") if k in res.arrays
+    }
     return res, counts
 
 
@@ -203,7 +190,9 @@ def _stats(vals: Sequence[float]) -> dict[str, Any]:
     }
 
 
-def _row(scenario: Scenario, name: str, trials: list[TrialResult], counts: list[dict[str, int]], training: str) -> dict[str, Any]:
+def _row(
+    scenario: Scenario, name: str, trials: list[TrialResult], counts: list[dict[str, int]], training: str
+) -> dict[str, Any]:
     def col(key: str) -> dict[str, Any]:
         return _stats([r.metrics.get(key, math.nan) for r in trials])
 
@@ -232,7 +221,13 @@ def _row(scenario: Scenario, name: str, trials: list[TrialResult], counts: list[
         "solver_steps": int(sum(status.values())),
     }
     if scenario.kind == "reaching":
-        for k in ("final_tip_error_m", "final_shape_error_m", "shape_mean_m", "settling_time_tip_s", "settling_time_shape_s"):
+        for k in (
+            "final_tip_error_m",
+            "final_shape_error_m",
+            "shape_mean_m",
+            "settling_time_tip_s",
+            "settling_time_shape_s",
+        ):
             row[k] = col(k)
     if scenario.kind == "obstacles":
         row["min_clearance_m"] = col("min_clearance_m")
@@ -275,15 +270,32 @@ def comparison_markdown(rows: Sequence[Mapping[str, Any]], summary: Mapping[str,
         by_scen.setdefault(r["scenario"], []).append(r)
     for scen, rs in by_scen.items():
         cols = [c for c in _COLUMNS if c[1] in rs[0]]
-        head = ["controller", *[c[0] for c in cols], "success", "step median (ms)", "step p95 (ms)",
-                "solver failures", "training"]
-        lines += [f"## {scen} ({rs[0]['kind']}, {summary.get('durations_s', {}).get(scen, '?')} s per trial)", "",
-                  "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        head = [
+            "controller",
+            *[c[0] for c in cols],
+            "success",
+            "step median (ms)",
+            "step p95 (ms)",
+            "solver failures",
+            "training",
+        ]
+        lines += [
+            f"## {scen} ({rs[0]['kind']}, {summary.get('durations_s', {}).get(scen, '?')} s per trial)",
+            "",
+            "| " + " | ".join(head) + " |",
+            "|" + "---|" * len(head),
+        ]
         for r in rs:
             fails = f"{r['solver_failures']}/{r['solver_steps']}" if r["solver_steps"] else "-"
-            cells = [r["controller"], *[_fmt(r.get(c[1]), c[2], c[3], c[4]) for c in cols],
-                     f"{r['n_success']}/{r['n_trials']}", f"{r['step_time_median_s'] * 1e3:.2f}",
-                     f"{r['step_time_p95_s'] * 1e3:.2f}", fails, r["training"]]
+            cells = [
+                r["controller"],
+                *[_fmt(r.get(c[1]), c[2], c[3], c[4]) for c in cols],
+                f"{r['n_success']}/{r['n_trials']}",
+                f"{r['step_time_median_s'] * 1e3:.2f}",
+                f"{r['step_time_p95_s'] * 1e3:.2f}",
+                fails,
+                r["training"],
+            ]
             lines.append("| " + " | ".join(cells) + " |")
         lines.append("")
     return "\n".join(lines)
@@ -291,10 +303,23 @@ def comparison_markdown(rows: Sequence[Mapping[str, Any]], summary: Mapping[str,
 
 def _csv(rows: Sequence[Mapping[str, Any]]) -> str:
     keys = ["scenario", "controller", "n_trials"]
-    stat_keys = ["tip_rmse_m", "tip_mean_m", "tip_ss_mean_m", "final_tip_error_m", "final_shape_error_m", "shape_mean_m",
-                 "settling_time_tip_s", "settling_time_shape_s", "min_clearance_m", "clearance_violations"]
-    head = keys + [f"{k}_{s}" for k in stat_keys for s in ("mean", "std")] + [
-        "success_rate", "step_time_median_s", "step_time_p95_s", "solver_failures", "solver_steps", "training"]
+    stat_keys = [
+        "tip_rmse_m",
+        "tip_mean_m",
+        "tip_ss_mean_m",
+        "final_tip_error_m",
+        "final_shape_error_m",
+        "shape_mean_m",
+        "settling_time_tip_s",
+        "settling_time_shape_s",
+        "min_clearance_m",
+        "clearance_violations",
+    ]
+    head = (
+        keys
+        + [f"{k}_{s}" for k in stat_keys for s in ("mean", "std")]
+        + ["success_rate", "step_time_median_s", "step_time_p95_s", "solver_failures", "solver_steps", "training"]
+    )
     out = [",".join(head)]
     for r in rows:
         cells = [str(r[k]) for k in keys]
@@ -303,8 +328,14 @@ def _csv(rows: Sequence[Mapping[str, Any]]) -> str:
             for s in ("mean", "std"):
                 v = st.get(s) if isinstance(st, Mapping) else None
                 cells.append("" if v is None else repr(float(v)))
-        cells += [repr(r["success_rate"]), repr(r["step_time_median_s"]), repr(r["step_time_p95_s"]),
-                  str(r["solver_failures"]), str(r["solver_steps"]), '"' + str(r["training"]).replace('"', "'") + '"']
+        cells += [
+            repr(r["success_rate"]),
+            repr(r["step_time_median_s"]),
+            repr(r["step_time_p95_s"]),
+            str(r["solver_failures"]),
+            str(r["solver_steps"]),
+            '"' + str(r["training"]).replace('"', "'") + '"',
+        ]
         out.append(",".join(cells))
     return "\n".join(out) + "\n"
 
@@ -370,7 +401,6 @@ def run_comparison(
     training_note = "none"
     training_record = None
     if "policy" in ctrl_names:
-
         if policy_dir is None:
             if out_p is None:
                 raise ValueError("the policy controller needs policy_dir, or out (it is then trained into OUT/policy)")
@@ -398,8 +428,9 @@ def run_comparison(
         scenario = get_scenario(sname)
         durations[sname] = float(duration if duration is not None else scenario.default_duration)
         for cname in ctrl_names:
-            factory = ComparisonFactory(cname, mppi_config, mpc_config, None, weights,
-                                        policy_dir if cname == "policy" else None)
+            factory = ComparisonFactory(
+                cname, mppi_config, mpc_config, None, weights, policy_dir if cname == "policy" else None
+            )
             descriptions[cname] = factory.describe()
             tasks = [(spec, scenario, factory, plant_factory, config, i, s, c) for i, (s, c) in enumerate(seeds)]
             results = experiment.run_map(_one, tasks, backend, progress, label=f"compare {sname} / {cname}")
@@ -408,9 +439,17 @@ def run_comparison(
             all_trials[(sname, cname)] = trials
             rows.append(_row(scenario, cname, trials, counts, training_note if cname == "policy" else "none"))
             for r, c in results:
-                per_trial.append({"scenario": sname, "controller": cname, "trial": r.index, "params": r.params,
-                                  "metrics": r.metrics, "success": trial_success(scenario.kind, r.metrics),
-                                  "solver_status_counts": c})
+                per_trial.append(
+                    {
+                        "scenario": sname,
+                        "controller": cname,
+                        "trial": r.index,
+                        "params": r.params,
+                        "metrics": r.metrics,
+                        "success": trial_success(scenario.kind, r.metrics),
+                        "solver_status_counts": c,
+                    }
+                )
     summary: dict[str, Any] = {
         "n_trials": int(n_trials),
         "seed": int(seed),
