@@ -23,6 +23,7 @@ that the methods agree (the sphere tracers stop up to about eps / cos(incidence)
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import time
 
@@ -57,8 +58,9 @@ def centreline_pose(airway: Airway, name: str, frac: float) -> CameraPose:
     return CameraPose.look_at(p, b.points[-1] if np.linalg.norm(b.points[-1] - p) > 1e-6 else p + b.direction)
 
 
-def naive_render(airway: Airway, camera: PinholeCamera, pose: CameraPose, max_steps: int = 96,
-                 eps: float = 2e-4) -> tuple[np.ndarray, np.ndarray]:
+def naive_render(
+    airway: Airway, camera: PinholeCamera, pose: CameraPose, max_steps: int = 96, eps: float = 2e-4
+) -> tuple[np.ndarray, np.ndarray]:
     """Sphere tracing with ``Airway.signed_distance`` (all 67 branches): depth, hit."""
     rc = camera.rays().reshape(-1, 3)
     D = rc @ pose.rotation.T
@@ -87,9 +89,11 @@ def median_ms(fn, repeats: int) -> float:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter,
-                                 epilog="example: OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_camera.py -r 20")
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="example: OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_camera.py -r 20",
+    )
     ap.add_argument("-r", "--repeats", type=int, default=15, help="timed renders per pose and method (default 15)")
     ap.add_argument("--naive-repeats", type=int, default=3, help="timed renders of the slow peer (default 3)")
     ap.add_argument("--size", type=int, default=128, help="image width = height, pixels (default 128)")
@@ -97,8 +101,10 @@ def main() -> int:
     airway = make_airway(None)
     cam = PinholeCamera(args.size, args.size)
     print(f"camera {cam.width}x{cam.height}, fov {cam.fov_deg:g} deg, far {cam.far:g} m; one core; medians in ms")
-    print(f"{'pose':16s} {'analytic':>9s} {'sphere':>8s} {'naive':>8s} {'naive/analytic':>15s} "
-          f"{'hit %':>6s} {'|d sphere-analytic| p99 mm':>27s} {'|d naive-analytic| p99 mm':>26s}")
+    print(
+        f"{'pose':16s} {'analytic':>9s} {'sphere':>8s} {'naive':>8s} {'naive/analytic':>15s} "
+        f"{'hit %':>6s} {'|d sphere-analytic| p99 mm':>27s} {'|d naive-analytic| p99 mm':>26s}"
+    )
     ana_all = []
     for name, frac in POSES:
         pose = centreline_pose(airway, name, frac)
@@ -109,15 +115,19 @@ def main() -> int:
         err_s = np.percentile(np.abs(fs.depth - fa.depth)[both], 99) * 1e3 if both.any() else float("nan")
         bn = fa.hit & hn
         err_n = np.percentile(np.abs(dn - fa.depth)[bn], 99) * 1e3 if bn.any() else float("nan")
-        ta = median_ms(lambda: render_depth(airway, cam, pose), args.repeats)
-        ts = median_ms(lambda: render_depth(airway, cam, pose, method="sphere"), max(3, args.repeats // 3))
-        tn = median_ms(lambda: naive_render(airway, cam, pose), args.naive_repeats)
+        ta = median_ms(functools.partial(render_depth, airway, cam, pose), args.repeats)
+        ts = median_ms(functools.partial(render_depth, airway, cam, pose, method="sphere"), max(3, args.repeats // 3))
+        tn = median_ms(functools.partial(naive_render, airway, cam, pose), args.naive_repeats)
         ana_all.append(ta)
-        print(f"{name + f' @{frac:g}':16s} {ta:9.1f} {ts:8.1f} {tn:8.1f} {tn / ta:15.1f} {100 * fa.hit.mean():6.1f} "
-              f"{err_s:27.3f} {err_n:26.3f}")
+        print(
+            f"{name + f' @{frac:g}':16s} {ta:9.1f} {ts:8.1f} {tn:8.1f} {tn / ta:15.1f} {100 * fa.hit.mean():6.1f} "
+            f"{err_s:27.3f} {err_n:26.3f}"
+        )
     med = float(np.median(ana_all))
-    print(f"analytic: median over poses {med:.1f} ms, worst {max(ana_all):.1f} ms "
-          f"(target median < 50 ms: {'ok' if med < 50 else 'MISSED'})")
+    print(
+        f"analytic: median over poses {med:.1f} ms, worst {max(ana_all):.1f} ms "
+        f"(target median < 50 ms: {'ok' if med < 50 else 'MISSED'})"
+    )
     return 0
 
 

@@ -35,9 +35,22 @@ from cwbc.sim.scenarios import TrialSetup  # noqa: E402
 
 
 def emulator(lag_ms: float, extra: list[str]) -> tuple[subprocess.Popen, str]:
-    cmd = [sys.executable, "-m", "cwbc_cli.main", "emulate-robot", "--link", "pty", "--lag-ms", str(lag_ms), "--duration", "600", *extra]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, cwd=ROOT,
-                            env={**os.environ, "PYTHONPATH": str(ROOT)})
+    cmd = [
+        sys.executable,
+        "-m",
+        "cwbc_cli.main",
+        "emulate-robot",
+        "--link",
+        "pty",
+        "--lag-ms",
+        str(lag_ms),
+        "--duration",
+        "600",
+        *extra,
+    ]
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)}
+    )
     ready, _, _ = select.select([proc.stdout], [], [], 30)
     if not ready:
         proc.kill()
@@ -57,8 +70,20 @@ def main() -> None:
     spec = RobotSpec.default()
     rows = []
     print(f"load average {os.getloadavg()}, {os.cpu_count()} CPUs")
-    hdr = ("rate Hz", "lag ms", "seed", "achieved Hz", "overruns", "ctrl med/p95 ms", "ack med/p95 ms",
-           "state->set med/p95 ms", "hw RMSE mm", "hw ss mean mm", "sim RMSE mm", "sim ss mean mm")
+    hdr = (
+        "rate Hz",
+        "lag ms",
+        "seed",
+        "achieved Hz",
+        "overruns",
+        "ctrl med/p95 ms",
+        "ack med/p95 ms",
+        "state->set med/p95 ms",
+        "hw RMSE mm",
+        "hw ss mean mm",
+        "sim RMSE mm",
+        "sim ss mean mm",
+    )
     print(" | ".join(hdr))
     for rate in [float(r) for r in args.rates.split(",")]:
         for lag in [float(x) for x in args.lags.split(",")]:
@@ -69,24 +94,37 @@ def main() -> None:
                     ctrl = MPPI(spec, config=MPPIConfig(dt=1 / rate))
                     res = run_on_port(port, spec, ctrl, ref, RunConfig(rate_hz=rate, max_rate=args.max_rate))
                     s = res.stats
-                    sim = run_trial(spec, TrialSetup(scenario="circle", reference=ref, q0=np.zeros(spec.nq), duration=args.duration),
-                                    MPPI(spec, config=MPPIConfig(dt=1 / rate)),
-                                    config=SimConfig(dt=1 / rate, check_reachability=False)).metrics
+                    sim = run_trial(
+                        spec,
+                        TrialSetup(scenario="circle", reference=ref, q0=np.zeros(spec.nq), duration=args.duration),
+                        MPPI(spec, config=MPPIConfig(dt=1 / rate)),
+                        config=SimConfig(dt=1 / rate, check_reachability=False),
+                    ).metrics
                     row = {
-                        "rate_hz": rate, "lag_ms": lag, "seed": seed, "stop": res.stop_reason,
-                        "achieved_hz": s.get("loop_rate_hz"), "overruns": s.get("overruns"),
-                        "controller_ms": s.get("controller_ms"), "ack_rtt_ms": s.get("ack_rtt_ms"),
+                        "rate_hz": rate,
+                        "lag_ms": lag,
+                        "seed": seed,
+                        "stop": res.stop_reason,
+                        "achieved_hz": s.get("loop_rate_hz"),
+                        "overruns": s.get("overruns"),
+                        "controller_ms": s.get("controller_ms"),
+                        "ack_rtt_ms": s.get("ack_rtt_ms"),
                         "sense_to_set_ms": s.get("sense_to_set_ms"),
-                        "hw_tip_rmse_mm": s.get("tip_rmse_mm"), "hw_tip_ss_mean_mm": s.get("tip_ss_mean_mm"),
-                        "sim_tip_rmse_mm": sim["tip_rmse_m"] * 1e3, "sim_tip_ss_mean_mm": sim["tip_ss_mean_m"] * 1e3,
+                        "hw_tip_rmse_mm": s.get("tip_rmse_mm"),
+                        "hw_tip_ss_mean_mm": s.get("tip_ss_mean_mm"),
+                        "sim_tip_rmse_mm": sim["tip_rmse_m"] * 1e3,
+                        "sim_tip_ss_mean_mm": sim["tip_ss_mean_m"] * 1e3,
                         "radius_m": ref.params["r"],
                     }
                     rows.append(row)
                     f = lambda d: f"{d['median']:.2f}/{d['p95']:.2f}" if d and d.get("n") else "-"  # noqa: E731
-                    print(f"{rate:g} | {lag:g} | {seed} | {row['achieved_hz']:.1f} | {row['overruns']} | {f(row['controller_ms'])} | "
-                          f"{f(row['ack_rtt_ms'])} | {f(row['sense_to_set_ms'])} | {row['hw_tip_rmse_mm']:.2f} | "
-                          f"{row['hw_tip_ss_mean_mm']:.3f} | {row['sim_tip_rmse_mm']:.2f} | {row['sim_tip_ss_mean_mm']:.3f}"
-                          + ("" if res.stop_reason == "COMPLETED" else f"  [{res.stop_reason}: {res.message}]"), flush=True)
+                    print(
+                        f"{rate:g} | {lag:g} | {seed} | {row['achieved_hz']:.1f} | {row['overruns']} | {f(row['controller_ms'])} | "
+                        f"{f(row['ack_rtt_ms'])} | {f(row['sense_to_set_ms'])} | {row['hw_tip_rmse_mm']:.2f} | "
+                        f"{row['hw_tip_ss_mean_mm']:.3f} | {row['sim_tip_rmse_mm']:.2f} | {row['sim_tip_ss_mean_mm']:.3f}"
+                        + ("" if res.stop_reason == "COMPLETED" else f"  [{res.stop_reason}: {res.message}]"),
+                        flush=True,
+                    )
             finally:
                 proc.terminate()
                 proc.wait(10)

@@ -67,10 +67,17 @@ class _Recorder:
 
 def part1(spec, duration, trials):
     print("## Part 1: gradient MPC solve time (T = 10, 30 points)\n")
-    print("| scenario | model | solver | start | solve median (ms) | solve p95 (ms) | iterations median / max | statuses | tip RMSE (mm) |")
+    print(
+        "| scenario | model | solver | start | solve median (ms) | solve p95 (ms) | iterations median / max | statuses | tip RMSE (mm) |"
+    )
     print("|---|---|---|---|---|---|---|---|---|")
-    rows = [("nonlinear", "ipopt", True), ("nonlinear", "ipopt", False), ("linear", "ipopt", True),
-            ("linear", "sqp", True), ("nonlinear", "sqp", True)]
+    rows = [
+        ("nonlinear", "ipopt", True),
+        ("nonlinear", "ipopt", False),
+        ("linear", "ipopt", True),
+        ("linear", "sqp", True),
+        ("nonlinear", "sqp", True),
+    ]
     for scen in ("circle", "reaching"):
         setups = _setups(spec, scen, trials, duration)
         for model, solver, warm in rows:
@@ -84,16 +91,21 @@ def part1(spec, duration, trials):
                 rmse.append(r.metrics["tip_rmse_m"])
             t = np.array(rec.t) * 1e3
             st = ", ".join(f"{k} {v}" for k, v in sorted(mpc.status_counts.items()))
-            print(f"| {scen} | {model} | {solver} | {'warm' if warm else 'cold'} | {np.median(t):.2f} | "
-                  f"{np.percentile(t, 95):.2f} | {np.median(rec.it):.0f} / {max(rec.it)} | {st} | "
-                  f"{np.mean(rmse) * 1e3:.3f} |", flush=True)
+            print(
+                f"| {scen} | {model} | {solver} | {'warm' if warm else 'cold'} | {np.median(t):.2f} | "
+                f"{np.percentile(t, 95):.2f} | {np.median(rec.it):.0f} / {max(rec.it)} | {st} | "
+                f"{np.mean(rmse) * 1e3:.3f} |",
+                flush=True,
+            )
     print("\nIPOPT options:", MPCConfig().solver_options())
     print("SQP options:", MPCConfig(solver="sqp").solver_options())
 
 
 def part2(spec, duration, trials):
     print("\n## Part 2: warm starts between MPPI and the gradient MPC\n")
-    print("| scenario | controller | tip RMSE (mm) | steady mean (mm) | min clearance (mm) | step median (ms) | MPC iterations median | MPC failures |")
+    print(
+        "| scenario | controller | tip RMSE (mm) | steady mean (mm) | min clearance (mm) | step median (ms) | MPC iterations median | MPC failures |"
+    )
     print("|---|---|---|---|---|---|---|---|")
     for scen in ("circle", "obstacles"):
         setups = _setups(spec, scen, trials, duration)
@@ -104,7 +116,12 @@ def part2(spec, duration, trials):
             for i, s in enumerate(setups):
                 mppi = MPPI(spec, MPPIConfig(seed=i))
                 mpc = GradientMPC(spec)
-                ctrl = {"mppi": mppi, "mpc": mpc, "mppi+mpc": MPPIFromMPC(mppi, mpc), "mpc<-mppi": MPCFromMPPI(mppi, mpc)}[name]
+                ctrl = {
+                    "mppi": mppi,
+                    "mpc": mpc,
+                    "mppi+mpc": MPPIFromMPC(mppi, mpc),
+                    "mpc<-mppi": MPCFromMPPI(mppi, mpc),
+                }[name]
                 rec = _Recorder(ctrl, None if name == "mppi" else mpc)
                 r = run_trial(spec, s, rec, config=SimConfig(check_reachability=False))
                 for k in ("tip_rmse_m", "tip_ss_mean_m", "min_clearance_m"):
@@ -116,9 +133,11 @@ def part2(spec, duration, trials):
                 total += sum(mpc.status_counts.values())
             clr = f"{np.min(res['min_clearance_m']) * 1e3:.2f}" if res["min_clearance_m"] else "-"
             it = f"{np.median(its):.0f}" if its else "-"
-            print(f"| {scen} | {name} | {np.mean(res['tip_rmse_m']) * 1e3:.3f} | {np.mean(res['tip_ss_mean_m']) * 1e3:.3f} | "
-                  f"{clr} | {np.median(np.concatenate(steps)) * 1e3:.2f} | {it} | {fails}/{total if name != 'mppi' else 0} |",
-                  flush=True)
+            print(
+                f"| {scen} | {name} | {np.mean(res['tip_rmse_m']) * 1e3:.3f} | {np.mean(res['tip_ss_mean_m']) * 1e3:.3f} | "
+                f"{clr} | {np.median(np.concatenate(steps)) * 1e3:.2f} | {it} | {fails}/{total if name != 'mppi' else 0} |",
+                flush=True,
+            )
 
 
 def main() -> None:
@@ -128,8 +147,10 @@ def main() -> None:
     ap.add_argument("--part", choices=["1", "2", "all"], default="all")
     args = ap.parse_args()
     spec = RobotSpec.default()
-    print(f"# bench_mpc ({platform.processor() or platform.machine()}, {os.cpu_count()} cores, load "
-          f"{os.getloadavg()[0]:.1f}; {time.strftime('%Y-%m-%d %H:%M')})\n")
+    print(
+        f"# bench_mpc ({platform.processor() or platform.machine()}, {os.cpu_count()} cores, load "
+        f"{os.getloadavg()[0]:.1f}; {time.strftime('%Y-%m-%d %H:%M')})\n"
+    )
     if args.part in ("1", "all"):
         part1(spec, args.duration, args.trials)
     if args.part in ("2", "all"):

@@ -116,12 +116,7 @@ def make_torch_problem(spec, cfg, weights, dtype_name):
         e = x[:, 3 * m - 3 :] - ctx["ref"][t]
         r = x - ctx["x_ref"]
         p = (u - ctx["q_rest"]) @ ctx["Pt"]
-        return (
-            w.w_tip * (e * e).sum(1)
-            + ws * (r * r).sum(1)
-            + w.w_u * (dq * dq).sum(1)
-            + w.w_posture * (p * p).sum(1)
-        )
+        return w.w_tip * (e * e).sum(1) + ws * (r * r).sum(1) + w.w_u * (dq * dq).sum(1) + w.w_posture * (p * p).sum(1)
 
     def terminal(states, actions):
         e = states[..., -1, 3 * m - 3 : 3 * m] - ctx["ref"][-1]
@@ -209,8 +204,10 @@ def main() -> int:
     def errs_txt(e):
         return f"{np.sqrt(np.mean(e**2)) * 1e3:8.3f} {e[settle:].mean() * 1e3:8.3f}"
 
-    print(f"robot {spec.name}, K = {cfg.samples}, T = {cfg.horizon}, m = {spec.n_segments * cfg.points_per_segment}"
-          f" points, circle r = {R} m, period {PERIOD} s, dt = {DT} s, one core, float64")
+    print(
+        f"robot {spec.name}, K = {cfg.samples}, T = {cfg.horizon}, m = {spec.n_segments * cfg.points_per_segment}"
+        f" points, circle r = {R} m, period {PERIOD} s, dt = {DT} s, one core, float64"
+    )
     print(f"{'controller':44s} {'median ms':>9s} {'p95 ms':>8s} {'+Jac med':>9s} {'RMSE mm':>8s} {'ss mm':>8s}")
     t_all, t_nojac, e = run_ours(spec, cfg, weights, args.steps, args.warmup)
     ours_med, ours_p95 = summarize(t_nojac)
@@ -219,10 +216,14 @@ def main() -> int:
     t_all_p, t_nojac_p, e_p = run_ours(spec, cfg.replace(lq_guide=0.0), weights, args.steps, args.warmup)
     plain_med, plain_p95 = summarize(t_nojac_p)
     plain_all_med, _ = summarize(t_all_p)
-    print(f"{'cwbc MPPI, plain (lq_guide = 0)':44s} {plain_med:9.3f} {plain_p95:8.3f} {plain_all_med:9.3f} {errs_txt(e_p)}")
-    print(f"targets: step <= 1 ms median without the Jacobian update -> "
-          f"{'ok' if ours_med <= 1.0 else 'MISSED'} ({ours_med:.3f} ms); <= 1.5 ms with it -> "
-          f"{'ok' if ours_all_med <= 1.5 else 'MISSED'} ({ours_all_med:.3f} ms)")
+    print(
+        f"{'cwbc MPPI, plain (lq_guide = 0)':44s} {plain_med:9.3f} {plain_p95:8.3f} {plain_all_med:9.3f} {errs_txt(e_p)}"
+    )
+    print(
+        f"targets: step <= 1 ms median without the Jacobian update -> "
+        f"{'ok' if ours_med <= 1.0 else 'MISSED'} ({ours_med:.3f} ms); <= 1.5 ms with it -> "
+        f"{'ok' if ours_all_med <= 1.5 else 'MISSED'} ({ours_all_med:.3f} ms)"
+    )
 
     # the same loop with two spheres moving near the body (the obstacle term forms predicted points)
     t_obs = run_ours_obstacles(spec, cfg, weights, min(args.steps, 200), args.warmup)
@@ -233,8 +234,10 @@ def main() -> int:
     try:
         import pytorch_mppi  # noqa: F401
     except ImportError as exc:
-        print(f"pytorch_mppi not available ({exc}); install it with `.venv/bin/pip install pytorch-mppi` "
-              f"(needs arm-pytorch-utilities and pytorch-seed; it uses the installed torch)")
+        print(
+            f"pytorch_mppi not available ({exc}); install it with `.venv/bin/pip install pytorch-mppi` "
+            f"(needs arm-pytorch-utilities and pytorch-seed; it uses the installed torch)"
+        )
         return 0
     import torch
 
@@ -249,9 +252,11 @@ def main() -> int:
         if rel is not None:
             print(f"  same-cost check: max |cost_pytorch_mppi - cost_cwbc| / max cost = {rel:.2e} on its own samples")
     med64, jmed64 = results["float64"]
-    print(f"ratio pytorch_mppi (float64) / cwbc MPPI: {med64 / ours_med:.1f}x without the Jacobian update, "
-          f"{jmed64 / ours_all_med:.1f}x with it; against cwbc plain MPPI {med64 / plain_med:.1f}x "
-          f"(goal >= 3x: {'ok' if med64 / ours_med >= 3 else 'MISSED'})")
+    print(
+        f"ratio pytorch_mppi (float64) / cwbc MPPI: {med64 / ours_med:.1f}x without the Jacobian update, "
+        f"{jmed64 / ours_all_med:.1f}x with it; against cwbc plain MPPI {med64 / plain_med:.1f}x "
+        f"(goal >= 3x: {'ok' if med64 / ours_med >= 3 else 'MISSED'})"
+    )
     med32, _ = results["float32"]
     print(f"ratio pytorch_mppi (float32) / cwbc MPPI (float64): {med32 / ours_med:.1f}x")
     return 0

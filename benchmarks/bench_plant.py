@@ -35,7 +35,9 @@ def main(n: int = 300) -> int:
         cold.append(time.perf_counter() - t0)
     w, c = np.median(warm) * 1e3, np.median(cold) * 1e3
     print(f"Cosserat equilibrium, {spec.n_segments * 10} points, {n} steps")
-    print(f"  warm-started: median {w:.3f} ms, p90 {np.percentile(warm, 90) * 1e3:.3f} ms (target < 2 ms: {'ok' if w < 2 else 'MISSED'})")
+    print(
+        f"  warm-started: median {w:.3f} ms, p90 {np.percentile(warm, 90) * 1e3:.3f} ms (target < 2 ms: {'ok' if w < 2 else 'MISSED'})"
+    )
     print(f"  cold start:   median {c:.3f} ms, p90 {np.percentile(cold, 90) * 1e3:.3f} ms")
     print(f"  ratio cold / warm = {c / w:.2f}")
     return 0

@@ -32,8 +32,16 @@ def _accepted(lo: float, hi: float, lo_open: bool, hi_open: bool, unit: str) -> 
 
 # The checks take whatever a TOML file or a caller passed as ``value`` (anything ``float()`` accepts
 # is a number) and refuse the rest with a message naming the field.
-def check_range(value: Any, name: str, lo: float = -math.inf, hi: float = math.inf, lo_open: bool = False,
-                hi_open: bool = False, *, unit: str = "") -> float:
+def check_range(
+    value: Any,
+    name: str,
+    lo: float = -math.inf,
+    hi: float = math.inf,
+    lo_open: bool = False,
+    hi_open: bool = False,
+    *,
+    unit: str = "",
+) -> float:
     """``value`` as a finite float in the range from ``lo`` to ``hi`` (each end excluded when its
     ``*_open`` is true; an infinite end means no bound), else ``ValueError`` naming ``name`` and the
     accepted range (with ``unit``, if given), e.g. ``"fov_deg must be a finite number in (1, 170),

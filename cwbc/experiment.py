@@ -51,6 +51,7 @@ log = logging.getLogger(__name__)
 
 R = TypeVar("R")
 
+
 class ProgressCallback(Protocol):
     """``progress(done, total, label, info="")``: called once before the first unit of work
     (done = 0) and after each one; ``label`` names what is being counted (a scenario, a
@@ -214,8 +215,11 @@ def provenance(command: Sequence[str] | None = None, backend: Backend | None = N
     """
     commit = _git("rev-parse", "HEAD")
     status = _git("status", "--porcelain", "--untracked-files=no") if commit else None
-    env_threads = {k: os.environ[k] for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
-                                               "OPENBLAS_CORETYPE") if k in os.environ}
+    env_threads = {
+        k: os.environ[k]
+        for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_CORETYPE")
+        if k in os.environ
+    }
     rec: dict[str, Any] = {
         "cwbc_version": _version("cwbc"),
         "git_commit": commit,

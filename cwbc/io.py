@@ -16,7 +16,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-__all__ = ["read_text", "write_text_atomic", "write_bytes_atomic", "save_npz_atomic", "to_jsonable", "write_json_atomic"]
+__all__ = [
+    "read_text",
+    "write_text_atomic",
+    "write_bytes_atomic",
+    "save_npz_atomic",
+    "to_jsonable",
+    "write_json_atomic",
+]
 
 
 def read_text(path: str | os.PathLike[str], what: str = "file") -> str:
@@ -81,7 +88,9 @@ def to_jsonable(obj: object) -> Any:
     left out; anything else unknown becomes its ``repr``.
     """
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {f.name: to_jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj) if not f.name.startswith("_")}
+        return {
+            f.name: to_jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj) if not f.name.startswith("_")
+        }
     if isinstance(obj, Mapping):
         return {str(k): to_jsonable(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):

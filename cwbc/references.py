@@ -125,16 +125,12 @@ def _curvy_edge(t: np.ndarray, p: Mapping[str, float]) -> np.ndarray:
 
 def _ellipse(t: np.ndarray, p: Mapping[str, float]) -> np.ndarray:
     wt = p["w"] * t
-    return np.stack(
-        [p["a"] * np.cos(wt), p["b"] * np.sin(wt), p["z"] + p["c"] * np.sin(0.5 * wt)], axis=-1
-    )
+    return np.stack([p["a"] * np.cos(wt), p["b"] * np.sin(wt), p["z"] + p["c"] * np.sin(0.5 * wt)], axis=-1)
 
 
 def _butterfly(t: np.ndarray, p: Mapping[str, float]) -> np.ndarray:
     ph = 2 * math.pi * t / p["T"]
-    return np.stack(
-        [p["a"] * np.sin(ph), p["b"] * np.cos(0.5 * ph), p["z"] + p["c"] * np.sin(ph)], axis=-1
-    )
+    return np.stack([p["a"] * np.sin(ph), p["b"] * np.cos(0.5 * ph), p["z"] + p["c"] * np.sin(ph)], axis=-1)
 
 
 def _helix(t: np.ndarray, p: Mapping[str, float]) -> np.ndarray:
@@ -408,9 +404,7 @@ class ReachabilityReport:
         return out
 
 
-def _batched_lm(
-    spec: RobotSpec, targets: np.ndarray, q: np.ndarray, iters: int
-) -> tuple[np.ndarray, np.ndarray]:
+def _batched_lm(spec: RobotSpec, targets: np.ndarray, q: np.ndarray, iters: int) -> tuple[np.ndarray, np.ndarray]:
     """Projected Levenberg-Marquardt on ``min ||tip(q) - target||`` within the limits, batched.
 
     targets (B, 3), q (B, nq) starts.  Returns (q (B, nq), residual (B,)).
@@ -494,7 +488,13 @@ def check_reachability(
             return jacobian(spec, q, points_per_segment=1)[-3:, :]
 
         sol = least_squares(
-            fun, best_q[i], jac=jac, bounds=(spec.q_min, spec.q_max), method="trf", xtol=1e-10, ftol=1e-10,
+            fun,
+            best_q[i],
+            jac=jac,
+            bounds=(spec.q_min, spec.q_max),
+            method="trf",
+            xtol=1e-10,
+            ftol=1e-10,
             max_nfev=100,
         )
         q_sol = np.clip(sol.x, spec.q_min, spec.q_max)

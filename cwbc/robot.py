@@ -116,8 +116,7 @@ class SegmentSpec:
         c = _limits(self.c_limits, "c_limits")
         if l0 + dl[0] <= 0:
             raise ValueError(
-                f"dl_limits lower bound {dl[0]} makes the segment length l0 + dL <= 0 "
-                f"(l0 = {l0}); it must be > {-l0}"
+                f"dl_limits lower bound {dl[0]} makes the segment length l0 + dL <= 0 (l0 = {l0}); it must be > {-l0}"
             )
         object.__setattr__(self, "l0", l0)
         object.__setattr__(self, "d", d)
@@ -135,9 +134,7 @@ class SegmentSpec:
             raise ValueError(f"{where} must be a table with keys {sorted(_SEGMENT_KEYS)}, got {data!r}")
         unknown = set(data) - _SEGMENT_KEYS
         if unknown:
-            raise ValueError(
-                f"{where}: unknown key(s) {sorted(unknown)}; accepted keys are {sorted(_SEGMENT_KEYS)}"
-            )
+            raise ValueError(f"{where}: unknown key(s) {sorted(unknown)}; accepted keys are {sorted(_SEGMENT_KEYS)}")
         missing = {"l0", "d"} - set(data)
         if missing:
             raise ValueError(f"{where}: missing required key(s) {sorted(missing)}")
@@ -388,9 +385,7 @@ class RobotSpec:
         of :meth:`to_tendons`."""
         t = np.asarray(t, dtype=float)
         if t.ndim < 2 or t.shape[-2:] != (self.n_segments, 3):
-            raise ValueError(
-                f"tendon displacements must have shape (..., {self.n_segments}, 3), got {t.shape}"
-            )
+            raise ValueError(f"tendon displacements must have shape (..., {self.n_segments}, 3), got {t.shape}")
         if not np.all(np.isfinite(t)):
             raise ValueError("tendon displacements contain NaN or inf")
         dl = t.mean(axis=-1)

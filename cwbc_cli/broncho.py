@@ -15,12 +15,21 @@ def broncho() -> None:
 
 
 @broncho.command("phantom")
-@click.option("--seed", type=click.IntRange(min=0), default=None,
-              help="Seed of the randomized tree (default: the nominal literature tree).")
-@click.option("--scale", type=click.FloatRange(min=0, min_open=True), default=None,
-              help="Phantom / human length ratio (default 5.0: the paper's 17 mm robot enters segmental bronchi).")
-@click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True,
-              help="Folder for phantom.json and phantom.png.")
+@click.option(
+    "--seed",
+    type=click.IntRange(min=0),
+    default=None,
+    help="Seed of the randomized tree (default: the nominal literature tree).",
+)
+@click.option(
+    "--scale",
+    type=click.FloatRange(min=0, min_open=True),
+    default=None,
+    help="Phantom / human length ratio (default 5.0: the paper's 17 mm robot enters segmental bronchi).",
+)
+@click.option(
+    "--out", "out_dir", type=click.Path(file_okay=False), required=True, help="Folder for phantom.json and phantom.png."
+)
 def phantom_cmd(seed: int | None, scale: float | None, out_dir: str) -> None:
     """Write a procedural bronchial-tree phantom: DIR/phantom.json (branches with centreline
     points and radii, the 18 segmental targets, the scale; metres) and DIR/phantom.png.
@@ -53,29 +62,69 @@ def _phantom(phantom_path: str | None, seed: int | None):
 
 
 def _nav_options(f):
-    f = click.option("--targets", default="all", show_default=True,
-                     help="'all' (the 18 segmental targets) or comma-separated names, e.g. RB1,LB6.")(f)
-    f = click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
-                     help="Seed of the trials (operator noise, depth-estimate scale, MPPI).")(f)
-    f = click.option("--phantom-seed", type=click.IntRange(min=0), default=None,
-                     help="Randomize the phantom with this seed (default: the nominal literature tree).")(f)
-    f = click.option("--phantom", "phantom_path", type=click.Path(dir_okay=False, exists=True), default=None,
-                     help="Use this phantom.json instead of building one.")(f)
-    f = click.option("--jobs", type=int, default=1, show_default=True, help="Parallel trials (joblib processes; -1 = all cores).")(f)
-    f = click.option("--time-limit", type=click.FloatRange(min=0, min_open=True), default=None,
-                     help="Simulated seconds before a trial fails (default 100).")(f)
+    f = click.option(
+        "--targets",
+        default="all",
+        show_default=True,
+        help="'all' (the 18 segmental targets) or comma-separated names, e.g. RB1,LB6.",
+    )(f)
+    f = click.option(
+        "--seed",
+        type=click.IntRange(min=0),
+        default=0,
+        show_default=True,
+        help="Seed of the trials (operator noise, depth-estimate scale, MPPI).",
+    )(f)
+    f = click.option(
+        "--phantom-seed",
+        type=click.IntRange(min=0),
+        default=None,
+        help="Randomize the phantom with this seed (default: the nominal literature tree).",
+    )(f)
+    f = click.option(
+        "--phantom",
+        "phantom_path",
+        type=click.Path(dir_okay=False, exists=True),
+        default=None,
+        help="Use this phantom.json instead of building one.",
+    )(f)
+    f = click.option(
+        "--jobs", type=int, default=1, show_default=True, help="Parallel trials (joblib processes; -1 = all cores)."
+    )(f)
+    f = click.option(
+        "--time-limit",
+        type=click.FloatRange(min=0, min_open=True),
+        default=None,
+        help="Simulated seconds before a trial fails (default 100).",
+    )(f)
     f = click.option("--samples", type=click.IntRange(min=2), default=None, help="MPPI samples (default 500).")(f)
     f = click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True, help="Result folder.")(f)
-    f = click.option("--plant", type=click.Choice(PLANT_KINDS), default="nominal", show_default=True,
-                     help="The robot's true body: the kinematic model (the controller's own) or the Cosserat rod "
-                          "(material, tendon coupling and gravity of the robot description; the patient supine).")(f)
-    f = click.option("--no-shape-feedback", is_flag=True,
-                     help="Assisted mode: do not correct the model with the measured shape (matters with --plant cosserat).")(f)
-    f = click.option("--model", "model_path", type=click.Path(exists=True, file_okay=False), default=None,
-                     help="Assisted mode: a trained residual model folder (cwbc train-residual --out DIR) the controller "
-                          "plans with instead of the kinematic model.")(f)
-    f = click.option("--no-safety-filter", is_flag=True,
-                     help="Assisted mode: send the MPPI's command without the safety filter (an ablation).")(f)
+    f = click.option(
+        "--plant",
+        type=click.Choice(PLANT_KINDS),
+        default="nominal",
+        show_default=True,
+        help="The robot's true body: the kinematic model (the controller's own) or the Cosserat rod "
+        "(material, tendon coupling and gravity of the robot description; the patient supine).",
+    )(f)
+    f = click.option(
+        "--no-shape-feedback",
+        is_flag=True,
+        help="Assisted mode: do not correct the model with the measured shape (matters with --plant cosserat).",
+    )(f)
+    f = click.option(
+        "--model",
+        "model_path",
+        type=click.Path(exists=True, file_okay=False),
+        default=None,
+        help="Assisted mode: a trained residual model folder (cwbc train-residual --out DIR) the controller "
+        "plans with instead of the kinematic model.",
+    )(f)
+    f = click.option(
+        "--no-safety-filter",
+        is_flag=True,
+        help="Assisted mode: send the MPPI's command without the safety filter (an ablation).",
+    )(f)
     f = click.option("--quiet", is_flag=True, help="No progress bar.")(f)
     return f
 
@@ -102,25 +151,62 @@ def _detector(kind: str, model: str | None):
     from cwbc.broncho.lumen import make_detector
 
     try:
-        return None if kind == "classical" and model is None else make_detector(kind, **({"path": model} if model else {}))
+        return (
+            None if kind == "classical" and model is None else make_detector(kind, **({"path": model} if model else {}))
+        )
     except (ValueError, ImportError, FileNotFoundError) as exc:
         raise click.BadParameter(str(exc), param_hint="--detector") from None
 
 
 @broncho.command("navigate")
-@click.option("--mode", type=click.Choice(["assisted", "joystick"]), default="assisted", show_default=True,
-              help="assisted: perception -> planned path -> whole-body MPPI (airway wall as obstacle) -> task manager; "
-                   "joystick: a human operator model steering the tip only.")
-@click.option("--task", type=click.Choice(["balanced", "clearance", "advance"]), default="balanced", show_default=True,
-              help="Task-manager mode of the assisted navigation (wall clearance vs direct advancement).")
-@click.option("--detector", "detector_kind", type=click.Choice(["classical", "onnx"]), default="classical", show_default=True,
-              help="Lumen detector: the classical depth-based one, or a trained ONNX model (--detector-model).")
+@click.option(
+    "--mode",
+    type=click.Choice(["assisted", "joystick"]),
+    default="assisted",
+    show_default=True,
+    help="assisted: perception -> planned path -> whole-body MPPI (airway wall as obstacle) -> task manager; "
+    "joystick: a human operator model steering the tip only.",
+)
+@click.option(
+    "--task",
+    type=click.Choice(["balanced", "clearance", "advance"]),
+    default="balanced",
+    show_default=True,
+    help="Task-manager mode of the assisted navigation (wall clearance vs direct advancement).",
+)
+@click.option(
+    "--detector",
+    "detector_kind",
+    type=click.Choice(["classical", "onnx"]),
+    default="classical",
+    show_default=True,
+    help="Lumen detector: the classical depth-based one, or a trained ONNX model (--detector-model).",
+)
 @click.option("--detector-model", type=click.Path(dir_okay=False), default=None, help="ONNX file for --detector onnx.")
 @click.option("--no-gif", is_flag=True, help="Skip the GIF of the first target's run.")
 @_nav_options
 @robot_option
-def navigate_cmd(mode, task, detector_kind, detector_model, no_gif, targets, seed, phantom_seed, phantom_path, jobs,
-                 time_limit, samples, out_dir, plant, no_shape_feedback, no_safety_filter, model_path, quiet, robot_path):
+def navigate_cmd(
+    mode,
+    task,
+    detector_kind,
+    detector_model,
+    no_gif,
+    targets,
+    seed,
+    phantom_seed,
+    phantom_path,
+    jobs,
+    time_limit,
+    samples,
+    out_dir,
+    plant,
+    no_shape_feedback,
+    no_safety_filter,
+    model_path,
+    quiet,
+    robot_path,
+):
     """Navigate the robot to the phantom's segmental targets and write DIR/summary.json (one record
     per target: reached, wall_contacts, time_s, path_length_m, min_clearance_m), DIR/phantom.json,
     DIR/<target>.npz (t, q, base, backbone, body_radius, ...), DIR/paths.png, DIR/camera_frames.png
@@ -143,24 +229,53 @@ def navigate_cmd(mode, task, detector_kind, detector_model, no_gif, targets, see
     det = _detector(detector_kind, detector_model)
     try:
         with progress_bar(not quiet) as progress:
-            s = run_navigation(airway, spec, out_dir, mode=mode, task=task, targets=targets, seed=seed, config=cfg,
-                               jobs=jobs, gif=not no_gif, detector=det, phantom_info=info, model=model_path,
-                               progress=progress)
+            s = run_navigation(
+                airway,
+                spec,
+                out_dir,
+                mode=mode,
+                task=task,
+                targets=targets,
+                seed=seed,
+                config=cfg,
+                jobs=jobs,
+                gif=not no_gif,
+                detector=det,
+                phantom_info=info,
+                model=model_path,
+                progress=progress,
+            )
     except ValueError as exc:
         raise click.ClickException(str(exc)) from None
     t = s["totals"]
     tm = t["time_s_mean_reached"]
-    click.echo(f"{mode}{'/' + task if mode == 'assisted' else ''}: reached {t['reached']}/{t['n_targets']}, "
-               f"wall contacts {t['wall_contacts_mean']:.2f} +- {t['wall_contacts_std']:.2f} per trial, "
-               + (f"time {tm:.1f} s (reached), " if tm is not None else "time - (none reached), ")
-               + f"min clearance {t['min_clearance_m'] * 1e3:.2f} mm; wrote {out_dir}/summary.json")
+    click.echo(
+        f"{mode}{'/' + task if mode == 'assisted' else ''}: reached {t['reached']}/{t['n_targets']}, "
+        f"wall contacts {t['wall_contacts_mean']:.2f} +- {t['wall_contacts_std']:.2f} per trial, "
+        + (f"time {tm:.1f} s (reached), " if tm is not None else "time - (none reached), ")
+        + f"min clearance {t['min_clearance_m'] * 1e3:.2f} mm; wrote {out_dir}/summary.json"
+    )
 
 
 @broncho.command("study")
 @_nav_options
 @robot_option
-def study_cmd(targets, seed, phantom_seed, phantom_path, jobs, time_limit, samples, out_dir, plant, no_shape_feedback,
-              no_safety_filter, model_path, quiet, robot_path):
+def study_cmd(
+    targets,
+    seed,
+    phantom_seed,
+    phantom_path,
+    jobs,
+    time_limit,
+    samples,
+    out_dir,
+    plant,
+    no_shape_feedback,
+    no_safety_filter,
+    model_path,
+    quiet,
+    robot_path,
+):
     """The paper's bronchoscopy table: joystick, assisted (balanced), assisted with the clearance
     task and with the advance task, on the same targets; writes DIR/<run>/ for each, DIR/study.md
     (our numbers beside the paper's), DIR/study.json and DIR/modes.png.
@@ -177,8 +292,18 @@ def study_cmd(targets, seed, phantom_seed, phantom_path, jobs, time_limit, sampl
     cfg = _config(time_limit, samples, plant, no_shape_feedback, no_safety_filter)
     try:
         with progress_bar(not quiet) as progress:
-            study = run_study(airway, spec, out_dir, targets=targets, seed=seed, config=cfg, jobs=jobs,
-                              phantom_info=info, model=model_path, progress=progress)
+            study = run_study(
+                airway,
+                spec,
+                out_dir,
+                targets=targets,
+                seed=seed,
+                config=cfg,
+                jobs=jobs,
+                phantom_info=info,
+                model=model_path,
+                progress=progress,
+            )
     except ValueError as exc:
         raise click.ClickException(str(exc)) from None
     click.echo(study["table"])

@@ -46,7 +46,9 @@ def parse_vector(text: str, n: int, name: str) -> list[float]:
     try:
         vals = [float(p) for p in parts]
     except ValueError:
-        raise click.BadParameter(f"expected {n} comma-separated numbers (metres), got {text!r}", param_hint=name) from None
+        raise click.BadParameter(
+            f"expected {n} comma-separated numbers (metres), got {text!r}", param_hint=name
+        ) from None
     if len(vals) != n:
         raise click.BadParameter(
             f"expected {n} comma-separated numbers ([dL, c1, c2] per segment), got {len(vals)}", param_hint=name
@@ -76,6 +78,12 @@ def progress_bar(enabled: bool = True) -> Iterator[ProgressBar | None]:
     if not enabled:
         yield None
         return
-    with Progress(TextColumn("[bold]{task.description}[/bold]"), BarColumn(), MofNCompleteColumn(),
-                  TimeElapsedColumn(), TimeRemainingColumn(), TextColumn("{task.fields[info]}")) as bar:
+    with Progress(
+        TextColumn("[bold]{task.description}[/bold]"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        TextColumn("{task.fields[info]}"),
+    ) as bar:
         yield ProgressBar(bar)

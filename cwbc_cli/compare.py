@@ -12,30 +12,98 @@ from .common import load_robot, progress_bar, robot_option
 
 
 @click.command("compare")
-@click.option("--scenario", "scenarios", default="butterfly,reaching,obstacles", show_default=True,
-              help="Comma-separated scenarios (any of cwbc simulate's, e.g. circle, butterfly, reaching, obstacles).")
-@click.option("--controllers", default="mppi,mpc,mppi+mpc,pd,tip-mppi,policy", show_default=True,
-              help="Comma-separated controllers: mppi, mpc, mppi+mpc, mpc<-mppi, pd, tip-mppi, policy.")
-@click.option("--trials", type=click.IntRange(min=1), default=20, show_default=True, help="Trials per scenario and controller.")
-@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Run seed (identical trials for every controller).")
-@click.option("--jobs", type=int, default=1, show_default=True, help="Parallel processes (-1: all cores); results do not depend on it.")
-@click.option("--duration", type=click.FloatRange(min=0, min_open=True), default=None,
-              help="Seconds per trial for every scenario (default: each scenario's own).")
-@click.option("--policy", "policy_dir", type=click.Path(file_okay=False), default=None,
-              help="Folder of a trained policy (cwbc train-policy --out DIR); default: train one into OUT/policy.")
-@click.option("--mpc-model", type=click.Choice(["nonlinear", "linear"]), default="nonlinear", show_default=True,
-              help="Model of the gradient MPC.")
-@click.option("--mpc-solver", type=click.Choice(["ipopt", "sqp"]), default="ipopt", show_default=True,
-              help="Solver of the gradient MPC.")
-@click.option("--plant", "plant_kind", type=click.Choice(PLANT_KINDS), default="nominal", show_default=True,
-              help="The simulated robot.")
-@click.option("--out", "out_dir", type=click.Path(file_okay=False), default="results/compare", show_default=True,
-              help="Output folder.")
+@click.option(
+    "--scenario",
+    "scenarios",
+    default="butterfly,reaching,obstacles",
+    show_default=True,
+    help="Comma-separated scenarios (any of cwbc simulate's, e.g. circle, butterfly, reaching, obstacles).",
+)
+@click.option(
+    "--controllers",
+    default="mppi,mpc,mppi+mpc,pd,tip-mppi,policy",
+    show_default=True,
+    help="Comma-separated controllers: mppi, mpc, mppi+mpc, mpc<-mppi, pd, tip-mppi, policy.",
+)
+@click.option(
+    "--trials", type=click.IntRange(min=1), default=20, show_default=True, help="Trials per scenario and controller."
+)
+@click.option(
+    "--seed",
+    type=click.IntRange(min=0),
+    default=0,
+    show_default=True,
+    help="Run seed (identical trials for every controller).",
+)
+@click.option(
+    "--jobs",
+    type=int,
+    default=1,
+    show_default=True,
+    help="Parallel processes (-1: all cores); results do not depend on it.",
+)
+@click.option(
+    "--duration",
+    type=click.FloatRange(min=0, min_open=True),
+    default=None,
+    help="Seconds per trial for every scenario (default: each scenario's own).",
+)
+@click.option(
+    "--policy",
+    "policy_dir",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="Folder of a trained policy (cwbc train-policy --out DIR); default: train one into OUT/policy.",
+)
+@click.option(
+    "--mpc-model",
+    type=click.Choice(["nonlinear", "linear"]),
+    default="nonlinear",
+    show_default=True,
+    help="Model of the gradient MPC.",
+)
+@click.option(
+    "--mpc-solver",
+    type=click.Choice(["ipopt", "sqp"]),
+    default="ipopt",
+    show_default=True,
+    help="Solver of the gradient MPC.",
+)
+@click.option(
+    "--plant",
+    "plant_kind",
+    type=click.Choice(PLANT_KINDS),
+    default="nominal",
+    show_default=True,
+    help="The simulated robot.",
+)
+@click.option(
+    "--out",
+    "out_dir",
+    type=click.Path(file_okay=False),
+    default="results/compare",
+    show_default=True,
+    help="Output folder.",
+)
 @robot_option
 @click.option("--no-figures", is_flag=True, help="Skip the error-over-time figures.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-def compare_cmd(scenarios, controllers, trials, seed, jobs, duration, policy_dir, mpc_model, mpc_solver, plant_kind,
-                out_dir, robot_path, no_figures, quiet):
+def compare_cmd(
+    scenarios,
+    controllers,
+    trials,
+    seed,
+    jobs,
+    duration,
+    policy_dir,
+    mpc_model,
+    mpc_solver,
+    plant_kind,
+    out_dir,
+    robot_path,
+    no_figures,
+    quiet,
+):
     """Run every controller on identical references and seeds and tabulate them.
 
     Writes OUT/comparison.md, OUT/comparison.csv, OUT/comparison.json (rows, per-trial
@@ -57,10 +125,19 @@ def compare_cmd(scenarios, controllers, trials, seed, jobs, duration, policy_dir
     try:
         with progress_bar(not quiet) as progress:
             res = run_comparison(
-                spec, scenarios, controllers, n_trials=trials, seed=seed, jobs=jobs, out=Path(out_dir),
-                duration=duration, policy_dir=policy_dir,
+                spec,
+                scenarios,
+                controllers,
+                n_trials=trials,
+                seed=seed,
+                jobs=jobs,
+                out=Path(out_dir),
+                duration=duration,
+                policy_dir=policy_dir,
                 plant_factory=None if plant_kind == "nominal" else PlantFactory(plant_kind),
-                mpc_config=MPCConfig(model=mpc_model, solver=mpc_solver), figures=not no_figures, progress=progress,
+                mpc_config=MPCConfig(model=mpc_model, solver=mpc_solver),
+                figures=not no_figures,
+                progress=progress,
             )
     except ValueError as exc:
         raise click.ClickException(str(exc)) from None
@@ -97,7 +174,9 @@ def train_policy_cmd(out_dir, iterations, n_states, batch, seed, obstacle, robot
         try:
             kw["obstacle"] = tuple(float(v) for v in obstacle.split(","))
         except ValueError:
-            raise click.BadParameter(f"expected x,y,z,radius in metres, got {obstacle!r}", param_hint="--obstacle") from None
+            raise click.BadParameter(
+                f"expected x,y,z,radius in metres, got {obstacle!r}", param_hint="--obstacle"
+            ) from None
     try:
         cfg = PolicyConfig(seed=seed, **kw)
         with progress_bar(not quiet) as progress:

@@ -48,29 +48,108 @@ def _obstacle(text: str) -> tuple[tuple[float, float, float], float]:
 
 
 @click.command("control")
-@click.option("--plant", "plant_name", default="nominal", show_default=True,
-              help="nominal, cosserat, or robot:PORT (a robot or `cwbc emulate-robot` on a device path / pyserial URL).")
-@click.option("--operator", "operator_name", default="keyboard", show_default=True,
-              help="keyboard (interactive terminal), stdin (JSON lines), or script (with --script FILE; also script:FILE).")
-@click.option("--script", "script_path", type=click.Path(dir_okay=False), default=None, help="Command script for --operator script: 'TIME COMMAND' per line.")
-@click.option("--mode", "mode", default="balanced", show_default=True, help="Modes active from the start: balanced, clearance, advance (comma-separated).")
+@click.option(
+    "--plant",
+    "plant_name",
+    default="nominal",
+    show_default=True,
+    help="nominal, cosserat, or robot:PORT (a robot or `cwbc emulate-robot` on a device path / pyserial URL).",
+)
+@click.option(
+    "--operator",
+    "operator_name",
+    default="keyboard",
+    show_default=True,
+    help="keyboard (interactive terminal), stdin (JSON lines), or script (with --script FILE; also script:FILE).",
+)
+@click.option(
+    "--script",
+    "script_path",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="Command script for --operator script: 'TIME COMMAND' per line.",
+)
+@click.option(
+    "--mode",
+    "mode",
+    default="balanced",
+    show_default=True,
+    help="Modes active from the start: balanced, clearance, advance (comma-separated).",
+)
 @robot_option
-@click.option("--duration", type=click.FloatRange(min=0, min_open=True), default=None, help="Session length, s (default: until q / quit; scripts: 2 s after their last command).")
-@click.option("--rate", "rate_hz", type=click.FloatRange(min=0, min_open=True), default=20.0, show_default=True, help="Control rate, Hz.")
-@click.option("--no-realtime", is_flag=True, help="Run as fast as possible (scripts on simulated plants), not at the control rate.")
-@click.option("--obstacle", "obstacles", multiple=True, metavar="X,Y,Z,R", help="A static sphere obstacle (m); repeatable.")
-@click.option("--virtual-speed", type=click.FloatRange(min=0, min_open=True), default=0.02, show_default=True, help="Speed of the virtual robot's actuation toward its target, m/s.")
-@click.option("--rate-limit", type=click.FloatRange(min=0, min_open=True), default=0.05, show_default=True, help="Largest actuation speed of any entry, m/s (the task manager never exceeds it).")
-@click.option("--lag-ms", type=click.FloatRange(min=0, min_open=True), default=None, help="Actuator lag of a simulated plant, ms.")
+@click.option(
+    "--duration",
+    type=click.FloatRange(min=0, min_open=True),
+    default=None,
+    help="Session length, s (default: until q / quit; scripts: 2 s after their last command).",
+)
+@click.option(
+    "--rate",
+    "rate_hz",
+    type=click.FloatRange(min=0, min_open=True),
+    default=20.0,
+    show_default=True,
+    help="Control rate, Hz.",
+)
+@click.option(
+    "--no-realtime",
+    is_flag=True,
+    help="Run as fast as possible (scripts on simulated plants), not at the control rate.",
+)
+@click.option(
+    "--obstacle", "obstacles", multiple=True, metavar="X,Y,Z,R", help="A static sphere obstacle (m); repeatable."
+)
+@click.option(
+    "--virtual-speed",
+    type=click.FloatRange(min=0, min_open=True),
+    default=0.02,
+    show_default=True,
+    help="Speed of the virtual robot's actuation toward its target, m/s.",
+)
+@click.option(
+    "--rate-limit",
+    type=click.FloatRange(min=0, min_open=True),
+    default=0.05,
+    show_default=True,
+    help="Largest actuation speed of any entry, m/s (the task manager never exceeds it).",
+)
+@click.option(
+    "--lag-ms", type=click.FloatRange(min=0, min_open=True), default=None, help="Actuator lag of a simulated plant, ms."
+)
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Controller seed.")
 @click.option("--samples", type=click.IntRange(min=2), default=1000, show_default=True, help="MPPI samples.")
 @click.option("--baud", type=click.IntRange(min=1), default=115200, show_default=True, help="Baud rate for robot:PORT.")
-@click.option("--log", "log_path", type=click.Path(dir_okay=False), default=None, help="Log file (JSON lines; default runs/control-<time>.jsonl); `cwbc replay LOG` plays it back.")
+@click.option(
+    "--log",
+    "log_path",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="Log file (JSON lines; default runs/control-<time>.jsonl); `cwbc replay LOG` plays it back.",
+)
 @click.option("--quiet", is_flag=True, help="No live text display.")
 @click.option("--view", is_flag=True, help="Also a live 3D view of both robots (needs a display).")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary (and the per-motion report) as JSON.")
-def control_cmd(plant_name, operator_name, script_path, mode, robot_path, duration, rate_hz, no_realtime, obstacles,
-                virtual_speed, rate_limit, lag_ms, seed, samples, baud, log_path, quiet, view, as_json):
+def control_cmd(
+    plant_name,
+    operator_name,
+    script_path,
+    mode,
+    robot_path,
+    duration,
+    rate_hz,
+    no_realtime,
+    obstacles,
+    virtual_speed,
+    rate_limit,
+    lag_ms,
+    seed,
+    samples,
+    baud,
+    log_path,
+    quiet,
+    view,
+    as_json,
+):
     """Tele-operate: drive a virtual robot, the controlled robot tracks its tip and backbone.
 
     The controller (whole-body MPPI) sees only the virtual robot's present shape; the task
@@ -120,8 +199,13 @@ def control_cmd(plant_name, operator_name, script_path, mode, robot_path, durati
         raise click.BadParameter("choose nominal, cosserat or robot:PORT", param_hint="--plant")
     modes = [m for m in mode.split(",") if m and m != "balanced"]
     try:
-        config = LiveConfig(dt=dt, duration=duration, realtime=not no_realtime,
-                            obstacles=tuple(_obstacle(o) for o in obstacles), virtual_speed=virtual_speed)
+        config = LiveConfig(
+            dt=dt,
+            duration=duration,
+            realtime=not no_realtime,
+            obstacles=tuple(_obstacle(o) for o in obstacles),
+            virtual_speed=virtual_speed,
+        )
         manager = TaskManager(spec, CostWeights(), ModeSettings(rate_limit=rate_limit), dt=dt, modes=modes)
         controller = MPPI(spec, MPPIConfig(seed=seed, dt=dt, samples=samples), CostWeights())
         display = [] if quiet else [TextDisplay(sys.stdout)]
@@ -140,7 +224,9 @@ def control_cmd(plant_name, operator_name, script_path, mode, robot_path, durati
     _sigterm_as_interrupt()
     try:
         if robot_port is not None:
-            res = run_control_on_robot(robot_port, spec, operator, controller, manager, config, log_path, display, baud=baud)
+            res = run_control_on_robot(
+                robot_port, spec, operator, controller, manager, config, log_path, display, baud=baud
+            )
         else:
             plant = PlantFactory(plant_name, None if lag_ms is None else lag_ms / 1e3)(spec)
             res = run_control(spec, plant, operator, controller, manager, config, log_path, display, plant_name)
@@ -182,9 +268,14 @@ def _print(s: dict, report: list, log_path) -> None:
         if has_clr:
             t.add_column("min clearance (mm)")
         for r in report:
-            row = [f"{r['t_s']:.2f}", "; ".join(r["commands"]), r["modes"],
-                   "never" if r["time_to_target_s"] is None else f"{r['time_to_target_s']:.2f}",
-                   f"{r['tip_error_max_m'] * 1e3:.1f}", f"{r['shape_error_max_m'] * 1e3:.1f}"]
+            row = [
+                f"{r['t_s']:.2f}",
+                "; ".join(r["commands"]),
+                r["modes"],
+                "never" if r["time_to_target_s"] is None else f"{r['time_to_target_s']:.2f}",
+                f"{r['tip_error_max_m'] * 1e3:.1f}",
+                f"{r['shape_error_max_m'] * 1e3:.1f}",
+            ]
             if has_clr:
                 row.append(f"{r['min_clearance_m'] * 1e3:.1f}")
             t.add_row(*row)

@@ -38,24 +38,121 @@ def _ms(d: dict, key: str) -> str:
 
 
 @click.command("run-robot")
-@click.option("--port", required=True, help="Device path (/dev/ttyACM0, /dev/pts/N) or pyserial URL (socket://127.0.0.1:5555, loop://).")
-@click.option("--baud", type=click.IntRange(min=1), default=115200, show_default=True, help="Baud rate (ignored by ptys, sockets and USB CDC).")
+@click.option(
+    "--port",
+    required=True,
+    help="Device path (/dev/ttyACM0, /dev/pts/N) or pyserial URL (socket://127.0.0.1:5555, loop://).",
+)
+@click.option(
+    "--baud",
+    type=click.IntRange(min=1),
+    default=115200,
+    show_default=True,
+    help="Baud rate (ignored by ptys, sockets and USB CDC).",
+)
 @robot_option
-@click.option("--scenario", type=click.Choice(_SCENARIOS), default=None, help="Paper reference to track (default circle unless --reference).")
-@click.option("--reference", "reference_path", type=click.Path(dir_okay=False, exists=True), default=None, help="CSV reference t,x,y,z (s, m) instead of --scenario.")
-@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Seed of the reference's random parameters.")
-@click.option("--controller", "controller_name", default="mppi", show_default=True, help="mppi, hold, or python:MODULE:FACTORY (FACTORY(spec, dt) -> object with step()).")
-@click.option("--controller-option", "controller_opts", multiple=True, metavar="KEY=VALUE", help="Controller config field, e.g. samples=1000 (JSON value); repeatable.")
-@click.option("--rate", "rate_hz", type=click.FloatRange(min=0, min_open=True), default=100.0, show_default=True, help="Control rate, Hz.")
-@click.option("--duration", "duration_s", type=click.FloatRange(min=0, min_open=True), default=None, help="Run length, s (default: the reference's).")
-@click.option("--stale-ms", type=click.FloatRange(min=0, min_open=True), default=200.0, show_default=True, help="STOP when no STATE arrived for this long.")
-@click.option("--max-rate", type=click.FloatRange(min=0, min_open=True), default=0.05, show_default=True, help="Rate limit of every actuation entry, m/s.")
-@click.option("--strict-limits", is_flag=True, help="Treat controller output outside the limits as unsafe (STOP) instead of clipping it.")
-@click.option("--shape-feedback", is_flag=True, help="Correct the reference by the measured tip offset when the robot sends SHAPE frames.")
-@click.option("--log", "log_path", type=click.Path(dir_okay=False), default=None, help="Log file (JSON lines; default runs/run-robot-<time>.jsonl).")
+@click.option(
+    "--scenario",
+    type=click.Choice(_SCENARIOS),
+    default=None,
+    help="Paper reference to track (default circle unless --reference).",
+)
+@click.option(
+    "--reference",
+    "reference_path",
+    type=click.Path(dir_okay=False, exists=True),
+    default=None,
+    help="CSV reference t,x,y,z (s, m) instead of --scenario.",
+)
+@click.option(
+    "--seed",
+    type=click.IntRange(min=0),
+    default=0,
+    show_default=True,
+    help="Seed of the reference's random parameters.",
+)
+@click.option(
+    "--controller",
+    "controller_name",
+    default="mppi",
+    show_default=True,
+    help=(
+        "mppi, mpc, mppi+mpc, mpc<-mppi, pd, tip-mppi, hold, or python:MODULE:FACTORY "
+        "(FACTORY(spec, dt) -> a cwbc.control.Controller)."
+    ),
+)
+@click.option(
+    "--controller-option",
+    "controller_opts",
+    multiple=True,
+    metavar="KEY=VALUE",
+    help="Controller config field, e.g. samples=1000 (JSON value); repeatable.",
+)
+@click.option(
+    "--rate",
+    "rate_hz",
+    type=click.FloatRange(min=0, min_open=True),
+    default=100.0,
+    show_default=True,
+    help="Control rate, Hz.",
+)
+@click.option(
+    "--duration",
+    "duration_s",
+    type=click.FloatRange(min=0, min_open=True),
+    default=None,
+    help="Run length, s (default: the reference's).",
+)
+@click.option(
+    "--stale-ms",
+    type=click.FloatRange(min=0, min_open=True),
+    default=200.0,
+    show_default=True,
+    help="STOP when no STATE arrived for this long.",
+)
+@click.option(
+    "--max-rate",
+    type=click.FloatRange(min=0, min_open=True),
+    default=0.05,
+    show_default=True,
+    help="Rate limit of every actuation entry, m/s.",
+)
+@click.option(
+    "--strict-limits",
+    is_flag=True,
+    help="Treat controller output outside the limits as unsafe (STOP) instead of clipping it.",
+)
+@click.option(
+    "--shape-feedback",
+    is_flag=True,
+    help="Correct the reference by the measured tip offset when the robot sends SHAPE frames.",
+)
+@click.option(
+    "--log",
+    "log_path",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="Log file (JSON lines; default runs/run-robot-<time>.jsonl).",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
-def run_robot_cmd(port, baud, robot_path, scenario, reference_path, seed, controller_name, controller_opts, rate_hz,
-                  duration_s, stale_ms, max_rate, strict_limits, shape_feedback, log_path, as_json):
+def run_robot_cmd(
+    port,
+    baud,
+    robot_path,
+    scenario,
+    reference_path,
+    seed,
+    controller_name,
+    controller_opts,
+    rate_hz,
+    duration_s,
+    stale_ms,
+    max_rate,
+    strict_limits,
+    shape_feedback,
+    log_path,
+    as_json,
+):
     """Drive a robot (or the emulator) over wire protocol v1 in closed loop.
 
     Handshake (HELLO; refused if the actuator count differs from --robot), RESET, then every
@@ -91,38 +188,55 @@ def run_robot_cmd(port, baud, robot_path, scenario, reference_path, seed, contro
             opts[key] = val
     try:
         reference = make_run_reference(scenario, reference_path, seed=seed, duration=duration_s)
-        config = RunConfig(rate_hz=rate_hz, duration_s=duration_s, stale_s=stale_ms / 1e3, max_rate=max_rate,
-                           strict_limits=strict_limits, shape_feedback=shape_feedback)
+        config = RunConfig(
+            rate_hz=rate_hz,
+            duration_s=duration_s,
+            stale_s=stale_ms / 1e3,
+            max_rate=max_rate,
+            strict_limits=strict_limits,
+            shape_feedback=shape_feedback,
+        )
     except ValueError as exc:
         raise click.UsageError(str(exc)) from None
     if log_path is None:
         log_path = Path("runs") / f"run-robot-{time.strftime('%Y%m%d-%H%M%S')}.jsonl"
     _sigterm_as_interrupt()
     try:
-        res, summary_path = run_session(port, spec, controller_name, reference, config, baud=baud,
-                                        log_path=log_path, controller_options=opts)
+        res, summary_path = run_session(
+            port, spec, controller_name, reference, config, baud=baud, log_path=log_path, controller_options=opts
+        )
     except ValueError as exc:  # controller could not be built: nothing was sent
         raise click.UsageError(str(exc)) from None
     s = res.summary()
     if as_json:
         click.echo(json.dumps(s, indent=2, default=str))
     else:
-        click.echo(f"robot {s.get('robot')} / firmware {s.get('firmware')}: {s['cycles']} cycles in {s.get('elapsed_s', 0):.2f} s")
-        click.echo(f"  loop rate        {s.get('loop_rate_hz', 0):.1f} Hz (target {rate_hz:g}), overruns {s.get('overruns', 0)}")
+        click.echo(
+            f"robot {s.get('robot')} / firmware {s.get('firmware')}: {s['cycles']} cycles in {s.get('elapsed_s', 0):.2f} s"
+        )
+        click.echo(
+            f"  loop rate        {s.get('loop_rate_hz', 0):.1f} Hz (target {rate_hz:g}), overruns {s.get('overruns', 0)}"
+        )
         click.echo(f"  controller ms    {_ms(s, 'controller_ms')}   (median / p95 / max)")
         click.echo(f"  SET->ACK ms      {_ms(s, 'ack_rtt_ms')}")
         click.echo(f"  STATE->SET ms    {_ms(s, 'sense_to_set_ms')}")
         if "tip_rmse_mm" in s:
             ss = f", steady mean {s['tip_ss_mean_mm']:.3f} mm" if "tip_ss_mean_mm" in s else ""
-            click.echo(f"  tip error        RMSE {s['tip_rmse_mm']:.2f} mm, mean {s['tip_mean_mm']:.2f} mm{ss} "
-                       "(nominal model of the measured actuation)")
+            click.echo(
+                f"  tip error        RMSE {s['tip_rmse_mm']:.2f} mm, mean {s['tip_mean_mm']:.2f} mm{ss} "
+                "(nominal model of the measured actuation)"
+            )
         if "shape_tip_rmse_mm" in s:
             ss = f", steady mean {s['shape_tip_ss_mean_mm']:.3f} mm" if "shape_tip_ss_mean_mm" in s else ""
-            click.echo(f"  measured tip     RMSE {s['shape_tip_rmse_mm']:.2f} mm, mean {s['shape_tip_mean_mm']:.2f} mm{ss} "
-                       f"({s['shape_frames']} SHAPE frames)")
+            click.echo(
+                f"  measured tip     RMSE {s['shape_tip_rmse_mm']:.2f} mm, mean {s['shape_tip_mean_mm']:.2f} mm{ss} "
+                f"({s['shape_frames']} SHAPE frames)"
+            )
         link = s.get("link", {})
-        click.echo(f"  frames           sent {link.get('tx_frames', 0)}, received {link.get('rx_frames', 0)}, "
-                   f"bad {link.get('rx_bad', 0)}; guard {s.get('guard', {})}")
+        click.echo(
+            f"  frames           sent {link.get('tx_frames', 0)}, received {link.get('rx_frames', 0)}, "
+            f"bad {link.get('rx_bad', 0)}; guard {s.get('guard', {})}"
+        )
         click.echo(f"  log              {log_path}" + (f" (summary {summary_path})" if summary_path else ""))
     if res.exit_code != 0:
         click.echo(f"cwbc run-robot: STOP sent -- {res.stop_reason}: {res.message}", err=True)
@@ -133,25 +247,110 @@ def run_robot_cmd(port, baud, robot_path, scenario, reference_path, seed, contro
 
 @click.command("emulate-robot")
 @robot_option
-@click.option("--plant", type=click.Choice(PLANT_KINDS), default="nominal", show_default=True, help="Plant behind the protocol (cosserat: SHAPE from the Cosserat rod).")
+@click.option(
+    "--plant",
+    type=click.Choice(PLANT_KINDS),
+    default="nominal",
+    show_default=True,
+    help="Plant behind the protocol (cosserat: SHAPE from the Cosserat rod).",
+)
 @click.option("--link", default="pty", show_default=True, help="'pty' or socket://HOST:PORT (port 0: any free port).")
-@click.option("--drop", type=click.FloatRange(0, 1), default=0.0, show_default=True, help="Probability a frame (either direction) is lost.")
-@click.option("--corrupt", type=click.FloatRange(0, 1), default=0.0, show_default=True, help="Probability an outgoing frame is corrupted or truncated.")
-@click.option("--delay-ms", type=click.FloatRange(min=0), default=0.0, show_default=True, help="Delay of every outgoing frame.")
-@click.option("--freeze-after", type=click.FloatRange(min=0), default=None, help="Go silent S seconds after the first valid frame (no telemetry, no answers).")
-@click.option("--fault-after", type=click.FloatRange(min=0), default=None, help="Raise FAULT,INJECTED S seconds after the first valid frame.")
-@click.option("--nak-after", type=click.FloatRange(min=0), default=None, help="NAK the first SET S seconds after the first valid frame.")
-@click.option("--n-actuators", type=click.IntRange(min=1), default=None, help="Advertise this actuator count in HELLO (default: the robot's).")
-@click.option("--telemetry-hz", type=click.FloatRange(min=0, min_open=True), default=200.0, show_default=True, help="STATE rate.")
-@click.option("--shape-hz", type=click.FloatRange(min=0), default=0.0, show_default=True, help="SHAPE rate (0: none; cosserat: 20 by default).")
+@click.option(
+    "--drop",
+    type=click.FloatRange(0, 1),
+    default=0.0,
+    show_default=True,
+    help="Probability a frame (either direction) is lost.",
+)
+@click.option(
+    "--corrupt",
+    type=click.FloatRange(0, 1),
+    default=0.0,
+    show_default=True,
+    help="Probability an outgoing frame is corrupted or truncated.",
+)
+@click.option(
+    "--delay-ms", type=click.FloatRange(min=0), default=0.0, show_default=True, help="Delay of every outgoing frame."
+)
+@click.option(
+    "--freeze-after",
+    type=click.FloatRange(min=0),
+    default=None,
+    help="Go silent S seconds after the first valid frame (no telemetry, no answers).",
+)
+@click.option(
+    "--fault-after",
+    type=click.FloatRange(min=0),
+    default=None,
+    help="Raise FAULT,INJECTED S seconds after the first valid frame.",
+)
+@click.option(
+    "--nak-after",
+    type=click.FloatRange(min=0),
+    default=None,
+    help="NAK the first SET S seconds after the first valid frame.",
+)
+@click.option(
+    "--n-actuators",
+    type=click.IntRange(min=1),
+    default=None,
+    help="Advertise this actuator count in HELLO (default: the robot's).",
+)
+@click.option(
+    "--telemetry-hz", type=click.FloatRange(min=0, min_open=True), default=200.0, show_default=True, help="STATE rate."
+)
+@click.option(
+    "--shape-hz",
+    type=click.FloatRange(min=0),
+    default=0.0,
+    show_default=True,
+    help="SHAPE rate (0: none; cosserat: 20 by default).",
+)
 @click.option("--lag-ms", type=click.FloatRange(min=0), default=20.0, show_default=True, help="Actuator time constant.")
-@click.option("--noise", "noise_m", type=click.FloatRange(min=0), default=0.0, show_default=True, help="STATE noise standard deviation, m.")
+@click.option(
+    "--noise",
+    "noise_m",
+    type=click.FloatRange(min=0),
+    default=0.0,
+    show_default=True,
+    help="STATE noise standard deviation, m.",
+)
 @click.option("--watchdog-ms", type=click.FloatRange(min=0, min_open=True), default=250.0, show_default=True)
-@click.option("--wire-baud", type=click.FloatRange(min=0, min_open=True), default=None, help="Model the wire time of the emulator's output at this baud rate.")
-@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Seed of the fault injection and noise.")
-@click.option("--duration", type=click.FloatRange(min=0, min_open=True), default=None, help="Exit after S seconds (default: run until Ctrl-C).")
-def emulate_robot_cmd(robot_path, plant, link, drop, corrupt, delay_ms, freeze_after, fault_after, nak_after, n_actuators,
-                      telemetry_hz, shape_hz, lag_ms, noise_m, watchdog_ms, wire_baud, seed, duration):
+@click.option(
+    "--wire-baud",
+    type=click.FloatRange(min=0, min_open=True),
+    default=None,
+    help="Model the wire time of the emulator's output at this baud rate.",
+)
+@click.option(
+    "--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Seed of the fault injection and noise."
+)
+@click.option(
+    "--duration",
+    type=click.FloatRange(min=0, min_open=True),
+    default=None,
+    help="Exit after S seconds (default: run until Ctrl-C).",
+)
+def emulate_robot_cmd(
+    robot_path,
+    plant,
+    link,
+    drop,
+    corrupt,
+    delay_ms,
+    freeze_after,
+    fault_after,
+    nak_after,
+    n_actuators,
+    telemetry_hz,
+    shape_hz,
+    lag_ms,
+    noise_m,
+    watchdog_ms,
+    wire_baud,
+    seed,
+    duration,
+):
     """Emulate a robot speaking wire protocol v1 on a pseudo-terminal or TCP socket.
 
     The first line on stdout is `PORT <port>`: pass that to `cwbc run-robot --port`.
@@ -168,10 +367,23 @@ def emulate_robot_cmd(robot_path, plant, link, drop, corrupt, delay_ms, freeze_a
     if plant == "cosserat" and shape_hz == 0:
         shape_hz = 20.0
     try:
-        cfg = EmulatorConfig(plant=plant, telemetry_hz=telemetry_hz, shape_hz=shape_hz, lag_s=lag_ms / 1e3, noise_m=noise_m,
-                             watchdog_s=watchdog_ms / 1e3, drop=drop, corrupt=corrupt, delay_ms=delay_ms,
-                             freeze_after_s=freeze_after, fault_after_s=fault_after, nak_after_s=nak_after,
-                             n_actuators=n_actuators, wire_baud=wire_baud, seed=seed)
+        cfg = EmulatorConfig(
+            plant=plant,
+            telemetry_hz=telemetry_hz,
+            shape_hz=shape_hz,
+            lag_s=lag_ms / 1e3,
+            noise_m=noise_m,
+            watchdog_s=watchdog_ms / 1e3,
+            drop=drop,
+            corrupt=corrupt,
+            delay_ms=delay_ms,
+            freeze_after_s=freeze_after,
+            fault_after_s=fault_after,
+            nak_after_s=nak_after,
+            n_actuators=n_actuators,
+            wire_baud=wire_baud,
+            seed=seed,
+        )
         emu = RobotEmulator(spec, cfg, link=link)
     except (ValueError, OSError) as exc:
         raise click.UsageError(str(exc)) from None
@@ -180,7 +392,9 @@ def emulate_robot_cmd(robot_path, plant, link, drop, corrupt, delay_ms, freeze_a
     def on_port(port):
         click.echo(f"PORT {port}")
         sys.stdout.flush()
-        click.echo(f"cwbc emulate-robot: {spec.name} ({spec.nq} actuators, plant {plant}) on {port}; Ctrl-C to stop", err=True)
+        click.echo(
+            f"cwbc emulate-robot: {spec.name} ({spec.nq} actuators, plant {plant}) on {port}; Ctrl-C to stop", err=True
+        )
 
     counters = emu.serve(duration, on_port=on_port)
     click.echo(f"cwbc emulate-robot: counters {json.dumps(counters, sort_keys=True)}", err=True)
@@ -188,7 +402,13 @@ def emulate_robot_cmd(robot_path, plant, link, drop, corrupt, delay_ms, freeze_a
 
 @click.command("replay")
 @click.argument("log", type=click.Path(dir_okay=False, exists=True))
-@click.option("--out", "out_dir", type=click.Path(file_okay=False), default=None, help="Folder for the figures (default LOG without suffix + '_replay').")
+@click.option(
+    "--out",
+    "out_dir",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="Folder for the figures (default LOG without suffix + '_replay').",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print the statistics as JSON.")
 def replay_cmd(log, out_dir, as_json):
     """Figures and statistics from a `cwbc run-robot` log.
@@ -210,10 +430,16 @@ def replay_cmd(log, out_dir, as_json):
         click.echo(json.dumps(stats, indent=2, default=str))
     else:
         stop = stats.get("stop") or {}
-        click.echo(f"{log}: {stats['cycles']} cycles, {stats.get('loop_rate_hz', 0):.1f} Hz, stop {stop.get('reason')}: {stop.get('message')}")
+        click.echo(
+            f"{log}: {stats['cycles']} cycles, {stats.get('loop_rate_hz', 0):.1f} Hz, stop {stop.get('reason')}: {stop.get('message')}"
+        )
         if "tip_rmse_mm" in stats:
-            click.echo(f"  tip error RMSE {stats['tip_rmse_mm']:.2f} mm, mean {stats['tip_mean_mm']:.2f} mm, max {stats['tip_max_mm']:.2f} mm")
-        click.echo(f"  SETs outside limits: {stats.get('sets_outside_limits', 0)}; bad frames: {stats['bad_frames']}; "
-                   f"log complete: {stats['complete']}")
+            click.echo(
+                f"  tip error RMSE {stats['tip_rmse_mm']:.2f} mm, mean {stats['tip_mean_mm']:.2f} mm, max {stats['tip_max_mm']:.2f} mm"
+            )
+        click.echo(
+            f"  SETs outside limits: {stats.get('sets_outside_limits', 0)}; bad frames: {stats['bad_frames']}; "
+            f"log complete: {stats['complete']}"
+        )
         for f in stats["figures"]:
             click.echo(f"  wrote {f}")

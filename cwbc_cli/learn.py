@@ -12,16 +12,32 @@ from .common import load_robot, progress_bar, robot_option
 
 
 @click.command("make-dataset")
-@click.option("--plant", type=click.Choice(PLANT_KINDS), default="cosserat", show_default=True,
-              help="What produces the backbones: the Cosserat rod 'real robot' or the kinematic model.")
+@click.option(
+    "--plant",
+    type=click.Choice(PLANT_KINDS),
+    default="cosserat",
+    show_default=True,
+    help="What produces the backbones: the Cosserat rod 'real robot' or the kinematic model.",
+)
 @click.option("--n", "n", type=click.IntRange(min=1), default=5000, show_default=True, help="Number of samples.")
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Run seed (sampling).")
 @click.option("--out", "out", type=click.Path(dir_okay=False), required=True, help="Output .npz file.")
 @robot_option
-@click.option("--pps", "points_per_segment", type=click.IntRange(min=1), default=10, show_default=True,
-              help="Backbone points per segment.")
-@click.option("--sampling", type=click.Choice(["lhs", "uniform"]), default="lhs", show_default=True,
-              help="Latin hypercube or independent uniform samples inside the actuation limits.")
+@click.option(
+    "--pps",
+    "points_per_segment",
+    type=click.IntRange(min=1),
+    default=10,
+    show_default=True,
+    help="Backbone points per segment.",
+)
+@click.option(
+    "--sampling",
+    type=click.Choice(["lhs", "uniform"]),
+    default="lhs",
+    show_default=True,
+    help="Latin hypercube or independent uniform samples inside the actuation limits.",
+)
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 def make_dataset_cmd(plant, n, seed, out, robot_path, points_per_segment, sampling, no_progress):
     """Sample actuations inside the limits and store the plant's backbones (.npz).
@@ -47,24 +63,69 @@ def make_dataset_cmd(plant, n, seed, out, robot_path, points_per_segment, sampli
 @click.command("train-residual")
 @click.option("--data", "data_path", type=click.Path(dir_okay=False), required=True, help="Training dataset (.npz).")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True, help="Output folder.")
-@click.option("--iterations", type=click.IntRange(min=1), default=None, help="Adam steps (default 20000; 40 with --quick).")
-@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Run seed (split, init, batches).")
+@click.option(
+    "--iterations", type=click.IntRange(min=1), default=None, help="Adam steps (default 20000; 40 with --quick)."
+)
+@click.option(
+    "--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Run seed (split, init, batches)."
+)
 @click.option("--quick", is_flag=True, help="Tiny CI profile: 32-32 MLP, batch 32, 40 iterations.")
 @click.option("--batch-size", type=click.IntRange(min=1), default=None, help="Minibatch size (default 256).")
-@click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=None, help="Adam learning rate (default 1e-3).")
-@click.option("--lr-schedule", type=click.Choice(["cosine", "constant"]), default=None, help="Learning-rate schedule (default cosine).")
+@click.option(
+    "--lr", type=click.FloatRange(min=0, min_open=True), default=None, help="Adam learning rate (default 1e-3)."
+)
+@click.option(
+    "--lr-schedule",
+    type=click.Choice(["cosine", "constant"]),
+    default=None,
+    help="Learning-rate schedule (default cosine).",
+)
 @click.option("--hidden", default=None, help="Hidden widths of f_theta, comma-separated (default 256,256).")
-@click.option("--solver", type=click.Choice(["fixed_adams", "implicit_adams", "explicit_adams", "rk4", "midpoint", "euler"]),
-              default=None, help="ODE solver (default fixed_adams).")
-@click.option("--ds", type=click.FloatRange(min=0, min_open=True), default=None, help="Largest arc-length step, m (default 0.008).")
-@click.option("--length-batching", type=click.Choice(["normalized", "masked"]), default=None,
-              help="How samples of different lengths share the solver grid (default normalized).")
-@click.option("--patience", type=click.IntRange(min=0), default=None, help="Validations without improvement before stopping (0 = never).")
+@click.option(
+    "--solver",
+    type=click.Choice(["fixed_adams", "implicit_adams", "explicit_adams", "rk4", "midpoint", "euler"]),
+    default=None,
+    help="ODE solver (default fixed_adams).",
+)
+@click.option(
+    "--ds",
+    type=click.FloatRange(min=0, min_open=True),
+    default=None,
+    help="Largest arc-length step, m (default 0.008).",
+)
+@click.option(
+    "--length-batching",
+    type=click.Choice(["normalized", "masked"]),
+    default=None,
+    help="How samples of different lengths share the solver grid (default normalized).",
+)
+@click.option(
+    "--patience",
+    type=click.IntRange(min=0),
+    default=None,
+    help="Validations without improvement before stopping (0 = never).",
+)
 @click.option("--threads", type=click.IntRange(min=1), default=None, help="torch threads (default: torch's choice).")
 @click.option("--resume", is_flag=True, help="Continue from OUT/checkpoint.pt.")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
-def train_residual_cmd(data_path, out_dir, iterations, seed, quick, batch_size, lr, lr_schedule, hidden, solver, ds,
-                       length_batching, patience, threads, resume, no_progress):
+def train_residual_cmd(
+    data_path,
+    out_dir,
+    iterations,
+    seed,
+    quick,
+    batch_size,
+    lr,
+    lr_schedule,
+    hidden,
+    solver,
+    ds,
+    length_batching,
+    patience,
+    threads,
+    resume,
+    no_progress,
+):
     """Train the ANODE residual of the hybrid backbone model on a dataset.
 
     Writes OUT/model.pt, OUT/config.json, OUT/metrics.json (validation mean and max
@@ -83,14 +144,25 @@ def train_residual_cmd(data_path, out_dir, iterations, seed, quick, batch_size, 
     from cwbc.learn.train import TrainConfig, quick_config, train_residual
 
     cfg = quick_config(seed) if quick else TrainConfig(seed=seed)
-    upd = {k: v for k, v in {"iterations": iterations, "batch_size": batch_size, "lr": lr,
-                             "lr_schedule": lr_schedule, "patience": patience}.items() if v is not None}
+    upd = {
+        k: v
+        for k, v in {
+            "iterations": iterations,
+            "batch_size": batch_size,
+            "lr": lr,
+            "lr_schedule": lr_schedule,
+            "patience": patience,
+        }.items()
+        if v is not None
+    }
     mupd = {k: v for k, v in {"solver": solver, "ds": ds, "length_batching": length_batching}.items() if v is not None}
     if hidden is not None:
         try:
             mupd["hidden"] = tuple(int(h) for h in hidden.split(","))
         except ValueError:
-            raise click.BadParameter(f"expected comma-separated integers, got {hidden!r}", param_hint="--hidden") from None
+            raise click.BadParameter(
+                f"expected comma-separated integers, got {hidden!r}", param_hint="--hidden"
+            ) from None
     import signal
 
     def _term(signum, frame):  # a terminated run checkpoints like Ctrl-C (the library catches it)
@@ -116,7 +188,9 @@ def train_residual_cmd(data_path, out_dir, iterations, seed, quick, batch_size, 
 
 @click.command("eval-model")
 @click.option("--model", "model_dir", type=click.Path(exists=True), required=True, help="Model folder (or model.pt).")
-@click.option("--data", "data_path", type=click.Path(dir_okay=False), required=True, help="Dataset (.npz) to evaluate on.")
+@click.option(
+    "--data", "data_path", type=click.Path(dir_okay=False), required=True, help="Dataset (.npz) to evaluate on."
+)
 @click.option("--json", "as_json", is_flag=True, help="Print the errors as JSON (metres).")
 def eval_model_cmd(model_dir, data_path, as_json):
     """Mean and max backbone error of the nominal and the hybrid model on a dataset.
@@ -154,13 +228,35 @@ def eval_model_cmd(model_dir, data_path, as_json):
 
 @click.command("export-model")
 @click.option("--model", "model_dir", type=click.Path(exists=True), required=True, help="Model folder (or model.pt).")
-@click.option("--mode", type=click.Choice(["naive", "l4casadi"]), default="naive", show_default=True,
-              help="naive: the MLP rebuilt as a pure CasADi graph through l4casadi's naive modules; "
-                   "l4casadi: the TorchScript model compiled into a CasADi external (slow build).")
-@click.option("--pps", "points_per_segment", type=click.IntRange(min=1), default=None, help="Points per segment (default: as trained).")
-@click.option("--build-dir", type=click.Path(file_okay=False), default=None, help="Where l4casadi builds (default MODEL/l4casadi).")
-@click.option("--check", "n_check", type=click.IntRange(min=0), default=5, show_default=True,
-              help="Compare CasADi and torch (values and Jacobians) at this many random q.")
+@click.option(
+    "--mode",
+    type=click.Choice(["naive", "l4casadi"]),
+    default="naive",
+    show_default=True,
+    help="naive: the MLP rebuilt as a pure CasADi graph through l4casadi's naive modules; "
+    "l4casadi: the TorchScript model compiled into a CasADi external (slow build).",
+)
+@click.option(
+    "--pps",
+    "points_per_segment",
+    type=click.IntRange(min=1),
+    default=None,
+    help="Points per segment (default: as trained).",
+)
+@click.option(
+    "--build-dir",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="Where l4casadi builds (default MODEL/l4casadi).",
+)
+@click.option(
+    "--check",
+    "n_check",
+    type=click.IntRange(min=0),
+    default=5,
+    show_default=True,
+    help="Compare CasADi and torch (values and Jacobians) at this many random q.",
+)
 def export_model_cmd(model_dir, mode, points_per_segment, build_dir, n_check):
     """Build the symbolic hybrid backbone and its exact Jacobian as casadi.Functions and
     check them against torch.

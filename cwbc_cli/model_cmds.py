@@ -12,14 +12,40 @@ from .common import load_robot, parse_vector, robot_option
 
 
 @click.command()
-@click.option("--q", "q_text", default=None, help="Actuation, comma-separated [dL, c1, c2] per segment in metres (default: straight robot).")
+@click.option(
+    "--q",
+    "q_text",
+    default=None,
+    help="Actuation, comma-separated [dL, c1, c2] per segment in metres (default: straight robot).",
+)
 @robot_option
-@click.option("--pps", "points_per_segment", type=click.IntRange(min=1), default=10, show_default=True, help="Backbone points per segment.")
-@click.option("--method", type=click.Choice(["closed-form", "ode"]), default="closed-form", show_default=True, help="Backbone model.")
-@click.option("--ds", type=click.FloatRange(min=0, min_open=True), default=1e-3, show_default=True, help="ODE step in metres (--method ode).")
+@click.option(
+    "--pps",
+    "points_per_segment",
+    type=click.IntRange(min=1),
+    default=10,
+    show_default=True,
+    help="Backbone points per segment.",
+)
+@click.option(
+    "--method",
+    type=click.Choice(["closed-form", "ode"]),
+    default="closed-form",
+    show_default=True,
+    help="Backbone model.",
+)
+@click.option(
+    "--ds",
+    type=click.FloatRange(min=0, min_open=True),
+    default=1e-3,
+    show_default=True,
+    help="ODE step in metres (--method ode).",
+)
 @click.option("--png", type=click.Path(dir_okay=False), default=None, help="Save a figure of the shape to this PNG.")
 @click.option("--json", "as_json", is_flag=True, help="Print tip and backbone as JSON (metres) instead of a table.")
-@click.option("--allow-outside-limits", is_flag=True, help="Evaluate q even if it is outside the robot's actuation limits.")
+@click.option(
+    "--allow-outside-limits", is_flag=True, help="Evaluate q even if it is outside the robot's actuation limits."
+)
 def model(q_text, robot_path, points_per_segment, method, ds, png, as_json, allow_outside_limits):
     """Evaluate the backbone model for one actuation vector.
 
@@ -36,7 +62,9 @@ def model(q_text, robot_path, points_per_segment, method, ds, png, as_json, allo
     try:
         q = spec.validate_q(q, "--q") if allow_outside_limits else spec.check(q, "--q")
     except ValueError as exc:
-        raise click.BadParameter(f"{exc} (pass --allow-outside-limits to evaluate it anyway)", param_hint="--q") from None
+        raise click.BadParameter(
+            f"{exc} (pass --allow-outside-limits to evaluate it anyway)", param_hint="--q"
+        ) from None
     pts = backbone(spec, q, points_per_segment, method=method, ds=ds)
     if as_json:
         click.echo(json.dumps({"q": q.tolist(), "tip": pts[-1].tolist(), "backbone": pts.tolist(), "units": "m"}))
@@ -91,14 +119,23 @@ def bench_model(robot_path, points_per_segment, repeats, json_path):
     for r in rows:
         tgt = r["target_ms"]
         ok = "" if tgt is None else ("yes" if r["median_ms"] <= tgt else "NO")
-        table.add_row(r["case"], f"{r['batch']:,}", f"{r['median_ms']:.4f}", f"{r['p90_ms']:.4f}", "" if tgt is None else f"{tgt:g}", ok)
+        table.add_row(
+            r["case"],
+            f"{r['batch']:,}",
+            f"{r['median_ms']:.4f}",
+            f"{r['p90_ms']:.4f}",
+            "" if tgt is None else f"{tgt:g}",
+            ok,
+        )
     Console().print(table)
     if json_path:
         write_text_atomic(json_path, json.dumps(rows, indent=2))
 
 
 @click.command()
-@click.option("--out", type=click.Path(file_okay=False), default="results/demo", show_default=True, help="Output folder.")
+@click.option(
+    "--out", type=click.Path(file_okay=False), default="results/demo", show_default=True, help="Output folder."
+)
 @robot_option
 def demo(out, robot_path):
     """A tour of the backbone model: shapes, closed form vs ODE, Jacobians, a figure.

@@ -90,9 +90,27 @@ def _print_table(results, out_dir: Path | None) -> None:
     help="Track your own tip reference: CSV with header t,x,y,z (seconds, metres).",
 )
 @click.option("--trials", type=click.IntRange(min=1), default=1, show_default=True, help="Trials per scenario.")
-@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Run seed (trials get SeedSequence children).")
-@click.option("--jobs", type=int, default=1, show_default=True, help="Parallel processes (-1: all cores); results do not depend on it.")
-@click.option("--out", "out_dir", type=click.Path(file_okay=False), default=None, help="Output folder (default results/<scenario>).")
+@click.option(
+    "--seed",
+    type=click.IntRange(min=0),
+    default=0,
+    show_default=True,
+    help="Run seed (trials get SeedSequence children).",
+)
+@click.option(
+    "--jobs",
+    type=int,
+    default=1,
+    show_default=True,
+    help="Parallel processes (-1: all cores); results do not depend on it.",
+)
+@click.option(
+    "--out",
+    "out_dir",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="Output folder (default results/<scenario>).",
+)
 @robot_option
 @click.option(
     "--config",
@@ -101,7 +119,12 @@ def _print_table(results, out_dir: Path | None) -> None:
     default=None,
     help="TOML with optional [mppi], [weights] and [sim] tables (MPPIConfig, CostWeights, SimConfig fields).",
 )
-@click.option("--duration", type=click.FloatRange(min=0, min_open=True), default=None, help="Run length per trial in seconds (default: the scenario's).")
+@click.option(
+    "--duration",
+    type=click.FloatRange(min=0, min_open=True),
+    default=None,
+    help="Run length per trial in seconds (default: the scenario's).",
+)
 @click.option(
     "--plant",
     "plant_kind",
@@ -117,11 +140,32 @@ def _print_table(results, out_dir: Path | None) -> None:
     default=None,
     help="Trained residual model folder (cwbc train-residual --out DIR): MPPI plans with it instead of the kinematic model.",
 )
-@click.option("--lag-ms", type=click.FloatRange(min=0, min_open=True), default=None, help="First-order actuator lag time constant in ms (default: none).")
+@click.option(
+    "--lag-ms",
+    type=click.FloatRange(min=0, min_open=True),
+    default=None,
+    help="First-order actuator lag time constant in ms (default: none).",
+)
 @click.option("--no-figures", is_flag=True, help="Skip the PNG figures and the GIF.")
 @click.option("--no-gif", is_flag=True, help="Write the PNG figures but not the animated GIF.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-def simulate(scenario, reference_path, trials, seed, jobs, out_dir, robot_path, config_path, duration, plant_kind, model_path, lag_ms, no_figures, no_gif, quiet):
+def simulate(
+    scenario,
+    reference_path,
+    trials,
+    seed,
+    jobs,
+    out_dir,
+    robot_path,
+    config_path,
+    duration,
+    plant_kind,
+    model_path,
+    lag_ms,
+    no_figures,
+    no_gif,
+    quiet,
+):
     """Run closed-loop trials (MPPI on a simulated robot) and report honest metrics.
 
     Tip error is measured on the plant after each command against the reference at that
@@ -170,9 +214,18 @@ def simulate(scenario, reference_path, trials, seed, jobs, out_dir, robot_path, 
     try:
         with progress_bar(not quiet) as progress:
             results = run(
-                spec, target, factory, n_trials=trials, seed=seed, jobs=jobs, config=sim_config, out=out,
+                spec,
+                target,
+                factory,
+                n_trials=trials,
+                seed=seed,
+                jobs=jobs,
+                config=sim_config,
+                out=out,
                 plant_factory=PlantFactory(plant_kind, None if lag_ms is None else lag_ms / 1e3),
-                figures=not no_figures, progress=progress, gif=not no_gif,
+                figures=not no_figures,
+                progress=progress,
+                gif=not no_gif,
             )
     except ValueError as exc:
         raise click.ClickException(str(exc)) from None

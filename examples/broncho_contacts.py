@@ -95,7 +95,10 @@ def _report(runs: list[Path], dist: list[float]) -> None:
         n = sum(c["part"].values())
         total.update(c["part"])
         print(f"{run}: {n} contacts in {c['trials']} trials")
-        print("  nearest point: " + ", ".join(f"{k} {v} ({100 * v / max(n, 1):.0f} %)" for k, v in sorted(c["part"].items())))
+        print(
+            "  nearest point: "
+            + ", ".join(f"{k} {v} ({100 * v / max(n, 1):.0f} %)" for k, v in sorted(c["part"].items()))
+        )
         print("  tip in: " + ", ".join(f"{k} {v}" for k, v in c["branch"].most_common()))
         print("  first contact: " + ", ".join(f"{t} {b} {s:.1f} s" for t, b, s in c["first"]))
     if len(runs) > 1:

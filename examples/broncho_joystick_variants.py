@@ -54,7 +54,9 @@ def main() -> None:
         rows = [r for r in runs if r[0] == v]
         reached = [t for _, t, ok, _ in rows if ok]
         contacts = sum(c for *_, c in rows) / len(rows)
-        print(f"{v}: reached {len(reached)}/{len(rows)} ({', '.join(reached) or 'none'}), {contacts:.1f} contacts per trial")
+        print(
+            f"{v}: reached {len(reached)}/{len(rows)} ({', '.join(reached) or 'none'}), {contacts:.1f} contacts per trial"
+        )
 
 
 if __name__ == "__main__":

@@ -37,13 +37,17 @@ def _trial(target: str, label: str, plant: str, gravity, coupling: float) -> tup
 
 def isolate(target: str, jobs: int) -> None:
     c = RobotSpec.default().plant.tendon_coupling
-    runs = [("kinematic plant", "nominal", (0.0, -9.81, 0.0), c),
-            ("Cosserat: gravity and coupling", "cosserat", (0.0, -9.81, 0.0), c),
-            ("Cosserat: gravity alone", "cosserat", (0.0, -9.81, 0.0), 0.0),
-            ("Cosserat: coupling alone", "cosserat", (0.0, 0.0, 0.0), c)]
+    runs = [
+        ("kinematic plant", "nominal", (0.0, -9.81, 0.0), c),
+        ("Cosserat: gravity and coupling", "cosserat", (0.0, -9.81, 0.0), c),
+        ("Cosserat: gravity alone", "cosserat", (0.0, -9.81, 0.0), 0.0),
+        ("Cosserat: coupling alone", "cosserat", (0.0, 0.0, 0.0), c),
+    ]
     for label, r in Parallel(n_jobs=jobs)(delayed(_trial)(target, *a) for a in runs):
-        print(f"{target}, {label}: {'reached' if r['reached'] else 'NOT reached'} at {r['time_s']:.1f} s, "
-              f"{r['wall_contacts']} contacts, smallest clearance {1e3 * r['min_clearance_m']:.2f} mm")
+        print(
+            f"{target}, {label}: {'reached' if r['reached'] else 'NOT reached'} at {r['time_s']:.1f} s, "
+            f"{r['wall_contacts']} contacts, smallest clearance {1e3 * r['min_clearance_m']:.2f} mm"
+        )
 
 
 def predict(log: str, model_dir: str | None, every: int = 20) -> None:
@@ -67,8 +71,10 @@ def predict(log: str, model_dir: str | None, every: int = 20) -> None:
             err[name].append(np.linalg.norm(tip0 + d[1] - d[0] - tip1))
     print(f"{log}: {len(ks)} steps, tip moved {1e3 * np.median(moved):.3f} mm per step (median)")
     for name, e in err.items():
-        print(f"  {name}: one-step tip prediction error {1e3 * np.median(e):.4f} mm median "
-              f"({100 * np.median(e) / np.median(moved):.0f} % of the motion)")
+        print(
+            f"  {name}: one-step tip prediction error {1e3 * np.median(e):.4f} mm median "
+            f"({100 * np.median(e) / np.median(moved):.0f} % of the motion)"
+        )
 
 
 def main() -> None:

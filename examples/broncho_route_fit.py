@@ -38,7 +38,7 @@ def on_line(C, S, s):
 for name in args.targets:
     target = airway.target(name)
     route = airway.path_to(target.branch)
-    C = np.concatenate([airway.branch(n).points[(i > 0):] for i, n in enumerate(route)])  # the centreline
+    C = np.concatenate([airway.branch(n).points[(i > 0) :] for i, n in enumerate(route)])  # the centreline
     S = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(C, axis=0), axis=1))])
     s_target = S[np.argmin(np.linalg.norm(C - target.point, axis=1))]
     x0 = backbone(spec, spec.zero(), PPS)
@@ -52,12 +52,17 @@ for name in args.targets:
         t = on_line(C, S, s_b + 0.005) - on_line(C, S, max(s_b - 0.005, 0.0))
         R = frame_from_tangent(t / np.linalg.norm(t))
         want = on_line(C, S, s_b + s_i)
-        fit = least_squares(lambda qq: (p + backbone(spec, qq, PPS) @ R.T - want).ravel(), q,
-                            bounds=(spec.q_min, spec.q_max))
+        fit = least_squares(
+            lambda qq, p=p, R=R, want=want: (p + backbone(spec, qq, PPS) @ R.T - want).ravel(),
+            q,
+            bounds=(spec.q_min, spec.q_max),
+        )
         q = fit.x
         c = airway.signed_distance(p + backbone(spec, q, PPS) @ R.T) - body_r
         if c.min() < worst:
             worst, worst_at = float(c.min()), s_tip
-        print(f"  tip at {s_tip * 1e3:5.0f} mm: fit rms {np.sqrt(np.mean(fit.fun**2)) * 1e3:4.1f} mm, "
-              f"smallest clearance {c.min() * 1e3:5.1f} mm")
+        print(
+            f"  tip at {s_tip * 1e3:5.0f} mm: fit rms {np.sqrt(np.mean(fit.fun**2)) * 1e3:4.1f} mm, "
+            f"smallest clearance {c.min() * 1e3:5.1f} mm"
+        )
     print(f"{name}: smallest clearance along the route {worst * 1e3:.1f} mm (tip at {worst_at * 1e3:.0f} mm)")

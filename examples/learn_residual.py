@@ -26,8 +26,10 @@ train_residual(train, out, cfg, threads=2)
 
 model = HybridModel.load(out)  # what a controller would use: model.backbone(q, pps), model.jacobian(q, pps)
 res = evaluate_model(model, test)
-print(f"held-out mean backbone error: nominal {res['nominal']['mean_m'] * 1e3:.2f} mm, "
-      f"hybrid {res['hybrid']['mean_m'] * 1e3:.2f} mm")
+print(
+    f"held-out mean backbone error: nominal {res['nominal']['mean_m'] * 1e3:.2f} mm, "
+    f"hybrid {res['hybrid']['mean_m'] * 1e3:.2f} mm"
+)
 J = model.jacobian(np.zeros(spec.nq))
 print("Jacobian at q = 0:", J.shape)
 sym = export_symbolic(model)  # casadi.Functions: sym.backbone (q -> x (3m,)), sym.jacobian (q -> J)

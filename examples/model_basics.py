@@ -1,6 +1,6 @@
 """Evaluate the backbone of the paper's robot, compare the models, and save a figure.
 
-    .venv/bin/python examples/model_basics.py
+.venv/bin/python examples/model_basics.py
 """
 
 import numpy as np

@@ -60,9 +60,7 @@ def random_q(spec: RobotSpec, rng: np.random.Generator, shape=()) -> np.ndarray:
 
 def make_spec(lengths, d=0.0075, name="test") -> RobotSpec:
     """A robot with the given segment rest lengths (any number of segments)."""
-    segs = tuple(
-        SegmentSpec(l0=l, d=d, dl_limits=(-0.5 * l, 0.5 * l), c_limits=(-0.015, 0.015)) for l in lengths
-    )
+    segs = tuple(SegmentSpec(l0=l, d=d, dl_limits=(-0.5 * l, 0.5 * l), c_limits=(-0.015, 0.015)) for l in lengths)
     return RobotSpec(segments=segs, name=name)
 
 

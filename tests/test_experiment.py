@@ -11,7 +11,15 @@ import numpy as np
 import pytest
 
 from cwbc import experiment
-from cwbc.experiment import JoblibBackend, SerialBackend, get_backend, provenance, run_map, trial_seeds, write_provenance
+from cwbc.experiment import (
+    JoblibBackend,
+    SerialBackend,
+    get_backend,
+    provenance,
+    run_map,
+    trial_seeds,
+    write_provenance,
+)
 
 
 def _draw(i: int, ss: np.random.SeedSequence) -> tuple[int, float]:
@@ -32,7 +40,9 @@ def test_trial_seeds_are_the_children_of_the_run_seed():
     a = trial_seeds(3, 4)
     b = np.random.SeedSequence(3).spawn(4)
     assert [s.generate_state(2).tolist() for s in a] == [s.generate_state(2).tolist() for s in b]
-    assert trial_seeds(3, 2)[1].generate_state(1) == a[1].generate_state(1)  # a prefix: adding trials keeps the first ones
+    assert trial_seeds(3, 2)[1].generate_state(1) == a[1].generate_state(
+        1
+    )  # a prefix: adding trials keeps the first ones
 
 
 @pytest.mark.parametrize("bad", [-1, 1.5, True, "0"])
@@ -52,8 +62,13 @@ def test_backends_by_jobs_and_progress_calls():
     b = SerialBackend()
     assert get_backend(b) is b
     calls = []
-    out = run_map(pow, [(2, 3), (3, 2), (5, 0)], jobs=b, progress=lambda d, t, label, info="": calls.append((d, t, label)),
-                  label="powers")
+    out = run_map(
+        pow,
+        [(2, 3), (3, 2), (5, 0)],
+        jobs=b,
+        progress=lambda d, t, label, info="": calls.append((d, t, label)),
+        label="powers",
+    )
     assert out == [8, 9, 1]
     assert calls == [(0, 3, "powers"), (1, 3, "powers"), (2, 3, "powers"), (3, 3, "powers")]
 

@@ -112,7 +112,9 @@ def test_dense_backbone_clearance_not_larger_than_sparse():
 
 
 def test_oscillating_sphere_motion_and_validation():
-    s = OscillatingSphere(center=(0.0, 0.0, 0.1), direction=(0, 2, 0), amplitude=0.03, period=4.0, phase=0.0, radius=0.01)
+    s = OscillatingSphere(
+        center=(0.0, 0.0, 0.1), direction=(0, 2, 0), amplitude=0.03, period=4.0, phase=0.0, radius=0.01
+    )
     np.testing.assert_allclose(s.centers(1.0), [0.0, 0.03, 0.1], atol=1e-15)
     np.testing.assert_allclose(s.centers(np.array([0.0, 3.0])), [[0, 0, 0.1], [0, -0.03, 0.1]], atol=1e-15)
     with pytest.raises(ValueError, match="xy-plane"):
@@ -144,5 +146,7 @@ def test_obstacle_set_conversion_matches_clearance():
     spec = cwbc.RobotSpec.default()
     bb = cwbc.backbone(spec, np.full(spec.nq, 0.004), 10)
     np.testing.assert_allclose(
-        oset.min_distance(np.broadcast_to(bb, (10,) + bb.shape)), sphere_clearance(np.broadcast_to(bb, (10,) + bb.shape), c, obs.radius), atol=1e-14
+        oset.min_distance(np.broadcast_to(bb, (10,) + bb.shape)),
+        sphere_clearance(np.broadcast_to(bb, (10,) + bb.shape), c, obs.radius),
+        atol=1e-14,
     )

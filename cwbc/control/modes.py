@@ -149,7 +149,12 @@ class Command:
         if a == "set":
             return "set " + " ".join(f"{k}={v}" for k, v in self.weights.items())
         if a == "bounds":
-            return "bounds " + ",".join(f"{v:g}" for v in self.q_min or ()) + " " + ",".join(f"{v:g}" for v in self.q_max or ())
+            return (
+                "bounds "
+                + ",".join(f"{v:g}" for v in self.q_min or ())
+                + " "
+                + ",".join(f"{v:g}" for v in self.q_max or ())
+            )
         if a == "jog":
             return f"jog {self.segment + 1} {AXES[self.axis]} {self.steps:+g}"
         return a
@@ -189,5 +194,12 @@ class Change:
     kind: str = "manager"  # manager (weights, modes, bounds), virtual (jog/home), session (quit)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"t": round(self.t, 6), "text": self.text, "source": self.source, "accepted": self.accepted,
-                "reason": self.reason, "modes": list(self.modes) or ["balanced"], "kind": self.kind}
+        return {
+            "t": round(self.t, 6),
+            "text": self.text,
+            "source": self.source,
+            "accepted": self.accepted,
+            "reason": self.reason,
+            "modes": list(self.modes) or ["balanced"],
+            "kind": self.kind,
+        }

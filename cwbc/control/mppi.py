@@ -204,9 +204,15 @@ class MPPIConfig:
         if f > 1:
             raise ValueError(f"lq_guide (fraction of samples) must be in [0, 1], got {f}")
         object.__setattr__(self, "lq_guide", f)
-        object.__setattr__(self, "guide_noise_scale", check_number(self.guide_noise_scale, "guide_noise_scale", strict=True))
+        object.__setattr__(
+            self, "guide_noise_scale", check_number(self.guide_noise_scale, "guide_noise_scale", strict=True)
+        )
         if self.max_step is not None:
-            if isinstance(self.max_step, (int, float)) and not isinstance(self.max_step, bool) and self.max_step == math.inf:
+            if (
+                isinstance(self.max_step, (int, float))
+                and not isinstance(self.max_step, bool)
+                and self.max_step == math.inf
+            ):
                 object.__setattr__(self, "max_step", None)  # inf (TOML has no null) = no trust region
             else:
                 object.__setattr__(self, "max_step", check_number(self.max_step, "max_step", strict=True))
@@ -220,9 +226,7 @@ class MPPIConfig:
             return np.tile(sig, spec.n_segments)
         if sig.size == spec.nq:
             return sig.copy()
-        raise ValueError(
-            f"noise_sigma has {sig.size} entries; give 1, 3 ([dL, c1, c2] per segment) or nq = {spec.nq}"
-        )
+        raise ValueError(f"noise_sigma has {sig.size} entries; give 1, 3 ([dL, c1, c2] per segment) or nq = {spec.nq}")
 
     def replace(self, **changes: Any) -> MPPIConfig:
         return dataclasses.replace(self, **changes)
@@ -305,7 +309,9 @@ class MPPI(_Bounds, _Weights):
         validate_instance(spec, RobotSpec, "spec")
         if model is not None:
             if not callable(getattr(model, "backbone", None)):
-                raise ValueError("model must have a backbone(q, points_per_segment) method (e.g. cwbc.learn.HybridModel)")
+                raise ValueError(
+                    "model must have a backbone(q, points_per_segment) method (e.g. cwbc.learn.HybridModel)"
+                )
             mspec = getattr(model, "spec", None)
             if mspec is not None and (mspec.segments != spec.segments):
                 raise ValueError("model describes a different robot than spec (segment geometry or limits differ)")
@@ -526,8 +532,17 @@ class MPPI(_Bounds, _Weights):
         else:
             X = self._backbone(U.reshape(K * T, nq), self.pps).reshape(K, T, self.m, 3)
             S[:] = horizon_cost(
-                U, q, X, ref, w, shape_ref=sref, current_backbone=x0, obstacles=obs, q_rest=self._q_rest,
-                posture_projector=P, points_per_segment=self.pps,
+                U,
+                q,
+                X,
+                ref,
+                w,
+                shape_ref=sref,
+                current_backbone=x0,
+                obstacles=obs,
+                q_rest=self._q_rest,
+                posture_projector=P,
+                points_per_segment=self.pps,
             )
         if cfg.control_cost > 0:
             # gamma lambda sum_t (u_t - q)^T Sigma^-1 eps_t, eps = clamped sample - its centre

@@ -126,7 +126,9 @@ class PolicyConfig:
             try:
                 ob = tuple(float(v) for v in self.obstacle)
             except (TypeError, ValueError):
-                raise ValueError(f"obstacle must be None or (x, y, z, radius) in metres, got {self.obstacle!r}") from None
+                raise ValueError(
+                    f"obstacle must be None or (x, y, z, radius) in metres, got {self.obstacle!r}"
+                ) from None
             if len(ob) != 4 or not all(math.isfinite(v) for v in ob) or ob[3] < 0:
                 raise ValueError(f"obstacle must be None or (x, y, z, radius >= 0) in metres, got {self.obstacle!r}")
             object.__setattr__(self, "obstacle", ob)
@@ -192,8 +194,11 @@ class _Scaler:
         def f(x: _Arr) -> _Arr:
             return ((x - xp.asarray(self.z_mid)) / self.length).reshape(n + (-1,))
 
-        return xp.concatenate([qn, f(bb), f(tip_t), f(shape_t)], -1) if xp is np else xp.cat(
-            [qn, f(bb), f(tip_t), f(shape_t)], -1)
+        return (
+            xp.concatenate([qn, f(bb), f(tip_t), f(shape_t)], -1)
+            if xp is np
+            else xp.cat([qn, f(bb), f(tip_t), f(shape_t)], -1)
+        )
 
 
 class _TorchNS:
@@ -241,8 +246,13 @@ class LearnedPolicy(_Bounds):
     at run time).
     """
 
-    def __init__(self, spec: RobotSpec, config: PolicyConfig, state_dict: Mapping[str, Any],
-                 training: PolicyTraining | None = None) -> None:
+    def __init__(
+        self,
+        spec: RobotSpec,
+        config: PolicyConfig,
+        state_dict: Mapping[str, Any],
+        training: PolicyTraining | None = None,
+    ) -> None:
         import torch
 
         validate_instance(spec, RobotSpec, "spec")
@@ -258,7 +268,8 @@ class LearnedPolicy(_Bounds):
         # numpy copy of the weights: a forward pass without torch overhead
         self._layers = [
             (mod.weight.detach().numpy().copy(), mod.bias.detach().numpy().copy())
-            for mod in self.net if isinstance(mod, torch.nn.Linear)
+            for mod in self.net
+            if isinstance(mod, torch.nn.Linear)
         ]
         self._init_bounds()
         self.info: ControlInfo | None = None
@@ -325,11 +336,15 @@ def load_policy(folder: str | os.PathLike[str], spec: RobotSpec | None = None) -
     folder = Path(folder)
     for name in ("policy.pt", "policy.json", "robot.toml"):
         if not (folder / name).exists():
-            raise ValueError(f"{folder} is not a policy folder: {name} is missing (train one with `cwbc train-policy --out DIR`)")
+            raise ValueError(
+                f"{folder} is not a policy folder: {name} is missing (train one with `cwbc train-policy --out DIR`)"
+            )
     meta = json.loads((folder / "policy.json").read_text(encoding="utf-8"))
     trained_for = RobotSpec.from_toml(folder / "robot.toml")
     if spec is not None and spec.to_dict() != trained_for.to_dict():
-        raise ValueError(f"the policy in {folder} was trained for another robot ({trained_for.name}); retrain it for this one")
+        raise ValueError(
+            f"the policy in {folder} was trained for another robot ({trained_for.name}); retrain it for this one"
+        )
     cfg = PolicyConfig.from_dict(meta["config"])
     tr = meta.get("training")
     training = None if tr is None else PolicyTraining(**tr)
@@ -337,7 +352,9 @@ def load_policy(folder: str | os.PathLike[str], spec: RobotSpec | None = None) -
     return LearnedPolicy(trained_for if spec is None else spec, cfg, sd, training)
 
 
-def _sample_pairs(spec: RobotSpec, cfg: PolicyConfig, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _sample_pairs(
+    spec: RobotSpec, cfg: PolicyConfig, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Training set: current actuations q (N, nq), target actuations q* (N, nq) and a flag per
     sample (N,) whether the shape target is q*'s backbone (else q's)."""
     N, lo, hi = cfg.n_states, spec.q_min, spec.q_max
@@ -438,13 +455,15 @@ def train_policy(
             opt.step()
             loss_v = float(loss.item())
             if it % 100 == 0 or it == cfg.iterations - 1:
-                history.append({
-                    "iteration": it,
-                    "loss": loss_v,
-                    "tip_rms_mm": float(torch.sqrt(e_tip.detach().mean()).item() * 1e3),
-                    "lr": lr,
-                    "time_s": time.perf_counter() - t_start,
-                })
+                history.append(
+                    {
+                        "iteration": it,
+                        "loss": loss_v,
+                        "tip_rms_mm": float(torch.sqrt(e_tip.detach().mean()).item() * 1e3),
+                        "lr": lr,
+                        "time_s": time.perf_counter() - t_start,
+                    }
+                )
             if progress is not None:
                 progress(it + 1, cfg.iterations, label, f"loss {loss_v:.3g}")
     train_time = time.perf_counter() - t_start
@@ -452,8 +471,13 @@ def train_policy(
     vrng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 1]))
     vq, vqs, vus = _sample_pairs(spec, dataclasses.replace(cfg, n_states=2000), vrng)
     training = PolicyTraining(
-        n_states=cfg.n_states, iterations=cfg.iterations, batch=cfg.batch, samples_seen=cfg.iterations * cfg.batch,
-        train_time_s=train_time, final_loss=loss_v, history=history,
+        n_states=cfg.n_states,
+        iterations=cfg.iterations,
+        batch=cfg.batch,
+        samples_seen=cfg.iterations * cfg.batch,
+        train_time_s=train_time,
+        final_loss=loss_v,
+        history=history,
     )
     policy = LearnedPolicy(spec, cfg, net.state_dict(), training)
     near = ~(np.linalg.norm(vqs - vq, axis=1) > 4 * cfg.near_scale * math.sqrt(spec.nq))

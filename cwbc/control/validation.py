@@ -53,7 +53,9 @@ def validate_seed(seed: object, name: str = "seed") -> int:
     return int(seed)
 
 
-def validate_number(v: Any, name: str, lo: float | None = None, hi: float | None = None, open_lo: bool = False) -> float:
+def validate_number(
+    v: Any, name: str, lo: float | None = None, hi: float | None = None, open_lo: bool = False
+) -> float:
     """``v`` as a finite float in ``[lo, hi]`` (``(lo, hi]`` when ``open_lo``; a None end is
     unbounded), else ``ValueError`` naming ``name`` and the bound."""
     if isinstance(v, bool):
@@ -106,7 +108,9 @@ def validate_bounds(
     return lo, hi
 
 
-def _per_step(ref: ArrayLike, T: int | None, point: tuple[int, ...], name: str, accepted: str, meaning: str) -> np.ndarray:
+def _per_step(
+    ref: ArrayLike, T: int | None, point: tuple[int, ...], name: str, accepted: str, meaning: str
+) -> np.ndarray:
     """``ref`` as a (T, *point) float array; one ``point``-shaped value is held over the horizon
     (T None: any number of steps >= 1, one value becomes (1, *point)).  ``accepted`` spells the
     shapes for the messages, ``meaning`` what the entries are."""
@@ -130,19 +134,29 @@ def validate_tip_ref(tip_ref: ArrayLike, T: int | None, name: str = "tip_ref") -
     ``T`` None accepts any number of steps >= 1 (a point becomes (1, 3))."""
     want = "T" if T is None else str(T)
     return _per_step(
-        tip_ref, T, (3,), name, f"({want}, 3) (metres)",
+        tip_ref,
+        T,
+        (3,),
+        name,
+        f"({want}, 3) (metres)",
         f"({want}, 3) (one tip target per horizon step, metres) or (3,)",
     )
 
 
-def validate_shape_ref(shape_ref: ArrayLike | None, T: int | None, m: int, name: str = "shape_ref") -> np.ndarray | None:
+def validate_shape_ref(
+    shape_ref: ArrayLike | None, T: int | None, m: int, name: str = "shape_ref"
+) -> np.ndarray | None:
     """``shape_ref`` as a (T, m, 3) float array (an (m, 3) backbone is held over the horizon), or
     ``None``.  ``T`` None accepts any number of steps >= 1 (a backbone becomes (1, m, 3))."""
     if shape_ref is None:
         return None
     want = "T" if T is None else str(T)
     return _per_step(
-        shape_ref, T, (m, 3), name, f"({m}, 3) or ({want}, {m}, 3)",
+        shape_ref,
+        T,
+        (m, 3),
+        name,
+        f"({m}, 3) or ({want}, {m}, 3)",
         f"({m}, 3) or ({want}, {m}, 3) (backbone points as the controller's points_per_segment gives them, metres)",
     )
 
@@ -161,7 +175,13 @@ def validate_obstacles(obstacles: ObstacleLike, T: int) -> ObstacleSet | SDFObst
 
 
 def validate_step(
-    spec: RobotSpec, q: ArrayLike, tip_ref: ArrayLike, shape_ref: ArrayLike | None, obstacles: ObstacleLike, T: int, m: int
+    spec: RobotSpec,
+    q: ArrayLike,
+    tip_ref: ArrayLike,
+    shape_ref: ArrayLike | None,
+    obstacles: ObstacleLike,
+    T: int,
+    m: int,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, ObstacleSet | SDFObstacle | None]:
     """The inputs of a horizon controller's step: ``q (nq,)`` (:func:`validate_q`), ``tip_ref
     (T, 3)``, ``shape_ref (T, m, 3)`` or None, obstacles (:func:`validate_obstacles`)."""

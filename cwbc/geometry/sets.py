@@ -180,10 +180,7 @@ class ObstacleSet:
         return self._inv_L2
 
     def __repr__(self) -> str:
-        return (
-            f"ObstacleSet(n_spheres={self.n_spheres}, n_capsules={self.n_capsules}, "
-            f"batch_shape={self.batch_shape})"
-        )
+        return f"ObstacleSet(n_spheres={self.n_spheres}, n_capsules={self.n_capsules}, batch_shape={self.batch_shape})"
 
     # ---------------------------------------------------------- constructors
     @classmethod

@@ -75,7 +75,11 @@ def _sphere(x: CasadiMatrix, c: CasadiMatrix | float, r: CasadiMatrix | float) -
 
 
 def _capsule(
-    x: CasadiMatrix, a: CasadiMatrix | float, b: CasadiMatrix | float, inv_l2: CasadiMatrix | float, r: CasadiMatrix | float
+    x: CasadiMatrix,
+    a: CasadiMatrix | float,
+    b: CasadiMatrix | float,
+    inv_l2: CasadiMatrix | float,
+    r: CasadiMatrix | float,
 ) -> CasadiMatrix:
     ab = b - a
     t = ca.fmin(ca.fmax(ca.dot(x - a, ab) * inv_l2, 0.0), 1.0)

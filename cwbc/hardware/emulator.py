@@ -481,12 +481,7 @@ class RobotEmulator:
                 self._raise_fault("INJECTED", f"fault injected at {cfg.fault_after_s:g} s", now)
             if cfg.nak_after_s is not None and not self._nak_done and el >= cfg.nak_after_s:
                 self._nak_pending = True
-            if (
-                self._armed
-                and self.fault is None
-                and not self.frozen
-                and now - self._last_rx > cfg.watchdog_s
-            ):
+            if self._armed and self.fault is None and not self.frozen and now - self._last_rx > cfg.watchdog_s:
                 ms = int(round(cfg.watchdog_s * 1000))
                 self._raise_fault("WATCHDOG", f"no valid frame for {ms} ms", now)
             if now >= next_state:

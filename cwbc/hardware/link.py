@@ -141,7 +141,9 @@ class RobotLink:
     stall_s : no SET for this long, once armed, stops the robot (a hung controller).
     """
 
-    def __init__(self, ser: serial.SerialBase, nq: int, log: RunLog, stale_s: float = 0.2, stall_s: float = 0.2) -> None:
+    def __init__(
+        self, ser: serial.SerialBase, nq: int, log: RunLog, stale_s: float = 0.2, stall_s: float = 0.2
+    ) -> None:
         if not stale_s > 0 or not stall_s > 0:
             raise ValueError(f"stale_s and stall_s must be > 0 s, got {stale_s}, {stall_s}")
         self.ser = ser
@@ -436,7 +438,7 @@ class RobotLink:
                 for raw, msg in self.reader.feed(data):
                     self._on_frame(t, raw, msg)
                 if self.reader.n_bad != nbad:
-                    for raw, why in self.reader.last_bad[-(self.reader.n_bad - nbad):]:
+                    for raw, why in self.reader.last_bad[-(self.reader.n_bad - nbad) :]:
                         self.log.bad(t, raw, why)
             else:
                 time.sleep(0.0005)  # URL handlers without a blocking read timeout

@@ -224,7 +224,9 @@ class State:
         vals = _check_values(self.values, "STATE values")
         if not vals:
             raise ValueError("STATE needs at least one value")
-        return ["STATE", str(_check_seq(self.seq)), str(_check_seq(self.t_ms, "t_ms"))] + [format_value(v) for v in vals]
+        return ["STATE", str(_check_seq(self.seq)), str(_check_seq(self.t_ms, "t_ms"))] + [
+            format_value(v) for v in vals
+        ]
 
 
 @dataclass(frozen=True)

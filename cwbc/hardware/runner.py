@@ -59,7 +59,16 @@ from .safety import CommandGuard, UnsafeCommand
 if TYPE_CHECKING:
     import serial
 
-__all__ = ["RunConfig", "RunResult", "EXIT_CODES", "run_robot", "run_on_port", "run_session", "make_run_reference", "tip_error_stats"]
+__all__ = [
+    "RunConfig",
+    "RunResult",
+    "EXIT_CODES",
+    "run_robot",
+    "run_on_port",
+    "run_session",
+    "make_run_reference",
+    "tip_error_stats",
+]
 
 #: Exit status of ``cwbc run-robot`` for every way a run can end.
 EXIT_CODES = {
@@ -197,7 +206,9 @@ def _mm(stats: dict[str, float], prefix: str, settle_s: float | None = None) -> 
     return out
 
 
-def tip_error_stats(spec: RobotSpec, t: np.ndarray, q: np.ndarray, tip_ref: np.ndarray, settle_s: float) -> dict[str, Any]:
+def tip_error_stats(
+    spec: RobotSpec, t: np.ndarray, q: np.ndarray, tip_ref: np.ndarray, settle_s: float
+) -> dict[str, Any]:
     """Tip error of measured actuation ``q (N, nq)`` against ``tip_ref (N, 3)`` at times ``t (N,)``
     (nominal kinematics), in millimetres: rmse, mean, max and steady-state mean/max (t >= settle_s),
     computed by :mod:`cwbc.metrics` like the simulation's.
@@ -242,11 +253,15 @@ def run_on_port(
     try:
         ser = open_port(port, baud)
     except LinkError as exc:
-        log.event("header", kind="run-robot", version=1, robot_toml=spec.to_toml_string(), config=config.to_dict(), port=port)
+        log.event(
+            "header", kind="run-robot", version=1, robot_toml=spec.to_toml_string(), config=config.to_dict(), port=port
+        )
         log.event("end", stop_reason="LINK", message=str(exc), exit_code=EXIT_CODES["LINK"])
         log.close()
         return RunResult("LINK", str(exc), EXIT_CODES["LINK"])
-    return run_robot(ser, spec, controller, reference, config, log=log, meta={"port": port, "baud": baud, **(meta or {})})
+    return run_robot(
+        ser, spec, controller, reference, config, log=log, meta={"port": port, "baud": baud, **(meta or {})}
+    )
 
 
 class _Interrupts:
@@ -444,8 +459,17 @@ def run_robot(
             extra = {} if shape_tip is None else {"shape_t": round(sh[0] - t_loop0, 6), "shape_tip": shape_tip}  # type: ignore[index]
             if config.shape_feedback:
                 extra["offset"] = offset
-            log.event("cycle", t=t_sent, k=k, t_cycle=round(rel, 6), state_seq=st.seq, q=st.q, ref=rec_ref[-1],
-                      ctrl_ms=round(ctrl_times[-1] * 1e3, 4), **extra)
+            log.event(
+                "cycle",
+                t=t_sent,
+                k=k,
+                t_cycle=round(rel, 6),
+                state_seq=st.seq,
+                q=st.q,
+                ref=rec_ref[-1],
+                ctrl_ms=round(ctrl_times[-1] * 1e3, 4),
+                **extra,
+            )
             k += 1
         t_end = log.now()
     except _Refuse as exc:
@@ -494,8 +518,14 @@ def run_robot(
     if cycles:
         stats.update(tip_error_stats(spec, t_arr, q_arr, ref_arr, config.settle_s))
         if rec_shapes:
-            stats.update(measured_tip_stats(np.array([r[0] for r in rec_shapes]), np.array([r[1] for r in rec_shapes]),
-                                            np.array([r[2] for r in rec_shapes]), config.settle_s))
+            stats.update(
+                measured_tip_stats(
+                    np.array([r[0] for r in rec_shapes]),
+                    np.array([r[1] for r in rec_shapes]),
+                    np.array([r[2] for r in rec_shapes]),
+                    config.settle_s,
+                )
+            )
     code = EXIT_CODES[reason]
     log.event("end", stop_reason=reason, message=message, exit_code=code, summary=stats)
     log.close()
@@ -506,8 +536,12 @@ class _Refuse(Exception):
     """Internal: the handshake refused to start."""
 
 
-def make_run_reference(scenario: str | None = None, csv_path: str | os.PathLike[str] | None = None, seed: int = 0,
-                       duration: float | None = None) -> Reference:
+def make_run_reference(
+    scenario: str | None = None,
+    csv_path: str | os.PathLike[str] | None = None,
+    seed: int = 0,
+    duration: float | None = None,
+) -> Reference:
     """The tip reference of a hardware run: one of the paper's tracking references
     (``cwbc.references.TRACKING_KINDS``, parameters drawn from ``seed``) or a CSV file
     (``t,x,y,z``).  Exactly one of ``scenario`` and ``csv_path`` must be given."""
@@ -534,7 +568,13 @@ def run_session(
     (``<log>.summary.json``, atomically).  Returns the result and the summary path (or None)."""
     ctrl = make_controller(controller_name, spec, config.dt, controller_options)
     res = run_on_port(
-        port, spec, ctrl, reference, config, baud=baud, log_path=log_path,
+        port,
+        spec,
+        ctrl,
+        reference,
+        config,
+        baud=baud,
+        log_path=log_path,
         meta={"controller_name": controller_name, "controller_options": controller_options or {}},
     )
     summary_path = None

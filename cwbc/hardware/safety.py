@@ -93,9 +93,13 @@ class CommandGuard:
         nq = self.spec.nq
         step = np.broadcast_to(np.asarray(self.max_step, dtype=float), (nq,)).copy()
         if not np.all(np.isfinite(step)) or np.any(step <= 0):
-            raise ValueError(f"max_step must be a positive finite number of metres per cycle (or {nq} of them), got {self.max_step!r}")
+            raise ValueError(
+                f"max_step must be a positive finite number of metres per cycle (or {nq} of them), got {self.max_step!r}"
+            )
         if np.any(step < 1.0 / _SCALE):
-            raise ValueError(f"max_step must be at least the wire resolution {1.0 / _SCALE:g} m per cycle, got {self.max_step!r}")
+            raise ValueError(
+                f"max_step must be at least the wire resolution {1.0 / _SCALE:g} m per cycle, got {self.max_step!r}"
+            )
         self.max_step = step
         if np.any(self.spec.q_max - self.spec.q_min < 2.0 / _SCALE):
             raise ValueError("every actuation range must be at least 2 um wide to be commanded at the wire resolution")

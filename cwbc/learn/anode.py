@@ -179,8 +179,15 @@ class ResidualMLP(nn.Module):
     in_scale: torch.Tensor  # buffers (registered in __init__)
     out_scale: torch.Tensor
 
-    def __init__(self, n_state: int, n_in: int, hidden: tuple[int, ...], negative_slope: float,
-                 in_scale: torch.Tensor, out_scale: torch.Tensor) -> None:
+    def __init__(
+        self,
+        n_state: int,
+        n_in: int,
+        hidden: tuple[int, ...],
+        negative_slope: float,
+        in_scale: torch.Tensor,
+        out_scale: torch.Tensor,
+    ) -> None:
         super().__init__()
         layers: list[nn.Module] = []
         width = n_in
@@ -218,8 +225,16 @@ def _hat(u: torch.Tensor) -> torch.Tensor:
 class _SegmentODE(nn.Module):
     """Right-hand side ``dz/dtau`` of one segment for a batch."""
 
-    def __init__(self, U: torch.Tensor, h: torch.Tensor, tau_end: torch.Tensor, s0: torch.Tensor,
-                 residual: ResidualMLP | None, time_input: bool, nq: int) -> None:
+    def __init__(
+        self,
+        U: torch.Tensor,
+        h: torch.Tensor,
+        tau_end: torch.Tensor,
+        s0: torch.Tensor,
+        residual: ResidualMLP | None,
+        time_input: bool,
+        nq: int,
+    ) -> None:
         super().__init__()
         self.U, self.h, self.tau_end, self.s0 = U, h, tau_end, s0
         self.residual, self.time_input, self.nq = residual, time_input, nq
@@ -273,9 +288,9 @@ class HybridBackbone(nn.Module):
             in_scale[:3] = 1.0 / self.l_ref
             if c.time_input:
                 in_scale[-1] = 1.0 / self.l_ref
-            out_scale = torch.cat([
-                torch.full((3,), c.out_scale_p), torch.full((9,), c.out_scale_R), torch.full((nq,), c.out_scale_a)
-            ]).to(torch.float64)
+            out_scale = torch.cat(
+                [torch.full((3,), c.out_scale_p), torch.full((9,), c.out_scale_R), torch.full((nq,), c.out_scale_a)]
+            ).to(torch.float64)
             self.residual: ResidualMLP | None = ResidualMLP(
                 self.n_state, self.n_in, c.hidden, c.negative_slope, in_scale, out_scale
             )
@@ -302,8 +317,9 @@ class HybridBackbone(nn.Module):
         return kb, int(kb.max().item()) if kb.numel() else 1
 
     # ------------------------------------------------------------------ forward
-    def forward(self, q: torch.Tensor, points_per_segment: int = 10,
-                frames: bool = False) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self, q: torch.Tensor, points_per_segment: int = 10, frames: bool = False
+    ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
         """q (B, nq) -> points (B, m, 3) (and the full states (B, m, D) when ``frames``)."""
         if q.ndim != 2 or q.shape[1] != self.spec.nq:
             raise ValueError(f"q must be a tensor of shape (B, {self.spec.nq}), got {tuple(q.shape)}")

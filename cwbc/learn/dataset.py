@@ -86,8 +86,9 @@ class BackboneDataset:
         return int(self.backbone.shape[1])
 
     def subset(self, idx: np.ndarray) -> BackboneDataset:
-        return BackboneDataset(self.q[idx], self.backbone[idx], self.points_per_segment, self.spec,
-                               self.robot_toml, dict(self.meta))
+        return BackboneDataset(
+            self.q[idx], self.backbone[idx], self.points_per_segment, self.spec, self.robot_toml, dict(self.meta)
+        )
 
     def digest(self) -> str:
         """Short hash of the arrays (identifies the data a model was trained on)."""
@@ -198,8 +199,14 @@ def make_dataset(
         bb[start:stop] = evaluate(q[start:stop])
         if progress is not None:
             progress(stop, q.shape[0], label)
-    meta = {"plant": plant, "seed": int(seed), "sampling": sampling, "n": int(q.shape[0]), "generator": "cwbc make-dataset",
-            "provenance": provenance()}
+    meta = {
+        "plant": plant,
+        "seed": int(seed),
+        "sampling": sampling,
+        "n": int(q.shape[0]),
+        "generator": "cwbc make-dataset",
+        "provenance": provenance(),
+    }
     return BackboneDataset(q, bb, pps, spec, spec.to_toml_string(), meta)
 
 
@@ -247,7 +254,9 @@ def load_dataset(path: str | os.PathLike[str], spec: RobotSpec | None = None) ->
     if "robot_toml" in data:
         arr = data["robot_toml"]
         if arr.ndim != 0 or arr.dtype.kind != "U":
-            raise ValueError(f"{src}: 'robot_toml' must be a single string (TOML text), got dtype {arr.dtype} shape {arr.shape}")
+            raise ValueError(
+                f"{src}: 'robot_toml' must be a single string (TOML text), got dtype {arr.dtype} shape {arr.shape}"
+            )
         toml_text = str(arr)
         file_spec = RobotSpec.from_toml_string(toml_text, source=f"{src}: robot_toml")
     else:
@@ -288,5 +297,6 @@ def check_same_robot(expected: RobotSpec, got: RobotSpec, what: str = "dataset")
     if diffs:
         raise ValueError(
             f"{what} is for a different robot ({got.name!r}) than expected ({expected.name!r}): "
-            + "; ".join(diffs[:6]) + ("; ..." if len(diffs) > 6 else "")
+            + "; ".join(diffs[:6])
+            + ("; ..." if len(diffs) > 6 else "")
         )

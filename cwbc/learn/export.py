@@ -75,7 +75,9 @@ def _naive_module(model: HybridModel) -> Any:
     if res is None:
         raise ValueError("the model has no residual network")
     linears = [m for m in res.net if isinstance(m, torch.nn.Linear)]
-    weights = [(ca.DM(l.weight.detach().double().numpy().T), ca.DM(l.bias.detach().double().numpy()[None, :])) for l in linears]
+    weights = [
+        (ca.DM(l.weight.detach().double().numpy().T), ca.DM(l.bias.detach().double().numpy()[None, :])) for l in linears
+    ]
     in_scale = ca.DM(res.in_scale.detach().double().numpy())
     out_scale = ca.DM(res.out_scale.detach().double().numpy())
     slope = float(model.config.negative_slope)
@@ -97,8 +99,9 @@ def _naive_module(model: HybridModel) -> Any:
     return NaiveResidual()
 
 
-def residual_casadi(model: HybridModel, mode: str = "naive", build_dir: str | os.PathLike[str] | None = None,
-                    name: str | None = None) -> Any:
+def residual_casadi(
+    model: HybridModel, mode: str = "naive", build_dir: str | os.PathLike[str] | None = None, name: str | None = None
+) -> Any:
     """``f_theta`` as an ``l4casadi.L4CasADi`` object: call it on an MX of shape ``(1, n_in)``
     (2-D, batch-first, as l4casadi requires) to get ``(1, D)``.
 
@@ -124,8 +127,7 @@ def residual_casadi(model: HybridModel, mode: str = "naive", build_dir: str | os
     import copy
 
     module = copy.deepcopy(res).float().eval()  # type: ignore[union-attr]  # a HybridModel always has one
-    return l4c.L4CasADi(module, name=name, build_dir=str(build_dir), generate_jac_jac=False,
-                        generate_jac_adj1=False)
+    return l4c.L4CasADi(module, name=name, build_dir=str(build_dir), generate_jac_jac=False, generate_jac_adj1=False)
 
 
 def _rk4(f: Callable[[float, Any], Any], t0: float, y0: Any, f0: Any) -> Any:
@@ -189,8 +191,13 @@ def _hat(u: Any) -> Any:
     )
 
 
-def export_symbolic(model: HybridModel, points_per_segment: int | None = None, mode: str = "naive",
-                    build_dir: str | os.PathLike[str] | None = None, name: str | None = None) -> SymbolicHybrid:
+def export_symbolic(
+    model: HybridModel,
+    points_per_segment: int | None = None,
+    mode: str = "naive",
+    build_dir: str | os.PathLike[str] | None = None,
+    name: str | None = None,
+) -> SymbolicHybrid:
     """Build the hybrid backbone ``q -> x (3m,)`` and its exact Jacobian as MX ``casadi.Function``s.
 
     Raises ``ValueError`` for a model with ``length_batching="masked"`` (its step count is a
@@ -269,5 +276,10 @@ def check_export(model: HybridModel, sym: SymbolicHybrid, n: int = 5, seed: int 
         dv = max(dv, float(np.abs(x_ca - x_t).max()))
         dj = max(dj, float(np.abs(J_ca - J_t).max()))
         djc = max(djc, float(np.abs(J_ca - J_c).max()))
-    return {"n": int(n), "mode": sym.mode, "max_abs_value_diff_m": dv, "max_abs_jacobian_diff": dj,
-            "max_abs_jacobian_diff_vs_central": djc}
+    return {
+        "n": int(n),
+        "mode": sym.mode,
+        "max_abs_value_diff_m": dv,
+        "max_abs_jacobian_diff": dj,
+        "max_abs_jacobian_diff_vs_central": djc,
+    }

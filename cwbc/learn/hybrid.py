@@ -50,8 +50,15 @@ class HybridModel:
         Largest torch batch per call (memory bound).
     """
 
-    def __init__(self, spec: RobotSpec, config: HybridConfig | None = None, state_dict: Mapping[str, torch.Tensor] | None = None,
-                 points_per_segment: int = 10, chunk: int = 8192, info: dict[str, Any] | None = None) -> None:
+    def __init__(
+        self,
+        spec: RobotSpec,
+        config: HybridConfig | None = None,
+        state_dict: Mapping[str, torch.Tensor] | None = None,
+        points_per_segment: int = 10,
+        chunk: int = 8192,
+        info: dict[str, Any] | None = None,
+    ) -> None:
         self.spec = spec
         self.config = config or HybridConfig()
         self.module = HybridBackbone(spec, self.config, residual=True)

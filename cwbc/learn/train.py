@@ -150,8 +150,13 @@ class TrainConfig:
 def quick_config(seed: int = 0, iterations: int | None = None) -> TrainConfig:
     """A profile small enough for CI: a 32-32 MLP (same solver and inputs), batch 32, 40 iterations."""
     return TrainConfig(
-        iterations=iterations or 40, batch_size=32, eval_every=10, checkpoint_every=10, patience=0,
-        seed=seed, model=HybridConfig(hidden=(32, 32)),
+        iterations=iterations or 40,
+        batch_size=32,
+        eval_every=10,
+        checkpoint_every=10,
+        patience=0,
+        seed=seed,
+        model=HybridConfig(hidden=(32, 32)),
     )
 
 
@@ -346,20 +351,37 @@ def _train(
         "train": cfg.to_dict(),
         "robot_toml": spec.to_toml_string(),
         "points_per_segment": pps,
-        "data": {"digest": digest, "n_samples": data.n, "n_train": int(n_tr), "n_val": int(len(val_idx)),
-                 "meta": data.meta},
+        "data": {
+            "digest": digest,
+            "n_samples": data.n,
+            "n_train": int(n_tr),
+            "n_val": int(len(val_idx)),
+            "meta": data.meta,
+        },
         "val_indices": val_idx.tolist(),
     }
     write_json_atomic(out / "config.json", config_record)
 
     def checkpoint(it: int, elapsed: float) -> None:
-        _save_torch(ckpt_path, {
-            "format": CHECKPOINT_FORMAT, "config": cfg.to_dict(), "data_digest": digest, "iteration": it,
-            "model_state": module.state_dict(), "best_state": best_state, "best_val": best_val,
-            "best_iteration": best_iter, "bad_evals": bad_evals, "optimizer": opt.state_dict(),
-            "generator_state": gen.get_state(), "history": history, "elapsed_s": elapsed,
-            "running_loss": [run_loss, run_n],
-        })
+        _save_torch(
+            ckpt_path,
+            {
+                "format": CHECKPOINT_FORMAT,
+                "config": cfg.to_dict(),
+                "data_digest": digest,
+                "iteration": it,
+                "model_state": module.state_dict(),
+                "best_state": best_state,
+                "best_val": best_val,
+                "best_iteration": best_iter,
+                "bad_evals": bad_evals,
+                "optimizer": opt.state_dict(),
+                "generator_state": gen.get_state(),
+                "history": history,
+                "elapsed_s": elapsed,
+                "running_loss": [run_loss, run_n],
+            },
+        )
 
     def best_model() -> HybridModel:
         info = {"best_iteration": best_iter, "best_val_mean_m": best_val, "data_digest": digest}
@@ -372,8 +394,16 @@ def _train(
     bar = _Bar(progress, cfg.iterations, it0)
     if it0 == 0 and not history:  # the untrained model (= the nominal one) is the first candidate
         val0 = _val_error(module.eval(), q_va, bb_va, pps)
-        history.append({"iteration": 0, "train_loss_m": None, "train_mean_m": None, "val_mean_m": val0,
-                        "lr": cfg.lr, "elapsed_s": 0.0})
+        history.append(
+            {
+                "iteration": 0,
+                "train_loss_m": None,
+                "train_mean_m": None,
+                "val_mean_m": val0,
+                "lr": cfg.lr,
+                "elapsed_s": 0.0,
+            }
+        )
         best_val, best_iter = val0, 0
     try:
         with bar:
@@ -397,9 +427,14 @@ def _train(
                     module.eval()
                     val = _val_error(module, q_va, bb_va, pps)
                     module.train()
-                    rec: HistoryRecord = {"iteration": it, "train_loss_m": run_loss / run_n,
-                           "train_mean_m": run_loss / run_n / bb_tr.shape[1], "val_mean_m": val,
-                           "lr": _lr_at(cfg, it - 1), "elapsed_s": elapsed0 + time.perf_counter() - t_start}
+                    rec: HistoryRecord = {
+                        "iteration": it,
+                        "train_loss_m": run_loss / run_n,
+                        "train_mean_m": run_loss / run_n / bb_tr.shape[1],
+                        "val_mean_m": val,
+                        "lr": _lr_at(cfg, it - 1),
+                        "elapsed_s": elapsed0 + time.perf_counter() - t_start,
+                    }
                     history.append(rec)
                     run_loss, run_n = 0.0, 0
                     if val < best_val:
@@ -432,9 +467,14 @@ def _train(
     metrics = {
         "validation": evaluate_model(model, val_data),
         "training": {
-            "iterations_run": it, "iterations_config": cfg.iterations, "best_iteration": best_iter,
-            "stopped_early": stopped_early, "time_s": elapsed, "torch_threads": torch.get_num_threads(),
-            "n_train": int(n_tr), "n_val": int(len(val_idx)),
+            "iterations_run": it,
+            "iterations_config": cfg.iterations,
+            "best_iteration": best_iter,
+            "stopped_early": stopped_early,
+            "time_s": elapsed,
+            "torch_threads": torch.get_num_threads(),
+            "n_train": int(n_tr),
+            "n_val": int(len(val_idx)),
         },
         "units": "m",
     }
@@ -473,8 +513,10 @@ def plot_learning_curve(history: list[HistoryRecord], metrics: dict[str, Any], p
     ax.axhline(v["hybrid"]["mean_m"] * 1e3, color="tab:green", ls=":", lw=1, label="best hybrid (float64)")
     ax.set_xlabel("iteration")
     ax.set_ylabel("mean backbone error (mm)")
-    ax.set_title(f"hybrid model: nominal {v['nominal']['mean_m'] * 1e3:.2f} mm -> hybrid "
-                 f"{v['hybrid']['mean_m'] * 1e3:.3f} mm ({v['mean_error_ratio']:.1f}x)")
+    ax.set_title(
+        f"hybrid model: nominal {v['nominal']['mean_m'] * 1e3:.2f} mm -> hybrid "
+        f"{v['hybrid']['mean_m'] * 1e3:.3f} mm ({v['mean_error_ratio']:.1f}x)"
+    )
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()

@@ -41,7 +41,6 @@ def benchmark_model(
     the project sets none).
     """
 
-
     spec = spec or RobotSpec.default()
     rng = np.random.default_rng(seed)
     q = rng.uniform(spec.q_min, spec.q_max, size=(10_000, spec.nq))

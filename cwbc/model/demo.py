@@ -62,16 +62,27 @@ def run_model_demo(spec: RobotSpec, out: Path, echo: Callable[[str], None] = pri
     je = exact_jacobian(spec, qs, 10)
     rows = []
     echo(f"cwbc model demo: {spec.name}, {spec.n_segments} segments, nq = {spec.nq}, 30 backbone points")
-    echo(f"{'configuration':24s} {'tip x (mm)':>10s} {'tip y (mm)':>10s} {'tip z (mm)':>10s} "
-         f"{'|ODE-CF| (um)':>14s} {'J rel.err':>10s}")
+    echo(
+        f"{'configuration':24s} {'tip x (mm)':>10s} {'tip y (mm)':>10s} {'tip z (mm)':>10s} "
+        f"{'|ODE-CF| (um)':>14s} {'J rel.err':>10s}"
+    )
     for i, name in enumerate(names):
         tip = cf[i, -1]
         d_ode = float(np.abs(ode[i] - cf[i]).max())
         jrel = float(np.linalg.norm(jc[i] - je[i]) / np.linalg.norm(je[i]))
-        rows.append({"name": name, "q": qs[i].tolist(), "tip_m": tip.tolist(),
-                     "ode_vs_closed_form_max_m": d_ode, "jacobian_central_vs_exact_rel": jrel})
-        echo(f"{name:24s} {tip[0] * 1e3:10.2f} {tip[1] * 1e3:10.2f} {tip[2] * 1e3:10.2f} "
-             f"{d_ode * 1e6:14.4f} {jrel:10.2e}")
+        rows.append(
+            {
+                "name": name,
+                "q": qs[i].tolist(),
+                "tip_m": tip.tolist(),
+                "ode_vs_closed_form_max_m": d_ode,
+                "jacobian_central_vs_exact_rel": jrel,
+            }
+        )
+        echo(
+            f"{name:24s} {tip[0] * 1e3:10.2f} {tip[1] * 1e3:10.2f} {tip[2] * 1e3:10.2f} "
+            f"{d_ode * 1e6:14.4f} {jrel:10.2e}"
+        )
     png = out / "shapes.png"
     plot_backbones(spec, qs, png, labels=names, title=f"cwbc demo: {spec.name} backbones (closed form)")
     summary = {"robot": spec.to_dict(), "points_per_segment": 10, "ode_ds_m": 1e-3, "configurations": rows}

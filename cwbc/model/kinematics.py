@@ -43,6 +43,7 @@ __all__ = [
 
 METHODS = ("closed-form", "ode")
 
+
 def check_points_per_segment(points_per_segment: object) -> int:
     if isinstance(points_per_segment, bool) or not isinstance(points_per_segment, (int, np.integer)):
         raise ValueError(f"points_per_segment must be an integer >= 1, got {points_per_segment!r}")

@@ -73,6 +73,8 @@ def plot_backbones(
     axxz.set_title("side view x-z")
     axyz.set_title("side view y-z")
     ax3.legend(loc="upper left", fontsize=8)
-    fig.suptitle(title or f"{spec.name}: {spec.n_segments} segments, max length {reach:.0f} mm (segments alternate - / --)")
+    fig.suptitle(
+        title or f"{spec.name}: {spec.n_segments} segments, max length {reach:.0f} mm (segments alternate - / --)"
+    )
     fig.tight_layout()
     save_png(fig, path, dpi=110, tight=False)

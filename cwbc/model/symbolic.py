@@ -214,4 +214,3 @@ def evaluate(func: ca.Function, spec: RobotSpec, q: ArrayLike) -> np.ndarray:
 @functools.lru_cache(maxsize=64)
 def _mapped(func: ca.Function, n: int) -> ca.Function:
     return func.map(n, "serial")
-

@@ -8,4 +8,13 @@ from .nominal import NominalPlant
 from .protocol import Plant
 from .wrappers import ActuatorLag, SensorNoise
 
-__all__ = ["Plant", "NominalPlant", "CosseratPlant", "ActuatorLag", "SensorNoise", "PlantFactory", "PLANT_KINDS", "build_solver"]
+__all__ = [
+    "Plant",
+    "NominalPlant",
+    "CosseratPlant",
+    "ActuatorLag",
+    "SensorNoise",
+    "PlantFactory",
+    "PLANT_KINDS",
+    "build_solver",
+]

@@ -104,7 +104,9 @@ def build_solver(spec: RobotSpec, points_per_segment: int = 10, steps_per_point:
 
     lengths = [spec.segments[i].l0 + q[3 * i] for i in range(nseg)]
     u_kin = [
-        ca.vertcat(-q[3 * i + 2] / (lengths[i] * spec.segments[i].d), q[3 * i + 1] / (lengths[i] * spec.segments[i].d), 0)
+        ca.vertcat(
+            -q[3 * i + 2] / (lengths[i] * spec.segments[i].d), q[3 * i + 1] / (lengths[i] * spec.segments[i].d), 0
+        )
         for i in range(nseg)
     ]
     # tendon coupling: distal tendons bend and compress proximal segments (same EI for all segments)
@@ -189,7 +191,9 @@ class CosseratPlant:
         self.last_residual = 0.0
 
     # -------------------------------------------------------------- configuration
-    def set_load(self, gravity: ArrayLike | None = None, tip_force: ArrayLike | None = None, tip_moment: ArrayLike | None = None) -> None:
+    def set_load(
+        self, gravity: ArrayLike | None = None, tip_force: ArrayLike | None = None, tip_moment: ArrayLike | None = None
+    ) -> None:
         """Change gravity (m/s^2), tip force (N) or tip moment (N m), world frame; None keeps."""
         for k, v in enumerate((gravity, tip_force, tip_moment)):
             if v is None:

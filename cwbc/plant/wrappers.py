@@ -77,7 +77,9 @@ class SensorNoise:
     only through the given ``numpy.random.Generator``.
     """
 
-    def __init__(self, plant: _RobotPlant, rng: np.random.Generator, sigma_q: float = 0.0, sigma_backbone: float = 0.0) -> None:
+    def __init__(
+        self, plant: _RobotPlant, rng: np.random.Generator, sigma_q: float = 0.0, sigma_backbone: float = 0.0
+    ) -> None:
         for name, v in (("sigma_q", sigma_q), ("sigma_backbone", sigma_backbone)):
             if not math.isfinite(float(v)) or float(v) < 0:
                 raise ValueError(f"{name} must be >= 0 m, got {v}")

@@ -95,8 +95,12 @@ class MPPIFactory:
     its model.
     """
 
-    def __init__(self, config: MPPIConfig | None = None, weights: CostWeights | None = None,
-                 model_path: str | os.PathLike[str] | None = None) -> None:
+    def __init__(
+        self,
+        config: MPPIConfig | None = None,
+        weights: CostWeights | None = None,
+        model_path: str | os.PathLike[str] | None = None,
+    ) -> None:
         self.config = MPPIConfig() if config is None else config
         self.weights = CostWeights() if weights is None else weights
         self.model_path = None if model_path is None else str(model_path)
@@ -163,7 +167,9 @@ def config_toml(controller_factory: object, config: SimConfig, dt: float | None 
 _CONFIG_TABLES = ("mppi", "weights", "sim")
 
 
-def load_config_file(path: str | os.PathLike[str] | None, sim_overrides: Mapping[str, Any] | None = None) -> tuple[MPPIFactory, SimConfig]:
+def load_config_file(
+    path: str | os.PathLike[str] | None, sim_overrides: Mapping[str, Any] | None = None
+) -> tuple[MPPIFactory, SimConfig]:
     """Read a run configuration TOML and return ``(MPPIFactory, SimConfig)``.
 
     The file may hold three tables, each optional: ``[mppi]`` (fields of

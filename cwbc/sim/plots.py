@@ -206,7 +206,10 @@ def scenario_figures(
     name = trials[0].scenario
     paths = [
         error_over_time(
-            trials, out / "error_over_time.png", title=f"{name}: {len(trials)} trial(s)", settle_threshold=settle_threshold
+            trials,
+            out / "error_over_time.png",
+            title=f"{name}: {len(trials)} trial(s)",
+            settle_threshold=settle_threshold,
         ),
         snapshots(trials[0], out / "snapshots.png", title=f"{name}, trial 0"),
     ]

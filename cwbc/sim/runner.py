@@ -116,9 +116,7 @@ def run_trials(
     if not isinstance(jobs, Backend):
         experiment.check_jobs(jobs)
     seeds = trial_seeds(seed, n_trials)
-    tasks = [
-        (spec, scenario, controller_factory, plant_factory, config, i, s, c) for i, (s, c) in enumerate(seeds)
-    ]
+    tasks = [(spec, scenario, controller_factory, plant_factory, config, i, s, c) for i, (s, c) in enumerate(seeds)]
     return experiment.run_map(_one_trial, tasks, jobs, progress or None, label=scenario.name)
 
 
@@ -194,8 +192,10 @@ def run_scenario(
             "unreachable_points": "reference samples no bounded IK solution reaches within 0.2 mm",
             "tip_*_reachable_m": "present when some samples are unreachable: the same error over the reachable ones",
         },
-        "reachability": {"total_unreachable_points": n_bad, "trials_with_unreachable_points": sum(
-            1 for r in trials if r.metrics.get("unreachable_points", 0) > 0)},
+        "reachability": {
+            "total_unreachable_points": n_bad,
+            "trials_with_unreachable_points": sum(1 for r in trials if r.metrics.get("unreachable_points", 0) > 0),
+        },
         "trials": [
             {
                 "trial": r.index,
@@ -211,8 +211,10 @@ def run_scenario(
         "provenance": provenance(backend=experiment.get_backend(jobs)),
     }
     extra_figures = []
-    if getattr(scenario, "report", None) is not None:  # scenario keys and figures (teleop)
-        extra_figures = list(scenario.report(trials, summary, Path(out) if (out is not None and figures) else None) or [])  # type: ignore[misc]  # not None: checked above
+    if scenario.report is not None:  # scenario keys and figures (teleop)
+        extra_figures = list(
+            scenario.report(trials, summary, Path(out) if (out is not None and figures) else None) or []
+        )
     result = ScenarioResult(scenario.name, scenario.kind, trials, agg, summary)
     if out is not None:
         out = Path(out)
@@ -263,8 +265,9 @@ def simulate(
     for sc in scenarios:
         sub = None if out is None else (Path(out) / sc.name if multi else Path(out))
         results.append(
-            run_scenario(spec, sc, controller_factory, n_trials, seed, jobs, config, sub, plant_factory, figures,
-                         progress, gif)
+            run_scenario(
+                spec, sc, controller_factory, n_trials, seed, jobs, config, sub, plant_factory, figures, progress, gif
+            )
         )
     if multi and out is not None:
         out = Path(out)

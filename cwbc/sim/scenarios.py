@@ -63,6 +63,7 @@ __all__ = [
     "file_scenario",
 ]
 
+
 class ShapeReference(Protocol):
     """A time-varying backbone reference (tele-operation: the virtual robot's
     :class:`~cwbc.teleop.VirtualTrajectory`)."""
@@ -168,7 +169,12 @@ def _obstacles_make(spec: RobotSpec, rng: np.random.Generator, duration: float) 
     obs = dynamic_obstacles(rng)
     params = {"r": OBSTACLE_CIRCLE_RADIUS, "phases": [s.phase for s in obs.spheres]}
     return TrialSetup(
-        scenario="obstacles", reference=ref, q0=spec.zero(), duration=duration, obstacles=obs, params=params,
+        scenario="obstacles",
+        reference=ref,
+        q0=spec.zero(),
+        duration=duration,
+        obstacles=obs,
+        params=params,
         kind="obstacles",
     )
 
@@ -180,13 +186,23 @@ def _reaching_make(spec: RobotSpec, rng: np.random.Generator, duration: float) -
     p = tip(spec, q_star)
     ref = SampledReference(times=np.array([0.0, duration]), points=np.stack([p, p]), name="reaching")
     return TrialSetup(
-        scenario="reaching", reference=ref, q0=spec.zero(), duration=duration, shape_q=q_star,
-        params={"q_target": q_star.tolist(), "tip_target": p.tolist()}, kind="reaching",
+        scenario="reaching",
+        reference=ref,
+        q0=spec.zero(),
+        duration=duration,
+        shape_q=q_star,
+        params={"q_target": q_star.tolist(), "tip_target": p.tolist()},
+        kind="reaching",
     )
 
 
-def teleop_trial(spec: RobotSpec, rng: np.random.Generator, duration: float = TELEOP_DURATION,
-                 model: RandomOperatorModel = RandomOperatorModel(), script: str | None = None) -> TrialSetup:
+def teleop_trial(
+    spec: RobotSpec,
+    rng: np.random.Generator,
+    duration: float = TELEOP_DURATION,
+    model: RandomOperatorModel = RandomOperatorModel(),
+    script: str | None = None,
+) -> TrialSetup:
     """One tele-operation trial: a random operator (or a ``script`` text) drives the virtual
     robot; the trial's reference is its tip and backbone, seen only at the present time
     (``preview=False``: the current backbone and tip, held over the controller's horizon).
@@ -202,8 +218,14 @@ def teleop_trial(spec: RobotSpec, rng: np.random.Generator, duration: float = TE
     vr = VirtualRobot(spec, jog_c=model.jog_c, jog_dl=model.jog_dl)
     traj = virtual_trajectory(spec, op.items, duration + 1.0, robot=vr, params={"operator": params["operator"]})
     return TrialSetup(
-        scenario="teleop", reference=traj, q0=spec.zero(), duration=duration, params=params, kind="teleop",
-        shape_reference=traj, preview=False,
+        scenario="teleop",
+        reference=traj,
+        q0=spec.zero(),
+        duration=duration,
+        params=params,
+        kind="teleop",
+        shape_reference=traj,
+        preview=False,
         metrics_hook=functools.partial(teleop_metrics, length=float(sum(s.l0 for s in spec.segments))),
     )
 
@@ -216,17 +238,26 @@ SCENARIOS: Mapping[str, Scenario] = MappingProxyType(
     {
         **{k: _tracking(k) for k in TRACKING_KINDS},
         "obstacles": Scenario(
-            "obstacles", "obstacles", DEFAULT_DURATION,
-            "track a 0.05 m circle while two spheres oscillate; clearance >= 0.02 m", _obstacles_make,
+            "obstacles",
+            "obstacles",
+            DEFAULT_DURATION,
+            "track a 0.05 m circle while two spheres oscillate; clearance >= 0.02 m",
+            _obstacles_make,
         ),
         "reaching": Scenario(
-            "reaching", "reaching", REACH_DURATION,
-            "reach the tip and backbone of a random feasible configuration", _reaching_make,
+            "reaching",
+            "reaching",
+            REACH_DURATION,
+            "reach the tip and backbone of a random feasible configuration",
+            _reaching_make,
         ),
         "teleop": Scenario(
-            "teleop", "teleop", TELEOP_DURATION,
+            "teleop",
+            "teleop",
+            TELEOP_DURATION,
             "track the tip and backbone of a virtual robot driven by a random operator (cwbc.teleop)",
-            _teleop_make, teleop_report,
+            _teleop_make,
+            teleop_report,
         ),
     }
 )
@@ -257,9 +288,12 @@ def file_scenario(path: str | os.PathLike[str]) -> Scenario:
 
     def make(spec: RobotSpec, rng: np.random.Generator, duration: float) -> TrialSetup:
         return TrialSetup(
-            scenario="file", reference=ref, q0=spec.zero(), duration=duration,
-            params={"source": ref.source}, kind="tracking",
+            scenario="file",
+            reference=ref,
+            q0=spec.zero(),
+            duration=duration,
+            params={"source": ref.source},
+            kind="tracking",
         )
 
     return Scenario("file", "tracking", ref.duration, f"track the reference in {ref.source}", make)
-

@@ -47,7 +47,8 @@ def efficiency_figure(trials: Sequence[TrialRecord], path: str | Path) -> Path:
     ax.set_ylabel("efficiency eta = 1 / (E C)  [1/m]")
     ax.set_title(
         f"tele-operation: final tip {et.mean():.2f} mm, shape {es.mean():.2f} mm (mean); "
-        f"max/min eta = {eta.max() / eta.min():.1f}", fontsize=9,
+        f"max/min eta = {eta.max() / eta.min():.1f}",
+        fontsize=9,
     )
     ax.grid(axis="y", alpha=0.3)
     return save_png(fig, Path(path))
@@ -57,13 +58,17 @@ def teleop_report(trials: Sequence[TrialRecord], summary: dict[str, Any], out: P
     """Scenario hook of the runner: adds the efficiency and its definitions to the summary and,
     with ``out``, writes ``efficiency.png``."""
     eta = [float(r.metrics["eta"]) for r in trials]
-    summary.setdefault("definitions", {}).update({
-        "complexity_C": COMPLEXITY_DEFINITION,
-        "eta": (f"efficiency 1 / (E C), 1/m, with E = mean of the final tip and shape errors, floored at "
-                f"{ERROR_RESOLUTION} m (eta_tip, eta_shape: E = the final tip / shape error)"),
-        "final_tip_error_m / final_shape_error_m": "at the last sample; the operator model is idle for its last 1.5 s",
-        "teleop reference": "the controller sees only the virtual robot's present backbone and tip, held over its horizon",
-    })
+    summary.setdefault("definitions", {}).update(
+        {
+            "complexity_C": COMPLEXITY_DEFINITION,
+            "eta": (
+                f"efficiency 1 / (E C), 1/m, with E = mean of the final tip and shape errors, floored at "
+                f"{ERROR_RESOLUTION} m (eta_tip, eta_shape: E = the final tip / shape error)"
+            ),
+            "final_tip_error_m / final_shape_error_m": "at the last sample; the operator model is idle for its last 1.5 s",
+            "teleop reference": "the controller sees only the virtual robot's present backbone and tip, held over its horizon",
+        }
+    )
     summary["eta"] = {
         "per_trial": eta,
         "mean": float(np.mean(eta)),
@@ -87,7 +92,9 @@ class _TrialView:
     metrics: dict[str, float] = field(default_factory=dict)
 
 
-def replay_control(log_path: str | os.PathLike[str], out_dir: str | os.PathLike[str], gif: bool = True) -> dict[str, Any]:
+def replay_control(
+    log_path: str | os.PathLike[str], out_dir: str | os.PathLike[str], gif: bool = True
+) -> dict[str, Any]:
     """Figures (``errors.png`` with the mode changes marked, ``actuation.png``, ``snapshots.png``),
     ``replay.gif`` and ``replay.json`` from a control log into ``out_dir``; returns the statistics
     (with ``figures``)."""
@@ -95,12 +102,22 @@ def replay_control(log_path: str | os.PathLike[str], out_dir: str | os.PathLike[
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     stats = metrics_from_arrays(a, spec)
-    stats.update({"cycles": int(a["t"].size), "log": str(log_path), "plant": header.get("plant"),
-                  "operator": header.get("operator"), "modes_used": header["mode_labels"],
-                  "commands": len(commands), "rejected": sum(1 for c in commands if not c.get("accepted")),
-                  "complete": end is not None, "stop_reason": (end or {}).get("stop_reason"),
-                  "stop": {"reason": (end or {}).get("stop_reason"), "message": "control session"}, "bad_frames": 0,
-                  "loop_rate_hz": ((end or {}).get("summary") or {}).get("loop_rate_hz") or 0.0})
+    stats.update(
+        {
+            "cycles": int(a["t"].size),
+            "log": str(log_path),
+            "plant": header.get("plant"),
+            "operator": header.get("operator"),
+            "modes_used": header["mode_labels"],
+            "commands": len(commands),
+            "rejected": sum(1 for c in commands if not c.get("accepted")),
+            "complete": end is not None,
+            "stop_reason": (end or {}).get("stop_reason"),
+            "stop": {"reason": (end or {}).get("stop_reason"), "message": "control session"},
+            "bad_frames": 0,
+            "loop_rate_hz": ((end or {}).get("summary") or {}).get("loop_rate_hz") or 0.0,
+        }
+    )
     if a["t"].size > 1:
         L = float(sum(s.l0 for s in spec.segments))
         cx = command_complexity(a["shape_ref"], float(np.median(np.diff(a["t"]))), L)
@@ -121,9 +138,14 @@ def replay_control(log_path: str | os.PathLike[str], out_dir: str | os.PathLike[
         for c in mode_changes:
             ax.axvline(c["t"], color="tab:orange", ls="--", lw=0.8)
     for c in mode_changes:
-        axes[0].text(c["t"], axes[0].get_ylim()[1], " " + str(c["text"]), rotation=90, va="top", fontsize=6, color="tab:orange")
+        axes[0].text(
+            c["t"], axes[0].get_ylim()[1], " " + str(c["text"]), rotation=90, va="top", fontsize=6, color="tab:orange"
+        )
     axes[-1].set_xlabel("time [s]")
-    axes[0].set_title(f"{Path(log_path).name}: plant {header.get('plant')}, operator {header.get('operator')} (dashed: mode changes)", fontsize=9)
+    axes[0].set_title(
+        f"{Path(log_path).name}: plant {header.get('plant')}, operator {header.get('operator')} (dashed: mode changes)",
+        fontsize=9,
+    )
     figs.append(str(save_png(fig, out / "errors.png")))
     fig = new_figure((11, 2.2 * spec.n_segments))
     axs = fig.subplots(spec.n_segments, 3, sharex=True, squeeze=False)
@@ -137,8 +159,16 @@ def replay_control(log_path: str | os.PathLike[str], out_dir: str | os.PathLike[
         ax.set_ylabel(f"{labels[j]} [mm]", fontsize=8)
     axs[0][0].legend(fontsize=7)
     figs.append(str(save_png(fig, out / "actuation.png")))
-    view = _TrialView({"t": a["t"], "tip": a["tip"], "tip_ref": a["tip_ref"], "backbone": a["backbone"],
-                       "shape_ref": a["shape_ref"], "tip_error": a["tip_error"]})
+    view = _TrialView(
+        {
+            "t": a["t"],
+            "tip": a["tip"],
+            "tip_ref": a["tip_ref"],
+            "backbone": a["backbone"],
+            "shape_ref": a["shape_ref"],
+            "tip_error": a["tip_error"],
+        }
+    )
     obs = (header.get("config") or {}).get("obstacles") or []
     if obs:  # static spheres, drawn in every frame
         centers = np.array([c for c, _ in obs], dtype=float)

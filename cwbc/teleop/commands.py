@@ -128,14 +128,23 @@ def parse_command(text: str, source: str = "script") -> Command:
     if a == "bounds":
         if len(rest) != 2:
             raise ValueError("bounds expects two comma-separated vectors: 'bounds MIN1,...,MINn MAX1,...,MAXn'")
-        return Command("bounds", q_min=_floats(rest[0], "q_min"), q_max=_floats(rest[1], "q_max"), source=source, text=raw)
+        return Command(
+            "bounds", q_min=_floats(rest[0], "q_min"), q_max=_floats(rest[1], "q_max"), source=source, text=raw
+        )
     if a == "jog":
         if len(rest) != 3:
             raise ValueError("jog expects SEGMENT AXIS STEPS, e.g. 'jog 2 c1 +3'")
         seg = _segments(rest[0])
         if len(seg) != 1:
             raise ValueError("jog moves one segment")
-        return Command("jog", segment=seg[0], axis=_axis(rest[1]), steps=validate_number(rest[2], "jog steps"), source=source, text=raw)
+        return Command(
+            "jog",
+            segment=seg[0],
+            axis=_axis(rest[1]),
+            steps=validate_number(rest[2], "jog steps"),
+            source=source,
+            text=raw,
+        )
     if a == "key":
         if len(rest) != 1 or len(rest[0]) != 1:
             raise ValueError("key expects one character, e.g. 'key w'")
@@ -147,7 +156,9 @@ def parse_command(text: str, source: str = "script") -> Command:
         if rest:
             raise ValueError(f"{a} takes no arguments")
         return Command(a, source=source, text=raw)
-    raise ValueError(f"unknown command {a!r}; accepted: mode, enable, disable, toggle, set, bounds, jog, key, home, quit")
+    raise ValueError(
+        f"unknown command {a!r}; accepted: mode, enable, disable, toggle, set, bounds, jog, key, home, quit"
+    )
 
 
 def command_from_json(obj: object, source: str = "stdin") -> tuple[float | None, Command]:
@@ -167,7 +178,21 @@ def command_from_json(obj: object, source: str = "stdin") -> tuple[float | None,
     a = obj.get("cmd")
     if not isinstance(a, str):
         raise ValueError('a command object needs "cmd" (e.g. {"cmd": "enable", "mode": "clearance"}) or "text"')
-    known = {"t", "cmd", "mode", "modes", "direction", "segments", "weights", "q_min", "q_max", "segment", "axis", "steps", "key"}
+    known = {
+        "t",
+        "cmd",
+        "mode",
+        "modes",
+        "direction",
+        "segments",
+        "weights",
+        "q_min",
+        "q_max",
+        "segment",
+        "axis",
+        "steps",
+        "key",
+    }
     unknown = set(obj) - known
     if unknown:
         raise ValueError(f"unknown field(s) {sorted(unknown)} in command; accepted: {sorted(known)}")
@@ -184,21 +209,32 @@ def command_from_json(obj: object, source: str = "stdin") -> tuple[float | None,
             if any(isinstance(s, bool) or not isinstance(s, int) or s < 1 for s in segs):
                 raise ValueError(f"segments are integers numbered from 1 at the base, got {segs}")
             d = obj.get("direction")
-            return t, Command(a, modes=(str(obj.get("mode")),), direction=None if d is None else tuple(d),
-                              segments=tuple(sorted({s - 1 for s in segs})), source=source)
+            return t, Command(
+                a,
+                modes=(str(obj.get("mode")),),
+                direction=None if d is None else tuple(d),
+                segments=tuple(sorted({s - 1 for s in segs})),
+                source=source,
+            )
         if a == "set":
             w = obj.get("weights")
             if not isinstance(w, Mapping) or not w:
                 raise ValueError('set needs "weights": {"name": value, ...}')
             return t, Command("set", weights={str(k): validate_number(v, str(k)) for k, v in w.items()}, source=source)
         if a == "bounds":
-            return t, Command("bounds", q_min=tuple(float(v) for v in obj["q_min"]),
-                              q_max=tuple(float(v) for v in obj["q_max"]), source=source)
+            return t, Command(
+                "bounds",
+                q_min=tuple(float(v) for v in obj["q_min"]),
+                q_max=tuple(float(v) for v in obj["q_max"]),
+                source=source,
+            )
         if a == "jog":
             seg = obj.get("segment")
             if isinstance(seg, bool) or not isinstance(seg, int) or seg < 1:
                 raise ValueError(f"jog segment must be an integer >= 1 (1 = base), got {seg!r}")
-            return t, Command("jog", segment=seg - 1, axis=_axis(obj.get("axis")), steps=obj.get("steps", 1), source=source)
+            return t, Command(
+                "jog", segment=seg - 1, axis=_axis(obj.get("axis")), steps=obj.get("steps", 1), source=source
+            )
         if a == "key":
             k = obj.get("key")
             cmd = key_command(k, KeyState(), source=source) if isinstance(k, str) and len(k) == 1 else None
@@ -215,10 +251,22 @@ def command_from_json(obj: object, source: str = "stdin") -> tuple[float | None,
 #: r/f extend/retract (dL), h home.  Modes: c clearance, v advance, X/Y/Z directional along an
 #: axis, F / S segment-free / -stiff for the selected segment (all toggles), b balanced.  q quits.
 KEYMAP: Mapping[str, str] = {
-    "w": "jog c1 +1", "s": "jog c1 -1", "a": "jog c2 -1", "d": "jog c2 +1", "r": "jog dL +1", "f": "jog dL -1",
-    "h": "home", "c": "toggle clearance", "v": "toggle advance", "b": "mode balanced",
-    "X": "toggle directional 1 0 0", "Y": "toggle directional 0 1 0", "Z": "toggle directional 0 0 1",
-    "F": "toggle segment-free", "S": "toggle segment-stiff", "q": "quit",
+    "w": "jog c1 +1",
+    "s": "jog c1 -1",
+    "a": "jog c2 -1",
+    "d": "jog c2 +1",
+    "r": "jog dL +1",
+    "f": "jog dL -1",
+    "h": "home",
+    "c": "toggle clearance",
+    "v": "toggle advance",
+    "b": "mode balanced",
+    "X": "toggle directional 1 0 0",
+    "Y": "toggle directional 0 1 0",
+    "Z": "toggle directional 0 0 1",
+    "F": "toggle segment-free",
+    "S": "toggle segment-stiff",
+    "q": "quit",
 }
 
 
@@ -240,17 +288,30 @@ def key_command(key: str, state: KeyState, source: str = "keyboard", n_segments:
         return None
     parts = spec.split()
     if parts[0] == "jog":
-        return Command("jog", segment=state.segment, axis=AXES.index(parts[1]), steps=float(parts[2]), source=source,
-                       text=f"key {key}: jog {state.segment + 1} {parts[1]} {parts[2]}")
+        return Command(
+            "jog",
+            segment=state.segment,
+            axis=AXES.index(parts[1]),
+            steps=float(parts[2]),
+            source=source,
+            text=f"key {key}: jog {state.segment + 1} {parts[1]} {parts[2]}",
+        )
     if parts[-1] in ("segment-free", "segment-stiff"):
-        return Command(parts[0], modes=(parts[1],), segments=(state.segment,), source=source,
-                       text=f"key {key}: {spec} {state.segment + 1}")
+        return Command(
+            parts[0],
+            modes=(parts[1],),
+            segments=(state.segment,),
+            source=source,
+            text=f"key {key}: {spec} {state.segment + 1}",
+        )
     cmd = parse_command(spec, source)
     return dataclasses.replace(cmd, text=f"key {key}: {spec}")
 
 
 # ----------------------------------------------------------------------------- task manager
-def submit_text(manager: TaskManager, text: str, t: float | None = None, q: ArrayLike | None = None, source: str = "api") -> Change:
+def submit_text(
+    manager: TaskManager, text: str, t: float | None = None, q: ArrayLike | None = None, source: str = "api"
+) -> Change:
     """Parse one command line and submit it to ``manager`` at time ``t`` (s; default the
     manager's clock) with the current actuation ``q (nq,)`` (see :meth:`TaskManager.submit`).
     A parse error is logged as a rejected change, like a command the manager rejects.
@@ -258,5 +319,7 @@ def submit_text(manager: TaskManager, text: str, t: float | None = None, q: Arra
     try:
         cmd = parse_command(text, source)
     except ValueError as exc:
-        return manager.record(Change(manager.t if t is None else float(t), text.strip(), source, False, str(exc), manager.modes))
+        return manager.record(
+            Change(manager.t if t is None else float(t), text.strip(), source, False, str(exc), manager.modes)
+        )
     return manager.submit(cmd, t, q)

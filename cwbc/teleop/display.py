@@ -30,8 +30,10 @@ class TextDisplay:
     """A live text panel: tip and shape error, active mode, clearance, loop rate, the last
     command.  On a terminal it redraws in place (ANSI); otherwise it prints one line per refresh."""
 
-    HELP = ("keys: 1-9 segment | w/s a/d bend | r/f extend | h home | c clearance | v advance | "
-            "X/Y/Z directional | F/S free/stiff | b balanced | q quit")
+    HELP = (
+        "keys: 1-9 segment | w/s a/d bend | r/f extend | h home | c clearance | v advance | "
+        "X/Y/Z directional | F/S free/stiff | b balanced | q quit"
+    )
 
     def __init__(self, stream: TextIO | None = None) -> None:
         self.stream = sys.stdout if stream is None else stream
@@ -49,7 +51,13 @@ class TextDisplay:
             f"segment {s.get('segment', 0) + 1} selected   last: {s.get('last', '')}",
         ]
         if self.tty:
-            out = ("\x1b[H\x1b[2J" if self._first else "\x1b[H") + "\n".join(l + "\x1b[K" for l in lines) + "\n" + self.HELP + "\x1b[K\n"
+            out = (
+                ("\x1b[H\x1b[2J" if self._first else "\x1b[H")
+                + "\n".join(l + "\x1b[K" for l in lines)
+                + "\n"
+                + self.HELP
+                + "\x1b[K\n"
+            )
             self._first = False
         else:
             out = f"t={s['t']:.2f}s mode={s['mode']} tip={s['tip_error'] * 1e3:.2f}mm shape={s['shape_error'] * 1e3:.2f}mm\n"
@@ -62,8 +70,14 @@ class LiveView:
     controlled robot's (blue), the obstacles.  Needs a display: ``ValueError`` without one
     (``require_display=False`` draws off-screen, for tests).  ``show`` has the display protocol."""
 
-    def __init__(self, obstacles: Sequence[tuple[tuple[float, float, float], float]] = (), require_display: bool = True) -> None:
-        if require_display and sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+    def __init__(
+        self, obstacles: Sequence[tuple[tuple[float, float, float], float]] = (), require_display: bool = True
+    ) -> None:
+        if (
+            require_display
+            and sys.platform.startswith("linux")
+            and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+        ):
             raise ValueError("the live 3D view needs a display (DISPLAY is not set); run without --view")
         import matplotlib.pyplot as plt  # an interactive window: pyplot and the user's backend
 
@@ -75,8 +89,14 @@ class LiveView:
         mm = 1e3
         for c, r in obstacles:
             u, v = np.meshgrid(np.linspace(0, 2 * np.pi, 16), np.linspace(0, np.pi, 9))
-            self.ax.plot_surface((c[0] + r * np.cos(u) * np.sin(v)) * mm, (c[1] + r * np.sin(u) * np.sin(v)) * mm,
-                                 (c[2] + r * np.cos(v)) * mm, color="m", alpha=0.3, lw=0)
+            self.ax.plot_surface(
+                (c[0] + r * np.cos(u) * np.sin(v)) * mm,
+                (c[1] + r * np.sin(u) * np.sin(v)) * mm,
+                (c[2] + r * np.cos(v)) * mm,
+                color="m",
+                alpha=0.3,
+                lw=0,
+            )
         (self.virtual,) = self.ax.plot([], [], [], "g--", lw=2, label="virtual robot")
         (self.body,) = self.ax.plot([], [], [], color="tab:blue", lw=3, label="robot")
         self.ax.set_xlim(-90, 90)

@@ -48,7 +48,9 @@ class _HardwareAdapter:
         self.info = None
         self.k = 0
 
-    def step(self, q: ArrayLike, tip_ref: ArrayLike, shape_ref: ArrayLike | None = None, obstacles: object = None) -> np.ndarray:
+    def step(
+        self, q: ArrayLike, tip_ref: ArrayLike, shape_ref: ArrayLike | None = None, obstacles: object = None
+    ) -> np.ndarray:
         q = np.asarray(q, dtype=float)
         t = self.k * self.dt
         if self.pending is not None:  # record the previous cycle with the actuation measured now
@@ -102,8 +104,12 @@ def run_control_on_robot(
     sess = _Session(spec, operator, controller, manager, config, _Bridge(), display, f"robot:{port}")
     adapter = _HardwareAdapter(sess, spec, config.dt)
     duration = _duration(config, operator)
-    rc = RunConfig(rate_hz=1.0 / config.dt, duration_s=duration, max_rate=max_rate or manager.settings.rate_limit,
-                   stale_s=max(0.2, 3 * config.dt))
+    rc = RunConfig(
+        rate_hz=1.0 / config.dt,
+        duration_s=duration,
+        max_rate=max_rate or manager.settings.rate_limit,
+        stale_s=max(0.2, 3 * config.dt),
+    )
     t0 = time.perf_counter()
     res = run_on_port(port, spec, adapter, adapter, rc, baud=baud or P.DEFAULT_BAUD, log=rl, meta={"teleop": True})
     wall = time.perf_counter() - t0
@@ -116,4 +122,6 @@ def run_control_on_robot(
     if close is not None:
         close()
     code = 0 if reason in ("COMPLETED", "QUIT") else res.exit_code
-    return LiveResult(sess.arrays(), list(manager.history), stats, reason, code, None if log_path is None else Path(log_path))
+    return LiveResult(
+        sess.arrays(), list(manager.history), stats, reason, code, None if log_path is None else Path(log_path)
+    )

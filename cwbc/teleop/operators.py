@@ -69,7 +69,9 @@ def parse_script(text: str, source: str = "script") -> list[tuple[float, Command
         try:
             t = float(head)
         except ValueError:
-            raise ValueError(f"{source} line {i}: expected 'TIME COMMAND' (time in seconds first), got {line.strip()!r}") from None
+            raise ValueError(
+                f"{source} line {i}: expected 'TIME COMMAND' (time in seconds first), got {line.strip()!r}"
+            ) from None
         if not np.isfinite(t) or t < 0:
             raise ValueError(f"{source} line {i}: time must be >= 0 s, got {head}")
         if t < last:
@@ -165,8 +167,13 @@ class RandomOperator(_Timed):
     """A random operator for trials: a timed jog script drawn from ``rng`` (see
     :class:`RandomOperatorModel`).  ``duration`` s is the trial length."""
 
-    def __init__(self, spec: RobotSpec, rng: np.random.Generator, duration: float,
-                 model: RandomOperatorModel = RandomOperatorModel()) -> None:
+    def __init__(
+        self,
+        spec: RobotSpec,
+        rng: np.random.Generator,
+        duration: float,
+        model: RandomOperatorModel = RandomOperatorModel(),
+    ) -> None:
         if not isinstance(rng, np.random.Generator):
             raise ValueError("rng must be a numpy.random.Generator")
         m = model
@@ -277,8 +284,10 @@ class KeyboardOperator:
     def __init__(self, fd: int | None = None, n_segments: int = 9) -> None:
         self.fd = sys.stdin.fileno() if fd is None else int(fd)
         if not os.isatty(self.fd):
-            raise ValueError("the keyboard operator needs an interactive terminal (stdin is not a tty); "
-                             "use --operator script FILE or --operator stdin")
+            raise ValueError(
+                "the keyboard operator needs an interactive terminal (stdin is not a tty); "
+                "use --operator script FILE or --operator stdin"
+            )
         self.name = "keyboard"
         self.state = KeyState()
         self.n_segments = n_segments

@@ -313,7 +313,9 @@ def replay(log_path: str | os.PathLike[str], out_dir: str | os.PathLike[str]) ->
 
 
 # ----------------------------------------------------------------------------- control logs
-def load_control_log(path: str | os.PathLike[str]) -> tuple[dict[str, Any], RobotSpec, dict[str, np.ndarray], list[dict[str, Any]], dict[str, Any] | None]:
+def load_control_log(
+    path: str | os.PathLike[str],
+) -> tuple[dict[str, Any], RobotSpec, dict[str, np.ndarray], list[dict[str, Any]], dict[str, Any] | None]:
     """Parse a ``cwbc control`` log -> ``(header, spec, arrays, commands, end)``.  A truncated last
     line (a crash) is skipped.  ``ValueError`` if it is not a control log."""
     path = Path(path)
@@ -340,8 +342,22 @@ def load_control_log(path: str | os.PathLike[str]) -> tuple[dict[str, Any], Robo
     for r in cyc:
         if r["modes"] not in labels:
             labels.append(r["modes"])
-    a = {k: np.array([r[k] for r in cyc], dtype=float) for k in
-         ("t", "q", "q_cmd", "tip", "tip_ref", "backbone", "shape_ref", "q_virtual", "tip_error", "shape_error", "ctrl_ms")}
+    a = {
+        k: np.array([r[k] for r in cyc], dtype=float)
+        for k in (
+            "t",
+            "q",
+            "q_cmd",
+            "tip",
+            "tip_ref",
+            "backbone",
+            "shape_ref",
+            "q_virtual",
+            "tip_error",
+            "shape_error",
+            "ctrl_ms",
+        )
+    }
     if any(r.get("clearance") is not None for r in cyc):
         a["clearance"] = np.array([np.nan if r.get("clearance") is None else r["clearance"] for r in cyc], dtype=float)
     a["mode_index"] = np.array([labels.index(r["modes"]) for r in cyc])

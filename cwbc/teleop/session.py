@@ -157,10 +157,22 @@ def _sphere_distance(bb: np.ndarray, obstacles: Sequence[tuple[tuple[float, floa
 class _Session:
     """The per-cycle logic shared by the simulated and the hardware loop."""
 
-    def __init__(self, spec: RobotSpec, operator: Operator, controller: Controller, manager: TaskManager, config: LiveConfig,
-                 log: _Log, display: Display | Sequence[Display] | None, plant_name: str) -> None:
+    def __init__(
+        self,
+        spec: RobotSpec,
+        operator: Operator,
+        controller: Controller,
+        manager: TaskManager,
+        config: LiveConfig,
+        log: _Log,
+        display: Display | Sequence[Display] | None,
+        plant_name: str,
+    ) -> None:
         self.spec, self.op, self.cfg, self.log = spec, operator, config, log
-        self.displays: list[Display] = [] if display is None else list(display) if isinstance(display, (list, tuple)) else [display]  # type: ignore[list-item]  # a list or tuple of displays, or one
+        # a list or tuple of displays, or one
+        self.displays: list[Display] = (
+            [] if display is None else list(display) if isinstance(display, (list, tuple)) else [display]  # type: ignore[list-item]
+        )
         self.manager = manager
         self.managed = ManagedController(controller, manager)
         self.virtual = VirtualRobot(spec, speed=config.virtual_speed)
@@ -169,20 +181,44 @@ class _Session:
         if config.obstacles:
             self.obstacles = [Sphere(list(c), r) for c, r in config.obstacles]
         self.quit = False
-        self.rec: dict[str, list[np.ndarray]] = {k: [] for k in (
-            "t", "q", "q_cmd", "q_raw", "tip", "tip_ref", "backbone", "shape_ref", "q_virtual", "tip_error",
-            "shape_error", "clearance", "ctrl_ms", "mode_index")}
+        self.rec: dict[str, list[np.ndarray]] = {
+            k: []
+            for k in (
+                "t",
+                "q",
+                "q_cmd",
+                "q_raw",
+                "tip",
+                "tip_ref",
+                "backbone",
+                "shape_ref",
+                "q_virtual",
+                "tip_error",
+                "shape_error",
+                "clearance",
+                "ctrl_ms",
+                "mode_index",
+            )
+        }
         self.mode_labels: list[str] = []
         self.last_text = ""
         self._last_display = -math.inf
         self._t_wall0 = time.perf_counter()
         self._k = 0
         manager.on_change = self._on_change
-        log.event("header", kind=LOG_KIND, version=1, robot_toml=spec.to_toml_string(), config=config.to_dict(),
-                  plant=plant_name, operator=getattr(operator, "name", type(operator).__name__),
-                  controller=type(controller).__name__,
-                  controller_config=_cfg_dict(controller), task_manager=manager.describe(),
-                  points_per_segment=self.pps)
+        log.event(
+            "header",
+            kind=LOG_KIND,
+            version=1,
+            robot_toml=spec.to_toml_string(),
+            config=config.to_dict(),
+            plant=plant_name,
+            operator=getattr(operator, "name", type(operator).__name__),
+            controller=type(controller).__name__,
+            controller_config=_cfg_dict(controller),
+            task_manager=manager.describe(),
+            points_per_segment=self.pps,
+        )
 
     def _on_change(self, ch: Change) -> None:
         self.log.event("command", **ch.to_dict())
@@ -196,7 +232,9 @@ class _Session:
             elif cmd.action in ("jog", "home"):
                 try:
                     self.virtual.apply(cmd)
-                    self.manager.history.append(Change(t, cmd.text, cmd.source, True, "", self.manager.modes, "virtual"))
+                    self.manager.history.append(
+                        Change(t, cmd.text, cmd.source, True, "", self.manager.modes, "virtual")
+                    )
                     self._on_change(self.manager.history[-1])
                 except ValueError as exc:
                     ch = Change(t, cmd.text, cmd.source, False, str(exc), self.manager.modes, "virtual")
@@ -231,24 +269,58 @@ class _Session:
         if label not in self.mode_labels:
             self.mode_labels.append(label)
         r = self.rec
-        for key, val in (("t", t_next), ("q", q), ("q_cmd", u), ("q_raw", self.managed.last_raw), ("tip", bb[-1]),
-                         ("tip_ref", x_v[-1]), ("backbone", bb), ("shape_ref", x_v), ("q_virtual", self.virtual.q),
-                         ("tip_error", e_tip), ("shape_error", e_sh), ("clearance", math.nan if clr is None else clr),
-                         ("ctrl_ms", self._ctrl_ms), ("mode_index", self.mode_labels.index(label))):
+        for key, val in (
+            ("t", t_next),
+            ("q", q),
+            ("q_cmd", u),
+            ("q_raw", self.managed.last_raw),
+            ("tip", bb[-1]),
+            ("tip_ref", x_v[-1]),
+            ("backbone", bb),
+            ("shape_ref", x_v),
+            ("q_virtual", self.virtual.q),
+            ("tip_error", e_tip),
+            ("shape_error", e_sh),
+            ("clearance", math.nan if clr is None else clr),
+            ("ctrl_ms", self._ctrl_ms),
+            ("mode_index", self.mode_labels.index(label)),
+        ):
             r[key].append(np.array(val, dtype=float, copy=True))
-        self.log.event("cycle", t=round(t_next, 6), k=self._k, q=q, q_cmd=u, tip=bb[-1], tip_ref=x_v[-1], backbone=bb,
-                       shape_ref=x_v, q_virtual=self.virtual.q, modes=label, tip_error=round(e_tip, 9),
-                       shape_error=round(e_sh, 9), clearance=None if clr is None else round(clr, 9),
-                       ctrl_ms=round(self._ctrl_ms, 4))
+        self.log.event(
+            "cycle",
+            t=round(t_next, 6),
+            k=self._k,
+            q=q,
+            q_cmd=u,
+            tip=bb[-1],
+            tip_ref=x_v[-1],
+            backbone=bb,
+            shape_ref=x_v,
+            q_virtual=self.virtual.q,
+            modes=label,
+            tip_error=round(e_tip, 9),
+            shape_error=round(e_sh, 9),
+            clearance=None if clr is None else round(clr, 9),
+            ctrl_ms=round(self._ctrl_ms, 4),
+        )
         self._k += 1
         if self.displays and t_next - self._last_display >= self.cfg.display_period - 1e-9:
             self._last_display = t_next
             wall = time.perf_counter() - self._t_wall0
             state = {
-                "t": t_next, "rate_hz": self._k / wall if wall > 0 else 0.0, "ctrl_ms": self._ctrl_ms, "mode": label,
-                "transition": self.manager.in_transition, "tip_error": e_tip, "shape_error": e_sh, "clearance": clr,
-                "q_virtual": self.virtual.q, "segment": getattr(self.op, "segment", 0), "last": self.last_text,
-                "backbone": bb, "shape_ref": x_v,
+                "t": t_next,
+                "rate_hz": self._k / wall if wall > 0 else 0.0,
+                "ctrl_ms": self._ctrl_ms,
+                "mode": label,
+                "transition": self.manager.in_transition,
+                "tip_error": e_tip,
+                "shape_error": e_sh,
+                "clearance": clr,
+                "q_virtual": self.virtual.q,
+                "segment": getattr(self.op, "segment", 0),
+                "last": self.last_text,
+                "backbone": bb,
+                "shape_ref": x_v,
             }
             for d in self.displays:
                 d.show(state)
@@ -262,10 +334,14 @@ class _Session:
     def stats(self, wall: float) -> dict[str, Any]:
         a = self.arrays()
         n = int(a["t"].size)
-        s: dict[str, Any] = {"cycles": n, "wall_s": wall, "loop_rate_hz": n / wall if wall > 0 else None,
-                             "changes": len(self.manager.history),
-                             "rejected": sum(1 for c in self.manager.history if not c.accepted),
-                             "modes_used": self.mode_labels}
+        s: dict[str, Any] = {
+            "cycles": n,
+            "wall_s": wall,
+            "loop_rate_hz": n / wall if wall > 0 else None,
+            "changes": len(self.manager.history),
+            "rejected": sum(1 for c in self.manager.history if not c.accepted),
+            "modes_used": self.mode_labels,
+        }
         if n:
             s.update(metrics_from_arrays(a, self.spec, self.manager.max_step))
         return s
@@ -359,12 +435,20 @@ def run_control(
         close = getattr(operator, "close", None)
         if close is not None:
             close()
-    return LiveResult(sess.arrays(), list(manager.history), stats, reason, 0 if reason in ("COMPLETED", "QUIT") else 130,
-                      None if log_path is None else Path(log_path))
+    return LiveResult(
+        sess.arrays(),
+        list(manager.history),
+        stats,
+        reason,
+        0 if reason in ("COMPLETED", "QUIT") else 130,
+        None if log_path is None else Path(log_path),
+    )
 
 
 # ----------------------------------------------------------------------------- per-motion report
-def motion_report(arrays: dict[str, np.ndarray], changes: Sequence[Change | Mapping[str, Any]], threshold: float = 1e-3) -> list[dict[str, Any]]:
+def motion_report(
+    arrays: dict[str, np.ndarray], changes: Sequence[Change | Mapping[str, Any]], threshold: float = 1e-3
+) -> list[dict[str, Any]]:
     """Split a session at its virtual-robot commands (jog/home) and report each motion: start
     time, the command, the modes in effect, ``time_to_target_s`` (time from the command until
     the tip error stays <= ``threshold`` m up to the next motion; None if never), the largest
@@ -393,8 +477,14 @@ def motion_report(arrays: dict[str, np.ndarray], changes: Sequence[Change | Mapp
             ttt = None
         else:
             ttt = float(t[m][above[-1] + 1] - t0)
-        rec = {"t_s": t0, "commands": texts, "modes": "+".join(modes), "time_to_target_s": ttt,
-               "tip_error_max_m": float(e.max()), "shape_error_max_m": float(arrays["shape_error"][m].max())}
+        rec = {
+            "t_s": t0,
+            "commands": texts,
+            "modes": "+".join(modes),
+            "time_to_target_s": ttt,
+            "tip_error_max_m": float(e.max()),
+            "shape_error_max_m": float(arrays["shape_error"][m].max()),
+        }
         if "clearance" in arrays:
             rec["min_clearance_m"] = float(np.nanmin(arrays["clearance"][m]))
         out.append(rec)

@@ -40,8 +40,14 @@ class VirtualRobot:
     moves the actuation toward the target at ``speed`` m/s per entry.  ``q``, ``target`` (nq,).
     """
 
-    def __init__(self, spec: RobotSpec, speed: float = 0.02, jog_c: float = 5e-4, jog_dl: float = 1e-3,
-                 q0: ArrayLike | None = None) -> None:
+    def __init__(
+        self,
+        spec: RobotSpec,
+        speed: float = 0.02,
+        jog_c: float = 5e-4,
+        jog_dl: float = 1e-3,
+        q0: ArrayLike | None = None,
+    ) -> None:
         for name, v in (("speed", speed), ("jog_c", jog_c), ("jog_dl", jog_dl)):
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"VirtualRobot {name} must be a positive number (m or m/s), got {v!r}")
@@ -57,7 +63,9 @@ class VirtualRobot:
             if not 0 <= cmd.segment < self.spec.n_segments:
                 raise ValueError(f"jog segment {cmd.segment + 1} does not exist (1..{self.spec.n_segments})")
             j = 3 * cmd.segment + cmd.axis
-            self.target[j] = float(np.clip(self.target[j] + cmd.steps * self.jog[j], self.spec.q_min[j], self.spec.q_max[j]))
+            self.target[j] = float(
+                np.clip(self.target[j] + cmd.steps * self.jog[j], self.spec.q_min[j], self.spec.q_max[j])
+            )
             return True
         if cmd.action == "home":
             self.target = self.spec.zero()
@@ -109,8 +117,14 @@ class VirtualTrajectory(Reference):
         return {"name": self.name, "duration": self.duration, **dict(self.params)}
 
 
-def virtual_trajectory(spec: RobotSpec, commands: Sequence[tuple[float, Command]], duration: float,
-                       dt: float = 0.01, robot: VirtualRobot | None = None, params: Mapping[str, Any] | None = None) -> VirtualTrajectory:
+def virtual_trajectory(
+    spec: RobotSpec,
+    commands: Sequence[tuple[float, Command]],
+    duration: float,
+    dt: float = 0.01,
+    robot: VirtualRobot | None = None,
+    params: Mapping[str, Any] | None = None,
+) -> VirtualTrajectory:
     """Run timed commands through a :class:`VirtualRobot` at step ``dt`` (s) for ``duration`` s.
     A command at time t acts from the first step at or after t; task-manager commands are
     ignored here (the virtual robot does not see them)."""

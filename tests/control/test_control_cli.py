@@ -107,22 +107,53 @@ def test_script_session_and_replay(tmp_path):
     script = tmp_path / "s.txt"
     script.write_text("0.2 jog 1 c2 +6\n0.5 enable directional 1 0 0\n0.8 enable warp\n1.0 mode balanced\n")
     log = tmp_path / "s.jsonl"
-    p = subprocess.run(CWBC + ["control", "--operator", "script", "--script", str(script), "--no-realtime", "--quiet",
-                               "--json", "--log", str(log)], capture_output=True, text=True, cwd=ROOT, env=ENV, timeout=60)
+    p = subprocess.run(
+        CWBC
+        + [
+            "control",
+            "--operator",
+            "script",
+            "--script",
+            str(script),
+            "--no-realtime",
+            "--quiet",
+            "--json",
+            "--log",
+            str(log),
+        ],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        env=ENV,
+        timeout=60,
+    )
     assert p.returncode == 2 or p.returncode == 0, p.stderr
     # 'enable warp' is not a command: the script is refused before anything runs
     assert p.returncode == 2 and "line 3: unknown mode 'warp'" in p.stderr
     script.write_text("0.2 jog 1 c2 +6\n0.5 enable directional 1 0 0\n0.8 set w_u=-1\n1.0 mode balanced\n")
-    p = subprocess.run(CWBC + ["control", "--operator", "script:" + str(script), "--no-realtime", "--quiet", "--json",
-                               "--log", str(log)], capture_output=True, text=True, cwd=ROOT, env=ENV, timeout=60)
+    p = subprocess.run(
+        CWBC
+        + ["control", "--operator", "script:" + str(script), "--no-realtime", "--quiet", "--json", "--log", str(log)],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        env=ENV,
+        timeout=60,
+    )
     assert p.returncode == 0, p.stderr
     out = json.loads(p.stdout)
     s = out["summary"]
     assert s["final_tip_error_m"] < 2e-3 and s["final_shape_error_m"] < 2e-3 and s["rejected"] == 1
     assert s["commands_outside_limits"] == 0 and s["max_command_step_m"] <= s["rate_limit_per_step_m"] + 1e-12
     assert out["motions"][0]["commands"] == ["jog 1 c2 +6"]
-    r = subprocess.run(CWBC + ["replay", str(log), "--out", str(tmp_path / "rp"), "--json"], capture_output=True,
-                       text=True, cwd=ROOT, env=ENV, timeout=120)
+    r = subprocess.run(
+        CWBC + ["replay", str(log), "--out", str(tmp_path / "rp"), "--json"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        env=ENV,
+        timeout=120,
+    )
     assert r.returncode == 0, r.stderr
     stats = json.loads(r.stdout)
     names = {Path(f).name for f in stats["figures"]}
@@ -133,11 +164,22 @@ def test_script_session_and_replay(tmp_path):
 
 def test_stdin_json_lines(tmp_path):
     log = tmp_path / "j.jsonl"
-    lines = [{"cmd": "jog", "segment": 1, "axis": "c1", "steps": 8}, {"cmd": "enable", "mode": "clearance"},
-             "garbage", {"t": 0.6, "cmd": "enable", "mode": "segment-free", "segments": [3]}]
+    lines = [
+        {"cmd": "jog", "segment": 1, "axis": "c1", "steps": 8},
+        {"cmd": "enable", "mode": "clearance"},
+        "garbage",
+        {"t": 0.6, "cmd": "enable", "mode": "segment-free", "segments": [3]},
+    ]
     text = "\n".join(json.dumps(x) if isinstance(x, dict) else x for x in lines) + "\n"
-    p = subprocess.run(CWBC + ["control", "--operator", "stdin", "--duration", "1.5", "--quiet", "--json", "--log", str(log)],
-                       input=text, capture_output=True, text=True, cwd=ROOT, env=ENV, timeout=60)
+    p = subprocess.run(
+        CWBC + ["control", "--operator", "stdin", "--duration", "1.5", "--quiet", "--json", "--log", str(log)],
+        input=text,
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        env=ENV,
+        timeout=60,
+    )
     assert p.returncode == 0, p.stderr
     cmds = _events(log, "command")
     ok = [c["text"] for c in cmds if c["accepted"]]
@@ -158,14 +200,20 @@ def test_stdin_json_lines(tmp_path):
     ],
 )
 def test_usage_errors(args, stdin, message):
-    p = subprocess.run(CWBC + ["control", *args, "--quiet"], capture_output=True, text=True, cwd=ROOT, env=ENV,
-                       timeout=60, stdin=stdin)
+    p = subprocess.run(
+        CWBC + ["control", *args, "--quiet"], capture_output=True, text=True, cwd=ROOT, env=ENV, timeout=60, stdin=stdin
+    )
     assert p.returncode == 2 and message in p.stderr, p.stderr
 
 
 def test_robot_on_the_emulator(tmp_path):
-    emu = subprocess.Popen(CWBC + ["emulate-robot", "--link", "pty", "--duration", "30", "--lag-ms", "0"],
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT, env=ENV)
+    emu = subprocess.Popen(
+        CWBC + ["emulate-robot", "--link", "pty", "--duration", "30", "--lag-ms", "0"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        cwd=ROOT,
+        env=ENV,
+    )
     try:
         ready, _, _ = select.select([emu.stdout], [], [], 20)
         assert ready, "emulator printed no PORT line within 20 s"
@@ -175,9 +223,29 @@ def test_robot_on_the_emulator(tmp_path):
         script = tmp_path / "r.txt"
         script.write_text("0.2 jog 2 c1 +6\n0.4 enable clearance\n")
         log = tmp_path / "r.jsonl"
-        p = subprocess.run(CWBC + ["control", "--plant", f"robot:{port}", "--operator", "script", "--script", str(script),
-                                   "--duration", "2", "--quiet", "--json", "--log", str(log)],
-                           capture_output=True, text=True, cwd=ROOT, env=ENV, timeout=60)
+        p = subprocess.run(
+            CWBC
+            + [
+                "control",
+                "--plant",
+                f"robot:{port}",
+                "--operator",
+                "script",
+                "--script",
+                str(script),
+                "--duration",
+                "2",
+                "--quiet",
+                "--json",
+                "--log",
+                str(log),
+            ],
+            capture_output=True,
+            text=True,
+            cwd=ROOT,
+            env=ENV,
+            timeout=60,
+        )
         assert p.returncode == 0, p.stderr + p.stdout
         s = json.loads(p.stdout)["summary"]
         assert s["hardware"]["stop_reason"] == "COMPLETED" and s["cycles"] > 30
@@ -187,8 +255,14 @@ def test_robot_on_the_emulator(tmp_path):
         assert header["kind"] == "run-robot" and header["teleop"] is True
         assert any(r.get("event") == "teleop_header" for r in recs)
         assert [r["text"] for r in recs if r.get("event") == "command"] == ["jog 2 c1 +6", "enable clearance"]
-        r = subprocess.run(CWBC + ["replay", str(log), "--out", str(tmp_path / "rp")], capture_output=True, text=True,
-                           cwd=ROOT, env=ENV, timeout=60)
+        r = subprocess.run(
+            CWBC + ["replay", str(log), "--out", str(tmp_path / "rp")],
+            capture_output=True,
+            text=True,
+            cwd=ROOT,
+            env=ENV,
+            timeout=60,
+        )
         assert r.returncode == 0, r.stderr
     finally:
         emu.send_signal(signal.SIGINT)

@@ -92,12 +92,20 @@ def test_nonlinear_cost_equals_brute_force(spec, rng, problem, with_shape, shapi
     X = cwbc.backbone(spec, U, PPS)
     terms: dict[str, np.ndarray] = {}
     S = horizon_cost(
-        U, q0, X, tip_ref, w, shape_ref=shape_ref, current_backbone=cwbc.backbone(spec, q0, PPS),
-        obstacles=obs, q_rest=q_rest, posture_projector=P, points_per_segment=PPS, terms=terms,
+        U,
+        q0,
+        X,
+        tip_ref,
+        w,
+        shape_ref=shape_ref,
+        current_backbone=cwbc.backbone(spec, q0, PPS),
+        obstacles=obs,
+        q_rest=q_rest,
+        posture_projector=P,
+        points_per_segment=PPS,
+        terms=terms,
     )
-    want = brute_force_cost(
-        spec, U, q0, tip_ref, w, shape_ref, obs, q_rest, P, lambda q: cwbc.backbone(spec, q, PPS)
-    )
+    want = brute_force_cost(spec, U, q0, tip_ref, w, shape_ref, obs, q_rest, P, lambda q: cwbc.backbone(spec, q, PPS))
     np.testing.assert_allclose(S, want, rtol=1e-12, atol=1e-15)
     assert np.any(terms["obstacle"] > 0) and np.any(terms["obstacle"] == 0), "the test must exercise the barrier"
     np.testing.assert_allclose(sum(terms.values()), S, rtol=1e-14)
@@ -125,7 +133,15 @@ def test_quadratic_form_equals_explicit_jacobian_rollout(spec, rng, shape_kind, 
     X = x0 + ((U - q0) @ J.T).reshape(K, T, m, 3)
     P = tip_nullspace_projector(J[-3:])
     want = horizon_cost(
-        U, q_prev, X, tip_ref, w, shape_ref=shape_ref, current_backbone=x0, q_rest=q_rest, posture_projector=P,
+        U,
+        q_prev,
+        X,
+        tip_ref,
+        w,
+        shape_ref=shape_ref,
+        current_backbone=x0,
+        q_rest=q_rest,
+        posture_projector=P,
         points_per_segment=PPS,
     )
     cost = LinearizedCost(K, T, nq, m)
@@ -137,8 +153,17 @@ def test_quadratic_form_equals_explicit_jacobian_rollout(spec, rng, shape_kind, 
     obs = ObstacleSet.from_shapes([Sphere(x0[m // 2] + [0.02, 0, 0], 0.002)])
     cost.update(J, x0, q0, tip_ref, w, shape_ref=sref, q_prev=q_prev, obstacles=obs, q_rest=q_rest)
     want_obs = horizon_cost(
-        U, q_prev, X, tip_ref, w, shape_ref=shape_ref, current_backbone=x0, obstacles=obs, q_rest=q_rest,
-        posture_projector=P, points_per_segment=PPS,
+        U,
+        q_prev,
+        X,
+        tip_ref,
+        w,
+        shape_ref=shape_ref,
+        current_backbone=x0,
+        obstacles=obs,
+        q_rest=q_rest,
+        posture_projector=P,
+        points_per_segment=PPS,
     )
     np.testing.assert_allclose(cost(np.ascontiguousarray(U)), want_obs, rtol=1e-9, atol=1e-12)
     assert np.any(want_obs - want > 0)
@@ -288,8 +313,7 @@ def test_offset_costs_equal_full_evaluation(spec, rng):
     J = cwbc.jacobian(spec, q0, PPS)
     x0 = cwbc.backbone(spec, q0, PPS)
     cost = LinearizedCost(20, T, nq, m)
-    cost.update(J, x0, q0, x0[-1] + rng.normal(size=(T, 3)) * 0.01, CostWeights(w_posture=3.0),
-                q_prev=q0 + 1e-4)
+    cost.update(J, x0, q0, x0[-1] + rng.normal(size=(T, 3)) * 0.01, CostWeights(w_posture=3.0), q_prev=q0 + 1e-4)
     center = q0 + rng.normal(size=(T, nq)) * 1e-3
     delta = rng.normal(size=(20, nq)) * 1e-3
     full = cost(np.ascontiguousarray(center + delta[:, None, :])).copy()
@@ -311,15 +335,18 @@ def test_linear_obstacle_cost_with_moving_spheres_and_capsules(spec, rng):
     w = CostWeights()
     drift = np.linspace(0, 0.004, T)[:, None, None] * np.array([1.0, 0.0, 0.0])
     sets = {
-        "static spheres": ObstacleSet.from_shapes([Sphere(x0[m // 2] + [0.021, 0, 0], 0.002),
-                                                   Sphere([0.5, 0.5, 0.5], 0.01)]),
+        "static spheres": ObstacleSet.from_shapes(
+            [Sphere(x0[m // 2] + [0.021, 0, 0], 0.002), Sphere([0.5, 0.5, 0.5], 0.01)]
+        ),
         "moving spheres": ObstacleSet.moving_spheres(
             np.stack([x0[m // 3] + [0.0, 0.03, 0], x0[-1] + [0.02, 0.0, 0.0]])[None] + drift, [0.001, 0.0]
         ),
         "moving capsule + sphere": ObstacleSet(
-            sphere_centers=(x0[-1] + [0.0, -0.02, 0.0])[None, None] + drift, sphere_radii=[0.0],
+            sphere_centers=(x0[-1] + [0.0, -0.02, 0.0])[None, None] + drift,
+            sphere_radii=[0.0],
             capsule_a=(x0[m // 2] + [0.02, 0.0, 0.0])[None, None] + drift,
-            capsule_b=(x0[m // 2] + [0.02, 0.0, 0.0])[None, None] + drift + [0, 0, 0.01], capsule_radii=[0.0],
+            capsule_b=(x0[m // 2] + [0.02, 0.0, 0.0])[None, None] + drift + [0, 0, 0.01],
+            capsule_radii=[0.0],
         ),
     }
     cost = LinearizedCost(K, T, nq, m)

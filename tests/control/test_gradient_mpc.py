@@ -50,8 +50,16 @@ def test_objective_equals_horizon_cost(spec, shape):
     X = backbone(spec, U, 10)
     J = np.asarray(__import__("cwbc").jacobian(spec, q, 10, method="exact"))
     S = horizon_cost(
-        U[None], q, X[None], ref, w, shape_ref=sref, current_backbone=backbone(spec, q, 10),
-        q_rest=0.5 * (spec.q_min + spec.q_max), posture_projector=tip_nullspace_projector(J[-3:]), points_per_segment=10,
+        U[None],
+        q,
+        X[None],
+        ref,
+        w,
+        shape_ref=sref,
+        current_backbone=backbone(spec, q, 10),
+        q_rest=0.5 * (spec.q_min + spec.q_max),
+        posture_projector=tip_nullspace_projector(J[-3:]),
+        points_per_segment=10,
     )
     assert ctrl.info.cost == pytest.approx(float(S[0]), rel=1e-9, abs=1e-15)
 
@@ -87,8 +95,13 @@ def test_clearance_constraint_keeps_the_body_away(spec):
 def test_moving_spheres_and_capsule(spec):
     T = 10
     c = np.linspace([0.03, 0.03, 0.12], [0.02, 0.03, 0.12], T)[:, None, :]
-    obs = ObstacleSet(sphere_centers=c, sphere_radii=[0.005], capsule_a=[[-0.05, -0.04, 0.1]],
-                      capsule_b=[[0.05, -0.04, 0.1]], capsule_radii=[0.004])
+    obs = ObstacleSet(
+        sphere_centers=c,
+        sphere_radii=[0.005],
+        capsule_a=[[-0.05, -0.04, 0.1]],
+        capsule_b=[[0.05, -0.04, 0.1]],
+        capsule_radii=[0.004],
+    )
     ctrl = GradientMPC(spec)
     q = _run(ctrl, spec, TARGET, 8, obstacles=obs)
     d = obs.at(0).signed_distance(backbone(spec, q, 50)).min()

@@ -47,7 +47,10 @@ FACTORIES = {
     "GradientMPC": (lambda p: _mpc(), True),
     "JacobianPD": (lambda p: JacobianPD(SPEC), False),
     "LearnedPolicy": (lambda p: p, False),
-    "ManagedController": (lambda p: ManagedController(MPPI(SPEC, MPPIConfig(seed=1, **SMALL)), TaskManager(SPEC)), True),
+    "ManagedController": (
+        lambda p: ManagedController(MPPI(SPEC, MPPIConfig(seed=1, **SMALL)), TaskManager(SPEC)),
+        True,
+    ),
     "ManagedPD": (lambda p: ManagedController(JacobianPD(SPEC), TaskManager(SPEC)), False),
     "MPCFromMPPI": (lambda p: MPCFromMPPI(MPPI(SPEC, MPPIConfig(seed=1, **SMALL)), _mpc()), True),
     "MPPIFromMPC": (lambda p: MPPIFromMPC(MPPI(SPEC, MPPIConfig(seed=1, **SMALL)), _mpc()), True),
@@ -121,7 +124,9 @@ def test_one_validation_for_bounds_and_step_inputs(name, policy):
     ctrl = BOUNDED[name](policy)
     lo, hi = SPEC.q_min.copy(), SPEC.q_max.copy()
     lo[2], hi[2] = 0.01, 0.0
-    with pytest.raises(ValueError, match=r"q_min\[2\] \(c2_1\) = 0.01 m is above q_max\[2\] = 0 m; bounds must satisfy"):
+    with pytest.raises(
+        ValueError, match=r"q_min\[2\] \(c2_1\) = 0.01 m is above q_max\[2\] = 0 m; bounds must satisfy"
+    ):
         ctrl.set_bounds(lo, hi)
     hi = SPEC.q_max.copy()
     hi[0] = 0.05

@@ -23,9 +23,19 @@ DT = 0.05
 
 
 def test_parse_text_and_json_round_trip():
-    for text in ["mode balanced", "mode clearance,advance", "enable directional 1 0 0", "enable segment-free 2",
-                 "enable segment-stiff 1,3", "disable advance", "toggle clearance", "set w_tip=200 clearance=0.03",
-                 "jog 2 c1 +3", "home", "quit"]:
+    for text in [
+        "mode balanced",
+        "mode clearance,advance",
+        "enable directional 1 0 0",
+        "enable segment-free 2",
+        "enable segment-stiff 1,3",
+        "disable advance",
+        "toggle clearance",
+        "set w_tip=200 clearance=0.03",
+        "jog 2 c1 +3",
+        "home",
+        "quit",
+    ]:
         cmd = parse_command(text)
         t, back = command_from_json(json.dumps({**cmd.to_json(), "t": 1.5}))
         assert t == 1.5
@@ -53,9 +63,16 @@ def test_parse_errors_name_the_problem(text, match):
         parse_command(text)
 
 
-@pytest.mark.parametrize("obj, match", [("[1]", "JSON object"), ('{"mode": "x"}', '"cmd"'), ("{nope", "not valid JSON"),
-                                        ('{"cmd": "jog", "segment": 0, "axis": "c1"}', "segment"),
-                                        ('{"cmd": "mode", "modes": [], "extra": 1}', "unknown field")])
+@pytest.mark.parametrize(
+    "obj, match",
+    [
+        ("[1]", "JSON object"),
+        ('{"mode": "x"}', '"cmd"'),
+        ("{nope", "not valid JSON"),
+        ('{"cmd": "jog", "segment": 0, "axis": "c1"}', "segment"),
+        ('{"cmd": "mode", "modes": [], "extra": 1}', "unknown field"),
+    ],
+)
 def test_json_errors(obj, match):
     with pytest.raises(ValueError, match=match):
         command_from_json(obj)
@@ -189,16 +206,32 @@ def test_settings_validation():
 
 
 # --------------------------------------------------------------------------- property tests
-_MODE_TEXTS = st.sampled_from([
-    "mode balanced", "enable clearance", "enable advance", "disable clearance", "toggle advance",
-    "enable directional 1 0 0", "enable directional 0.3 -1 0.2", "disable directional",
-    "enable segment-free 1", "enable segment-free 3", "disable segment-free", "enable segment-stiff 2",
-    "enable segment-stiff 1,2", "disable segment-stiff", "set w_tip=50", "set w_shape=-1", "set clearance=0.03",
-    "bounds " + ",".join(f"{v:g}" for v in 0.5 * SPEC.q_min) + " " + ",".join(f"{v:g}" for v in 0.5 * SPEC.q_max),
-    "bounds " + ",".join(f"{v:g}" for v in SPEC.q_min) + " " + ",".join(f"{v:g}" for v in SPEC.q_max),
-    "bounds " + ",".join(["-1"] * 9) + " " + ",".join(["1"] * 9),
-    "enable segment-free 2", "enable warp",
-])
+_MODE_TEXTS = st.sampled_from(
+    [
+        "mode balanced",
+        "enable clearance",
+        "enable advance",
+        "disable clearance",
+        "toggle advance",
+        "enable directional 1 0 0",
+        "enable directional 0.3 -1 0.2",
+        "disable directional",
+        "enable segment-free 1",
+        "enable segment-free 3",
+        "disable segment-free",
+        "enable segment-stiff 2",
+        "enable segment-stiff 1,2",
+        "disable segment-stiff",
+        "set w_tip=50",
+        "set w_shape=-1",
+        "set clearance=0.03",
+        "bounds " + ",".join(f"{v:g}" for v in 0.5 * SPEC.q_min) + " " + ",".join(f"{v:g}" for v in 0.5 * SPEC.q_max),
+        "bounds " + ",".join(f"{v:g}" for v in SPEC.q_min) + " " + ",".join(f"{v:g}" for v in SPEC.q_max),
+        "bounds " + ",".join(["-1"] * 9) + " " + ",".join(["1"] * 9),
+        "enable segment-free 2",
+        "enable warp",
+    ]
+)
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -242,8 +275,14 @@ def test_managed_mppi_keeps_the_invariants_through_mode_changes(name):
     tm = TaskManager(spec, dt=DT)
     mc = ManagedController(ctrl, tm)
     rng = np.random.default_rng(7)
-    script = {3: "enable advance", 10: "enable clearance", 15: "enable segment-stiff 1", 22: "mode balanced",
-              28: "enable directional 0 1 0", 33: "enable segment-free 1"}
+    script = {
+        3: "enable advance",
+        10: "enable clearance",
+        15: "enable segment-stiff 1",
+        22: "mode balanced",
+        28: "enable directional 0 1 0",
+        33: "enable segment-free 1",
+    }
     q = spec.zero()
     prev = q.copy()
     target = rng.uniform(0.6 * spec.q_min, 0.6 * spec.q_max)
@@ -270,8 +309,11 @@ def test_managed_controller_in_the_simulation_runner():
 
 
 @settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(events=st.lists(st.tuples(st.integers(0, 29), _MODE_TEXTS), max_size=8), seed=st.integers(0, 10_000),
-       target=st.lists(st.floats(-0.9, 0.9), min_size=9, max_size=9))
+@given(
+    events=st.lists(st.tuples(st.integers(0, 29), _MODE_TEXTS), max_size=8),
+    seed=st.integers(0, 10_000),
+    target=st.lists(st.floats(-0.9, 0.9), min_size=9, max_size=9),
+)
 def test_mppi_under_random_mode_changes_never_jumps_or_leaves_the_limits(events, seed, target):
     from cwbc.model import backbone
 

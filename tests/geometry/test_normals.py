@@ -50,8 +50,11 @@ def test_capsule_normal_beside_and_beyond_the_segment(rng, tol):
 
 
 def test_set_normal_is_the_nearest_obstacles(rng):
-    shapes = [Sphere([0.02, 0.0, 0.05], 0.01), Sphere([-0.03, 0.01, 0.1], 0.005),
-              Capsule([0.0, 0.04, 0.0], [0.0, 0.04, 0.12], 0.008)]
+    shapes = [
+        Sphere([0.02, 0.0, 0.05], 0.01),
+        Sphere([-0.03, 0.01, 0.1], 0.005),
+        Capsule([0.0, 0.04, 0.0], [0.0, 0.04, 0.12], 0.008),
+    ]
     obs = ObstacleSet.from_shapes(shapes)
     pts = rng.normal(size=(3, 50, 3)) * 0.05
     per_d = np.stack([s.distance(pts) for s in shapes], axis=-1)
@@ -81,7 +84,9 @@ def test_fd_normals_of_a_field_match_the_analytic_normals(rng, tol):
         sdf = SDFObstacle(shape.distance, name=type(shape).__name__)
         pts = rng.normal(size=(40, 3)) * 0.03 + [0.0, 0.0, 0.09]
         np.testing.assert_allclose(sdf.normal(pts), shape.normal(pts), atol=tol["jac_central_vs_exact_rel"])
-        np.testing.assert_allclose(fd_normals(shape.distance, pts), shape.normal(pts), atol=tol["jac_central_vs_exact_rel"])
+        np.testing.assert_allclose(
+            fd_normals(shape.distance, pts), shape.normal(pts), atol=tol["jac_central_vs_exact_rel"]
+        )
 
 
 def test_sdf_linearize_is_exact_at_the_point_and_first_order_near_it(rng):

@@ -43,9 +43,7 @@ def test_degenerate_capsule_is_a_sphere():
     rng = np.random.default_rng(0)
     p = rng.normal(size=(20, 3)) * 0.05
     a = np.array([0.01, 0.02, 0.03])
-    np.testing.assert_allclose(
-        Capsule(a, a, 0.004).signed_distance(p), Sphere(a, 0.004).signed_distance(p), atol=1e-15
-    )
+    np.testing.assert_allclose(Capsule(a, a, 0.004).signed_distance(p), Sphere(a, 0.004).signed_distance(p), atol=1e-15)
 
 
 @settings(max_examples=60, deadline=None)
@@ -136,8 +134,11 @@ def test_as_obstacle_set_accepts_shapes_and_lists():
         (lambda: ObstacleSet(capsule_a=np.zeros((1, 3)), capsule_radii=0.1), "both capsule_a and capsule_b"),
         (
             lambda: ObstacleSet(
-                sphere_centers=np.zeros((4, 1, 3)), sphere_radii=0.1, capsule_a=np.zeros((3, 1, 3)),
-                capsule_b=np.ones((3, 1, 3)), capsule_radii=0.1,
+                sphere_centers=np.zeros((4, 1, 3)),
+                sphere_radii=0.1,
+                capsule_a=np.zeros((3, 1, 3)),
+                capsule_b=np.ones((3, 1, 3)),
+                capsule_radii=0.1,
             ),
             "do not broadcast",
         ),
@@ -160,8 +161,13 @@ def test_points_validation():
 
 
 def test_obstacle_set_is_immutable():
-    obs = ObstacleSet(sphere_centers=[[0.0, 0.0, 0.1]], sphere_radii=[0.01], capsule_a=[[0.0, 0.0, 0.0]],
-                      capsule_b=[[0.0, 0.01, 0.0]], capsule_radii=0.002)
+    obs = ObstacleSet(
+        sphere_centers=[[0.0, 0.0, 0.1]],
+        sphere_radii=[0.01],
+        capsule_a=[[0.0, 0.0, 0.0]],
+        capsule_b=[[0.0, 0.01, 0.0]],
+        capsule_radii=0.002,
+    )
     with pytest.raises(dataclasses.FrozenInstanceError):
         obs.sphere_radii = np.array([0.02])  # type: ignore[misc]
     with pytest.raises(dataclasses.FrozenInstanceError):

@@ -34,14 +34,18 @@ def test_sphere_and_capsule_match_numpy(rng, tol, kind):
     caps = [Capsule([0.0, 0.0, 0.0], [0.02, 0.01, 0.12], 0.006), Capsule([0.01, 0.01, 0.05], [0.01, 0.01, 0.05], 0.004)]
     np.testing.assert_allclose(_eval(s.casadi_distance, pts, kind)[0], s.distance(pts), atol=tol["numpy_vs_casadi_m"])
     for c in caps:  # the second is degenerate (a sphere)
-        np.testing.assert_allclose(_eval(c.casadi_distance, pts, kind)[0], c.distance(pts), atol=tol["numpy_vs_casadi_m"])
+        np.testing.assert_allclose(
+            _eval(c.casadi_distance, pts, kind)[0], c.distance(pts), atol=tol["numpy_vs_casadi_m"]
+        )
 
 
 def test_symbolic_obstacle_data(rng, tol):
     """Obstacle data as CasADi symbols (as the MPC passes them): one point at a time."""
     x, c, r = ca.SX.sym("x", 3), ca.SX.sym("c", 3), ca.SX.sym("r")
     a, b, il = ca.SX.sym("a", 3), ca.SX.sym("b", 3), ca.SX.sym("il")
-    f = ca.Function("f", [x, c, r, a, b, il], [casadi_sphere_distance(x, c, r), casadi_capsule_distance(x, a, b, il, r)])
+    f = ca.Function(
+        "f", [x, c, r, a, b, il], [casadi_sphere_distance(x, c, r), casadi_capsule_distance(x, a, b, il, r)]
+    )
     for _ in range(20):
         p, cc, aa, bb = (rng.normal(size=3) * 0.05 for _ in range(4))
         rr = float(rng.uniform(0.0, 0.02))

@@ -131,8 +131,9 @@ def test_circle_completes_and_logs_everything(tmp_path):
 
 def test_socket_link_and_five_segment_robot(tmp_path):
     spec = make_spec([0.04, 0.035, 0.03, 0.025, 0.02], d=0.005)
-    res, emu, _ = run(EmulatorConfig(lag_s=0.01), ctrl=DLSController(spec), duration=0.6, link="socket://127.0.0.1:0",
-                      spec=spec)
+    res, emu, _ = run(
+        EmulatorConfig(lag_s=0.01), ctrl=DLSController(spec), duration=0.6, link="socket://127.0.0.1:0", spec=spec
+    )
     assert res.stop_reason == "COMPLETED", res.message
     assert_sets_safe(emu, spec)
 
@@ -274,8 +275,9 @@ def test_stalled_controller_stops_before_the_robot_watchdog(tmp_path):
         time.sleep(0.6)
         return q
 
-    res, emu, log = run(EmulatorConfig(watchdog_s=0.25), ctrl=Faulty(10, slow), duration=2.0, tmp_path=tmp_path,
-                        stale_s=0.2)
+    res, emu, log = run(
+        EmulatorConfig(watchdog_s=0.25), ctrl=Faulty(10, slow), duration=2.0, tmp_path=tmp_path, stale_s=0.2
+    )
     assert res.stop_reason == "STALL" and res.exit_code == 10
     assert len(emu.received_sets) == 10
     recs = records(log)
@@ -372,7 +374,9 @@ def test_shape_feedback_corrects_the_measured_tip_on_the_cosserat_emulator():
     for fb in (False, True):
         emu = RobotEmulator(spec, EmulatorConfig(plant="cosserat", shape_hz=50, lag_s=0.0)).start()
         try:
-            res = run_on_port(emu.port, spec, DLSController(spec), circle(2.5), RunConfig(shape_feedback=fb, settle_s=1.5))
+            res = run_on_port(
+                emu.port, spec, DLSController(spec), circle(2.5), RunConfig(shape_feedback=fb, settle_s=1.5)
+            )
         finally:
             emu.stop()
         assert res.stop_reason == "COMPLETED", res.message
@@ -385,7 +389,9 @@ def test_shape_feedback_corrects_the_measured_tip_on_the_cosserat_emulator():
 def test_backed_up_link_is_stale_but_a_constant_delay_is_not(tmp_path):
     # 200 Hz STATE (~105 bytes) + ACKs need ~23 kB/s; a 115200-baud wire carries 11.5 kB/s, so
     # the frames queue up and arrive ever later -- on time in rhythm, but stale in content
-    res, emu, log = run(EmulatorConfig(wire_baud=115200, telemetry_hz=200), duration=3.0, tmp_path=tmp_path, stale_s=0.2)
+    res, emu, log = run(
+        EmulatorConfig(wire_baud=115200, telemetry_hz=200), duration=3.0, tmp_path=tmp_path, stale_s=0.2
+    )
     assert res.stop_reason == "STALE" and "later than the link's usual transit" in res.message
     assert res.stats["elapsed_s"] < 1.5
     # a constant 40 ms delay each way is latency, not staleness
@@ -426,8 +432,14 @@ def test_limits_disagreement_is_caught_by_the_robot(tmp_path):
     push = lambda q: np.r_[q[0], 0.02, q[2:]]  # noqa: E731
     emu = RobotEmulator(SPEC, EmulatorConfig()).start()  # the robot: +-0.015 m
     try:
-        res = run_on_port(emu.port, wide, Faulty(0, push), circle(3.0), RunConfig(stale_s=0.5, max_rate=0.1),
-                          log_path=tmp_path / "r.jsonl")
+        res = run_on_port(
+            emu.port,
+            wide,
+            Faulty(0, push),
+            circle(3.0),
+            RunConfig(stale_s=0.5, max_rate=0.1),
+            log_path=tmp_path / "r.jsonl",
+        )
     finally:
         emu.stop()
     assert res.stop_reason == "NAK" and "RANGE" in res.message

@@ -35,8 +35,13 @@ class Emulator:
     """`cwbc emulate-robot` in a subprocess; .port is read from its first stdout line."""
 
     def __init__(self, *args, duration=40):
-        self.proc = subprocess.Popen(CWBC + ["emulate-robot", "--duration", str(duration), *args], stdout=subprocess.PIPE,
-                                     stderr=subprocess.PIPE, cwd=ROOT, env=ENV)
+        self.proc = subprocess.Popen(
+            CWBC + ["emulate-robot", "--duration", str(duration), *args],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            cwd=ROOT,
+            env=ENV,
+        )
         ready, _, _ = select.select([self.proc.stdout], [], [], 20)
         assert ready, "emulator printed no PORT line within 20 s"
         line = self.proc.stdout.readline().decode().strip()
@@ -53,8 +58,14 @@ class Emulator:
 
 
 def run_robot(port, *args, timeout=90):
-    return subprocess.run(CWBC + ["run-robot", "--port", port, "--json", *args], capture_output=True, text=True,
-                          cwd=ROOT, env=ENV, timeout=timeout)
+    return subprocess.run(
+        CWBC + ["run-robot", "--port", port, "--json", *args],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        env=ENV,
+        timeout=timeout,
+    )
 
 
 @pytest.mark.skipif(not have_mppi(), reason="cwbc.control.MPPI not available yet")
@@ -68,8 +79,23 @@ def test_mppi_tracks_a_circle_through_the_emulator_like_in_simulation(tmp_path):
     emu = Emulator("--link", "pty", "--lag-ms", "0")
     try:
         log = tmp_path / "run.jsonl"
-        res = run_robot(emu.port, "--scenario", "circle", "--seed", "0", "--duration", str(duration), "--rate", str(rate),
-                        "--log", str(log), "--max-rate", "0.05", "--stale-ms", "500")  # shared machine, see driver tests
+        res = run_robot(
+            emu.port,
+            "--scenario",
+            "circle",
+            "--seed",
+            "0",
+            "--duration",
+            str(duration),
+            "--rate",
+            str(rate),
+            "--log",
+            str(log),
+            "--max-rate",
+            "0.05",
+            "--stale-ms",
+            "500",
+        )  # shared machine, see driver tests
     finally:
         emu.close()
     assert res.returncode == 0, res.stderr
@@ -83,8 +109,12 @@ def test_mppi_tracks_a_circle_through_the_emulator_like_in_simulation(tmp_path):
     spec = RobotSpec.default()
     ref = make_run_reference("circle", seed=0, duration=duration)
     ctrl = MPPI(spec, config=MPPIConfig(dt=1 / rate))
-    sim = run_trial(spec, TrialSetup(scenario="circle", reference=ref, q0=np.zeros(spec.nq), duration=duration), ctrl,
-                    config=SimConfig(dt=1 / rate, check_reachability=False)).metrics
+    sim = run_trial(
+        spec,
+        TrialSetup(scenario="circle", reference=ref, q0=np.zeros(spec.nq), duration=duration),
+        ctrl,
+        config=SimConfig(dt=1 / rate, check_reachability=False),
+    ).metrics
     sim_ss_mm = sim["tip_ss_mean_m"] * 1e3
     # steady state: the same controller through the wire tracks like the simulation (the
     # emulator adds up to one telemetry period of measurement delay, 5 ms ~ 0.16 mm here)
@@ -93,8 +123,14 @@ def test_mppi_tracks_a_circle_through_the_emulator_like_in_simulation(tmp_path):
     assert hw["tip_ss_max_mm"] <= 3.0
 
     out = tmp_path / "figs"
-    rep = subprocess.run(CWBC + ["replay", str(log), "--out", str(out), "--json"], capture_output=True, text=True,
-                         cwd=ROOT, env=ENV, timeout=60)
+    rep = subprocess.run(
+        CWBC + ["replay", str(log), "--out", str(out), "--json"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        env=ENV,
+        timeout=60,
+    )
     assert rep.returncode == 0, rep.stderr
     stats = json.loads(rep.stdout)
     assert stats["sets_outside_limits"] == 0 and stats["complete"]
@@ -115,8 +151,16 @@ def test_mppi_tracks_a_circle_through_the_emulator_like_in_simulation(tmp_path):
 def test_fault_exit_codes_through_the_cli(tmp_path, emu_args, code, words):
     emu = Emulator("--link", "socket://127.0.0.1:0", *emu_args)
     try:
-        res = run_robot(emu.port, "--controller", "python:tests.hardware.test_hardware_driver:make_dls", "--duration", "5",
-                        "--log", str(tmp_path / "r.jsonl"), timeout=60)
+        res = run_robot(
+            emu.port,
+            "--controller",
+            "python:tests.hardware.test_hardware_driver:make_dls",
+            "--duration",
+            "5",
+            "--log",
+            str(tmp_path / "r.jsonl"),
+            timeout=60,
+        )
     finally:
         emu.close()
     assert res.returncode == code, res.stderr
@@ -128,8 +172,13 @@ def test_ctrl_c_stops_the_robot_and_exits_130(tmp_path):
     emu = Emulator("--link", "pty")
     log = tmp_path / "r.jsonl"
     try:
-        proc = subprocess.Popen(CWBC + ["run-robot", "--port", emu.port, "--controller", "hold", "--duration", "30",
-                                        "--log", str(log)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT, env=ENV)
+        proc = subprocess.Popen(
+            CWBC + ["run-robot", "--port", emu.port, "--controller", "hold", "--duration", "30", "--log", str(log)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            cwd=ROOT,
+            env=ENV,
+        )
         end = time.monotonic() + 20
         while time.monotonic() < end and not (log.exists() and '"event":"start"' in log.read_text()):
             time.sleep(0.05)
@@ -151,8 +200,18 @@ def test_csv_reference_and_usage_errors(tmp_path):
     csv.write_text("t,x,y,z\n" + "".join(f"{a},{0.01 * a},0.0,{0.149 - 0.005 * a}\n" for a in t))
     emu = Emulator("--link", "socket://127.0.0.1:0")
     try:
-        res = run_robot(emu.port, "--reference", str(csv), "--controller", "python:tests.hardware.test_hardware_driver:make_dls",
-                        "--log", str(tmp_path / "r.jsonl"), "--stale-ms", "500", timeout=60)
+        res = run_robot(
+            emu.port,
+            "--reference",
+            str(csv),
+            "--controller",
+            "python:tests.hardware.test_hardware_driver:make_dls",
+            "--log",
+            str(tmp_path / "r.jsonl"),
+            "--stale-ms",
+            "500",
+            timeout=60,
+        )
         assert res.returncode == 0, res.stderr
         s = json.loads(res.stdout)
         assert s["cycles"] >= 80 and s["tip_mean_mm"] < 1.0

@@ -22,8 +22,19 @@ pytestmark = pytest.mark.skipif(GXX is None, reason="g++ not found: the firmware
 @pytest.fixture(scope="module")
 def harness(tmp_path_factory):
     exe = tmp_path_factory.mktemp("fw") / "host_test"
-    cmd = [GXX, "-std=c++11", "-O1", "-Wall", "-Wextra", "-Werror", f"-DCWBC_MAX_FRAME={P.MAX_FRAME_BYTES}",
-           "-o", str(exe), str(FW / "host_test.cpp"), str(FW / "cwbc_protocol.cpp")]
+    cmd = [
+        GXX,
+        "-std=c++11",
+        "-O1",
+        "-Wall",
+        "-Wextra",
+        "-Werror",
+        f"-DCWBC_MAX_FRAME={P.MAX_FRAME_BYTES}",
+        "-o",
+        str(exe),
+        str(FW / "host_test.cpp"),
+        str(FW / "cwbc_protocol.cpp"),
+    ]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
     return exe
@@ -111,11 +122,16 @@ def test_value_formatting_matches_python(harness):
 
 
 host_bodies = st.one_of(
-    st.builds(lambda s, v: P.Set(s, tuple(v)), st.integers(0, 2**32 - 1),
-              st.lists(st.floats(-0.02, 0.02), min_size=1, max_size=12)),
+    st.builds(
+        lambda s, v: P.Set(s, tuple(v)),
+        st.integers(0, 2**32 - 1),
+        st.lists(st.floats(-0.02, 0.02), min_size=1, max_size=12),
+    ),
     st.builds(P.Ping, st.integers(0, 2**32 - 1)),
     st.sampled_from([P.Hello(), P.Stop(), P.Reset(), P.Ack("STOP"), P.Nak(3, "RANGE"), P.Fault("X", "y")]),
-    st.builds(P.State, st.integers(0, 99), st.integers(0, 99), st.lists(st.floats(-1, 1), min_size=1, max_size=3).map(tuple)),
+    st.builds(
+        P.State, st.integers(0, 99), st.integers(0, 99), st.lists(st.floats(-1, 1), min_size=1, max_size=3).map(tuple)
+    ),
 ).map(enc)
 
 
@@ -136,11 +152,34 @@ def mutate(data, frame):
         body = bytes(b).rsplit(b"*", 1)[0]
         parts = body.split(b",")
         i = data.draw(st.integers(0, len(parts) - 1))
-        parts[i] = data.draw(st.sampled_from([b"", b"1e", b"nan", b"-", b"+.5", b"5.", b"1e-3", b"0x1", b"4294967296",
-                                              b"01", b" 1", b"1.5e5.3", b"\x7f", b"\xc3\xa9", b"RANGE", b"STOP"]))
+        parts[i] = data.draw(
+            st.sampled_from(
+                [
+                    b"",
+                    b"1e",
+                    b"nan",
+                    b"-",
+                    b"+.5",
+                    b"5.",
+                    b"1e-3",
+                    b"0x1",
+                    b"4294967296",
+                    b"01",
+                    b" 1",
+                    b"1.5e5.3",
+                    b"\x7f",
+                    b"\xc3\xa9",
+                    b"RANGE",
+                    b"STOP",
+                ]
+            )
+        )
         nb = b",".join(parts)
-        b = bytearray(P.encode_body(nb.decode("latin-1")).rstrip(b"\n")) if all(c < 128 for c in nb) else bytearray(
-            nb + b"*" + f"{P.crc16(nb):04X}".encode())
+        b = (
+            bytearray(P.encode_body(nb.decode("latin-1")).rstrip(b"\n"))
+            if all(c < 128 for c in nb)
+            else bytearray(nb + b"*" + f"{P.crc16(nb):04X}".encode())
+        )
     if b.startswith(b"@") or b == b"!state":  # harness commands, not wire data
         b[0:0] = b"X"
     return bytes(b)

@@ -29,7 +29,7 @@ def test_crc_fast_equals_bitwise_definition(data):
 def test_frame_layout():
     raw = P.encode(P.Ping(7))
     assert raw == b"PING,7*" + f"{P.crc16(b'PING,7'):04X}".encode() + b"\n"
-    assert P.encode(P.Set(3, (0.0, -0.0123456, 0.015))) .startswith(b"SET,3,0.000000,-0.012346,0.015000*")
+    assert P.encode(P.Set(3, (0.0, -0.0123456, 0.015))).startswith(b"SET,3,0.000000,-0.012346,0.015000*")
     # no negative zero on the wire
     assert b"-0.000000" not in P.encode(P.Set(1, (-1e-9,)))
 
@@ -176,8 +176,12 @@ def test_property_garbage_only_raises_frame_error(data):
         pass
 
 
-@given(st.lists(st.one_of(messages.map(lambda m: ("ok", m)), st.binary(max_size=40).map(lambda b: ("junk", b))), max_size=30),
-       st.integers(1, 50))
+@given(
+    st.lists(
+        st.one_of(messages.map(lambda m: ("ok", m)), st.binary(max_size=40).map(lambda b: ("junk", b))), max_size=30
+    ),
+    st.integers(1, 50),
+)
 @settings(max_examples=200, deadline=None)
 def test_property_reader_recovers_every_valid_frame_between_junk(items, chunk):
     """Valid frames survive any chunking and any junk lines between them; junk is counted."""

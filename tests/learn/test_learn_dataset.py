@@ -143,8 +143,10 @@ def test_dataset_constructor_validates(spec):
         BackboneDataset(np.zeros((2, 9)), np.zeros((2, 7, 3)), 2, spec)
 
 
-@pytest.mark.parametrize("kwargs, match", [({"n": 0}, "n "), ({"plant": "rigid"}, "plant"), ({"seed": -1}, "seed"),
-                                           ({"sampling": "sobol"}, "sampling")])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [({"n": 0}, "n "), ({"plant": "rigid"}, "plant"), ({"seed": -1}, "seed"), ({"sampling": "sobol"}, "sampling")],
+)
 def test_make_dataset_errors(spec, kwargs, match):
     args = {"n": 3, "seed": 0, "plant": "nominal", **kwargs}
     with pytest.raises(ValueError, match=match):

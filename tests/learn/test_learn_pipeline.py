@@ -11,7 +11,7 @@ import torch
 from click.testing import CliRunner
 
 from cwbc import RobotSpec
-from cwbc.learn.dataset import load_dataset, make_dataset, save_dataset
+from cwbc.learn.dataset import make_dataset, save_dataset
 from cwbc.learn.hybrid import HybridModel
 from cwbc.learn.train import TrainConfig, evaluate_model, quick_config, train_residual
 from cwbc_cli.main import cli
@@ -38,14 +38,45 @@ def test_quick_pipeline_cli(tmp_path):
     data = tmp_path / "train.npz"
     test = tmp_path / "test.npz"
     out = tmp_path / "model"
-    r = runner.invoke(cli, ["make-dataset", "--plant", "cosserat", "--n", "60", "--seed", "1", "--out", str(data),
-                            "--pps", "4", "--no-progress"])
+    r = runner.invoke(
+        cli,
+        [
+            "make-dataset",
+            "--plant",
+            "cosserat",
+            "--n",
+            "60",
+            "--seed",
+            "1",
+            "--out",
+            str(data),
+            "--pps",
+            "4",
+            "--no-progress",
+        ],
+    )
     assert r.exit_code == 0, r.output
-    r = runner.invoke(cli, ["make-dataset", "--plant", "cosserat", "--n", "20", "--seed", "2", "--out", str(test),
-                            "--pps", "4", "--no-progress"])
+    r = runner.invoke(
+        cli,
+        [
+            "make-dataset",
+            "--plant",
+            "cosserat",
+            "--n",
+            "20",
+            "--seed",
+            "2",
+            "--out",
+            str(test),
+            "--pps",
+            "4",
+            "--no-progress",
+        ],
+    )
     assert r.exit_code == 0, r.output
-    r = runner.invoke(cli, ["train-residual", "--data", str(data), "--out", str(out), "--quick", "--seed", "0",
-                            "--no-progress"])
+    r = runner.invoke(
+        cli, ["train-residual", "--data", str(data), "--out", str(out), "--quick", "--seed", "0", "--no-progress"]
+    )
     assert r.exit_code == 0, r.output
     assert "validation mean backbone error: nominal" in r.output
     for name in ("model.pt", "config.json", "metrics.json", "checkpoint.pt", "history.csv", "learning_curve.png"):
@@ -155,9 +186,16 @@ def test_missing_model_file(tmp_path):
         HybridModel.load(tmp_path)
 
 
-@pytest.mark.parametrize("kwargs, match", [({"iterations": 0}, "iterations"), ({"val_fraction": 0.9}, "val_fraction"),
-                                           ({"lr": -1.0}, "lr"), ({"lr_schedule": "step"}, "lr_schedule"),
-                                           ({"dtype": "float16"}, "dtype")])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"iterations": 0}, "iterations"),
+        ({"val_fraction": 0.9}, "val_fraction"),
+        ({"lr": -1.0}, "lr"),
+        ({"lr_schedule": "step"}, "lr_schedule"),
+        ({"dtype": "float16"}, "dtype"),
+    ],
+)
 def test_train_config_errors(kwargs, match):
     with pytest.raises(ValueError, match=match):
         TrainConfig(**kwargs)
@@ -178,8 +216,14 @@ def test_help_has_examples():
 def test_medium_training_beats_nominal_by_3x(tmp_path):
     """A few minutes: 800 Cosserat samples, a 64-64 network, 600 iterations."""
     data = make_dataset(RobotSpec.default(), 800, seed=11, plant="cosserat")
-    cfg = dataclasses.replace(quick_config(0), iterations=600, batch_size=128, eval_every=100, checkpoint_every=300,
-                              model=dataclasses.replace(quick_config().model, hidden=(64, 64)))
+    cfg = dataclasses.replace(
+        quick_config(0),
+        iterations=600,
+        batch_size=128,
+        eval_every=100,
+        checkpoint_every=300,
+        model=dataclasses.replace(quick_config().model, hidden=(64, 64)),
+    )
     res = train_residual(data, tmp_path / "m", cfg)
     v = res.metrics["validation"]
     assert v["mean_error_ratio"] > 3.0, v

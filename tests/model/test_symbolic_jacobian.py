@@ -73,7 +73,9 @@ def test_compiled_model_matches(spec, rng, tmp_path):
     q = random_q(spec, rng, (7,))
     ref = symbolic_model(spec, 5)
     np.testing.assert_allclose(evaluate(model.jacobian, spec, q), evaluate(ref.jacobian, spec, q), atol=1e-12)
-    np.testing.assert_allclose(evaluate(model.backbone, spec, q).reshape(7, 15, 3), cwbc.backbone(spec, q, 5), atol=1e-12)
+    np.testing.assert_allclose(
+        evaluate(model.backbone, spec, q).reshape(7, 15, 3), cwbc.backbone(spec, q, 5), atol=1e-12
+    )
     compile_model(spec, 5, build_dir=tmp_path)  # cached: nothing new is built
     assert sorted(tmp_path.glob("*.so")) == libs
 

@@ -234,8 +234,21 @@ def test_simulate_on_the_cosserat_plant_is_scored_on_the_plant(tmp_path):
         out = tmp_path / plant
         res = CliRunner().invoke(
             cli,
-            ["simulate", "--scenario", "circle", "--trials", "1", "--duration", "2", "--plant", plant,
-             "--out", str(out), "--no-figures", "--quiet"],
+            [
+                "simulate",
+                "--scenario",
+                "circle",
+                "--trials",
+                "1",
+                "--duration",
+                "2",
+                "--plant",
+                plant,
+                "--out",
+                str(out),
+                "--no-figures",
+                "--quiet",
+            ],
             catch_exceptions=False,
         )
         assert res.exit_code == 0, res.output

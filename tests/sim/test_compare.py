@@ -29,7 +29,13 @@ def policy_dir(spec, tmp_path_factory):
 
 def test_run_comparison_writes_tables_on_identical_trials(spec, policy_dir, tmp_path):
     res = run_comparison(
-        spec, "reaching,obstacles", "mppi,mpc,pd,policy", n_trials=2, seed=5, duration=0.3, out=tmp_path,
+        spec,
+        "reaching,obstacles",
+        "mppi,mpc,pd,policy",
+        n_trials=2,
+        seed=5,
+        duration=0.3,
+        out=tmp_path,
         policy_dir=policy_dir,
     )
     assert len(res.rows) == 8
@@ -92,14 +98,44 @@ def test_cli_compare_and_train_policy(tmp_path, policy_dir):
     assert r.exit_code == 0 and "mpc<-mppi" in r.output
     r = CliRunner().invoke(cli, ["train-policy", "--help"])
     assert r.exit_code == 0 and "--out" in r.output
-    r = CliRunner().invoke(cli, ["compare", "--scenario", "reaching", "--controllers", "pd,policy", "--trials", "1",
-                                 "--duration", "0.2", "--policy", str(policy_dir), "--out", str(tmp_path / "c"),
-                                 "--quiet", "--no-figures"])
+    r = CliRunner().invoke(
+        cli,
+        [
+            "compare",
+            "--scenario",
+            "reaching",
+            "--controllers",
+            "pd,policy",
+            "--trials",
+            "1",
+            "--duration",
+            "0.2",
+            "--policy",
+            str(policy_dir),
+            "--out",
+            str(tmp_path / "c"),
+            "--quiet",
+            "--no-figures",
+        ],
+    )
     assert r.exit_code == 0, r.output
     assert "| pd |" in r.output and (tmp_path / "c" / "comparison.json").exists()
     r = CliRunner().invoke(cli, ["compare", "--controllers", "nope", "--out", str(tmp_path / "d"), "--quiet"])
     assert r.exit_code != 0 and "unknown controller" in r.output
-    r = CliRunner().invoke(cli, ["train-policy", "--out", str(tmp_path / "p"), "--iterations", "5", "--n-states", "50",
-                                 "--batch", "8", "--quiet"])
+    r = CliRunner().invoke(
+        cli,
+        [
+            "train-policy",
+            "--out",
+            str(tmp_path / "p"),
+            "--iterations",
+            "5",
+            "--n-states",
+            "50",
+            "--batch",
+            "8",
+            "--quiet",
+        ],
+    )
     assert r.exit_code == 0, r.output
     assert "trained in" in r.output and (tmp_path / "p" / "policy.pt").exists()

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 import cwbc
+from cwbc.references import make_reference
 from cwbc.sim import (
     SCENARIOS,
     NominalPlant,
@@ -21,7 +22,6 @@ from cwbc.sim import (
     simulate,
     trial_seeds,
 )
-from cwbc.references import make_reference
 from cwbc.sim.scenarios import TrialSetup
 
 FAST = SimConfig(dt=0.05, duration=0.5, check_reachability=False)
@@ -190,11 +190,24 @@ def test_obstacle_and_reaching_trials_record_their_extras(spec):
 
 def test_outputs_written_atomically_and_loadable(spec, tmp_path):
     res = run_scenario(
-        spec, SCENARIOS["obstacles"], dls_factory, 2, seed=3, config=SimConfig(dt=0.05, duration=0.4),
-        out=tmp_path, figures=False,
+        spec,
+        SCENARIOS["obstacles"],
+        dls_factory,
+        2,
+        seed=3,
+        config=SimConfig(dt=0.05, duration=0.4),
+        out=tmp_path,
+        figures=False,
     )
     names = sorted(os.listdir(tmp_path))
-    assert names == ["provenance.json", "robot.toml", "summary.json", "trial_000.npz", "trial_001.npz", "trials.csv"]  # no temp files
+    assert names == [
+        "provenance.json",
+        "robot.toml",
+        "summary.json",
+        "trial_000.npz",
+        "trial_001.npz",
+        "trials.csv",
+    ]  # no temp files
     rows = (tmp_path / "trials.csv").read_text().splitlines()
     assert len(rows) == 3 and rows[0].startswith("trial,tip_rmse_m")
     summary = json.loads((tmp_path / "summary.json").read_text(), parse_constant=lambda c: pytest.fail(c))
@@ -215,8 +228,15 @@ def test_outputs_written_atomically_and_loadable(spec, tmp_path):
 
 
 def test_all_tracking_writes_one_folder_per_scenario(spec, tmp_path):
-    simulate(spec, "all-tracking", dls_factory, 1, config=SimConfig(dt=0.05, duration=0.2, check_reachability=False),
-             out=tmp_path, figures=False)
+    simulate(
+        spec,
+        "all-tracking",
+        dls_factory,
+        1,
+        config=SimConfig(dt=0.05, duration=0.2, check_reachability=False),
+        out=tmp_path,
+        figures=False,
+    )
     top = json.loads((tmp_path / "summary.json").read_text())
     assert sorted(top["scenarios"]) == sorted(["circle", "curvy-edge", "ellipse", "butterfly", "helix"])
     for name in top["scenarios"]:
@@ -275,8 +295,9 @@ mppi = pytest.importorskip("cwbc.control.mppi")
 def test_real_mppi_short_obstacle_trial(spec):
     from cwbc.sim import MPPIFactory
 
-    res = run_trials(spec, SCENARIOS["obstacles"], MPPIFactory(), 1, seed=0,
-                     config=SimConfig(duration=1.0, check_reachability=False))[0]
+    res = run_trials(
+        spec, SCENARIOS["obstacles"], MPPIFactory(), 1, seed=0, config=SimConfig(duration=1.0, check_reachability=False)
+    )[0]
     assert res.arrays["t"].size == 20  # MPPIConfig default dt = 0.05 s
     assert res.metrics["min_clearance_m"] > 0.0
 
@@ -307,8 +328,24 @@ def test_cli_simulate_end_to_end(tmp_path):
     from cwbc_cli.main import cli
 
     out = tmp_path / "run"
-    r = CliRunner().invoke(cli, ["simulate", "--scenario", "circle", "--trials", "2", "--duration", "0.5",
-                                 "--out", str(out), "--no-figures", "--quiet", "--seed", "4"])
+    r = CliRunner().invoke(
+        cli,
+        [
+            "simulate",
+            "--scenario",
+            "circle",
+            "--trials",
+            "2",
+            "--duration",
+            "0.5",
+            "--out",
+            str(out),
+            "--no-figures",
+            "--quiet",
+            "--seed",
+            "4",
+        ],
+    )
     assert r.exit_code == 0, r.output
     assert "tip RMSE (mm)" in r.output and "circle" in r.output
     summary = json.loads((out / "summary.json").read_text())
@@ -327,8 +364,9 @@ def test_cli_reference_file_and_config(tmp_path):
     cfg = tmp_path / "c.toml"
     cfg.write_text("[mppi]\nsamples = 64\ndt = 0.02\n[weights]\nw_tip = 200.0\n[sim]\nsettle_window = 0.1\n")
     out = tmp_path / "mine"
-    r = CliRunner().invoke(cli, ["simulate", "--reference", str(ref), "--config", str(cfg), "--out", str(out),
-                                 "--no-figures", "--quiet"])
+    r = CliRunner().invoke(
+        cli, ["simulate", "--reference", str(ref), "--config", str(cfg), "--out", str(out), "--no-figures", "--quiet"]
+    )
     assert r.exit_code == 0, r.output
     s = json.loads((out / "summary.json").read_text())
     assert s["config"]["sim"]["dt_used"] == 0.02 and s["config"]["controller"]["mppi"]["samples"] == 64

@@ -173,8 +173,15 @@ def test_teleop_scenario_under_2mm_and_eta_in_summary(tmp_path):
 def _session(script, obstacles=(), speed=0.02, log=None, duration=None):
     ctrl = MPPI(SPEC, MPPIConfig(seed=0), CostWeights())
     tm = TaskManager(SPEC, CostWeights(), dt=0.05)
-    return run_control(SPEC, NominalPlant(SPEC), ScriptOperator(text=script), ctrl, tm,
-                       LiveConfig(realtime=False, obstacles=obstacles, virtual_speed=speed, duration=duration), log)
+    return run_control(
+        SPEC,
+        NominalPlant(SPEC),
+        ScriptOperator(text=script),
+        ctrl,
+        tm,
+        LiveConfig(realtime=False, obstacles=obstacles, virtual_speed=speed, duration=duration),
+        log,
+    )
 
 
 def test_live_loop_script_log_and_replay(tmp_path):
@@ -240,7 +247,14 @@ def test_live_3d_view_draws_off_screen():
 
     view = LiveView(MODES_OBSTACLE, require_display=False)
     ctrl = MPPI(SPEC, MPPIConfig(seed=0, samples=64), CostWeights())
-    run_control(SPEC, NominalPlant(SPEC), ScriptOperator(text="0.1 jog 1 c1 +4\n"), ctrl, TaskManager(SPEC),
-                LiveConfig(realtime=False, duration=0.5), display=view)
+    run_control(
+        SPEC,
+        NominalPlant(SPEC),
+        ScriptOperator(text="0.1 jog 1 c1 +4\n"),
+        ctrl,
+        TaskManager(SPEC),
+        LiveConfig(realtime=False, duration=0.5),
+        display=view,
+    )
     assert view.frames >= 2
     view.close()

@@ -154,17 +154,24 @@ class MPCConfig:
                 "ipopt.linear_solver": "mumps",
             }
             if self.warm_start:
-                opts.update({
-                    "ipopt.warm_start_init_point": "yes",
-                    "ipopt.warm_start_bound_push": 1e-9,
-                    "ipopt.warm_start_bound_frac": 1e-9,
-                    "ipopt.warm_start_slack_bound_push": 1e-9,
-                    "ipopt.warm_start_slack_bound_frac": 1e-9,
-                    "ipopt.warm_start_mult_bound_push": 1e-9,
-                })
+                opts.update(
+                    {
+                        "ipopt.warm_start_init_point": "yes",
+                        "ipopt.warm_start_bound_push": 1e-9,
+                        "ipopt.warm_start_bound_frac": 1e-9,
+                        "ipopt.warm_start_slack_bound_push": 1e-9,
+                        "ipopt.warm_start_slack_bound_frac": 1e-9,
+                        "ipopt.warm_start_mult_bound_push": 1e-9,
+                    }
+                )
             return opts
-        qp_opts = {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False,
-                   "max_iter": 200}
+        qp_opts = {
+            "print_iter": False,
+            "print_header": False,
+            "print_info": False,
+            "error_on_fail": False,
+            "max_iter": 200,
+        }
         return {
             "qpsol": "qrqp",
             "qpsol_options": qp_opts,
@@ -199,4 +206,3 @@ class MPCStepInfo(ControlInfo):
     max_slack_m: float
     predicted_tip: np.ndarray
     fallback: bool = False
-

@@ -79,7 +79,10 @@ class GradientMPC(_Bounds, _Weights):
                         f"model must have casadi.Function attributes backbone (q -> x (3m,)) and jacobian; "
                         f"{attr} is missing (e.g. cwbc.learn.export.export_symbolic(...))"
                     )
-            if model.backbone.size1_in(0) * model.backbone.size2_in(0) != spec.nq or model.backbone.numel_out(0) != 3 * self.m:
+            if (
+                model.backbone.size1_in(0) * model.backbone.size2_in(0) != spec.nq
+                or model.backbone.numel_out(0) != 3 * self.m
+            ):
                 raise ValueError(
                     f"model.backbone must map q ({spec.nq},) to x ({3 * self.m},) (points_per_segment = {self.pps}), "
                     f"got {model.backbone.numel_in(0)} -> {model.backbone.numel_out(0)}"
@@ -308,4 +311,8 @@ class GradientMPC(_Bounds, _Weights):
 
     def describe(self) -> dict[str, Any]:
         """Settings and solver options (JSON-ready)."""
-        return {"mpc": self.config.to_dict(), "solver_options": self.config.solver_options(), "weights": self._weights.to_dict()}
+        return {
+            "mpc": self.config.to_dict(),
+            "solver_options": self.config.solver_options(),
+            "weights": self._weights.to_dict(),
+        }

@@ -51,9 +51,7 @@ def _build(spec: RobotSpec, cfg: MPCConfig, ks: int, kc: int, sdf: bool) -> _Sol
     return _build_nlp(spec, cfg, ks, kc, sdf, None)
 
 
-def _build_nlp(
-    spec: RobotSpec, cfg: MPCConfig, ks: int, kc: int, sdf: bool, model: SymbolicBackbone | None
-) -> _Solver:
+def _build_nlp(spec: RobotSpec, cfg: MPCConfig, ks: int, kc: int, sdf: bool, model: SymbolicBackbone | None) -> _Solver:
     """The NLP with the closed-form backbone (SX graph), or with ``model.backbone`` (a
     ``casadi.Function q (nq,) -> x (3m,)``, e.g. the exported learned hybrid; MX graph)."""
     T, nq, pps = cfg.horizon, spec.nq, cfg.points_per_segment
