@@ -9,32 +9,29 @@ from __future__ import annotations
 import os
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from ..model import backbone as model_backbone
+from ..plotting import new_figure
 from ..robot import RobotSpec
 from .airway import VIEWS, Airway, draw_tree, save_figure
 from .camera import PinholeCamera, camera_pose_from_tip, render_depth
 
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+
+    from .navigation.episode import TargetResult
+
 __all__ = ["plot_navigation_paths", "plot_camera_frames", "write_run_gif", "plot_mode_table"]
 
 
-def _figure(figsize: tuple[float, float]):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=figsize)
-    FigureCanvasAgg(fig)
-    return fig
-
-
-def plot_navigation_paths(airway: Airway, results: Sequence[Any], path: str | os.PathLike[str], title: str = "",
+def plot_navigation_paths(airway: Airway, results: Sequence[TargetResult], path: str | os.PathLike[str], title: str = "",
                           dpi: int = 110) -> Path:
     """The tree (anterior and lateral views) with every trial's tip path: green to a reached
     target, grey otherwise, red dots where a wall contact began."""
-    fig = _figure((13, 8))
+    fig = new_figure((13, 8))
     axes = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.5, 1.0]})
     for ax, (vname, h, xlabel) in zip(axes, VIEWS):
         draw_tree(ax, airway, h, alpha=0.8)
@@ -56,7 +53,7 @@ def plot_navigation_paths(airway: Airway, results: Sequence[Any], path: str | os
     return save_figure(fig, path, dpi)
 
 
-def _draw_frame(ax: Any, fr: dict[str, Any]) -> None:
+def _draw_frame(ax: Axes, fr: dict[str, Any]) -> None:
     from matplotlib.patches import Rectangle
 
     ax.imshow(fr["intensity"], cmap="gray", vmin=0, vmax=1)
@@ -76,7 +73,7 @@ def plot_camera_frames(frames: Sequence[dict[str, Any]], path: str | os.PathLike
     """Camera frames (shaded image) with the detected lumens (orange) and the chosen one (green),
     above the monocular depth estimate of each."""
     n = max(1, len(frames))
-    fig = _figure((2.4 * n, 5.2))
+    fig = new_figure((2.4 * n, 5.2))
     axes = np.atleast_2d(fig.subplots(2, n, squeeze=False))
     for j, fr in enumerate(frames):
         _draw_frame(axes[0, j], fr)
@@ -91,8 +88,8 @@ def plot_camera_frames(frames: Sequence[dict[str, Any]], path: str | os.PathLike
     return save_figure(fig, path, dpi)
 
 
-def write_run_gif(airway: Airway, result: Any, path: str | os.PathLike[str], n_frames: int = 60, fps: int = 8,
-                  camera: Any = None, spec: Any = None) -> Path:
+def write_run_gif(airway: Airway, result: TargetResult, path: str | os.PathLike[str], n_frames: int = 60, fps: int = 8,
+                  camera: PinholeCamera | None = None, spec: RobotSpec | None = None) -> Path:
     """An animated GIF of one trial: the robot's body and trail in the tree (anterior view) and the
     tip camera's view, ``n_frames`` evenly spaced steps.  Written atomically."""
     from matplotlib.animation import PillowWriter
@@ -102,7 +99,7 @@ def write_run_gif(airway: Airway, result: Any, path: str | os.PathLike[str], n_f
     log = result.log
     N = len(log["t"])
     idx = np.unique(np.linspace(0, N - 1, min(n_frames, N)).round().astype(int))
-    fig = _figure((10, 5))
+    fig = new_figure((10, 5))
     ax_tree, ax_cam = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.3, 1.0]})
     draw_tree(ax_tree, airway, 0, alpha=0.8, targets=False)
     tp = airway.target(result.record["name"]).point * 1e3
@@ -140,7 +137,7 @@ def plot_mode_table(rows: Sequence[dict[str, Any]], path: str | os.PathLike[str]
     """Bar charts of contacts per trial, targets reached, time and the smallest body-to-wall
     clearance per mode (``rows``: one dict per mode with ``label`` and the ``totals`` of its
     summary, and optionally ``setup``: how the run departs from the default, shown as the title)."""
-    fig = _figure((15, 4))
+    fig = new_figure((15, 4))
     axes = fig.subplots(1, 4)
     labels = [r["label"] for r in rows]
     x = np.arange(len(rows))

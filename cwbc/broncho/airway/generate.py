@@ -7,9 +7,9 @@ from __future__ import annotations
 import math
 import os
 from pathlib import Path
-from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .anatomy import BRANCH_TABLE, LEVELS, TARGET_NAMES, PhantomConfig
 from .plot import plot_airway
@@ -19,12 +19,14 @@ __all__ = ["make_airway", "export_phantom"]
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
-    return v / np.linalg.norm(v)
+    u: np.ndarray = v / np.linalg.norm(v)
+    return u
 
 
 def _rotate(v: np.ndarray, axis: np.ndarray, angle: float) -> np.ndarray:
     axis = _unit(axis)
-    return v * math.cos(angle) + np.cross(axis, v) * math.sin(angle) + axis * (axis @ v) * (1 - math.cos(angle))
+    rotated: np.ndarray = v * math.cos(angle) + np.cross(axis, v) * math.sin(angle) + axis * (axis @ v) * (1 - math.cos(angle))
+    return rotated
 
 
 def _perp(d: np.ndarray, hint: np.ndarray) -> np.ndarray:
@@ -61,7 +63,7 @@ def make_airway(rng: int | np.random.Generator | None = None, config: PhantomCon
     end_dir: dict[str, np.ndarray] = {}
     order: list[Branch] = []
 
-    def add(name: str, parent: str | None, diam_mm: float, len_mm: float, angle_deg: float, hint: Any) -> None:
+    def add(name: str, parent: str | None, diam_mm: float, len_mm: float, angle_deg: float, hint: ArrayLike) -> None:
         if parent is None:
             start = np.zeros(3)
             d = _unit(np.asarray(hint, dtype=float))

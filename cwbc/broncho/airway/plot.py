@@ -6,13 +6,18 @@ from __future__ import annotations
 import io
 import os
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ...io import write_bytes_atomic
+from ...plotting import new_figure
 from .anatomy import level_of
 from .tree import Airway
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
 
 __all__ = ["VIEWS", "draw_tree", "save_figure", "plot_airway"]
 
@@ -25,7 +30,7 @@ _LEVEL_COLORS = {
 }
 
 
-def draw_tree(ax: Any, airway: Airway, hcoord: int = 0, alpha: float = 1.0, targets: bool = True) -> None:
+def draw_tree(ax: Axes, airway: Airway, hcoord: int = 0, alpha: float = 1.0, targets: bool = True) -> None:
     """Draw the lumen of every branch on a matplotlib axis, projected on (``hcoord``, -z) in
     millimetres (``hcoord`` 0: anterior view, 1: lateral view; superior up), with the targets."""
     from matplotlib.patches import Circle, Polygon
@@ -66,7 +71,7 @@ VIEWS = (
 )
 
 
-def save_figure(fig: Any, path: str | os.PathLike[str], dpi: int = 110) -> Path:
+def save_figure(fig: Figure, path: str | os.PathLike[str], dpi: int = 110) -> Path:
     """Render a matplotlib Figure to PNG and write it atomically."""
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=dpi)
@@ -78,11 +83,7 @@ def save_figure(fig: Any, path: str | os.PathLike[str], dpi: int = 110) -> Path:
 def plot_airway(airway: Airway, path: str | os.PathLike[str], title: str | None = None, dpi: int = 110) -> Path:
     """Save a PNG of the tree (anterior and lateral views, superior up) with the labelled
     targets; written atomically.  Returns the path."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(13, 8))
-    FigureCanvasAgg(fig)
+    fig = new_figure((13, 8))
     axes = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.5, 1.0]})
     for ax, (vname, hcoord, xlabel) in zip(axes, VIEWS):
         draw_tree(ax, airway, hcoord)

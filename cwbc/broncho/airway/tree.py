@@ -10,9 +10,10 @@ import os
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypedDict
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ...geometry import GridSDF, SDFObstacle
 from ...io import write_text_atomic
@@ -73,7 +74,8 @@ class Branch:
     def direction(self) -> np.ndarray:
         """Unit vector from the first to the last centreline point."""
         d = self.points[-1] - self.points[0]
-        return d / np.linalg.norm(d)
+        unit: np.ndarray = d / np.linalg.norm(d)
+        return unit
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -109,6 +111,15 @@ class Target:
         return {"name": self.name, "branch": self.branch, "point": self.point.tolist()}
 
 
+class _Cones(TypedDict):
+    """The round cones of an airway: ``all`` (:func:`~cwbc.broncho.airway.sdf._cone_arrays` of every
+    centreline segment) and ``raw`` = end centres ``a``, ``b``, end radii ``r1``, ``r2`` and the
+    index of the owning branch, one row per segment."""
+
+    all: dict[str, np.ndarray]
+    raw: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
 @dataclass(frozen=True, eq=False)
 class Airway:
     """A bronchial tree: ``branches`` (the first is the root, the trachea), ``targets`` and the
@@ -119,8 +130,8 @@ class Airway:
     branches: tuple[Branch, ...]
     targets: tuple[Target, ...] = ()
     scale: float = DEFAULT_SCALE
-    _index: dict = field(init=False, repr=False)
-    _cones: dict = field(init=False, repr=False)
+    _index: dict[str, int] = field(init=False, repr=False)
+    _cones: _Cones = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         branches = tuple(self.branches)
@@ -174,7 +185,8 @@ class Airway:
         r1 = np.concatenate([b.radius[:-1] for b in branches])
         r2 = np.concatenate([b.radius[1:] for b in branches])
         owner = np.concatenate([np.full(len(b.radius) - 1, i) for i, b in enumerate(branches)])
-        object.__setattr__(self, "_cones", {"all": _cone_arrays(a, bb, r1, r2), "raw": (a, bb, r1, r2, owner)})
+        cones: _Cones = {"all": _cone_arrays(a, bb, r1, r2), "raw": (a, bb, r1, r2, owner)}
+        object.__setattr__(self, "_cones", cones)
         if targets:
             d = self.signed_distance(np.stack([t.point for t in targets]))
             bad = [f"{t.name} ({di:.4g} m)" for t, di in zip(targets, d) if not di > 0]
@@ -245,7 +257,7 @@ class Airway:
         m = np.isin(owner, idx)
         return _cone_arrays(a[m], b[m], r1[m], r2[m])
 
-    def signed_distance(self, points: Any, branches: Iterable[str] | None = None) -> np.ndarray:
+    def signed_distance(self, points: ArrayLike, branches: Iterable[str] | None = None) -> np.ndarray:
         """Distance to the lumen wall, **positive inside the lumen** (metres), ``(..., 3) -> (...)``.
 
         ``branches`` restricts the lumen to those branches (the others become tissue: a
@@ -255,7 +267,7 @@ class Airway:
         c = self._subset(branches)
         return -_union_sd(p.reshape(-1, 3), c).reshape(p.shape[:-1])
 
-    def wall_obstacle(self, branches: Iterable[str] | None = None, name: str = "airway wall") -> Any:
+    def wall_obstacle(self, branches: Iterable[str] | None = None, name: str = "airway wall") -> SDFObstacle:
         """The lumen wall as a :class:`cwbc.geometry.SDFObstacle` (positive = inside the lumen =
         free space); ``branches`` as in :meth:`signed_distance` (decided here, once)."""
         c = self._subset(branches)
@@ -305,7 +317,7 @@ class Airway:
         }
 
     @classmethod
-    def from_dict(cls, data: Any, source: str = "phantom") -> Airway:
+    def from_dict(cls, data: object, source: str = "phantom") -> Airway:
         """Validate and build from the ``phantom.json`` structure; errors name the bad field."""
         if not isinstance(data, Mapping):
             raise ValueError(f"{source}: the top level must be an object with branches, targets, scale")

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy import ndimage
 
 from ..._checks import check_range
@@ -18,7 +19,7 @@ from .detection import Detection, _as_image, _nms
 __all__ = ["decode_detections", "OnnxLumenDetector"]
 
 
-def decode_detections(output: Any, input_size: tuple[int, int], image_size: tuple[int, int],
+def decode_detections(output: ArrayLike, input_size: tuple[int, int], image_size: tuple[int, int],
                       score_threshold: float = 0.25, output_format: str = "auto", nms_iou: float = 0.5,
                       class_names: Sequence[str] = ("lumen",), max_detections: int = 100) -> list[Detection]:
     """Detections from a detector network's output, boxes rescaled from the network input to the image.
@@ -117,7 +118,7 @@ class OnnxLumenDetector:
     def __init__(self, path: str | os.PathLike[str] | None = None, input_size: tuple[int, int] = (128, 128),
                  score_threshold: float = 0.25, normalization: str = "minmax", channels: int = 1,
                  output_format: str = "auto", nms_iou: float = 0.5, class_names: Sequence[str] = ("lumen",),
-                 providers: Sequence[str] | None = None, session: Any = None) -> None:
+                 providers: Sequence[str] | None = None, session: Any = None) -> None:  # an onnxruntime.InferenceSession (optional package)
         try:
             hw = tuple(int(x) for x in input_size)
         except (TypeError, ValueError):
@@ -158,7 +159,7 @@ class OnnxLumenDetector:
         self.session = session
         self.input_name = session.get_inputs()[0].name
 
-    def preprocess(self, image: Any) -> np.ndarray:
+    def preprocess(self, image: ArrayLike) -> np.ndarray:
         """The model input ``(1, channels, height, width)`` float32 in ``[0, 1]`` for ``image`` ``(H, W)``."""
         x = _as_image(image, "image", positive=False)
         h, w = self.input_size
@@ -175,7 +176,7 @@ class OnnxLumenDetector:
         x = np.clip(x, 0.0, 1.0).astype(np.float32)
         return np.repeat(x[None, None], self.channels, axis=1)
 
-    def detect(self, image: Any) -> list[Detection]:
+    def detect(self, image: ArrayLike) -> list[Detection]:
         """Detections in ``image`` ``(H, W)``, boxes in image pixels, sorted by score."""
         x = _as_image(image, "image", positive=False)
         out = self.session.run(None, {self.input_name: self.preprocess(x)})[0]

@@ -6,12 +6,15 @@ base (:class:`MovingWall`)."""
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ..._checks import check_number
+from ...geometry import GridSDF
 from ...geometry import SDFObstacle as _SDFObstacle
 from ...robot import RobotSpec
 from ..insertion import InsertionStage
@@ -78,7 +81,7 @@ TASK_SETTINGS: dict[str, dict[str, Any]] = {
 }
 
 
-def follow_the_leader(stage: InsertionStage, spec: RobotSpec, cfg: NavigationConfig, wall: Any, x_b: np.ndarray,
+def follow_the_leader(stage: InsertionStage, spec: RobotSpec, cfg: NavigationConfig, wall: GridSDF, x_b: np.ndarray,
                       tip: np.ndarray, tip_t: np.ndarray, goal: np.ndarray, v: float, body_r: float,
                       heading: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The assisted controller's references over the horizon, each in that step's base frame.
@@ -138,7 +141,8 @@ def _heading_reference(shape_w: np.ndarray, tip_w: np.ndarray, s_ref: np.ndarray
     ds = s_ref[-1] - s_ref  # (m,)
     w = np.clip(1.0 - ds / length, 0.0, 1.0)[None, :, None]
     line = tip_w[:, None, :] - ds[None, :, None] * np.asarray(goal, dtype=float)[None, None, :]
-    return (1.0 - w) * shape_w + w * line
+    bent: np.ndarray = (1.0 - w) * shape_w + w * line
+    return bent
 
 
 def _follow_reference(stage: InsertionStage, x_b: np.ndarray, path: np.ndarray, s_ref: np.ndarray,
@@ -164,7 +168,7 @@ def _arc_lengths(x: np.ndarray) -> np.ndarray:
     return np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))
 
 
-def _grad(fn: Any, p: np.ndarray, h: float = 5e-4) -> np.ndarray:
+def _grad(fn: Callable[[np.ndarray], ArrayLike], p: np.ndarray, h: float = 5e-4) -> np.ndarray:
     """Unit gradient of a scalar field at ``p`` (central differences; zero vector if flat)."""
     P = p + h * np.concatenate([np.eye(3), -np.eye(3)])
     v = np.asarray(fn(P), dtype=float)
@@ -173,7 +177,7 @@ def _grad(fn: Any, p: np.ndarray, h: float = 5e-4) -> np.ndarray:
     return g / n if n > 1e-12 else np.zeros(3)
 
 
-def _centring(wall: Any, p: np.ndarray, body_r: float, room: float) -> np.ndarray:
+def _centring(wall: GridSDF, p: np.ndarray, body_r: float, room: float) -> np.ndarray:
     """The offset (3,) that gives a point with less than ``room`` of body clearance from the
     roadmap's wall ``wall`` that much room, to first order: up the wall distance's gradient by
     the missing room (zero when the point has the room)."""
@@ -193,7 +197,7 @@ class MovingWall(_SDFObstacle):
     leading axis, ``(T, ..., 3)``; any other shape is placed with the first pose.
     """
 
-    def __init__(self, fn: Any, P: np.ndarray, R: np.ndarray) -> None:
+    def __init__(self, fn: Callable[[np.ndarray], np.ndarray], P: np.ndarray, R: np.ndarray) -> None:
         super().__init__(fn, name="airway wall (route roadmap, moving base frame)")
         self.P, self.R = P, R
         self.batch_shape = (P.shape[0],)

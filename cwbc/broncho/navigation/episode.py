@@ -12,12 +12,23 @@ from typing import Any
 
 import numpy as np
 
-from ...control import MPPI, CostWeights, JacobianPD, ManagedController, ModeSettings, MPPIConfig, PDConfig, TaskManager
+from ...control import (
+    MPPI,
+    Controller,
+    CostWeights,
+    JacobianPD,
+    ManagedController,
+    ModeSettings,
+    MPPIConfig,
+    PDConfig,
+    TaskManager,
+)
+from ...control.interface import BackboneModel
 from ...robot import RobotSpec
 from ..airway import Airway
 from ..camera import MonocularDepth, PinholeCamera
 from ..insertion import ContactMonitor, InsertionStage
-from ..lumen import ClassicalLumenDetector
+from ..lumen import ClassicalLumenDetector, LumenDetector
 from .assisted import TASK_SETTINGS, InsertionPolicy, MovingWall, _centring, follow_the_leader
 from .config import NavigationConfig, _min_lead, check_mode_task, with_extension_limit
 from .joystick import JoystickOperator, TipSteering
@@ -38,8 +49,8 @@ class TargetResult:
 
 
 def run_trial(airway: Airway, spec: RobotSpec, target: str, mode: str, task: str, config: NavigationConfig | None,
-              seeds: tuple[int, int, int], detector: Any = None, keep_frames: bool = False,
-              model: Any = None) -> TargetResult:
+              seeds: tuple[int, int, int], detector: LumenDetector | None = None, keep_frames: bool = False,
+              model: BackboneModel | str | os.PathLike[str] | None = None) -> TargetResult:
     """Drive the robot from the trachea entrance to ``target``; see :mod:`cwbc.broncho.navigation`.
 
     seeds : the trial's random streams (controller, camera, operator), e.g. from
@@ -89,10 +100,10 @@ def run_trial(airway: Airway, spec: RobotSpec, target: str, mode: str, task: str
         settings = ModeSettings(clearance_extra=cfg.clearance_mode_extra, rate_limit=cfg.rate_limit,
                                 **dict(ts.get("manager", {})))
         manager = TaskManager(spec, weights, settings, dt=cfg.dt, modes=ts["modes"])
-        ctrl: Any = ManagedController(mppi, manager)
-        policy: InsertionPolicy = ts["insertion"]
+        ctrl: Controller = ManagedController(mppi, manager)
+        policy: InsertionPolicy | None = ts["insertion"]
         shield = None if cfg.shield_margin is None else cfg.shield_margin + float(ts.get("shield_extra", 0.0))
-        operator = None
+        operator: JoystickOperator | None = None
     else:
         ctrl = JacobianPD(spec, PDConfig(dt=cfg.dt, horizon=T, kp=0.8 / cfg.dt))  # 80 % of the error per step
         operator = JoystickOperator(cfg.joystick, cfg.dt, rng_op)
@@ -105,7 +116,7 @@ def run_trial(airway: Airway, spec: RobotSpec, target: str, mode: str, task: str
     # speed: the insertion the stage made (m/s); speed_request: what the policy (assisted,
     # negative while backing off) or the operator (joystick) asked for, before the safety filter
     # and the wall: where they differ, the step was held back
-    log: dict[str, list] = {k: [] for k in ("t", "q", "base", "backbone", "clearance", "in_contact", "speed",
+    log: dict[str, list[Any]] = {k: [] for k in ("t", "q", "base", "backbone", "clearance", "in_contact", "speed",
                                             "speed_request", "goal", "tip")}
     frames: list[dict[str, Any]] = []
     goal = stage.direction.copy()
@@ -172,9 +183,9 @@ def run_trial(airway: Airway, spec: RobotSpec, target: str, mode: str, task: str
                                    "detections": obs.detections, "chosen": obs.chosen})
                     last_chosen_branch = here
 
-        if mode == "assisted":
+        if policy is not None:  # assisted (the joystick mode has no insertion policy)
             x_b = plant.backbone(q, mppi.pps, stage.R)  # the body's shape (measured)
-            if feedback:
+            if feedback and corrected is not None:
                 corrected.measure(q, x_b, mppi.pps)
             tip_t = tip_R[:, 2]
             v = policy.speed(float(wall(X).min()) - body_r, float(tip_t @ goal))
@@ -189,7 +200,7 @@ def run_trial(airway: Airway, spec: RobotSpec, target: str, mode: str, task: str
             if shield is not None:
                 q_cmd, v = _shield(stage, wall, spec, q, spec.clip(q_cmd), v, cfg.dt, body_r, shield, mppi.pps,
                                    repair=cfg.rate_limit * cfg.dt, body=corrected)
-        else:
+        elif operator is not None:  # joystick
             omega, v = operator.command()
             # the joystick bends the tip only (no shape, no wall: no whole-body awareness)
             q_cmd = steering.command(q, R_b, tip_R, omega)
@@ -197,7 +208,7 @@ def run_trial(airway: Airway, spec: RobotSpec, target: str, mode: str, task: str
                                   pps_c, plant)
         if operator is not None:
             operator.feedback(v * cfg.dt, adv)
-        elif v_req > 0 and adv < 0.25 * v_req * cfg.dt:
+        elif policy is not None and v_req > 0 and adv < 0.25 * v_req * cfg.dt:
             stuck += cfg.dt  # the insertion could not move (wall, filter, or a tip that does not lead)
             if stuck >= policy.stuck_time:
                 backing, stuck = policy.back_off_time, 0.0

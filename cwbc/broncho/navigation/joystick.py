@@ -101,7 +101,7 @@ class JoystickOperator:
         self.dt = float(dt)
         self.rng = rng
         n = max(0, int(round(params.reaction_delay / self.dt)))
-        self._queue: deque = deque([(np.zeros(2), 0.0)] * n)
+        self._queue: deque[tuple[np.ndarray, float]] = deque([(np.zeros(2), 0.0)] * n)
         self._lat = np.zeros(2)
         self._alpha = 1.0 - math.exp(-2.0 * math.pi * params.bandwidth_hz * self.dt)
         self._intent = (np.zeros(2), 0.0)
@@ -198,7 +198,8 @@ class TipSteering:
         Wi = self.weights
         G = (Jt * Wi) @ Jt.T + p.damping**2 * np.eye(3)
         dq = Wi * (Jt.T @ np.linalg.solve(G, t_des - t_b))
-        return q + np.clip(dq, -p.max_step, p.max_step)
+        q_new: np.ndarray = q + np.clip(dq, -p.max_step, p.max_step)
+        return q_new
 
 
 def _tangent_jacobian(spec: RobotSpec, q: np.ndarray, h: float = 1e-6) -> np.ndarray:
@@ -209,4 +210,5 @@ def _tangent_jacobian(spec: RobotSpec, q: np.ndarray, h: float = 1e-6) -> np.nda
     Q[nq + np.arange(nq), np.arange(nq)] -= h
     _, R = model_backbone(spec, Q, 1, frames=True)
     t = R[:, -1, :, 2]
-    return ((t[:nq] - t[nq:]) / (2 * h)).T
+    jac: np.ndarray = ((t[:nq] - t[nq:]) / (2 * h)).T
+    return jac

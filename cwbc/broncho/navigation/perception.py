@@ -7,13 +7,12 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
 from ..airway import Airway
-from ..camera import camera_pose_from_tip, render_depth
-from ..lumen import bearing
+from ..camera import DepthFrame, MonocularDepth, PinholeCamera, camera_pose_from_tip, render_depth
+from ..lumen import Detection, LumenDetector, bearing
 
 __all__ = ["Observation", "Perception", "RouteGuide"]
 
@@ -23,10 +22,10 @@ class Observation:
     """One camera frame and what perception made of it."""
 
     t: float
-    frame: Any  # cwbc.broncho.camera.DepthFrame (the true render)
+    frame: DepthFrame  # the true render
     estimate: np.ndarray  # (H, W) monocular depth estimate (unknown scale)
-    detections: list
-    chosen: Any  # Detection or None
+    detections: list[Detection]
+    chosen: Detection | None
     goal_world: np.ndarray | None  # unit bearing of the chosen lumen, world frame
     desired_world: np.ndarray  # the operator's desired direction (route), world frame
 
@@ -39,7 +38,7 @@ class Perception:
     (:class:`~cwbc.broncho.lumen.LumenDetector`).
     """
 
-    def __init__(self, airway: Airway, camera: Any, monocular: Any, detector: Any, seed: int,
+    def __init__(self, airway: Airway, camera: PinholeCamera, monocular: MonocularDepth, detector: LumenDetector, seed: int,
                  max_selection_angle_deg: float = 50.0) -> None:
         self.airway = airway
         self.camera = camera
@@ -56,7 +55,9 @@ class Perception:
         est = self.depth_seq.estimate(frame)
         dets = list(self.detector.detect(est))
         K = self.camera.K
-        best, best_cos, best_dir = None, -2.0, None
+        best: Detection | None = None
+        best_dir: np.ndarray | None = None
+        best_cos = -2.0
         for d in dets:
             b = np.asarray(bearing(d, K), dtype=float)
             if pixel_noise is not None:

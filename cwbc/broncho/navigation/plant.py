@@ -4,10 +4,12 @@ controller's model corrected by the measured shape (:class:`ShapeCorrectedModel`
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Literal, overload
 
 import numpy as np
+from numpy.typing import ArrayLike
 
+from ...control.interface import BackboneModel
 from ...model import backbone as model_backbone
 from ...plant import CosseratPlant
 from ...robot import RobotSpec
@@ -33,7 +35,7 @@ class AirwayPlant:
     second-order one-sided difference (error ~ (kappa ds)^2 / 3, 3 mRad at 20 1/m and 5 mm).
     """
 
-    def __init__(self, spec: RobotSpec, kind: str = "nominal", gravity: Any = (0.0, -9.81, 0.0)) -> None:
+    def __init__(self, spec: RobotSpec, kind: str = "nominal", gravity: ArrayLike = (0.0, -9.81, 0.0)) -> None:
         if kind not in PLANTS:
             raise ValueError(f"plant must be one of {', '.join(PLANTS)}, got {kind!r}")
         self.spec = spec
@@ -41,22 +43,19 @@ class AirwayPlant:
         self.gravity = np.asarray(gravity, dtype=float)
         if self.gravity.shape != (3,) or not np.all(np.isfinite(self.gravity)):
             raise ValueError(f"gravity must be 3 finite numbers (m/s^2), got {gravity!r}")
-        if kind == "cosserat":
-            self._rod: Any = CosseratPlant(spec)
-        else:
-            self._rod = None
-        self._memo: dict[Any, np.ndarray] = {}
+        self._rod = CosseratPlant(spec) if kind == "cosserat" else None
+        self._memo: dict[tuple[bytes, bytes, int], np.ndarray] = {}
 
     @property
     def is_model(self) -> bool:
         """True when the plant is the controller's own kinematic model."""
         return self._rod is None
 
-    def apply(self, q_cmd: Any) -> np.ndarray:
+    def apply(self, q_cmd: ArrayLike) -> np.ndarray:
         """The actuation the robot takes for the command (exactly the command)."""
         return self.spec.check(q_cmd, "q_cmd").astype(float).copy()
 
-    def backbone(self, q: Any, pps: int, R_base: np.ndarray) -> np.ndarray:
+    def backbone(self, q: ArrayLike, pps: int, R_base: np.ndarray) -> np.ndarray:
         """Backbone points ``(m, 3)`` in the base frame for one actuation ``q (nq,)``, with the base
         turned by ``R_base`` (world_from_base) against gravity."""
         q = np.asarray(q, dtype=float)
@@ -72,7 +71,19 @@ class AirwayPlant:
             self._memo[key] = x
         return x.copy()
 
-    def body_world(self, stage: InsertionStage, q: Any, pps: int, frames: bool = False):
+    @overload
+    def body_world(self, stage: InsertionStage, q: ArrayLike, pps: int, frames: Literal[False] = ...) -> np.ndarray: ...
+
+    @overload
+    def body_world(self, stage: InsertionStage, q: ArrayLike, pps: int,
+                   frames: Literal[True]) -> tuple[np.ndarray, np.ndarray]: ...
+
+    @overload
+    def body_world(self, stage: InsertionStage, q: ArrayLike, pps: int,
+                   frames: bool = ...) -> np.ndarray | tuple[np.ndarray, np.ndarray]: ...
+
+    def body_world(self, stage: InsertionStage, q: ArrayLike, pps: int,
+                   frames: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
         """The body at ``q`` with the stage's base pose, in the phantom's frame ``(m, 3)`` (and
         rotations ``(m, 3, 3)``, world_from_point, when ``frames``)."""
         if self._rod is None:
@@ -98,7 +109,7 @@ class ShapeCorrectedModel:
     base model at any actuation (the Jacobian is the base model's).  A drop-in ``model`` for
     :class:`cwbc.control.MPPI` and the body model of the safety filter."""
 
-    def __init__(self, spec: RobotSpec, base: Any = None) -> None:
+    def __init__(self, spec: RobotSpec, base: BackboneModel | None = None) -> None:
         self.spec = spec
         if base is not None:
             if not callable(getattr(base, "backbone", None)):
@@ -113,12 +124,12 @@ class ShapeCorrectedModel:
         self.base = base
         self.offset: dict[int, np.ndarray] = {}
 
-    def _base(self, q: Any, pps: int) -> np.ndarray:
+    def _base(self, q: ArrayLike, pps: int) -> np.ndarray:
         if self.base is None:
             return model_backbone(self.spec, q, pps)
         return np.asarray(self.base.backbone(np.asarray(q, dtype=float), pps), dtype=float)
 
-    def measure(self, q: Any, x_measured: Any, pps: int) -> None:
+    def measure(self, q: ArrayLike, x_measured: ArrayLike, pps: int) -> None:
         x = np.asarray(x_measured, dtype=float)
         m = self.spec.n_segments * int(pps)
         if x.shape != (m, 3) or not np.all(np.isfinite(x)):
@@ -126,7 +137,7 @@ class ShapeCorrectedModel:
                              f"got shape {x.shape}")
         self.offset[int(pps)] = x - self._base(q, int(pps))
 
-    def backbone(self, q: Any, points_per_segment: int) -> np.ndarray:
+    def backbone(self, q: ArrayLike, points_per_segment: int) -> np.ndarray:
         x = self._base(q, points_per_segment)
         d = self.offset.get(int(points_per_segment))
         return x if d is None else x + d

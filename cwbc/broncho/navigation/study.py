@@ -7,16 +7,18 @@ import json
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, TypedDict
 
 import numpy as np
 
 from ... import experiment
+from ...control.interface import BackboneModel
 from ...experiment import Backend, ProgressCallback
 from ...io import save_npz_atomic, write_json_atomic, write_text_atomic
 from ...robot import RobotSpec
 from .. import figures as _figures
 from ..airway import TARGET_NAMES, Airway
+from ..lumen import LumenDetector
 from .config import NavigationConfig, check_mode_task, with_extension_limit
 from .episode import TargetResult, run_trial
 from .plant import ShapeCorrectedModel
@@ -50,8 +52,9 @@ def trial_seeds(seed: int, target: str) -> tuple[int, int, int]:
 
 
 def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "assisted", task: str = "balanced",
-                    config: NavigationConfig | None = None, seed: int = 0, detector: Any = None,
-                    keep_frames: bool = False, model: Any = None) -> TargetResult:
+                    config: NavigationConfig | None = None, seed: int = 0,
+                    detector: LumenDetector | None = None, keep_frames: bool = False,
+                    model: BackboneModel | str | os.PathLike[str] | None = None) -> TargetResult:
     """Drive the robot from the trachea entrance to ``target``; see :mod:`cwbc.broncho.navigation`.
 
     One trial of :func:`~cwbc.broncho.navigation.episode.run_trial` (which describes
@@ -63,7 +66,8 @@ def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "a
 
 # ------------------------------------------------------------------------------ many trials
 def _one(airway: Airway, spec: RobotSpec, target: str, mode: str, task: str, config: NavigationConfig,
-         seed: int, keep_frames: bool, detector: Any, model: Any = None) -> TargetResult:
+         seed: int, keep_frames: bool, detector: LumenDetector | None,
+         model: BackboneModel | str | os.PathLike[str] | None = None) -> TargetResult:
     if model is not None and mode == "assisted":
         from ...learn.threads import torch_threads
 
@@ -127,7 +131,7 @@ def run_navigation(airway: Airway, spec: RobotSpec, out_dir: str | os.PathLike[s
                    task: str = "balanced", targets: str | Sequence[str] = "all", seed: int = 0,
                    config: NavigationConfig | None = None, jobs: int | Backend = 1,
                    progress: ProgressCallback | None = None,
-                   figures: bool = True, gif: bool = True, detector: Any = None,
+                   figures: bool = True, gif: bool = True, detector: LumenDetector | None = None,
                    phantom_info: Mapping[str, Any] | None = None, model: str | os.PathLike[str] | None = None) -> dict[str, Any]:
     """Run one trial per target through :func:`cwbc.experiment.run_map` (``jobs`` worker
     processes, or a :class:`cwbc.experiment.Backend`) and write ``DIR/summary.json``,
@@ -153,7 +157,7 @@ def run_navigation(airway: Airway, spec: RobotSpec, out_dir: str | os.PathLike[s
     results: list[TargetResult] = experiment.run_map(_one, tasks, backend, progress, label=f"navigate {label}",
                                                      describe=_describe)
     records = [r.record for r in results]
-    summary = {
+    summary: dict[str, Any] = {
         "format": "cwbc-navigation",
         "version": 1,
         "mode": mode,
@@ -191,7 +195,15 @@ def run_navigation(airway: Airway, spec: RobotSpec, out_dir: str | os.PathLike[s
 # ------------------------------------------------------------------------------ the study
 #: The paper's Table (Kasaei et al. 2025, bronchoscopy experiment): contacts per trial (mean, std),
 #: targets reached of 18, time (mean, std) in seconds; the modes' relative changes vs balanced.
-PAPER = {
+class _PaperRow(TypedDict):
+    """One mode of the paper's Table: contacts per trial and time (mean, std), targets reached."""
+
+    contacts: tuple[float, float]
+    reached: int
+    time_s: tuple[float, float]
+
+
+PAPER: dict[str, Any] = {
     "joystick": {"contacts": (7.4, 2.0), "reached": 12, "time_s": (61.0, 8.0)},
     "assisted": {"contacts": (2.3, 1.1), "reached": 18, "time_s": (54.0, 6.0)},
     "clearance_vs_balanced_contacts": -0.30,
@@ -264,7 +276,7 @@ def study_table(rows: Sequence[Mapping[str, Any]]) -> str:
              "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         t = r["totals"]
-        p = PAPER["joystick"] if r["mode"] == "joystick" else (PAPER["assisted"] if r["task"] == "balanced" else None)
+        p: _PaperRow | None = PAPER["joystick"] if r["mode"] == "joystick" else (PAPER["assisted"] if r["task"] == "balanced" else None)
         pc = _fmt(*p["contacts"]) if p else "-"
         pr = f"{p['reached']}/18" if p else "-"
         pt = _fmt(*p["time_s"], digits=0) if p else "-"
@@ -287,12 +299,12 @@ def study_table(rows: Sequence[Mapping[str, Any]]) -> str:
     base = recs.get(("assisted", "balanced"))
     for task in ("clearance", "advance"):
         other = recs.get(("assisted", task))
-        pr = paired(other, base) if base and other else None
-        if pr and pr["n_common"]:
-            ch = pr["time_change"]
-            ca, cb = pr["mean_min_clearance_m"]
+        cmp = paired(other, base) if base and other else None
+        if cmp and cmp["n_common"]:
+            ch = cmp["time_change"]
+            ca, cb = cmp["mean_min_clearance_m"]
             notes.append(f"{task} vs balanced, target by target: time {'-' if ch is None else f'{100 * ch:+.0f} %'} on the "
-                         f"{pr['both_reached']} targets both reached; mean smallest clearance per trial {1e3 * ca:.2f} vs "
+                         f"{cmp['both_reached']} targets both reached; mean smallest clearance per trial {1e3 * ca:.2f} vs "
                          f"{1e3 * cb:.2f} mm")
     return "\n".join(lines) + ("\n\n" + "\n".join(f"- {n}" for n in notes) if notes else "") + "\n"
 
