@@ -9,6 +9,7 @@ import json
 import math
 import os
 import tempfile
+import threading
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -17,6 +18,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 __all__ = [
+    "JsonLinesFile",
     "read_text",
     "write_text_atomic",
     "write_bytes_atomic",
@@ -114,3 +116,37 @@ def to_jsonable(obj: object) -> Any:
 def write_json_atomic(path: str | os.PathLike[str], data: object, indent: int | None = 2) -> None:
     """``data`` (through :func:`to_jsonable`) as strict JSON (no NaN) into ``path``, atomically."""
     write_text_atomic(path, json.dumps(to_jsonable(data), indent=indent, allow_nan=False) + "\n")
+
+
+class JsonLinesFile:
+    """An append-only JSON-lines file: one record a line, flushed as it is written (a crash leaves
+    every line written so far readable); thread-safe; ``path=None`` writes nothing.
+    Subclasses turn their records into lines (:meth:`write_line`)."""
+
+    def __init__(self, path: str | os.PathLike[str] | None) -> None:
+        self.path = None if path is None else Path(path)
+        self._lock = threading.Lock()
+        self._fh: io.TextIOWrapper | None = None
+        if self.path is not None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._fh = open(self.path, "w", encoding="utf-8", buffering=1)  # closed by close()
+
+    @property
+    def is_open(self) -> bool:
+        return self._fh is not None
+
+    def write_line(self, line: str) -> None:
+        """Append ``line`` (no newline in it) and flush."""
+        with self._lock:
+            if self._fh is not None:
+                self._fh.write(line + "\n")
+                self._fh.flush()
+
+    def close(self) -> None:
+        """Flush, fsync and close (idempotent)."""
+        with self._lock:
+            if self._fh is not None:
+                self._fh.flush()
+                os.fsync(self._fh.fileno())
+                self._fh.close()
+                self._fh = None

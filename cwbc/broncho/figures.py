@@ -27,8 +27,9 @@ if TYPE_CHECKING:
 __all__ = ["plot_navigation_paths", "plot_camera_frames", "write_run_gif", "plot_mode_table"]
 
 
-def plot_navigation_paths(airway: Airway, results: Sequence[TargetResult], path: str | os.PathLike[str], title: str = "",
-                          dpi: int = 110) -> Path:
+def plot_navigation_paths(
+    airway: Airway, results: Sequence[TargetResult], path: str | os.PathLike[str], title: str = "", dpi: int = 110
+) -> Path:
     """The tree (anterior and lateral views) with every trial's tip path: green to a reached
     target, grey otherwise, red dots where a wall contact began."""
     fig = new_figure((13, 8))
@@ -61,15 +62,19 @@ def _draw_frame(ax: Axes, fr: dict[str, Any]) -> None:
     for d in fr.get("detections") or []:
         u0, v0, u1, v1 = d.box
         is_chosen = chosen is not None and d == chosen
-        ax.add_patch(Rectangle((u0, v0), u1 - u0, v1 - v0, fill=False, lw=2 if is_chosen else 1,
-                               ec="lime" if is_chosen else "orange"))
+        ax.add_patch(
+            Rectangle(
+                (u0, v0), u1 - u0, v1 - v0, fill=False, lw=2 if is_chosen else 1, ec="lime" if is_chosen else "orange"
+            )
+        )
         ax.text(u0, v0 - 1, f"{d.score:.2f}", color="lime" if is_chosen else "orange", fontsize=7)
     ax.set_xticks([])
     ax.set_yticks([])
 
 
-def plot_camera_frames(frames: Sequence[dict[str, Any]], path: str | os.PathLike[str], title: str = "",
-                       dpi: int = 110) -> Path:
+def plot_camera_frames(
+    frames: Sequence[dict[str, Any]], path: str | os.PathLike[str], title: str = "", dpi: int = 110
+) -> Path:
     """Camera frames (shaded image) with the detected lumens (orange) and the chosen one (green),
     above the monocular depth estimate of each."""
     n = max(1, len(frames))
@@ -88,8 +93,15 @@ def plot_camera_frames(frames: Sequence[dict[str, Any]], path: str | os.PathLike
     return save_figure(fig, path, dpi)
 
 
-def write_run_gif(airway: Airway, result: TargetResult, path: str | os.PathLike[str], n_frames: int = 60, fps: int = 8,
-                  camera: PinholeCamera | None = None, spec: RobotSpec | None = None) -> Path:
+def write_run_gif(
+    airway: Airway,
+    result: TargetResult,
+    path: str | os.PathLike[str],
+    n_frames: int = 60,
+    fps: int = 8,
+    camera: PinholeCamera | None = None,
+    spec: RobotSpec | None = None,
+) -> Path:
     """An animated GIF of one trial: the robot's body and trail in the tree (anterior view) and the
     tip camera's view, ``n_frames`` evenly spaced steps.  Written atomically."""
     from matplotlib.animation import PillowWriter
@@ -105,8 +117,8 @@ def write_run_gif(airway: Airway, result: TargetResult, path: str | os.PathLike[
     tp = airway.target(result.record["name"]).point * 1e3
     ax_tree.plot(tp[0], -tp[2], "*", color="tab:blue", ms=12, zorder=9)
     tip = np.asarray(log["tip"]) * 1e3
-    trail_line, = ax_tree.plot([], [], color="0.3", lw=1, zorder=7)
-    body_line, = ax_tree.plot([], [], color="tab:orange", lw=3, zorder=8)
+    (trail_line,) = ax_tree.plot([], [], color="0.3", lw=1, zorder=7)
+    (body_line,) = ax_tree.plot([], [], color="tab:orange", lw=3, zorder=8)
     ax_tree.set_xlabel("x (mm)")
     ax_tree.set_title(f"{result.record['name']}")
     img = ax_cam.imshow(np.zeros((camera.height, camera.width)), cmap="gray", vmin=0, vmax=1)
@@ -142,13 +154,23 @@ def plot_mode_table(rows: Sequence[dict[str, Any]], path: str | os.PathLike[str]
     labels = [r["label"] for r in rows]
     x = np.arange(len(rows))
     tot = [r["totals"] for r in rows]
-    axes[0].bar(x, [t["wall_contacts_mean"] or 0 for t in tot], yerr=[t["wall_contacts_std"] or 0 for t in tot],
-                color="tab:red", capsize=4)
+    axes[0].bar(
+        x,
+        [t["wall_contacts_mean"] or 0 for t in tot],
+        yerr=[t["wall_contacts_std"] or 0 for t in tot],
+        color="tab:red",
+        capsize=4,
+    )
     axes[0].set_title("wall contacts per trial")
     axes[1].bar(x, [t["reached"] for t in tot], color="tab:green")
     axes[1].set_title(f"targets reached (of {tot[0]['n_targets'] if tot else 0})")
-    axes[2].bar(x, [t["time_s_mean_reached"] or 0 for t in tot], yerr=[t["time_s_std_reached"] or 0 for t in tot],
-                color="tab:blue", capsize=4)
+    axes[2].bar(
+        x,
+        [t["time_s_mean_reached"] or 0 for t in tot],
+        yerr=[t["time_s_std_reached"] or 0 for t in tot],
+        color="tab:blue",
+        capsize=4,
+    )
     axes[2].set_title("time to target, s (reached trials)")
     mc = [1e3 * t["min_clearance_m"] for t in tot]
     axes[3].bar(x, mc, color=["tab:purple" if v >= 0 else "tab:red" for v in mc])

@@ -104,7 +104,9 @@ class Trail:
     (clamped to ``[0, length]``).
     """
 
-    def __init__(self, points: ArrayLike, spacing: float = 1e-3, max_turn_deg: float = 45.0, end_window: float = 0.005) -> None:
+    def __init__(
+        self, points: ArrayLike, spacing: float = 1e-3, max_turn_deg: float = 45.0, end_window: float = 0.005
+    ) -> None:
         p = np.asarray(points, dtype=float)
         if p.ndim != 2 or p.shape[1] != 3 or p.shape[0] < 2 or not np.all(np.isfinite(p)):
             raise ValueError(f"trail points must be a finite (n >= 2, 3) array, got shape {p.shape}")
@@ -197,8 +199,14 @@ class InsertionStage:
     direction: np.ndarray
     s_base: float
 
-    def __init__(self, spec: RobotSpec, tangent_window: float = 0.01, min_lead: float | None = None,
-                 start: ArrayLike = (0.0, 0.0, 0.0), direction: ArrayLike = (0.0, 0.0, 1.0)) -> None:
+    def __init__(
+        self,
+        spec: RobotSpec,
+        tangent_window: float = 0.01,
+        min_lead: float | None = None,
+        start: ArrayLike = (0.0, 0.0, 0.0),
+        direction: ArrayLike = (0.0, 0.0, 1.0),
+    ) -> None:
         if not isinstance(spec, RobotSpec):
             raise ValueError(f"spec must be a RobotSpec, got {type(spec).__name__}")
         self.spec = spec
@@ -251,7 +259,9 @@ class InsertionStage:
         clamped like :meth:`advance`), without moving: positions (T, 3), rotations (T, 3, 3)."""
         d = np.asarray(distances, dtype=float).reshape(-1)
         s_max = max(0.0, self.trail.length - self.min_lead)
-        s = np.where(d >= 0, np.maximum(self.s_base, np.minimum(self.s_base + d, s_max)), np.maximum(0.0, self.s_base + d))
+        s = np.where(
+            d >= 0, np.maximum(self.s_base, np.minimum(self.s_base + d, s_max)), np.maximum(0.0, self.s_base + d)
+        )
         P = self.trail.at(s)
         R = np.stack([transport_frame(self.R, self.trail.tangent(float(si), self.tangent_window)) for si in s])
         return P, R
@@ -277,18 +287,23 @@ class InsertionStage:
         return x_base
 
     @overload
-    def backbone_world(self, q: ArrayLike, points_per_segment: int = ..., frames: Literal[False] = ...) -> np.ndarray: ...
+    def backbone_world(
+        self, q: ArrayLike, points_per_segment: int = ..., frames: Literal[False] = ...
+    ) -> np.ndarray: ...
 
     @overload
-    def backbone_world(self, q: ArrayLike, points_per_segment: int = ..., *,
-                       frames: Literal[True]) -> tuple[np.ndarray, np.ndarray]: ...
+    def backbone_world(
+        self, q: ArrayLike, points_per_segment: int = ..., *, frames: Literal[True]
+    ) -> tuple[np.ndarray, np.ndarray]: ...
 
     @overload
-    def backbone_world(self, q: ArrayLike, points_per_segment: int = ...,
-                       frames: bool = ...) -> np.ndarray | tuple[np.ndarray, np.ndarray]: ...
+    def backbone_world(
+        self, q: ArrayLike, points_per_segment: int = ..., frames: bool = ...
+    ) -> np.ndarray | tuple[np.ndarray, np.ndarray]: ...
 
-    def backbone_world(self, q: ArrayLike, points_per_segment: int = 10,
-                       frames: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+    def backbone_world(
+        self, q: ArrayLike, points_per_segment: int = 10, frames: bool = False
+    ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
         """The active segments' backbone at ``q`` in the world, ``(m, 3)`` (and rotations
         ``(m, 3, 3)`` world_from_point when ``frames``)."""
         if frames:

@@ -22,12 +22,12 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import serial
 
+from ..io import JsonLinesFile
 from . import protocol as P
 
 __all__ = ["open_port", "RunLog", "RobotLink", "LinkError", "StopInfo", "StateSample", "CLOCK_CREEP"]
@@ -55,29 +55,19 @@ def open_port(port: str, baud: int = P.DEFAULT_BAUD, timeout: float = 0.005) -> 
     return ser
 
 
-class RunLog:
-    """Append-only JSON-lines log, flushed after every record; thread-safe."""
+class RunLog(JsonLinesFile):
+    """Append-only JSON-lines log of a run, flushed after every record; thread-safe."""
 
     def __init__(self, path: str | os.PathLike[str] | None) -> None:
-        self.path = Path(path) if path is not None else None
+        super().__init__(path)
         self.t0 = time.perf_counter()
-        self._lock = threading.Lock()
-        self._fh = None
-        if self.path is not None:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._fh = open(self.path, "w", encoding="utf-8", buffering=1)
 
     def now(self) -> float:
         return time.perf_counter() - self.t0
 
     def write(self, record: dict[str, Any]) -> None:
-        if self._fh is None:
-            return
-        line = json.dumps(record, separators=(",", ":"), allow_nan=False, default=_json_default)
-        with self._lock:
-            if self._fh is not None:
-                self._fh.write(line + "\n")
-                self._fh.flush()
+        if self.is_open:
+            self.write_line(json.dumps(record, separators=(",", ":"), allow_nan=False, default=_json_default))
 
     def tx(self, t: float, raw: bytes) -> None:
         self.write({"t": round(t, 6), "tx": raw.rstrip(b"\n").decode("ascii")})
@@ -90,14 +80,6 @@ class RunLog:
 
     def event(self, name: str, t: float | None = None, **data: Any) -> None:
         self.write({"t": round(self.now() if t is None else t, 6), "event": name, **data})
-
-    def close(self) -> None:
-        with self._lock:
-            if self._fh is not None:
-                self._fh.flush()
-                os.fsync(self._fh.fileno())
-                self._fh.close()
-                self._fh = None
 
 
 def _json_default(o: object) -> Any:

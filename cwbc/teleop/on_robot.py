@@ -88,9 +88,11 @@ def run_control_on_robot(
     rl = RunLog(log_path)
 
     class _Bridge(_Log):
+        """The session's events into the host's run log (this object opens no file of its own)."""
+
         def __init__(self) -> None:
+            super().__init__(None)
             self.path = rl.path
-            self._fh = None
 
         def event(self, name: str, **data: Any) -> None:
             if name == "header":  # the host writes its own header; keep ours as an event

@@ -42,6 +42,7 @@ from typing import Any
 import numpy as np
 
 from ..control import Change, Controller, ManagedController, Sphere, TaskManager
+from ..io import JsonLinesFile
 from ..plant import Plant
 from ..robot import RobotSpec
 from .display import Display
@@ -113,26 +114,12 @@ class LiveResult:
     log_path: Path | None = None
 
 
-class _Log:
-    """JSON-lines writer, line-buffered (a crash leaves a readable log)."""
-
-    def __init__(self, path: str | os.PathLike[str] | None) -> None:
-        self.path = None if path is None else Path(path)
-        self._fh = None
-        if self.path is not None:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._fh = open(self.path, "w", encoding="utf-8", buffering=1)
+class _Log(JsonLinesFile):
+    """The session's JSON-lines event log (arrays rounded to 1e-9)."""
 
     def event(self, name: str, **data: Any) -> None:
-        if self._fh is not None:
-            self._fh.write(json.dumps({"event": name, **data}, separators=(",", ":"), default=_json_default) + "\n")
-
-    def close(self) -> None:
-        if self._fh is not None:
-            self._fh.flush()
-            os.fsync(self._fh.fileno())
-            self._fh.close()
-            self._fh = None
+        if self.is_open:
+            self.write_line(json.dumps({"event": name, **data}, separators=(",", ":"), default=_json_default))
 
 
 def _json_default(o: object) -> Any:

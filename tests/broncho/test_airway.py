@@ -49,14 +49,16 @@ def test_cylinder_exact_distances():
     tol = TOL["analytic_m"]
     r, L = 0.01, 0.1
     air = _tube([0, 0, 0], [0, 0, L], r, r)
-    pts = np.array([
-        [0, 0, 0.05],  # on the axis: r to the wall
-        [0.004, 0, 0.05],  # inside, 4 mm off axis
-        [0, 0.025, 0.03],  # outside, radially
-        [0, 0, -0.004],  # inside the round end cap
-        [0, 0, L + 0.03],  # beyond the far cap
-        [0.02, 0.0, -0.02],  # beyond the near cap, off axis
-    ])
+    pts = np.array(
+        [
+            [0, 0, 0.05],  # on the axis: r to the wall
+            [0.004, 0, 0.05],  # inside, 4 mm off axis
+            [0, 0.025, 0.03],  # outside, radially
+            [0, 0, -0.004],  # inside the round end cap
+            [0, 0, L + 0.03],  # beyond the far cap
+            [0.02, 0.0, -0.02],  # beyond the near cap, off axis
+        ]
+    )
     want = np.array([r, r - 0.004, -(0.025 - r), r - 0.004, -(0.03 - r), -(math.hypot(0.02, 0.02) - r)])
     np.testing.assert_allclose(air.signed_distance(pts), want, atol=tol, rtol=0)
 
@@ -118,10 +120,12 @@ def test_union_is_min_and_sign(rng):
 def test_chunked_culled_evaluation_equals_every_cone(seeded, rng):
     """Many points (the spatially sorted, culled path) against the plain max over all cones."""
     line = seeded.route_centerline("LB10")
-    pts = np.concatenate([
-        rng.uniform(*seeded.bounds(), size=(3000, 3)),
-        line[rng.integers(0, len(line), 3000)] + rng.normal(0, 0.01, (3000, 3)),
-    ])
+    pts = np.concatenate(
+        [
+            rng.uniform(*seeded.bounds(), size=(3000, 3)),
+            line[rng.integers(0, len(line), 3000)] + rng.normal(0, 0.01, (3000, 3)),
+        ]
+    )
     want = np.full(len(pts), -np.inf)
     for b in seeded.branches:
         for j in range(len(b.radius) - 1):

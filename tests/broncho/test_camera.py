@@ -103,7 +103,9 @@ def test_camera_validation(kwargs, field):
 
 
 def test_camera_validation_messages_state_the_accepted_range():
-    with pytest.raises(ValueError, match=r"PinholeCamera\.fov_deg must be a finite number in \(1, 170\) degrees, got 2"):
+    with pytest.raises(
+        ValueError, match=r"PinholeCamera\.fov_deg must be a finite number in \(1, 170\) degrees, got 2"
+    ):
         PinholeCamera(fov_deg=200)
     with pytest.raises(ValueError, match=r"PinholeCamera\.width must be an integer >= 8 pixels, got True"):
         PinholeCamera(width=True)

@@ -21,8 +21,13 @@ def test_route_fit_example_runs_and_reports_the_lingula_as_marginal():
     import sys
 
     root = pathlib.Path(__file__).resolve().parents[2]
-    out = subprocess.run([sys.executable, str(root / "examples" / "broncho_route_fit.py"), "LB4"],
-                         capture_output=True, text=True, check=True, timeout=300).stdout
+    out = subprocess.run(
+        [sys.executable, str(root / "examples" / "broncho_route_fit.py"), "LB4"],
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=300,
+    ).stdout
     last = [ln for ln in out.splitlines() if "smallest clearance along the route" in ln]
     assert len(last) == 1
     worst_mm = float(last[0].split("route ")[1].split(" mm")[0])
@@ -39,12 +44,18 @@ def test_mismatch_example_predicts_a_logged_cosserat_trials_steps(airway, tmp_pa
     import subprocess
     import sys
 
-    r = navigate_target(airway, RobotSpec.default(), "RB1", "assisted", config=NavigationConfig(**FAST, plant="cosserat"),
-                        seed=0)
+    r = navigate_target(
+        airway, RobotSpec.default(), "RB1", "assisted", config=NavigationConfig(**FAST, plant="cosserat"), seed=0
+    )
     np.savez(tmp_path / "RB1.npz", **r.log)
     root = pathlib.Path(__file__).resolve().parents[2]
-    out = subprocess.run([sys.executable, str(root / "examples" / "broncho_mismatch.py"), "predict",
-                          str(tmp_path / "RB1.npz")], capture_output=True, text=True, check=True, timeout=300).stdout
+    out = subprocess.run(
+        [sys.executable, str(root / "examples" / "broncho_mismatch.py"), "predict", str(tmp_path / "RB1.npz")],
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=300,
+    ).stdout
     line = [ln for ln in out.splitlines() if "kinematic Jacobian" in ln]
     assert len(line) == 1 and "learned" not in out
     moved = float(out.split("tip moved ")[1].split(" mm")[0])
@@ -75,12 +86,23 @@ def test_contacts_example_names_the_body_part_and_branch_of_each_contact(airway,
     on = np.zeros(n, bool)
     on[[3, 4, 8]] = True
     clearance = np.where(np.arange(n) < 3, 5e-4, 2.5e-3)  # 3 of 12 steps within 1 mm, all within 3 mm
-    np.savez(tmp_path / "RB1.npz", backbone=X, in_contact=on, body_radius=np.asarray(0.002), t=np.arange(n) * 0.1,
-             clearance=clearance)
+    np.savez(
+        tmp_path / "RB1.npz",
+        backbone=X,
+        in_contact=on,
+        body_radius=np.asarray(0.002),
+        t=np.arange(n) * 0.1,
+        clearance=clearance,
+    )
     (tmp_path / "summary.json").write_text(json.dumps({"targets": [{"name": "RB1", "reached": True}]}))
     root = pathlib.Path(__file__).resolve().parents[2]
-    res = subprocess.run([sys.executable, str(root / "examples" / "broncho_contacts.py"), str(tmp_path), "--near", "1,3"],
-                         capture_output=True, text=True, check=True, timeout=120).stdout
+    res = subprocess.run(
+        [sys.executable, str(root / "examples" / "broncho_contacts.py"), str(tmp_path), "--near", "1,3"],
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=120,
+    ).stdout
     assert "over the 1 targets every run reached" in res and "1 mm 25.0 %, 3 mm 100.0 %" in res
     assert "2 contacts in 1 trials" in res
     assert "segment 3 1 (50 %)" in res and "tip 1 (50 %)" in res
@@ -95,10 +117,30 @@ def test_joystick_variants_example_reports_each_variant():
     import sys
 
     root = pathlib.Path(__file__).resolve().parents[2]
-    out = subprocess.run([sys.executable, str(root / "examples" / "broncho_joystick_variants.py"), "--targets", "RB1",
-                          "--time-limit", "2", "--jobs", "1"], capture_output=True, text=True, check=True, timeout=300).stdout
+    out = subprocess.run(
+        [
+            sys.executable,
+            str(root / "examples" / "broncho_joystick_variants.py"),
+            "--targets",
+            "RB1",
+            "--time-limit",
+            "2",
+            "--jobs",
+            "1",
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=300,
+    ).stdout
     lines = [ln for ln in out.splitlines() if ": reached " in ln]
-    assert [ln.split(":")[0] for ln in lines] == ["default", "steer gain 2.0", "camera 0.1 s", "both", "insertion 8 mm/s"]
+    assert [ln.split(":")[0] for ln in lines] == [
+        "default",
+        "steer gain 2.0",
+        "camera 0.1 s",
+        "both",
+        "insertion 8 mm/s",
+    ]
     assert all("reached 0/1 (none)" in ln for ln in lines)  # 2 s: still in the trachea
 
 
@@ -109,10 +151,12 @@ def test_broncho_examples_refuse_bad_arguments_with_a_message(tmp_path):
     import sys
 
     ex = pathlib.Path(__file__).resolve().parents[2] / "examples"
-    cases = [(["broncho_contacts.py", str(tmp_path), "--near", "1,x"], "--near must be comma-separated"),
-             (["broncho_contacts.py", str(tmp_path), "--near", "0"], "--near distances must be > 0"),
-             (["broncho_contacts.py", str(tmp_path / "none")], "phantom.json"),
-             (["broncho_joystick_variants.py", "--targets", "RB99"], "--targets: unknown RB99")]
+    cases = [
+        (["broncho_contacts.py", str(tmp_path), "--near", "1,x"], "--near must be comma-separated"),
+        (["broncho_contacts.py", str(tmp_path), "--near", "0"], "--near distances must be > 0"),
+        (["broncho_contacts.py", str(tmp_path / "none")], "phantom.json"),
+        (["broncho_joystick_variants.py", "--targets", "RB99"], "--targets: unknown RB99"),
+    ]
     for args, msg in cases:
         r = subprocess.run([sys.executable, str(ex / args[0]), *args[1:]], capture_output=True, text=True, timeout=120)
         assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)

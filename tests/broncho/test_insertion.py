@@ -24,7 +24,9 @@ def _arc(radius: float, angle: float, n: int = 2001) -> np.ndarray:
 def test_trail_arc_length_interpolation_and_spacing():
     tr = Trail([[0, 0, 0], [0, 0, 0.1]], spacing=1e-3)
     assert tr.length == pytest.approx(0.1, abs=1e-15)
-    np.testing.assert_allclose(tr.at([0.0, 0.025, 0.2, -1.0]), [[0, 0, 0], [0, 0, 0.025], [0, 0, 0.1], [0, 0, 0]], atol=1e-15)
+    np.testing.assert_allclose(
+        tr.at([0.0, 0.025, 0.2, -1.0]), [[0, 0, 0], [0, 0, 0.025], [0, 0, 0.1], [0, 0, 0]], atol=1e-15
+    )
     assert not tr.extend([0, 0, 0.1005])  # closer than the spacing: ignored
     assert tr.extend([0.003, 0, 0.104])
     assert tr.length == pytest.approx(0.105, abs=1e-12)

@@ -11,22 +11,25 @@ from cwbc.broncho.navigation.config import _min_lead
 from cwbc.robot import RobotSpec
 
 
-@pytest.mark.parametrize("field,value,match", [
-    ("dt", 0.0, "dt"),
-    ("time_limit", -1.0, "time_limit"),
-    ("camera_period", 0.01, "camera_period"),  # below dt
-    ("max_selection_angle_deg", 200.0, "max_selection_angle_deg"),
-    ("samples", 1, "samples"),
-    ("clearance_extra", float("nan"), "clearance_extra"),
-    ("reach_fraction", 0.0, "reach_fraction"),
-    ("min_lead", -0.01, "min_lead"),
-    ("heading_length", -0.01, "heading_length"),
-    ("trail_centring", -0.01, "trail_centring"),
-    ("plant", "rigid", "plant"),
-    ("gravity", (0.0, float("nan"), 0.0), "gravity"),
-    ("gravity", (0.0, 9.81), "gravity"),
-    ("shape_feedback", "yes", "shape_feedback"),
-])
+@pytest.mark.parametrize(
+    "field,value,match",
+    [
+        ("dt", 0.0, "dt"),
+        ("time_limit", -1.0, "time_limit"),
+        ("camera_period", 0.01, "camera_period"),  # below dt
+        ("max_selection_angle_deg", 200.0, "max_selection_angle_deg"),
+        ("samples", 1, "samples"),
+        ("clearance_extra", float("nan"), "clearance_extra"),
+        ("reach_fraction", 0.0, "reach_fraction"),
+        ("min_lead", -0.01, "min_lead"),
+        ("heading_length", -0.01, "heading_length"),
+        ("trail_centring", -0.01, "trail_centring"),
+        ("plant", "rigid", "plant"),
+        ("gravity", (0.0, float("nan"), 0.0), "gravity"),
+        ("gravity", (0.0, 9.81), "gravity"),
+        ("shape_feedback", "yes", "shape_feedback"),
+    ],
+)
 def test_navigation_config_rejects_bad_values(field, value, match):
     with pytest.raises(ValueError, match=match):
         NavigationConfig(**{field: value})

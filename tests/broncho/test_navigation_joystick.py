@@ -27,13 +27,21 @@ class _Frame:
 
 def _obs(goal, dets=("d",), est=None):
     est = np.ones((32, 32)) if est is None else est
-    return Observation(0.0, _Frame(np.eye(3)), est, list(dets), None, None if goal is None else np.asarray(goal, float),
-                       np.array([0.0, 0.0, 1.0]))
+    return Observation(
+        0.0,
+        _Frame(np.eye(3)),
+        est,
+        list(dets),
+        None,
+        None if goal is None else np.asarray(goal, float),
+        np.array([0.0, 0.0, 1.0]),
+    )
 
 
 def test_joystick_command_arrives_after_the_reaction_delay_through_the_low_pass():
-    p = JoystickParams(reaction_delay=0.3, bandwidth_hz=1.0, motor_noise=0.0, motor_noise_floor=0.0,
-                       perception_noise_px=0.0)
+    p = JoystickParams(
+        reaction_delay=0.3, bandwidth_hz=1.0, motor_noise=0.0, motor_noise_floor=0.0, perception_noise_px=0.0
+    )
     dt = 0.05
     op = JoystickOperator(p, dt, np.random.default_rng(0))
     g = np.array([math.sin(0.2), 0.0, math.cos(0.2)])  # lumen 0.2 rad to the right

@@ -89,8 +89,11 @@ def test_shape_corrected_model_matches_the_measured_body_and_keeps_the_model_jac
     np.testing.assert_allclose(model.backbone(q, 10), meas, atol=1e-15)
     assert np.abs(meas - backbone(spec, q, 10)).max() > 2e-4  # the plant differs from the model
     dq = 1e-4 * rng.standard_normal((4, spec.nq))
-    np.testing.assert_allclose(model.backbone(q + dq, 10) - model.backbone(q, 10),
-                               backbone(spec, q + dq, 10) - backbone(spec, q, 10), atol=1e-15)
+    np.testing.assert_allclose(
+        model.backbone(q + dq, 10) - model.backbone(q, 10),
+        backbone(spec, q + dq, 10) - backbone(spec, q, 10),
+        atol=1e-15,
+    )
     # within a control step (0.2 mm of cable) of a measured shape the corrected model is far closer
     # to the plant than the model alone: the mismatch is nearly constant over a step
     err_corr, err_model = [], []
@@ -131,8 +134,9 @@ def test_shape_corrected_model_wraps_a_learned_model_of_the_same_robot(rng):
     m.measure(q, meas, 10)
     np.testing.assert_allclose(m.backbone(q, 10), meas, atol=1e-15)
     q2 = q + 1e-4
-    np.testing.assert_allclose(m.backbone(q2, 10) - m.backbone(q, 10), base.backbone(q2, 10) - base.backbone(q, 10),
-                               atol=1e-15)
+    np.testing.assert_allclose(
+        m.backbone(q2, 10) - m.backbone(q, 10), base.backbone(q2, 10) - base.backbone(q, 10), atol=1e-15
+    )
     other = Scaled(make_spec([0.04, 0.05, 0.06]))
     with pytest.raises(ValueError, match="another robot"):
         ShapeCorrectedModel(spec, other)

@@ -72,8 +72,17 @@ def test_run_navigation_writes_the_result_files(airway, tmp_path):
     spec = RobotSpec.default()
     out = tmp_path / "study" / "joystick"
     calls = []
-    s = run_navigation(airway, spec, out, mode="joystick", targets="RB1,LB6", seed=1,
-                       config=NavigationConfig(**FAST), gif=False, progress=lambda *a: calls.append(a))
+    s = run_navigation(
+        airway,
+        spec,
+        out,
+        mode="joystick",
+        targets="RB1,LB6",
+        seed=1,
+        config=NavigationConfig(**FAST),
+        gif=False,
+        progress=lambda *a: calls.append(a),
+    )
     data = json.loads((out / "summary.json").read_text())
     assert data == json.loads(json.dumps(s))
     assert json.loads((out / "provenance.json").read_text()) == data["provenance"]
@@ -110,8 +119,15 @@ def test_run_figures_name_the_set_up(airway, tmp_path, monkeypatch):
     monkeypatch.setattr(figs, "plot_navigation_paths", lambda a, r, path, title="": titles.setdefault("paths", title))
     monkeypatch.setattr(figs, "plot_camera_frames", lambda f, path, title="": titles.setdefault("frames", title))
     cfg = NavigationConfig(**{**FAST, "time_limit": 0.2})
-    run_navigation(airway, RobotSpec.default(), tmp_path / "a", targets="RB1", config=cfg, gif=False,
-                   phantom_info={"seed": 3, "scale": airway.scale})
+    run_navigation(
+        airway,
+        RobotSpec.default(),
+        tmp_path / "a",
+        targets="RB1",
+        config=cfg,
+        gif=False,
+        phantom_info={"seed": 3, "scale": airway.scale},
+    )
     assert titles["paths"] == "assisted/balanced (phantom seed 3): tip paths"
     assert titles["frames"] == "assisted/balanced (phantom seed 3), RB1: camera frames"
     titles.clear()
@@ -121,15 +137,31 @@ def test_run_figures_name_the_set_up(airway, tmp_path, monkeypatch):
 
 def test_summary_and_table():
     recs = [
-        {"name": "a", "reached": True, "wall_contacts": 1, "time_s": 50.0, "path_length_m": 0.5, "min_clearance_m": -0.001},
-        {"name": "b", "reached": False, "wall_contacts": 3, "time_s": 120.0, "path_length_m": 0.4, "min_clearance_m": 0.002},
+        {
+            "name": "a",
+            "reached": True,
+            "wall_contacts": 1,
+            "time_s": 50.0,
+            "path_length_m": 0.5,
+            "min_clearance_m": -0.001,
+        },
+        {
+            "name": "b",
+            "reached": False,
+            "wall_contacts": 3,
+            "time_s": 120.0,
+            "path_length_m": 0.4,
+            "min_clearance_m": 0.002,
+        },
     ]
     t = summarize(recs)
     assert t["reached"] == 1 and t["wall_contacts_mean"] == 2.0
     assert t["wall_contacts_std"] == pytest.approx(math.sqrt(2.0))
     assert t["time_s_mean_reached"] == 50.0 and t["min_clearance_m"] == -0.001
-    rows = [{"label": "joystick", "mode": "joystick", "task": None, "totals": t},
-            {"label": "assisted-balanced", "mode": "assisted", "task": "balanced", "totals": t}]
+    rows = [
+        {"label": "joystick", "mode": "joystick", "task": None, "totals": t},
+        {"label": "assisted-balanced", "mode": "assisted", "task": "balanced", "totals": t},
+    ]
     table = study_table(rows)
     assert "| joystick | 2.0 +- 1.4 | 1/2 |" in table and "7.4 +- 2.0" in table
     # a run off the default set-up says so after its label
@@ -146,7 +178,14 @@ def test_summary_and_table():
 
 def test_paired_comparison_uses_only_targets_both_modes_reached():
     def rec(name, reached, t, c):
-        return {"name": name, "reached": reached, "wall_contacts": 0, "time_s": t, "path_length_m": 0.1, "min_clearance_m": c}
+        return {
+            "name": name,
+            "reached": reached,
+            "wall_contacts": 0,
+            "time_s": t,
+            "path_length_m": 0.1,
+            "min_clearance_m": c,
+        }
 
     fast = [rec("a", True, 20.0, 0.001), rec("b", True, 30.0, 0.001), rec("c", False, 100.0, 0.0)]
     slow = [rec("a", True, 40.0, 0.002), rec("b", True, 60.0, 0.002), rec("c", True, 90.0, 0.002)]
@@ -156,8 +195,16 @@ def test_paired_comparison_uses_only_targets_both_modes_reached():
     assert p["mean_min_clearance_m"] == pytest.approx((2.0 / 3.0 * 1e-3, 2e-3))
     assert paired(fast, [rec("z", True, 1.0, 0.0)])["time_change"] is None
     t = summarize(slow)
-    rows = [{"label": "assisted-balanced", "mode": "assisted", "task": "balanced", "totals": t, "targets": slow},
-            {"label": "assisted-advance", "mode": "assisted", "task": "advance", "totals": summarize(fast), "targets": fast}]
+    rows = [
+        {"label": "assisted-balanced", "mode": "assisted", "task": "balanced", "totals": t, "targets": slow},
+        {
+            "label": "assisted-advance",
+            "mode": "assisted",
+            "task": "advance",
+            "totals": summarize(fast),
+            "targets": fast,
+        },
+    ]
     assert "advance vs balanced, target by target: time -50 % on the 2 targets both reached" in study_table(rows)
 
 
@@ -175,7 +222,9 @@ def test_cli_navigate_rejects_bad_targets_and_joystick_tasks(tmp_path):
     runner = CliRunner()
     res = runner.invoke(cli, ["broncho", "navigate", "--targets", "XX9", "--out", str(tmp_path / "x")])
     assert res.exit_code != 0 and "unknown targets" in res.output
-    res = runner.invoke(cli, ["broncho", "navigate", "--mode", "joystick", "--task", "advance", "--out", str(tmp_path / "y")])
+    res = runner.invoke(
+        cli, ["broncho", "navigate", "--mode", "joystick", "--task", "advance", "--out", str(tmp_path / "y")]
+    )
     assert res.exit_code != 0 and "joystick" in res.output
     res = runner.invoke(cli, ["broncho", "navigate", "--help"])
     assert res.exit_code == 0 and "--task" in res.output and "summary.json" in res.output
@@ -185,9 +234,26 @@ def test_cli_navigate_passes_the_plant_and_the_ablations_to_the_trial(tmp_path):
     from cwbc_cli.main import cli
 
     out = tmp_path / "cos"
-    res = CliRunner().invoke(cli, ["broncho", "navigate", "--targets", "RB1", "--time-limit", "0.3", "--samples", "8",
-                                   "--plant", "cosserat", "--no-shape-feedback", "--no-safety-filter", "--no-gif",
-                                   "--out", str(out)])
+    res = CliRunner().invoke(
+        cli,
+        [
+            "broncho",
+            "navigate",
+            "--targets",
+            "RB1",
+            "--time-limit",
+            "0.3",
+            "--samples",
+            "8",
+            "--plant",
+            "cosserat",
+            "--no-shape-feedback",
+            "--no-safety-filter",
+            "--no-gif",
+            "--out",
+            str(out),
+        ],
+    )
     assert res.exit_code == 0, res.output
     assert "reached 0/1" in res.output and "time - (none reached)" in res.output and "nan" not in res.output
     cfg = json.loads((out / "summary.json").read_text())["config"]

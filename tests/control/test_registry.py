@@ -11,8 +11,14 @@ from cwbc.control.registry import configured
 from cwbc.hardware.controllers import make_controller as hardware_controller
 
 SPEC = RobotSpec.default()
-KINDS = {"mppi": "MPPI", "mpc": "GradientMPC", "mppi+mpc": "MPPIFromMPC", "mpc<-mppi": "MPCFromMPPI",
-         "pd": "JacobianPD", "tip-mppi": "TipMPPI"}
+KINDS = {
+    "mppi": "MPPI",
+    "mpc": "GradientMPC",
+    "mppi+mpc": "MPPIFromMPC",
+    "mpc<-mppi": "MPCFromMPPI",
+    "pd": "JacobianPD",
+    "tip-mppi": "TipMPPI",
+}
 
 
 @pytest.mark.parametrize("name", sorted(KINDS))

@@ -11,8 +11,16 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["DEFAULT_SCALE", "Level", "LEVELS", "BRANCH_TABLE", "TARGET_NAMES", "PhantomConfig", "scale_for_robot",
-           "level_of"]
+__all__ = [
+    "DEFAULT_SCALE",
+    "Level",
+    "LEVELS",
+    "BRANCH_TABLE",
+    "TARGET_NAMES",
+    "PhantomConfig",
+    "scale_for_robot",
+    "level_of",
+]
 
 #: Default phantom / human length ratio for the paper's robot (17 mm body), see :mod:`cwbc.broncho.airway`.
 DEFAULT_SCALE = 5.0
@@ -148,9 +156,7 @@ class PhantomConfig:
         object.__setattr__(self, "length_jitter", _check_frac(self.length_jitter, "length_jitter", 0.5))
         object.__setattr__(self, "diameter_jitter", _check_frac(self.diameter_jitter, "diameter_jitter", 0.5))
         object.__setattr__(self, "angle_jitter_deg", _check_frac(self.angle_jitter_deg, "angle_jitter_deg", 45.0))
-        object.__setattr__(
-            self, "azimuth_jitter_deg", _check_frac(self.azimuth_jitter_deg, "azimuth_jitter_deg", 90.0)
-        )
+        object.__setattr__(self, "azimuth_jitter_deg", _check_frac(self.azimuth_jitter_deg, "azimuth_jitter_deg", 90.0))
         object.__setattr__(self, "bow", _check_frac(self.bow, "bow", 0.2))
         t = _check_frac(self.taper, "taper", 1.0)
         if t <= 0:
@@ -158,8 +164,13 @@ class PhantomConfig:
         object.__setattr__(self, "taper", t)
 
 
-def scale_for_robot(body_diameter: float, clearance: float = 0.002, segmental_diameter_mm: float | None = None,
-                    diameter_jitter: float = 0.10, taper: float = 0.95) -> float:
+def scale_for_robot(
+    body_diameter: float,
+    clearance: float = 0.002,
+    segmental_diameter_mm: float | None = None,
+    diameter_jitter: float = 0.10,
+    taper: float = 0.95,
+) -> float:
     """The scale at which the narrowest segmental bronchus, at its tapered distal end and
     narrowed by ``diameter_jitter``, still leaves ``clearance`` (metres, per side) around a
     body of ``body_diameter`` (metres).

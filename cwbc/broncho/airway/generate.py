@@ -25,7 +25,9 @@ def _unit(v: np.ndarray) -> np.ndarray:
 
 def _rotate(v: np.ndarray, axis: np.ndarray, angle: float) -> np.ndarray:
     axis = _unit(axis)
-    rotated: np.ndarray = v * math.cos(angle) + np.cross(axis, v) * math.sin(angle) + axis * (axis @ v) * (1 - math.cos(angle))
+    rotated: np.ndarray = (
+        v * math.cos(angle) + np.cross(axis, v) * math.sin(angle) + axis * (axis @ v) * (1 - math.cos(angle))
+    )
     return rotated
 
 
@@ -100,20 +102,29 @@ def make_airway(rng: int | np.random.Generator | None = None, config: PhantomCon
             h = _perp(pd, np.array([0.0, 0.0, -1.0]) if abs(pd[2]) < 0.9 else np.array([1.0, 0.0, 0.0]))
             h = _rotate(h, pd, math.radians(90.0 if gen is None else float(gen.uniform(0.0, 180.0))))
             for suffix, sign in (("a", 1.0), ("b", -1.0)):
-                add(name + suffix, name, sub.diameter_mm * diam / LEVELS["segmental"].diameter_mm,
-                    sub.length_mm, sub.branch_angle_deg, sign * h)
+                add(
+                    name + suffix,
+                    name,
+                    sub.diameter_mm * diam / LEVELS["segmental"].diameter_mm,
+                    sub.length_mm,
+                    sub.branch_angle_deg,
+                    sign * h,
+                )
     targets = tuple(Target(t, t, built[t].points[-1]) for t in TARGET_NAMES)
     return Airway(tuple(order), targets, cfg.scale)
 
 
-def export_phantom(out_dir: str | os.PathLike[str], seed: int | None = None,
-                   config: PhantomConfig | None = None) -> dict[str, Path]:
+def export_phantom(
+    out_dir: str | os.PathLike[str], seed: int | None = None, config: PhantomConfig | None = None
+) -> dict[str, Path]:
     """Build the phantom for ``seed`` (``None`` = nominal) and write ``out_dir/phantom.json``
     and ``out_dir/phantom.png`` (atomically).  Returns ``{"json": path, "png": path}``."""
     airway = make_airway(seed, config)
     out = Path(out_dir)
     js = airway.save(out / "phantom.json")
-    title = (f"airway phantom ({'nominal' if seed is None else f'seed {seed}'}), {len(airway.branches)} branches, "
-             f"18 targets, scale {airway.scale:g}x human")
+    title = (
+        f"airway phantom ({'nominal' if seed is None else f'seed {seed}'}), {len(airway.branches)} branches, "
+        f"18 targets, scale {airway.scale:g}x human"
+    )
     png = plot_airway(airway, out / "phantom.png", title=title)
     return {"json": js, "png": png}

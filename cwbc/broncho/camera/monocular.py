@@ -60,8 +60,12 @@ class MonocularDepth:
             raise ValueError(f"MonocularDepth.scale_range must be finite with 0 < lo <= hi, got {sr!r}")
         object.__setattr__(self, "scale_range", (lo, hi))
         big = 1e3
-        for name, top, top_open in (("blur_sigma_px", big, False), ("noise_rel", 1.0, True),
-                                    ("noise_corr_px", big, False), ("scale_drift", 1.0, True)):
+        for name, top, top_open in (
+            ("blur_sigma_px", big, False),
+            ("noise_rel", 1.0, True),
+            ("noise_corr_px", big, False),
+            ("scale_drift", 1.0, True),
+        ):
             v = check_range(getattr(self, name), f"MonocularDepth.{name}", 0.0, top, hi_open=top_open)
             object.__setattr__(self, name, v)
 

@@ -70,8 +70,7 @@ class PinholeCamera:
     def __post_init__(self) -> None:
         for name in ("width", "height"):
             object.__setattr__(self, name, check_int(getattr(self, name), f"PinholeCamera.{name}", 8, unit="pixels"))
-        fov = check_range(self.fov_deg, "PinholeCamera.fov_deg", 1.0, 170.0, lo_open=True, hi_open=True,
-                          unit="degrees")
+        fov = check_range(self.fov_deg, "PinholeCamera.fov_deg", 1.0, 170.0, lo_open=True, hi_open=True, unit="degrees")
         near = check_range(self.near, "PinholeCamera.near", 0.0, lo_open=True, unit="m (and < far)")
         far = check_range(self.far, "PinholeCamera.far", near, lo_open=True, unit="m (far > near)")
         object.__setattr__(self, "fov_deg", fov)

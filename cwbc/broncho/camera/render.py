@@ -111,8 +111,7 @@ def _cone_terms(a: np.ndarray, b: np.ndarray, r1: np.ndarray, r2: np.ndarray) ->
     return _Cones(a, b, r1, r2, u, np.where(lateral, length, 0.0), sphi, cphi, lateral)
 
 
-def _select_cones(airway: Airway, branches: Iterable[str] | None, camera: PinholeCamera,
-                  pose: CameraPose) -> _Cones:
+def _select_cones(airway: Airway, branches: Iterable[str] | None, camera: PinholeCamera, pose: CameraPose) -> _Cones:
     """The round cones of ``branches`` whose bounding sphere meets the viewing frustum cut at ``far``."""
     a, b, r1, r2, owner = airway._cones["raw"]
     if branches is not None:
@@ -157,8 +156,9 @@ def _cone_origin_terms(o: np.ndarray, c: _Cones) -> dict[str, np.ndarray]:
     }
 
 
-def _pair_intervals(da: np.ndarray, db: np.ndarray, dy: np.ndarray, pc: dict[str, np.ndarray], k: np.ndarray,
-                    wlo: float, whi: float) -> tuple[np.ndarray, np.ndarray]:
+def _pair_intervals(
+    da: np.ndarray, db: np.ndarray, dy: np.ndarray, pc: dict[str, np.ndarray], k: np.ndarray, wlo: float, whi: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Entry / exit ``t`` of rays through round cones ``k``, clipped to ``[wlo, whi]``; empty
     intervals are ``(+inf, -inf)``.  ``da = d.(o - a)``, ``db = d.(o - b)``, ``dy = d.u`` per pair.
 
@@ -242,7 +242,8 @@ def _cast_analytic(D: np.ndarray, o: np.ndarray, c: _Cones, t_cap: float) -> tup
     for i in range(0, ray.size, _CHUNK):
         f = flat[i : i + _CHUNK]
         t0p[i : i + _CHUNK], t1p[i : i + _CHUNK] = _pair_intervals(
-            M.take(f), M.take(f + S), M.take(f + 2 * S), pc, cone[i : i + _CHUNK], -1.0, t_cap)
+            M.take(f), M.take(f + S), M.take(f + 2 * S), pc, cone[i : i + _CHUNK], -1.0, t_cap
+        )
     # pack each ray's intervals into a row of an (N, m) table
     counts = np.bincount(ray, minlength=n)
     m = max(int(counts.max()) if n else 1, 1)
@@ -273,8 +274,9 @@ def _cast_analytic(D: np.ndarray, o: np.ndarray, c: _Cones, t_cap: float) -> tup
     return end, k, steps
 
 
-def _cast_sphere(D: np.ndarray, o: np.ndarray, c: _Cones, t_cap: np.ndarray, max_steps: int,
-                 eps: float) -> tuple[np.ndarray, np.ndarray, int]:
+def _cast_sphere(
+    D: np.ndarray, o: np.ndarray, c: _Cones, t_cap: np.ndarray, max_steps: int, eps: float
+) -> tuple[np.ndarray, np.ndarray, int]:
     """Sphere tracing of the union of ``c``; returns ``t``, a converged flag and the steps."""
     arr = _cone_arrays(c.a, c.b, c.r1, c.r2)
     n = D.shape[0]
@@ -316,8 +318,15 @@ def _cone_normals(p: np.ndarray, c: _Cones, k: np.ndarray) -> np.ndarray:
     return normals
 
 
-def render_depth(airway: Airway, camera: PinholeCamera, pose: CameraPose, branches: Iterable[str] | None = None,
-                 max_steps: int = 96, eps: float = 2e-4, method: str = "analytic") -> DepthFrame:
+def render_depth(
+    airway: Airway,
+    camera: PinholeCamera,
+    pose: CameraPose,
+    branches: Iterable[str] | None = None,
+    max_steps: int = 96,
+    eps: float = 2e-4,
+    method: str = "analytic",
+) -> DepthFrame:
     """Render the lumen seen from ``pose``: z-depth, hit mask and the shaded image, ``(H, W)``.
 
     ``branches`` restricts the lumen to those branches (as in :meth:`Airway.signed_distance`).
@@ -341,8 +350,15 @@ def render_depth(airway: Airway, camera: PinholeCamera, pose: CameraPose, branch
         branches = list(branches)
     inside = bool(airway.signed_distance(pose.position, branches) > 0)
     if not inside:
-        return DepthFrame(_readonly(np.full((H, W), camera.near)), _readonly(np.ones((H, W), dtype=bool)),
-                          _readonly(np.zeros((H, W))), camera, pose, 0, False)
+        return DepthFrame(
+            _readonly(np.full((H, W), camera.near)),
+            _readonly(np.ones((H, W), dtype=bool)),
+            _readonly(np.zeros((H, W))),
+            camera,
+            pose,
+            0,
+            False,
+        )
     cones = _select_cones(airway, branches, camera, pose)
     rc = camera.rays().reshape(-1, 3)
     D = rc @ pose.rotation.T  # world directions
@@ -397,7 +413,9 @@ def _sdf_grad(fn: Callable[[np.ndarray], np.ndarray], p: np.ndarray, h: float) -
     return g / np.where(n > 0, n, 1.0)
 
 
-def sdf_normals(airway: Airway, points: ArrayLike, branches: Iterable[str] | None = None, h: float = 1e-4) -> np.ndarray:
+def sdf_normals(
+    airway: Airway, points: ArrayLike, branches: Iterable[str] | None = None, h: float = 1e-4
+) -> np.ndarray:
     """Unit wall normals ``(..., 3)`` at ``points (..., 3)``: the normalized central-difference
     gradient (step ``h`` metres) of :meth:`Airway.signed_distance`, which points **into the
     lumen** (the distance grows away from the wall).  Zero where the gradient vanishes."""

@@ -86,11 +86,11 @@ class ClassicalLumenDetector:
         p = "ClassicalLumenDetector."
         object.__setattr__(self, "min_ratio", check_range(self.min_ratio, p + "min_ratio", 1.0, lo_open=True))
         object.__setattr__(self, "n_levels", check_int(self.n_levels, p + "n_levels", 2))
-        object.__setattr__(self, "top_fraction",
-                           check_range(self.top_fraction, p + "top_fraction", 0.0, 1.0, lo_open=True))
+        object.__setattr__(
+            self, "top_fraction", check_range(self.top_fraction, p + "top_fraction", 0.0, 1.0, lo_open=True)
+        )
         object.__setattr__(self, "min_area", check_range(self.min_area, p + "min_area", 0.0, 1.0, lo_open=True))
-        object.__setattr__(self, "min_prominence",
-                           check_range(self.min_prominence, p + "min_prominence", 1.0, 100.0))
+        object.__setattr__(self, "min_prominence", check_range(self.min_prominence, p + "min_prominence", 1.0, 100.0))
         object.__setattr__(self, "area_half", check_range(self.area_half, p + "area_half", 0.0, 1.0, lo_open=True))
         object.__setattr__(self, "smooth_sigma", check_range(self.smooth_sigma, p + "smooth_sigma", 0.0, 20.0))
         object.__setattr__(self, "border_penalty", check_range(self.border_penalty, p + "border_penalty", 0.0, 1.0))

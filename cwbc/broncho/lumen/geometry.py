@@ -43,7 +43,9 @@ def _check_detection(detection: object) -> Detection:
     return detection
 
 
-def lumen_points(depth: ArrayLike, K: ArrayLike | HasIntrinsics, detection: Detection, quantile: float = 0.5) -> np.ndarray:
+def lumen_points(
+    depth: ArrayLike, K: ArrayLike | HasIntrinsics, detection: Detection, quantile: float = 0.5
+) -> np.ndarray:
     """The deep points inside a detection's box, ``(n, 3)`` camera frame (same unknown scale as
     ``depth``): the pixels whose centres lie in the box (clipped to the image) with depth at or
     above the box's ``quantile`` depth (``quantile`` in ``[0, 1)``; 0 keeps the whole box)."""
@@ -56,7 +58,7 @@ def lumen_points(depth: ArrayLike, K: ArrayLike | HasIntrinsics, detection: Dete
     r0, r1 = max(0, math.ceil(v0)), min(H - 1, math.floor(v1))
     if c0 > c1 or r0 > r1:
         raise ValueError(f"detection.box {det.box} holds no pixel of the {H}x{W} depth image")
-    pts = back_project(d, K)[r0:r1 + 1, c0:c1 + 1].reshape(-1, 3)
+    pts = back_project(d, K)[r0 : r1 + 1, c0 : c1 + 1].reshape(-1, 3)
     z = pts[:, 2]
     deep: np.ndarray = pts[z >= np.quantile(z, q)]
     return deep
@@ -72,8 +74,9 @@ def _area_weights(P: np.ndarray) -> np.ndarray:
     return np.minimum(a, 10.0 * med) if med > 0 else np.ones_like(a)
 
 
-def estimate_centerline(depth: ArrayLike, K: ArrayLike | HasIntrinsics, detection: Detection, n_bins: int = 5,
-                        quantile: float = 0.5) -> np.ndarray:
+def estimate_centerline(
+    depth: ArrayLike, K: ArrayLike | HasIntrinsics, detection: Detection, n_bins: int = 5, quantile: float = 0.5
+) -> np.ndarray:
     """The visible part of a lumen's centreline toward an opening, ``(k, 3)`` camera-frame points
     ordered from near to far (``1 <= k <= n_bins``; same unknown scale as ``depth``).
 
@@ -101,8 +104,8 @@ def estimate_centerline(depth: ArrayLike, K: ArrayLike | HasIntrinsics, detectio
     r0, r1 = max(0, math.ceil(v0)), min(H - 1, math.floor(v1))
     if c0 > c1 or r0 > r1:
         raise ValueError(f"detection.box {det.box} holds no pixel of the {H}x{W} depth image")
-    pts = P[r0:r1 + 1, c0:c1 + 1].reshape(-1, 3)
-    w = A[r0:r1 + 1, c0:c1 + 1].ravel()
+    pts = P[r0 : r1 + 1, c0 : c1 + 1].reshape(-1, 3)
+    w = A[r0 : r1 + 1, c0 : c1 + 1].ravel()
     z = pts[:, 2]
     m = z >= np.quantile(z, q)
     pts, w, z = pts[m], w[m], z[m]

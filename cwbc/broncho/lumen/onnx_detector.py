@@ -19,9 +19,16 @@ from .detection import Detection, _as_image, _nms
 __all__ = ["decode_detections", "OnnxLumenDetector"]
 
 
-def decode_detections(output: ArrayLike, input_size: tuple[int, int], image_size: tuple[int, int],
-                      score_threshold: float = 0.25, output_format: str = "auto", nms_iou: float = 0.5,
-                      class_names: Sequence[str] = ("lumen",), max_detections: int = 100) -> list[Detection]:
+def decode_detections(
+    output: ArrayLike,
+    input_size: tuple[int, int],
+    image_size: tuple[int, int],
+    score_threshold: float = 0.25,
+    output_format: str = "auto",
+    nms_iou: float = 0.5,
+    class_names: Sequence[str] = ("lumen",),
+    max_detections: int = 100,
+) -> list[Detection]:
     """Detections from a detector network's output, boxes rescaled from the network input to the image.
 
     ``output`` layouts (``output_format``):
@@ -71,8 +78,15 @@ def decode_detections(output: ArrayLike, input_size: tuple[int, int], image_size
             continue
         ci = int(round(float(c))) if np.isfinite(c) else 0
         label = class_names[ci] if 0 <= ci < len(class_names) else f"class{ci}"
-        out.append(Detection((u0, v0, u1, v1), float(np.clip(s, 0.0, 1.0)), ((u0 + u1) / 2, (v0 + v1) / 2), label,
-                             bool(u0 <= -0.5 or v0 <= -0.5 or u1 >= wim - 0.5 or v1 >= him - 0.5)))
+        out.append(
+            Detection(
+                (u0, v0, u1, v1),
+                float(np.clip(s, 0.0, 1.0)),
+                ((u0 + u1) / 2, (v0 + v1) / 2),
+                label,
+                bool(u0 <= -0.5 or v0 <= -0.5 or u1 >= wim - 0.5 or v1 >= him - 0.5),
+            )
+        )
     if fmt == "yolov8":
         return _nms(out, nms_iou, max_detections)
     return sorted(out, key=lambda d: -d.score)[:max_detections]
@@ -115,10 +129,19 @@ class OnnxLumenDetector:
     ``ImportError`` (telling to ``pip install onnxruntime``) when onnxruntime is missing.
     """
 
-    def __init__(self, path: str | os.PathLike[str] | None = None, input_size: tuple[int, int] = (128, 128),
-                 score_threshold: float = 0.25, normalization: str = "minmax", channels: int = 1,
-                 output_format: str = "auto", nms_iou: float = 0.5, class_names: Sequence[str] = ("lumen",),
-                 providers: Sequence[str] | None = None, session: Any = None) -> None:  # an onnxruntime.InferenceSession (optional package)
+    def __init__(
+        self,
+        path: str | os.PathLike[str] | None = None,
+        input_size: tuple[int, int] = (128, 128),
+        score_threshold: float = 0.25,
+        normalization: str = "minmax",
+        channels: int = 1,
+        output_format: str = "auto",
+        nms_iou: float = 0.5,
+        class_names: Sequence[str] = ("lumen",),
+        providers: Sequence[str] | None = None,
+        session: Any = None,
+    ) -> None:  # an onnxruntime.InferenceSession (optional package)
         try:
             hw = tuple(int(x) for x in input_size)
         except (TypeError, ValueError):
@@ -180,5 +203,6 @@ class OnnxLumenDetector:
         """Detections in ``image`` ``(H, W)``, boxes in image pixels, sorted by score."""
         x = _as_image(image, "image", positive=False)
         out = self.session.run(None, {self.input_name: self.preprocess(x)})[0]
-        return decode_detections(out, self.input_size, x.shape, self.score_threshold, self.output_format,
-                                 self.nms_iou, self.class_names)
+        return decode_detections(
+            out, self.input_size, x.shape, self.score_threshold, self.output_format, self.nms_iou, self.class_names
+        )

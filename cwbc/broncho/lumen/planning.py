@@ -26,8 +26,15 @@ class HasRotation(Protocol):
     def rotation(self) -> np.ndarray: ...
 
 
-def _resample_arclength(f: Callable[[np.ndarray], np.ndarray], t0: float, t1: float, n: int, length: float | None = None,
-                        extend: np.ndarray | None = None, dense: int = 4000) -> np.ndarray:
+def _resample_arclength(
+    f: Callable[[np.ndarray], np.ndarray],
+    t0: float,
+    t1: float,
+    n: int,
+    length: float | None = None,
+    extend: np.ndarray | None = None,
+    dense: int = 4000,
+) -> np.ndarray:
     """``n`` points uniform in arc length along the curve ``f(t)``, ``t`` in ``[t0, t1]``; with
     ``length``, the curve is cut at that arc length, or extended straight along ``extend``."""
     t = np.linspace(t0, t1, dense)
@@ -46,8 +53,14 @@ def _resample_arclength(f: Callable[[np.ndarray], np.ndarray], t0: float, t1: fl
     return out
 
 
-def plan_path(start: ArrayLike, start_tangent: ArrayLike, goal_direction: ArrayLike, length: float, n: int = 20,
-              centerline: ArrayLike | None = None) -> np.ndarray:
+def plan_path(
+    start: ArrayLike,
+    start_tangent: ArrayLike,
+    goal_direction: ArrayLike,
+    length: float,
+    n: int = 20,
+    centerline: ArrayLike | None = None,
+) -> np.ndarray:
     """A smooth tip path ``(n, 3)``, points uniform in arc length, total arc length ``length``.
 
     Without ``centerline``: a cubic Hermite curve (:class:`scipy.interpolate.CubicHermiteSpline`)
@@ -98,9 +111,13 @@ def plan_path(start: ArrayLike, start_tangent: ArrayLike, goal_direction: ArrayL
     return path
 
 
-def select_detection(detections: Iterable[Detection], K: ArrayLike | HasIntrinsics, pose_rotation: ArrayLike | HasRotation,
-                     desired_direction_world: ArrayLike,
-                     max_angle_deg: float | None = None) -> Detection | None:
+def select_detection(
+    detections: Iterable[Detection],
+    K: ArrayLike | HasIntrinsics,
+    pose_rotation: ArrayLike | HasRotation,
+    desired_direction_world: ArrayLike,
+    max_angle_deg: float | None = None,
+) -> Detection | None:
     """The operator's choice: the detection whose bearing, rotated to the world by
     ``pose_rotation`` (3x3 world_from_camera, or an object with ``.rotation``), is closest in
     angle to ``desired_direction_world`` (3,) (e.g. toward the next branch of the route; any

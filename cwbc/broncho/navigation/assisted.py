@@ -76,14 +76,27 @@ class InsertionPolicy:
 TASK_SETTINGS: dict[str, dict[str, Any]] = {
     "balanced": {"modes": (), "insertion": InsertionPolicy()},
     "clearance": {"modes": ("clearance",), "insertion": InsertionPolicy(slow_clearance=0.004), "shield_extra": 0.0005},
-    "advance": {"modes": ("advance",), "insertion": InsertionPolicy(v_max=0.02, slow_clearance=0.001, turn_angle_deg=75.0),
-                "manager": {"advance_tip_scale": 1.0, "advance_shape_scale": 1.0, "advance_u_scale": 1.0}},
+    "advance": {
+        "modes": ("advance",),
+        "insertion": InsertionPolicy(v_max=0.02, slow_clearance=0.001, turn_angle_deg=75.0),
+        "manager": {"advance_tip_scale": 1.0, "advance_shape_scale": 1.0, "advance_u_scale": 1.0},
+    },
 }
 
 
-def follow_the_leader(stage: InsertionStage, spec: RobotSpec, cfg: NavigationConfig, wall: GridSDF, x_b: np.ndarray,
-                      tip: np.ndarray, tip_t: np.ndarray, goal: np.ndarray, v: float, body_r: float,
-                      heading: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def follow_the_leader(
+    stage: InsertionStage,
+    spec: RobotSpec,
+    cfg: NavigationConfig,
+    wall: GridSDF,
+    x_b: np.ndarray,
+    tip: np.ndarray,
+    tip_t: np.ndarray,
+    goal: np.ndarray,
+    v: float,
+    body_r: float,
+    heading: bool,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The assisted controller's references over the horizon, each in that step's base frame.
 
     The base moves along the trail over the horizon at insertion speed ``v`` (m/s,
@@ -126,8 +139,9 @@ def _curve_at(points: np.ndarray, s: np.ndarray) -> np.ndarray:
     return np.stack([np.interp(s, S, points[:, k]) for k in range(3)], axis=-1)
 
 
-def _heading_reference(shape_w: np.ndarray, tip_w: np.ndarray, s_ref: np.ndarray, goal: np.ndarray,
-                       length: float) -> np.ndarray:
+def _heading_reference(
+    shape_w: np.ndarray, tip_w: np.ndarray, s_ref: np.ndarray, goal: np.ndarray, length: float
+) -> np.ndarray:
     """The shape reference with its distal part turned toward the goal direction.
 
     shape_w (T, m, 3) the reference points of each horizon step (world), tip_w (T, 3) the tip
@@ -145,8 +159,9 @@ def _heading_reference(shape_w: np.ndarray, tip_w: np.ndarray, s_ref: np.ndarray
     return bent
 
 
-def _follow_reference(stage: InsertionStage, x_b: np.ndarray, path: np.ndarray, s_ref: np.ndarray,
-                      steps: np.ndarray) -> np.ndarray:
+def _follow_reference(
+    stage: InsertionStage, x_b: np.ndarray, path: np.ndarray, s_ref: np.ndarray, steps: np.ndarray
+) -> np.ndarray:
     """The follow-the-leader shape reference of each horizon step, world ``(T, m, 3)``.
 
     The curve "trail behind the base, base, current body (``x_b (m, 3)``, base frame), planned
@@ -158,7 +173,7 @@ def _follow_reference(stage: InsertionStage, x_b: np.ndarray, path: np.ndarray, 
     safety filter would refuse every retreat.)"""
     tail = stage.trail_behind(0.005 - float(steps.min())) if float(steps.min()) < 0 else np.zeros((0, 3))
     curve = np.concatenate([tail, stage.p[None], stage.to_world(x_b), path[1:]])
-    behind = float(np.linalg.norm(np.diff(curve[:len(tail) + 1], axis=0), axis=1).sum())
+    behind = float(np.linalg.norm(np.diff(curve[: len(tail) + 1], axis=0), axis=1).sum())
     return _curve_at(curve, behind + s_ref[None, :] + np.maximum(steps, -behind)[:, None])
 
 

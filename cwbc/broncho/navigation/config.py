@@ -136,16 +136,39 @@ class NavigationConfig:
     log_frames: int = 8
 
     def __post_init__(self) -> None:
-        for name in ("dt", "time_limit", "camera_period", "lookahead", "final_approach",
-                     "reach_fraction", "camera_fov_deg", "wall_grid_spacing", "goal_hold", "goal_tau", "rate_limit"):
+        for name in (
+            "dt",
+            "time_limit",
+            "camera_period",
+            "lookahead",
+            "final_approach",
+            "reach_fraction",
+            "camera_fov_deg",
+            "wall_grid_spacing",
+            "goal_hold",
+            "goal_tau",
+            "rate_limit",
+        ):
             object.__setattr__(self, name, check_number(getattr(self, name), name, strict=True))
-        for name in ("clearance_extra", "release", "tip_lead", "max_penetration", "centre_clearance", "distal_shape_scale",
-                     "clearance_mode_extra", "heading_length", "heading_hold", "trail_centring"):
+        for name in (
+            "clearance_extra",
+            "release",
+            "tip_lead",
+            "max_penetration",
+            "centre_clearance",
+            "distal_shape_scale",
+            "clearance_mode_extra",
+            "heading_length",
+            "heading_hold",
+            "trail_centring",
+        ):
             object.__setattr__(self, name, check_number(getattr(self, name), name))
         if self.shield_margin is not None:
             object.__setattr__(self, "shield_margin", check_number(self.shield_margin, "shield_margin"))
         if self.extension_limit is not None:
-            object.__setattr__(self, "extension_limit", check_number(self.extension_limit, "extension_limit", strict=True))
+            object.__setattr__(
+                self, "extension_limit", check_number(self.extension_limit, "extension_limit", strict=True)
+            )
         if self.min_lead is not None:
             object.__setattr__(self, "min_lead", check_number(self.min_lead, "min_lead"))
         a = check_number(self.max_selection_angle_deg, "max_selection_angle_deg", strict=True)
@@ -157,7 +180,11 @@ class NavigationConfig:
         object.__setattr__(self, "samples", check_int(self.samples, "samples", 2))
         object.__setattr__(self, "horizon", check_int(self.horizon, "horizon", 1))
         object.__setattr__(self, "image_size", check_int(self.image_size, "image_size", 16))
-        object.__setattr__(self, "contact_points_per_segment", check_int(self.contact_points_per_segment, "contact_points_per_segment", 2))
+        object.__setattr__(
+            self,
+            "contact_points_per_segment",
+            check_int(self.contact_points_per_segment, "contact_points_per_segment", 2),
+        )
         object.__setattr__(self, "log_frames", check_int(self.log_frames, "log_frames", 0))
         if not isinstance(self.joystick, JoystickParams):
             raise ValueError(f"joystick must be a JoystickParams, got {type(self.joystick).__name__}")
@@ -185,8 +212,10 @@ def with_extension_limit(spec: RobotSpec, limit: float | None) -> RobotSpec:
     extension."""
     if limit is None:
         return spec
-    segs = tuple(dataclasses.replace(g, dl_limits=(max(g.dl_limits[0], -limit), min(g.dl_limits[1], limit)))
-                 for g in spec.segments)
+    segs = tuple(
+        dataclasses.replace(g, dl_limits=(max(g.dl_limits[0], -limit), min(g.dl_limits[1], limit)))
+        for g in spec.segments
+    )
     return dataclasses.replace(spec, segments=segs)
 
 

@@ -48,9 +48,18 @@ class TargetResult:
     frames: list[dict[str, Any]] = field(default_factory=list)
 
 
-def run_trial(airway: Airway, spec: RobotSpec, target: str, mode: str, task: str, config: NavigationConfig | None,
-              seeds: tuple[int, int, int], detector: LumenDetector | None = None, keep_frames: bool = False,
-              model: BackboneModel | str | os.PathLike[str] | None = None) -> TargetResult:
+def run_trial(
+    airway: Airway,
+    spec: RobotSpec,
+    target: str,
+    mode: str,
+    task: str,
+    config: NavigationConfig | None,
+    seeds: tuple[int, int, int],
+    detector: LumenDetector | None = None,
+    keep_frames: bool = False,
+    model: BackboneModel | str | os.PathLike[str] | None = None,
+) -> TargetResult:
     """Drive the robot from the trachea entrance to ``target``; see :mod:`cwbc.broncho.navigation`.
 
     seeds : the trial's random streams (controller, camera, operator), e.g. from
@@ -88,17 +97,22 @@ def run_trial(airway: Airway, spec: RobotSpec, target: str, mode: str, task: str
     monitor = ContactMonitor(airway, body_r, release=cfg.release)
     camera = PinholeCamera(width=cfg.image_size, height=cfg.image_size, fov_deg=cfg.camera_fov_deg)
     mono = MonocularDepth(**dict(cfg.monocular or {}))
-    perception = Perception(airway, camera, mono, detector or ClassicalLumenDetector(), s_cam, cfg.max_selection_angle_deg)
+    perception = Perception(
+        airway, camera, mono, detector or ClassicalLumenDetector(), s_cam, cfg.max_selection_angle_deg
+    )
 
     wall = airway.sdf_grid(route, spacing=cfg.wall_grid_spacing)  # the roadmap's wall along the route
     T = cfg.horizon
     if mode == "assisted":
         ts = TASK_SETTINGS[task]
-        weights = CostWeights(clearance=body_r + cfg.clearance_extra,
-                              segment_shape_scale=tuple([1.0] * (spec.n_segments - 1) + [cfg.distal_shape_scale]))
+        weights = CostWeights(
+            clearance=body_r + cfg.clearance_extra,
+            segment_shape_scale=tuple([1.0] * (spec.n_segments - 1) + [cfg.distal_shape_scale]),
+        )
         mppi = MPPI(spec, MPPIConfig(samples=cfg.samples, horizon=T, dt=cfg.dt, seed=s_ctrl), weights, model=corrected)
-        settings = ModeSettings(clearance_extra=cfg.clearance_mode_extra, rate_limit=cfg.rate_limit,
-                                **dict(ts.get("manager", {})))
+        settings = ModeSettings(
+            clearance_extra=cfg.clearance_mode_extra, rate_limit=cfg.rate_limit, **dict(ts.get("manager", {}))
+        )
         manager = TaskManager(spec, weights, settings, dt=cfg.dt, modes=ts["modes"])
         ctrl: Controller = ManagedController(mppi, manager)
         policy: InsertionPolicy | None = ts["insertion"]
@@ -116,8 +130,10 @@ def run_trial(airway: Airway, spec: RobotSpec, target: str, mode: str, task: str
     # speed: the insertion the stage made (m/s); speed_request: what the policy (assisted,
     # negative while backing off) or the operator (joystick) asked for, before the safety filter
     # and the wall: where they differ, the step was held back
-    log: dict[str, list[Any]] = {k: [] for k in ("t", "q", "base", "backbone", "clearance", "in_contact", "speed",
-                                            "speed_request", "goal", "tip")}
+    log: dict[str, list[Any]] = {
+        k: []
+        for k in ("t", "q", "base", "backbone", "clearance", "in_contact", "speed", "speed_request", "goal", "tip")
+    }
     frames: list[dict[str, Any]] = []
     goal = stage.direction.copy()
     reached = False
@@ -179,8 +195,16 @@ def run_trial(airway: Airway, spec: RobotSpec, target: str, mode: str, task: str
             if keep_frames and len(frames) < cfg.log_frames:
                 here = _branch_at(airway, tip, route)
                 if here != last_chosen_branch or k == 0:
-                    frames.append({"t": t, "branch": here, "intensity": obs.frame.intensity, "estimate": obs.estimate,
-                                   "detections": obs.detections, "chosen": obs.chosen})
+                    frames.append(
+                        {
+                            "t": t,
+                            "branch": here,
+                            "intensity": obs.frame.intensity,
+                            "estimate": obs.estimate,
+                            "detections": obs.detections,
+                            "chosen": obs.chosen,
+                        }
+                    )
                     last_chosen_branch = here
 
         if policy is not None:  # assisted (the joystick mode has no insertion policy)
@@ -193,19 +217,33 @@ def run_trial(airway: Airway, spec: RobotSpec, target: str, mode: str, task: str
                 backing -= cfg.dt
                 v = -policy.back_off_speed
             # follow the leader over the horizon; retrying after a back-off, the tip points at the goal
-            tip_ref, shape_ref, P_t, R_t = follow_the_leader(stage, spec, cfg, wall, x_b, tip, tip_t, goal, v, body_r,
-                                                             heading=t < heading_until)
+            tip_ref, shape_ref, P_t, R_t = follow_the_leader(
+                stage, spec, cfg, wall, x_b, tip, tip_t, goal, v, body_r, heading=t < heading_until
+            )
             q_cmd = ctrl.step(q, tip_ref, shape_ref=shape_ref, obstacles=MovingWall(wall, P_t, R_t))
             v_req = v  # what the policy asked for: the filter holding it back is being stuck too
             if shield is not None:
-                q_cmd, v = _shield(stage, wall, spec, q, spec.clip(q_cmd), v, cfg.dt, body_r, shield, mppi.pps,
-                                   repair=cfg.rate_limit * cfg.dt, body=corrected)
+                q_cmd, v = _shield(
+                    stage,
+                    wall,
+                    spec,
+                    q,
+                    spec.clip(q_cmd),
+                    v,
+                    cfg.dt,
+                    body_r,
+                    shield,
+                    mppi.pps,
+                    repair=cfg.rate_limit * cfg.dt,
+                    body=corrected,
+                )
         elif operator is not None:  # joystick
             omega, v = operator.command()
             # the joystick bends the tip only (no shape, no wall: no whole-body awareness)
             q_cmd = steering.command(q, R_b, tip_R, omega)
-        q_new, adv = _wall_blocks(stage, monitor, spec, q, spec.clip(q_cmd), v * cfg.dt, c, cfg.max_penetration,
-                                  pps_c, plant)
+        q_new, adv = _wall_blocks(
+            stage, monitor, spec, q, spec.clip(q_cmd), v * cfg.dt, c, cfg.max_penetration, pps_c, plant
+        )
         if operator is not None:
             operator.feedback(v * cfg.dt, adv)
         elif policy is not None and v_req > 0 and adv < 0.25 * v_req * cfg.dt:

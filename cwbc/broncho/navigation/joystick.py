@@ -133,12 +133,20 @@ class JoystickOperator:
         if float(np.median(est[near])) < p.near_wall_ratio * float(np.median(est)):
             K = frame.camera.K
             vv, uu = np.nonzero(near)
-            wall_off = np.array([math.atan((uu.mean() - K[0, 2]) / K[0, 0]), math.atan((vv.mean() - K[1, 2]) / K[1, 1])])
+            wall_off = np.array(
+                [math.atan((uu.mean() - K[0, 2]) / K[0, 0]), math.atan((vv.mean() - K[1, 2]) / K[1, 1])]
+            )
             off = off - p.wall_gain * wall_off
         ang = math.degrees(math.acos(max(-1.0, min(1.0, g[2]))))
-        f = 1.0 if ang <= p.centred_deg else (
-            p.slow_fraction if ang >= p.off_deg else
-            1.0 - (1.0 - p.slow_fraction) * (ang - p.centred_deg) / (p.off_deg - p.centred_deg))
+        f = (
+            1.0
+            if ang <= p.centred_deg
+            else (
+                p.slow_fraction
+                if ang >= p.off_deg
+                else 1.0 - (1.0 - p.slow_fraction) * (ang - p.centred_deg) / (p.off_deg - p.centred_deg)
+            )
+        )
         self._intent = (p.steer_gain * off, f * p.v_max)  # (tangent rate about camera x/y, rad/s; m/s)
 
     def feedback(self, commanded: float, moved: float) -> None:

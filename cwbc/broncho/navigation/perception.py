@@ -38,16 +38,29 @@ class Perception:
     (:class:`~cwbc.broncho.lumen.LumenDetector`).
     """
 
-    def __init__(self, airway: Airway, camera: PinholeCamera, monocular: MonocularDepth, detector: LumenDetector, seed: int,
-                 max_selection_angle_deg: float = 50.0) -> None:
+    def __init__(
+        self,
+        airway: Airway,
+        camera: PinholeCamera,
+        monocular: MonocularDepth,
+        detector: LumenDetector,
+        seed: int,
+        max_selection_angle_deg: float = 50.0,
+    ) -> None:
         self.airway = airway
         self.camera = camera
         self.depth_seq = monocular.sequence(seed)
         self.detector = detector
         self.max_angle = math.radians(max_selection_angle_deg)
 
-    def observe(self, t: float, tip: np.ndarray, tip_R: np.ndarray, desired_world: np.ndarray,
-                pixel_noise: tuple[np.random.Generator, float] | None = None) -> Observation:
+    def observe(
+        self,
+        t: float,
+        tip: np.ndarray,
+        tip_R: np.ndarray,
+        desired_world: np.ndarray,
+        pixel_noise: tuple[np.random.Generator, float] | None = None,
+    ) -> Observation:
         pose = camera_pose_from_tip(tip, tip_R)
         frame = render_depth(self.airway, self.camera, pose)
         if not frame.inside:

@@ -75,15 +75,18 @@ class AirwayPlant:
     def body_world(self, stage: InsertionStage, q: ArrayLike, pps: int, frames: Literal[False] = ...) -> np.ndarray: ...
 
     @overload
-    def body_world(self, stage: InsertionStage, q: ArrayLike, pps: int,
-                   frames: Literal[True]) -> tuple[np.ndarray, np.ndarray]: ...
+    def body_world(
+        self, stage: InsertionStage, q: ArrayLike, pps: int, frames: Literal[True]
+    ) -> tuple[np.ndarray, np.ndarray]: ...
 
     @overload
-    def body_world(self, stage: InsertionStage, q: ArrayLike, pps: int,
-                   frames: bool = ...) -> np.ndarray | tuple[np.ndarray, np.ndarray]: ...
+    def body_world(
+        self, stage: InsertionStage, q: ArrayLike, pps: int, frames: bool = ...
+    ) -> np.ndarray | tuple[np.ndarray, np.ndarray]: ...
 
-    def body_world(self, stage: InsertionStage, q: ArrayLike, pps: int,
-                   frames: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+    def body_world(
+        self, stage: InsertionStage, q: ArrayLike, pps: int, frames: bool = False
+    ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
         """The body at ``q`` with the stage's base pose, in the phantom's frame ``(m, 3)`` (and
         rotations ``(m, 3, 3)``, world_from_point, when ``frames``)."""
         if self._rod is None:
@@ -113,14 +116,18 @@ class ShapeCorrectedModel:
         self.spec = spec
         if base is not None:
             if not callable(getattr(base, "backbone", None)):
-                raise ValueError("base model must have a backbone(q, points_per_segment) method (e.g. cwbc.learn.HybridModel)")
+                raise ValueError(
+                    "base model must have a backbone(q, points_per_segment) method (e.g. cwbc.learn.HybridModel)"
+                )
             bspec = getattr(base, "spec", None)
             if bspec is not None:
                 got = [(g.l0, g.d) for g in bspec.segments]
                 want = [(g.l0, g.d) for g in spec.segments]
                 if got != want:
-                    raise ValueError(f"the learned model describes another robot: segments (l0, d) {got}, "
-                                     f"the navigated robot has {want}")
+                    raise ValueError(
+                        f"the learned model describes another robot: segments (l0, d) {got}, "
+                        f"the navigated robot has {want}"
+                    )
         self.base = base
         self.offset: dict[int, np.ndarray] = {}
 
@@ -133,8 +140,9 @@ class ShapeCorrectedModel:
         x = np.asarray(x_measured, dtype=float)
         m = self.spec.n_segments * int(pps)
         if x.shape != (m, 3) or not np.all(np.isfinite(x)):
-            raise ValueError(f"measured backbone must be ({m}, 3) finite points for {pps} points per segment, "
-                             f"got shape {x.shape}")
+            raise ValueError(
+                f"measured backbone must be ({m}, 3) finite points for {pps} points per segment, got shape {x.shape}"
+            )
         self.offset[int(pps)] = x - self._base(q, int(pps))
 
     def backbone(self, q: ArrayLike, points_per_segment: int) -> np.ndarray:
@@ -143,9 +151,18 @@ class ShapeCorrectedModel:
         return x if d is None else x + d
 
 
-def _wall_blocks(stage: InsertionStage, monitor: ContactMonitor, spec: RobotSpec, q: np.ndarray, q_cmd: np.ndarray,
-                 advance: float, c_now: float, max_penetration: float, pps: int,
-                 plant: AirwayPlant | None = None) -> tuple[np.ndarray, float]:
+def _wall_blocks(
+    stage: InsertionStage,
+    monitor: ContactMonitor,
+    spec: RobotSpec,
+    q: np.ndarray,
+    q_cmd: np.ndarray,
+    advance: float,
+    c_now: float,
+    max_penetration: float,
+    pps: int,
+    plant: AirwayPlant | None = None,
+) -> tuple[np.ndarray, float]:
     """The wall stops the robot: a step (actuation change and insertion) that would push the body
     (the plant's, :class:`AirwayPlant`; default the kinematic model) more than ``max_penetration``
     into the wall, and deeper than it is now, is not taken; the insertion alone, then the

@@ -13,9 +13,20 @@ from ...robot import RobotSpec
 from ..insertion import InsertionStage
 
 
-def _shield(stage: InsertionStage, wall: GridSDF, spec: RobotSpec, q: np.ndarray, q_cmd: np.ndarray, v: float,
-            dt: float, body_r: float, margin: float, pps: int, repair: float | None = None,
-            body: BackboneModel | None = None) -> tuple[np.ndarray, float]:
+def _shield(
+    stage: InsertionStage,
+    wall: GridSDF,
+    spec: RobotSpec,
+    q: np.ndarray,
+    q_cmd: np.ndarray,
+    v: float,
+    dt: float,
+    body_r: float,
+    margin: float,
+    pps: int,
+    repair: float | None = None,
+    body: BackboneModel | None = None,
+) -> tuple[np.ndarray, float]:
     """The assisted mode's safety filter on the MPPI's output: the step with the most progress
     -- of the commanded actuation change scaled by 1, 1/2, 1/4, 0 and the insertion by 1, 1/2,
     0 -- that keeps the body ``margin`` from the roadmap's wall, or at least does not bring it
@@ -81,8 +92,16 @@ def _shield(stage: InsertionStage, wall: GridSDF, spec: RobotSpec, q: np.ndarray
     return Q[i], float(V[i] * v)
 
 
-def _roadmap_clearances(stage: InsertionStage, wall: GridSDF, spec: RobotSpec, Q: np.ndarray, advances: np.ndarray,
-                        body_r: float, pps: int, body: BackboneModel | None = None) -> np.ndarray:
+def _roadmap_clearances(
+    stage: InsertionStage,
+    wall: GridSDF,
+    spec: RobotSpec,
+    Q: np.ndarray,
+    advances: np.ndarray,
+    body_r: float,
+    pps: int,
+    body: BackboneModel | None = None,
+) -> np.ndarray:
     """Clearance (m) of the body surface from the roadmap's wall at each backbone point, for
     actuations ``Q (n, nq)`` with the base advanced by ``advances (n,)`` m: ``(n, m)``.  The body
     is the kinematic model's, or ``body.backbone(Q, pps)``."""
@@ -92,8 +111,18 @@ def _roadmap_clearances(stage: InsertionStage, wall: GridSDF, spec: RobotSpec, Q
     return np.asarray(wall(X.reshape(-1, 3))).reshape(X.shape[:2]) - body_r
 
 
-def _clearance_gradient(stage: InsertionStage, wall: GridSDF, spec: RobotSpec, q: np.ndarray, body_r: float, pps: int,
-                        h: float = 1e-4, tau: float = 3e-4, body: BackboneModel | None = None, advance: float = 0.0) -> np.ndarray:
+def _clearance_gradient(
+    stage: InsertionStage,
+    wall: GridSDF,
+    spec: RobotSpec,
+    q: np.ndarray,
+    body_r: float,
+    pps: int,
+    h: float = 1e-4,
+    tau: float = 3e-4,
+    body: BackboneModel | None = None,
+    advance: float = 0.0,
+) -> np.ndarray:
     """Gradient over the actuation (central differences, step ``h`` m) of the body's soft
     smallest clearance from the roadmap's wall, ``-tau log sum exp(-c_j / tau)`` over the
     backbone points (tau 0.3 mm: the points within about a millimetre of the closest count),

@@ -51,31 +51,60 @@ def trial_seeds(seed: int, target: str) -> tuple[int, int, int]:
     return s_ctrl, s_cam, s_op
 
 
-def navigate_target(airway: Airway, spec: RobotSpec, target: str, mode: str = "assisted", task: str = "balanced",
-                    config: NavigationConfig | None = None, seed: int = 0,
-                    detector: LumenDetector | None = None, keep_frames: bool = False,
-                    model: BackboneModel | str | os.PathLike[str] | None = None) -> TargetResult:
+def navigate_target(
+    airway: Airway,
+    spec: RobotSpec,
+    target: str,
+    mode: str = "assisted",
+    task: str = "balanced",
+    config: NavigationConfig | None = None,
+    seed: int = 0,
+    detector: LumenDetector | None = None,
+    keep_frames: bool = False,
+    model: BackboneModel | str | os.PathLike[str] | None = None,
+) -> TargetResult:
     """Drive the robot from the trachea entrance to ``target``; see :mod:`cwbc.broncho.navigation`.
 
     One trial of :func:`~cwbc.broncho.navigation.episode.run_trial` (which describes
     ``detector``, ``keep_frames`` and ``model``) with its random streams drawn from ``seed`` and
     the target (:func:`trial_seeds`)."""
-    return run_trial(airway, spec, target, mode, task, config, trial_seeds(seed, target), detector=detector,
-                     keep_frames=keep_frames, model=model)
+    return run_trial(
+        airway,
+        spec,
+        target,
+        mode,
+        task,
+        config,
+        trial_seeds(seed, target),
+        detector=detector,
+        keep_frames=keep_frames,
+        model=model,
+    )
 
 
 # ------------------------------------------------------------------------------ many trials
-def _one(airway: Airway, spec: RobotSpec, target: str, mode: str, task: str, config: NavigationConfig,
-         seed: int, keep_frames: bool, detector: LumenDetector | None,
-         model: BackboneModel | str | os.PathLike[str] | None = None) -> TargetResult:
+def _one(
+    airway: Airway,
+    spec: RobotSpec,
+    target: str,
+    mode: str,
+    task: str,
+    config: NavigationConfig,
+    seed: int,
+    keep_frames: bool,
+    detector: LumenDetector | None,
+    model: BackboneModel | str | os.PathLike[str] | None = None,
+) -> TargetResult:
     if model is not None and mode == "assisted":
         from ...learn.threads import torch_threads
 
         with torch_threads(1):  # one trial per core; the small networks run fastest on one thread
-            return navigate_target(airway, spec, target, mode, task, config, seed, detector=detector,
-                                   keep_frames=keep_frames, model=model)
-    return navigate_target(airway, spec, target, mode, task, config, seed, detector=detector, keep_frames=keep_frames,
-                           model=model)
+            return navigate_target(
+                airway, spec, target, mode, task, config, seed, detector=detector, keep_frames=keep_frames, model=model
+            )
+    return navigate_target(
+        airway, spec, target, mode, task, config, seed, detector=detector, keep_frames=keep_frames, model=model
+    )
 
 
 def _describe(r: TargetResult) -> str:
@@ -127,12 +156,23 @@ def resolve_targets(airway: Airway, targets: str | Sequence[str]) -> list[str]:
     return names
 
 
-def run_navigation(airway: Airway, spec: RobotSpec, out_dir: str | os.PathLike[str] | None, mode: str = "assisted",
-                   task: str = "balanced", targets: str | Sequence[str] = "all", seed: int = 0,
-                   config: NavigationConfig | None = None, jobs: int | Backend = 1,
-                   progress: ProgressCallback | None = None,
-                   figures: bool = True, gif: bool = True, detector: LumenDetector | None = None,
-                   phantom_info: Mapping[str, Any] | None = None, model: str | os.PathLike[str] | None = None) -> dict[str, Any]:
+def run_navigation(
+    airway: Airway,
+    spec: RobotSpec,
+    out_dir: str | os.PathLike[str] | None,
+    mode: str = "assisted",
+    task: str = "balanced",
+    targets: str | Sequence[str] = "all",
+    seed: int = 0,
+    config: NavigationConfig | None = None,
+    jobs: int | Backend = 1,
+    progress: ProgressCallback | None = None,
+    figures: bool = True,
+    gif: bool = True,
+    detector: LumenDetector | None = None,
+    phantom_info: Mapping[str, Any] | None = None,
+    model: str | os.PathLike[str] | None = None,
+) -> dict[str, Any]:
     """Run one trial per target through :func:`cwbc.experiment.run_map` (``jobs`` worker
     processes, or a :class:`cwbc.experiment.Backend`) and write ``DIR/summary.json``,
     ``DIR/provenance.json``, ``DIR/phantom.json``, ``DIR/<name>.npz`` and the figures.  Returns the
@@ -154,8 +194,9 @@ def run_navigation(airway: Airway, spec: RobotSpec, out_dir: str | os.PathLike[s
     keep = [i == 0 and figures for i in range(len(names))]
     tasks = [(airway, spec, n, mode, task, cfg, int(seed), keep[i], detector, model) for i, n in enumerate(names)]
     label = f"{mode}" + (f"/{task}" if mode == "assisted" else "")
-    results: list[TargetResult] = experiment.run_map(_one, tasks, backend, progress, label=f"navigate {label}",
-                                                     describe=_describe)
+    results: list[TargetResult] = experiment.run_map(
+        _one, tasks, backend, progress, label=f"navigate {label}", describe=_describe
+    )
     records = [r.record for r in results]
     summary: dict[str, Any] = {
         "format": "cwbc-navigation",
@@ -183,8 +224,11 @@ def run_navigation(airway: Airway, spec: RobotSpec, out_dir: str | os.PathLike[s
             named = f"{label} ({setup})" if setup else label
             _figures.plot_navigation_paths(airway, results, out / "paths.png", title=f"{named}: tip paths")
             if results and results[0].frames:
-                _figures.plot_camera_frames(results[0].frames, out / "camera_frames.png",
-                                   title=f"{named}, {results[0].record['name']}: camera frames")
+                _figures.plot_camera_frames(
+                    results[0].frames,
+                    out / "camera_frames.png",
+                    title=f"{named}, {results[0].record['name']}: camera frames",
+                )
             if gif and results:
                 _figures.write_run_gif(airway, results[0], out / f"{results[0].record['name']}.gif")
         write_json_atomic(out / "summary.json", summary)
@@ -238,14 +282,23 @@ def paired(a: Sequence[Mapping[str, Any]], b: Sequence[Mapping[str, Any]]) -> di
     common = [n for n in ra if n in rb]
     both = [n for n in common if ra[n]["reached"] and rb[n]["reached"]]
     ta, tb = sum(ra[n]["time_s"] for n in both), sum(rb[n]["time_s"] for n in both)
-    return {"both_reached": len(both), "n_common": len(common),
-            "time_change": (ta / tb - 1.0) if both and tb > 0 else None,
-            "mean_min_clearance_m": (float(np.mean([ra[n]["min_clearance_m"] for n in common])) if common else None,
-                                     float(np.mean([rb[n]["min_clearance_m"] for n in common])) if common else None)}
+    return {
+        "both_reached": len(both),
+        "n_common": len(common),
+        "time_change": (ta / tb - 1.0) if both and tb > 0 else None,
+        "mean_min_clearance_m": (
+            float(np.mean([ra[n]["min_clearance_m"] for n in common])) if common else None,
+            float(np.mean([rb[n]["min_clearance_m"] for n in common])) if common else None,
+        ),
+    }
 
 
-def _setup(mode: str, cfg: Mapping[str, Any] | None, controller_model: str | None = None,
-           phantom: Mapping[str, Any] | None = None) -> str:
+def _setup(
+    mode: str,
+    cfg: Mapping[str, Any] | None,
+    controller_model: str | None = None,
+    phantom: Mapping[str, Any] | None = None,
+) -> str:
     """How a run departs from the default set-up ("" when it does not): a randomized or loaded
     phantom (``phantom``: the summary's record of it), the plant, and for the assisted mode the
     learned model, the shape feedback and the safety filter."""
@@ -272,27 +325,42 @@ def _setup(mode: str, cfg: Mapping[str, Any] | None, controller_model: str | Non
 def study_table(rows: Sequence[Mapping[str, Any]]) -> str:
     """A markdown table of the study (ours beside the paper's); a run that departs from the
     default set-up (plant, shape feedback, safety filter) says so after its label."""
-    lines = ["| mode | wall contacts / trial | reached | time to target (s) | min clearance (mm) | paper contacts | paper reached | paper time (s) |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| mode | wall contacts / trial | reached | time to target (s) | min clearance (mm) | paper contacts | paper reached | paper time (s) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
         t = r["totals"]
-        p: _PaperRow | None = PAPER["joystick"] if r["mode"] == "joystick" else (PAPER["assisted"] if r["task"] == "balanced" else None)
+        p: _PaperRow | None = (
+            PAPER["joystick"] if r["mode"] == "joystick" else (PAPER["assisted"] if r["task"] == "balanced" else None)
+        )
         pc = _fmt(*p["contacts"]) if p else "-"
         pr = f"{p['reached']}/18" if p else "-"
         pt = _fmt(*p["time_s"], digits=0) if p else "-"
         label = r["label"] + (f" ({r['setup']})" if r.get("setup") else "")
-        lines.append(f"| {label} | {_fmt(t['wall_contacts_mean'], t['wall_contacts_std'])} | {t['reached']}/{t['n_targets']} | "
-                     f"{_fmt(t['time_s_mean_reached'], t['time_s_std_reached'])} | {t['min_clearance_m'] * 1e3:.1f} | {pc} | {pr} | {pt} |")
+        lines.append(
+            f"| {label} | {_fmt(t['wall_contacts_mean'], t['wall_contacts_std'])} | {t['reached']}/{t['n_targets']} | "
+            f"{_fmt(t['time_s_mean_reached'], t['time_s_std_reached'])} | {t['min_clearance_m'] * 1e3:.1f} | {pc} | {pr} | {pt} |"
+        )
     by = {(r["mode"], r["task"]): r["totals"] for r in rows}
     bal = by.get(("assisted", "balanced"))
     notes = []
     if bal and ("assisted", "clearance") in by and bal["wall_contacts_mean"]:
         c = by[("assisted", "clearance")]["wall_contacts_mean"]
-        notes.append(f"clearance vs balanced: contacts {100 * (c / bal['wall_contacts_mean'] - 1):+.0f} % (paper -30 %)")
+        notes.append(
+            f"clearance vs balanced: contacts {100 * (c / bal['wall_contacts_mean'] - 1):+.0f} % (paper -30 %)"
+        )
     elif bal and ("assisted", "clearance") in by:
         c = by[("assisted", "clearance")]["wall_contacts_mean"]
-        notes.append(f"clearance vs balanced: contacts {c:.2f} vs {bal['wall_contacts_mean']:.2f} per trial (paper -30 %)")
-    if bal and ("assisted", "advance") in by and bal["time_s_mean_reached"] and by[("assisted", "advance")]["time_s_mean_reached"]:
+        notes.append(
+            f"clearance vs balanced: contacts {c:.2f} vs {bal['wall_contacts_mean']:.2f} per trial (paper -30 %)"
+        )
+    if (
+        bal
+        and ("assisted", "advance") in by
+        and bal["time_s_mean_reached"]
+        and by[("assisted", "advance")]["time_s_mean_reached"]
+    ):
         a = by[("assisted", "advance")]["time_s_mean_reached"]
         notes.append(f"advance vs balanced: time {100 * (a / bal['time_s_mean_reached'] - 1):+.0f} % (paper -10 %)")
     recs = {(r["mode"], r["task"]): r.get("targets") for r in rows}
@@ -303,9 +371,11 @@ def study_table(rows: Sequence[Mapping[str, Any]]) -> str:
         if cmp and cmp["n_common"]:
             ch = cmp["time_change"]
             ca, cb = cmp["mean_min_clearance_m"]
-            notes.append(f"{task} vs balanced, target by target: time {'-' if ch is None else f'{100 * ch:+.0f} %'} on the "
-                         f"{cmp['both_reached']} targets both reached; mean smallest clearance per trial {1e3 * ca:.2f} vs "
-                         f"{1e3 * cb:.2f} mm")
+            notes.append(
+                f"{task} vs balanced, target by target: time {'-' if ch is None else f'{100 * ch:+.0f} %'} on the "
+                f"{cmp['both_reached']} targets both reached; mean smallest clearance per trial {1e3 * ca:.2f} vs "
+                f"{1e3 * cb:.2f} mm"
+            )
     return "\n".join(lines) + ("\n\n" + "\n".join(f"- {n}" for n in notes) if notes else "") + "\n"
 
 
@@ -325,22 +395,44 @@ def study_from_dirs(out_dir: str | os.PathLike[str], runs: Sequence[tuple[str, s
             s = json.loads(f.read_text())
         except json.JSONDecodeError as exc:
             raise ValueError(f"{f}: not valid JSON ({exc})") from None
-        if s.get("format") != "cwbc-navigation" or s.get("mode") != mode or (mode == "assisted" and s.get("task") != task):
-            raise ValueError(f"{f}: expected a cwbc-navigation summary of {mode}{'/' + task if mode == 'assisted' else ''}")
-        rows.append({"label": label, "mode": mode, "task": task if mode == "assisted" else None, "totals": s["totals"],
-                     "seed": s.get("seed"), "phantom": s.get("phantom"), "targets": _brief(s["targets"]),
-                     "setup": _setup(mode, s.get("config"), s.get("controller_model"), s.get("phantom"))})
+        if (
+            s.get("format") != "cwbc-navigation"
+            or s.get("mode") != mode
+            or (mode == "assisted" and s.get("task") != task)
+        ):
+            raise ValueError(
+                f"{f}: expected a cwbc-navigation summary of {mode}{'/' + task if mode == 'assisted' else ''}"
+            )
+        rows.append(
+            {
+                "label": label,
+                "mode": mode,
+                "task": task if mode == "assisted" else None,
+                "totals": s["totals"],
+                "seed": s.get("seed"),
+                "phantom": s.get("phantom"),
+                "targets": _brief(s["targets"]),
+                "setup": _setup(mode, s.get("config"), s.get("controller_model"), s.get("phantom")),
+            }
+        )
     if not rows:
         raise ValueError(f"no run summaries under {out} (expected {', '.join(_run_dir(m, t) for m, t in runs)})")
     return _write_study(out, rows)
 
 
-def _write_study(out: Path, rows: list[dict[str, Any]], seed: int | None = None,
-                 phantom_info: Mapping[str, Any] | None = None) -> dict[str, Any]:
+def _write_study(
+    out: Path, rows: list[dict[str, Any]], seed: int | None = None, phantom_info: Mapping[str, Any] | None = None
+) -> dict[str, Any]:
     table = study_table(rows)
-    study = {"format": "cwbc-navigation-study", "version": 1, "seed": seed if seed is not None else rows[0].get("seed"),
-             "phantom": dict(phantom_info or rows[0].get("phantom") or {}), "runs": rows, "paper": dict(PAPER),
-             "table": table}
+    study = {
+        "format": "cwbc-navigation-study",
+        "version": 1,
+        "seed": seed if seed is not None else rows[0].get("seed"),
+        "phantom": dict(phantom_info or rows[0].get("phantom") or {}),
+        "runs": rows,
+        "paper": dict(PAPER),
+        "table": table,
+    }
     out.mkdir(parents=True, exist_ok=True)
     _figures.plot_mode_table(rows, out / "modes.png")
     write_text_atomic(out / "study.md", table)
@@ -348,11 +440,19 @@ def _write_study(out: Path, rows: list[dict[str, Any]], seed: int | None = None,
     return study
 
 
-def run_study(airway: Airway, spec: RobotSpec, out_dir: str | os.PathLike[str], targets: str | Sequence[str] = "all",
-              seed: int = 0, config: NavigationConfig | None = None, jobs: int | Backend = 1,
-              progress: ProgressCallback | None = None,
-              runs: Sequence[tuple[str, str]] = STUDY_RUNS, phantom_info: Mapping[str, Any] | None = None,
-              model: str | os.PathLike[str] | None = None) -> dict[str, Any]:
+def run_study(
+    airway: Airway,
+    spec: RobotSpec,
+    out_dir: str | os.PathLike[str],
+    targets: str | Sequence[str] = "all",
+    seed: int = 0,
+    config: NavigationConfig | None = None,
+    jobs: int | Backend = 1,
+    progress: ProgressCallback | None = None,
+    runs: Sequence[tuple[str, str]] = STUDY_RUNS,
+    phantom_info: Mapping[str, Any] | None = None,
+    model: str | os.PathLike[str] | None = None,
+) -> dict[str, Any]:
     """The paper's bronchoscopy table: every (mode, task) of ``runs`` on the same targets and seed,
     each into ``DIR/<mode>[-<task>]/`` (see :func:`run_navigation`), plus ``DIR/study.json``,
     ``DIR/study.md`` (the table beside the paper's) and ``DIR/modes.png``.  model : the assisted
@@ -361,8 +461,28 @@ def run_study(airway: Airway, spec: RobotSpec, out_dir: str | os.PathLike[str], 
     rows = []
     for mode, task in runs:
         label = _run_dir(mode, task)
-        s = run_navigation(airway, spec, out / label, mode=mode, task=task, targets=targets, seed=seed, config=config,
-                           jobs=jobs, progress=progress, phantom_info=phantom_info, model=model)
-        rows.append({"label": label, "mode": mode, "task": task if mode == "assisted" else None, "totals": s["totals"],
-                     "targets": _brief(s["targets"]), "setup": _setup(mode, s.get("config"), s.get("controller_model"), s.get("phantom"))})
+        s = run_navigation(
+            airway,
+            spec,
+            out / label,
+            mode=mode,
+            task=task,
+            targets=targets,
+            seed=seed,
+            config=config,
+            jobs=jobs,
+            progress=progress,
+            phantom_info=phantom_info,
+            model=model,
+        )
+        rows.append(
+            {
+                "label": label,
+                "mode": mode,
+                "task": task if mode == "assisted" else None,
+                "totals": s["totals"],
+                "targets": _brief(s["targets"]),
+                "setup": _setup(mode, s.get("config"), s.get("controller_model"), s.get("phantom")),
+            }
+        )
     return _write_study(out, rows, seed=int(seed), phantom_info=phantom_info)
