@@ -32,6 +32,7 @@ from ..io import write_json_atomic
 from ..model import tip
 from ..plotting import new_figure, save_png
 from ..robot import RobotSpec
+from .session import CYCLE_SERIES
 from .session import LOG_KIND as CONTROL_LOG_KIND
 
 if TYPE_CHECKING:
@@ -342,22 +343,7 @@ def load_control_log(
     for r in cyc:
         if r["modes"] not in labels:
             labels.append(r["modes"])
-    a = {
-        k: np.array([r[k] for r in cyc], dtype=float)
-        for k in (
-            "t",
-            "q",
-            "q_cmd",
-            "tip",
-            "tip_ref",
-            "backbone",
-            "shape_ref",
-            "q_virtual",
-            "tip_error",
-            "shape_error",
-            "ctrl_ms",
-        )
-    }
+    a = {k: np.array([r[k] for r in cyc], dtype=float) for k in CYCLE_SERIES}
     if any(r.get("clearance") is not None for r in cyc):
         a["clearance"] = np.array([np.nan if r.get("clearance") is None else r["clearance"] for r in cyc], dtype=float)
     a["mode_index"] = np.array([labels.index(r["modes"]) for r in cyc])

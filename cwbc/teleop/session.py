@@ -114,6 +114,22 @@ class LiveResult:
     log_path: Path | None = None
 
 
+#: The numeric series every control cycle logs (``cycle`` events) and :func:`cwbc.teleop.replay` reads back.
+CYCLE_SERIES = (
+    "t",
+    "q",
+    "q_cmd",
+    "tip",
+    "tip_ref",
+    "backbone",
+    "shape_ref",
+    "q_virtual",
+    "tip_error",
+    "shape_error",
+    "ctrl_ms",
+)
+
+
 class _Log(JsonLinesFile):
     """The session's JSON-lines event log (arrays rounded to 1e-9)."""
 
@@ -168,25 +184,7 @@ class _Session:
         if config.obstacles:
             self.obstacles = [Sphere(list(c), r) for c, r in config.obstacles]
         self.quit = False
-        self.rec: dict[str, list[np.ndarray]] = {
-            k: []
-            for k in (
-                "t",
-                "q",
-                "q_cmd",
-                "q_raw",
-                "tip",
-                "tip_ref",
-                "backbone",
-                "shape_ref",
-                "q_virtual",
-                "tip_error",
-                "shape_error",
-                "clearance",
-                "ctrl_ms",
-                "mode_index",
-            )
-        }
+        self.rec: dict[str, list[np.ndarray]] = {k: [] for k in (*CYCLE_SERIES, "q_raw", "clearance", "mode_index")}
         self.mode_labels: list[str] = []
         self.last_text = ""
         self._last_display = -math.inf
