@@ -15,7 +15,7 @@ shape (normals analytic for spheres and capsules, :func:`fd_normals` with the on
 """
 
 from .moving import MovingSpheres, OscillatingSphere
-from .primitives import Capsule, Sphere, point_segment_distance, segment_inv_length2, sphere_distances
+from .primitives import Capsule, Sphere, point_segment_distance, segment_inv_length2
 from .sdf import NORMAL_STEP, GridSDF, SDFObstacle, fd_normals
 from .sets import ObstacleLike, ObstacleSet, as_obstacle_set, min_expanded_sphere_distance
 from .symbolic import (
@@ -32,7 +32,6 @@ __all__ = [
     "Capsule",
     "point_segment_distance",
     "segment_inv_length2",
-    "sphere_distances",
     "ObstacleSet",
     "ObstacleLike",
     "as_obstacle_set",

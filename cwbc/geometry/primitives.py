@@ -19,7 +19,7 @@ from numpy.typing import ArrayLike
 from . import _checks
 from .symbolic import CasadiMatrix, casadi_capsule_distance, casadi_sphere_distance
 
-__all__ = ["Sphere", "Capsule", "point_segment_distance", "segment_inv_length2", "sphere_distances"]
+__all__ = ["Sphere", "Capsule", "point_segment_distance", "segment_inv_length2"]
 
 
 @dataclass(frozen=True, init=False)
@@ -114,24 +114,3 @@ def point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.nd
     Degenerate segments (``a == b``) give the distance to the point ``a``.
     """
     return np.linalg.norm(_segment_offset(p, a, b), axis=-1)
-
-
-def sphere_distances(points: ArrayLike, centers: ArrayLike, radius: ArrayLike) -> np.ndarray:
-    """Signed distance of every point to every sphere surface, ``|p - c| - radius``.
-
-    points : (..., M, 3), centers : (..., k, 3) (leading dimensions broadcast), radius : (k,).
-    Returns ``(..., M, k)`` (m, negative inside a sphere).
-
-    The length is ``np.linalg.norm`` (squares summed in the order x, y, z).  The same values,
-    to within 2 units in the last place, as :meth:`ObstacleSet.distances`, whose sums of
-    squares go through ``np.einsum`` and round differently; the clearance metric and the live
-    view use this function so that recorded clearances stay as they are.
-    """
-    p = np.asarray(points, dtype=float)
-    c = np.asarray(centers, dtype=float)
-    r = np.asarray(radius, dtype=float)
-    if p.ndim < 2 or p.shape[-1] != 3:
-        raise ValueError(f"points must have shape (..., M, 3), got {p.shape}")
-    if c.ndim < 2 or c.shape[-1] != 3 or r.shape != c.shape[-2:-1]:
-        raise ValueError(f"centers must have shape (..., k, 3) and radius (k,), got {c.shape} and {r.shape}")
-    return np.linalg.norm(p[..., :, None, :] - c[..., None, :, :], axis=-1) - r  # (..., M, k)

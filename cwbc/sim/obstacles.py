@@ -21,8 +21,8 @@ converts a horizon of centres into the controller's obstacle set
 Clearance: the distance from the backbone *curve* to the sphere *surfaces*,
 ``min_{points, spheres} (|p - c| - radius)`` (negative inside a sphere), evaluated on a
 densely sampled backbone (the runner uses 50 points per segment, not the controller's cost
-points); the robot's own body radius is not subtracted.  The distances are
-:func:`cwbc.geometry.sphere_distances`.
+points); the robot's own body radius is not subtracted.  The distances are the controllers'
+own, :meth:`cwbc.geometry.ObstacleSet.distances`.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ..geometry import MovingSpheres, ObstacleSet, OscillatingSphere, sphere_distances
+from ..geometry import MovingSpheres, ObstacleSet, OscillatingSphere
 
 __all__ = [
     "OscillatingSphere",
@@ -71,9 +71,11 @@ def sphere_clearance(points: ArrayLike, centers: ArrayLike, radius: ArrayLike, p
     points : (..., M, 3), centers : (..., k, 3) (same leading dimensions), radius : (k,).
     Returns ``(...,)``, the minimum over points and spheres of ``|p - c| - radius`` (m, negative
     inside a sphere); with ``per_sphere=True`` returns ``(..., k)`` (minimum over points only).
-    The distances are :func:`cwbc.geometry.sphere_distances`.
+    The distances are the controller's: :meth:`cwbc.geometry.ObstacleSet.distances`, so the
+    clearance a run reports is the distance its controller's barrier sees.
     """
-    d: np.ndarray = sphere_distances(points, centers, radius).min(axis=-2)  # (..., k)
+    obs = ObstacleSet(sphere_centers=centers, sphere_radii=radius)
+    d: np.ndarray = obs.distances(points).min(axis=-2)  # (..., k)
     return d if per_sphere else d.min(axis=-1)
 
 

@@ -42,6 +42,7 @@ from typing import Any
 import numpy as np
 
 from ..control import Change, Controller, ManagedController, Sphere, TaskManager
+from ..geometry import ObstacleSet
 from ..io import JsonLinesFile
 from ..plant import Plant
 from ..robot import RobotSpec
@@ -148,13 +149,9 @@ def _json_default(o: object) -> Any:
     return str(o)
 
 
-def _sphere_distance(bb: np.ndarray, obstacles: Sequence[tuple[tuple[float, float, float], float]]) -> float | None:
-    if not obstacles:
-        return None
-    d = math.inf
-    for c, r in obstacles:
-        d = min(d, float(np.linalg.norm(bb - np.asarray(c), axis=-1).min() - r))
-    return d
+def _clearance(bb: np.ndarray, obstacles: ObstacleSet | None) -> float | None:
+    """The body's clearance from the spheres, by the controller's own distance (None without any)."""
+    return None if obstacles is None else float(obstacles.min_distance(bb))
 
 
 class _Session:
@@ -183,6 +180,11 @@ class _Session:
         self.obstacles = None
         if config.obstacles:
             self.obstacles = [Sphere(list(c), r) for c, r in config.obstacles]
+        self._obstacle_set = None
+        if config.obstacles:
+            self._obstacle_set = ObstacleSet(
+                sphere_centers=[c for c, _ in config.obstacles], sphere_radii=[r for _, r in config.obstacles]
+            )
         self.quit = False
         self.rec: dict[str, list[np.ndarray]] = {k: [] for k in (*CYCLE_SERIES, "q_raw", "clearance", "mode_index")}
         self.mode_labels: list[str] = []
@@ -249,7 +251,7 @@ class _Session:
         x_v = self.virtual.backbone(self.pps)
         e_tip = float(np.linalg.norm(bb[-1] - x_v[-1]))
         e_sh = float(np.linalg.norm(bb - x_v, axis=-1).mean())
-        clr = _sphere_distance(bb, self.cfg.obstacles)
+        clr = _clearance(bb, self._obstacle_set)
         label = self.manager.mode_label
         if label not in self.mode_labels:
             self.mode_labels.append(label)
