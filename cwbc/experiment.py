@@ -155,6 +155,7 @@ def run_map(
     tasks = list(tasks)
     total = len(tasks)
     out: list[Any] = [None] * total
+    log.info("%s: %d task(s) on %s", label, total, backend.describe())
     if progress is not None:
         progress(0, total, label)
     done = 0
@@ -163,7 +164,6 @@ def run_map(
         done += 1
         if progress is not None:
             progress(done, total, label, describe(res) if describe is not None else "")
-    log.debug("run_map: %d tasks on %s", total, backend.describe())
     return out
 
 

@@ -3,7 +3,11 @@ and calls one library function."""
 
 from __future__ import annotations
 
+import logging
+
 import click
+from rich.console import Console
+from rich.logging import RichHandler
 
 from .broncho import broncho
 from .compare import compare_cmd, train_policy_cmd
@@ -16,13 +20,18 @@ from .simulate import simulate
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(package_name="cwbc")
-def cli() -> None:
+@click.option("-v", "--verbose", count=True, help="Show the library's log: -v for info, -vv for debug messages.")
+def cli(verbose: int) -> None:
     """cwbc -- continuum whole-body control.
 
     Model, learn, simulate and control a tendon-driven continuum robot by its
     whole shape.  Run `cwbc COMMAND --help` for the options and examples of
     each command.
     """
+    level = logging.WARNING if verbose == 0 else logging.INFO if verbose == 1 else logging.DEBUG
+    handler = RichHandler(console=Console(stderr=True), show_path=False)  # the log on stderr, results on stdout
+    logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s", handlers=[handler])
+    logging.getLogger("cwbc").setLevel(level)
 
 
 cli.add_command(model)

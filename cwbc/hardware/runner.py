@@ -31,6 +31,7 @@ arrival -> the resulting SET written), ``controller`` (time in ``step``).
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 import signal
@@ -58,6 +59,8 @@ from .safety import CommandGuard, UnsafeCommand
 
 if TYPE_CHECKING:
     import serial
+
+logger = logging.getLogger(__name__)
 
 __all__ = [
     "RunConfig",
@@ -528,6 +531,7 @@ def run_robot(
             )
     code = EXIT_CODES[reason]
     log.event("end", stop_reason=reason, message=message, exit_code=code, summary=stats)
+    logger.info("run-robot stopped: %s (%s), exit code %d", reason, message, code)
     log.close()
     return RunResult(reason, message, code, stats, t_arr, q_arr, cmd_arr, ref_arr)
 

@@ -26,6 +26,7 @@ from __future__ import annotations
 import copy
 import csv
 import io
+import logging
 import math
 import os
 import time
@@ -45,6 +46,8 @@ from .anode import HybridBackbone, HybridConfig
 from .dataset import BackboneDataset, check_same_robot
 from .hybrid import HybridModel
 from .threads import torch_threads
+
+log = logging.getLogger(__name__)
 
 __all__ = [
     "TrainConfig",
@@ -442,6 +445,13 @@ def _train(
                         best_state = copy.deepcopy(module.state_dict())
                     else:
                         bad_evals += 1
+                    log.info(
+                        "iteration %d: validation mean backbone error %.4f mm (best %.4f mm at %d)",
+                        it,
+                        val * 1e3,
+                        best_val * 1e3,
+                        best_iter,
+                    )
                     if on_eval is not None:
                         on_eval(rec)
                     bar.note(f"val {val * 1e3:.3f} mm (best {best_val * 1e3:.3f})")
@@ -483,9 +493,7 @@ def _train(
     try:
         plot_learning_curve(history, metrics, out / "learning_curve.png")
     except Exception as exc:  # noqa: BLE001 - a figure must not lose a trained model
-        import warnings
-
-        warnings.warn(f"learning curve not written: {exc}", stacklevel=2)
+        log.warning("learning curve not written: %s", exc)
     return TrainResult(out, metrics, model, history)
 
 
