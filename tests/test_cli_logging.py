@@ -8,8 +8,8 @@ import sys
 
 
 def _simulate(tmp_path, *flags):
-    cmd = [sys.executable, "-m", "cwbc_cli.main", *flags, "simulate", "--scenario", "circle", "--duration", "0.2",
-           "--no-figures", "--quiet", "--out", str(tmp_path)]
+    args = "simulate --scenario circle --duration 0.2 --no-figures --quiet".split()
+    cmd = [sys.executable, "-m", "cwbc_cli.main", *flags, *args, "--out", str(tmp_path)]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=120)
 
 
