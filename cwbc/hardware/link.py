@@ -44,6 +44,8 @@ def open_port(port: str, baud: int = P.DEFAULT_BAUD, timeout: float = 0.005) -> 
     """Open a device path (``/dev/ttyACM0``, ``/dev/pts/3``) or any pyserial URL (``loop://``,
     ``socket://127.0.0.1:5555``) as a raw 8N1 serial port; input left over from earlier is
     discarded."""
+    if port.startswith("socket://"):  # a read of a burst waits this long for more bytes
+        timeout = min(timeout, 0.001)
     try:
         ser = serial.serial_for_url(port, baudrate=int(baud), timeout=timeout, write_timeout=1.0)
     except (serial.SerialException, ValueError, OSError) as exc:
@@ -53,6 +55,11 @@ def open_port(port: str, baud: int = P.DEFAULT_BAUD, timeout: float = 0.005) -> 
     except Exception:  # some URL handlers do not support it
         pass
     return ser
+
+
+def _is_socket(ser: object) -> bool:
+    """True for pyserial's ``socket://`` URL handler."""
+    return type(ser).__module__.endswith("protocol_socket")
 
 
 class RunLog(JsonLinesFile):
@@ -402,10 +409,14 @@ class RobotLink:
 
     def _read_loop(self) -> None:
         ser = self.ser
+        # pyserial's socket:// handler reports in_waiting as 0 or 1 (readable or not), so reading
+        # in_waiting bytes would take one byte a pass and fall behind the telemetry: read what
+        # the socket holds in one call there (its read returns at the port's short timeout)
+        burst = 4096 if _is_socket(ser) else 0
         while self._alive.is_set():
             try:
                 n = ser.in_waiting
-                data = ser.read(n if n > 0 else 1)
+                data = ser.read(burst if (burst and n > 0) else (n if n > 0 else 1))
             except Exception as exc:  # device unplugged, socket closed, ...
                 if self._alive.is_set():
                     self.log.event("link_error", error=str(exc))
