@@ -43,7 +43,9 @@ def cli_reference(width: int = 100) -> str:
     out.append("")
     for path, cmd in entries:
         name = " ".join(path)
-        ctx = click.Context(cmd, info_name=name, terminal_width=width, max_content_width=width)
+        ctx = click.Context(
+            cmd, info_name=name, terminal_width=width, max_content_width=width, help_option_names=["-h", "--help"]
+        )
         out += [f"## {name}", "", "```text", cmd.get_help(ctx).rstrip(), "```", ""]
     return "\n".join(out) + "\n"
 
