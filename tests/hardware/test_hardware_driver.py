@@ -443,9 +443,13 @@ def test_limits_disagreement_is_caught_by_the_robot(tmp_path):
     finally:
         emu.stop()
     assert res.stop_reason == "NAK" and "RANGE" in res.message
-    sets = np.array(emu.received_sets)
-    assert sets[:-1, 1].max() <= 0.015 < sets[-1, 1]  # the refused one is the first beyond 0.015
-    assert np.all(emu.q <= 0.015 + 1e-12)
+    c1 = np.array(emu.received_sets)[:, 1]
+    first = int(np.argmax(c1 > 0.015))  # the first SET beyond the robot's limit
+    assert c1[first] > 0.015 and c1[:first].max() <= 0.015
+    # its NAK may cross the next SETs in flight (the link is asynchronous): the host stops within
+    # two control periods, and the robot refuses every SET past its limit meanwhile
+    assert len(c1) - first <= 3 and np.all(c1[first:] > 0.015)
+    assert np.all(emu.q <= 0.015 + 1e-12)  # the robot never moved past its own limit
 
 
 def test_interrupts_during_a_session_are_deferred_to_safe_points():
