@@ -174,7 +174,8 @@ def test_corrupted_and_truncated_frames_are_dropped_and_counted(tmp_path):
     assert res.stop_reason == "COMPLETED", res.message
     link = res.stats["link"]
     n_corrupt = emu.counters["tx_corrupted"]
-    assert n_corrupt > 20
+    # 5 % of the frames of 1.5 s (about 22 expected; how many frames go out depends on the machine)
+    assert n_corrupt >= 10
     # every corrupted frame is dropped (none decodes); at most the first partial line and
     # frames still in flight at the end are not counted
     assert n_corrupt - 3 <= link["rx_bad"] + link["rx_resync_partial"] <= n_corrupt
