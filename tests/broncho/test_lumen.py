@@ -534,8 +534,7 @@ def test_onnx_detector_runs_a_real_model(tmp_path):
 # ------------------------------------------------------------- the phantom, rendered
 @pytest.fixture(scope="module")
 def carina_view():
-    camera = pytest.importorskip("cwbc.broncho.camera")
-    from cwbc.broncho import make_airway
+    from cwbc.broncho import camera, make_airway
 
     air = make_airway(None)
     cam = camera.PinholeCamera(width=N, height=N, fov_deg=100.0)

@@ -369,7 +369,6 @@ def test_emulator_config_errors():
 def test_shape_feedback_corrects_the_measured_tip_on_the_cosserat_emulator():
     """The Cosserat emulator sags under gravity: SHAPE frames show the real tip several mm off
     the nominal model.  With --shape-feedback the measured tip error drops well below that."""
-    pytest.importorskip("cwbc.plant")
     spec = RobotSpec.from_toml(__import__("pathlib").Path(__file__).resolve().parents[2] / "robots" / "default.toml")
     out = {}
     for fb in (False, True):

@@ -23,14 +23,6 @@ CWBC = [sys.executable, "-m", "cwbc_cli.main"]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
 
 
-def have_mppi() -> bool:
-    try:
-        from cwbc.control import MPPI, MPPIConfig  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
 class Emulator:
     """`cwbc emulate-robot` in a subprocess; .port is read from its first stdout line."""
 
@@ -68,7 +60,6 @@ def run_robot(port, *args, timeout=90):
     )
 
 
-@pytest.mark.skipif(not have_mppi(), reason="cwbc.control.MPPI not available yet")
 def test_mppi_tracks_a_circle_through_the_emulator_like_in_simulation(tmp_path):
     from cwbc.control import MPPI, MPPIConfig
     from cwbc.hardware.runner import make_run_reference

@@ -289,7 +289,6 @@ def test_bad_runner_arguments(spec):
 
 
 # ---------------------------------------------------------------------- with the real MPPI
-mppi = pytest.importorskip("cwbc.control.mppi")
 
 
 def test_real_mppi_short_obstacle_trial(spec):
