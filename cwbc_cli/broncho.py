@@ -6,7 +6,7 @@ import click
 
 from cwbc.plant import PLANT_KINDS
 
-from .common import load_robot, progress_bar, robot_option
+from .common import jobs_option, load_robot, progress_bar, robot_option
 
 
 @click.group("broncho")
@@ -88,9 +88,7 @@ def _nav_options(f):
         default=None,
         help="Use this phantom.json instead of building one.",
     )(f)
-    f = click.option(
-        "--jobs", type=int, default=1, show_default=True, help="Parallel trials (joblib processes; -1 = all cores)."
-    )(f)
+    f = jobs_option(f)
     f = click.option(
         "--time-limit",
         type=click.FloatRange(min=0, min_open=True),

@@ -30,6 +30,17 @@ def load_robot(path: str | None) -> RobotSpec:
         raise click.BadParameter(str(exc), param_hint="--robot") from None
 
 
+def jobs_option(f):
+    """``--jobs N``: worker processes of :func:`cwbc.experiment.run_map` (-1: every core)."""
+    return click.option(
+        "--jobs",
+        type=int,
+        default=1,
+        show_default=True,
+        help="Parallel processes (-1: all cores); results do not depend on it.",
+    )(f)
+
+
 def robot_option(f):
     return click.option(
         "--robot",

@@ -8,7 +8,7 @@ import click
 
 from cwbc.plant import PLANT_KINDS
 
-from .common import load_robot, progress_bar, robot_option
+from .common import jobs_option, load_robot, progress_bar, robot_option
 
 
 @click.command("compare")
@@ -35,13 +35,7 @@ from .common import load_robot, progress_bar, robot_option
     show_default=True,
     help="Run seed (identical trials for every controller).",
 )
-@click.option(
-    "--jobs",
-    type=int,
-    default=1,
-    show_default=True,
-    help="Parallel processes (-1: all cores); results do not depend on it.",
-)
+@jobs_option
 @click.option(
     "--duration",
     type=click.FloatRange(min=0, min_open=True),

@@ -9,7 +9,7 @@ import click
 from cwbc.plant import PLANT_KINDS
 from cwbc.sim.scenarios import SCENARIO_NAMES
 
-from .common import load_robot, progress_bar, robot_option
+from .common import jobs_option, load_robot, progress_bar, robot_option
 
 
 def _fmt(agg: dict, key: str, scale: float, digits: int) -> str:
@@ -97,13 +97,7 @@ def _print_table(results, out_dir: Path | None) -> None:
     show_default=True,
     help="Run seed (trials get SeedSequence children).",
 )
-@click.option(
-    "--jobs",
-    type=int,
-    default=1,
-    show_default=True,
-    help="Parallel processes (-1: all cores); results do not depend on it.",
-)
+@jobs_option
 @click.option(
     "--out",
     "out_dir",
