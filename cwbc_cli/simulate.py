@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 
 from cwbc.plant import PLANT_KINDS
+from cwbc.sim.config import DEFAULT_FEEDBACK_GAIN
 from cwbc.sim.scenarios import SCENARIO_NAMES
 
 from .common import jobs_option, load_robot, progress_bar, robot_option
@@ -140,6 +141,25 @@ def _print_table(results, out_dir: Path | None) -> None:
     default=None,
     help="First-order actuator lag time constant in ms (default: none).",
 )
+@click.option(
+    "--shape-feedback",
+    is_flag=True,
+    help="Whole-shape feedback: MPPI plans with its model corrected by the measured offset of every backbone "
+    "point (offset-free MPC's constant-disturbance estimate).",
+)
+@click.option(
+    "--feedback-gain",
+    type=click.FloatRange(min=0, max=1, min_open=True),
+    default=DEFAULT_FEEDBACK_GAIN,
+    show_default=True,
+    help="With --shape-feedback: weight of a new shape measurement in the offset estimate (1: the last one only).",
+)
+@click.option(
+    "--sensor-noise-mm",
+    type=click.FloatRange(min=0, max=10),
+    default=None,
+    help="Shape sensor noise, standard deviation per point and axis in mm (default 0; seen only with --shape-feedback).",
+)
 @click.option("--no-figures", is_flag=True, help="Skip the PNG figures and the GIF.")
 @click.option("--no-gif", is_flag=True, help="Write the PNG figures but not the animated GIF.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
@@ -156,6 +176,9 @@ def simulate(
     plant_kind,
     model_path,
     lag_ms,
+    shape_feedback,
+    feedback_gain,
+    sensor_noise_mm,
     no_figures,
     no_gif,
     quiet,
@@ -177,6 +200,7 @@ def simulate(
       cwbc simulate --scenario helix --duration 4 --no-figures --robot robots/default.toml
       cwbc simulate --scenario circle --plant cosserat --lag-ms 30 --trials 5
       cwbc simulate --scenario circle --plant cosserat --model results/learn/model --trials 5
+      cwbc simulate --scenario circle --plant cosserat --lag-ms 20 --shape-feedback --sensor-noise-mm 0.1
     """
     from cwbc.plant import PlantFactory
     from cwbc.sim import file_scenario, load_config_file
@@ -186,14 +210,15 @@ def simulate(
         raise click.UsageError("give either --scenario or --reference, not both")
     spec = load_robot(robot_path)
     try:
-        factory, sim_config = load_config_file(config_path, {"duration": duration})
+        noise = None if sensor_noise_mm is None else sensor_noise_mm / 1e3
+        factory, sim_config = load_config_file(config_path, {"duration": duration, "sensor_noise": noise})
     except ValueError as exc:
         raise click.BadParameter(str(exc), param_hint="--config") from None
-    if model_path is not None:
+    if model_path is not None or shape_feedback:
         from cwbc.sim import MPPIFactory
 
         try:
-            factory = MPPIFactory(factory.config, factory.weights, model_path=model_path)
+            factory = MPPIFactory(factory.config, factory.weights, model_path=model_path, shape_feedback=shape_feedback)
         except ValueError as exc:
             raise click.BadParameter(str(exc), param_hint="--model") from None
     if reference_path is not None:

@@ -30,6 +30,7 @@ Modules: :mod:`.interface` (the protocol and the info), :mod:`.validation` (inpu
 from ..geometry import Capsule, ObstacleSet, SDFObstacle, Sphere, as_obstacle_set, point_segment_distance
 from .baselines import JacobianPD, PDConfig, PDStepInfo, TipMPPI
 from .costs import CostWeights, horizon_cost, obstacle_penalty, tip_nullspace_projector
+from .feedback import ShapeCorrectedModel, ShapeFeedback, ShapeSensing
 from .gradient_mpc import GradientMPC, MPCConfig, MPCFromMPPI, MPCStepInfo, MPPIFromMPC
 from .interface import ControlInfo, Controller
 from .linearized_cost import LinearizedCost
@@ -44,6 +45,9 @@ __all__ = [
     "make_controller",
     "Controller",
     "ControlInfo",
+    "ShapeCorrectedModel",
+    "ShapeFeedback",
+    "ShapeSensing",
     "MPPI",
     "MPPIConfig",
     "StepInfo",

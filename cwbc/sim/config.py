@@ -15,6 +15,7 @@ import numpy as np
 import tomli_w
 
 from ..control import MPPI, CostWeights, MPPIConfig
+from ..control.feedback import ShapeCorrectedModel, ShapeFeedback, check_feedback_gain
 from ..io import read_text, to_jsonable
 from ..metrics import DEFAULT_SETTLE_THRESHOLD, DEFAULT_SETTLE_WINDOW
 from ..robot import RobotSpec
@@ -28,7 +29,12 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-__all__ = ["SimConfig", "MPPIFactory", "config_toml", "load_config_file"]
+__all__ = ["SimConfig", "MPPIFactory", "config_toml", "load_config_file", "DEFAULT_FEEDBACK_GAIN"]
+
+# weight of a new shape measurement in the offset estimate (docs/results/tracking.md: on the
+# Cosserat plant with 20 ms lag, 0.5 is the best of 0.2 / 0.5 / 1 with 0.5 mm sensor noise, and
+# within 0.13 mm of the best without noise)
+DEFAULT_FEEDBACK_GAIN = 0.5
 
 
 # ---------------------------------------------------------------------------- configuration
@@ -45,6 +51,9 @@ class SimConfig:
     clearance_points_per_segment : dense sampling for the obstacle clearance.
     clearance_threshold : required clearance (m), reported as violations.
     check_reachability : solve an IK for every reference sample and report misses.
+    sensor_noise : standard deviation (m) of the shape sensor's error on every measured backbone
+        point, independent per point, axis and step (0: exact), drawn from the trial's own seed;
+        only a controller with shape feedback sees the measured shape.
     """
 
     dt: float | None = None
@@ -56,6 +65,7 @@ class SimConfig:
     clearance_points_per_segment: int = 50
     clearance_threshold: float = CLEARANCE_THRESHOLD
     check_reachability: bool = True
+    sensor_noise: float = 0.0
 
     def __post_init__(self) -> None:
         def pos(name: str, allow_none: bool = False) -> None:
@@ -79,6 +89,10 @@ class SimConfig:
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise ValueError(f"SimConfig.{name} must be an integer >= 1, got {v!r}")
             object.__setattr__(self, name, int(v))
+        sn = self.sensor_noise
+        if isinstance(sn, bool) or not isinstance(sn, (int, float)) or not math.isfinite(sn) or not 0 <= sn <= 0.01:
+            raise ValueError(f"SimConfig.sensor_noise must be in [0, 0.01] m (a standard deviation), got {sn!r}")
+        object.__setattr__(self, "sensor_noise", float(sn))
         if not isinstance(self.check_reachability, bool):
             raise ValueError(f"SimConfig.check_reachability must be true or false, got {self.check_reachability!r}")
 
@@ -92,7 +106,10 @@ class MPPIFactory:
     config : MPPIConfig or None (defaults); weights : CostWeights or None (defaults);
     model_path : None (the kinematic model) or a trained residual model folder
     (``cwbc train-residual --out DIR``), loaded once per worker process and given to MPPI as
-    its model.
+    its model; shape_feedback : plan with the model corrected by the measured backbone
+    (:class:`cwbc.control.ShapeCorrectedModel`; the controller is a
+    :class:`cwbc.control.ShapeFeedback`); feedback_gain : weight in (0, 1] of a new shape
+    measurement in the offset estimate.
     """
 
     def __init__(
@@ -100,10 +117,16 @@ class MPPIFactory:
         config: MPPIConfig | None = None,
         weights: CostWeights | None = None,
         model_path: str | os.PathLike[str] | None = None,
+        shape_feedback: bool = False,
+        feedback_gain: float = DEFAULT_FEEDBACK_GAIN,
     ) -> None:
         self.config = MPPIConfig() if config is None else config
         self.weights = CostWeights() if weights is None else weights
         self.model_path = None if model_path is None else str(model_path)
+        if not isinstance(shape_feedback, bool):
+            raise ValueError(f"shape_feedback must be true or false, got {shape_feedback!r}")
+        self.shape_feedback = shape_feedback
+        self.feedback_gain = check_feedback_gain(feedback_gain)
         if self.model_path is not None:
             _load_model(self.model_path)  # fail early, in the parent, on a bad path
 
@@ -111,17 +134,27 @@ class MPPIFactory:
     def dt(self) -> float:
         return float(self.config.dt)
 
-    def __call__(self, spec: RobotSpec, seed: int) -> MPPI:
+    def __call__(self, spec: RobotSpec, seed: int) -> MPPI | ShapeFeedback:
         cfg = dataclasses.replace(self.config, seed=int(seed)) if _has_field(self.config, "seed") else self.config
         model = None if self.model_path is None else _load_model(self.model_path)
-        return MPPI(spec, config=cfg, weights=self.weights, model=model)
+        if not self.shape_feedback:
+            return MPPI(spec, config=cfg, weights=self.weights, model=model)
+        corrected = ShapeCorrectedModel(spec, model, gain=self.feedback_gain)
+        mppi = MPPI(spec, config=cfg, weights=self.weights, model=corrected)
+        return ShapeFeedback(mppi, corrected, cfg.points_per_segment)
 
     def describe(self) -> dict[str, Any]:
         mppi = to_jsonable(self.config)
         if isinstance(mppi, dict) and "seed" in mppi:
             mppi["seed"] = "per trial: trials[i].params.controller_seed (from SeedSequence(seed).spawn)"
         model = "kinematic" if self.model_path is None else f"learned residual: {self.model_path}"
-        return {"controller": "mppi", "model": model, "mppi": mppi, "weights": to_jsonable(self.weights)}
+        out = {"controller": "mppi", "model": model, "mppi": mppi, "weights": to_jsonable(self.weights)}
+        out["shape_feedback"] = (
+            {"gain": self.feedback_gain, "estimate": "offset of every measured backbone point, held over the horizon"}
+            if self.shape_feedback
+            else False
+        )
+        return out
 
 
 def _load_model(path: str) -> HybridModel:

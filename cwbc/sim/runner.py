@@ -69,6 +69,15 @@ def trial_seeds(seed: int, n_trials: int) -> list[tuple[np.random.SeedSequence, 
     return out
 
 
+def sensor_rng(ctrl_seed: int) -> np.random.Generator:
+    """The shape sensor's noise stream of the trial whose controller seed is ``ctrl_seed``
+    (its own stream: the noise does not shift the controller's or the scenario's draws)."""
+    return np.random.default_rng(np.random.SeedSequence(int(ctrl_seed), spawn_key=(_SENSOR_STREAM,)))
+
+
+_SENSOR_STREAM = 0x5E5
+
+
 def build_and_run(
     spec: RobotSpec,
     scenario: Scenario,
@@ -86,7 +95,7 @@ def build_and_run(
     setup = scenario.trial(spec, rng, config.duration)
     controller = controller_factory(spec, ctrl_seed)
     plant = (plant_factory or _nominal_plant_factory)(spec)
-    res = run_trial(spec, setup, controller, plant, config, index=index)
+    res = run_trial(spec, setup, controller, plant, config, index=index, sensor_rng=sensor_rng(ctrl_seed))
     res.params["controller_seed"] = ctrl_seed
     return res, controller
 

@@ -8,7 +8,10 @@ One control step ``k = 0..N-1`` at time ``t_k = k dt``:
 2. its command is checked (finite, inside the limits -- never clipped silently) and applied
    to the plant for ``dt``;
 3. the plant's own backbone is read back and recorded at ``t_{k+1}``; the tip error is the
-   distance between the *plant's* tip and ``p_ref(t_{k+1})``.
+   distance between the *plant's* tip and ``p_ref(t_{k+1})``;
+4. a controller with shape feedback (:class:`cwbc.control.ShapeSensing`) is told the measured
+   backbone at its own sampling: the plant's, plus the shape sensor's noise
+   (``SimConfig.sensor_noise``, from ``sensor_rng``).
 
 So the recorded series have ``N = round(duration / dt)`` samples at ``t = dt, 2 dt, .. N dt``.
 """
@@ -22,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from .. import metrics as M
-from ..control import Controller
+from ..control import Controller, ShapeSensing
 from ..io import to_jsonable
 from ..plant import NominalPlant, Plant
 from ..references import check_reachability
@@ -71,8 +74,12 @@ def run_trial(
     plant: Plant | None = None,
     config: SimConfig = SimConfig(),
     index: int = 0,
+    sensor_rng: np.random.Generator | None = None,
 ) -> TrialResult:
     """Run one closed-loop trial and compute its metrics.
+
+    sensor_rng : the shape sensor's noise stream (required when ``config.sensor_noise > 0`` and
+    the controller has shape feedback).
 
     Returns a :class:`TrialResult` whose ``arrays`` hold ``t (N,)``, ``q (N, nq)`` (plant),
     ``q_cmd (N, nq)``, ``tip (N, 3)``, ``tip_ref (N, 3)``, ``tip_error (N,)``,
@@ -122,6 +129,9 @@ def run_trial(
     step_time = np.empty(n)
     clearance = np.empty(n)  # filled and recorded only when there are obstacles
 
+    sensor: ShapeSensing | None = controller if isinstance(controller, ShapeSensing) else None
+    if sensor is not None and config.sensor_noise > 0 and sensor_rng is None:
+        raise ValueError("sensor_noise > 0 needs a sensor_rng (the trial's noise stream)")
     controller.reset()
     plant.reset(np.asarray(setup.q0, dtype=float))
     bb0 = np.asarray(plant.backbone(pps), dtype=float)
@@ -150,6 +160,12 @@ def run_trial(
         bb = np.asarray(plant.backbone(pps), dtype=float)
         bb_rec[k] = bb
         tip_rec[k] = bb[-1]
+        if sensor is not None:
+            seen: np.ndarray = np.array(plant.backbone(sensor.points_per_segment), dtype=np.float64)
+            if config.sensor_noise > 0:
+                assert sensor_rng is not None
+                seen += sensor_rng.normal(0.0, config.sensor_noise, seen.shape)
+            sensor.observe_shape(q, seen)
         if obs is not None:
             dense = np.asarray(plant.backbone(config.clearance_points_per_segment), dtype=float)
             clearance[k] = sphere_clearance(dense, centers_all[k + 1], radius)

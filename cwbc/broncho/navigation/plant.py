@@ -1,6 +1,7 @@
 """The robot's body in the airway: the plant that the metrics, the camera and the wall see
 (:class:`AirwayPlant`), the rigid wall it cannot be pushed through (:func:`_wall_blocks`), and the
-controller's model corrected by the measured shape (:class:`ShapeCorrectedModel`)."""
+controller's model corrected by the measured shape (:class:`ShapeCorrectedModel`, from
+:mod:`cwbc.control.feedback`)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ from typing import Literal, overload
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ...control.interface import BackboneModel
+from ...control.feedback import ShapeCorrectedModel
 from ...model import backbone as model_backbone
 from ...plant import CosseratPlant
 from ...robot import RobotSpec
@@ -99,56 +100,6 @@ class AirwayPlant:
         Rm = Rm.copy()
         Rm[-1] = transport_frame(Rm[-1], t / np.linalg.norm(t))
         return stage.to_world(x), np.einsum("ij,mjk->mik", stage.R, Rm)
-
-
-class ShapeCorrectedModel:
-    """A backbone model plus the offset of the measured backbone from it: offset-free MPC's
-    constant-disturbance estimate, with the body's shape measured (shape sensing).
-
-    spec : the robot (its limits are the ones MPPI checks); base : the model corrected, an object
-    with ``backbone(q (..., nq), points_per_segment)`` of the same geometry (segment lengths and
-    tendon distances), e.g. a learned :class:`cwbc.learn.HybridModel` [None: the kinematic model].
-    :meth:`measure` stores ``x_measured - base(q)`` per sampling; :meth:`backbone` adds it to the
-    base model at any actuation (the Jacobian is the base model's).  A drop-in ``model`` for
-    :class:`cwbc.control.MPPI` and the body model of the safety filter."""
-
-    def __init__(self, spec: RobotSpec, base: BackboneModel | None = None) -> None:
-        self.spec = spec
-        if base is not None:
-            if not callable(getattr(base, "backbone", None)):
-                raise ValueError(
-                    "base model must have a backbone(q, points_per_segment) method (e.g. cwbc.learn.HybridModel)"
-                )
-            bspec = getattr(base, "spec", None)
-            if bspec is not None:
-                got = [(g.l0, g.d) for g in bspec.segments]
-                want = [(g.l0, g.d) for g in spec.segments]
-                if got != want:
-                    raise ValueError(
-                        f"the learned model describes another robot: segments (l0, d) {got}, "
-                        f"the navigated robot has {want}"
-                    )
-        self.base = base
-        self.offset: dict[int, np.ndarray] = {}
-
-    def _base(self, q: ArrayLike, pps: int) -> np.ndarray:
-        if self.base is None:
-            return model_backbone(self.spec, q, pps)
-        return np.asarray(self.base.backbone(np.asarray(q, dtype=float), pps), dtype=float)
-
-    def measure(self, q: ArrayLike, x_measured: ArrayLike, pps: int) -> None:
-        x = np.asarray(x_measured, dtype=float)
-        m = self.spec.n_segments * int(pps)
-        if x.shape != (m, 3) or not np.all(np.isfinite(x)):
-            raise ValueError(
-                f"measured backbone must be ({m}, 3) finite points for {pps} points per segment, got shape {x.shape}"
-            )
-        self.offset[int(pps)] = x - self._base(q, int(pps))
-
-    def backbone(self, q: ArrayLike, points_per_segment: int) -> np.ndarray:
-        x = self._base(q, points_per_segment)
-        d = self.offset.get(int(points_per_segment))
-        return x if d is None else x + d
 
 
 def _wall_blocks(
