@@ -15,6 +15,7 @@ from .control import control_cmd
 from .hardware import emulate_robot_cmd, replay_cmd, run_robot_cmd
 from .learn import eval_model_cmd, export_model_cmd, make_dataset_cmd, train_residual_cmd
 from .model_cmds import bench, demo, model
+from .reproduce import reproduce_cmd
 from .simulate import simulate
 
 
@@ -49,6 +50,7 @@ cli.add_command(train_residual_cmd)
 cli.add_command(eval_model_cmd)
 cli.add_command(export_model_cmd)
 cli.add_command(broncho)
+cli.add_command(reproduce_cmd)
 
 
 if __name__ == "__main__":  # pragma: no cover

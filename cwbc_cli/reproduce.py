@@ -1,0 +1,324 @@
+"""``cwbc reproduce NAME``: regenerate a results page of ``docs/results/`` from one command.
+
+A recipe is a list of rows; each row is one ``cwbc simulate`` command line, run here in this
+process exactly as a user would type it (the page prints it).  Every row of a page is run from
+the same commit in the same call, so no table mixes code versions; the page names that commit,
+whether the tree had changes, the machine and the library versions (``cwbc.experiment.provenance``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shlex
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import click
+
+from cwbc.io import write_json_atomic, write_text_atomic
+
+__all__ = ["reproduce_cmd", "RECIPES"]
+
+TRACKING = ("circle", "curvy-edge", "ellipse", "butterfly", "helix")
+# the paper's Table I (simulation): RMSE and mean tip error per trajectory, mm
+PAPER_RMSE = {"circle": 5.6, "curvy-edge": 6.1, "ellipse": 5.9, "butterfly": 7.8, "helix": 5.2}
+PAPER_MEAN = {"circle": 2.3, "curvy-edge": 3.2, "ellipse": 2.5, "butterfly": 3.3, "helix": 2.5}
+IDEAL = "nominal = the controller's model"
+REALISTIC = "Cosserat rod, 20 ms lag"
+NOISY = "Cosserat rod, 20 ms lag, 0.5 mm shape-sensor noise"
+
+
+@dataclass(frozen=True)
+class Row:
+    """One line of a table: what it is, on which plant, with which model, and its arguments
+    (added to ``cwbc simulate --scenario S --trials N --seed 0 --jobs J --out DIR``)."""
+
+    key: str
+    method: str
+    plant: str
+    model: str
+    args: tuple[str, ...] = ()
+    needs_model: bool = False
+
+
+@dataclass(frozen=True)
+class Recipe:
+    title: str
+    intro: str
+    scenarios: tuple[str, ...]
+    rows: tuple[Row, ...]
+    render: Callable[[Recipe, dict[str, dict[str, Any]], int], list[str]] = field(repr=False)
+
+
+def _rows(model_rows: bool = True) -> tuple[Row, ...]:
+    rows = [
+        Row("guided", "QP-guided MPPI (the default)", IDEAL, "kinematic"),
+        Row(
+            "plain", "plain MPPI (`lq_guide = 0`)", IDEAL, "kinematic", ("--config", "examples/configs/plain-mppi.toml")
+        ),
+        Row(
+            "qp",
+            "bounded QP alone (K = 2)",
+            IDEAL,
+            "kinematic",
+            ("--config", "examples/configs/bounded-qp.toml"),
+        ),
+        Row("cosserat", "QP-guided MPPI", REALISTIC, "kinematic", ("--plant", "cosserat", "--lag-ms", "20")),
+        Row(
+            "cosserat-fb",
+            "QP-guided MPPI + whole-shape feedback",
+            NOISY,
+            "kinematic",
+            ("--plant", "cosserat", "--lag-ms", "20", "--shape-feedback", "--sensor-noise-mm", "0.5"),
+        ),
+    ]
+    if model_rows:
+        rows += [
+            Row("learned", "QP-guided MPPI", REALISTIC, "learned", ("--plant", "cosserat", "--lag-ms", "20"), True),
+            Row(
+                "learned-fb",
+                "QP-guided MPPI + whole-shape feedback",
+                NOISY,
+                "learned",
+                ("--plant", "cosserat", "--lag-ms", "20", "--shape-feedback", "--sensor-noise-mm", "0.5"),
+                True,
+            ),
+        ]
+    return tuple(rows)
+
+
+# ------------------------------------------------------------------------------- rendering
+def _agg(summary: dict[str, Any], key: str) -> tuple[float, float]:
+    a = summary["aggregate"].get(key, {})
+    mean, std = a.get("mean"), a.get("std")
+    return (math.nan if mean is None else float(mean), math.nan if std is None else float(std))
+
+
+def _mm(summary: dict[str, Any], key: str, digits: int = 2, spread: bool = True) -> str:
+    mean, std = _agg(summary, key)
+    if math.isnan(mean):
+        return "n/a"
+    return f"{mean * 1e3:.{digits}f} ± {std * 1e3:.{digits}f}" if spread else f"{mean * 1e3:.{digits}f}"
+
+
+def _seconds(summary: dict[str, Any], key: str) -> str:
+    """Mean settling time over the trials that settled, and how many did not."""
+    vals = [v for v in _trial_values(summary, key) if math.isfinite(v)]
+    n = len(summary.get("trials", []))
+    if not vals:
+        return "never settled"
+    text = f"{sum(vals) / len(vals):.2f}"
+    return text if len(vals) == n else f"{text} ({n - len(vals)} of {n} never settled)"
+
+
+def _trial_values(summary: dict[str, Any], key: str) -> list[float]:
+    return [float(t["metrics"][key]) for t in summary.get("trials", []) if t["metrics"].get(key) is not None]
+
+
+def _head(cols: Sequence[str]) -> list[str]:
+    return ["| " + " | ".join(cols) + " |", "|" + "|".join("---" if i < 3 else "---:" for i in range(len(cols))) + "|"]
+
+
+def _render_table1(recipe: Recipe, res: dict[str, dict[str, Any]], trials: int) -> list[str]:
+    rows = [r for r in recipe.rows if r.key in res]
+    lines: list[str] = []
+    for metric, title, paper in (
+        ("tip_rmse_m", "Tip RMSE (mm), mean ± std over trials", PAPER_RMSE),
+        ("tip_mean_m", "Mean tip error (mm)", PAPER_MEAN),
+        ("tip_ss_mean_m", "Steady-state mean tip error, t >= 2 s (mm)", None),
+    ):
+        lines += [f"### {title}", "", *_head(["method", "plant", "model", *TRACKING])]
+        for r in rows:
+            cells = [_mm(res[r.key][sc], metric) for sc in TRACKING]
+            lines.append(f"| {r.method} | {r.plant} | {r.model} | " + " | ".join(cells) + " |")
+        if paper is not None:
+            cells = [f"{paper[sc]:.1f}" for sc in TRACKING]
+            lines.append("| paper (its MPPI) | the paper's simulated robot | its model | " + " | ".join(cells) + " |")
+        lines.append("")
+    return lines
+
+
+def _render_obstacles(recipe: Recipe, res: dict[str, dict[str, Any]], trials: int) -> list[str]:
+    lines = [
+        *_head(
+            [
+                "method",
+                "plant",
+                "model",
+                "trials keeping 20 mm",
+                "smallest clearance, any trial (mm)",
+                "steady-state tip mean (mm)",
+                "trials with steady mean <= 1 mm",
+            ]
+        )
+    ]
+    for r in recipe.rows:
+        if r.key not in res:
+            continue
+        s = res[r.key]["obstacles"]
+        clear = _trial_values(s, "min_clearance_m")
+        ss = _trial_values(s, "tip_ss_mean_m")
+        keep = sum(c >= 0.02 for c in clear)
+        good = sum(v <= 1e-3 for v in ss)
+        worst = f"{min(clear) * 1e3:.1f}" if clear else "n/a"
+        lines.append(
+            f"| {r.method} | {r.plant} | {r.model} | {keep} of {len(clear)} | {worst} | "
+            f"{_mm(s, 'tip_ss_mean_m')} | {good} of {len(ss)} |"
+        )
+    lines.append("| paper (its MPPI) | the paper's simulated robot | its model | all | >= 20 (never below) | | |")
+    lines += ["", "### Shape-constrained reaching", ""]
+    lines += _head(
+        ["method", "plant", "model", "final tip error (mm)", "final shape error (mm)", "settling tip / shape (s)"]
+    )
+    for r in recipe.rows:
+        if r.key not in res:
+            continue
+        s = res[r.key]["reaching"]
+        settle = " / ".join(_seconds(s, k) for k in ("settling_time_tip_s", "settling_time_shape_s"))
+        lines.append(
+            f"| {r.method} | {r.plant} | {r.model} | {_mm(s, 'final_tip_error_m')} | "
+            f"{_mm(s, 'final_shape_error_m')} | {settle} |"
+        )
+    lines.append("| paper (its MPPI) | the paper's simulated robot | its model | 8.4 | 5.1 | 1.9 / 2.2 |")
+    return [*lines, ""]
+
+
+RECIPES: dict[str, Recipe] = {
+    "table1": Recipe(
+        title="Table I: tip tracking on the ideal plant and on a robot that is not the model",
+        intro=(
+            "The paper's five references (parameters randomized as in the paper, 10 s each, tip error "
+            "on the *plant* after every command, the approach from the straight robot included). "
+            'Rows with plant "nominal = the controller\'s model" are the ideal case (no lag, no noise, '
+            "no mismatch): this is why their errors are 10-100x below the paper's. The Cosserat rows are "
+            "the realistic ones: the rod's material, tendon coupling and gravity, a first-order actuator "
+            "lag of 20 ms and, with shape feedback, 0.5 mm (1 sigma) noise on every measured backbone "
+            "point. The QP-guided MPPI centres 75 % of its samples on the minimizer of the linearized "
+            "quadratic objective; the plain-MPPI row switches that guide off and the bounded-QP row keeps "
+            "only it (see [the controllers](../concepts/controllers.md))."
+        ),
+        scenarios=("all-tracking",),
+        rows=_rows(),
+        render=_render_table1,
+    ),
+    "obstacles": Recipe(
+        title="Dynamic obstacles and shape-constrained reaching, ideal and realistic plants",
+        intro=(
+            "Two spheres oscillating beside a 0.05 m circle (clearance from a densely sampled backbone, "
+            "50 points per segment, to the sphere surfaces; the requirement is 20 mm) and the "
+            "shape-constrained reaching task (final errors and 2 mm settling times)."
+        ),
+        scenarios=("obstacles", "reaching"),
+        rows=_rows(),
+        render=_render_obstacles,
+    ),
+}
+
+
+# --------------------------------------------------------------------------------- running
+def _command(row: Row, scenario: str, trials: int, jobs: int, out: Path, model: str | None) -> list[str]:
+    args = ["--scenario", scenario, "--trials", str(trials), "--seed", "0", "--jobs", str(jobs)]
+    args += ["--out", str(out), "--no-figures", *row.args]
+    if row.needs_model:
+        assert model is not None
+        args += ["--model", model]
+    return args
+
+
+def _summaries(out: Path, scenario: str) -> dict[str, dict[str, Any]]:
+    if scenario == "all-tracking":
+        return {sc: json.loads((out / sc / "summary.json").read_text()) for sc in TRACKING}
+    return {scenario: json.loads((out / "summary.json").read_text())}
+
+
+def _page(
+    name: str, recipe: Recipe, res: dict[str, dict[str, Any]], cmds: dict[str, list[str]], trials: int, argv: str
+) -> str:
+    from cwbc.experiment import provenance
+
+    prov = provenance()
+    commit = prov.get("git_commit") or "unknown"
+    dirty = prov.get("git_dirty")
+    tree = "with uncommitted changes" if dirty else "clean tree" if dirty is not None else "no git"
+    m = prov["machine"]
+    blas = ", ".join(f"{b.get('internal_api')} {b.get('version')} ({b.get('architecture', '?')})" for b in m["blas"])
+    pk = ", ".join(f"{k} {v}" for k, v in prov["packages"].items())
+    lines = [
+        f"# {recipe.title}",
+        "",
+        f"<!-- generated by `{argv}`; edit cwbc_cli/reproduce.py, not this file -->",
+        "",
+        recipe.intro,
+        "",
+        f"- **Command:** `{argv}` (regenerates this page; {trials} trials per row and task, run seed 0, so "
+        "every row sees the same references)",
+        f"- **Commit:** `{commit[:10]}` ({tree}); every number on this page comes from this commit and this call",
+        f"- **Machine:** {m['cpu']}, {m['cores']} cores; BLAS {blas}",
+        f"- **Versions:** Python {prov['python']}, {pk}",
+        "",
+        *recipe.render(recipe, res, trials),
+        "## The command of each row",
+        "",
+    ]
+    rows = {r.key: r for r in recipe.rows}
+    for key, argl in cmds.items():
+        r = rows[key.split(":")[0]]
+        lines.append(f"- {r.method}, {r.plant}, {r.model} model: `cwbc simulate {shlex.join(argl)}`")
+    return "\n".join(lines) + "\n"
+
+
+@click.command("reproduce")
+@click.argument("name", type=click.Choice(sorted(RECIPES)))
+@click.option("--trials", type=click.IntRange(min=2), default=10, show_default=True, help="Trials per row and task.")
+@click.option("--jobs", type=int, default=1, show_default=True, help="Parallel processes per row (-1: all cores).")
+@click.option(
+    "--model",
+    "model_path",
+    type=click.Path(exists=True, file_okay=False),
+    default=None,
+    help="Learned residual model folder for the learned-model rows (omitted without it).",
+)
+@click.option(
+    "--out", "out_dir", type=click.Path(file_okay=False), default=None, help="Default results/reproduce/NAME."
+)
+@click.option("--write-docs", is_flag=True, help="Also write the page to docs/results/NAME.md.")
+def reproduce_cmd(name, trials, jobs, model_path, out_dir, write_docs):
+    """Regenerate a results page: run every row's `cwbc simulate` command from this commit and
+    write OUT/NAME.md (the page: tables, the commit, the machine, each row's command) and
+    OUT/NAME.json (the summaries).
+
+    \b
+    Examples:
+      cwbc reproduce table1 --trials 10 --jobs 2 --model results/learn/model --write-docs
+      cwbc reproduce obstacles --trials 10 --jobs 2 --write-docs
+    """
+    from .simulate import simulate
+
+    recipe = RECIPES[name]
+    for need in ("examples/configs", "docs/results") if write_docs else ("examples/configs",):
+        if not Path(need).is_dir():
+            raise click.UsageError(f"run cwbc reproduce from the root of the cwbc repository: {need}/ not found here")
+    out = Path(out_dir) if out_dir is not None else Path("results") / "reproduce" / name
+    argv = f"cwbc reproduce {name} --trials {trials} --jobs {jobs}"
+    argv += (f" --model {model_path}" if model_path else "") + (" --write-docs" if write_docs else "")
+    rows = [r for r in recipe.rows if model_path is not None or not r.needs_model]
+    res: dict[str, dict[str, Any]] = {}
+    cmds: dict[str, list[str]] = {}
+    for r in rows:
+        res[r.key] = {}
+        for sc in recipe.scenarios:
+            row_out = out / r.key / sc
+            argl = _command(r, sc, trials, jobs, row_out, model_path)
+            click.echo(f"[{r.key}] cwbc simulate {shlex.join(argl)}", err=True)
+            simulate.main([*argl, "--quiet"], prog_name="cwbc simulate", standalone_mode=False)
+            res[r.key].update(_summaries(row_out, sc))
+            cmds[f"{r.key}:{sc}"] = argl
+    page = _page(name, recipe, res, cmds, trials, argv)
+    write_text_atomic(out / f"{name}.md", page)
+    write_json_atomic(out / f"{name}.json", {"command": argv, "rows": {k: v for k, v in res.items()}})
+    if write_docs:
+        write_text_atomic(Path("docs") / "results" / f"{name}.md", page)
+    click.echo(page)
