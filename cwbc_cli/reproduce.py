@@ -186,6 +186,35 @@ def _render_obstacles(recipe: Recipe, res: dict[str, dict[str, Any]], trials: in
     return [*lines, ""]
 
 
+def _render_teleop(recipe: Recipe, res: dict[str, dict[str, Any]], trials: int) -> list[str]:
+    lines = _head(
+        [
+            "method",
+            "plant",
+            "model",
+            "final tip error (mm)",
+            "final shape error (mm)",
+            "command complexity C",
+            "eta (1/m)",
+            "trials with E below the 0.1 mm resolution",
+        ]
+    )
+    for r in recipe.rows:
+        if r.key not in res:
+            continue
+        s = res[r.key]["teleop"]
+        c_mean, c_std = _agg(s, "complexity_C")
+        e_mean, e_std = _agg(s, "eta")
+        floored = sum(v > 0 for v in _trial_values(s, "eta_floored"))
+        lines.append(
+            f"| {r.method} | {r.plant} | {r.model} | {_mm(s, 'final_tip_error_m', 3)} | "
+            f"{_mm(s, 'final_shape_error_m', 3)} | {c_mean:.2f} ± {c_std:.2f} | {e_mean:.0f} ± {e_std:.0f} | "
+            f"{floored} of {len(s.get('trials', []))} |"
+        )
+    lines.append("| paper (its MPPI) | the paper's simulated robot | its model | 9.7 | 6.0 | | | |")
+    return [*lines, ""]
+
+
 RECIPES: dict[str, Recipe] = {
     "table1": Recipe(
         title="Table I: tip tracking on the ideal plant and on a robot that is not the model",
@@ -214,6 +243,20 @@ RECIPES: dict[str, Recipe] = {
         scenarios=("obstacles", "reaching"),
         rows=_rows(),
         render=_render_obstacles,
+    ),
+    "teleop": Recipe(
+        title="Tele-operated shape tracking: errors, command complexity and efficiency",
+        intro=(
+            "A random operator jogs a virtual robot; the controlled robot tracks its tip and backbone, "
+            "seeing only the present shape. Efficiency eta = 1 / (E C), E the mean of the final tip and "
+            "shape errors floored at the 0.1 mm shape-sensing resolution: where E is below it (the "
+            "ideal plant), eta is 1 / (resolution C) and measures only the operator's command "
+            "complexity, so compare E and C there; on the Cosserat rows E is above it and eta "
+            "discriminates."
+        ),
+        scenarios=("teleop",),
+        rows=tuple(r for r in _rows() if r.key in ("guided", "cosserat", "cosserat-fb", "learned", "learned-fb")),
+        render=_render_teleop,
     ),
 }
 

@@ -69,11 +69,19 @@ def teleop_report(trials: Sequence[TrialRecord], summary: dict[str, Any], out: P
             "teleop reference": "the controller sees only the virtual robot's present backbone and tip, held over its horizon",
         }
     )
+    floored = int(sum(float(r.metrics.get("eta_floored", 0.0)) for r in trials))
     summary["eta"] = {
         "per_trial": eta,
         "mean": float(np.mean(eta)),
         "std": float(np.std(eta)),
         "max_over_min": float(max(eta) / min(eta)) if min(eta) > 0 else None,
+        "trials_below_resolution": floored,
+        "note": (
+            f"in {floored} of {len(trials)} trials E is below the {ERROR_RESOLUTION * 1e3:g} mm shape-sensing "
+            "resolution: there eta = 1 / (resolution C) measures only the reference's complexity; compare E and C"
+        )
+        if floored
+        else "E is above the shape-sensing resolution in every trial",
     }
     if out is None:
         return []

@@ -20,8 +20,11 @@ shape tracking").
   idle operator has C = 1).
 * efficiency (the paper's ``eta = 1 / (E C)``): ``eta_tip`` with E the final tip error,
   ``eta_shape`` with the final shape error, and ``eta`` with E their mean; E is floored at
-  :data:`ERROR_RESOLUTION` (0.1 mm): below it an error is beneath any realistic shape-sensing
-  resolution and the efficiency is not credited for it.  Units 1/m.
+  :data:`ERROR_RESOLUTION`, the resolution of the shape sensing this metric assumes (0.1 mm, a
+  good fibre-Bragg or electromagnetic shape sensor): a real robot cannot show a smaller error,
+  so the efficiency is not credited for one.  Units 1/m.  Where E is below the floor, eta is
+  ``1 / (resolution C)`` and measures only the reference's complexity, not the controller: each
+  trial says so (``eta_floored`` = 1), and E and C are reported on their own beside eta.
 
 The simulated tele-operation scenario (:mod:`cwbc.sim.scenarios`, ``teleop``) reports them per
 trial; the replay of a live session reports ``C`` and ``eta``.
@@ -37,7 +40,7 @@ from numpy.typing import ArrayLike
 
 __all__ = ["command_complexity", "teleop_metrics", "ERROR_RESOLUTION", "COMPLEXITY_DEFINITION"]
 
-#: Floor of the error E in the efficiency eta = 1 / (E C) (m).
+#: Floor of the error E in the efficiency eta = 1 / (E C) (m): the shape-sensing resolution.
 ERROR_RESOLUTION = 1e-4
 #: Speed below which the tip path's turning is not counted in Theta (m/s).
 _TURN_MIN_SPEED = 1e-3
@@ -90,5 +93,8 @@ def teleop_metrics(arrays: Mapping[str, np.ndarray], metrics: Mapping[str, float
     out["complexity_C"] = C
     out["eta_tip"] = 1.0 / (max(e_tip, ERROR_RESOLUTION) * C)
     out["eta_shape"] = 1.0 / (max(e_sh, ERROR_RESOLUTION) * C)
-    out["eta"] = 1.0 / (max(0.5 * (e_tip + e_sh), ERROR_RESOLUTION) * C)
+    e = 0.5 * (e_tip + e_sh)
+    out["eta"] = 1.0 / (max(e, ERROR_RESOLUTION) * C)
+    out["eta_error_m"] = e
+    out["eta_floored"] = float(e < ERROR_RESOLUTION)  # eta then measures only C
     return out

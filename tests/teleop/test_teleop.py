@@ -83,6 +83,23 @@ def test_complexity_terms_on_known_sequences():
         command_complexity(np.zeros((1, 30, 3)), dt, L)
 
 
+def test_eta_is_floored_at_the_sensing_resolution_and_says_so():
+    """Below the 0.1 mm resolution eta stops telling controllers apart (it is 1 / (res C));
+    above it, a twice larger error halves eta."""
+    from cwbc.teleop import ERROR_RESOLUTION, teleop_metrics
+
+    dt, L = 0.05, 0.2
+    seq = np.zeros((20, 3, 3))
+    seq[:, -1, 0] = np.linspace(0, 0.02, 20)  # a tip moving 2 cm
+    arrays = {"shape_ref": seq, "dt": np.array(dt)}
+    C = command_complexity(seq, dt, L)["C"]
+    tiny = [teleop_metrics(arrays, {"final_tip_error_m": e, "final_shape_error_m": e}, L) for e in (1e-5, 5e-5)]
+    assert [m["eta"] for m in tiny] == [pytest.approx(1 / (ERROR_RESOLUTION * C))] * 2
+    assert [m["eta_floored"] for m in tiny] == [1.0, 1.0] and tiny[1]["eta_error_m"] == pytest.approx(5e-5)
+    big = [teleop_metrics(arrays, {"final_tip_error_m": e, "final_shape_error_m": e}, L) for e in (1e-3, 2e-3)]
+    assert big[0]["eta"] == pytest.approx(2 * big[1]["eta"]) and big[0]["eta_floored"] == 0.0
+
+
 def test_random_operator_is_seeded_and_stays_inside():
     a = RandomOperator(SPEC, np.random.default_rng(5), 10.0)
     b = RandomOperator(SPEC, np.random.default_rng(5), 10.0)
