@@ -86,6 +86,7 @@ def test_quick_pipeline_cli(tmp_path):
     for model in ("nominal", "hybrid"):
         assert v[model]["mean_m"] > 0 and v[model]["max_m"] >= v[model]["mean_m"]
     assert v["nominal"]["mean_m"] > 5e-4  # the Cosserat plant is off the kinematic model
+    assert v["hybrid"]["mean_m"] < v["nominal"]["mean_m"]  # even 40 iterations learn part of the residual
     assert metrics["training"]["iterations_run"] == 40
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["train"]["model"]["hidden"] == [32, 32] and cfg["points_per_segment"] == 4
@@ -95,6 +96,7 @@ def test_quick_pipeline_cli(tmp_path):
     ev = json.loads(r.output)
     assert ev["n_samples"] == 20 and ev["units"] == "m"
     assert set(ev["nominal"]) == {"mean_m", "max_m", "rmse_m", "tip_mean_m", "tip_max_m"}
+    assert ev["hybrid"]["mean_m"] < ev["nominal"]["mean_m"]  # on held-out samples too
     r = runner.invoke(cli, ["eval-model", "--model", str(out), "--data", str(test)])
     assert r.exit_code == 0 and "hybrid" in r.output
 
