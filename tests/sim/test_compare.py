@@ -139,3 +139,32 @@ def test_cli_compare_and_train_policy(tmp_path, policy_dir):
     )
     assert r.exit_code == 0, r.output
     assert "trained in" in r.output and (tmp_path / "p" / "policy.pt").exists()
+
+
+def test_comparison_values_agree_with_simulate_and_rank_whole_body_over_tip_only(spec):
+    """The comparison's MPPI row is what `cwbc simulate` measures for the same trial, and on the
+    shape-constrained reaching task the whole-body controllers hold the shape that the tip-only
+    PD cannot (the physics the comparison is for), all on the same target."""
+    from cwbc.sim import MPPIFactory, SimConfig
+    from cwbc.sim.runner import run_trials
+    from cwbc.sim.scenarios import get_scenario
+
+    res = run_comparison(spec, "reaching", "mppi,mpc,pd", n_trials=1, seed=5, duration=1.5)
+    rows = {r["controller"]: r for r in res.rows}
+    ref = run_trials(
+        spec,
+        get_scenario("reaching"),
+        MPPIFactory(),
+        1,
+        seed=5,
+        config=SimConfig(duration=1.5, check_reachability=False),
+    )[0]
+    mppi = rows["mppi"]
+    assert mppi["final_tip_error_m"]["mean"] == pytest.approx(ref.metrics["final_tip_error_m"], rel=1e-12)
+    assert mppi["final_shape_error_m"]["mean"] == pytest.approx(ref.metrics["final_shape_error_m"], rel=1e-12)
+    for name in ("mppi", "mpc"):
+        assert rows[name]["final_tip_error_m"]["mean"] < 1e-3 and rows[name]["final_shape_error_m"]["mean"] < 2e-3
+        assert rows[name]["success_rate"] == 1.0
+    assert rows["pd"]["final_shape_error_m"]["mean"] > 5 * rows["mppi"]["final_shape_error_m"]["mean"]
+    assert rows["pd"]["success_rate"] == 0.0
+    assert sum(rows["mpc"]["solver_status_counts"].values()) == rows["mpc"]["solver_steps"] == 30
