@@ -253,7 +253,9 @@ class StepInfo(ControlInfo):
     warm-start plan (NaN when it is not sampled); ess: effective sample size ``1 / sum w^2``
     (1..K); entropy: of the importance weights, nats (0..log K); t_step_s / t_jacobian_s: wall
     time of the whole step and of the Jacobian + backbone update, s; predicted_tip (T, 3): the
-    tip along the new plan under the rollout model.
+    tip along the new plan under the rollout model; guide_weight: the share (0..1) of the
+    importance weight carried by the samples around the QP guide (``lq_guide``; 0 without it):
+    near 1 the step is the bounded QP's, near 0 the sampling around the shifted plan decided.
     """
 
     cost_min: float
@@ -262,6 +264,7 @@ class StepInfo(ControlInfo):
     entropy: float
     t_jacobian_s: float
     predicted_tip: np.ndarray
+    guide_weight: float = 0.0
 
 
 def _knot_weights(T: int, n_knots: int) -> np.ndarray:
@@ -587,5 +590,6 @@ class MPPI(_Bounds, _Weights):
             t_step_s=time.perf_counter() - t_start,
             t_jacobian_s=t_jac,
             predicted_tip=pred_tip,
+            guide_weight=float(wts[nw:].sum()) if guide is not None else 0.0,
         )
         return cmd

@@ -128,6 +128,7 @@ def run_trial(
     bb_rec = np.empty((n, spec.n_segments * pps, 3))
     step_time = np.empty(n)
     clearance = np.empty(n)  # filled and recorded only when there are obstacles
+    guide_weight = np.full(n, np.nan)  # the QP guide's share of MPPI's weight, where reported
 
     sensor: ShapeSensing | None = controller if isinstance(controller, ShapeSensing) else None
     if sensor is not None and config.sensor_noise > 0 and sensor_rng is None:
@@ -145,6 +146,9 @@ def run_trial(
         t0 = time.perf_counter()
         q_cmd = controller.step(q, tip_ref, shape_ref=shape_ref_ctrl, obstacles=obstacles)
         step_time[k] = time.perf_counter() - t0
+        gw = getattr(controller.info, "guide_weight", None)
+        if gw is not None:
+            guide_weight[k] = float(gw)
         q_cmd = np.asarray(q_cmd, dtype=float)
         if q_cmd.shape != (nq,) or not np.all(np.isfinite(q_cmd)):
             raise ValueError(
@@ -178,6 +182,9 @@ def run_trial(
     tt = M.timing_metrics(step_time)
     metrics["step_time_median_s"] = tt["median"]
     metrics["step_time_p95_s"] = tt["p95"]
+    if not np.all(np.isnan(guide_weight)):
+        metrics["guide_weight_median"] = float(np.nanmedian(guide_weight))
+        metrics["guide_weight_below_half"] = float(np.mean(guide_weight < 0.5))
     arrays: dict[str, np.ndarray] = {
         "t": t,
         "q": q_rec,
@@ -191,6 +198,8 @@ def run_trial(
         "step_time": step_time,
         "dt": np.array(dt),
     }
+    if "guide_weight_median" in metrics:
+        arrays["guide_weight"] = guide_weight
     if shape_ref_rec is not None:
         se = M.shape_errors(bb_rec, shape_ref_rec)
         arrays["shape_ref"] = shape_ref_rec
