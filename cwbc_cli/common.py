@@ -18,6 +18,8 @@ from rich.progress import (
 )
 
 from cwbc import RobotSpec
+from cwbc.plant import PLANT_KINDS
+from cwbc.sim.config import DEFAULT_FEEDBACK_GAIN
 
 
 def load_robot(path: str | None) -> RobotSpec:
@@ -98,3 +100,75 @@ def progress_bar(enabled: bool = True) -> Iterator[ProgressBar | None]:
         TextColumn("{task.fields[info]}"),
     ) as bar:
         yield ProgressBar(bar)
+
+
+def plant_model_options(f):
+    """The robot the trials run on and the model the controllers plan with, shared by ``cwbc
+    simulate`` and ``cwbc compare``: ``--plant --lag-ms --model --shape-feedback --feedback-gain
+    --sensor-noise-mm`` (read them back with :func:`plant_model_settings`)."""
+    options = [
+        click.option(
+            "--plant",
+            "plant_kind",
+            type=click.Choice(PLANT_KINDS),
+            default="nominal",
+            show_default=True,
+            help="The simulated robot: the kinematic model, or the Cosserat rod of the robot file's [plant] table.",
+        ),
+        click.option(
+            "--lag-ms",
+            type=click.FloatRange(min=0, min_open=True),
+            default=None,
+            help="First-order actuator lag time constant in ms (default: none).",
+        ),
+        click.option(
+            "--model",
+            "model_path",
+            type=click.Path(exists=True),
+            default=None,
+            help="Trained residual model folder (cwbc train-residual --out DIR): the controllers plan with the "
+            "learned hybrid instead of the kinematic model (MPPI through torch, the gradient MPC through its "
+            "CasADi export).",
+        ),
+        click.option(
+            "--shape-feedback",
+            is_flag=True,
+            help="Whole-shape feedback: MPPI plans with its model corrected by the measured offset of every "
+            "backbone point (offset-free MPC's constant-disturbance estimate).",
+        ),
+        click.option(
+            "--feedback-gain",
+            type=click.FloatRange(min=0, max=1, min_open=True),
+            default=DEFAULT_FEEDBACK_GAIN,
+            show_default=True,
+            help="With --shape-feedback: weight of a new shape measurement in the offset estimate (1: the last "
+            "one only).",
+        ),
+        click.option(
+            "--sensor-noise-mm",
+            type=click.FloatRange(min=0, max=10),
+            default=None,
+            help="Shape sensor noise, standard deviation per point and axis in mm (default 0; seen only with "
+            "--shape-feedback).",
+        ),
+    ]
+    for opt in reversed(options):
+        f = opt(f)
+    return f
+
+
+def plant_model_settings(kw: dict) -> dict:
+    """Pop the :func:`plant_model_options` from a command's keyword arguments: returns
+    ``plant_factory`` (a :class:`cwbc.plant.PlantFactory`), ``model_path``, ``shape_feedback``,
+    ``feedback_gain`` and ``sensor_noise`` (m)."""
+    from cwbc.plant import PlantFactory
+
+    lag_ms = kw.pop("lag_ms")
+    noise_mm = kw.pop("sensor_noise_mm")
+    return {
+        "plant_factory": PlantFactory(kw.pop("plant_kind"), None if lag_ms is None else lag_ms / 1e3),
+        "model_path": kw.pop("model_path"),
+        "shape_feedback": bool(kw.pop("shape_feedback")),
+        "feedback_gain": float(kw.pop("feedback_gain")),
+        "sensor_noise": None if noise_mm is None else noise_mm / 1e3,
+    }

@@ -6,9 +6,7 @@ from pathlib import Path
 
 import click
 
-from cwbc.plant import PLANT_KINDS
-
-from .common import jobs_option, load_robot, progress_bar, robot_option
+from .common import jobs_option, load_robot, plant_model_options, plant_model_settings, progress_bar, robot_option
 
 
 @click.command("compare")
@@ -63,14 +61,7 @@ from .common import jobs_option, load_robot, progress_bar, robot_option
     show_default=True,
     help="Solver of the gradient MPC.",
 )
-@click.option(
-    "--plant",
-    "plant_kind",
-    type=click.Choice(PLANT_KINDS),
-    default="nominal",
-    show_default=True,
-    help="The simulated robot.",
-)
+@plant_model_options
 @click.option(
     "--out",
     "out_dir",
@@ -92,11 +83,11 @@ def compare_cmd(
     policy_dir,
     mpc_model,
     mpc_solver,
-    plant_kind,
     out_dir,
     robot_path,
     no_figures,
     quiet,
+    **plant_model,
 ):
     """Run every controller on identical references and seeds and tabulate them.
 
@@ -110,12 +101,18 @@ def compare_cmd(
       cwbc compare --scenario butterfly,reaching,obstacles --controllers mppi,mpc,mppi+mpc,pd,tip-mppi,policy \\
           --trials 20 --seed 0 --policy results/policy --out results/compare
       cwbc compare --scenario reaching --controllers mpc,mpc<-mppi --mpc-solver sqp --trials 5
+      cwbc compare --scenario circle,butterfly --controllers mppi,mpc --mpc-model linear --plant cosserat \\
+          --lag-ms 20 --model results/learn/model --trials 10 --out results/compare-learned
+
+    With --model every controller that plans (MPPI and the gradient MPC and their pairs) plans with the
+    learned hybrid; the PD and the policy keep the kinematic model. --shape-feedback applies to mppi and
+    tip-mppi; each row of the table names its plant and its model.
     """
     from cwbc.control.gradient_mpc import MPCConfig
-    from cwbc.plant import PlantFactory
     from cwbc.sim.compare import run_comparison
 
     spec = load_robot(robot_path)
+    pm = plant_model_settings(plant_model)
     try:
         with progress_bar(not quiet) as progress:
             res = run_comparison(
@@ -128,7 +125,11 @@ def compare_cmd(
                 out=Path(out_dir),
                 duration=duration,
                 policy_dir=policy_dir,
-                plant_factory=None if plant_kind == "nominal" else PlantFactory(plant_kind),
+                plant_factory=pm["plant_factory"],
+                model_path=pm["model_path"],
+                shape_feedback=pm["shape_feedback"],
+                feedback_gain=pm["feedback_gain"],
+                sensor_noise=pm["sensor_noise"] or 0.0,
                 mpc_config=MPCConfig(model=mpc_model, solver=mpc_solver),
                 figures=not no_figures,
                 progress=progress,

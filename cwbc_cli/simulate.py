@@ -6,11 +6,9 @@ from pathlib import Path
 
 import click
 
-from cwbc.plant import PLANT_KINDS
-from cwbc.sim.config import DEFAULT_FEEDBACK_GAIN
 from cwbc.sim.scenarios import SCENARIO_NAMES
 
-from .common import jobs_option, load_robot, progress_bar, robot_option
+from .common import jobs_option, load_robot, plant_model_options, plant_model_settings, progress_bar, robot_option
 
 
 def _fmt(agg: dict, key: str, scale: float, digits: int) -> str:
@@ -120,46 +118,7 @@ def _print_table(results, out_dir: Path | None) -> None:
     default=None,
     help="Run length per trial in seconds (default: the scenario's).",
 )
-@click.option(
-    "--plant",
-    "plant_kind",
-    type=click.Choice(PLANT_KINDS),
-    default="nominal",
-    show_default=True,
-    help="The simulated robot: the kinematic model, or the Cosserat rod of the robot file's [plant] table.",
-)
-@click.option(
-    "--model",
-    "model_path",
-    type=click.Path(exists=True),
-    default=None,
-    help="Trained residual model folder (cwbc train-residual --out DIR): MPPI plans with it instead of the kinematic model.",
-)
-@click.option(
-    "--lag-ms",
-    type=click.FloatRange(min=0, min_open=True),
-    default=None,
-    help="First-order actuator lag time constant in ms (default: none).",
-)
-@click.option(
-    "--shape-feedback",
-    is_flag=True,
-    help="Whole-shape feedback: MPPI plans with its model corrected by the measured offset of every backbone "
-    "point (offset-free MPC's constant-disturbance estimate).",
-)
-@click.option(
-    "--feedback-gain",
-    type=click.FloatRange(min=0, max=1, min_open=True),
-    default=DEFAULT_FEEDBACK_GAIN,
-    show_default=True,
-    help="With --shape-feedback: weight of a new shape measurement in the offset estimate (1: the last one only).",
-)
-@click.option(
-    "--sensor-noise-mm",
-    type=click.FloatRange(min=0, max=10),
-    default=None,
-    help="Shape sensor noise, standard deviation per point and axis in mm (default 0; seen only with --shape-feedback).",
-)
+@plant_model_options
 @click.option("--no-figures", is_flag=True, help="Skip the PNG figures and the GIF.")
 @click.option("--no-gif", is_flag=True, help="Write the PNG figures but not the animated GIF.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
@@ -173,15 +132,10 @@ def simulate(
     robot_path,
     config_path,
     duration,
-    plant_kind,
-    model_path,
-    lag_ms,
-    shape_feedback,
-    feedback_gain,
-    sensor_noise_mm,
     no_figures,
     no_gif,
     quiet,
+    **plant_model,
 ):
     """Run closed-loop trials (MPPI on a simulated robot) and report honest metrics.
 
@@ -202,16 +156,16 @@ def simulate(
       cwbc simulate --scenario circle --plant cosserat --model results/learn/model --trials 5
       cwbc simulate --scenario circle --plant cosserat --lag-ms 20 --shape-feedback --sensor-noise-mm 0.1
     """
-    from cwbc.plant import PlantFactory
     from cwbc.sim import file_scenario, load_config_file
     from cwbc.sim import simulate as run
 
     if reference_path is not None and scenario is not None:
         raise click.UsageError("give either --scenario or --reference, not both")
     spec = load_robot(robot_path)
+    pm = plant_model_settings(plant_model)
+    model_path, shape_feedback = pm["model_path"], pm["shape_feedback"]
     try:
-        noise = None if sensor_noise_mm is None else sensor_noise_mm / 1e3
-        factory, sim_config = load_config_file(config_path, {"duration": duration, "sensor_noise": noise})
+        factory, sim_config = load_config_file(config_path, {"duration": duration, "sensor_noise": pm["sensor_noise"]})
     except ValueError as exc:
         raise click.BadParameter(str(exc), param_hint="--config") from None
     if model_path is not None or shape_feedback:
@@ -241,7 +195,7 @@ def simulate(
                 jobs=jobs,
                 config=sim_config,
                 out=out,
-                plant_factory=PlantFactory(plant_kind, None if lag_ms is None else lag_ms / 1e3),
+                plant_factory=pm["plant_factory"],
                 figures=not no_figures,
                 progress=progress,
                 gif=not no_gif,

@@ -28,7 +28,7 @@ from ..model.kinematics import check_points_per_segment
 from ..model.symbolic import symbolic_model
 from ..robot import RobotSpec
 from .costs import CostWeights
-from .interface import ControlInfo, _Bounds
+from .interface import BackboneModel, ControlInfo, _Bounds
 from .mppi import MPPI, MPPIConfig
 from .policy import LearnedPolicy, PolicyConfig, PolicyTraining, load_policy, train_policy
 from .validation import validate_instance, validate_q, validate_seed, validate_tip_ref
@@ -156,8 +156,14 @@ class TipMPPI(MPPI):
     """MPPI with the tip terms only (see :func:`tip_only_weights`); it drops the shape reference
     and the obstacles it is given, like a tip-centric controller would."""
 
-    def __init__(self, spec: RobotSpec, config: MPPIConfig | None = None, weights: CostWeights | None = None):
-        super().__init__(spec, config, tip_only_weights(weights))
+    def __init__(
+        self,
+        spec: RobotSpec,
+        config: MPPIConfig | None = None,
+        weights: CostWeights | None = None,
+        model: BackboneModel | None = None,
+    ):
+        super().__init__(spec, config, tip_only_weights(weights), model=model)
 
     def set_weights(self, weights: CostWeights | None = None, **changes: Any) -> CostWeights:
         new = weights if weights is not None else self.weights

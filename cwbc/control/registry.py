@@ -17,7 +17,8 @@ from ..robot import RobotSpec
 from .baselines import JacobianPD, PDConfig, TipMPPI
 from .costs import CostWeights
 from .gradient_mpc import GradientMPC, MPCConfig, MPCFromMPPI, MPPIFromMPC
-from .interface import Controller
+from .gradient_mpc.nlp import SymbolicBackbone
+from .interface import BackboneModel, Controller
 from .mppi import MPPI, MPPIConfig
 from .policy import load_policy
 
@@ -49,29 +50,35 @@ def make_controller(
     pd: PDConfig | None = None,
     weights: CostWeights | None = None,
     policy_dir: str | os.PathLike[str] | None = None,
+    model: BackboneModel | None = None,
+    mpc_model: SymbolicBackbone | None = None,
 ) -> Controller:
     """A fresh controller of the kind ``name`` for ``spec``.
 
     mppi / mpc / pd : the configurations of the parts it uses (None: defaults); weights : the cost
     weights of the MPPI and MPC variants (``tip-mppi`` keeps only their tip terms); policy_dir :
-    the trained policy's folder (required for ``policy``).
+    the trained policy's folder (required for ``policy``); model : the backbone model the MPPI
+    parts plan with (e.g. a :class:`cwbc.learn.HybridModel`; None: the kinematic model);
+    mpc_model : the same model as CasADi functions for the gradient-MPC parts (e.g.
+    :func:`cwbc.learn.export.export_symbolic` of it; None: the closed form).  The Jacobian PD and
+    the policy always use the kinematic model.
     """
     _check(name)
     mppi = MPPIConfig() if mppi is None else mppi
     mpc = MPCConfig() if mpc is None else mpc
     w = CostWeights() if weights is None else weights
     if name == "mppi":
-        return MPPI(spec, mppi, w)
+        return MPPI(spec, mppi, w, model=model)
     if name == "mpc":
-        return GradientMPC(spec, mpc, w)
+        return GradientMPC(spec, mpc, w, model=mpc_model)
     if name == "mppi+mpc":
-        return MPPIFromMPC(MPPI(spec, mppi, w), GradientMPC(spec, mpc, w))
+        return MPPIFromMPC(MPPI(spec, mppi, w, model=model), GradientMPC(spec, mpc, w, model=mpc_model))
     if name == "mpc<-mppi":
-        return MPCFromMPPI(MPPI(spec, mppi, w), GradientMPC(spec, mpc, w))
+        return MPCFromMPPI(MPPI(spec, mppi, w, model=model), GradientMPC(spec, mpc, w, model=mpc_model))
     if name == "pd":
         return JacobianPD(spec, PDConfig() if pd is None else pd)
     if name == "tip-mppi":
-        return TipMPPI(spec, mppi, w)
+        return TipMPPI(spec, mppi, w, model=model)
     if policy_dir is None:
         raise ValueError("the policy controller needs policy_dir (a folder written by `cwbc train-policy`)")
     return load_policy(policy_dir, spec)

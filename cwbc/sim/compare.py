@@ -50,13 +50,14 @@ from ..control import (
     train_policy,
 )
 from ..control.baselines import tip_only_weights
+from ..control.feedback import ShapeCorrectedModel, ShapeFeedback, check_feedback_gain
 from ..control.gradient_mpc import SUCCESS_STATUSES
 from ..experiment import Backend, ProgressCallback
 from ..io import to_jsonable, write_json_atomic, write_text_atomic
 from ..plant import Plant
 from ..plotting import new_figure, save_png
 from ..robot import RobotSpec
-from .config import SimConfig
+from .config import DEFAULT_FEEDBACK_GAIN, SimConfig
 from .runner import build_and_run, trial_seeds
 from .scenarios import SCENARIOS, Scenario, get_scenario
 from .trial import TrialResult
@@ -94,7 +95,13 @@ class ComparisonFactory:
 
     name : one of :data:`CONTROLLERS`; mppi / mpc / pd : their configs (None = defaults);
     weights : CostWeights shared by the MPPI and MPC variants; policy_dir : folder of a trained
-    policy (required for ``policy``).
+    policy (required for ``policy``); model_path : a trained residual model folder (``cwbc
+    train-residual --out DIR``): the MPPI parts plan with the hybrid model (torch, loaded once per
+    worker process), the gradient-MPC parts with the same model exported to CasADi
+    (:func:`cwbc.learn.export.export_symbolic`, naive mode, built once per worker process and
+    pps); shape_feedback : the MPPI-based controllers (``mppi``, ``tip-mppi``) plan with their
+    model corrected by the measured backbone (:class:`cwbc.control.ShapeFeedback`; the MPC and the
+    pairs run without it, and their rows say so); feedback_gain : its filter weight.
     """
 
     name: str
@@ -103,12 +110,26 @@ class ComparisonFactory:
     pd: PDConfig | None = None
     weights: CostWeights | None = None
     policy_dir: str | os.PathLike[str] | None = None
+    model_path: str | None = None
+    shape_feedback: bool = False
+    feedback_gain: float = DEFAULT_FEEDBACK_GAIN
 
     def __post_init__(self) -> None:
         if self.name not in CONTROLLERS:
             raise ValueError(f"controller must be one of {', '.join(CONTROLLERS)}, got {self.name!r}")
         if self.name == "policy" and self.policy_dir is None:
             raise ValueError("the policy controller needs policy_dir (a folder written by `cwbc train-policy`)")
+        check_feedback_gain(self.feedback_gain)
+        if self.model_path is not None:
+            _learned(self.model_path)  # fail early, in the parent, on a bad folder
+
+    @property
+    def uses_feedback(self) -> bool:
+        return self.shape_feedback and self.name in FEEDBACK_CONTROLLERS
+
+    @property
+    def uses_model(self) -> bool:
+        return self.model_path is not None and self.name not in ("pd", "policy")
 
     def _configs(self, seed: int) -> tuple[MPPIConfig, MPCConfig, CostWeights]:
         mppi = (MPPIConfig() if self.mppi is None else self.mppi).replace(seed=int(seed))
@@ -118,9 +139,29 @@ class ComparisonFactory:
 
     def __call__(self, spec: RobotSpec, seed: int) -> Controller:
         mppi_cfg, mpc_cfg, w = self._configs(seed)
-        return make_controller(
-            self.name, spec, mppi=mppi_cfg, mpc=mpc_cfg, pd=self.pd, weights=w, policy_dir=self.policy_dir
+        model: Any = None
+        mpc_model = None
+        if self.uses_model:
+            assert self.model_path is not None
+            model = _learned(self.model_path)
+            if self.name in ("mpc", "mppi+mpc", "mpc<-mppi"):
+                mpc_model = _learned_casadi(self.model_path, mpc_cfg.points_per_segment)
+        corrected = None
+        if self.uses_feedback:
+            corrected = ShapeCorrectedModel(spec, model, gain=self.feedback_gain)
+            model = corrected
+        ctrl = make_controller(
+            self.name,
+            spec,
+            mppi=mppi_cfg,
+            mpc=mpc_cfg,
+            pd=self.pd,
+            weights=w,
+            policy_dir=self.policy_dir,
+            model=model,
+            mpc_model=mpc_model,
         )
+        return ctrl if corrected is None else ShapeFeedback(ctrl, corrected, mppi_cfg.points_per_segment)
 
     def describe(self) -> dict[str, Any]:
         mppi_cfg, mpc_cfg, w = self._configs(0)
@@ -136,7 +177,48 @@ class ComparisonFactory:
             d["policy_dir"] = str(self.policy_dir)
         if self.name != "pd" and self.name != "policy":
             d["weights"] = to_jsonable(w if self.name != "tip-mppi" else tip_only_weights(w))
+        d["model"] = model_label(self)
+        d["shape_feedback"] = {"gain": self.feedback_gain} if self.uses_feedback else False
         return d
+
+
+#: The controllers that take whole-shape feedback in the comparison (the MPPI-based ones).
+FEEDBACK_CONTROLLERS = ("mppi", "tip-mppi")
+
+
+def model_label(factory: ComparisonFactory) -> str:
+    """What the controller plans with, for the table: kinematic, learned (torch / CasADi), and
+    "+ shape feedback"."""
+    if not factory.uses_model:
+        base = "kinematic"
+    elif factory.name == "mpc":
+        base = "learned (CasADi export)"
+    elif factory.name in ("mppi+mpc", "mpc<-mppi"):
+        base = "learned (torch; CasADi export in the MPC)"
+    else:
+        base = "learned (torch)"
+    return base + (" + shape feedback" if factory.uses_feedback else "")
+
+
+def _learned(path: str) -> Any:
+    """The trained hybrid model of ``path``, cached per process."""
+    from ..learn import load_cached
+
+    return load_cached(path)
+
+
+_CASADI_MODELS: dict[tuple[str, int], Any] = {}
+
+
+def _learned_casadi(path: str, pps: int) -> Any:
+    """The hybrid model of ``path`` as CasADi functions (naive export), built once per process
+    and sampling (the build takes seconds; a trial must not pay it)."""
+    key = (str(Path(path).resolve()), int(pps))
+    if key not in _CASADI_MODELS:
+        from ..learn.export import export_symbolic
+
+        _CASADI_MODELS[key] = export_symbolic(_learned(path), pps, mode="naive")
+    return _CASADI_MODELS[key]
 
 
 def trial_success(kind: str, metrics: Mapping[str, float]) -> bool:
@@ -158,9 +240,8 @@ def _one(*args: Any) -> tuple[TrialResult, dict[str, int]]:
     series the comparison's figures need."""
     res, controller = build_and_run(*args)
     counts = dict(getattr(controller, "status_counts", {}) or {})
-    res.arrays = {
-        k: res.arrays[k] for k in ("t", "tip_error", "shape_error", "clearance", "step_time") if k in res.arrays
-    }
+    keep = ("t", "tip_error", "shape_error", "clearance", "step_time", "model_time", "solve_time")
+    res.arrays = {k: res.arrays[k] for k in keep if k in res.arrays}
     return res, counts
 
 
@@ -190,6 +271,14 @@ def _stats(vals: Sequence[float]) -> dict[str, Any]:
     }
 
 
+def _pooled_median(trials: Sequence[TrialResult], key: str) -> float | None:
+    """Median over every step of every trial of a per-step time series (None where absent)."""
+    parts = [r.arrays[key] for r in trials if key in r.arrays]
+    a = np.concatenate(parts) if parts else np.empty(0)
+    a = a[np.isfinite(a)]
+    return float(np.median(a)) if a.size else None
+
+
 def _row(
     scenario: Scenario, name: str, trials: list[TrialResult], counts: list[dict[str, int]], training: str
 ) -> dict[str, Any]:
@@ -213,6 +302,8 @@ def _row(
         "tip_ss_mean_m": col("tip_ss_mean_m"),
         "step_time_median_s": float(np.median(steps)),
         "step_time_p95_s": float(np.percentile(steps, 95)),
+        "model_time_median_s": _pooled_median(trials, "model_time"),
+        "solve_time_median_s": _pooled_median(trials, "solve_time"),
         "success_rate": float(np.mean(success)),
         "n_success": int(sum(success)),
         "training": training,
@@ -272,10 +363,12 @@ def comparison_markdown(rows: Sequence[Mapping[str, Any]], summary: Mapping[str,
         cols = [c for c in _COLUMNS if c[1] in rs[0]]
         head = [
             "controller",
+            "model",
             *[c[0] for c in cols],
             "success",
             "step median (ms)",
             "step p95 (ms)",
+            "model / solve median (ms)",
             "solver failures",
             "training",
         ]
@@ -289,10 +382,15 @@ def comparison_markdown(rows: Sequence[Mapping[str, Any]], summary: Mapping[str,
             fails = f"{r['solver_failures']}/{r['solver_steps']}" if r["solver_steps"] else "-"
             cells = [
                 r["controller"],
+                str(r.get("model", "kinematic")),
                 *[_fmt(r.get(c[1]), c[2], c[3], c[4]) for c in cols],
                 f"{r['n_success']}/{r['n_trials']}",
                 f"{r['step_time_median_s'] * 1e3:.2f}",
                 f"{r['step_time_p95_s'] * 1e3:.2f}",
+                " / ".join(
+                    "-" if v is None else f"{v * 1e3:.2f}"
+                    for v in (r.get("model_time_median_s"), r.get("solve_time_median_s"))
+                ),
                 fails,
                 r["training"],
             ]
@@ -318,7 +416,8 @@ def _csv(rows: Sequence[Mapping[str, Any]]) -> str:
     head = (
         keys
         + [f"{k}_{s}" for k in stat_keys for s in ("mean", "std")]
-        + ["success_rate", "step_time_median_s", "step_time_p95_s", "solver_failures", "solver_steps", "training"]
+        + ["success_rate", "step_time_median_s", "step_time_p95_s", "model_time_median_s", "solve_time_median_s"]
+        + ["solver_failures", "solver_steps", "training", "plant", "model"]
     )
     out = [",".join(head)]
     for r in rows:
@@ -332,9 +431,10 @@ def _csv(rows: Sequence[Mapping[str, Any]]) -> str:
             repr(r["success_rate"]),
             repr(r["step_time_median_s"]),
             repr(r["step_time_p95_s"]),
+            *("" if r.get(k) is None else repr(r[k]) for k in ("model_time_median_s", "solve_time_median_s")),
             str(r["solver_failures"]),
             str(r["solver_steps"]),
-            '"' + str(r["training"]).replace('"', "'") + '"',
+            *('"' + str(r.get(k, "")).replace('"', "'") + '"' for k in ("training", "plant", "model")),
         ]
         out.append(",".join(cells))
     return "\n".join(out) + "\n"
@@ -380,6 +480,10 @@ def run_comparison(
     weights: CostWeights | None = None,
     figures: bool = True,
     progress: ProgressCallback | None = None,
+    model_path: str | os.PathLike[str] | None = None,
+    shape_feedback: bool = False,
+    feedback_gain: float = DEFAULT_FEEDBACK_GAIN,
+    sensor_noise: float = 0.0,
 ) -> ComparisonResult:
     """Run every controller on every scenario's identical trials and tabulate.
 
@@ -390,6 +494,9 @@ def run_comparison(
     required) and its training time is part of the table.  jobs : parallel processes (results do
     not depend on it) or a :class:`cwbc.experiment.Backend`.  progress : ``progress(done, total,
     "scenario / controller")``.  Reachability checks are off (they do not change the controllers' errors).
+    model_path, shape_feedback, feedback_gain : what the controllers plan with
+    (:class:`ComparisonFactory`); sensor_noise : the shape sensor's noise (m, 1 sigma) seen with
+    shape feedback.  Every row names its plant and its model.
     """
     scen_names = parse_list(scenarios, [*tuple(SCENARIOS)], "scenario")
     ctrl_names = parse_list(controllers, CONTROLLERS, "controller")
@@ -417,7 +524,9 @@ def run_comparison(
             training_note = "trained (no record)"
         policy_dir = str(policy_dir)
 
-    config = SimConfig(duration=duration, check_reachability=False)
+    config = SimConfig(duration=duration, check_reachability=False, sensor_noise=sensor_noise)
+    mpath = None if model_path is None else str(model_path)
+    plant_label = "nominal" if plant_factory is None else str(getattr(plant_factory, "__name__", repr(plant_factory)))
     rows: list[dict[str, Any]] = []
     all_trials: dict[tuple[str, str], list[TrialResult]] = {}
     per_trial: list[dict[str, Any]] = []
@@ -429,7 +538,15 @@ def run_comparison(
         durations[sname] = float(duration if duration is not None else scenario.default_duration)
         for cname in ctrl_names:
             factory = ComparisonFactory(
-                cname, mppi_config, mpc_config, None, weights, policy_dir if cname == "policy" else None
+                cname,
+                mppi_config,
+                mpc_config,
+                None,
+                weights,
+                policy_dir if cname == "policy" else None,
+                model_path=mpath,
+                shape_feedback=shape_feedback,
+                feedback_gain=feedback_gain,
             )
             descriptions[cname] = factory.describe()
             tasks = [(spec, scenario, factory, plant_factory, config, i, s, c) for i, (s, c) in enumerate(seeds)]
@@ -437,7 +554,10 @@ def run_comparison(
             trials = [r for r, _ in results]
             counts = [c for _, c in results]
             all_trials[(sname, cname)] = trials
-            rows.append(_row(scenario, cname, trials, counts, training_note if cname == "policy" else "none"))
+            row = _row(scenario, cname, trials, counts, training_note if cname == "policy" else "none")
+            row["plant"] = plant_label
+            row["model"] = model_label(factory)
+            rows.append(row)
             for r, c in results:
                 per_trial.append(
                     {
@@ -456,7 +576,12 @@ def run_comparison(
         "scenarios": scen_names,
         "controllers": ctrl_names,
         "durations_s": durations,
-        "plant": "nominal" if plant_factory is None else getattr(plant_factory, "__name__", repr(plant_factory)),
+        "plant": plant_label,
+        "model": "kinematic" if mpath is None else f"learned residual: {mpath}",
+        "shape_feedback": {"controllers": list(FEEDBACK_CONTROLLERS), "gain": feedback_gain}
+        if shape_feedback
+        else False,
+        "sensor_noise_m": sensor_noise,
         "wall_time_s": time.perf_counter() - t0,
         "backend": backend.describe(),
         "units": "SI: metres and seconds (keys end in _m or _s); the Markdown table prints mm and ms",

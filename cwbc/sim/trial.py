@@ -129,6 +129,8 @@ def run_trial(
     step_time = np.empty(n)
     clearance = np.empty(n)  # filled and recorded only when there are obstacles
     guide_weight = np.full(n, np.nan)  # the QP guide's share of MPPI's weight, where reported
+    model_time = np.full(n, np.nan)
+    solve_time = np.full(n, np.nan)
 
     sensor: ShapeSensing | None = controller if isinstance(controller, ShapeSensing) else None
     if sensor is not None and config.sensor_noise > 0 and sensor_rng is None:
@@ -146,9 +148,16 @@ def run_trial(
         t0 = time.perf_counter()
         q_cmd = controller.step(q, tip_ref, shape_ref=shape_ref_ctrl, obstacles=obstacles)
         step_time[k] = time.perf_counter() - t0
-        gw = getattr(controller.info, "guide_weight", None)
+        info = controller.info
+        gw = getattr(info, "guide_weight", None)
         if gw is not None:
             guide_weight[k] = float(gw)
+        # model evaluation and solver time, where reported: MPPI's backbone + Jacobian update; the
+        # MPC's solver call, and the rest of its step (the model's x0 and J, the parameters)
+        t_solve = float(getattr(info, "t_solve_s", np.nan))
+        t_model = getattr(info, "t_jacobian_s", None)
+        model_time[k] = float(t_model) if t_model is not None else float(getattr(info, "t_step_s", np.nan)) - t_solve
+        solve_time[k] = t_solve
         q_cmd = np.asarray(q_cmd, dtype=float)
         if q_cmd.shape != (nq,) or not np.all(np.isfinite(q_cmd)):
             raise ValueError(
@@ -200,6 +209,9 @@ def run_trial(
     }
     if "guide_weight_median" in metrics:
         arrays["guide_weight"] = guide_weight
+    for name, series in (("model_time", model_time), ("solve_time", solve_time)):
+        if not np.all(np.isnan(series)):
+            arrays[name] = series
     if shape_ref_rec is not None:
         se = M.shape_errors(bb_rec, shape_ref_rec)
         arrays["shape_ref"] = shape_ref_rec
