@@ -29,6 +29,8 @@ PAPER_MEAN = {"circle": 2.3, "curvy-edge": 3.2, "ellipse": 2.5, "butterfly": 3.3
 IDEAL = "nominal = the controller's model"
 REALISTIC = "Cosserat rod, 20 ms lag"
 NOISY = "Cosserat rod, 20 ms lag, 0.5 mm shape-sensor noise"
+COSSERAT = ("--plant", "cosserat", "--lag-ms", "20")
+FEEDBACK = ("--shape-feedback", "--sensor-noise-mm", "0.5")
 
 
 @dataclass(frozen=True)
@@ -46,11 +48,16 @@ class Row:
 
 @dataclass(frozen=True)
 class Recipe:
+    """A results page: its rows, the tasks every row runs (``scenarios``: one command per row
+    and entry; for ``compare`` one entry holds the comma-separated scenarios), the command the
+    rows are (``simulate`` or ``compare``) and how the page is drawn from their summaries."""
+
     title: str
     intro: str
     scenarios: tuple[str, ...]
     rows: tuple[Row, ...]
     render: Callable[[Recipe, dict[str, dict[str, Any]], int], list[str]] = field(repr=False)
+    command: str = "simulate"
 
 
 def _rows(model_rows: bool = True) -> tuple[Row, ...]:
@@ -64,26 +71,26 @@ def _rows(model_rows: bool = True) -> tuple[Row, ...]:
             "bounded QP alone (K = 2)",
             IDEAL,
             "kinematic",
-            ("--config", "examples/configs/bounded-qp.toml"),
+            ("--no-figures", "--config", "examples/configs/bounded-qp.toml"),
         ),
-        Row("cosserat", "QP-guided MPPI", REALISTIC, "kinematic", ("--plant", "cosserat", "--lag-ms", "20")),
+        Row("cosserat", "QP-guided MPPI", REALISTIC, "kinematic", ("--no-figures", *COSSERAT)),
         Row(
             "cosserat-fb",
             "QP-guided MPPI + whole-shape feedback",
             NOISY,
             "kinematic",
-            ("--plant", "cosserat", "--lag-ms", "20", "--shape-feedback", "--sensor-noise-mm", "0.5"),
+            ("--no-figures", *COSSERAT, *FEEDBACK),
         ),
     ]
     if model_rows:
         rows += [
-            Row("learned", "QP-guided MPPI", REALISTIC, "learned", ("--plant", "cosserat", "--lag-ms", "20"), True),
+            Row("learned", "QP-guided MPPI", REALISTIC, "learned", ("--no-figures", *COSSERAT), True),
             Row(
                 "learned-fb",
                 "QP-guided MPPI + whole-shape feedback",
                 NOISY,
                 "learned",
-                ("--plant", "cosserat", "--lag-ms", "20", "--shape-feedback", "--sensor-noise-mm", "0.5"),
+                ("--no-figures", *COSSERAT, *FEEDBACK),
                 True,
             ),
         ]
@@ -215,6 +222,53 @@ def _render_teleop(recipe: Recipe, res: dict[str, dict[str, Any]], trials: int) 
     return [*lines, ""]
 
 
+def _stat_mm(stat: Any, digits: int = 2) -> str:
+    if not isinstance(stat, dict) or stat.get("mean") is None:
+        return "n/a"
+    return f"{stat['mean'] * 1e3:.{digits}f} ± {stat['std'] * 1e3:.{digits}f}"
+
+
+def _render_compare(recipe: Recipe, res: dict[str, dict[str, Any]], trials: int) -> list[str]:
+    scen = ("circle", "butterfly")
+    cols = ["plant", "controller", "model"]
+    cols += [f"{s} {m}" for s in scen for m in ("RMSE (mm)", "steady mean (mm)")]
+    cols += ["step median (ms)", "model / solve median (ms)", "MPC solver status counts"]
+    lines = _head(cols)
+    for r in recipe.rows:
+        if r.key not in res:
+            continue
+        data = res[r.key]["comparison"]
+        for ctrl in data["controllers"]:
+            by = {row["scenario"]: row for row in data["rows"] if row["controller"] == ctrl}
+            first = by[scen[0]]
+            cells = [r.plant, ctrl, str(first.get("model", "kinematic"))]
+            for sc in scen:
+                cells += [_stat_mm(by[sc]["tip_rmse_m"]), _stat_mm(by[sc]["tip_ss_mean_m"], 3)]
+            steps = [by[sc]["step_time_median_s"] * 1e3 for sc in scen]
+            cells.append(" / ".join(f"{v:.2f}" for v in steps))
+            mt = [by[sc].get("model_time_median_s") for sc in scen]
+            st = [by[sc].get("solve_time_median_s") for sc in scen]
+            cells.append(
+                ", ".join(
+                    ("-" if a is None else f"{a * 1e3:.2f}") + " / " + ("-" if b is None else f"{b * 1e3:.2f}")
+                    for a, b in zip(mt, st)
+                )
+            )
+            counts: dict[str, int] = {}
+            for sc in scen:
+                for k, v in by[sc].get("solver_status_counts", {}).items():
+                    counts[k] = counts.get(k, 0) + int(v)
+            cells.append(", ".join(f"{k}: {v}" for k, v in sorted(counts.items())) or "-")
+            lines.append("| " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "Times are per control step, circle / butterfly (model: MPPI's backbone and Jacobian update, the MPC's "
+        "work outside the solver; solve: the MPC's solver call). Steady mean: t >= 2 s.",
+        "",
+    ]
+    return lines
+
+
 RECIPES: dict[str, Recipe] = {
     "table1": Recipe(
         title="Table I: tip tracking on the ideal plant and on a robot that is not the model",
@@ -244,6 +298,51 @@ RECIPES: dict[str, Recipe] = {
         rows=_rows(),
         render=_render_obstacles,
     ),
+    "mppi-vs-mpc": Recipe(
+        title="QP-guided MPPI against the gradient MPC, on the ideal plant and on a robot that is not the model",
+        intro=(
+            "Both controllers plan with the same model, horizon (T = 10), first-order (linearized) rollout, "
+            "trust region (2 mm per step) and cost weights (`--mpc-model linear`: the gradient MPC solves the "
+            "linearized NLP with IPOPT; MPPI samples it): like for like. On the Cosserat rows the robot is "
+            "the Cosserat rod with a 20 ms actuator lag; with the learned model MPPI evaluates the torch hybrid "
+            "and the MPC its CasADi export (the same function, checked to 1e-6 m in the tests). Shape feedback "
+            "(0.5 mm sensor noise) applies to MPPI only; its MPC row is the same controller as without."
+        ),
+        scenarios=("circle,butterfly",),
+        rows=(
+            Row(
+                "ideal",
+                "MPPI and MPC",
+                IDEAL,
+                "kinematic",
+                ("--controllers", "mppi,mpc", "--mpc-model", "linear", "--no-figures"),
+            ),
+            Row(
+                "cosserat",
+                "MPPI and MPC",
+                REALISTIC,
+                "kinematic",
+                ("--controllers", "mppi,mpc", "--mpc-model", "linear", "--no-figures", *COSSERAT),
+            ),
+            Row(
+                "cosserat-fb",
+                "MPPI and MPC",
+                NOISY,
+                "kinematic",
+                ("--controllers", "mppi", "--mpc-model", "linear", "--no-figures", *COSSERAT, *FEEDBACK),
+            ),
+            Row(
+                "learned",
+                "MPPI and MPC",
+                REALISTIC,
+                "learned",
+                ("--controllers", "mppi,mpc", "--mpc-model", "linear", "--no-figures", *COSSERAT),
+                True,
+            ),
+        ),
+        render=_render_compare,
+        command="compare",
+    ),
     "teleop": Recipe(
         title="Tele-operated shape tracking: errors, command complexity and efficiency",
         intro=(
@@ -264,14 +363,16 @@ RECIPES: dict[str, Recipe] = {
 # --------------------------------------------------------------------------------- running
 def _command(row: Row, scenario: str, trials: int, jobs: int, out: Path, model: str | None) -> list[str]:
     args = ["--scenario", scenario, "--trials", str(trials), "--seed", "0", "--jobs", str(jobs)]
-    args += ["--out", str(out), "--no-figures", *row.args]
+    args += ["--out", str(out), *row.args]
     if row.needs_model:
         assert model is not None
         args += ["--model", model]
     return args
 
 
-def _summaries(out: Path, scenario: str) -> dict[str, dict[str, Any]]:
+def _summaries(out: Path, scenario: str, command: str = "simulate") -> dict[str, dict[str, Any]]:
+    if command == "compare":
+        return {"comparison": json.loads((out / "comparison.json").read_text())}
     if scenario == "all-tracking":
         return {sc: json.loads((out / sc / "summary.json").read_text()) for sc in TRACKING}
     return {scenario: json.loads((out / "summary.json").read_text())}
@@ -309,7 +410,7 @@ def _page(
     rows = {r.key: r for r in recipe.rows}
     for key, argl in cmds.items():
         r = rows[key.split(":")[0]]
-        lines.append(f"- {r.method}, {r.plant}, {r.model} model: `cwbc simulate {shlex.join(argl)}`")
+        lines.append(f"- {r.method}, {r.plant}, {r.model} model: `cwbc {recipe.command} {shlex.join(argl)}`")
     return "\n".join(lines) + "\n"
 
 
@@ -338,6 +439,7 @@ def reproduce_cmd(name, trials, jobs, model_path, out_dir, write_docs):
       cwbc reproduce table1 --trials 10 --jobs 2 --model results/learn/model --write-docs
       cwbc reproduce obstacles --trials 10 --jobs 2 --write-docs
     """
+    from .compare import compare_cmd
     from .simulate import simulate
 
     recipe = RECIPES[name]
@@ -355,9 +457,10 @@ def reproduce_cmd(name, trials, jobs, model_path, out_dir, write_docs):
         for sc in recipe.scenarios:
             row_out = out / r.key / sc
             argl = _command(r, sc, trials, jobs, row_out, model_path)
-            click.echo(f"[{r.key}] cwbc simulate {shlex.join(argl)}", err=True)
-            simulate.main([*argl, "--quiet"], prog_name="cwbc simulate", standalone_mode=False)
-            res[r.key].update(_summaries(row_out, sc))
+            click.echo(f"[{r.key}] cwbc {recipe.command} {shlex.join(argl)}", err=True)
+            cmd = compare_cmd if recipe.command == "compare" else simulate
+            cmd.main([*argl, "--quiet"], prog_name=f"cwbc {recipe.command}", standalone_mode=False)
+            res[r.key].update(_summaries(row_out, sc, recipe.command))
             cmds[f"{r.key}:{sc}"] = argl
     page = _page(name, recipe, res, cmds, trials, argv)
     write_text_atomic(out / f"{name}.md", page)

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 
+from cwbc_cli.compare import compare_cmd
 from cwbc_cli.reproduce import RECIPES, TRACKING, _command, _page
 from cwbc_cli.simulate import simulate
 
@@ -26,8 +27,10 @@ def test_every_row_is_a_valid_simulate_command(name, tmp_path):
                     args[i + 1] = str(ROOT / args[i + 1])
                 if a == "--model":
                     args[i + 1] = str(tmp_path)
-            ctx = simulate.make_context("cwbc simulate", args)
-            assert ctx.params["trials"] == 3 and ctx.params["scenario"] == sc
+            cmd = compare_cmd if recipe.command == "compare" else simulate
+            ctx = cmd.make_context(f"cwbc {recipe.command}", args)
+            assert ctx.params["trials"] == 3
+            assert ctx.params["scenarios" if recipe.command == "compare" else "scenario"] == sc
 
 
 def _summary(values_m: list[float], key: str) -> dict:
@@ -63,3 +66,28 @@ def test_obstacles_page_counts_trials_against_the_requirements():
     assert "| 2 of 3 | 19.5 |" in page  # one trial came within 19.5 mm
     assert "| 2 of 3 |" in page.split("19.5 |", 1)[1]  # two steady means <= 1 mm
     assert "0.50 (1 of 2 never settled)" in page
+
+
+def test_compare_page_shows_each_controller_with_its_model_and_solver_statuses():
+    recipe = RECIPES["mppi-vs-mpc"]
+    stat = {"mean": 0.0012, "std": 0.0001}
+    rows = [
+        {
+            "scenario": sc,
+            "controller": c,
+            "model": "kinematic",
+            "tip_rmse_m": stat,
+            "tip_ss_mean_m": stat,
+            "step_time_median_s": 0.002,
+            "model_time_median_s": 0.0005,
+            "solve_time_median_s": 0.01 if c == "mpc" else None,
+            "solver_status_counts": {"Solve_Succeeded": 200} if c == "mpc" else {},
+        }
+        for sc in ("circle", "butterfly")
+        for c in ("mppi", "mpc")
+    ]
+    res = {"ideal": {"comparison": {"controllers": ["mppi", "mpc"], "rows": rows}}}
+    page = _page("mppi-vs-mpc", recipe, res, {"ideal:circle,butterfly": ["--scenario", "circle,butterfly"]}, 2, "x")
+    assert "| nominal = the controller's model | mpc | kinematic | 1.20 ± 0.10 | 1.200 ± 0.100 |" in page
+    assert "0.50 / 10.00, 0.50 / 10.00 | Solve_Succeeded: 400 |" in page
+    assert "`cwbc compare --scenario circle,butterfly`" in page
