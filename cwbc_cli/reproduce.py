@@ -71,26 +71,26 @@ def _rows(model_rows: bool = True) -> tuple[Row, ...]:
             "bounded QP alone (K = 2)",
             IDEAL,
             "kinematic",
-            ("--no-figures", "--config", "examples/configs/bounded-qp.toml"),
+            ("--config", "examples/configs/bounded-qp.toml"),
         ),
-        Row("cosserat", "QP-guided MPPI", REALISTIC, "kinematic", ("--no-figures", *COSSERAT)),
+        Row("cosserat", "QP-guided MPPI", REALISTIC, "kinematic", COSSERAT),
         Row(
             "cosserat-fb",
             "QP-guided MPPI + whole-shape feedback",
             NOISY,
             "kinematic",
-            ("--no-figures", *COSSERAT, *FEEDBACK),
+            (*COSSERAT, *FEEDBACK),
         ),
     ]
     if model_rows:
         rows += [
-            Row("learned", "QP-guided MPPI", REALISTIC, "learned", ("--no-figures", *COSSERAT), True),
+            Row("learned", "QP-guided MPPI", REALISTIC, "learned", COSSERAT, True),
             Row(
                 "learned-fb",
                 "QP-guided MPPI + whole-shape feedback",
                 NOISY,
                 "learned",
-                ("--no-figures", *COSSERAT, *FEEDBACK),
+                (*COSSERAT, *FEEDBACK),
                 True,
             ),
         ]
@@ -315,28 +315,28 @@ RECIPES: dict[str, Recipe] = {
                 "MPPI and MPC",
                 IDEAL,
                 "kinematic",
-                ("--controllers", "mppi,mpc", "--mpc-model", "linear", "--no-figures"),
+                ("--controllers", "mppi,mpc", "--mpc-model", "linear"),
             ),
             Row(
                 "cosserat",
                 "MPPI and MPC",
                 REALISTIC,
                 "kinematic",
-                ("--controllers", "mppi,mpc", "--mpc-model", "linear", "--no-figures", *COSSERAT),
+                ("--controllers", "mppi,mpc", "--mpc-model", "linear", *COSSERAT),
             ),
             Row(
                 "cosserat-fb",
                 "MPPI and MPC",
                 NOISY,
                 "kinematic",
-                ("--controllers", "mppi", "--mpc-model", "linear", "--no-figures", *COSSERAT, *FEEDBACK),
+                ("--controllers", "mppi", "--mpc-model", "linear", *COSSERAT, *FEEDBACK),
             ),
             Row(
                 "learned",
                 "MPPI and MPC",
                 REALISTIC,
                 "learned",
-                ("--controllers", "mppi,mpc", "--mpc-model", "linear", "--no-figures", *COSSERAT),
+                ("--controllers", "mppi,mpc", "--mpc-model", "linear", *COSSERAT),
                 True,
             ),
         ),
@@ -363,7 +363,7 @@ RECIPES: dict[str, Recipe] = {
 # --------------------------------------------------------------------------------- running
 def _command(row: Row, scenario: str, trials: int, jobs: int, out: Path, model: str | None) -> list[str]:
     args = ["--scenario", scenario, "--trials", str(trials), "--seed", "0", "--jobs", str(jobs)]
-    args += ["--out", str(out), *row.args]
+    args += ["--out", str(out), "--no-figures", *row.args]
     if row.needs_model:
         assert model is not None
         args += ["--model", model]
