@@ -73,6 +73,8 @@ __all__ = [
     "CostWeights",
     "horizon_cost",
     "obstacle_penalty",
+    "linear_min_distance",
+    "point_gains",
     "tip_nullspace_projector",
 ]
 
@@ -240,6 +242,142 @@ def obstacle_penalty(dmin: np.ndarray, weights: CostWeights) -> np.ndarray:
     """Barrier ``phi`` on the smallest signed distance of each step, ``dmin (...)`` -> ``(...)``."""
     v = (weights.clearance + weights.clearance_margin) - dmin
     return np.where(v > 0, weights.w_obs * (1.0 + v / weights.obstacle_ramp), 0.0)
+
+
+#: Slack (m) of the screening in :func:`linear_min_distance`: a pair is skipped only when its
+#: distance provably exceeds the barrier's threshold by more than this, far above the rounding
+#: of the distances (~1e-17 m) and far below any clearance that matters.
+SCREEN_SLACK = 1e-9
+
+
+def point_gains(J: np.ndarray) -> np.ndarray:
+    """Spectral norms ``||J_i||_2`` of the point blocks of ``J (3m, nq)`` -> ``(m,)``: the most a
+    point moves per metre of actuation change, ``|J_i v| <= ||J_i||_2 |v|``."""
+    J3 = J.reshape(-1, 3, J.shape[1])
+    G = J3 @ J3.transpose(0, 2, 1)  # (m, 3, 3)
+    return np.sqrt(np.maximum(np.linalg.eigvalsh(G)[:, -1], 0.0))
+
+
+def linear_min_distance(
+    U: np.ndarray,
+    x0: np.ndarray,
+    J: np.ndarray,
+    q0: np.ndarray,
+    obstacles: ObstacleSet | SDFObstacle,
+    threshold: float,
+    gains: np.ndarray | None = None,
+) -> np.ndarray:
+    """Smallest signed distance over the backbone points at every step of candidates ``U (k, T,
+    nq)`` under the first-order model ``x_i = x0_i + J_i (u - q0)``, where it matters for a
+    barrier that acts below ``threshold``: ``(T, k)``, exact wherever the true value is at most
+    ``threshold + SCREEN_SLACK``, and a value above ``threshold`` (``+inf`` for a step with no
+    point near) elsewhere, so ``obstacle_penalty`` of it is the barrier of the true distances.
+
+    x0 (m, 3) backbone at q0 (nq,); J (3m, nq) point by point; obstacles: an ObstacleSet (batch
+    shape () or (T,)) or an SDFObstacle (its points are passed as ``(T, ..., 3)``, the horizon
+    first); gains (m,): :func:`point_gains` of J (computed when None).
+
+    Screening (exact, no heuristic): with ``c_t`` the candidates' mean at step t, point i of
+    candidate k lies within ``g_i e_kt`` of its position at ``c_t`` (``g_i = ||J_i||_2``,
+    ``e_kt = |U_kt - c_t|``), so its distance to obstacle j is at least ``d_tij(c) - L g_i e_kt``
+    (L = 1 for spheres and capsules, ``obstacles.lipschitz`` for a field).  The exact distance
+    is evaluated only for the (step, sample) rows and (point, obstacle) pairs this bound cannot
+    clear: one batched product ``(T, rows, nq) x (T, nq, 3 pairs)`` and one distance evaluation.
+    """
+    k, T, nq = U.shape
+    m = x0.shape[0]
+    J3 = J.reshape(m, 3, nq)
+    if gains is None:
+        gains = point_gains(J)
+    c = U.mean(axis=0)  # (T, nq)
+    D = U - c
+    e = np.sqrt(np.einsum("kti,kti->tk", D, D))  # (T, k)
+    centers = (x0.reshape(-1) + (c - q0) @ J.T).reshape(T, m, 3)
+    is_set = isinstance(obstacles, ObstacleSet)
+    if is_set:
+        dc = obstacles._distances(centers)  # (T, m, n_obstacles)
+        lip = 1.0
+    else:
+        dc = obstacles._signed_distance(centers)[..., None]  # (T, m, 1)
+        lip = float(obstacles.lipschitz)
+    g = (dc - (threshold + SCREEN_SLACK)) / lip
+    # r_tij: the smallest e at which pair (i, j) can reach the threshold at step t; a point the
+    # actuation does not move (gain 0) is needed by every row or by none
+    moving = gains > 0
+    r = np.divide(g, gains[:, None], out=np.where(g > 0, np.inf, -np.inf), where=moving[:, None])
+    r = r.reshape(T, -1)  # (T, m n_obstacles), point-major
+    flag = e >= r.min(axis=1)[:, None]  # (T, k): rows the bound cannot clear
+    n_rows = np.count_nonzero(flag, axis=1)
+    if not n_rows.any():
+        return np.full((T, k), np.inf)
+    emax = np.where(n_rows > 0, e.max(axis=1), -np.inf)
+    pair = _padded_nonzero(r <= emax[:, None])  # (T, pairs): the pairs some flagged row needs
+    n_obs = dc.shape[-1]
+    pts, obj = pair // n_obs, pair % n_obs
+    steps = np.arange(T)[:, None]
+    n_pairs = pair.shape[1]
+    Jc = J3[pts].reshape(T, 3 * n_pairs, nq)  # (T, 3 pairs, nq)
+    off = (x0 - J3 @ q0)[pts]  # (T, pairs, 3): x0_i - J_i q0
+    gather = 2 * int(n_rows.max()) <= k  # few rows: evaluate only those; else every row
+    if gather:
+        rows = _padded_nonzero(flag)  # (T, R)
+        Ut = U[rows, steps].transpose(0, 2, 1)  # (T, nq, R)
+    else:
+        Ut = U.transpose(1, 2, 0)  # (T, nq, k), a view
+    P = np.matmul(Jc, Ut).reshape(T, n_pairs, 3, -1)  # (T, pairs, 3, rows): the points minus off
+    if is_set:
+        d = _pair_distances(obstacles, P, off, obj)
+    else:
+        P += off[..., None]
+        d = obstacles._signed_distance(P.transpose(0, 1, 3, 2))  # (T, pairs, rows)
+    dr = d.min(axis=1)  # (T, rows)
+    if not gather:
+        return dr
+    dmin = np.full((T, k), np.inf)
+    dmin[steps, rows] = dr  # a padded row repeats a real one: the same value written twice
+    return dmin
+
+
+def _padded_nonzero(mask: np.ndarray) -> np.ndarray:
+    """Column indices of the True entries of each row of ``mask (T, n)`` (some True somewhere),
+    ``(T, max count)``; a row with fewer repeats its first index (index 0 for an empty row)."""
+    tt, ff = np.nonzero(mask)
+    T = mask.shape[0]
+    counts = np.bincount(tt, minlength=T)
+    starts = np.cumsum(counts) - counts
+    out = np.zeros((T, int(counts.max())), dtype=np.intp)
+    has = counts > 0
+    out[has] = ff[starts[has]][:, None]
+    out[tt, np.arange(tt.size) - starts[tt]] = ff
+    return out
+
+
+def _pair_distances(obs: ObstacleSet, P: np.ndarray, off: np.ndarray, obj: np.ndarray) -> np.ndarray:
+    """Signed distances ``(T, pairs, rows)`` of the points ``P + off`` (``P (T, pairs, 3, rows)``,
+    ``off (T, pairs, 3)``) to the obstacles ``obj (T, pairs)`` of the set (spheres first, then
+    capsules); P is overwritten."""
+    T = P.shape[0]
+    steps = np.arange(T)[:, None]
+    ks, kc = obs.n_spheres, obs.n_capsules
+    centres = np.broadcast_to(obs.sphere_centers, (T, ks, 3))
+    if kc == 0:  # spheres: |x - c| - r
+        P += (off - centres[steps, obj])[..., None]
+        P *= P
+        sq = P[:, :, 0] + P[:, :, 1]
+        sq += P[:, :, 2]
+        np.sqrt(sq, out=sq)
+        sq -= obs.sphere_radii[obj][..., None]
+        return sq
+    # spheres as degenerate capsules (a = b = centre): |x - a - s (b - a)| - r, s clipped to [0, 1]
+    A = np.concatenate([centres, np.broadcast_to(obs.capsule_a, (T, kc, 3))], axis=1)[steps, obj]
+    AB = np.concatenate([np.zeros((T, ks, 3)), np.broadcast_to(obs._ab, (T, kc, 3))], axis=1)[steps, obj]
+    inv = np.concatenate([np.zeros((T, ks)), np.broadcast_to(obs._inv_L2, (T, kc))], axis=1)[steps, obj]
+    rad = np.concatenate([obs.sphere_radii, obs.capsule_radii])[obj]  # (T, pairs)
+    P += (off - A)[..., None]
+    s = np.einsum("tpir,tpi->tpr", P, AB) * inv[..., None]
+    np.clip(s, 0.0, 1.0, out=s)
+    P -= AB[..., None] * s[:, :, None, :]
+    return np.sqrt(np.einsum("tpir,tpir->tpr", P, P)) - rad[..., None]
 
 
 def horizon_cost(

@@ -6,11 +6,13 @@ Shapes: K samples, T horizon, nq actuation size, m backbone points.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 from scipy.linalg import get_lapack_funcs
 
-from ..geometry import ObstacleSet, SDFObstacle, min_expanded_sphere_distance
-from .costs import CostWeights, obstacle_penalty, tip_nullspace_projector
+from ..geometry import ObstacleSet, SDFObstacle
+from .costs import CostWeights, linear_min_distance, obstacle_penalty, point_gains, tip_nullspace_projector
 
 __all__ = ["LinearizedCost"]
 
@@ -125,6 +127,7 @@ class LinearizedCost:
         self.obstacles: ObstacleSet | SDFObstacle | None = (
             None if obstacles is None or obstacles.is_empty or w.w_obs == 0 else obstacles
         )
+        self._gains = None if self.obstacles is None else point_gains(J)
         self._ready = True
 
     def _assemble(self, out: np.ndarray) -> np.ndarray:
@@ -218,9 +221,11 @@ class LinearizedCost:
         M = T * self.H_run + self.H_last - (2.0 * (T - 1) * wu) * np.eye(nq)
         return s0 + delta @ grad + np.einsum("ki,ki->k", delta @ M, delta)
 
-    def __call__(self, U: np.ndarray) -> np.ndarray:
+    def __call__(self, U: np.ndarray, groups: Sequence[int] = ()) -> np.ndarray:
         """Cost of candidates ``U (k, T, nq)`` (C-contiguous, k <= K) -> ``(k,)``.  The returned
-        array is a work buffer, overwritten by the next call."""
+        array is a work buffer, overwritten by the next call.  ``groups``: indices that split
+        the candidates into groups sampled around different centres (see :meth:`obstacle_cost`;
+        the value does not depend on them)."""
         if not self._ready:
             raise RuntimeError("LinearizedCost.update must be called before evaluating")
         T, nq = self.T, self.nq
@@ -242,7 +247,7 @@ class LinearizedCost:
             S += tmp
         S += self.const
         if self.obstacles is not None:
-            S += self.obstacle_cost(U)
+            S += self.obstacle_cost(U, groups)
         return S
 
     def backbones(self, U: np.ndarray) -> np.ndarray:
@@ -274,57 +279,25 @@ class LinearizedCost:
         d = self._obstacles()._signed_distance(centers)  # (T, m)
         return np.flatnonzero((d - rad <= self.weights.clearance + self.weights.clearance_margin).any(axis=0))
 
-    def obstacle_cost(self, U: np.ndarray) -> np.ndarray:
+    def obstacle_cost(self, U: np.ndarray, groups: Sequence[int] = ()) -> np.ndarray:
         """Barrier summed over the horizon for actuations ``U (k, T, nq)`` -> ``(k,)``.
 
-        Only the points that can reach the clearance (:meth:`candidate_points`) are predicted.
-        Sphere distances use ``|p|^2 - 2 p.c + |c|^2`` with ``p.c = x0.c + (J^T c) . D``: one
-        (T k, nq) x (nq, 3m) product for ``|p|^2`` and one small batched product per sphere.
+        The smallest distance of each step comes from :func:`~cwbc.control.costs.linear_min_distance`,
+        which evaluates exact distances only where a bound around the candidates' mean cannot
+        rule out the barrier.  ``groups`` (indices into the k candidates) splits them into groups
+        screened apart, e.g. samples around two different centres (MPPI's shifted plan and its
+        guide), whose common mean would be far from both; the value does not depend on it.
         """
         obs = self._obstacles()
-        idx = self.candidate_points(U.min(axis=0), U.max(axis=0))
-        K, T, nq = U.shape[0], self.T, self.nq
-        if idx.size == 0:
-            return np.zeros(K)
-        J3 = self.J.reshape(self.m, 3, nq)
-        x0 = self.x0
-        if idx.size < self.m:
-            J3 = J3[idx]
-            x0 = x0[idx]
-        ms = J3.shape[0]
-        Jf = J3.reshape(3 * ms, nq)
-        Dt = np.ascontiguousarray(np.swapaxes(U, 0, 1))  # (T, k, nq)
-        Dt -= self.q0
-        X = Dt.reshape(T * K, nq) @ Jf.T  # (T k, 3 ms)
-        X += x0.reshape(-1)
-        if not isinstance(obs, ObstacleSet):  # any signed-distance function: on the predicted points
-            dmin = obs._min_over_points(X.reshape(T, K, ms, 3))
-            return obstacle_penalty(dmin, self.weights).sum(axis=0)
-        dmin = np.full((T, K), np.inf)
-        if obs.n_capsules:
-            P = X.reshape(T, K, ms, 3).swapaxes(0, 1)  # (k, T, ms, 3) view
-            np.minimum(dmin, obs._capsules_min_over_points(P).T, out=dmin)
-        if obs.n_spheres:
-            X2 = X * X
-            pp = (X2[:, 0::3] + X2[:, 1::3] + X2[:, 2::3]).reshape(T, K, ms)
-            c = obs.sphere_centers  # (ks, 3) or (T, ks, 3)
-            moving = c.ndim == 3
-            for j in range(obs.n_spheres):
-                cj = c[:, j, :] if moving else c[j]  # (T, 3) or (3,)
-                if moving:
-                    G = np.einsum("mij,ti->tjm", J3, cj)  # (T, nq, ms)
-                    base = np.einsum("mi,ti->tm", x0, cj)  # (T, ms)
-                    pc = np.matmul(Dt, G)  # (T, k, ms)
-                    pc += base[:, None, :]
-                    cc = np.einsum("ti,ti->t", cj, cj)[:, None]
-                else:
-                    G = np.einsum("mij,i->jm", J3, cj)  # (nq, ms)
-                    pc = (Dt.reshape(T * K, nq) @ G).reshape(T, K, ms)
-                    pc += x0 @ cj
-                    cc = float(cj @ cj)
-                d = min_expanded_sphere_distance(pc, pp, cc, obs.sphere_radii[j])  # (T, k)
-                np.minimum(dmin, d, out=dmin)
-        return obstacle_penalty(dmin, self.weights).sum(axis=0)
+        K = U.shape[0]
+        thr = self.weights.clearance + self.weights.clearance_margin
+        edges = [0, *sorted(int(g) for g in groups if 0 < int(g) < K), K]
+        out = np.zeros(K)
+        for a, b in zip(edges[:-1], edges[1:], strict=True):
+            if b > a:
+                dmin = linear_min_distance(U[a:b], self.x0, self.J, self.q0, obs, thr, self._gains)
+                out[a:b] = obstacle_penalty(dmin, self.weights).sum(axis=0)
+        return out
 
 
 _posv = get_lapack_funcs("posv", dtype=np.float64)

@@ -528,7 +528,7 @@ class MPPI(_Bounds, _Weights):
                 S[:nw] = cost(U[:nw]) if nw > 0 else 0.0
                 S[nw:] = cost.offset_costs(guide, delta)
             else:
-                S[:] = cost(U)
+                S[:] = cost(U, groups=(nw,))  # the obstacle screening takes the two groups apart
         else:
             X = self._backbone(U.reshape(K * T, nq), self.pps).reshape(K, T, self.m, 3)
             S[:] = horizon_cost(

@@ -58,16 +58,25 @@ class SDFObstacle:
 
     Usable wherever an :class:`ObstacleSet` is (the controller's ``obstacles`` argument), with
     ``batch_shape == ()``.
+
+    ``lipschitz`` (> 0) bounds how fast ``fn`` changes, ``|fn(a) - fn(b)| <= lipschitz |a - b|``:
+    1 for a true signed distance (the default).  The controllers' costs use it to skip points
+    that cannot come within the clearance (:func:`cwbc.control.costs.linear_min_distance`), so a
+    field that changes faster than it says can have a near point skipped.
     """
 
     batch_shape: tuple[int, ...] = ()
     is_empty = False
 
-    def __init__(self, fn: Callable[[np.ndarray], np.ndarray], name: str = "sdf") -> None:
+    def __init__(self, fn: Callable[[np.ndarray], np.ndarray], name: str = "sdf", lipschitz: float = 1.0) -> None:
         if not callable(fn):
             raise ValueError(f"fn must be a callable points (..., 3) -> signed distance (...), got {fn!r}")
+        lip = float(lipschitz)
+        if not (math.isfinite(lip) and lip > 0):
+            raise ValueError(f"lipschitz must be a finite number > 0 (1 for a signed distance), got {lipschitz!r}")
         self.fn = fn
         self.name = str(name)
+        self.lipschitz = lip
 
     def __repr__(self) -> str:
         return f"SDFObstacle(name={self.name!r})"
