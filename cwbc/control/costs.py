@@ -266,6 +266,7 @@ def linear_min_distance(
     obstacles: ObstacleSet | SDFObstacle,
     threshold: float,
     gains: np.ndarray | None = None,
+    groups: Sequence[int] = (),
 ) -> np.ndarray:
     """Smallest signed distance over the backbone points at every step of candidates ``U (k, T,
     nq)`` under the first-order model ``x_i = x0_i + J_i (u - q0)``, where it matters for a
@@ -274,68 +275,97 @@ def linear_min_distance(
     point near) elsewhere, so ``obstacle_penalty`` of it is the barrier of the true distances.
 
     x0 (m, 3) backbone at q0 (nq,); J (3m, nq) point by point; obstacles: an ObstacleSet (batch
-    shape () or (T,)) or an SDFObstacle (its points are passed as ``(T, ..., 3)``, the horizon
-    first); gains (m,): :func:`point_gains` of J (computed when None).
+    shape () or (T,)) or an SDFObstacle (its points are passed as ``(T, n, 3)``, the horizon
+    first); gains (m,): :func:`point_gains` of J (computed when None); groups: indices that split
+    the candidates into groups sampled around different centres (e.g. MPPI's shifted plan and
+    its guide), screened apart; the value does not depend on them.
 
-    Screening (exact, no heuristic): with ``c_t`` the candidates' mean at step t, point i of
-    candidate k lies within ``g_i e_kt`` of its position at ``c_t`` (``g_i = ||J_i||_2``,
-    ``e_kt = |U_kt - c_t|``), so its distance to obstacle j is at least ``d_tij(c) - L g_i e_kt``
-    (L = 1 for spheres and capsules, ``obstacles.lipschitz`` for a field).  The exact distance
-    is evaluated only for the (step, sample) rows and (point, obstacle) pairs this bound cannot
-    clear: one batched product ``(T, rows, nq) x (T, nq, 3 pairs)`` and one distance evaluation.
+    Screening (exact, no heuristic): the obstacle distance ``d_0`` is evaluated once per step at
+    the backbone of ``c0_t``, the centre of the box of the largest group.  Point i of a candidate
+    of a group with box centre ``c_t`` lies within ``|J_i (c_t - c0_t)| + g_i e_kt`` of that
+    backbone point (``g_i = ||J_i||_2``, ``e_kt = |U_kt - c_t|``), so its distance is at least
+    ``d_0 - L (|J_i (c_t - c0_t)| + g_i e_kt)`` (L = 1 for spheres and capsules,
+    ``obstacles.lipschitz`` for a field).  Exact distances are evaluated only for the (step,
+    candidate) rows and (point, obstacle) pairs this bound cannot clear, with one batched product
+    ``(T, 3 pairs, nq) x (T, nq, rows)`` per group and one call of the field for all groups.
     """
     k, T, nq = U.shape
     m = x0.shape[0]
     J3 = J.reshape(m, 3, nq)
     if gains is None:
         gains = point_gains(J)
-    c = U.mean(axis=0)  # (T, nq)
-    D = U - c
-    e = np.sqrt(np.einsum("kti,kti->tk", D, D))  # (T, k)
-    centers = (x0.reshape(-1) + (c - q0) @ J.T).reshape(T, m, 3)
+    edges = [0, *sorted({int(g) for g in groups if 0 < int(g) < k}), k]
+    spans = list(zip(edges[:-1], edges[1:], strict=True))
+    boxes = []
+    for a, b in spans:
+        lo, hi = U[a:b].min(axis=0), U[a:b].max(axis=0)  # (T, nq)
+        hi -= lo
+        boxes.append((lo + 0.5 * hi, 0.5 * np.sqrt(np.einsum("ti,ti->t", hi, hi))))  # centre, largest |U - c|
+    c0 = boxes[int(np.argmax([b - a for a, b in spans]))][0]
     is_set = isinstance(obstacles, ObstacleSet)
+    centers = (x0.reshape(-1) + (c0 - q0) @ J.T).reshape(T, m, 3)
     if is_set:
         dc = obstacles._distances(centers)  # (T, m, n_obstacles)
         lip = 1.0
     else:
         dc = obstacles._signed_distance(centers)[..., None]  # (T, m, 1)
         lip = float(obstacles.lipschitz)
-    g = (dc - (threshold + SCREEN_SLACK)) / lip
-    # r_tij: the smallest e at which pair (i, j) can reach the threshold at step t; a point the
-    # actuation does not move (gain 0) is needed by every row or by none
-    moving = gains > 0
-    r = np.divide(g, gains[:, None], out=np.where(g > 0, np.inf, -np.inf), where=moving[:, None])
-    r = r.reshape(T, -1)  # (T, m n_obstacles), point-major
-    flag = e >= r.min(axis=1)[:, None]  # (T, k): rows the bound cannot clear
-    n_rows = np.count_nonzero(flag, axis=1)
-    if not n_rows.any():
-        return np.full((T, k), np.inf)
-    emax = np.where(n_rows > 0, e.max(axis=1), -np.inf)
-    pair = _padded_nonzero(r <= emax[:, None])  # (T, pairs): the pairs some flagged row needs
+    g0 = (dc - (threshold + SCREEN_SLACK)) / lip
     n_obs = dc.shape[-1]
-    pts, obj = pair // n_obs, pair % n_obs
+    moving = (gains > 0)[:, None]
     steps = np.arange(T)[:, None]
-    n_pairs = pair.shape[1]
-    Jc = J3[pts].reshape(T, 3 * n_pairs, nq)  # (T, 3 pairs, nq)
-    off = (x0 - J3 @ q0)[pts]  # (T, pairs, 3): x0_i - J_i q0
-    gather = 2 * int(n_rows.max()) <= k  # few rows: evaluate only those; else every row
-    if gather:
-        rows = _padded_nonzero(flag)  # (T, R)
-        Ut = U[rows, steps].transpose(0, 2, 1)  # (T, nq, R)
-    else:
-        Ut = U.transpose(1, 2, 0)  # (T, nq, k), a view
-    P = np.matmul(Jc, Ut).reshape(T, n_pairs, 3, -1)  # (T, pairs, 3, rows): the points minus off
-    if is_set:
-        d = _pair_distances(obstacles, P, off, obj)
-    else:
-        P += off[..., None]
-        d = obstacles._signed_distance(P.transpose(0, 1, 3, 2))  # (T, pairs, rows)
-    dr = d.min(axis=1)  # (T, rows)
-    if not gather:
-        return dr
+    base = x0 - J3 @ q0  # (m, 3): x0_i - J_i q0
     dmin = np.full((T, k), np.inf)
-    dmin[steps, rows] = dr  # a padded row repeats a real one: the same value written twice
+    fields = []  # (first row, rows or None, points (T, pairs, rows, 3)) of every group, for one call
+    for (a, b), (c, e_box) in zip(spans, boxes, strict=True):
+        shift = ((c - c0) @ J.T).reshape(T, m, 3)
+        g = g0 - np.sqrt(np.einsum("tmi,tmi->tm", shift, shift))[..., None]
+        # r_tij: the smallest e at which pair (i, j) can reach the threshold; a point the
+        # actuation does not move (gain 0) is needed by every row or by none
+        r = np.divide(g, gains[:, None], out=np.where(g > 0, np.inf, -np.inf), where=moving).reshape(T, -1)
+        r_min = r.min(axis=1)
+        if np.all(e_box < r_min):  # the whole box is clear
+            continue
+        D = U[a:b] - c
+        D *= D
+        e = np.sqrt(D.reshape(-1, nq) @ np.ones(nq)).reshape(b - a, T).T  # (T, rows of the group)
+        flag = e >= r_min[:, None]  # rows the bound cannot clear
+        n_rows = np.count_nonzero(flag, axis=1)
+        if not n_rows.any():
+            continue
+        emax = np.where(n_rows > 0, e.max(axis=1), -np.inf)
+        pair = _padded_nonzero(r <= emax[:, None])  # (T, pairs): the pairs some flagged row needs
+        pts, obj = pair // n_obs, pair % n_obs
+        n_pairs = pair.shape[1]
+        rows = None
+        if 2 * int(n_rows.max()) <= b - a:  # few rows: only those
+            rows = _padded_nonzero(flag)  # (T, R); a padded row repeats a real one (same value)
+            Ut = U[a + rows, steps].transpose(0, 2, 1)  # (T, nq, R)
+        else:
+            Ut = U[a:b].transpose(1, 2, 0)  # (T, nq, rows), a view
+        P = np.matmul(J3[pts].reshape(T, 3 * n_pairs, nq), Ut).reshape(T, n_pairs, 3, -1)  # points minus base
+        if is_set:
+            _write_min(dmin, a, rows, _pair_distances(obstacles, P, base[pts], obj).min(axis=1))
+        else:
+            P += base[pts][..., None]
+            fields.append((a, rows, P.transpose(0, 1, 3, 2)))
+    if fields:
+        d = obstacles._signed_distance(np.concatenate([p.reshape(T, -1, 3) for _, _, p in fields], axis=1))
+        at = 0
+        for a, rows, p in fields:
+            n = p.shape[1] * p.shape[2]
+            _write_min(dmin, a, rows, d[:, at : at + n].reshape(p.shape[:3]).min(axis=1))
+            at += n
     return dmin
+
+
+def _write_min(dmin: np.ndarray, a: int, rows: np.ndarray | None, dr: np.ndarray) -> None:
+    """Store a group's smallest distances ``dr (T, rows)`` into ``dmin (T, k)`` from column a
+    (``rows (T, R)``: the columns of a gathered group, relative to a; None: every column)."""
+    if rows is None:
+        dmin[:, a : a + dr.shape[1]] = dr
+    else:
+        dmin[np.arange(dmin.shape[0])[:, None], a + rows] = dr
 
 
 def _padded_nonzero(mask: np.ndarray) -> np.ndarray:
@@ -355,16 +385,19 @@ def _padded_nonzero(mask: np.ndarray) -> np.ndarray:
 def _pair_distances(obs: ObstacleSet, P: np.ndarray, off: np.ndarray, obj: np.ndarray) -> np.ndarray:
     """Signed distances ``(T, pairs, rows)`` of the points ``P + off`` (``P (T, pairs, 3, rows)``,
     ``off (T, pairs, 3)``) to the obstacles ``obj (T, pairs)`` of the set (spheres first, then
-    capsules); P is overwritten."""
+    capsules), or ``(T, 1, rows)``, already their minimum over the pairs, for spheres of one
+    radius; P is overwritten."""
     T = P.shape[0]
     steps = np.arange(T)[:, None]
     ks, kc = obs.n_spheres, obs.n_capsules
     centres = np.broadcast_to(obs.sphere_centers, (T, ks, 3))
     if kc == 0:  # spheres: |x - c| - r
         P += (off - centres[steps, obj])[..., None]
-        P *= P
-        sq = P[:, :, 0] + P[:, :, 1]
-        sq += P[:, :, 2]
+        sq = np.einsum("tpir,tpir->tpr", P, P)
+        if np.all(obs.sphere_radii == obs.sphere_radii[0]):  # one radius: the root after the minimum
+            d = np.sqrt(sq.min(axis=1, keepdims=True))
+            d -= obs.sphere_radii[0]
+            return d
         np.sqrt(sq, out=sq)
         sq -= obs.sphere_radii[obj][..., None]
         return sq

@@ -222,10 +222,17 @@ class LinearizedCost:
         return s0 + delta @ grad + np.einsum("ki,ki->k", delta @ M, delta)
 
     def __call__(self, U: np.ndarray, groups: Sequence[int] = ()) -> np.ndarray:
-        """Cost of candidates ``U (k, T, nq)`` (C-contiguous, k <= K) -> ``(k,)``.  The returned
-        array is a work buffer, overwritten by the next call.  ``groups``: indices that split
-        the candidates into groups sampled around different centres (see :meth:`obstacle_cost`;
-        the value does not depend on them)."""
+        """Cost of candidates ``U (k, T, nq)`` (C-contiguous, k <= K) -> ``(k,)``: the quadratic
+        (:meth:`quadratic`) plus the obstacle barrier (:meth:`obstacle_cost`, ``groups`` as
+        there).  The returned array is a work buffer, overwritten by the next call."""
+        S = self.quadratic(U)
+        if self.obstacles is not None:
+            S += self.obstacle_cost(U, groups)
+        return S
+
+    def quadratic(self, U: np.ndarray) -> np.ndarray:
+        """The objective without the obstacle barrier for candidates ``U (k, T, nq)``
+        (C-contiguous, k <= K) -> ``(k,)``, a work buffer overwritten by the next call."""
         if not self._ready:
             raise RuntimeError("LinearizedCost.update must be called before evaluating")
         T, nq = self.T, self.nq
@@ -246,8 +253,6 @@ class LinearizedCost:
             tmp *= -2.0 * self.w_u
             S += tmp
         S += self.const
-        if self.obstacles is not None:
-            S += self.obstacle_cost(U, groups)
         return S
 
     def backbones(self, U: np.ndarray) -> np.ndarray:
@@ -283,21 +288,14 @@ class LinearizedCost:
         """Barrier summed over the horizon for actuations ``U (k, T, nq)`` -> ``(k,)``.
 
         The smallest distance of each step comes from :func:`~cwbc.control.costs.linear_min_distance`,
-        which evaluates exact distances only where a bound around the candidates' mean cannot
-        rule out the barrier.  ``groups`` (indices into the k candidates) splits them into groups
-        screened apart, e.g. samples around two different centres (MPPI's shifted plan and its
-        guide), whose common mean would be far from both; the value does not depend on it.
+        which evaluates exact distances only where a bound around the candidates cannot rule out
+        the barrier.  ``groups`` (indices into the k candidates) splits them into groups screened
+        apart, e.g. samples around two different centres (MPPI's shifted plan and its guide),
+        whose common box would be loose for both; the value does not depend on it.
         """
-        obs = self._obstacles()
-        K = U.shape[0]
         thr = self.weights.clearance + self.weights.clearance_margin
-        edges = [0, *sorted(int(g) for g in groups if 0 < int(g) < K), K]
-        out = np.zeros(K)
-        for a, b in zip(edges[:-1], edges[1:], strict=True):
-            if b > a:
-                dmin = linear_min_distance(U[a:b], self.x0, self.J, self.q0, obs, thr, self._gains)
-                out[a:b] = obstacle_penalty(dmin, self.weights).sum(axis=0)
-        return out
+        dmin = linear_min_distance(U, self.x0, self.J, self.q0, self._obstacles(), thr, self._gains, groups)
+        return obstacle_penalty(dmin, self.weights).sum(axis=0)
 
 
 _posv = get_lapack_funcs("posv", dtype=np.float64)

@@ -516,7 +516,8 @@ class MPPI(_Bounds, _Weights):
                 delta[0] = 0.0
             np.clip(delta, (lo - guide).max(axis=0), (hi - guide).min(axis=0), out=delta)
         # the guide group's cost is an exact 9-dimensional quadratic in its offset under the
-        # linear model (no obstacle, no control-cost term): no (K, T, nq) arrays for it
+        # linear model (plus the obstacle barrier, which needs its sequences): without obstacles
+        # and control-cost term no (K, T, nq) arrays for it
         fast = guide is not None and cfg.rollout == "linear" and obs is None and cfg.control_cost == 0
         if guide is not None and not fast:
             np.add(delta[:, None, :], guide, out=U[nw:])  # (ng, 1, nq) + (T, nq) -> (ng, T, nq)
@@ -524,11 +525,13 @@ class MPPI(_Bounds, _Weights):
         # evaluate
         S = self._S
         if cfg.rollout == "linear":
-            if fast and guide is not None:
-                S[:nw] = cost(U[:nw]) if nw > 0 else 0.0
+            if guide is not None:
+                S[:nw] = cost.quadratic(U[:nw]) if nw > 0 else 0.0
                 S[nw:] = cost.offset_costs(guide, delta)
+                if cost.obstacles is not None:  # the screening takes the two groups apart
+                    S += cost.obstacle_cost(U, groups=(nw,))
             else:
-                S[:] = cost(U, groups=(nw,))  # the obstacle screening takes the two groups apart
+                S[:] = cost(U)
         else:
             X = self._backbone(U.reshape(K * T, nq), self.pps).reshape(K, T, self.m, 3)
             S[:] = horizon_cost(

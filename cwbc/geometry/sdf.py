@@ -151,6 +151,12 @@ class GridSDF:
         nx, ny, nz = self.values.shape
         self._strides = np.array([ny * nz, nz, 1])
         self._hi = self.origin + self.spacing * (np.array(self.values.shape) - 1)
+        self._gmax = np.array(self.values.shape, dtype=float) - 1.0  # the box in grid units
+        self._imax = np.array(self.values.shape) - 2  # the last cell's first node per axis
+        # flat offsets of the 8 corners of a cell, (dx, dy, dz) in binary order (000, 001, ..., 111)
+        self._corners = (np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)]) @ self._strides).astype(
+            np.intp
+        )
 
     @classmethod
     def sample(cls, fn: Callable[[np.ndarray], np.ndarray], lo: ArrayLike, hi: ArrayLike, spacing: float) -> GridSDF:
@@ -171,25 +177,30 @@ class GridSDF:
         return cls(lo, h, values)
 
     def __call__(self, points: ArrayLike) -> np.ndarray:
+        """Trilinear value at points ``(..., 3)`` -> ``(...)`` (unvalidated; :meth:`distance`
+        validates).  One gather of the 8 corner values of every point's cell; outside the box the
+        value at the nearest box point minus the distance to the box."""
         p = np.asarray(points, dtype=float)
         shape = p.shape[:-1]
-        p = p.reshape(-1, 3)
-        pc = np.clip(p, self.origin, self._hi)
-        outside = np.linalg.norm(p - pc, axis=1)
-        g = (pc - self.origin) / self.spacing
-        i = np.minimum(g.astype(np.int64), np.array(self.values.shape) - 2)
-        f = g - i
+        g = p.reshape(-1, 3) - self.origin
+        g /= self.spacing  # grid coordinates (N, 3)
+        gc = np.maximum(g, 0.0)
+        np.minimum(gc, self._gmax, out=gc)  # the nearest point of the box
+        i = gc.astype(np.intp)  # gc >= 0: truncation is the floor
+        np.minimum(i, self._imax, out=i)
+        f = gc - i  # (N, 3) in [0, 1]
         base = i @ self._strides
-        sx, sy, sz = self._strides
-        v = self._flat
-        fx, fy, fz = f[:, 0], f[:, 1], f[:, 2]
-        c00 = v[base] * (1 - fz) + v[base + sz] * fz
-        c01 = v[base + sy] * (1 - fz) + v[base + sy + sz] * fz
-        c10 = v[base + sx] * (1 - fz) + v[base + sx + sz] * fz
-        c11 = v[base + sx + sy] * (1 - fz) + v[base + sx + sy + sz] * fz
-        c0 = c00 * (1 - fy) + c01 * fy
-        c1 = c10 * (1 - fy) + c11 * fy
-        return (c0 * (1 - fx) + c1 * fx - outside).reshape(shape)
+        v = self._flat[base[:, None] + self._corners]  # (N, 8)
+        fz = f[:, 2:]
+        c = v[:, 0::2] * (1.0 - fz) + v[:, 1::2] * fz  # along z: (N, 4) for (x, y) = 00, 01, 10, 11
+        fy = f[:, 1:2]
+        c2 = c[:, 0::2] * (1.0 - fy) + c[:, 1::2] * fy  # along y: (N, 2) for x = 0, 1
+        fx = f[:, 0]
+        out = c2[:, 0] * (1.0 - fx) + c2[:, 1] * fx
+        gc -= g
+        if gc.any():  # some point outside the box: minus its distance to the box
+            out -= self.spacing * np.sqrt(np.einsum("ni,ni->n", gc, gc))
+        return out.reshape(shape)
 
     def distance(self, points: ArrayLike) -> np.ndarray:
         """Interpolated signed distance of points ``(..., 3)`` -> ``(...)`` (validated)."""
