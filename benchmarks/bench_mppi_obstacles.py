@@ -253,7 +253,9 @@ def main() -> int:
     )
     for name, (_, run) in problems.items():
         rel, active = check_same_barrier(run)
-        print(f"{name}: new vs pre-change barrier on every step's samples: max rel. diff {rel:.1e} ({active} samples hit)")
+        print(
+            f"{name}: new vs pre-change barrier on every step's samples: max rel. diff {rel:.1e} ({active} samples hit)"
+        )
         assert rel <= 1e-12, f"{name}: the new obstacle cost differs from the pre-change one"
     print(f"\n{'problem':8s} {'variant':26s} {'median ms':>9s} {'p95 ms':>8s} {'/ free':>7s}")
     for name, (_, run) in problems.items():
