@@ -11,14 +11,18 @@ Problems (each timed free and with its obstacles, on the same inputs):
   0): two spheres of 10 mm radius oscillating beside the body, known over the horizon (an
   ``ObstacleSet`` with batch shape (T,)), tracked in closed loop on the nominal plant
   (q_{k+1} = command).  "free" runs the same reference without the spheres.
-* ``airway`` -- the bronchoscopy's assisted mode: the inputs of the first ``--steps`` MPPI calls
-  of an assisted trial toward RB1 in the nominal phantom (tip and shape references, the
-  route's wall ``MovingWall(airway.sdf_grid(route), P_t, R_t)`` in each horizon step's base
-  frame, and the task manager's weights, bounds and trust region) are recorded once, then
-  replayed on a fresh K = 1000 controller, with and without the wall.
+* ``airway A-B s`` -- the bronchoscopy's assisted mode: the inputs of the MPPI calls of an
+  assisted trial toward RB1 in the nominal phantom (tip and shape references, the route's wall
+  ``MovingWall(airway.sdf_grid(route), P_t, R_t)`` in each horizon step's base frame, and the
+  task manager's weights, bounds and trust region) are recorded once, then the ``--steps``
+  calls from each of ``--airway-windows`` (default: from 0 s, in the trachea, and from 24 s,
+  in the bronchi, where the body runs along the wall) are replayed on a fresh K = 1000
+  controller, with and without the wall.
 
 Each problem is run ``--rounds`` times, the variants interleaved in every round; the table gives
-the median over all timed steps.  "pre-change" swaps in the obstacle cost this commit replaced
+the median over all timed steps of the wall time and of the thread's CPU time (on a shared
+machine the wall time of a longer step includes more waiting for a core, so compare the CPU
+columns there).  "pre-change" swaps in the obstacle cost this commit replaced
 (kept below, :func:`legacy_obstacle_cost` and :func:`legacy_grid_call`; not in the library): it
 predicts all K T points of every backbone point that the box of all samples cannot rule out.
 Before timing, the new and the pre-change barrier are compared on every sampled set of the
@@ -48,9 +52,14 @@ from cwbc.sim.obstacles import to_controller_obstacles  # noqa: E402
 
 
 # ----------------------------------------------------------------- the pre-change implementation
-def legacy_obstacle_cost(self: LinearizedCost, U: np.ndarray, groups: object = ()) -> np.ndarray:
+def legacy_obstacle_cost(
+    self: LinearizedCost, U: np.ndarray, groups: object = (), offsets: tuple[np.ndarray, np.ndarray] | None = None
+) -> np.ndarray:
     """The obstacle cost before this change: the points that the box of all samples cannot rule
-    out (per point, over the whole horizon) are predicted for all K T rollout steps."""
+    out (per point, over the whole horizon) are predicted for all K T rollout steps (offsets, the
+    guide group of the new interface, are formed first)."""
+    if offsets is not None:
+        U = np.ascontiguousarray(np.concatenate([U, offsets[0] + offsets[1][:, None, :]]))
     obs = self._obstacles()
     T, m, nq = self.T, self.m, self.nq
     lo, hi = U.min(axis=0), U.max(axis=0)
@@ -143,23 +152,22 @@ def spheres_problem(steps: int):
     ref = setup.reference.positions(t)
     centers, radius = setup.obstacles.centers(t), setup.obstacles.radius
 
-    def run(with_obstacles: bool, record: list | None = None) -> list[float]:
+    def run(with_obstacles: bool) -> list[tuple[float, float]]:
         ctrl = MPPI(spec, cfg)
         q = np.asarray(setup.q0, dtype=float).copy()
         times = []
         for k in range(steps):
             obs = to_controller_obstacles(centers[k + 1 : k + 1 + T], radius) if with_obstacles else None
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             q = ctrl.step(q, ref[k + 1 : k + 1 + T], obstacles=obs)
-            times.append(time.perf_counter() - t0)
-            if record is not None:
-                record.append(ctrl)
+            times.append((time.perf_counter() - t0, time.thread_time() - c0))
         return times
 
     return spec, run
 
 
-def airway_problem(steps: int):
+def airway_problem(steps: int, windows: tuple[float, ...]):
+    """The recorded assisted trial, one replay per window: ``{name: (spec, run)}``."""
     from cwbc.broncho import make_airway
     from cwbc.broncho.navigation import MovingWall, NavigationConfig, navigate_target
     from cwbc.broncho.navigation.config import with_extension_limit
@@ -167,7 +175,9 @@ def airway_problem(steps: int):
     airway = make_airway(None)
     target = "RB1"
     base_spec = cwbc.RobotSpec.default()
-    nav = NavigationConfig(time_limit=steps * NavigationConfig().dt)
+    dt = NavigationConfig().dt
+    starts = [int(round(w / dt)) for w in windows]
+    nav = NavigationConfig(time_limit=(max(starts) + steps) * dt)
     calls: list[dict] = []
     step = MPPI.step
 
@@ -191,53 +201,55 @@ def airway_problem(steps: int):
         navigate_target(airway, base_spec, target, "assisted", "balanced", nav, seed=0)
     finally:
         MPPI.step = step  # type: ignore[method-assign]
-    calls = calls[:steps]
     wall = airway.sdf_grid(airway.path_to(target), spacing=nav.wall_grid_spacing)
     spec = with_extension_limit(base_spec, nav.extension_limit)
     cfg = MPPIConfig(samples=1000, horizon=nav.horizon, dt=nav.dt, seed=0)
 
-    def run(with_obstacles: bool, record: list | None = None) -> list[float]:
-        ctrl = MPPI(spec, cfg)
-        times = []
-        for c in calls:
-            ctrl.set_weights(c["weights"])
-            ctrl.set_bounds(*c["bounds"])
-            ctrl.set_max_step(c["max_step"])
-            obs = MovingWall(wall, c["P"], c["R"]) if with_obstacles else None
-            t0 = time.perf_counter()
-            ctrl.step(c["q"], c["tip_ref"], shape_ref=c["shape_ref"], obstacles=obs)
-            times.append(time.perf_counter() - t0)
-            if record is not None:
-                record.append(ctrl)
-        return times
+    def replay(window: list[dict]):
+        def run(with_obstacles: bool) -> list[tuple[float, float]]:
+            ctrl = MPPI(spec, cfg)
+            times = []
+            for c in window:
+                ctrl.set_weights(c["weights"])
+                ctrl.set_bounds(*c["bounds"])
+                ctrl.set_max_step(c["max_step"])
+                obs = MovingWall(wall, c["P"], c["R"]) if with_obstacles else None
+                t0, c0 = time.perf_counter(), time.thread_time()
+                ctrl.step(c["q"], c["tip_ref"], shape_ref=c["shape_ref"], obstacles=obs)
+                times.append((time.perf_counter() - t0, time.thread_time() - c0))
+            return times
 
-    return spec, run
+        return run
+
+    if len(calls) < max(starts) + steps:
+        raise RuntimeError(f"the assisted trial ended after {len(calls)} steps; give earlier --airway-windows")
+    return {
+        f"airway {w:g}-{w + steps * dt:g} s": (spec, replay(calls[s0 : s0 + steps]))
+        for w, s0 in zip(windows, starts, strict=True)
+    }
 
 
 def check_same_barrier(run) -> tuple[float, int]:
-    """Run the problem once with obstacles; on each step's final samples compare the new and the
-    pre-change barrier.  Returns (max relative difference, number of samples with a barrier)."""
+    """Run the problem once with obstacles; on every set of samples the controller evaluates
+    (the guide group as offsets, formed here) compare the new and the pre-change barrier.
+    Returns (max relative difference, number of samples with a barrier)."""
     worst, active = 0.0, 0
-    orig = MPPI.step
+    new_cost = LinearizedCost.obstacle_cost
 
-    def step(self, *args, **kwargs):
-        out = orig(self, *args, **kwargs)
-        cost = self._cost
-        if cost.obstacles is not None:
-            U = np.ascontiguousarray(self._U)
-            new = cost.obstacle_cost(U, (self._n_warm,)).copy()
-            old = legacy_obstacle_cost(cost, U)
-            scale = max(float(np.abs(old).max()), 1.0)
-            nonlocal worst, active
-            worst = max(worst, float(np.abs(new - old).max()) / scale)
-            active += int(np.count_nonzero(old))
+    def both(self, U, groups=(), offsets=None):
+        nonlocal worst, active
+        out = new_cost(self, U, groups, offsets)
+        full = U if offsets is None else np.concatenate([U, offsets[0] + offsets[1][:, None, :]])
+        old = legacy_obstacle_cost(self, np.ascontiguousarray(full))
+        worst = max(worst, float(np.abs(out - old).max()) / max(float(np.abs(old).max()), 1.0))
+        active += int(np.count_nonzero(old))
         return out
 
-    MPPI.step = step  # type: ignore[method-assign]
+    LinearizedCost.obstacle_cost = both  # type: ignore[method-assign]
     try:
         run(True)
     finally:
-        MPPI.step = orig  # type: ignore[method-assign]
+        LinearizedCost.obstacle_cost = new_cost  # type: ignore[method-assign]
     return worst, active
 
 
@@ -245,8 +257,16 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--steps", type=int, default=120, help="timed steps per run (default 120)")
     ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds (default 3)")
+    ap.add_argument(
+        "--airway-windows",
+        type=float,
+        nargs="+",
+        default=[0.0, 24.0],
+        help="start times (s) of the replayed windows of the assisted trial (default 0 24: the trachea, and the "
+        "bronchi toward RB1 after 24 s)",
+    )
     args = ap.parse_args()
-    problems = {"spheres": spheres_problem(args.steps), "airway": airway_problem(args.steps)}
+    problems = {"spheres": spheres_problem(args.steps), **airway_problem(args.steps, tuple(args.airway_windows))}
     print(
         f"K = 1000, T = 10, 30 points, {args.steps} steps x {args.rounds} rounds per row, one core, float64, "
         f"whole MPPI.step (Jacobian update included)"
@@ -257,20 +277,30 @@ def main() -> int:
             f"{name}: new vs pre-change barrier on every step's samples: max rel. diff {rel:.1e} ({active} samples hit)"
         )
         assert rel <= 1e-12, f"{name}: the new obstacle cost differs from the pre-change one"
-    print(f"\n{'problem':8s} {'variant':26s} {'median ms':>9s} {'p95 ms':>8s} {'/ free':>7s}")
+    print(
+        f"\n{'problem':16s} {'variant':26s} {'wall median ms':>14s} {'/ free':>7s} {'CPU median ms':>13s} {'/ free':>7s}"
+        f" {'wall p95 ms':>11s}"
+    )
     for name, (_, run) in problems.items():
-        times: dict[str, list[float]] = {"free space": [], "with obstacles": [], "with obstacles, pre-change": []}
+        times: dict[str, list] = {"free space": [], "with obstacles": [], "with obstacles, pre-change": []}
         run(True)  # warm-up
         for _ in range(args.rounds):
             times["free space"] += run(False)
             times["with obstacles"] += run(True)
             with pre_change():
                 times["with obstacles, pre-change"] += run(True)
-        free = float(np.median(times["free space"]))
+        free = np.median(np.asarray(times["free space"]), axis=0)
         for variant, ts in times.items():
-            a = np.asarray(ts) * 1e3
-            med = float(np.median(a))
-            print(f"{name:8s} {variant:26s} {med:9.3f} {np.percentile(a, 95):8.3f} {med / (free * 1e3):6.2f}x")
+            a = np.asarray(ts) * 1e3  # (steps, [wall, CPU])
+            med = np.median(a, axis=0)
+            print(
+                f"{name:16s} {variant:26s} {med[0]:14.3f} {med[0] / (free[0] * 1e3):6.2f}x {med[1]:13.3f} "
+                f"{med[1] / (free[1] * 1e3):6.2f}x {np.percentile(a[:, 0], 95):11.3f}"
+            )
+    print(
+        f"(load average over the last minute at the end: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; CPU = "
+        f"the thread's own time, which excludes the time it waited for a core)"
+    )
     return 0
 
 

@@ -267,9 +267,10 @@ def linear_min_distance(
     threshold: float,
     gains: np.ndarray | None = None,
     groups: Sequence[int] = (),
+    offsets: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """Smallest signed distance over the backbone points at every step of candidates ``U (k, T,
-    nq)`` under the first-order model ``x_i = x0_i + J_i (u - q0)``, where it matters for a
+    nq)`` (and of ``offsets``, see below) under the first-order model ``x_i = x0_i + J_i (u - q0)``, where it matters for a
     barrier that acts below ``threshold``: ``(T, k)``, exact wherever the true value is at most
     ``threshold + SCREEN_SLACK``, and a value above ``threshold`` (``+inf`` for a step with no
     point near) elsewhere, so ``obstacle_penalty`` of it is the barrier of the true distances.
@@ -278,7 +279,10 @@ def linear_min_distance(
     shape () or (T,)) or an SDFObstacle (its points are passed as ``(T, n, 3)``, the horizon
     first); gains (m,): :func:`point_gains` of J (computed when None); groups: indices that split
     the candidates into groups sampled around different centres (e.g. MPPI's shifted plan and
-    its guide), screened apart; the value does not depend on them.
+    its guide), screened apart; the value does not depend on them.  offsets: ``(center (T, nq),
+    delta (n, nq))``, n more candidates ``center + delta_k`` (one offset for the whole horizon,
+    like MPPI's guide group) appended after U's as one more group, without forming them; the
+    result is then ``(T, k + n)``.
 
     Screening (exact, no heuristic): the obstacle distance ``d_0`` is evaluated once per step at
     the backbone of ``c0_t``, the centre of the box of the largest group.  Point i of a candidate
@@ -289,19 +293,20 @@ def linear_min_distance(
     candidate) rows and (point, obstacle) pairs this bound cannot clear, with one batched product
     ``(T, 3 pairs, nq) x (T, nq, rows)`` per group and one call of the field for all groups.
     """
-    k, T, nq = U.shape
+    k1, T, nq = U.shape
     m = x0.shape[0]
     J3 = J.reshape(m, 3, nq)
     if gains is None:
         gains = point_gains(J)
-    edges = [0, *sorted({int(g) for g in groups if 0 < int(g) < k}), k]
-    spans = list(zip(edges[:-1], edges[1:], strict=True))
-    boxes = []
-    for a, b in spans:
-        lo, hi = U[a:b].min(axis=0), U[a:b].max(axis=0)  # (T, nq)
-        hi -= lo
-        boxes.append((lo + 0.5 * hi, 0.5 * np.sqrt(np.einsum("ti,ti->t", hi, hi))))  # centre, largest |U - c|
-    c0 = boxes[int(np.argmax([b - a for a, b in spans]))][0]
+    edges = [0, *sorted({int(g) for g in groups if 0 < int(g) < k1}), k1]
+    parts: list[_Group] = [_Rows(U, a, b) for a, b in zip(edges[:-1], edges[1:], strict=True) if b > a]
+    if offsets is not None:
+        parts.append(_Offsets(offsets[0], offsets[1], k1))
+    k = k1 + (0 if offsets is None else offsets[1].shape[0])
+    dmin = np.full((T, k), np.inf)
+    if not parts:
+        return dmin
+    c0 = max(parts, key=lambda grp: grp.n).c
     is_set = isinstance(obstacles, ObstacleSet)
     centers = (x0.reshape(-1) + (c0 - q0) @ J.T).reshape(T, m, 3)
     if is_set:
@@ -313,22 +318,18 @@ def linear_min_distance(
     g0 = (dc - (threshold + SCREEN_SLACK)) / lip
     n_obs = dc.shape[-1]
     moving = (gains > 0)[:, None]
-    steps = np.arange(T)[:, None]
     base = x0 - J3 @ q0  # (m, 3): x0_i - J_i q0
-    dmin = np.full((T, k), np.inf)
     fields = []  # (first row, rows or None, points (T, pairs, rows, 3)) of every group, for one call
-    for (a, b), (c, e_box) in zip(spans, boxes, strict=True):
-        shift = ((c - c0) @ J.T).reshape(T, m, 3)
+    for grp in parts:
+        shift = ((grp.c - c0) @ J.T).reshape(T, m, 3)
         g = g0 - np.sqrt(np.einsum("tmi,tmi->tm", shift, shift))[..., None]
         # r_tij: the smallest e at which pair (i, j) can reach the threshold; a point the
         # actuation does not move (gain 0) is needed by every row or by none
         r = np.divide(g, gains[:, None], out=np.where(g > 0, np.inf, -np.inf), where=moving).reshape(T, -1)
         r_min = r.min(axis=1)
-        if np.all(e_box < r_min):  # the whole box is clear
+        if np.all(grp.e_box < r_min):  # the whole box is clear
             continue
-        D = U[a:b] - c
-        D *= D
-        e = np.sqrt(D.reshape(-1, nq) @ np.ones(nq)).reshape(b - a, T).T  # (T, rows of the group)
+        e = grp.distances()  # (T, rows of the group)
         flag = e >= r_min[:, None]  # rows the bound cannot clear
         n_rows = np.count_nonzero(flag, axis=1)
         if not n_rows.any():
@@ -337,18 +338,14 @@ def linear_min_distance(
         pair = _padded_nonzero(r <= emax[:, None])  # (T, pairs): the pairs some flagged row needs
         pts, obj = pair // n_obs, pair % n_obs
         n_pairs = pair.shape[1]
-        rows = None
-        if 2 * int(n_rows.max()) <= b - a:  # few rows: only those
-            rows = _padded_nonzero(flag)  # (T, R); a padded row repeats a real one (same value)
-            Ut = U[a + rows, steps].transpose(0, 2, 1)  # (T, nq, R)
-        else:
-            Ut = U[a:b].transpose(1, 2, 0)  # (T, nq, rows), a view
-        P = np.matmul(J3[pts].reshape(T, 3 * n_pairs, nq), Ut).reshape(T, n_pairs, 3, -1)  # points minus base
+        # few rows: only those (a padded row repeats a real one: the same value, written twice)
+        rows = _padded_nonzero(flag) if 2 * int(n_rows.max()) <= grp.n else None
+        P = grp.points(J3[pts].reshape(T, 3 * n_pairs, nq), rows).reshape(T, n_pairs, 3, -1)  # minus base
         if is_set:
-            _write_min(dmin, a, rows, _pair_distances(obstacles, P, base[pts], obj).min(axis=1))
+            _write_min(dmin, grp.a, rows, _pair_distances(obstacles, P, base[pts], obj).min(axis=1))
         else:
             P += base[pts][..., None]
-            fields.append((a, rows, P.transpose(0, 1, 3, 2)))
+            fields.append((grp.a, rows, P.transpose(0, 1, 3, 2)))
     if fields:
         d = obstacles._signed_distance(np.concatenate([p.reshape(T, -1, 3) for _, _, p in fields], axis=1))
         at = 0
@@ -357,6 +354,73 @@ def linear_min_distance(
             _write_min(dmin, a, rows, d[:, at : at + n].reshape(p.shape[:3]).min(axis=1))
             at += n
     return dmin
+
+
+class _Group:
+    """Candidates screened together: ``n`` of them from column ``a``, the centre ``c (T, nq)`` of
+    their box and ``e_box (T,)``, the largest distance of a candidate from it per step."""
+
+    a: int
+    n: int
+    c: np.ndarray
+    e_box: np.ndarray
+
+    def distances(self) -> np.ndarray:
+        """``|U_kt - c_t|`` of every candidate, ``(T, n)``."""
+        raise NotImplementedError
+
+    def points(self, Jc: np.ndarray, rows: np.ndarray | None) -> np.ndarray:
+        """``Jc (T, 3 pairs, nq)`` times the actuations of the rows ``(T, R)`` (None: all),
+        ``(T, 3 pairs, rows)``."""
+        raise NotImplementedError
+
+
+class _Rows(_Group):
+    """Sequences ``U[a:b] (n, T, nq)``."""
+
+    def __init__(self, U: np.ndarray, a: int, b: int) -> None:
+        self.U, self.a, self.n = U[a:b], a, b - a
+        lo, hi = self.U.min(axis=0), self.U.max(axis=0)  # (T, nq)
+        hi -= lo
+        self.c = lo + 0.5 * hi
+        self.e_box = 0.5 * np.sqrt(np.einsum("ti,ti->t", hi, hi))
+
+    def distances(self) -> np.ndarray:
+        D = self.U - self.c
+        D *= D
+        nq = D.shape[2]
+        return np.sqrt(D.reshape(-1, nq) @ np.ones(nq)).reshape(self.n, -1).T
+
+    def points(self, Jc: np.ndarray, rows: np.ndarray | None) -> np.ndarray:
+        if rows is None:
+            return np.matmul(Jc, self.U.transpose(1, 2, 0))  # (T, nq, n), a view
+        return np.matmul(Jc, self.U[rows, np.arange(rows.shape[0])[:, None]].transpose(0, 2, 1))
+
+
+class _Offsets(_Group):
+    """Sequences ``center + delta_k`` (``center (T, nq)``, ``delta (n, nq)``: one offset for the
+    whole horizon), never formed."""
+
+    def __init__(self, center: np.ndarray, delta: np.ndarray, a: int) -> None:
+        self.center, self.delta, self.a, self.n = center, delta, a, delta.shape[0]
+        lo, hi = delta.min(axis=0), delta.max(axis=0)
+        self.mid = 0.5 * (lo + hi)
+        self.c = center + self.mid
+        hi -= lo
+        self.e_box = np.full(center.shape[0], 0.5 * float(np.sqrt(hi @ hi)))
+
+    def distances(self) -> np.ndarray:
+        D = self.delta - self.mid
+        e = np.sqrt(np.einsum("ki,ki->k", D, D))
+        return np.broadcast_to(e, (self.center.shape[0], self.n))
+
+    def points(self, Jc: np.ndarray, rows: np.ndarray | None) -> np.ndarray:
+        if rows is None:
+            P = np.matmul(Jc, self.delta.T)  # (T, 3 pairs, n)
+            P += np.matmul(Jc, self.center[:, :, None])
+            return P
+        Ut = self.delta[rows].transpose(0, 2, 1) + self.center[:, :, None]  # (T, nq, R)
+        return np.matmul(Jc, Ut)
 
 
 def _write_min(dmin: np.ndarray, a: int, rows: np.ndarray | None, dr: np.ndarray) -> None:

@@ -284,8 +284,12 @@ class LinearizedCost:
         d = self._obstacles()._signed_distance(centers)  # (T, m)
         return np.flatnonzero((d - rad <= self.weights.clearance + self.weights.clearance_margin).any(axis=0))
 
-    def obstacle_cost(self, U: np.ndarray, groups: Sequence[int] = ()) -> np.ndarray:
-        """Barrier summed over the horizon for actuations ``U (k, T, nq)`` -> ``(k,)``.
+    def obstacle_cost(
+        self, U: np.ndarray, groups: Sequence[int] = (), offsets: tuple[np.ndarray, np.ndarray] | None = None
+    ) -> np.ndarray:
+        """Barrier summed over the horizon for actuations ``U (k, T, nq)`` -> ``(k,)`` (``(k +
+        n,)`` with ``offsets = (center (T, nq), delta (n, nq))``: n more sequences ``center +
+        delta_i``, not formed; see :func:`~cwbc.control.costs.linear_min_distance`).
 
         The smallest distance of each step comes from :func:`~cwbc.control.costs.linear_min_distance`,
         which evaluates exact distances only where a bound around the candidates cannot rule out
@@ -294,7 +298,7 @@ class LinearizedCost:
         whose common box would be loose for both; the value does not depend on it.
         """
         thr = self.weights.clearance + self.weights.clearance_margin
-        dmin = linear_min_distance(U, self.x0, self.J, self.q0, self._obstacles(), thr, self._gains, groups)
+        dmin = linear_min_distance(U, self.x0, self.J, self.q0, self._obstacles(), thr, self._gains, groups, offsets)
         return obstacle_penalty(dmin, self.weights).sum(axis=0)
 
 

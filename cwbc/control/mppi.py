@@ -516,9 +516,9 @@ class MPPI(_Bounds, _Weights):
                 delta[0] = 0.0
             np.clip(delta, (lo - guide).max(axis=0), (hi - guide).min(axis=0), out=delta)
         # the guide group's cost is an exact 9-dimensional quadratic in its offset under the
-        # linear model (plus the obstacle barrier, which needs its sequences): without obstacles
-        # and control-cost term no (K, T, nq) arrays for it
-        fast = guide is not None and cfg.rollout == "linear" and obs is None and cfg.control_cost == 0
+        # linear model, and its obstacle barrier takes the offsets too: without a control-cost
+        # term no (K, T, nq) arrays for it
+        fast = guide is not None and cfg.rollout == "linear" and cfg.control_cost == 0
         if guide is not None and not fast:
             np.add(delta[:, None, :], guide, out=U[nw:])  # (ng, 1, nq) + (T, nq) -> (ng, T, nq)
 
@@ -528,8 +528,10 @@ class MPPI(_Bounds, _Weights):
             if guide is not None:
                 S[:nw] = cost.quadratic(U[:nw]) if nw > 0 else 0.0
                 S[nw:] = cost.offset_costs(guide, delta)
-                if cost.obstacles is not None:  # the screening takes the two groups apart
-                    S += cost.obstacle_cost(U, groups=(nw,))
+                if cost.obstacles is not None:  # the guide group as offsets (formed only when not fast)
+                    S += (
+                        cost.obstacle_cost(U, (nw,)) if not fast else cost.obstacle_cost(U[:nw], offsets=(guide, delta))
+                    )
             else:
                 S[:] = cost(U)
         else:

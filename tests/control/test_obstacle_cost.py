@@ -74,6 +74,11 @@ def samples(rng, q0, K, T, scale=1.5e-3):
     return np.ascontiguousarray(np.concatenate([a, b])), K // 4
 
 
+def offsets_of(U, nw):
+    """The second group of :func:`samples` as (centre, offsets)."""
+    return U[nw], U[nw:, 0] - U[nw, 0]
+
+
 def obstacle_cases(x0, T):
     m = x0.shape[0]
     mid, tip = x0[m // 2], x0[-1]
@@ -128,6 +133,11 @@ def test_screened_barrier_equals_the_plain_formula_for_obstacle_sets(spec, rng, 
             near = dmin.T <= THR + SCREEN_SLACK
             np.testing.assert_allclose(d[near], dmin.T[near], rtol=1e-12, atol=1e-15, err_msg=name)
             assert np.all(d[~near] > THR), f"{name}: a value above the threshold where nothing is near"
+        # the second group given as offsets (not formed)
+        got = cost.obstacle_cost(U[:nw], offsets=offsets_of(U, nw))
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=0, err_msg=f"{name}, offsets")
+        got = cost.obstacle_cost(U[:0], offsets=offsets_of(U, nw))  # only offsets
+        np.testing.assert_allclose(got, want[nw:], rtol=1e-12, atol=0, err_msg=f"{name}, offsets alone")
     assert inside > 0, "some points must lie inside an obstacle"
 
 
@@ -169,6 +179,8 @@ def test_screened_barrier_equals_the_plain_formula_for_fields(spec, rng, model):
         cost.update(J, x0, q0, np.broadcast_to(x0[-1], (T, 3)), W, obstacles=obs)
         for groups in ((), (nw,)):
             np.testing.assert_allclose(cost.obstacle_cost(U, groups), want, rtol=1e-12, atol=0, err_msg=name)
+        got = cost.obstacle_cost(U[:nw], offsets=offsets_of(U, nw))
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=0, err_msg=f"{name}, offsets")
 
 
 def test_few_near_rows_are_gathered_and_far_samples_skip_everything(spec, rng, model):
@@ -194,10 +206,20 @@ def test_few_near_rows_are_gathered_and_far_samples_skip_everything(spec, rng, m
 
 
 def test_mppi_samples_get_the_plain_barrier(spec):
-    """On the samples of real MPPI steps beside two moving spheres, the controller's obstacle
-    cost equals the plain formula."""
+    """On the samples of real MPPI steps beside two moving spheres (the guide group handed over
+    as offsets), the barrier the controller adds equals the plain formula."""
     ctrl = MPPI(spec, MPPIConfig(samples=300, seed=3))
     T = ctrl.config.horizon
+    cost = ctrl._cost
+    seen = []
+    plain = LinearizedCost.obstacle_cost
+
+    def recording(self, U, groups=(), offsets=None):
+        out = plain(self, U, groups, offsets)
+        full = U if offsets is None else np.concatenate([U, offsets[0] + offsets[1][:, None, :]])
+        seen.append((np.array(full), out.copy(), self.x0, self.J, self.q0))
+        return out
+
     q = spec.zero()
     checked = 0
     for k in range(6):
@@ -209,12 +231,16 @@ def test_mppi_samples_get_the_plain_barrier(spec):
             ],
             axis=1,
         )
-        obs = ObstacleSet.moving_spheres(c, [0.01, 0.008])
-        q = ctrl.step(q, [0.03, 0.0, 0.13], obstacles=obs)
-        cost = ctrl._cost
-        U = np.ascontiguousarray(ctrl._U)
-        want, _ = reference_barrier(U, cost.x0, cost.J, cost.q0, sphere_dist(c, [0.01, 0.008]))
-        np.testing.assert_allclose(cost.obstacle_cost(U, (ctrl._n_warm,)), want, rtol=1e-12, atol=0)
+        seen.clear()
+        cost.obstacle_cost = recording.__get__(cost)
+        try:
+            q = ctrl.step(q, [0.03, 0.0, 0.13], obstacles=ObstacleSet.moving_spheres(c, [0.01, 0.008]))
+        finally:
+            del cost.obstacle_cost
+        (U, got, x0, J, q0) = seen[0]
+        assert U.shape[0] == 300
+        want, _ = reference_barrier(U, x0, J, q0, sphere_dist(c, [0.01, 0.008]))
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=0)
         checked += int(np.count_nonzero(want))
     assert checked > 0, "some sample must be within the clearance"
 
