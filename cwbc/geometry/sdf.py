@@ -178,27 +178,31 @@ class GridSDF:
 
     def __call__(self, points: ArrayLike) -> np.ndarray:
         """Trilinear value at points ``(..., 3)`` -> ``(...)`` (unvalidated; :meth:`distance`
-        validates).  One gather of the 8 corner values of every point's cell; outside the box the
-        value at the nearest box point minus the distance to the box."""
+        validates).  One gather of the 8 corner values of every point's cell, ``(8, N)``; outside
+        the box the value at the nearest box point minus the distance to the box."""
         p = np.asarray(points, dtype=float)
         shape = p.shape[:-1]
         g = p.reshape(-1, 3) - self.origin
         g /= self.spacing  # grid coordinates (N, 3)
-        gc = np.maximum(g, 0.0)
-        np.minimum(gc, self._gmax, out=gc)  # the nearest point of the box
+        inside = bool(np.all(g.min(axis=0, initial=0.0) >= 0.0) and np.all(g.max(axis=0, initial=0.0) <= self._gmax))
+        gc = g if inside else np.minimum(np.maximum(g, 0.0), self._gmax)  # the nearest point of the box
         i = gc.astype(np.intp)  # gc >= 0: truncation is the floor
         np.minimum(i, self._imax, out=i)
-        f = gc - i  # (N, 3) in [0, 1]
-        base = i @ self._strides
-        v = self._flat[base[:, None] + self._corners]  # (N, 8)
-        fz = f[:, 2:]
-        c = v[:, 0::2] * (1.0 - fz) + v[:, 1::2] * fz  # along z: (N, 4) for (x, y) = 00, 01, 10, 11
-        fy = f[:, 1:2]
-        c2 = c[:, 0::2] * (1.0 - fy) + c[:, 1::2] * fy  # along y: (N, 2) for x = 0, 1
-        fx = f[:, 0]
-        out = c2[:, 0] * (1.0 - fx) + c2[:, 1] * fx
-        gc -= g
-        if gc.any():  # some point outside the box: minus its distance to the box
+        f = (gc - i).T.copy()  # (3, N) in [0, 1]
+        v = self._flat[self._corners[:, None] + i @ self._strides]  # (8, N), corners (dx, dy, dz) binary
+        a, b = v[0::2], v[1::2]
+        b -= a
+        b *= f[2]
+        b += a  # along z: (4, N) for (dx, dy) = 00, 01, 10, 11
+        a, c = b[0::2], b[1::2]
+        c -= a
+        c *= f[1]
+        c += a  # along y: (2, N) for dx = 0, 1
+        out = c[1] - c[0]
+        out *= f[0]
+        out += c[0]
+        if not inside:
+            gc -= g
             out -= self.spacing * np.sqrt(np.einsum("ni,ni->n", gc, gc))
         return out.reshape(shape)
 
