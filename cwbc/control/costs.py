@@ -307,14 +307,14 @@ def linear_min_distance(
     if not parts:
         return dmin
     c0 = max(parts, key=lambda grp: grp.n).c
-    is_set = isinstance(obstacles, ObstacleSet)
+    oset = obstacles if isinstance(obstacles, ObstacleSet) else None
     centers = (x0.reshape(-1) + (c0 - q0) @ J.T).reshape(T, m, 3)
-    if is_set:
-        dc = obstacles._distances(centers)  # (T, m, n_obstacles)
+    if oset is not None:
+        dc = oset._distances(centers)  # (T, m, n_obstacles)
         lip = 1.0
     else:
         dc = obstacles._signed_distance(centers)[..., None]  # (T, m, 1)
-        lip = float(obstacles.lipschitz)
+        lip = float(getattr(obstacles, "lipschitz", 1.0))
     g0 = (dc - (threshold + SCREEN_SLACK)) / lip
     n_obs = dc.shape[-1]
     moving = (gains > 0)[:, None]
@@ -341,8 +341,8 @@ def linear_min_distance(
         # few rows: only those (a padded row repeats a real one: the same value, written twice)
         rows = _padded_nonzero(flag) if 2 * int(n_rows.max()) <= grp.n else None
         P = grp.points(J3[pts].reshape(T, 3 * n_pairs, nq), rows).reshape(T, n_pairs, 3, -1)  # minus base
-        if is_set:
-            _write_min(dmin, grp.a, rows, _pair_distances(obstacles, P, base[pts], obj).min(axis=1))
+        if oset is not None:
+            _write_min(dmin, grp.a, rows, _pair_distances(oset, P, base[pts], obj).min(axis=1))
         else:
             P += base[pts][..., None]
             fields.append((grp.a, rows, P.transpose(0, 1, 3, 2)))
