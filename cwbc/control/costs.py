@@ -340,11 +340,12 @@ def linear_min_distance(
         n_pairs = pair.shape[1]
         # few rows: only those (a padded row repeats a real one: the same value, written twice)
         rows = _padded_nonzero(flag) if 2 * int(n_rows.max()) <= grp.n else None
-        P = grp.points(J3[pts].reshape(T, 3 * n_pairs, nq), rows).reshape(T, n_pairs, 3, -1)  # minus base
+        off = base[pts] if oset is None else base[pts] - _anchors(oset, obj)  # (T, pairs, 3)
+        P = grp.points(J3[pts].reshape(T, 3 * n_pairs, nq), off.reshape(T, 3 * n_pairs), rows)
+        P = P.reshape(T, n_pairs, 3, -1)  # (T, pairs, 3, rows): the points, minus the anchors
         if oset is not None:
-            _write_min(dmin, grp.a, rows, _pair_distances(oset, P, base[pts], obj).min(axis=1))
+            _write_min(dmin, grp.a, rows, _pair_distances(oset, P, obj).min(axis=1))
         else:
-            P += base[pts][..., None]
             fields.append((grp.a, rows, P.transpose(0, 1, 3, 2)))
     if fields:
         d = obstacles._signed_distance(np.concatenate([p.reshape(T, -1, 3) for _, _, p in fields], axis=1))
@@ -369,10 +370,16 @@ class _Group:
         """``|U_kt - c_t|`` of every candidate, ``(T, n)``."""
         raise NotImplementedError
 
-    def points(self, Jc: np.ndarray, rows: np.ndarray | None) -> np.ndarray:
-        """``Jc (T, 3 pairs, nq)`` times the actuations of the rows ``(T, R)`` (None: all),
-        ``(T, 3 pairs, rows)``."""
+    def points(self, Jc: np.ndarray, off: np.ndarray, rows: np.ndarray | None) -> np.ndarray:
+        """``Jc (T, 3 pairs, nq)`` times the actuations of the rows ``(T, R)`` (None: all), plus
+        ``off (T, 3 pairs)``: ``(T, 3 pairs, rows)``, one product with the offset as one more
+        column of Jc."""
         raise NotImplementedError
+
+
+def _augmented(Jc: np.ndarray, off: np.ndarray) -> np.ndarray:
+    """``[Jc, off]``: ``(T, 3 pairs, nq + 1)``."""
+    return np.concatenate([Jc, off[..., None]], axis=2)
 
 
 class _Rows(_Group):
@@ -391,10 +398,16 @@ class _Rows(_Group):
         nq = D.shape[2]
         return np.sqrt(D.reshape(-1, nq) @ np.ones(nq)).reshape(self.n, -1).T
 
-    def points(self, Jc: np.ndarray, rows: np.ndarray | None) -> np.ndarray:
+    def points(self, Jc: np.ndarray, off: np.ndarray, rows: np.ndarray | None) -> np.ndarray:
+        T, nq = Jc.shape[0], Jc.shape[2]
+        n = self.n if rows is None else rows.shape[1]
+        Ut = np.empty((T, nq + 1, n))  # the actuations of the rows and a row of ones
         if rows is None:
-            return np.matmul(Jc, self.U.transpose(1, 2, 0))  # (T, nq, n), a view
-        return np.matmul(Jc, self.U[rows, np.arange(rows.shape[0])[:, None]].transpose(0, 2, 1))
+            Ut[:, :nq] = self.U.transpose(1, 2, 0)
+        else:
+            Ut[:, :nq] = self.U[rows, np.arange(T)[:, None]].transpose(0, 2, 1)
+        Ut[:, nq] = 1.0
+        return np.matmul(_augmented(Jc, off), Ut)
 
 
 class _Offsets(_Group):
@@ -414,13 +427,17 @@ class _Offsets(_Group):
         e = np.sqrt(np.einsum("ki,ki->k", D, D))
         return np.broadcast_to(e, (self.center.shape[0], self.n))
 
-    def points(self, Jc: np.ndarray, rows: np.ndarray | None) -> np.ndarray:
+    def points(self, Jc: np.ndarray, off: np.ndarray, rows: np.ndarray | None) -> np.ndarray:
+        off = off + np.matmul(Jc, self.center[:, :, None])[..., 0]  # the centre's part, (T, 3 pairs)
+        nq = Jc.shape[2]
         if rows is None:
-            P = np.matmul(Jc, self.delta.T)  # (T, 3 pairs, n)
-            P += np.matmul(Jc, self.center[:, :, None])
-            return P
-        Ut = self.delta[rows].transpose(0, 2, 1) + self.center[:, :, None]  # (T, nq, R)
-        return np.matmul(Jc, Ut)
+            D = np.empty((nq + 1, self.n))  # the offsets and a row of ones, the same at every step
+            D[:nq] = self.delta.T
+        else:
+            D = np.empty((Jc.shape[0], nq + 1, rows.shape[1]))
+            D[:, :nq] = self.delta[rows].transpose(0, 2, 1)
+        D[..., nq, :] = 1.0
+        return np.matmul(_augmented(Jc, off), D)
 
 
 def _write_min(dmin: np.ndarray, a: int, rows: np.ndarray | None, dr: np.ndarray) -> None:
@@ -446,17 +463,27 @@ def _padded_nonzero(mask: np.ndarray) -> np.ndarray:
     return out
 
 
-def _pair_distances(obs: ObstacleSet, P: np.ndarray, off: np.ndarray, obj: np.ndarray) -> np.ndarray:
-    """Signed distances ``(T, pairs, rows)`` of the points ``P + off`` (``P (T, pairs, 3, rows)``,
-    ``off (T, pairs, 3)``) to the obstacles ``obj (T, pairs)`` of the set (spheres first, then
-    capsules), or ``(T, 1, rows)``, already their minimum over the pairs, for spheres of one
-    radius; P is overwritten."""
+def _anchors(obs: ObstacleSet, obj: np.ndarray) -> np.ndarray:
+    """The point each pair's distance is measured from, ``(T, pairs, 3)``: the sphere's centre,
+    or the capsule's end a (spheres first, then capsules, as ``obj (T, pairs)`` counts them)."""
+    T = obj.shape[0]
+    steps = np.arange(T)[:, None]
+    centres = np.broadcast_to(obs.sphere_centers, (T, obs.n_spheres, 3))
+    if obs.n_capsules == 0:
+        return centres[steps, obj]
+    a = np.broadcast_to(obs.capsule_a, (T, obs.n_capsules, 3))
+    return np.concatenate([centres, a], axis=1)[steps, obj]
+
+
+def _pair_distances(obs: ObstacleSet, P: np.ndarray, obj: np.ndarray) -> np.ndarray:
+    """Signed distances ``(T, pairs, rows)`` to the obstacles ``obj (T, pairs)`` of the set
+    (spheres first, then capsules) from ``P (T, pairs, 3, rows)``, each point minus its pair's
+    anchor (:func:`_anchors`); ``(T, 1, rows)``, already their minimum over the pairs, for spheres
+    of one radius.  P is overwritten."""
     T = P.shape[0]
     steps = np.arange(T)[:, None]
     ks, kc = obs.n_spheres, obs.n_capsules
-    centres = np.broadcast_to(obs.sphere_centers, (T, ks, 3))
     if kc == 0:  # spheres: |x - c| - r
-        P += (off - centres[steps, obj])[..., None]
         sq = np.einsum("tpir,tpir->tpr", P, P)
         if np.all(obs.sphere_radii == obs.sphere_radii[0]):  # one radius: the root after the minimum
             d = np.sqrt(sq.min(axis=1, keepdims=True))
@@ -466,11 +493,9 @@ def _pair_distances(obs: ObstacleSet, P: np.ndarray, off: np.ndarray, obj: np.nd
         sq -= obs.sphere_radii[obj][..., None]
         return sq
     # spheres as degenerate capsules (a = b = centre): |x - a - s (b - a)| - r, s clipped to [0, 1]
-    A = np.concatenate([centres, np.broadcast_to(obs.capsule_a, (T, kc, 3))], axis=1)[steps, obj]
     AB = np.concatenate([np.zeros((T, ks, 3)), np.broadcast_to(obs._ab, (T, kc, 3))], axis=1)[steps, obj]
     inv = np.concatenate([np.zeros((T, ks)), np.broadcast_to(obs._inv_L2, (T, kc))], axis=1)[steps, obj]
     rad = np.concatenate([obs.sphere_radii, obs.capsule_radii])[obj]  # (T, pairs)
-    P += (off - A)[..., None]
     s = np.einsum("tpir,tpi->tpr", P, AB) * inv[..., None]
     np.clip(s, 0.0, 1.0, out=s)
     P -= AB[..., None] * s[:, :, None, :]
