@@ -319,7 +319,8 @@ def linear_min_distance(
     n_obs = dc.shape[-1]
     moving = (gains > 0)[:, None]
     base = x0 - J3 @ q0  # (m, 3): x0_i - J_i q0
-    fields = []  # (first row, rows or None, points (T, pairs, rows, 3)) of every group, for one call
+    steps = np.arange(T)[:, None]
+    fields = []  # (first row, rows, (pairs, R), entries, their points (T, n, 3)) of every group, for one call
     for grp in parts:
         shift = ((grp.c - c0) @ J.T).reshape(T, m, 3)
         g = g0 - np.sqrt(np.einsum("tmi,tmi->tm", shift, shift))[..., None]
@@ -345,14 +346,22 @@ def linear_min_distance(
         P = P.reshape(T, n_pairs, 3, -1)  # (T, pairs, 3, rows): the points, minus the anchors
         if oset is not None:
             _write_min(dmin, grp.a, rows, _pair_distances(oset, P, obj).min(axis=1))
-        else:
-            fields.append((grp.a, rows, P.transpose(0, 1, 3, 2)))
+            continue
+        # a field: only the (pair, row) entries the bound cannot clear (field calls are the
+        # expensive part), at most ``take`` per step, padded with a real entry
+        R = P.shape[3]
+        er = e if rows is None else e[steps, rows]  # (T, R)
+        need = r[steps, pair][:, :, None] <= er[:, None, :]  # (T, pairs, R)
+        take = _padded_nonzero(need.reshape(T, -1))  # (T, n): flat (pair, row) entries
+        fields.append((grp.a, rows, (n_pairs, R), take, P[steps, take // R, :, take % R]))  # (T, n, 3)
     if fields:
-        d = obstacles._signed_distance(np.concatenate([p.reshape(T, -1, 3) for _, _, p in fields], axis=1))
+        d = obstacles._signed_distance(np.concatenate([f[4] for f in fields], axis=1))
         at = 0
-        for a, rows, p in fields:
-            n = p.shape[1] * p.shape[2]
-            _write_min(dmin, a, rows, d[:, at : at + n].reshape(p.shape[:3]).min(axis=1))
+        for a, rows, (n_pairs, R), take, pts_f in fields:
+            n = pts_f.shape[1]
+            D = np.full((T, n_pairs * R), np.inf)
+            D[steps, take] = d[:, at : at + n]  # a padded entry repeats a real one
+            _write_min(dmin, a, rows, D.reshape(T, n_pairs, R).min(axis=1))
             at += n
     return dmin
 
