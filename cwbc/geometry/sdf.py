@@ -58,16 +58,25 @@ class SDFObstacle:
 
     Usable wherever an :class:`ObstacleSet` is (the controller's ``obstacles`` argument), with
     ``batch_shape == ()``.
+
+    ``lipschitz`` (> 0) bounds how fast ``fn`` changes, ``|fn(a) - fn(b)| <= lipschitz |a - b|``:
+    1 for a true signed distance (the default).  The controllers' costs use it to skip points
+    that cannot come within the clearance (:func:`cwbc.control.costs.linear_min_distance`), so a
+    field that changes faster than it says can have a near point skipped.
     """
 
     batch_shape: tuple[int, ...] = ()
     is_empty = False
 
-    def __init__(self, fn: Callable[[np.ndarray], np.ndarray], name: str = "sdf") -> None:
+    def __init__(self, fn: Callable[[np.ndarray], np.ndarray], name: str = "sdf", lipschitz: float = 1.0) -> None:
         if not callable(fn):
             raise ValueError(f"fn must be a callable points (..., 3) -> signed distance (...), got {fn!r}")
+        lip = float(lipschitz)
+        if not (math.isfinite(lip) and lip > 0):
+            raise ValueError(f"lipschitz must be a finite number > 0 (1 for a signed distance), got {lipschitz!r}")
         self.fn = fn
         self.name = str(name)
+        self.lipschitz = lip
 
     def __repr__(self) -> str:
         return f"SDFObstacle(name={self.name!r})"
@@ -142,6 +151,12 @@ class GridSDF:
         nx, ny, nz = self.values.shape
         self._strides = np.array([ny * nz, nz, 1])
         self._hi = self.origin + self.spacing * (np.array(self.values.shape) - 1)
+        self._gmax = np.array(self.values.shape, dtype=float) - 1.0  # the box in grid units
+        self._imax = np.array(self.values.shape) - 2  # the last cell's first node per axis
+        # flat offsets of the 8 corners of a cell, (dx, dy, dz) in binary order (000, 001, ..., 111)
+        self._corners = (np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)]) @ self._strides).astype(
+            np.intp
+        )
 
     @classmethod
     def sample(cls, fn: Callable[[np.ndarray], np.ndarray], lo: ArrayLike, hi: ArrayLike, spacing: float) -> GridSDF:
@@ -162,25 +177,34 @@ class GridSDF:
         return cls(lo, h, values)
 
     def __call__(self, points: ArrayLike) -> np.ndarray:
+        """Trilinear value at points ``(..., 3)`` -> ``(...)`` (unvalidated; :meth:`distance`
+        validates).  One gather of the 8 corner values of every point's cell, ``(8, N)``; outside
+        the box the value at the nearest box point minus the distance to the box."""
         p = np.asarray(points, dtype=float)
         shape = p.shape[:-1]
-        p = p.reshape(-1, 3)
-        pc = np.clip(p, self.origin, self._hi)
-        outside = np.linalg.norm(p - pc, axis=1)
-        g = (pc - self.origin) / self.spacing
-        i = np.minimum(g.astype(np.int64), np.array(self.values.shape) - 2)
-        f = g - i
-        base = i @ self._strides
-        sx, sy, sz = self._strides
-        v = self._flat
-        fx, fy, fz = f[:, 0], f[:, 1], f[:, 2]
-        c00 = v[base] * (1 - fz) + v[base + sz] * fz
-        c01 = v[base + sy] * (1 - fz) + v[base + sy + sz] * fz
-        c10 = v[base + sx] * (1 - fz) + v[base + sx + sz] * fz
-        c11 = v[base + sx + sy] * (1 - fz) + v[base + sx + sy + sz] * fz
-        c0 = c00 * (1 - fy) + c01 * fy
-        c1 = c10 * (1 - fy) + c11 * fy
-        return (c0 * (1 - fx) + c1 * fx - outside).reshape(shape)
+        g = p.reshape(-1, 3) - self.origin
+        g /= self.spacing  # grid coordinates (N, 3)
+        inside = bool(np.all(g.min(axis=0, initial=0.0) >= 0.0) and np.all(g.max(axis=0, initial=0.0) <= self._gmax))
+        gc = g if inside else np.minimum(np.maximum(g, 0.0), self._gmax)  # the nearest point of the box
+        i = gc.astype(np.intp)  # gc >= 0: truncation is the floor
+        np.minimum(i, self._imax, out=i)
+        f = (gc - i).T.copy()  # (3, N) in [0, 1]
+        v = self._flat[self._corners[:, None] + i @ self._strides]  # (8, N), corners (dx, dy, dz) binary
+        a, b = v[0::2], v[1::2]
+        b -= a
+        b *= f[2]
+        b += a  # along z: (4, N) for (dx, dy) = 00, 01, 10, 11
+        a, c = b[0::2], b[1::2]
+        c -= a
+        c *= f[1]
+        c += a  # along y: (2, N) for dx = 0, 1
+        out = c[1] - c[0]
+        out *= f[0]
+        out += c[0]
+        if not inside:
+            gc -= g
+            out -= self.spacing * np.sqrt(np.einsum("ni,ni->n", gc, gc))
+        return out.reshape(shape)
 
     def distance(self, points: ArrayLike) -> np.ndarray:
         """Interpolated signed distance of points ``(..., 3)`` -> ``(...)`` (validated)."""
