@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import itertools
 import os
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -37,6 +36,7 @@ import casadi as ca
 import numpy as np
 import torch
 
+from .grid import integrate_unit_grid
 from .hybrid import HybridModel
 
 __all__ = ["SymbolicHybrid", "export_symbolic", "residual_casadi", "check_export", "EXPORT_MODES"]
@@ -130,59 +130,6 @@ def residual_casadi(
     return l4c.L4CasADi(module, name=name, build_dir=str(build_dir), generate_jac_jac=False, generate_jac_adj1=False)
 
 
-def _rk4(f: Callable[[float, Any], Any], t0: float, y0: Any, f0: Any) -> Any:
-    """torchdiffeq's rk4_alt_step_func (3/8 rule) with dt = 1."""
-    k1 = f0
-    k2 = f(t0 + 1.0 / 3.0, y0 + k1 * (1.0 / 3.0))
-    k3 = f(t0 + 2.0 / 3.0, y0 + (k2 - k1 * (1.0 / 3.0)))
-    k4 = f(t0 + 1.0, y0 + (k1 - k2 + k3))
-    return (k1 + 3 * (k2 + k3) + k4) * 0.125
-
-
-def _integrate(solver: str, max_order: int, f: Callable[[float, Any], Any], y0: Any, n: int) -> list[Any]:
-    """States at tau = 0..n of ``y' = f(tau, y)`` with unit steps, as torchdiffeq computes them."""
-    ys = [y0]
-    y = y0
-    if solver in ("fixed_adams", "implicit_adams", "explicit_adams"):
-        from torchdiffeq._impl.fixed_adams import _BASHFORTH_DIVISOR, _MOULTON_DIVISOR
-
-        implicit = solver != "explicit_adams"
-        prev_f: list[Any] = []
-        for step in range(n):
-            t0 = float(step)
-            f0 = f(t0, y)
-            prev_f.insert(0, f0)
-            del prev_f[max_order - 1 :]
-            order = min(len(prev_f), max_order - 1)
-            if order < 3:
-                dy = _rk4(f, t0, y, prev_f[0])
-            else:
-                bc = _BASHFORTH_DIVISOR[order].tolist()
-                dy = sum(c * fi for c, fi in zip(bc, prev_f))
-                if implicit:
-                    mc = _MOULTON_DIVISOR[order + 1].tolist()
-                    delta = sum(c * fi for c, fi in zip(mc[1:], prev_f))
-                    f1 = f(t0 + 1.0, y + dy)
-                    dy = mc[0] * f1 + delta
-            y = y + dy
-            ys.append(y)
-        return ys
-    for step in range(n):
-        t0 = float(step)
-        f0 = f(t0, y)
-        if solver == "rk4":
-            dy = _rk4(f, t0, y, f0)
-        elif solver == "midpoint":
-            dy = f(t0 + 0.5, y + 0.5 * f0)
-        elif solver == "euler":
-            dy = f0
-        else:  # pragma: no cover - validated by HybridConfig
-            raise ValueError(f"solver {solver!r} cannot be exported")
-        y = y + dy
-        ys.append(y)
-    return ys
-
-
 def _hat(u: Any) -> Any:
     return ca.vertcat(
         ca.horzcat(0, -u[2], u[1]),
@@ -246,7 +193,7 @@ def export_symbolic(
             dz = dz + res(inp).T
             return dz * h
 
-        ys = _integrate(cfg.solver, cfg.max_order, rhs, z, n)
+        ys = integrate_unit_grid(cfg.solver, cfg.max_order, rhs, z, n)
         for j in range(1, pps + 1):
             rows.append(ys[j * k][:3])
         z = ys[n]
