@@ -34,6 +34,7 @@ models (a step count independent of ``q``) are accepted, as for the CasADi expor
 
 from __future__ import annotations
 
+import ctypes
 from typing import Any
 
 import numpy as np
@@ -43,8 +44,14 @@ from ..model.kinematics import check_points_per_segment
 from ..robot import RobotSpec
 from .grid import integrate_unit_grid
 from .hybrid import HybridModel
+from .kernel import SOLVER_IDS, load_kernel, pack_weights
 
-__all__ = ["FastHybrid"]
+__all__ = ["FastHybrid", "BACKENDS", "JACOBIAN_PRECISIONS"]
+
+#: ``"c"``: the compiled kernel of :mod:`.kernel`; ``"numpy"``: the reference implementation
+#: here; ``"auto"``: the kernel when a C compiler is available, else numpy
+BACKENDS = ("auto", "c", "numpy")
+JACOBIAN_PRECISIONS = ("float32", "float64")
 
 
 def _hat(u: np.ndarray) -> np.ndarray:
@@ -65,9 +72,22 @@ class FastHybrid:
         The trained model (only read: its weights are copied once, in float64).
     chunk : int
         Largest number of configurations integrated at once by :meth:`backbone` (memory bound).
+    backend : "auto" | "c" | "numpy"
+        See :data:`BACKENDS`; ``"c"`` raises ``RuntimeError`` when the kernel cannot be built.
+    jacobian_precision : "float32" | "float64"
+        Precision of the kernel's matrix products on the tangent rows (the Jacobian; the
+        backbone itself is always float64).  float32 halves the cost of the Jacobian, at a
+        relative error of ~1e-6 of its entries; the numpy backend always uses float64.
     """
 
-    def __init__(self, model: HybridModel, chunk: int = 4096) -> None:
+    def __init__(
+        self, model: HybridModel, chunk: int = 4096, backend: str = "auto", jacobian_precision: str = "float32"
+    ) -> None:
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        if jacobian_precision not in JACOBIAN_PRECISIONS:
+            raise ValueError(f"jacobian_precision must be one of {JACOBIAN_PRECISIONS}, got {jacobian_precision!r}")
+        self.jacobian_precision = jacobian_precision
         if not isinstance(model, HybridModel):
             raise ValueError(f"model must be a cwbc.learn.HybridModel, got {type(model).__name__}")
         cfg = model.config
@@ -103,8 +123,113 @@ class FastHybrid:
         self._W[0] = in_scale[:, None] * self._W[0]
         self._b = [l.bias.detach().double().numpy().copy() for l in linears]
         self._out_scale = res.out_scale.detach().double().numpy().reshape(-1).copy()
-        self._k = {}  # (segment, pps) -> steps per point
         self._module = module
+        self._kernel = None if backend == "numpy" else load_kernel()
+        if backend == "c" and self._kernel is None:
+            raise RuntimeError("backend='c' needs a C compiler to build the FastHybrid kernel (set CC or install gcc)")
+        self.backend = "numpy" if self._kernel is None else "c"
+        if self._kernel is not None:
+            self._pack_kernel_args()
+
+    def _pack_kernel_args(self) -> None:
+        """Weights in the kernel's packed layout and every constant argument, converted once."""
+        from torchdiffeq._impl.fixed_adams import _BASHFORTH_DIVISOR, _MOULTON_DIVISOR
+
+        W_packed, kin, npw = [], [], []
+        k_in = self._n_in
+        biases = []
+        for W, b in zip(self._W, self._b):
+            Wr = np.zeros((k_in, W.shape[1]))
+            Wr[: W.shape[0]] = W  # rows of the previous layer's padding are zero
+            Wp, npad = pack_weights(Wr)
+            W_packed.append(Wp)
+            bp = np.zeros(npad)
+            bp[: b.shape[0]] = b
+            biases.append(bp)
+            kin.append(k_in)
+            npw.append(npad)
+            k_in = npad
+        mo = self.config.max_order
+        bash = np.zeros((mo + 1, mo + 1))
+        moul = np.zeros((mo + 1, mo + 1))
+        for o in range(1, mo + 1):
+            if o < mo:
+                bash[o, :o] = _BASHFORTH_DIVISOR[o].numpy()
+            moul[o, :o] = _MOULTON_DIVISOR[o].numpy()
+        spec = self.spec
+        self._kargs_arrays = {
+            "l0": np.array([s.l0 for s in spec.segments], dtype=np.float64),
+            "d": np.array([s.d for s in spec.segments], dtype=np.float64),
+            "q_mid": np.ascontiguousarray(self._q_mid, dtype=np.float64),
+            "q_half": np.ascontiguousarray(self._q_half, dtype=np.float64),
+            "kin": np.array(kin, dtype=np.int32),
+            "npw": np.array(npw, dtype=np.int32),
+            "W": np.concatenate(W_packed),
+            "woff": np.cumsum([0] + [w.size for w in W_packed[:-1]]).astype(np.int64),
+            "bias": np.concatenate(biases),
+            "boff": np.cumsum([0] + [b.size for b in biases[:-1]]).astype(np.int64),
+            "Wf": np.concatenate(W_packed).astype(np.float32),
+            "out_scale": np.ascontiguousarray(self._out_scale, dtype=np.float64),
+            "bash": bash,
+            "moul": moul,
+        }
+        a = self._kargs_arrays
+        ptr = ctypes.c_void_p
+        self._kargs_head = (ptr(a["l0"].ctypes.data), ptr(a["d"].ctypes.data))
+        self._kargs_mid = (
+            ptr(a["q_mid"].ctypes.data),
+            ptr(a["q_half"].ctypes.data),
+            ctypes.c_int(int(self._time_input)),
+            ctypes.c_int(len(W_packed)),
+            ptr(a["kin"].ctypes.data),
+            ptr(a["npw"].ctypes.data),
+            ptr(a["W"].ctypes.data),
+            ptr(a["woff"].ctypes.data),
+            ptr(a["bias"].ctypes.data),
+            ptr(a["boff"].ctypes.data),
+            ptr(a["Wf"].ctypes.data) if self.jacobian_precision == "float32" else ptr(None),
+            ctypes.c_int(int(np.array_equal(a["Wf"].astype(np.float64), a["W"]))),
+            ptr(a["out_scale"].ctypes.data),
+            ctypes.c_double(self._slope),
+            ctypes.c_int(SOLVER_IDS[self.config.solver]),
+            ctypes.c_int(mo),
+            ptr(bash.ctypes.data),
+            ptr(moul.ctypes.data),
+        )
+        self._ksteps: dict[int, np.ndarray] = {}
+
+    def _integrate_c(self, q: np.ndarray, pps: int, tangents: bool) -> np.ndarray:
+        """The kernel's version of :meth:`_integrate_numpy` (same arguments and result)."""
+        B, nq = q.shape
+        C = 1 + (nq if tangents else 0)
+        nseg = self.spec.n_segments
+        ks = self._ksteps.get(pps)
+        if ks is None:
+            ks = np.array([self._module.fixed_steps_per_point(i, pps) for i in range(nseg)], dtype=np.int32)
+            self._ksteps[pps] = ks
+        q = np.ascontiguousarray(q, dtype=np.float64)
+        pts = np.empty((B, C, nseg * pps, 3))
+        ptr = ctypes.c_void_p
+        rc = self._kernel.cwbc_hybrid_eval(  # type: ignore[union-attr]  # set when backend == "c"
+            ctypes.c_int(B),
+            ctypes.c_int(nq),
+            ctypes.c_int(nseg),
+            ctypes.c_int(pps),
+            ctypes.c_int(int(tangents)),
+            ptr(q.ctypes.data),
+            *self._kargs_head,
+            ptr(ks.ctypes.data),
+            *self._kargs_mid,
+            ptr(pts.ctypes.data),
+        )
+        if rc != 0:
+            raise MemoryError(f"FastHybrid kernel: out of memory for a batch of {B} configurations")
+        return pts
+
+    def _integrate(self, q: np.ndarray, pps: int, tangents: bool) -> np.ndarray:
+        if self._kernel is not None:
+            return self._integrate_c(q, pps, tangents)
+        return self._integrate_numpy(q, pps, tangents)
 
     @classmethod
     def load(cls, path: Any) -> FastHybrid:
@@ -119,7 +244,7 @@ class FastHybrid:
         return self.points_per_segment if pps is None else check_points_per_segment(pps)
 
     # ------------------------------------------------------------------ core
-    def _integrate(self, q: np.ndarray, pps: int, tangents: bool) -> np.ndarray:
+    def _integrate_numpy(self, q: np.ndarray, pps: int, tangents: bool) -> np.ndarray:
         """q (B, nq) -> points stack (B, 1 + T, m, 3); T = nq with ``tangents`` else 0."""
         spec = self.spec
         B, nq = q.shape
