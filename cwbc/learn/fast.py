@@ -1,40 +1,51 @@
-"""The trained hybrid model evaluated in numpy, with its exact Jacobian by forward-mode
-differentiation: fast enough for a controller that re-linearizes the model every step.
+"""The trained hybrid model without torch, with its Jacobian by forward-mode differentiation:
+fast enough for a controller that re-linearizes the model every control period.
 
-:class:`FastHybrid` computes exactly the maths of :class:`~cwbc.learn.hybrid.HybridModel` (the
-same right-hand side, the same fixed-grid solver through :mod:`.grid`, the same float64
-weights) without torch: one call is a few hundred small numpy operations instead of
-thousands of torch module calls, and the Jacobian comes with the backbone in one pass.
+:class:`FastHybrid` computes the maths of :class:`~cwbc.learn.hybrid.HybridModel` (the same
+right-hand side, the same fixed-grid solver steps through :mod:`.grid`, the same float64
+weights): backbones agree with the torch model to round-off (~1e-16 m).  Two backends:
+
+* ``"c"``: the whole integration in one call of the compiled kernel of :mod:`.kernel` (built
+  once per machine with the system C compiler).  For a linearization at one ``q`` this is
+  ~25x cheaper than the torch model's ``1 + 2 nq`` central-difference batch (see
+  docs/results/learned-residual.md, "Planning speed").
+* ``"numpy"``: the reference implementation in this module (no compiler needed; several times
+  slower than the kernel: ~20 array operations per right-hand side, ~70 right-hand sides).
 
 Forward mode
 ------------
-The state of the integration is a stack ``Y (B, 1 + T, D)``: row 0 is the ODE state ``z`` of
+The integration state is a stack ``Y (B, 1 + T, D)``: row 0 is the ODE state ``z`` of
 :mod:`.anode`, rows ``1..T`` its derivatives with respect to the ``T = nq`` actuation entries
-(empty for a value-only evaluation).  The solver only adds and scales states, so it carries
-the tangents along unchanged; the right-hand side returns the derivative of every row:
+(none for a value-only evaluation).  The solver only adds and scales states, so it carries the
+tangents along unchanged; the right-hand side returns the derivative of every row:
 
 * nominal part ``[R e3, R U, 0]``: ``dR e3``, ``dR U + R dU`` (``U`` depends on the segment's
   actuation);
 * residual MLP: every layer is one matrix product over all ``1 + T`` rows (the bias on row 0
   only); LeakyReLU is ``x * mask(x)``, so the tangents take row 0's mask; the output
   ``tanh(o) * scale`` scales the tangents by ``(1 - tanh(o)^2) * scale``;
-* the step length ``h = l / (pps k)`` and the arc length input ``s`` depend on ``dL``:
+* the step length ``h = l / (pps k)`` and the arc-length input ``s`` depend on ``dL``:
   ``d(F h) = dF h + F dh``.
 
-For one ``q`` the MLP's hidden layer is a ``(1 + nq) x 256 x 256`` product per evaluation,
-about half the work of the ``1 + 2 nq`` central-difference batch, and the result is the exact
-derivative of the discrete integration (as CasADi's of :mod:`.export`), not a finite
-difference.
+The result is the exact derivative of the discrete integration (what CasADi computes for the
+export of :mod:`.export`), not a finite difference.  For one ``q`` the MLP's hidden layer is a
+``(1 + nq) x 256 x 256`` product per right-hand side, about half the work of the
+``1 + 2 nq`` central-difference batch.  The kernel may run the tangent rows' products in
+float32 (``jacobian_precision``, default): the Jacobian then has a relative error ~1e-7 (the
+central differences MPPI takes from the torch model are ~1e-4 off the exact derivative), the
+backbone stays float64.
 
-Interface: ``backbone(q (..., nq), pps) -> (..., m, 3)``, ``jacobian(q, pps) -> (..., 3m, nq)``,
-``tip(q)``, and ``backbone_and_jacobian(q (nq,), pps) -> (x0 (m, 3), J (3m, nq))`` (the pair a
-linearizing controller needs, from one integration).  Only ``length_batching="normalized"``
+Interface (as :class:`HybridModel`): ``backbone(q (..., nq), pps) -> (..., m, 3)``,
+``jacobian(q, pps) -> (..., 3m, nq)``, ``tip(q)``, ``spec``, ``points_per_segment``; and
+``backbone_and_jacobian(q (..., nq), pps) -> (x (..., m, 3), J (..., 3m, nq))``, the pair a
+linearizing controller needs, from one integration.  Only ``length_batching="normalized"``
 models (a step count independent of ``q``) are accepted, as for the CasADi export.
 """
 
 from __future__ import annotations
 
 import ctypes
+import os
 from typing import Any
 
 import numpy as np
@@ -43,10 +54,10 @@ from numpy.typing import ArrayLike
 from ..model.kinematics import check_points_per_segment
 from ..robot import RobotSpec
 from .grid import integrate_unit_grid
-from .hybrid import HybridModel
+from .hybrid import HybridModel, load_cached
 from .kernel import SOLVER_IDS, load_kernel, pack_weights
 
-__all__ = ["FastHybrid", "BACKENDS", "JACOBIAN_PRECISIONS"]
+__all__ = ["FastHybrid", "BACKENDS", "JACOBIAN_PRECISIONS", "load_fast"]
 
 #: ``"c"``: the compiled kernel of :mod:`.kernel`; ``"numpy"``: the reference implementation
 #: here; ``"auto"``: the kernel when a C compiler is available, else numpy
@@ -64,12 +75,14 @@ def _hat(u: np.ndarray) -> np.ndarray:
 
 
 class FastHybrid:
-    """numpy evaluation of a trained :class:`HybridModel`, value and exact Jacobian.
+    """A trained :class:`HybridModel` evaluated by the C kernel (or numpy), with its
+    forward-mode Jacobian.
 
     Parameters
     ----------
     model : HybridModel
-        The trained model (only read: its weights are copied once, in float64).
+        The trained model (only read: its weights are copied once, in float64 and, for the
+        kernel's float32 tangents, float32).
     chunk : int
         Largest number of configurations integrated at once by :meth:`backbone` (memory bound).
     backend : "auto" | "c" | "numpy"
@@ -128,6 +141,7 @@ class FastHybrid:
         if backend == "c" and self._kernel is None:
             raise RuntimeError("backend='c' needs a C compiler to build the FastHybrid kernel (set CC or install gcc)")
         self.backend = "numpy" if self._kernel is None else "c"
+        self.float32_weights = False  # set by _pack_kernel_args
         if self._kernel is not None:
             self._pack_kernel_args()
 
@@ -157,7 +171,7 @@ class FastHybrid:
                 bash[o, :o] = _BASHFORTH_DIVISOR[o].numpy()
             moul[o, :o] = _MOULTON_DIVISOR[o].numpy()
         spec = self.spec
-        self._kargs_arrays = {
+        self._kargs_arrays: dict[str, np.ndarray] = {
             "l0": np.array([s.l0 for s in spec.segments], dtype=np.float64),
             "d": np.array([s.d for s in spec.segments], dtype=np.float64),
             "q_mid": np.ascontiguousarray(self._q_mid, dtype=np.float64),
@@ -174,6 +188,9 @@ class FastHybrid:
             "moul": moul,
         }
         a = self._kargs_arrays
+        # weights trained in float32 are float32 numbers: the kernel's value row may then read
+        # the float32 copy (half the memory traffic) and stay exact
+        self.float32_weights = bool(np.array_equal(a["Wf"].astype(np.float64), a["W"]))
         ptr = ctypes.c_void_p
         self._kargs_head = (ptr(a["l0"].ctypes.data), ptr(a["d"].ctypes.data))
         self._kargs_mid = (
@@ -188,7 +205,7 @@ class FastHybrid:
             ptr(a["bias"].ctypes.data),
             ptr(a["boff"].ctypes.data),
             ptr(a["Wf"].ctypes.data) if self.jacobian_precision == "float32" else ptr(None),
-            ctypes.c_int(int(np.array_equal(a["Wf"].astype(np.float64), a["W"]))),
+            ctypes.c_int(int(self.float32_weights)),
             ptr(a["out_scale"].ctypes.data),
             ctypes.c_double(self._slope),
             ctypes.c_int(SOLVER_IDS[self.config.solver]),
@@ -232,9 +249,9 @@ class FastHybrid:
         return self._integrate_numpy(q, pps, tangents)
 
     @classmethod
-    def load(cls, path: Any) -> FastHybrid:
-        """:meth:`HybridModel.load` then wrap."""
-        return cls(HybridModel.load(path))
+    def load(cls, path: str | os.PathLike[str], **kwargs: Any) -> FastHybrid:
+        """:meth:`HybridModel.load` then wrap (``kwargs``: those of the constructor)."""
+        return cls(HybridModel.load(path), **kwargs)
 
     @property
     def nq(self) -> int:
@@ -369,3 +386,15 @@ class FastHybrid:
             x[a:b] = pts[:, 0]
             J[a:b] = np.swapaxes(pts[:, 1:].reshape(b - a, nq, 3 * m), -1, -2)
         return x.reshape(q.shape[:-1] + (m, 3)), J.reshape(q.shape[:-1] + (3 * m, nq))
+
+
+_FAST: dict[str, FastHybrid] = {}
+
+
+def load_fast(path: str | os.PathLike[str]) -> FastHybrid:
+    """:func:`~cwbc.learn.hybrid.load_cached` wrapped in a :class:`FastHybrid` (defaults), once
+    per process and path: a drop-in ``model`` for controllers, faster than the torch model."""
+    key = str(path)
+    if key not in _FAST:
+        _FAST[key] = FastHybrid(load_cached(key))
+    return _FAST[key]
