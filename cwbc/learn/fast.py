@@ -190,7 +190,10 @@ class FastHybrid:
         a = self._kargs_arrays
         # weights trained in float32 are float32 numbers: the kernel's value row may then read
         # the float32 copy (half the memory traffic) and stay exact
-        self.float32_weights = bool(np.array_equal(a["Wf"].astype(np.float64), a["W"]))
+        # (per layer: the first holds the input scale, which is not a float32 number)
+        exact = [np.array_equal(w.astype(np.float32).astype(np.float64), w) for w in W_packed]
+        a["f32_exact"] = np.array(exact, dtype=np.int32)
+        self.float32_weights = bool(all(exact[1:]) if len(exact) > 1 else exact[0])
         ptr = ctypes.c_void_p
         self._kargs_head = (ptr(a["l0"].ctypes.data), ptr(a["d"].ctypes.data))
         self._kargs_mid = (
@@ -205,7 +208,7 @@ class FastHybrid:
             ptr(a["bias"].ctypes.data),
             ptr(a["boff"].ctypes.data),
             ptr(a["Wf"].ctypes.data) if self.jacobian_precision == "float32" else ptr(None),
-            ctypes.c_int(int(self.float32_weights)),
+            ptr(a["f32_exact"].ctypes.data),
             ptr(a["out_scale"].ctypes.data),
             ctypes.c_double(self._slope),
             ctypes.c_int(SOLVER_IDS[self.config.solver]),

@@ -197,7 +197,7 @@ typedef struct {
     const double *W, *bias;          /* all layers, concatenated */
     const long *woff, *boff;
     const float *Wf; /* float32 copy of W (same layout), NULL: tangents in float64 */
-    int f32_exact;   /* W == (double) Wf: the value row may read Wf */
+    const int *f32_exact; /* per layer: W == (double) Wf, the value row may read Wf */
     const double *out_scale;
     double slope;
     /* segment context */
@@ -257,7 +257,7 @@ static void rhs(ctx_t *c, double tau, const double *Y, double *F) {
             for (int b = 0; b < B; ++b) {
                 const double *ib = in + (size_t)b * C * ldin;
                 double *ob = Bf + (size_t)b * C * np;
-                gemm_mixed(C - 1, c->kin[l], np, ib, ldin, c->f32_exact ? NULL : c->W + c->woff[l],
+                gemm_mixed(C - 1, c->kin[l], np, ib, ldin, c->f32_exact[l] ? NULL : c->W + c->woff[l],
                            c->Wf + c->woff[l], c->Xf, ob, np);
             }
         }
@@ -303,7 +303,7 @@ static void axpy(int n, const double *a, double s, const double *b, double *y) {
 int cwbc_hybrid_eval(int B, int nq, int nseg, int pps, int tangents, const double *q, const double *l0,
                      const double *dseg, const int *ksteps, const double *q_mid, const double *q_half,
                      int time_input, int L, const int *kin, const int *npw, const double *W, const long *woff,
-                     const double *bias, const long *boff, const float *Wf, int f32_exact, const double *out_scale, double slope, int solver,
+                     const double *bias, const long *boff, const float *Wf, const int *f32_exact, const double *out_scale, double slope, int solver,
                      int max_order, const double *bash, const double *moul, double *pts) {
     const int T = tangents ? nq : 0, C = 1 + T, D = 12 + nq, NIN = D + (time_input ? 1 : 0);
     const int R = B * C, n_el = R * D, m = nseg * pps;
@@ -450,6 +450,7 @@ def pack_weights(W: np.ndarray) -> tuple[np.ndarray, int]:
 
 
 _LIB: ctypes.CDLL | None = None
+_FAILED: list[str] = []  # the reason the kernel is unavailable in this process (tried once)
 
 
 def _build_dir() -> Path:
@@ -459,35 +460,50 @@ def _build_dir() -> Path:
 
 
 def load_kernel(compiler: str | None = None) -> ctypes.CDLL | None:
-    """The compiled kernel (compiled on first use), or None when no C compiler is available
-    or compiling fails (logged); the caller then falls back to numpy."""
+    """The compiled kernel (compiled on first use), or None when no C compiler is available,
+    compiling fails or the build folder is not writable (logged once per process); the caller
+    then falls back to numpy."""
     global _LIB
-    if _LIB is not None:
+    if _LIB is not None or _FAILED:
         return _LIB
     key = hashlib.sha1((C_SOURCE + " ".join(FLAGS) + platform.machine() + platform.node()).encode()).hexdigest()[:16]
-    build = _build_dir()
-    lib = build / f"cwbc_hybrid_kernel_{key}.so"
-    if not lib.exists():
-        cc = compiler or os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
-        if cc is None:
-            log.warning("no C compiler (set CC or install gcc): FastHybrid evaluates in numpy, several times slower")
-            return None
-        build.mkdir(parents=True, exist_ok=True)
-        src = lib.with_suffix(f".{os.getpid()}.c")
-        src.write_text(C_SOURCE, encoding="utf-8")
-        tmp = lib.with_suffix(f".{os.getpid()}.tmp")
+    lib = _build_dir() / f"cwbc_hybrid_kernel_{key}.so"
+    try:
+        if not lib.exists():
+            why = _compile(lib, compiler or os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc"))
+            if why:
+                log.warning("FastHybrid kernel unavailable (%s): evaluating in numpy, several times slower", why)
+                _FAILED.append(why)
+                return None
+        dll = ctypes.CDLL(str(lib))
+    except OSError as exc:
+        log.warning("FastHybrid kernel unavailable (%s): evaluating in numpy, several times slower", exc)
+        _FAILED.append(str(exc))
+        return None
+    dll.cwbc_hybrid_eval.restype = ctypes.c_int
+    _LIB = dll
+    return dll
+
+
+def _compile(lib: Path, cc: str | None) -> str:
+    """Compile the kernel into ``lib`` (atomically: concurrent workers may race); the reason
+    it failed, or "" on success."""
+    if cc is None:
+        return "no C compiler: set CC or install gcc"
+    lib.parent.mkdir(parents=True, exist_ok=True)
+    src = lib.with_suffix(f".{os.getpid()}.c")
+    tmp = lib.with_suffix(f".{os.getpid()}.tmp")
+    src.write_text(C_SOURCE, encoding="utf-8")
+    try:
         cmd = [cc, "-shared", "-fPIC", *FLAGS, str(src), "-o", str(tmp), "-lm"]
         res = subprocess.run(cmd, capture_output=True, text=True)
         if res.returncode != 0:  # some compilers reject -march=native
             cmd = [c for c in cmd if c != "-march=native"]
             res = subprocess.run(cmd, capture_output=True, text=True)
-        src.unlink(missing_ok=True)
         if res.returncode != 0:
-            log.warning("compiling the FastHybrid kernel failed (%s): %s; using numpy", " ".join(cmd), res.stderr)
-            return None
+            return f"{' '.join(cmd)} failed: {res.stderr.strip()[:500]}"
         os.replace(tmp, lib)
-    dll = ctypes.CDLL(str(lib))
-    fn = dll.cwbc_hybrid_eval
-    fn.restype = ctypes.c_int
-    _LIB = dll
-    return dll
+        return ""
+    finally:
+        src.unlink(missing_ok=True)
+        tmp.unlink(missing_ok=True)

@@ -183,3 +183,21 @@ def test_bad_input(spec):
         fast.backbone_and_jacobian(np.full(9, np.nan))
     with pytest.raises(ValueError, match="points_per_segment"):
         fast.backbone(np.zeros(9), 0)
+
+
+def test_without_a_compiler_auto_falls_back_to_numpy(spec, tmp_path, monkeypatch, caplog):
+    from cwbc.learn import kernel
+
+    monkeypatch.setattr(kernel, "_LIB", None)
+    monkeypatch.setattr(kernel, "_FAILED", [])
+    monkeypatch.setenv("CWBC_BUILD_DIR", str(tmp_path))
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-compiler"))
+    model = _random_model(spec, hidden=(4,))
+    with caplog.at_level("WARNING", logger="cwbc.learn.kernel"):
+        fast = FastHybrid(model)
+    assert fast.backend == "numpy" and "kernel unavailable" in caplog.text
+    q = random_q(spec, np.random.default_rng(8))
+    assert np.abs(fast.backbone(q) - model.backbone(q)).max() < VALUE_TOL_M
+    with pytest.raises(RuntimeError, match="C compiler"):
+        FastHybrid(model, backend="c")
+    assert list(tmp_path.iterdir()) == []  # nothing half-written left behind
