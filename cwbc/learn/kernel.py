@@ -10,10 +10,22 @@ and loaded with ctypes.  The trained weights are arguments, not compiled in: one
 serves every model.
 
 The arithmetic is the one of :mod:`.fast` (and so of :class:`~cwbc.learn.anode.HybridBackbone`):
-the same right-hand side, the same solver steps and coefficient tables, float64 throughout;
-only the summation order inside the matrix products differs (round-off, ~1e-16 relative).
-The matrix products use a register-blocked micro-kernel over GCC/Clang vector extensions: up
-to 6 rows times 8 columns per block, the weights packed in column blocks of 8 (``pack_weights``).
+the same right-hand side, the same solver steps and coefficient tables, float64 state and
+backbone; only the summation order inside the matrix products differs (round-off, ~1e-16
+relative).  The matrix products are register-blocked micro-kernels over the weights packed in
+column blocks of 8 (``pack_weights``):
+
+* value-only batches: float64, up to 6 rows x 8 columns per block;
+* value and tangents of one ``q`` (a Jacobian): the value row in float64 and the ``nq``
+  tangent rows in float32 (8 lanes per AVX register instead of 4) in one pass over a float32
+  copy of the weights.  Weights trained in float32 are float32 numbers, so the value row
+  reads the float32 copy, converted exactly, and keeps float64 products (half the memory
+  traffic, the same numbers); a layer whose weights are not (the first, which holds the input
+  scale, or a model trained in float64) uses its float64 weights for the value row.  With
+  ``Wf = NULL`` (``jacobian_precision="float64"``) every row is float64.
+
+AVX2 + FMA intrinsics are used when the compiler targets them (``-march=native``), portable
+vector extensions otherwise.
 """
 
 from __future__ import annotations

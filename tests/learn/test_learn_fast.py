@@ -201,3 +201,23 @@ def test_without_a_compiler_auto_falls_back_to_numpy(spec, tmp_path, monkeypatch
     with pytest.raises(RuntimeError, match="C compiler"):
         FastHybrid(model, backend="c")
     assert list(tmp_path.iterdir()) == []  # nothing half-written left behind
+
+
+def test_portable_build_without_avx2_agrees(spec, tmp_path, monkeypatch):
+    """The kernel compiled without -march=native (vector extensions instead of AVX2 intrinsics)."""
+    from cwbc.learn import kernel
+
+    monkeypatch.setattr(kernel, "_LIB", None)
+    monkeypatch.setattr(kernel, "_FAILED", [])
+    monkeypatch.setattr(kernel, "FLAGS", ("-O2",))
+    monkeypatch.setenv("CWBC_BUILD_DIR", str(tmp_path))
+    model = _random_model(spec, hidden=(12, 12))
+    with torch.no_grad():  # float32 weights: the fused value row
+        for p in model.module.residual.parameters():
+            p.copy_(p.float().double())
+    fast = FastHybrid(model, backend="c")
+    assert fast.float32_weights and list(tmp_path.glob("*.so"))
+    qs = random_q(spec, np.random.default_rng(9), (2,))
+    x, J = fast.backbone_and_jacobian(qs)
+    assert np.abs(x - model.backbone(qs)).max() < VALUE_TOL_M
+    assert _rel(J, _autograd(model, qs)) < JAC32_TOL_REL
