@@ -20,7 +20,8 @@ so all see the same machine load):
 * ``FastHybrid, backbone_and_jacobian`` -- MPPI whose model update calls
   ``model.backbone_and_jacobian(q, pps)`` (backbone and forward-mode Jacobian at q in one
   integration) when the model has it: the change proposed for ``MPPI._model``, applied here by
-  a subclass.
+  a subclass; with the default float32 tangent products, and with float64 ones
+  (``jacobian_precision="float64"``, the exact derivative to round-off).
 
 Times: the median step, in thread CPU time (robust to other processes on a shared machine) and
 in wall time, and the model update alone (``info.t_jacobian_s``, wall).  Goal (issue 21):
@@ -140,6 +141,7 @@ def main() -> None:
         Loop("kinematic", MPPI(spec, cfg), spec),
         Loop("torch HybridModel", MPPI(spec, cfg, model=model), spec),
         Loop("FastHybrid, drop-in", MPPI(spec, cfg, model=fast), spec),
+        Loop("FastHybrid f64, backbone_and_jacobian", LinearizingMPPI(spec, cfg, model=fast64), spec),
         Loop("FastHybrid, backbone_and_jacobian", LinearizingMPPI(spec, cfg, model=fast), spec),
     ]
     for _ in range(args.rounds):
@@ -149,11 +151,11 @@ def main() -> None:
 
     ref_cpu = float(np.median(loops[0].cpu))
     ref_wall = float(np.median(loops[0].wall))
-    print(f"\n{'row':36s} {'steps':>5s} {'CPU ms':>8s} {'ratio':>6s} {'wall ms':>8s} {'ratio':>6s} {'model ms':>9s}")
+    print(f"\n{'row':38s} {'steps':>5s} {'CPU ms':>8s} {'ratio':>6s} {'wall ms':>8s} {'ratio':>6s} {'model ms':>9s}")
     for lp in loops:
         c, w = float(np.median(lp.cpu)), float(np.median(lp.wall))
         print(
-            f"{lp.name:36s} {len(lp.cpu):5d} {c * 1e3:8.3f} {c / ref_cpu:6.2f} {w * 1e3:8.3f} {w / ref_wall:6.2f} "
+            f"{lp.name:38s} {len(lp.cpu):5d} {c * 1e3:8.3f} {c / ref_cpu:6.2f} {w * 1e3:8.3f} {w / ref_wall:6.2f} "
             f"{np.median(lp.model) * 1e3:9.3f}"
         )
     best = float(np.median(loops[-1].cpu)) / ref_cpu
