@@ -27,6 +27,9 @@ Times: the median step, in thread CPU time (robust to other processes on a share
 in wall time, and the model update alone (``info.t_jacobian_s``, wall).  Goal (issue 21):
 the learned model's step <= 3x the kinematic one.
 
+The model update alone at one q (CPU time) by each means, with the CasADi export of
+:mod:`cwbc.learn.export` (naive mode, evaluated by CasADi's virtual machine) for comparison.
+
 Accuracy: FastHybrid's backbones against the torch model's on the held-out set (``--test``) and
 both models' mean backbone error against its plant data; at 20 random q inside the limits, the
 Jacobians (FastHybrid float32 and float64 tangents, torch central differences) against torch
@@ -114,6 +117,38 @@ def accuracy(model: HybridModel, fast32: FastHybrid, fast64: FastHybrid, test: s
         print(f"  {name:40s} max abs diff {np.abs(J - J_ex).max():.2e}  relative {np.abs(J - J_ex).max() / scale:.1e}")
 
 
+def cpu_median(fn, reps: int) -> float:
+    fn()
+    ts = []
+    for _ in range(reps):
+        t0 = time.thread_time()
+        fn()
+        ts.append(time.thread_time() - t0)
+    return float(np.median(ts))
+
+
+def model_update_times(model: HybridModel, fast: FastHybrid, fast64: FastHybrid) -> None:
+    """CPU time of one model update (backbone and Jacobian at one q) by each means, and the
+    CasADi export of :mod:`cwbc.learn.export` (naive mode, CasADi's virtual machine)."""
+    from cwbc.learn.export import export_symbolic
+
+    spec = model.spec
+    q = np.random.default_rng(1).uniform(spec.q_min, spec.q_max)
+    batch = q + np.concatenate([np.zeros((1, spec.nq)), np.eye(spec.nq), -np.eye(spec.nq)]) * 1e-6
+    sym = export_symbolic(model)
+    rows = [
+        ("torch HybridModel, 1 + 2 nq backbones", lambda: model.backbone(batch), 5),
+        ("FastHybrid, 1 + 2 nq backbones", lambda: fast.backbone(batch), 20),
+        ("FastHybrid f64, backbone_and_jacobian", lambda: fast64.backbone_and_jacobian(q), 20),
+        ("FastHybrid, backbone_and_jacobian", lambda: fast.backbone_and_jacobian(q), 20),
+        ("CasADi export (MX VM), backbone", lambda: sym.backbone(q), 5),
+        ("CasADi export (MX VM), exact Jacobian", lambda: sym.jacobian(q), 5),
+    ]
+    print("model update at one q (CPU ms, median):")
+    for name, fn, reps in rows:
+        print(f"  {name:40s} {cpu_median(fn, reps) * 1e3:8.3f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--model", required=True, help="trained model folder (cwbc train-residual --out)")
@@ -167,6 +202,8 @@ def main() -> None:
         "final tip error of the learned-model loops (model's own tip vs reference): "
         + ", ".join(f"{e * 1e3:.2f} mm" for e in tip_err)
     )
+    print()
+    model_update_times(model, fast, fast64)
     print()
     accuracy(model, fast, fast64, args.test)
 
