@@ -101,6 +101,7 @@ class FastHybrid:
         if jacobian_precision not in JACOBIAN_PRECISIONS:
             raise ValueError(f"jacobian_precision must be one of {JACOBIAN_PRECISIONS}, got {jacobian_precision!r}")
         self.jacobian_precision = jacobian_precision
+        self._requested_backend = backend
         if not isinstance(model, HybridModel):
             raise ValueError(f"model must be a cwbc.learn.HybridModel, got {type(model).__name__}")
         cfg = model.config
@@ -251,6 +252,11 @@ class FastHybrid:
             return self._integrate_c(q, pps, tangents)
         return self._integrate_numpy(q, pps, tangents)
 
+    # the kernel handle and its pointers cannot be pickled (a joblib worker receiving a
+    # controller): a FastHybrid travels as its HybridModel and options and is rebuilt
+    def __reduce__(self) -> tuple[Any, ...]:
+        return (_rebuild, (self.model, self.chunk, self._requested_backend, self.jacobian_precision))
+
     @classmethod
     def load(cls, path: str | os.PathLike[str], **kwargs: Any) -> FastHybrid:
         """:meth:`HybridModel.load` then wrap (``kwargs``: those of the constructor)."""
@@ -389,6 +395,10 @@ class FastHybrid:
             x[a:b] = pts[:, 0]
             J[a:b] = np.swapaxes(pts[:, 1:].reshape(b - a, nq, 3 * m), -1, -2)
         return x.reshape(q.shape[:-1] + (m, 3)), J.reshape(q.shape[:-1] + (3 * m, nq))
+
+
+def _rebuild(model: HybridModel, chunk: int, backend: str, jacobian_precision: str) -> FastHybrid:
+    return FastHybrid(model, chunk=chunk, backend=backend, jacobian_precision=jacobian_precision)
 
 
 _FAST: dict[str, FastHybrid] = {}

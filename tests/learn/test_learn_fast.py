@@ -155,6 +155,20 @@ def test_mppi_plans_the_same_with_fast_and_torch_models(trained):
         q = qa
 
 
+def test_pickles_as_its_model(trained):
+    """A controller holding a FastHybrid can go to a joblib worker: it is rebuilt there."""
+    import pickle
+
+    _, model = trained
+    fast = FastHybrid(model, jacobian_precision="float64")
+    back = pickle.loads(pickle.dumps(fast))
+    assert back.backend == fast.backend and back.jacobian_precision == "float64"
+    q = random_q(model.spec, np.random.default_rng(10))
+    x, J = fast.backbone_and_jacobian(q)
+    x2, J2 = back.backbone_and_jacobian(q)
+    assert np.array_equal(x, x2) and np.array_equal(J, J2)
+
+
 def test_load_fast_caches_and_matches(trained):
     path, model = trained
     f1 = load_fast(path)
