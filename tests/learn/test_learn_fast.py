@@ -140,13 +140,18 @@ def test_shapes_and_chunks(spec):
     assert np.abs(fast.backbone(q) - model.backbone(q)).max() < VALUE_TOL_M
 
 
-def test_mppi_plans_the_same_with_fast_and_torch_models(trained):
-    """A drop-in model: identical backbones give MPPI the same Jacobian, so the same commands."""
+def test_mppi_plans_the_same_with_fast_and_torch_backbones(trained):
+    """A drop-in model: identical backbones give MPPI's central differences the same Jacobian,
+    so the same commands (only ``backbone`` is offered, whatever MPPI does with a model that
+    also has ``backbone_and_jacobian``)."""
+    from types import SimpleNamespace
+
     _, model = trained
     spec = model.spec
+    fast = FastHybrid(model)
     cfg = MPPIConfig(samples=64, horizon=4, points_per_segment=model.points_per_segment)
     a = MPPI(spec, cfg, model=model)
-    b = MPPI(spec, cfg, model=FastHybrid(model))
+    b = MPPI(spec, cfg, model=SimpleNamespace(spec=spec, backbone=fast.backbone))
     q = spec.zero()
     for _ in range(3):
         qa = a.step(q, [0.02, 0.01, 0.12])
