@@ -127,7 +127,7 @@ def plant_model_options(f):
             type=click.Path(exists=True),
             default=None,
             help="Trained residual model folder (cwbc train-residual --out DIR): the controllers plan with the "
-            "learned hybrid instead of the kinematic model (MPPI through torch, the gradient MPC through its "
+            "learned hybrid instead of the kinematic model (MPPI through cwbc.learn.FastHybrid, the gradient MPC through its "
             "CasADi export).",
         ),
         click.option(

@@ -58,6 +58,7 @@ class Recipe:
     rows: tuple[Row, ...]
     render: Callable[[Recipe, dict[str, dict[str, Any]], int], list[str]] = field(repr=False)
     command: str = "simulate"
+    page: str | None = None  # the file under docs/results/ (default: the recipe's name)
 
 
 def _rows(model_rows: bool = True) -> tuple[Row, ...]:
@@ -304,7 +305,7 @@ RECIPES: dict[str, Recipe] = {
             "Both controllers plan with the same model, horizon (T = 10), first-order (linearized) rollout, "
             "trust region (2 mm per step) and cost weights (`--mpc-model linear`: the gradient MPC solves the "
             "linearized NLP with IPOPT; MPPI samples it): like for like. On the Cosserat rows the robot is "
-            "the Cosserat rod with a 20 ms actuator lag; with the learned model MPPI evaluates the torch hybrid "
+            "the Cosserat rod with a 20 ms actuator lag; with the learned model MPPI evaluates it through `cwbc.learn.FastHybrid` "
             "and the MPC its CasADi export (the same function, checked to 1e-6 m in the tests). Shape feedback "
             "(0.5 mm sensor noise) applies to MPPI only; its MPC row is the same controller as without."
         ),
@@ -356,6 +357,7 @@ RECIPES: dict[str, Recipe] = {
         scenarios=("teleop",),
         rows=tuple(r for r in _rows() if r.key in ("guided", "cosserat", "cosserat-fb", "learned", "learned-fb")),
         render=_render_teleop,
+        page="teleop-efficiency",
     ),
 }
 
@@ -428,7 +430,9 @@ def _page(
 @click.option(
     "--out", "out_dir", type=click.Path(file_okay=False), default=None, help="Default results/reproduce/NAME."
 )
-@click.option("--write-docs", is_flag=True, help="Also write the page to docs/results/NAME.md.")
+@click.option(
+    "--write-docs", is_flag=True, help="Also write the page to docs/results/NAME.md (teleop: teleop-efficiency.md)."
+)
 def reproduce_cmd(name, trials, jobs, model_path, out_dir, write_docs):
     """Regenerate a results page: run every row's `cwbc simulate` command from this commit and
     write OUT/NAME.md (the page: tables, the commit, the machine, each row's command) and
@@ -466,5 +470,5 @@ def reproduce_cmd(name, trials, jobs, model_path, out_dir, write_docs):
     write_text_atomic(out / f"{name}.md", page)
     write_json_atomic(out / f"{name}.json", {"command": argv, "rows": {k: v for k, v in res.items()}})
     if write_docs:
-        write_text_atomic(Path("docs") / "results" / f"{name}.md", page)
+        write_text_atomic(Path("docs") / "results" / f"{recipe.page or name}.md", page)
     click.echo(page)

@@ -69,6 +69,14 @@ class ShapeCorrectedModel:
         self.base = base
         self.gain = check_feedback_gain(gain)
         self.offset: dict[int, np.ndarray] = {}
+        if callable(getattr(base, "backbone_and_jacobian", None)):  # e.g. cwbc.learn.FastHybrid
+            self.backbone_and_jacobian = self._backbone_and_jacobian
+
+    def _backbone_and_jacobian(self, q: ArrayLike, points_per_segment: int) -> tuple[np.ndarray, np.ndarray]:
+        """The base model's backbone and Jacobian with the offset added (a constant offset leaves J)."""
+        x, J = self.base.backbone_and_jacobian(np.asarray(q, dtype=float), points_per_segment)  # type: ignore[union-attr]
+        d = self.offset.get(int(points_per_segment))
+        return (x if d is None else x + d), J
 
     def _base(self, q: ArrayLike, pps: int) -> np.ndarray:
         if self.base is None:

@@ -322,6 +322,8 @@ class MPPI(_Bounds, _Weights):
         self._backbone: Callable[[np.ndarray, int], np.ndarray] = (
             self._kinematic_backbone if model is None else model.backbone
         )
+        # a model that linearizes itself (cwbc.learn.FastHybrid: backbone and exact Jacobian in one pass)
+        self._linearize = getattr(model, "backbone_and_jacobian", None)
         config = MPPIConfig() if config is None else config
         weights = CostWeights() if weights is None else weights
         validate_instance(config, MPPIConfig, "config")
@@ -417,6 +419,9 @@ class MPPI(_Bounds, _Weights):
         """Backbone x0 (m, 3) and central-difference Jacobian J (3m, nq) at q, from one batch
         evaluation (identical to ``cwbc.jacobian(spec, q, pps, method="central")``).  Used by
         every rollout: the guide and the posture projector need J."""
+        if self._linearize is not None:
+            x0, J = self._linearize(q, self.pps)
+            return np.asarray(x0, dtype=float), np.asarray(J, dtype=float)
         nq = self.spec.nq
         pts = self._backbone(q + self._delta, self.pps)  # (1 + 2 nq, m, 3)
         flat = pts.reshape(1 + 2 * nq, -1)

@@ -96,7 +96,7 @@ class ComparisonFactory:
     name : one of :data:`CONTROLLERS`; mppi / mpc / pd : their configs (None = defaults);
     weights : CostWeights shared by the MPPI and MPC variants; policy_dir : folder of a trained
     policy (required for ``policy``); model_path : a trained residual model folder (``cwbc
-    train-residual --out DIR``): the MPPI parts plan with the hybrid model (torch, loaded once per
+    train-residual --out DIR``): the MPPI parts plan with the hybrid model (:class:`cwbc.learn.FastHybrid`, loaded once per
     worker process), the gradient-MPC parts with the same model exported to CasADi
     (:func:`cwbc.learn.export.export_symbolic`, naive mode, built once per worker process and
     pps); shape_feedback : the MPPI-based controllers (``mppi``, ``tip-mppi``) plan with their
@@ -194,17 +194,18 @@ def model_label(factory: ComparisonFactory) -> str:
     elif factory.name == "mpc":
         base = "learned (CasADi export)"
     elif factory.name in ("mppi+mpc", "mpc<-mppi"):
-        base = "learned (torch; CasADi export in the MPC)"
+        base = "learned (FastHybrid; CasADi export in the MPC)"
     else:
-        base = "learned (torch)"
+        base = "learned (FastHybrid)"
     return base + (" + shape feedback" if factory.uses_feedback else "")
 
 
 def _learned(path: str) -> Any:
-    """The trained hybrid model of ``path``, cached per process."""
-    from ..learn import load_cached
+    """The trained hybrid model of ``path`` behind its fast evaluator (:class:`cwbc.learn.FastHybrid`:
+    the same maths as the torch model, backbone and exact Jacobian in one pass), cached per process."""
+    from ..learn import load_fast
 
-    return load_cached(path)
+    return load_fast(path)
 
 
 _CASADI_MODELS: dict[tuple[str, int], Any] = {}
@@ -215,9 +216,10 @@ def _learned_casadi(path: str, pps: int) -> Any:
     and sampling (the build takes seconds; a trial must not pay it)."""
     key = (str(Path(path).resolve()), int(pps))
     if key not in _CASADI_MODELS:
+        from ..learn import load_cached
         from ..learn.export import export_symbolic
 
-        _CASADI_MODELS[key] = export_symbolic(_learned(path), pps, mode="naive")
+        _CASADI_MODELS[key] = export_symbolic(load_cached(path), pps, mode="naive")
     return _CASADI_MODELS[key]
 
 

@@ -22,7 +22,7 @@ from ..robot import RobotSpec
 from .obstacles import CLEARANCE_THRESHOLD
 
 if TYPE_CHECKING:
-    from ..learn import HybridModel
+    from ..learn import FastHybrid
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -157,11 +157,12 @@ class MPPIFactory:
         return out
 
 
-def _load_model(path: str) -> HybridModel:
-    """A trained hybrid model, cached per process (torch is imported only when one is used)."""
-    from ..learn import load_cached
+def _load_model(path: str) -> FastHybrid:
+    """A trained hybrid model behind its fast evaluator, cached per process (torch is imported
+    only when one is used)."""
+    from ..learn import load_fast
 
-    return load_cached(path)
+    return load_fast(path)
 
 
 def _has_field(obj: object, name: str) -> bool:
