@@ -37,6 +37,7 @@ __all__ = [
     "Backend",
     "SerialBackend",
     "JoblibBackend",
+    "PartialResults",
     "ProgressCallback",
     "get_backend",
     "run_map",
@@ -128,13 +129,38 @@ class JoblibBackend:
         return {"backend": "joblib", "workers": self.n_jobs}
 
 
-def get_backend(jobs: int | Backend = 1) -> Backend:
-    """A backend from ``jobs``: 1 -> :class:`SerialBackend`, n > 1 or -1 -> :class:`JoblibBackend`;
-    a :class:`Backend` instance is returned as it is."""
+def get_backend(jobs: int | Backend = 1, cluster: str | None = None) -> Backend:
+    """A backend from ``jobs`` and ``cluster``: without a cluster, 1 -> :class:`SerialBackend`,
+    n > 1 or -1 -> :class:`JoblibBackend`; with ``cluster`` (``"local"``, ``"HOST:PORT"``,
+    ``"ray://HOST:PORT"``) a :class:`cwbc.cluster.RayBackend` there (a ``"local"`` one with
+    ``jobs`` CPUs, -1: every core; a joined cluster brings its own CPUs).  A :class:`Backend`
+    instance is returned as it is (then ``cluster`` must be None)."""
     if isinstance(jobs, Backend):
+        if cluster is not None:
+            raise ValueError("give either a backend or a cluster address, not both")
         return jobs
     n = check_jobs(jobs)
+    if cluster is not None:
+        from .cluster import RayBackend
+
+        return RayBackend(cluster, num_cpus=None if n == -1 else n)
     return SerialBackend() if n == 1 else JoblibBackend(n)
+
+
+class PartialResults(KeyboardInterrupt):
+    """A run interrupted by Ctrl-C: ``results`` maps the index of every finished task to its
+    result, ``total`` is the number of tasks, ``label`` what was being run.  A
+    ``KeyboardInterrupt``, so code that does not know it still stops."""
+
+    def __init__(self, results: dict[int, Any], total: int, label: str = "trials") -> None:
+        super().__init__(f"{label}: interrupted after {len(results)} of {total} task(s)")
+        self.results = results
+        self.total = total
+        self.label = label
+
+    def finished(self) -> list[Any]:
+        """The finished results in task order."""
+        return [self.results[i] for i in sorted(self.results)]
 
 
 def run_map(
@@ -144,27 +170,47 @@ def run_map(
     progress: ProgressCallback | None = None,
     label: str = "trials",
     describe: Callable[[R], str] | None = None,
+    cluster: str | None = None,
+    cost: Sequence[float] | None = None,
 ) -> list[R]:
-    """``[fn(*t) for t in tasks]``, run on the backend that ``jobs`` names, in task order.
+    """``[fn(*t) for t in tasks]``, run on the backend that ``jobs`` and ``cluster`` name
+    (:func:`get_backend`), in task order.
 
     fn and the tasks must be picklable for a multi-process backend (a module-level function and
     plain data). ``progress(done, total, label, info)`` is called before the first and after every
     finished task, ``info = describe(result)`` of the task that finished (empty without ``describe``).
+    cost : one number per task (larger: longer); the backend gets the tasks in decreasing cost
+    (ties in task order).  Ctrl-C raises :class:`PartialResults` with the finished tasks.
     """
-    backend = get_backend(jobs)
+    backend = get_backend(jobs, cluster)
     tasks = list(tasks)
     total = len(tasks)
-    out: list[Any] = [None] * total
+    order = list(range(total))
+    if cost is not None:
+        c = [float(v) for v in cost]
+        if len(c) != total:
+            raise ValueError(f"cost must have one entry per task ({total}), got {len(c)}")
+        order.sort(key=lambda i: -c[i])
+    out: dict[int, Any] = {}
     log.info("%s: %d task(s) on %s", label, total, backend.describe())
     if progress is not None:
         progress(0, total, label)
-    done = 0
-    for i, res in backend.imap(fn, tasks):
-        out[i] = res
-        done += 1
-        if progress is not None:
-            progress(done, total, label, describe(res) if describe is not None else "")
-    return out
+    it = backend.imap(fn, [tasks[i] for i in order])
+    owned = cluster is not None  # a cluster this call connected to is closed by it too
+    try:
+        for k, res in it:
+            out[order[k]] = res
+            if progress is not None:
+                progress(len(out), total, label, describe(res) if describe is not None else "")
+    except KeyboardInterrupt as exc:
+        raise PartialResults(out, total, label) from exc
+    finally:
+        close = getattr(it, "close", None)
+        if close is not None:
+            close()  # stops the backend's outstanding work now, not when the generator is collected
+        if owned:
+            getattr(backend, "close", lambda: None)()
+    return [out[i] for i in range(total)]
 
 
 # ------------------------------------------------------------------------------ provenance
