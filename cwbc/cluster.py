@@ -11,9 +11,11 @@ How it runs: every task is one ``ray.remote`` call of ``fn(*args)`` (one CPU eac
 the order of ``tasks``, so a caller that sorts the longest first gets them started first) and the
 results are collected with ``ray.wait`` as they finish.  No scheduling of our own.
 
-* **Code.** The driver's own ``cwbc`` and ``cwbc_cli`` package folders travel to the workers in
-  the job's runtime environment (``py_modules``, ``__pycache__`` left out; about 1 MiB), so every
-  worker runs the driver's code whatever is installed there.  Pass ``runtime_env={}`` to use the
+* **Code.** On a cluster the driver's own ``cwbc`` and ``cwbc_cli`` package folders travel to the
+  workers in the job's runtime environment (``py_modules``, ``__pycache__`` left out; about
+  1 MiB), so every worker runs the driver's code whatever is installed there; a ``"local"`` Ray's
+  workers put the driver's package folders first on their ``sys.path`` instead (no upload; a
+  runtime environment would cost each new worker seconds here).  Pass ``runtime_env={}`` to use the
   workers' installed package instead.  A Ray already initialized in this process is reused with
   the runtime environment it was started with.  On its first task each worker process reports its
   :func:`code_fingerprint` (cwbc version, a hash of its source files, git commit when it has one,
@@ -202,9 +204,12 @@ class RayBackend:
 
     # ------------------------------------------------------------------ connection
     def runtime_env(self) -> dict[str, Any]:
-        """The tasks' runtime environment: the given one, or the driver's code packages."""
+        """The job's runtime environment: the given one; else none for ``"local"`` (its workers
+        import the driver's files directly) and the driver's code packages for a cluster."""
         if self._runtime_env is not None:
             return dict(self._runtime_env)
+        if self.kind == "local":
+            return {}
         return {
             "py_modules": [str(_package_dir(p)) for p in _PACKAGES],
             "excludes": ["__pycache__/", "*.pyc"],
@@ -229,16 +234,32 @@ class RayBackend:
             return self
         import ray
 
+        if self.kind != "local":
+            self._probe()
         if ray.is_initialized():  # reuse it, with the runtime environment it was started with
+            current = ray.get_runtime_context().gcs_address
+            if self.kind == "gcs" and self.host is not None and current.rsplit(":", 1)[-1] != str(self.port):
+                raise ClusterConnectionError(
+                    f"this process is already connected to the Ray cluster at {current}, not {self.address!r}; "
+                    "call ray.shutdown() first"
+                )
             self._owns = False
         else:
             env = self.runtime_env()
             if self.kind == "local":
+                from ray.job_config import JobConfig
+
+                # workers on this machine import the driver's own files: its package folders go
+                # first on their sys.path (no upload, and the prestarted workers serve the job)
+                paths = sorted({str(_package_dir(p).parent) for p in _PACKAGES})
                 ray.init(
-                    num_cpus=self.num_cpus, include_dashboard=False, logging_level=logging.WARNING, runtime_env=env
+                    num_cpus=self.num_cpus,
+                    include_dashboard=False,
+                    logging_level=logging.WARNING,
+                    runtime_env=env or None,
+                    job_config=JobConfig(_py_driver_sys_path=paths),
                 )
             else:
-                self._probe()
                 addr = self.address if self.kind == "client" else f"{self.host}:{self.port}"
                 try:
                     ray.init(address=addr, logging_level=logging.WARNING, runtime_env=env)

@@ -179,8 +179,8 @@ def run_map(
     fn and the tasks must be picklable for a multi-process backend (a module-level function and
     plain data). ``progress(done, total, label, info)`` is called before the first and after every
     finished task, ``info = describe(result)`` of the task that finished (empty without ``describe``).
-    cost : one number per task (larger: longer); the backend gets the tasks in decreasing cost
-    (ties in task order).  Ctrl-C raises :class:`PartialResults` with the finished tasks.
+    cost : one number per task (larger: longer); a parallel backend gets the tasks in decreasing
+    cost (ties in task order), a serial one in task order.  Ctrl-C raises :class:`PartialResults` with the finished tasks.
     """
     backend = get_backend(jobs, cluster)
     tasks = list(tasks)
@@ -190,7 +190,8 @@ def run_map(
         c = [float(v) for v in cost]
         if len(c) != total:
             raise ValueError(f"cost must have one entry per task ({total}), got {len(c)}")
-        order.sort(key=lambda i: -c[i])
+        if not isinstance(backend, SerialBackend):  # one worker: the order changes nothing
+            order.sort(key=lambda i: -c[i])
     out: dict[int, Any] = {}
     log.info("%s: %d task(s) on %s", label, total, backend.describe())
     if progress is not None:

@@ -6,7 +6,7 @@ import click
 
 from cwbc.plant import PLANT_KINDS
 
-from .common import jobs_option, load_robot, progress_bar, robot_option
+from .common import cluster_option, jobs_option, load_robot, progress_bar, robot_option, trial_backend
 
 
 @click.group("broncho")
@@ -89,6 +89,7 @@ def _nav_options(f):
         help="Use this phantom.json instead of building one.",
     )(f)
     f = jobs_option(f)
+    f = cluster_option(f)
     f = click.option(
         "--time-limit",
         type=click.FloatRange(min=0, min_open=True),
@@ -195,6 +196,7 @@ def navigate_cmd(
     phantom_seed,
     phantom_path,
     jobs,
+    cluster,
     time_limit,
     samples,
     out_dir,
@@ -215,6 +217,7 @@ def navigate_cmd(
       cwbc broncho navigate --mode assisted --targets all --seed 0 --jobs 2 --out results/nav-assisted
       cwbc broncho navigate --mode joystick --targets all --seed 0 --jobs 2 --out results/nav-joystick
       cwbc broncho navigate --mode assisted --task clearance --targets RB1,LB6 --out results/nav-clear
+      cwbc broncho navigate --mode assisted --targets all --cluster HEAD:6379 --out results/nav-assisted
       cwbc broncho navigate --mode assisted --plant cosserat --targets all --jobs 2 --out results/nav-cosserat
     """
     from cwbc.broncho.navigation import run_navigation
@@ -226,7 +229,7 @@ def navigate_cmd(
     cfg = _config(time_limit, samples, plant, no_shape_feedback, no_safety_filter)
     det = _detector(detector_kind, detector_model)
     try:
-        with progress_bar(not quiet) as progress:
+        with trial_backend(jobs, cluster, f"they are in {out_dir}") as backend, progress_bar(not quiet) as progress:
             s = run_navigation(
                 airway,
                 spec,
@@ -236,7 +239,7 @@ def navigate_cmd(
                 targets=targets,
                 seed=seed,
                 config=cfg,
-                jobs=jobs,
+                jobs=backend,
                 gif=not no_gif,
                 detector=det,
                 phantom_info=info,
@@ -264,6 +267,7 @@ def study_cmd(
     phantom_seed,
     phantom_path,
     jobs,
+    cluster,
     time_limit,
     samples,
     out_dir,
@@ -288,8 +292,9 @@ def study_cmd(
     spec = load_robot(robot_path)
     airway, info = _phantom(phantom_path, phantom_seed)
     cfg = _config(time_limit, samples, plant, no_shape_feedback, no_safety_filter)
+    kept = f"the finished runs are in {out_dir}/<run>/ (rebuild the table with `cwbc broncho table`)"
     try:
-        with progress_bar(not quiet) as progress:
+        with trial_backend(jobs, cluster, kept) as backend, progress_bar(not quiet) as progress:
             study = run_study(
                 airway,
                 spec,
@@ -297,7 +302,7 @@ def study_cmd(
                 targets=targets,
                 seed=seed,
                 config=cfg,
-                jobs=jobs,
+                jobs=backend,
                 phantom_info=info,
                 model=model_path,
                 progress=progress,

@@ -5,8 +5,10 @@ from __future__ import annotations
 import contextlib
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import click
+from click.core import ParameterSource
 from rich.progress import (
     BarColumn,
     MofNCompleteColumn,
@@ -39,6 +41,59 @@ def jobs_option(f):
         show_default=True,
         help="Parallel processes (-1: all cores); results do not depend on it.",
     )(f)
+
+
+def cluster_option(f):
+    """``--cluster ADDRESS``: run the trials as Ray tasks (:class:`cwbc.cluster.RayBackend`)."""
+    return click.option(
+        "--cluster",
+        metavar="ADDRESS",
+        default=None,
+        help="Run the trials on a Ray cluster: 'local' (a private Ray on this machine with --jobs CPUs, "
+        "default all cores), HOST:PORT (join a cluster started with `ray start --head --port PORT`) or "
+        "ray://HOST:10001 (the Ray client). The driver writes every file; results are those of --jobs 1. "
+        "See docs/howto/cluster.md.",
+    )(f)
+
+
+@contextlib.contextmanager
+def trial_backend(jobs: int, cluster: str | None, kept: str = "") -> Iterator[Any]:
+    """``with trial_backend(jobs, cluster, kept) as backend: library_call(..., jobs=backend)``.
+
+    The backend of ``--jobs`` / ``--cluster`` (with ``--cluster local`` and no ``--jobs``: every
+    core), connected before any work so that a bad or unreachable address is a clear error;
+    a cluster it started is shut down afterwards.  Ctrl-C (:class:`cwbc.experiment.PartialResults`)
+    ends the command with exit code 130 and a line saying how many tasks finished and ``kept``
+    (where the library wrote them)."""
+    from cwbc.experiment import PartialResults, get_backend
+
+    ctx = click.get_current_context(silent=True)
+    if cluster is not None and ctx is not None and ctx.get_parameter_source("jobs") is ParameterSource.DEFAULT:
+        jobs = -1
+    try:
+        backend = get_backend(jobs, cluster)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="--cluster" if cluster is not None else "--jobs") from None
+    try:
+        connect = getattr(backend, "connect", None)
+        if connect is not None:
+            try:
+                connect()
+            except ConnectionError as exc:
+                raise click.ClickException(str(exc)) from None
+        yield backend
+    except PartialResults as exc:
+        click.echo(
+            f"interrupted: {len(exc.results)} of {exc.total} task(s) of {exc.label} had finished"
+            + (f"; {kept}" if kept and exc.results else "")
+            + "; the others were cancelled",
+            err=True,
+        )
+        raise SystemExit(130) from None
+    finally:
+        close = getattr(backend, "close", None)
+        if close is not None:
+            close()
 
 
 def robot_option(f):

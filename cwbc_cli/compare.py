@@ -8,7 +8,7 @@ import click
 
 from cwbc.plant import PLANT_KINDS
 
-from .common import jobs_option, load_robot, progress_bar, robot_option
+from .common import cluster_option, jobs_option, load_robot, progress_bar, robot_option, trial_backend
 
 
 @click.command("compare")
@@ -36,6 +36,7 @@ from .common import jobs_option, load_robot, progress_bar, robot_option
     help="Run seed (identical trials for every controller).",
 )
 @jobs_option
+@cluster_option
 @click.option(
     "--duration",
     type=click.FloatRange(min=0, min_open=True),
@@ -88,6 +89,7 @@ def compare_cmd(
     trials,
     seed,
     jobs,
+    cluster,
     duration,
     policy_dir,
     mpc_model,
@@ -117,14 +119,14 @@ def compare_cmd(
 
     spec = load_robot(robot_path)
     try:
-        with progress_bar(not quiet) as progress:
+        with trial_backend(jobs, cluster) as backend, progress_bar(not quiet) as progress:
             res = run_comparison(
                 spec,
                 scenarios,
                 controllers,
                 n_trials=trials,
                 seed=seed,
-                jobs=jobs,
+                jobs=backend,
                 out=Path(out_dir),
                 duration=duration,
                 policy_dir=policy_dir,

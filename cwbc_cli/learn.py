@@ -8,7 +8,7 @@ import click
 
 from cwbc.plant import PLANT_KINDS
 
-from .common import load_robot, progress_bar, robot_option
+from .common import cluster_option, jobs_option, load_robot, progress_bar, robot_option, trial_backend
 
 
 @click.command("make-dataset")
@@ -38,24 +38,47 @@ from .common import load_robot, progress_bar, robot_option
     show_default=True,
     help="Latin hypercube or independent uniform samples inside the actuation limits.",
 )
+@click.option(
+    "--chunks",
+    type=click.IntRange(min=1),
+    default=1,
+    show_default=True,
+    help="Split the samples into this many parts, each solved by its own plant (warm-start chain) as one "
+    "task, so --jobs / --cluster can run them in parallel. 1: the single chain of earlier versions. The "
+    "samples q never depend on it; Cosserat backbones may differ within the solver's tolerance.",
+)
+@jobs_option
+@cluster_option
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
-def make_dataset_cmd(plant, n, seed, out, robot_path, points_per_segment, sampling, no_progress):
+def make_dataset_cmd(
+    plant, n, seed, out, robot_path, points_per_segment, sampling, chunks, jobs, cluster, no_progress
+):
     """Sample actuations inside the limits and store the plant's backbones (.npz).
 
     The file holds q (N, nq), backbone (N, m, 3), points_per_segment and the robot
     description as TOML text (robot_toml); see cwbc.learn.dataset for the format.
+    The Cosserat samples are one sequential chain (each solve warm-starts from the last),
+    so --jobs and --cluster speed it up only with --chunks > 1.
 
     \b
     Examples:
       cwbc make-dataset --plant cosserat --n 5000 --seed 1 --out results/learn/train.npz
       cwbc make-dataset --plant cosserat --n 2000 --seed 2 --out results/learn/test.npz
       cwbc make-dataset --plant nominal --n 200 --robot robots/default.toml --pps 5 --out nominal.npz
+      cwbc make-dataset --plant cosserat --n 5000 --seed 1 --chunks 16 --cluster HEAD:6379 --out train.npz
     """
     from cwbc.learn.dataset import make_dataset, save_dataset
 
     spec = load_robot(robot_path)
-    with progress_bar(not no_progress) as progress:
-        ds = make_dataset(spec, n, seed, plant, points_per_segment, sampling, progress=progress)
+    if chunks > n:
+        raise click.BadParameter(f"at most --n ({n}) chunks, got {chunks}", param_hint="--chunks")
+    if chunks == 1 and (jobs != 1 or cluster is not None):
+        click.echo("note: with --chunks 1 the samples are one chain in this process; --jobs/--cluster unused", err=True)
+        jobs, cluster = 1, None
+    with trial_backend(jobs, cluster) as backend, progress_bar(not no_progress) as progress:
+        ds = make_dataset(
+            spec, n, seed, plant, points_per_segment, sampling, progress=progress, chunks=chunks, jobs=backend
+        )
     save_dataset(out, ds)
     click.echo(f"wrote {out}: {ds.n} samples, {ds.m} points each ({plant}, seed {seed})", err=True)
 

@@ -9,7 +9,7 @@ import click
 from cwbc.plant import PLANT_KINDS
 from cwbc.sim.scenarios import SCENARIO_NAMES
 
-from .common import jobs_option, load_robot, progress_bar, robot_option
+from .common import cluster_option, jobs_option, load_robot, progress_bar, robot_option, trial_backend
 
 
 def _fmt(agg: dict, key: str, scale: float, digits: int) -> str:
@@ -98,6 +98,7 @@ def _print_table(results, out_dir: Path | None) -> None:
     help="Run seed (trials get SeedSequence children).",
 )
 @jobs_option
+@cluster_option
 @click.option(
     "--out",
     "out_dir",
@@ -149,6 +150,7 @@ def simulate(
     trials,
     seed,
     jobs,
+    cluster,
     out_dir,
     robot_path,
     config_path,
@@ -172,6 +174,7 @@ def simulate(
       cwbc simulate --scenario circle --trials 5 --out results/circle
       cwbc simulate --scenario all-tracking --trials 50 --seed 0 --jobs 2 --out results/table1
       cwbc simulate --scenario obstacles --trials 10 --jobs 2 --no-gif
+      cwbc simulate --scenario circle --trials 50 --cluster HEAD:6379 --out results/circle50
       cwbc simulate --scenario reaching --trials 20 --config mppi.toml
       cwbc simulate --reference my_path.csv --out results/mine
       cwbc simulate --scenario helix --duration 4 --no-figures --robot robots/default.toml
@@ -206,14 +209,14 @@ def simulate(
         target = name = scenario or "circle"
     out = Path(out_dir) if out_dir is not None else Path("results") / name
     try:
-        with progress_bar(not quiet) as progress:
+        with trial_backend(jobs, cluster, f"they are in {out}") as backend, progress_bar(not quiet) as progress:
             results = run(
                 spec,
                 target,
                 factory,
                 n_trials=trials,
                 seed=seed,
-                jobs=jobs,
+                jobs=backend,
                 config=sim_config,
                 out=out,
                 plant_factory=PlantFactory(plant_kind, None if lag_ms is None else lag_ms / 1e3),

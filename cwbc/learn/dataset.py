@@ -33,7 +33,8 @@ from typing import Any
 
 import numpy as np
 
-from ..experiment import ProgressCallback, provenance
+from .. import experiment
+from ..experiment import Backend, ProgressCallback, provenance
 from ..io import save_npz_atomic
 from ..model.kinematics import backbone as kin_backbone
 from ..model.kinematics import check_points_per_segment
@@ -159,6 +160,14 @@ def sample_actuation(spec: RobotSpec, n: int, rng: np.random.Generator, method: 
     return q
 
 
+def _evaluate_part(spec: RobotSpec, plant: str, pps: int, q: np.ndarray) -> np.ndarray:
+    """The backbones ``(k, m, 3)`` of one part ``q (k, nq)`` of a chunked dataset, by a fresh plant."""
+    if plant == "nominal":
+        out: np.ndarray = kin_backbone(spec, q, pps)
+        return out
+    return CosseratPlant(spec, points_per_segment=pps).equilibrium(q)
+
+
 def make_dataset(
     spec: RobotSpec,
     n: int,
@@ -168,6 +177,8 @@ def make_dataset(
     sampling: str = "lhs",
     progress: ProgressCallback | None = None,
     chunk: int = 100,
+    chunks: int = 1,
+    jobs: int | Backend = 1,
 ) -> BackboneDataset:
     """Sample ``n`` actuations (seeded by ``seed``) and evaluate the chosen plant on them.
 
@@ -175,6 +186,13 @@ def make_dataset(
     ``spec.plant`` gives gravity, load, coupling); ``"nominal"``: the kinematic model.
     The samples are evaluated in Latin-hypercube order with warm starts, ``chunk`` at a time;
     ``progress(done, total, "make-dataset (PLANT)")`` is called after each chunk.
+
+    chunks : split the samples into this many consecutive parts, each evaluated by a fresh plant
+    (its own warm-start chain) as one task of :func:`cwbc.experiment.run_map` on ``jobs``
+    (worker processes or a backend, e.g. a Ray cluster); progress then counts parts.  The
+    actuations do not depend on ``chunks``; the kinematic backbones do not either; a Cosserat
+    backbone can differ within the solver's tolerance at the start of each part (cold instead of
+    warm start).  ``chunks=1`` (default) is the single chain, in this process.
     """
     if plant not in PLANTS:
         raise ValueError(f"plant must be one of {PLANTS}, got {plant!r}")
@@ -183,30 +201,36 @@ def make_dataset(
         raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
     rng = np.random.default_rng(int(seed))
     q = sample_actuation(spec, n, rng, sampling)
-    m = spec.n_segments * pps
-    bb = np.empty((q.shape[0], m, 3))
-    evaluate: Callable[[np.ndarray], np.ndarray]
-    if plant == "nominal":
-        evaluate = lambda qq: kin_backbone(spec, qq, pps)  # noqa: E731
-    else:
-        cp = CosseratPlant(spec, points_per_segment=pps)
-        evaluate = cp.equilibrium
+    if isinstance(chunks, bool) or not isinstance(chunks, (int, np.integer)) or not 1 <= chunks <= q.shape[0]:
+        raise ValueError(f"chunks must be an integer in [1, n = {q.shape[0]}], got {chunks!r}")
     label = f"make-dataset ({plant})"
-    if progress is not None:
-        progress(0, q.shape[0], label)
-    for start in range(0, q.shape[0], chunk):
-        stop = min(start + chunk, q.shape[0])
-        bb[start:stop] = evaluate(q[start:stop])
+    if chunks > 1:
+        tasks = [(spec, plant, pps, part) for part in np.array_split(q, int(chunks))]
+        bb = np.concatenate(experiment.run_map(_evaluate_part, tasks, jobs, progress, label=label), axis=0)
+    else:
+        bb = np.empty((q.shape[0], spec.n_segments * pps, 3))
+        evaluate: Callable[[np.ndarray], np.ndarray]
+        if plant == "nominal":
+            evaluate = lambda qq: kin_backbone(spec, qq, pps)  # noqa: E731
+        else:
+            evaluate = CosseratPlant(spec, points_per_segment=pps).equilibrium
         if progress is not None:
-            progress(stop, q.shape[0], label)
+            progress(0, q.shape[0], label)
+        for start in range(0, q.shape[0], chunk):
+            stop = min(start + chunk, q.shape[0])
+            bb[start:stop] = evaluate(q[start:stop])
+            if progress is not None:
+                progress(stop, q.shape[0], label)
     meta = {
         "plant": plant,
         "seed": int(seed),
         "sampling": sampling,
         "n": int(q.shape[0]),
         "generator": "cwbc make-dataset",
-        "provenance": provenance(),
+        "provenance": provenance(backend=None if chunks == 1 else experiment.get_backend(jobs)),
     }
+    if chunks > 1:
+        meta["chunks"] = int(chunks)
     return BackboneDataset(q, bb, pps, spec, spec.to_toml_string(), meta)
 
 

@@ -160,8 +160,16 @@ def run_scenario(
     """Run one scenario's trials and, with ``out``, write ``summary.json``, ``trials.csv``
     (per-trial metrics), ``robot.toml``, ``config.toml`` (MPPI runs: loads back with
     :func:`cwbc.sim.config.load_config_file`), ``provenance.json`` (what made the result, also
-    under ``summary["provenance"]``), ``trial_XXX.npz`` and figures into that folder."""
-    trials = run_trials(spec, scenario, controller_factory, n_trials, seed, jobs, config, plant_factory, progress)
+    under ``summary["provenance"]``), ``trial_XXX.npz`` and figures into that folder.  Interrupted
+    (:class:`cwbc.experiment.PartialResults`), it writes the finished trials without figures,
+    ``summary["interrupted"]`` says how many, and re-raises."""
+    interrupted: experiment.PartialResults | None = None
+    try:
+        trials = run_trials(spec, scenario, controller_factory, n_trials, seed, jobs, config, plant_factory, progress)
+    except experiment.PartialResults as exc:  # Ctrl-C: write the finished trials, then stop
+        if out is None or not exc.results:
+            raise
+        interrupted, trials, figures = exc, exc.finished(), False
     agg = M.aggregate([r.metrics for r in trials])
     n_bad = sum(int(r.metrics.get("unreachable_points", 0)) for r in trials)
     dt = float(trials[0].arrays["dt"])
@@ -210,6 +218,8 @@ def run_scenario(
         "aggregate": agg,
         "provenance": provenance(backend=experiment.get_backend(jobs)),
     }
+    if interrupted is not None:
+        summary["interrupted"] = {"trials_finished": len(trials), "trials_requested": int(n_trials)}
     extra_figures = []
     if scenario.report is not None:  # scenario keys and figures (teleop)
         extra_figures = list(
@@ -234,6 +244,8 @@ def run_scenario(
 
             result.figures = scenario_figures(trials, spec, out, gif=gif, settle_threshold=config.settle_threshold)
             result.figures += extra_figures
+    if interrupted is not None:
+        raise interrupted
     return result
 
 

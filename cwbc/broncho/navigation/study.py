@@ -176,7 +176,9 @@ def run_navigation(
     """Run one trial per target through :func:`cwbc.experiment.run_map` (``jobs`` worker
     processes, or a :class:`cwbc.experiment.Backend`) and write ``DIR/summary.json``,
     ``DIR/provenance.json``, ``DIR/phantom.json``, ``DIR/<name>.npz`` and the figures.  Returns the
-    summary.  Results do not depend on ``jobs``.  progress : ``progress(done, total, label, info)``
+    summary.  Results do not depend on ``jobs``; the longest routes run first.  Interrupted
+    (:class:`cwbc.experiment.PartialResults`), it writes the finished targets without figures
+    (``summary["interrupted"]``) and re-raises.  progress : ``progress(done, total, label, info)``
     after each target (info: reached or not, contacts, time).  ``out_dir=None`` writes nothing.  model : a
     trained residual model folder for the assisted controller (see :func:`navigate_target`;
     loaded once per worker)."""
@@ -194,9 +196,16 @@ def run_navigation(
     keep = [i == 0 and figures for i in range(len(names))]
     tasks = [(airway, spec, n, mode, task, cfg, int(seed), keep[i], detector, model) for i, n in enumerate(names)]
     label = f"{mode}" + (f"/{task}" if mode == "assisted" else "")
-    results: list[TargetResult] = experiment.run_map(
-        _one, tasks, backend, progress, label=f"navigate {label}", describe=_describe
-    )
+    cost = [float(np.sum(np.linalg.norm(np.diff(airway.route_centerline(n), axis=0), axis=1))) for n in names]
+    interrupted: experiment.PartialResults | None = None
+    try:  # the longest routes first, so that no long trial starts last
+        results: list[TargetResult] = experiment.run_map(
+            _one, tasks, backend, progress, label=f"navigate {label}", describe=_describe, cost=cost
+        )
+    except experiment.PartialResults as exc:  # Ctrl-C: write the finished targets, then stop
+        if out_dir is None or not exc.results:
+            raise
+        interrupted, results, figures = exc, exc.finished(), False
     records = [r.record for r in results]
     summary: dict[str, Any] = {
         "format": "cwbc-navigation",
@@ -213,6 +222,8 @@ def run_navigation(
         "totals": summarize(records),
         "provenance": experiment.provenance(backend=backend),
     }
+    if interrupted is not None:
+        summary["interrupted"] = {"targets_finished": len(records), "targets_requested": len(names)}
     if out_dir is not None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
@@ -233,6 +244,8 @@ def run_navigation(
                 _figures.write_run_gif(airway, results[0], out / f"{results[0].record['name']}.gif")
         write_json_atomic(out / "summary.json", summary)
         write_json_atomic(out / "provenance.json", summary["provenance"])
+    if interrupted is not None:
+        raise interrupted
     return summary
 
 
