@@ -144,7 +144,7 @@ def _run_task(fn: Callable[..., R], i: int, *args: Any) -> tuple[int, R, int, di
     try:  # the retry counter of the task (0 on the first attempt); private Ray API, best effort
         from ray._private.worker import global_worker
 
-        attempt = int(global_worker.core_worker.get_current_task_attempt_number())
+        attempt = int(global_worker.core_worker.get_current_task_attempt_number())  # type: ignore[attr-defined]
     except Exception:  # pragma: no cover - a Ray without it only loses the retry count
         pass
     return i, fn(*args), attempt, fp
@@ -221,7 +221,9 @@ class RayBackend:
             with socket.create_connection((self.host, self.port), timeout=self.connect_timeout):
                 pass
         except OSError as exc:
-            start = "ray start --head --port PORT" if self.kind == "gcs" else "ray start --head (client server on 10001)"
+            start = (
+                "ray start --head --port PORT" if self.kind == "gcs" else "ray start --head (client server on 10001)"
+            )
             raise ClusterConnectionError(
                 f"cluster address {self.address!r} does not answer within {self.connect_timeout:g} s ({exc}); "
                 f"is a Ray head running there (`{start}`) and reachable from this machine?"
@@ -365,7 +367,9 @@ class RayBackend:
         d["retried"] = self.retried
         d["cancelled"] = self.cancelled
         if self.workers:
-            prints = {tuple(sorted((k, str(v)) for k, v in fp.items() if k in _MUST_MATCH)) for fp in self.workers.values()}
+            prints = {
+                tuple(sorted((k, str(v)) for k, v in fp.items() if k in _MUST_MATCH)) for fp in self.workers.values()
+            }
             d["worker_processes"] = len(self.workers)
             d["worker_code"] = [dict(p) for p in sorted(prints)]
         d["mismatches"] = list(self.mismatches)

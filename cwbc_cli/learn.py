@@ -50,9 +50,7 @@ from .common import cluster_option, jobs_option, load_robot, progress_bar, robot
 @jobs_option
 @cluster_option
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
-def make_dataset_cmd(
-    plant, n, seed, out, robot_path, points_per_segment, sampling, chunks, jobs, cluster, no_progress
-):
+def make_dataset_cmd(plant, n, seed, out, robot_path, points_per_segment, sampling, chunks, jobs, cluster, no_progress):
     """Sample actuations inside the limits and store the plant's backbones (.npz).
 
     The file holds q (N, nq), backbone (N, m, 3), points_per_segment and the robot

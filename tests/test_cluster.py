@@ -178,6 +178,7 @@ def test_broncho_navigate_on_the_cluster_is_the_local_run(ray_backend, tmp_path)
     kw = dict(mode="assisted", targets="RB1,LB6", seed=2, config=cfg, figures=False)
     local = run_navigation(airway, spec, tmp_path / "local", jobs=1, **kw)
     on_ray = run_navigation(airway, spec, tmp_path / "ray", jobs=ray_backend, **kw)
+
     def records(s):  # without the trial's wall-clock time
         return [{k: v for k, v in t.items() if k != "wall_time_s"} for t in s["targets"]]
 

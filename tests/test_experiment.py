@@ -86,3 +86,96 @@ def test_provenance_names_code_machine_and_command(tmp_path):
         assert rec["git_commit"] == head.stdout.strip() and isinstance(rec["git_dirty"], bool)
     path = write_provenance(tmp_path, rec)
     assert json.loads(path.read_text()) == json.loads(json.dumps(rec))
+
+
+def test_get_backend_with_a_cluster_builds_a_ray_backend_without_connecting():
+    from cwbc.cluster import RayBackend
+
+    b = get_backend(2, cluster="local")
+    assert isinstance(b, RayBackend) and b.num_cpus == 2 and b.describe()["address"] == "local"
+    assert get_backend(-1, cluster="local").num_cpus is None  # every core
+    with pytest.raises(ValueError, match="'local', 'HOST:PORT'"):
+        get_backend(1, cluster="nowhere")
+    with pytest.raises(ValueError, match="either a backend or a cluster"):
+        get_backend(SerialBackend(), cluster="local")
+
+
+class _Recording:
+    """A backend that records the order it gets the tasks in (a stand-in for a pool)."""
+
+    def __init__(self) -> None:
+        self.seen: list[tuple] = []
+
+    def imap(self, fn, tasks):
+        self.seen = list(tasks)
+        for i, args in enumerate(tasks):
+            yield i, fn(*args)
+
+    def describe(self):
+        return {"backend": "recording"}
+
+
+def test_a_cost_hint_hands_the_longest_tasks_first_and_keeps_the_task_order():
+    b = _Recording()
+    tasks = [(1.0,), (9.0,), (4.0,), (9.0,)]
+    out = run_map(float, tasks, b, cost=[t[0] for t in tasks])
+    assert out == [1.0, 9.0, 4.0, 9.0]
+    assert b.seen == [(9.0,), (9.0,), (4.0,), (1.0,)]
+    plain = SerialBackend()  # one worker: the order changes nothing, the tasks run as given
+    assert run_map(float, tasks, plain, cost=[1, 2, 3, 4]) == [1.0, 9.0, 4.0, 9.0]
+    with pytest.raises(ValueError, match="one entry per task"):
+        run_map(float, tasks, b, cost=[1.0])
+
+
+def _stop_at_two(i: int) -> int:
+    if i == 2:
+        raise KeyboardInterrupt
+    return i * i
+
+
+def test_ctrl_c_raises_partial_results_with_the_finished_tasks():
+    with pytest.raises(experiment.PartialResults) as err:
+        run_map(_stop_at_two, [(i,) for i in range(5)], 1, label="squares")
+    assert isinstance(err.value, KeyboardInterrupt)
+    assert err.value.results == {0: 0, 1: 1} and err.value.total == 5 and err.value.finished() == [0, 1]
+    assert "squares: interrupted after 2 of 5" in str(err.value)
+
+
+class _StopOnTrial:
+    """A controller factory whose second trial is interrupted (Ctrl-C) while running."""
+
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def __call__(self, spec, seed):
+        self.calls += 1
+        stop = self.calls == 2
+
+        class Hold:
+            info = None
+
+            def reset(self, seed=None):
+                pass
+
+            def step(self, q, tip_ref, shape_ref=None, obstacles=None):
+                if stop:
+                    raise KeyboardInterrupt
+                return np.array(q, dtype=float)
+
+        return Hold()
+
+
+def test_an_interrupted_simulation_writes_the_finished_trials(tmp_path):
+    from cwbc import RobotSpec
+    from cwbc.sim import SimConfig, run_scenario
+    from cwbc.sim.scenarios import get_scenario
+
+    cfg = SimConfig(dt=0.05, duration=0.3, check_reachability=False)
+    with pytest.raises(experiment.PartialResults) as err:
+        run_scenario(RobotSpec.default(), get_scenario("circle"), _StopOnTrial(), 3, config=cfg, out=tmp_path)
+    assert sorted(err.value.results) == [0]
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["interrupted"] == {"trials_finished": 1, "trials_requested": 3}
+    assert [t["trial"] for t in summary["trials"]] == [0]
+    assert (tmp_path / "trial_000.npz").exists() and not (tmp_path / "trial_001.npz").exists()
+    assert (tmp_path / "provenance.json").exists()
