@@ -1,6 +1,6 @@
 """The Ray backend against the joblib one, side by side: whole commands, wall time, identity.
 
-    OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/bench_cluster.py [--out DIR]
+    OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/bench_cluster.py [--out DIR] [--repeats N]
 
 Runs, one after the other, as a user would type them (each a fresh process, so every run pays
 its own start-up: Python imports, joblib's worker processes, or the start of a private Ray):
@@ -11,7 +11,8 @@ its own start-up: Python imports, joblib's worker processes, or the start of a p
   and ``--cluster local --jobs 2``, and ``--cluster local --jobs 1`` for the scaling from one
   to two workers (trials per minute, start-up included).
 
-Checks that each Ray run's results are the joblib run's (every array and metric but the
+With ``--repeats N`` every run is made N times (the joblib / Ray order alternating from one
+repeat to the next) and the table shows the median wall times.  Checks that each Ray run's results are the joblib run's (every array and metric but the
 wall-clock timings) and prints a Markdown table: wall time, ratio Ray / joblib against the goals
 (broncho within 10 %, simulate within 20 %), trials per minute.  Timings on a shared machine are
 noisy: compare only the rows of one run.
@@ -80,6 +81,7 @@ def main() -> None:
     ap.add_argument("--out", default=None, help="keep the runs' folders and bench.json here (default: a temp dir)")
     ap.add_argument("--time-limit", type=float, default=20.0, help="simulated seconds per broncho target")
     ap.add_argument("--trials", type=int, default=50, help="simulate trials")
+    ap.add_argument("--repeats", type=int, default=1, help="runs of each command (median wall time)")
     a = ap.parse_args()
     root = Path(a.out) if a.out else Path(tempfile.mkdtemp(prefix="bench_cluster_"))
     root.mkdir(parents=True, exist_ok=True)
@@ -93,10 +95,15 @@ def main() -> None:
         "simulate ray": [*sim, "--cluster", "local", "--jobs", "2", "--out", str(root / "sim-ray")],
         "simulate ray 1 worker": [*sim, "--cluster", "local", "--jobs", "1", "--out", str(root / "sim-ray1")],
     }
-    wall = {}
-    for name, args in runs.items():
-        wall[name] = _run(args)
-        print(f"{name}: {wall[name]:.1f} s", file=sys.stderr)
+    walls: dict[str, list[float]] = {name: [] for name in runs}
+    for rep in range(a.repeats):
+        names = list(runs)
+        if rep % 2:  # alternate which of each pair goes first
+            names = [names[1], names[0], names[3], names[2], names[4]]
+        for name in names:
+            walls[name].append(_run(runs[name]))
+            print(f"repeat {rep + 1}, {name}: {walls[name][-1]:.1f} s", file=sys.stderr)
+    wall = {name: float(np.median(w)) for name, w in walls.items()}
     same_nav = _identical(root / "nav-joblib", root / "nav-ray", "targets")
     same_sim = _identical(root / "sim-joblib", root / "sim-ray", "trials") and _identical(
         root / "sim-joblib", root / "sim-ray1", "trials"
@@ -121,7 +128,14 @@ def main() -> None:
     scaling = per_min["simulate ray"] / per_min["simulate ray 1 worker"]
     table = "\n".join(rows) + f"\n\nray, 1 -> 2 workers: {scaling:.2f}x the trials per minute (start-up included)\n"
     print(table)
-    rec = {"wall_s": wall, "ratio_broncho": r_nav, "ratio_simulate": r_sim, "trials_per_min": per_min}
+    rec = {
+        "wall_s": wall,
+        "wall_s_all": walls,
+        "repeats": a.repeats,
+        "ratio_broncho": r_nav,
+        "ratio_simulate": r_sim,
+        "trials_per_min": per_min,
+    }
     rec |= {"scaling_1_to_2": scaling, "identical_broncho": same_nav, "identical_simulate": same_sim}
     rec |= {"time_limit_s": a.time_limit, "targets": TARGETS, "trials": a.trials, "table": table}
     (root / "bench.json").write_text(json.dumps(rec, indent=2))

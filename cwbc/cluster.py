@@ -5,7 +5,8 @@ Where the cluster is (``address``):
 * ``"local"``: start a private Ray on this machine (``num_cpus`` CPUs, all cores when None,
   no dashboard), shut down again by :meth:`RayBackend.close`;
 * ``"HOST:PORT"``: join a cluster started with ``ray start --head --port PORT`` on HOST;
-* ``"ray://HOST:PORT"``: the Ray client (a head started with the client server, port 10001).
+* ``"ray://HOST:PORT"``: the Ray client (the head's client server, port 10001 by default; needs
+  ``ray[client]`` on the head and here).
 
 How it runs: every task is one ``ray.remote`` call of ``fn(*args)`` (one CPU each, submitted in
 the order of ``tasks``, so a caller that sorts the longest first gets them started first) and the
@@ -221,9 +222,7 @@ class RayBackend:
             with socket.create_connection((self.host, self.port), timeout=self.connect_timeout):
                 pass
         except OSError as exc:
-            start = (
-                "ray start --head --port PORT" if self.kind == "gcs" else "ray start --head (client server on 10001)"
-            )
+            start = "ray start --head --port PORT" if self.kind == "gcs" else "ray start --head, ray[client] installed"
             raise ClusterConnectionError(
                 f"cluster address {self.address!r} does not answer within {self.connect_timeout:g} s ({exc}); "
                 f"is a Ray head running there (`{start}`) and reachable from this machine?"
@@ -266,7 +265,10 @@ class RayBackend:
                 try:
                     ray.init(address=addr, logging_level=logging.WARNING, runtime_env=env)
                 except (ConnectionError, RuntimeError, TimeoutError) as exc:
-                    raise ClusterConnectionError(f"could not join the Ray cluster at {self.address!r}: {exc}") from exc
+                    raise ClusterConnectionError(
+                        f"could not join the Ray cluster at {self.address!r}: {exc} (a cluster with token "
+                        "authentication needs its token here: ~/.ray/auth_token or RAY_AUTH_TOKEN)"
+                    ) from exc
             self._owns = True
         self._ray = ray
         self._remote = ray.remote(num_cpus=1, max_retries=self.max_retries, retry_exceptions=False)(_run_task)
@@ -335,7 +337,16 @@ class RayBackend:
                 ready, _ = ray.wait(list(pending), num_returns=1)
                 for ref in ready:
                     i = pending.pop(ref)
-                    _, res, attempt, fp = ray.get(ref)
+                    try:
+                        _, res, attempt, fp = ray.get(ref)
+                    except ray.exceptions.RaySystemError as exc:
+                        if "No module named" not in str(exc):
+                            raise
+                        raise RuntimeError(
+                            f"a worker of {self.address} cannot load cwbc's code ({str(exc).splitlines()[-1]}): its "
+                            "cwbc is missing or older than the driver's; ship the driver's code (the default "
+                            "runtime_env) or install the driver's cwbc on every node"
+                        ) from exc
                     if fp is not None:
                         self._check_worker(fp)
                     if attempt > 0:

@@ -202,3 +202,17 @@ def test_a_chunked_dataset_is_the_same_on_the_cluster(ray_backend):
     np.testing.assert_array_equal(a.backbone, b.backbone)
     with pytest.raises(ValueError, match="chunks"):
         make_dataset(spec, 4, seed=4, plant="nominal", chunks=5)
+
+
+def test_a_worker_with_other_code_is_a_warning_or_an_error(caplog):
+    b = RayBackend("local")
+    other = {**code_fingerprint(), "source_sha256": "0" * 64, "host": "node7", "pid": 42}
+    with caplog.at_level("WARNING", logger="cwbc.cluster"):
+        b._check_worker(other)
+    assert "worker node7 pid 42 runs other code than the driver: source_sha256" in caplog.text
+    assert b.describe()["mismatches"] and b.describe()["worker_processes"] == 1
+    b._check_worker({**code_fingerprint(), "host": "node8", "pid": 1})  # the driver's code: fine
+    assert len(b.mismatches) == 1
+    strict = RayBackend("local", on_mismatch="error")
+    with pytest.raises(RuntimeError, match="python '3.0.0'"):
+        strict._check_worker({**code_fingerprint(), "python": "3.0.0", "host": "node9", "pid": 1})
