@@ -161,8 +161,9 @@ class RayBackend:
 
     num_cpus : CPUs of a ``"local"`` cluster (None: every core; ignored when joining one);
     max_retries : runs of a task again after its worker died; connect_timeout : seconds to wait
-    for the address to answer; runtime_env : Ray runtime environment of the tasks (default: ship
-    the driver's cwbc and cwbc_cli packages; ``{}``: use what the workers have installed);
+    for the address to answer; runtime_env : Ray runtime environment of the job (default: ship
+    the driver's cwbc and cwbc_cli packages to a cluster, none for ``"local"``; ``{}``: use what
+    the workers have installed);
     on_mismatch : ``"warn"`` or ``"error"`` when a worker's code fingerprint differs.
 
     Connects on :meth:`connect` (or the first :meth:`imap`) and reuses an already initialized
