@@ -255,6 +255,7 @@ class RayBackend:
                 # first on their sys.path (no upload, and the prestarted workers serve the job)
                 paths = sorted({str(_package_dir(p).parent) for p in _PACKAGES})
                 ray.init(
+                    address="local",  # always a new instance, never a cluster `ray start` left running here
                     num_cpus=self.num_cpus,
                     include_dashboard=False,
                     logging_level=logging.WARNING,
