@@ -216,3 +216,55 @@ def test_a_worker_with_other_code_is_a_warning_or_an_error(caplog):
     strict = RayBackend("local", on_mismatch="error")
     with pytest.raises(RuntimeError, match="python '3.0.0'"):
         strict._check_worker({**code_fingerprint(), "python": "3.0.0", "host": "node9", "pid": 1})
+
+
+@pytest.mark.slow
+def test_simulate_joins_a_cluster_started_with_ray_start(tmp_path):
+    """`ray start --head` in a subprocess, `cwbc simulate --cluster HOST:PORT` in another: the code
+    travels in the runtime environment and the results are the local run's."""
+    import re
+    import subprocess
+    import sys
+
+    env = {**os.environ, "RAY_AUTH_MODE": "disabled", "RAY_USAGE_STATS_ENABLED": "0", "OMP_NUM_THREADS": "1"}
+    env["PYTHONPATH"] = os.pathsep.join([str(Path(__file__).resolve().parents[1]), env.get("PYTHONPATH", "")])
+    ray_exe = Path(sys.executable).with_name("ray")
+    port = _free_port()
+    log = tmp_path / "head.log"
+    with open(log, "w") as f:
+        head = subprocess.Popen(
+            [str(ray_exe), "start", "--head", "--block", "--port", str(port), "--num-cpus", "2"]
+            + ["--disable-usage-stats", "--include-dashboard=false"],
+            stdout=f,
+            stderr=subprocess.STDOUT,
+            env=env,
+        )
+    try:
+        address = None
+        deadline = time.time() + 90
+        while address is None and time.time() < deadline and head.poll() is None:
+            m = re.search(r"ray start --address='([^']+)'", log.read_text())
+            address = m.group(1) if m else None
+            time.sleep(0.5)
+        assert address is not None, log.read_text()[-2000:]
+        args = ["simulate", "--scenario", "circle", "--trials", "2", "--duration", "0.4", "--no-figures", "--quiet"]
+        r = subprocess.run(
+            [sys.executable, "-m", "cwbc_cli.main", *args, "--cluster", address, "--out", str(tmp_path / "joined")],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+        assert r.returncode == 0, r.stderr[-3000:]
+    finally:
+        head.terminate()
+        head.wait(timeout=60)
+        stale = Path("/tmp/ray/ray_current_cluster")  # left by the head; a plain ray.init() would try it
+        if address is not None and stale.exists() and stale.read_text().strip() == address:
+            stale.unlink()
+    local = CliRunner().invoke(cli, [*args, "--out", str(tmp_path / "local")])
+    assert local.exit_code == 0, local.output
+    for i in range(2):
+        _same_npz(tmp_path / "local" / f"trial_{i:03d}.npz", tmp_path / "joined" / f"trial_{i:03d}.npz")
+    backend = json.loads((tmp_path / "joined" / "provenance.json").read_text())["backend"]
+    assert backend["address"] == address and backend["mismatches"] == [] and backend["cpus"] == 2
