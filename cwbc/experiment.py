@@ -180,7 +180,8 @@ def run_map(
     plain data). ``progress(done, total, label, info)`` is called before the first and after every
     finished task, ``info = describe(result)`` of the task that finished (empty without ``describe``).
     cost : one number per task (larger: longer); a parallel backend gets the tasks in decreasing
-    cost (ties in task order), a serial one in task order.  Ctrl-C raises :class:`PartialResults` with the finished tasks.
+    cost (ties in task order), a serial one in task order.  Ctrl-C raises :class:`PartialResults`
+    with the finished tasks.
     """
     backend = get_backend(jobs, cluster)
     tasks = list(tasks)
