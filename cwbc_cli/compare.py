@@ -6,7 +6,16 @@ from pathlib import Path
 
 import click
 
-from .common import jobs_option, load_robot, plant_model_options, plant_model_settings, progress_bar, robot_option
+from .common import (
+    cluster_option,
+    jobs_option,
+    load_robot,
+    plant_model_options,
+    plant_model_settings,
+    progress_bar,
+    robot_option,
+    trial_backend,
+)
 
 
 @click.command("compare")
@@ -34,6 +43,7 @@ from .common import jobs_option, load_robot, plant_model_options, plant_model_se
     help="Run seed (identical trials for every controller).",
 )
 @jobs_option
+@cluster_option
 @click.option(
     "--duration",
     type=click.FloatRange(min=0, min_open=True),
@@ -79,6 +89,7 @@ def compare_cmd(
     trials,
     seed,
     jobs,
+    cluster,
     duration,
     policy_dir,
     mpc_model,
@@ -114,14 +125,14 @@ def compare_cmd(
     spec = load_robot(robot_path)
     pm = plant_model_settings(plant_model)
     try:
-        with progress_bar(not quiet) as progress:
+        with trial_backend(jobs, cluster) as backend, progress_bar(not quiet) as progress:
             res = run_comparison(
                 spec,
                 scenarios,
                 controllers,
                 n_trials=trials,
                 seed=seed,
-                jobs=jobs,
+                jobs=backend,
                 out=Path(out_dir),
                 duration=duration,
                 policy_dir=policy_dir,

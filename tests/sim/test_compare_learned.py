@@ -51,14 +51,14 @@ def test_mpc_plans_with_the_exported_hybrid_as_torch_predicts_it(model_dir):
 def test_factory_gives_every_planner_the_model_and_labels_it(model_dir):
     path = str(model_dir)
     for name, label in (
-        ("mppi", "learned (torch)"),
+        ("mppi", "learned (FastHybrid)"),
         ("mpc", "learned (CasADi export)"),
         ("pd", "kinematic"),
     ):
         f = ComparisonFactory(name, model_path=path, mpc=MPCConfig(points_per_segment=PPS))
         assert f.describe()["model"] == label
     fb = ComparisonFactory("mppi", model_path=path, shape_feedback=True)
-    assert fb.describe()["model"] == "learned (torch) + shape feedback"
+    assert fb.describe()["model"] == "learned (FastHybrid) + shape feedback"
     assert ComparisonFactory("mpc", shape_feedback=True).describe()["shape_feedback"] is False
     with pytest.raises(ValueError, match="gain"):
         ComparisonFactory("mppi", shape_feedback=True, feedback_gain=0.0)
@@ -74,7 +74,7 @@ def test_quick_compare_on_the_cosserat_plant_with_a_learned_model(model_dir, tmp
     data = json.loads((out / "comparison.json").read_text())
     rows = {row["controller"]: row for row in data["rows"]}
     assert rows["mppi"]["plant"] == rows["mpc"]["plant"] == "cosserat+lag(0.02 s)"
-    assert rows["mppi"]["model"] == "learned (torch) + shape feedback"
+    assert rows["mppi"]["model"] == "learned (FastHybrid) + shape feedback"
     assert rows["mpc"]["model"] == "learned (CasADi export)"
     assert sum(rows["mpc"]["solver_status_counts"].values()) == rows["mpc"]["solver_steps"] == 8
     for name in ("mppi", "mpc"):
