@@ -102,3 +102,21 @@ def test_shape_feedback_on_the_cosserat_plant_with_lag():
     np.testing.assert_array_equal(plain.arrays["tip_ref"], noisy.arrays["tip_ref"])
     assert not np.array_equal(fed.arrays["q"], noisy.arrays["q"])
     np.testing.assert_array_equal(run(True, 5e-4)[0].arrays["q"], noisy.arrays["q"])
+
+
+def test_cli_options_reach_the_controller(tmp_path):
+    """cwbc simulate --shape-feedback --feedback-gain G --sensor-noise-mm S: the run records them."""
+    import json
+
+    from click.testing import CliRunner
+
+    from cwbc_cli.main import cli
+
+    out = tmp_path / "fb"
+    args = ["simulate", "--scenario", "circle", "--duration", "0.2", "--plant", "cosserat", "--shape-feedback"]
+    args += ["--feedback-gain", "0.3", "--sensor-noise-mm", "0.2", "--no-figures", "--quiet", "--out", str(out)]
+    r = CliRunner().invoke(cli, args)
+    assert r.exit_code == 0, r.output
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["config"]["controller"]["shape_feedback"]["gain"] == 0.3
+    assert summary["config"]["sim"]["sensor_noise"] == pytest.approx(2e-4)
