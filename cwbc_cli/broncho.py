@@ -127,6 +127,18 @@ def _nav_options(f):
     return f
 
 
+def _ensemble_option(f):
+    return click.option(
+        "--ensemble",
+        type=click.IntRange(min=1),
+        default=1,
+        show_default=True,
+        help="Run each target as N copies: copy 0 the plain trial, copies 1..N-1 the same seed from an initial "
+        "actuation 1e-9 m away (a per-copy random direction); reports per target the fraction reached and the "
+        "spread of time, clearance and contacts.",
+    )(f)
+
+
 def _config(time_limit, samples, plant="nominal", no_shape_feedback=False, no_safety_filter=False):
     from cwbc.broncho.navigation import NavigationConfig
 
@@ -183,8 +195,10 @@ def _detector(kind: str, model: str | None):
 @click.option("--detector-model", type=click.Path(dir_okay=False), default=None, help="ONNX file for --detector onnx.")
 @click.option("--no-gif", is_flag=True, help="Skip the GIF of the first target's run.")
 @_nav_options
+@_ensemble_option
 @robot_option
 def navigate_cmd(
+    ensemble,
     mode,
     task,
     detector_kind,
@@ -216,6 +230,7 @@ def navigate_cmd(
       cwbc broncho navigate --mode joystick --targets all --seed 0 --jobs 2 --out results/nav-joystick
       cwbc broncho navigate --mode assisted --task clearance --targets RB1,LB6 --out results/nav-clear
       cwbc broncho navigate --mode assisted --plant cosserat --targets all --jobs 2 --out results/nav-cosserat
+      cwbc broncho navigate --mode assisted --targets LB4,LB5 --seed 1 --ensemble 5 --jobs 2 --out results/nav-ens
     """
     from cwbc.broncho.navigation import run_navigation
 
@@ -242,9 +257,19 @@ def navigate_cmd(
                 phantom_info=info,
                 model=model_path,
                 progress=progress,
+                ensemble=ensemble,
             )
     except ValueError as exc:
         raise click.ClickException(str(exc)) from None
+    if ensemble > 1:
+        from cwbc.broncho.navigation.ensemble import ensemble_console
+
+        e = s["ensemble"]["totals"]
+        click.echo(ensemble_console(s["ensemble"]["targets"]))
+        click.echo(
+            f"ensemble of {ensemble}: reached {e['reached_trials']}/{e['n_trials']} trials; targets reached per copy "
+            f"{', '.join(map(str, e['reached_per_copy']))} of {e['n_targets']}; wrote {out_dir}/ensemble.md; copy 0:"
+        )
     t = s["totals"]
     tm = t["time_s_mean_reached"]
     click.echo(
@@ -257,8 +282,10 @@ def navigate_cmd(
 
 @broncho.command("study")
 @_nav_options
+@_ensemble_option
 @robot_option
 def study_cmd(
+    ensemble,
     targets,
     seed,
     phantom_seed,
@@ -282,6 +309,7 @@ def study_cmd(
     Example:
       cwbc broncho study --targets all --seed 0 --jobs 2 --out results/broncho-study
       cwbc broncho study --plant cosserat --targets all --seed 0 --jobs 2 --out results/broncho-study-cosserat
+      cwbc broncho study --targets all --seed 1 --ensemble 3 --jobs 2 --out results/broncho-study-ens
     """
     from cwbc.broncho.navigation import run_study
 
@@ -301,6 +329,7 @@ def study_cmd(
                 phantom_info=info,
                 model=model_path,
                 progress=progress,
+                ensemble=ensemble,
             )
     except ValueError as exc:
         raise click.ClickException(str(exc)) from None

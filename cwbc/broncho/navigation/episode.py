@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ...control import (
     MPPI,
@@ -59,6 +60,7 @@ def run_trial(
     detector: LumenDetector | None = None,
     keep_frames: bool = False,
     model: BackboneModel | str | os.PathLike[str] | None = None,
+    q0: ArrayLike | None = None,
 ) -> TargetResult:
     """Drive the robot from the trachea entrance to ``target``; see :mod:`cwbc.broncho.navigation`.
 
@@ -70,6 +72,10 @@ def run_trial(
         kinematic model; or a learned model such as :class:`cwbc.learn.HybridModel` (trained on
         the plant, e.g. ``cwbc train-residual``) or a path to its folder.  With
         ``shape_feedback`` it is corrected by the measured shape's offset like the kinematic model.
+    q0 : the initial actuation, shape (nq,), metres, inside the limits (with the extension limit
+        applied) [None: the straight body, ``spec.zero()``].  An ensemble's perturbed copies
+        start from ``q0 = zero + a 1e-9 m perturbation``
+        (:mod:`~cwbc.broncho.navigation.ensemble`).
     """
     cfg = NavigationConfig() if config is None else config
     check_mode_task(mode, task)
@@ -86,7 +92,9 @@ def run_trial(
 
     stage = InsertionStage(spec, min_lead=_min_lead(spec, cfg))
     plant = AirwayPlant(spec, cfg.plant, cfg.gravity)  # the truth; the controller has its own model
-    q = spec.zero()
+    q = spec.zero() if q0 is None else spec.check(np.array(q0, dtype=float, copy=True), "q0")
+    if q.shape != (spec.nq,):
+        raise ValueError(f"q0 must have shape ({spec.nq},), got {q.shape}")
     if isinstance(model, (str, os.PathLike)):
         from ...learn import load_cached
 

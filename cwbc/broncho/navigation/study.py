@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypedDict
 
@@ -20,6 +21,17 @@ from .. import figures as _figures
 from ..airway import TARGET_NAMES, Airway
 from ..lumen import LumenDetector
 from .config import NavigationConfig, check_mode_task, with_extension_limit
+from .ensemble import (
+    PERTURBATION_M,
+    check_ensemble,
+    ensemble_bars,
+    ensemble_cells,
+    ensemble_csv,
+    ensemble_section,
+    ensemble_targets,
+    ensemble_totals,
+    perturbation,
+)
 from .episode import TargetResult, run_trial
 from .plant import ShapeCorrectedModel
 
@@ -28,6 +40,7 @@ __all__ = [
     "PAPER",
     "STUDY_RUNS",
     "trial_seeds",
+    "copy_perturbation",
     "navigate_target",
     "summarize",
     "resolve_targets",
@@ -51,6 +64,21 @@ def trial_seeds(seed: int, target: str) -> tuple[int, int, int]:
     return s_ctrl, s_cam, s_op
 
 
+def copy_perturbation(seed: int, target: str, copy: int, nq: int) -> np.ndarray:
+    """The change of the initial actuation of copy ``copy`` of a trial in an ensemble (shape
+    (nq,), metres; see :mod:`~cwbc.broncho.navigation.ensemble`): zero for copy 0, else a random
+    direction of norm :data:`~cwbc.broncho.navigation.ensemble.PERTURBATION_M` drawn from child
+    ``2 + copy`` of the ``SeedSequence([seed, index of target])`` whose children 0-2 are the
+    trial's own streams (:func:`trial_seeds`): the copies differ only in where they start."""
+    copy = int(copy)
+    if copy < 0:
+        raise ValueError(f"copy must be an integer >= 0, got {copy}")
+    if copy == 0:
+        return np.zeros(int(nq))
+    ss = np.random.SeedSequence([int(seed), TARGET_INDEX.get(target, 99)])
+    return perturbation(ss.spawn(3 + copy)[-1], nq)
+
+
 def navigate_target(
     airway: Airway,
     spec: RobotSpec,
@@ -62,12 +90,33 @@ def navigate_target(
     detector: LumenDetector | None = None,
     keep_frames: bool = False,
     model: BackboneModel | str | os.PathLike[str] | None = None,
+    copy: int = 0,
 ) -> TargetResult:
     """Drive the robot from the trachea entrance to ``target``; see :mod:`cwbc.broncho.navigation`.
 
     One trial of :func:`~cwbc.broncho.navigation.episode.run_trial` (which describes
     ``detector``, ``keep_frames`` and ``model``) with its random streams drawn from ``seed`` and
-    the target (:func:`trial_seeds`)."""
+    the target (:func:`trial_seeds`).  copy : an ensemble's copy (0: the plain trial; ``j > 0``:
+    the same trial from the initial actuation moved by :func:`copy_perturbation`; its record
+    then has ``copy`` and its log ``q0_perturbation``)."""
+    if copy != 0:
+        delta = copy_perturbation(seed, target, copy, spec.nq)
+        r = run_trial(
+            airway,
+            spec,
+            target,
+            mode,
+            task,
+            config,
+            trial_seeds(seed, target),
+            detector=detector,
+            keep_frames=keep_frames,
+            model=model,
+            q0=spec.zero() + delta,
+        )
+        r.record["copy"] = int(copy)
+        r.log["q0_perturbation"] = delta
+        return r
     return run_trial(
         airway,
         spec,
@@ -94,22 +143,21 @@ def _one(
     keep_frames: bool,
     detector: LumenDetector | None,
     model: BackboneModel | str | os.PathLike[str] | None = None,
+    copy: int = 0,
 ) -> TargetResult:
+    kw: dict[str, Any] = {"detector": detector, "keep_frames": keep_frames, "model": model, "copy": copy}
     if model is not None and mode == "assisted":
         from ...learn.threads import torch_threads
 
         with torch_threads(1):  # one trial per core; the small networks run fastest on one thread
-            return navigate_target(
-                airway, spec, target, mode, task, config, seed, detector=detector, keep_frames=keep_frames, model=model
-            )
-    return navigate_target(
-        airway, spec, target, mode, task, config, seed, detector=detector, keep_frames=keep_frames, model=model
-    )
+            return navigate_target(airway, spec, target, mode, task, config, seed, **kw)
+    return navigate_target(airway, spec, target, mode, task, config, seed, **kw)
 
 
 def _describe(r: TargetResult) -> str:
     rec = r.record
-    return f"{rec['name']}: {'reached' if rec['reached'] else 'NOT reached'}, {rec['wall_contacts']} contacts, {rec['time_s']:.1f} s"
+    name = rec["name"] + (f" copy {rec['copy']}" if rec.get("copy") else "")
+    return f"{name}: {'reached' if rec['reached'] else 'NOT reached'}, {rec['wall_contacts']} contacts, {rec['time_s']:.1f} s"
 
 
 def _mean_std(values: Sequence[float]) -> tuple[float | None, float | None]:
@@ -156,6 +204,131 @@ def resolve_targets(airway: Airway, targets: str | Sequence[str]) -> list[str]:
     return names
 
 
+@dataclass
+class _Run:
+    """One (mode, task) run planned: its target names, copies per target and its trial tasks
+    (argument tuples of :func:`_one`), and what its summary records."""
+
+    mode: str
+    task: str
+    names: list[str]
+    copies: int
+    tasks: list[tuple[Any, ...]]
+    config: NavigationConfig
+    model: str | None
+    label: str
+
+
+def _plan(
+    airway: Airway,
+    spec: RobotSpec,
+    mode: str,
+    task: str,
+    targets: str | Sequence[str],
+    seed: int,
+    config: NavigationConfig | None,
+    figures: bool,
+    detector: LumenDetector | None,
+    model: str | os.PathLike[str] | None,
+    ensemble: int,
+) -> _Run:
+    """Check a run's settings and lay out its trials: every copy of every target, target by target."""
+    cfg = NavigationConfig() if config is None else config
+    check_mode_task(mode, task)
+    if mode == "joystick" and task != "balanced":
+        raise ValueError("the joystick mode has no task manager: task must be 'balanced'")
+    n = check_ensemble(ensemble)
+    names = resolve_targets(airway, targets)
+    if model is not None:
+        from ...learn import load_cached
+
+        model = str(model)
+        ShapeCorrectedModel(with_extension_limit(spec, cfg.extension_limit), load_cached(model))  # fail early
+    tasks = [
+        (airway, spec, name, mode, task, cfg, int(seed), i == 0 and j == 0 and figures, detector, model, j)
+        for i, name in enumerate(names)
+        for j in range(n)
+    ]
+    label = f"{mode}" + (f"/{task}" if mode == "assisted" else "")
+    return _Run(mode, task, names, n, tasks, cfg, None if model is None else str(model), label)
+
+
+def _copy_file(name: str, copy: int) -> str:
+    """A trial's log file: ``<target>.npz`` for copy 0 (the plain trial), ``<target>.copy<j>.npz``."""
+    return f"{name}.npz" if copy == 0 else f"{name}.copy{copy}.npz"
+
+
+def _finish(
+    run: _Run,
+    results: list[TargetResult],
+    airway: Airway,
+    spec: RobotSpec,
+    out_dir: str | os.PathLike[str] | None,
+    seed: int,
+    backend: Backend,
+    figures: bool,
+    gif: bool,
+    phantom_info: Mapping[str, Any] | None,
+) -> dict[str, Any]:
+    """The summary of a run from its trials' results (in the order of ``run.tasks``), and its files."""
+    n = run.copies
+    plain = results[::n]  # copy 0 of every target: the plain trials
+    records = [r.record for r in plain]
+    summary: dict[str, Any] = {
+        "format": "cwbc-navigation",
+        "version": 1,
+        "mode": run.mode,
+        "task": run.task if run.mode == "assisted" else None,
+        "seed": int(seed),
+        "phantom": dict(phantom_info or {"scale": airway.scale}),
+        "robot": spec.name,
+        "body_radius_m": float(spec.plant.rod_radius),
+        "config": run.config.to_dict(),
+        "controller_model": "kinematic" if run.model is None or run.mode != "assisted" else f"learned: {run.model}",
+        "targets": records,
+        "totals": summarize(records),
+    }
+    if n > 1:
+        copies = [{**r.record, "copy": j % n} for j, r in enumerate(results)]
+        per_target = ensemble_targets(copies)
+        summary["ensemble"] = {
+            "copies": n,
+            "perturbation": {
+                "norm_m": PERTURBATION_M,
+                "of": "the initial actuation q (all entries metres), copies 1..n-1; copy 0 is the plain trial",
+                "logged_as": "q0_perturbation in <target>.copy<j>.npz",
+            },
+            "targets": per_target,
+            "totals": ensemble_totals(copies),
+        }
+        summary["copies"] = copies
+    summary["provenance"] = experiment.provenance(backend=backend)
+    if out_dir is not None:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        airway.save(out / "phantom.json")
+        for j, r in enumerate(results):
+            save_npz_atomic(out / _copy_file(r.record["name"], j % n), **r.log)
+        if figures:
+            setup = _setup(run.mode, summary["config"], summary["controller_model"], summary["phantom"])
+            named = f"{run.label} ({setup})" if setup else run.label
+            _figures.plot_navigation_paths(airway, plain, out / "paths.png", title=f"{named}: tip paths")
+            if plain and plain[0].frames:
+                _figures.plot_camera_frames(
+                    plain[0].frames,
+                    out / "camera_frames.png",
+                    title=f"{named}, {plain[0].record['name']}: camera frames",
+                )
+            if gif and plain:
+                _figures.write_run_gif(airway, plain[0], out / f"{plain[0].record['name']}.gif")
+        if n > 1:
+            write_text_atomic(out / "ensemble.csv", ensemble_csv(summary["ensemble"]["targets"]))
+            write_text_atomic(out / "ensemble.md", ensemble_section(run.label, summary["ensemble"]))
+        write_json_atomic(out / "summary.json", summary)
+        write_json_atomic(out / "provenance.json", summary["provenance"])
+    return summary
+
+
 def run_navigation(
     airway: Airway,
     spec: RobotSpec,
@@ -172,68 +345,28 @@ def run_navigation(
     detector: LumenDetector | None = None,
     phantom_info: Mapping[str, Any] | None = None,
     model: str | os.PathLike[str] | None = None,
+    ensemble: int = 1,
 ) -> dict[str, Any]:
     """Run one trial per target through :func:`cwbc.experiment.run_map` (``jobs`` worker
     processes, or a :class:`cwbc.experiment.Backend`) and write ``DIR/summary.json``,
     ``DIR/provenance.json``, ``DIR/phantom.json``, ``DIR/<name>.npz`` and the figures.  Returns the
     summary.  Results do not depend on ``jobs``.  progress : ``progress(done, total, label, info)``
-    after each target (info: reached or not, contacts, time).  ``out_dir=None`` writes nothing.  model : a
+    after each trial (info: reached or not, contacts, time).  ``out_dir=None`` writes nothing.  model : a
     trained residual model folder for the assisted controller (see :func:`navigate_target`;
-    loaded once per worker)."""
-    cfg = NavigationConfig() if config is None else config
-    check_mode_task(mode, task)
-    if mode == "joystick" and task != "balanced":
-        raise ValueError("the joystick mode has no task manager: task must be 'balanced'")
-    backend = experiment.get_backend(jobs)
-    names = resolve_targets(airway, targets)
-    if model is not None:
-        from ...learn import load_cached
+    loaded once per worker).
 
-        model = str(model)
-        ShapeCorrectedModel(with_extension_limit(spec, cfg.extension_limit), load_cached(model))  # fail early
-    keep = [i == 0 and figures for i in range(len(names))]
-    tasks = [(airway, spec, n, mode, task, cfg, int(seed), keep[i], detector, model) for i, n in enumerate(names)]
-    label = f"{mode}" + (f"/{task}" if mode == "assisted" else "")
+    ensemble : copies per target (see :mod:`~cwbc.broncho.navigation.ensemble`) [1: the plain
+    trials].  With ``n > 1`` every copy of every target is one task of the same map; the summary's
+    ``targets`` and ``totals`` stay those of copy 0 (the plain trials, the same as without an
+    ensemble), ``ensemble`` holds the per-target spread and the totals over all copies and
+    ``copies`` every trial's record; the logs of copies ``j > 0`` are ``DIR/<name>.copy<j>.npz``,
+    and ``DIR/ensemble.csv`` / ``DIR/ensemble.md`` hold the per-target table."""
+    backend = experiment.get_backend(jobs)
+    run = _plan(airway, spec, mode, task, targets, seed, config, figures, detector, model, ensemble)
     results: list[TargetResult] = experiment.run_map(
-        _one, tasks, backend, progress, label=f"navigate {label}", describe=_describe
+        _one, run.tasks, backend, progress, label=f"navigate {run.label}", describe=_describe
     )
-    records = [r.record for r in results]
-    summary: dict[str, Any] = {
-        "format": "cwbc-navigation",
-        "version": 1,
-        "mode": mode,
-        "task": task if mode == "assisted" else None,
-        "seed": int(seed),
-        "phantom": dict(phantom_info or {"scale": airway.scale}),
-        "robot": spec.name,
-        "body_radius_m": float(spec.plant.rod_radius),
-        "config": cfg.to_dict(),
-        "controller_model": "kinematic" if model is None or mode != "assisted" else f"learned: {model}",
-        "targets": records,
-        "totals": summarize(records),
-        "provenance": experiment.provenance(backend=backend),
-    }
-    if out_dir is not None:
-        out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
-        airway.save(out / "phantom.json")
-        for r in results:
-            save_npz_atomic(out / f"{r.record['name']}.npz", **r.log)
-        if figures:
-            setup = _setup(mode, summary["config"], summary["controller_model"], summary["phantom"])
-            named = f"{label} ({setup})" if setup else label
-            _figures.plot_navigation_paths(airway, results, out / "paths.png", title=f"{named}: tip paths")
-            if results and results[0].frames:
-                _figures.plot_camera_frames(
-                    results[0].frames,
-                    out / "camera_frames.png",
-                    title=f"{named}, {results[0].record['name']}: camera frames",
-                )
-            if gif and results:
-                _figures.write_run_gif(airway, results[0], out / f"{results[0].record['name']}.gif")
-        write_json_atomic(out / "summary.json", summary)
-        write_json_atomic(out / "provenance.json", summary["provenance"])
-    return summary
+    return _finish(run, results, airway, spec, out_dir, seed, backend, figures, gif, phantom_info)
 
 
 # ------------------------------------------------------------------------------ the study
@@ -338,11 +471,17 @@ def study_table(rows: Sequence[Mapping[str, Any]]) -> str:
         pr = f"{p['reached']}/18" if p else "-"
         pt = _fmt(*p["time_s"], digits=0) if p else "-"
         label = r["label"] + (f" ({r['setup']})" if r.get("setup") else "")
-        lines.append(
-            f"| {label} | {_fmt(t['wall_contacts_mean'], t['wall_contacts_std'])} | {t['reached']}/{t['n_targets']} | "
-            f"{_fmt(t['time_s_mean_reached'], t['time_s_std_reached'])} | {t['min_clearance_m'] * 1e3:.1f} | {pc} | {pr} | {pt} |"
-        )
-    by = {(r["mode"], r["task"]): r["totals"] for r in rows}
+        if r.get("ensemble"):  # rates and spreads over every copy of every target
+            cells = " | ".join(ensemble_cells(r["ensemble"]["totals"]))
+        else:
+            cells = (
+                f"{_fmt(t['wall_contacts_mean'], t['wall_contacts_std'])} | {t['reached']}/{t['n_targets']} | "
+                f"{_fmt(t['time_s_mean_reached'], t['time_s_std_reached'])} | {t['min_clearance_m'] * 1e3:.1f}"
+            )
+        lines.append(f"| {label} | {cells} | {pc} | {pr} | {pt} |")
+    ens = [r for r in rows if r.get("ensemble")]
+    # the comparisons of the tasks: over all copies where a run is an ensemble
+    by = {(r["mode"], r["task"]): (r["ensemble"]["totals"] if r.get("ensemble") else r["totals"]) for r in rows}
     bal = by.get(("assisted", "balanced"))
     notes = []
     if bal and ("assisted", "clearance") in by and bal["wall_contacts_mean"]:
@@ -372,11 +511,19 @@ def study_table(rows: Sequence[Mapping[str, Any]]) -> str:
             ch = cmp["time_change"]
             ca, cb = cmp["mean_min_clearance_m"]
             notes.append(
-                f"{task} vs balanced, target by target: time {'-' if ch is None else f'{100 * ch:+.0f} %'} on the "
-                f"{cmp['both_reached']} targets both reached; mean smallest clearance per trial {1e3 * ca:.2f} vs "
-                f"{1e3 * cb:.2f} mm"
+                f"{task} vs balanced, target by target{' (copy 0)' if ens else ''}: time "
+                f"{'-' if ch is None else f'{100 * ch:+.0f} %'} on the {cmp['both_reached']} targets both reached; "
+                f"mean smallest clearance per trial {1e3 * ca:.2f} vs {1e3 * cb:.2f} mm"
             )
-    return "\n".join(lines) + ("\n\n" + "\n".join(f"- {n}" for n in notes) if notes else "") + "\n"
+    if ens:
+        notes.insert(
+            0,
+            "ensemble rows: every target run as copies (copy 0 the plain trial, the others from an initial "
+            "actuation 1e-9 m away); reached counts trials over all copies, with the range of targets reached "
+            "per copy; contacts, time and clearance over all trials, with the range over the copies in brackets",
+        )
+    sections = "".join("\n" + ensemble_section(r["label"], r["ensemble"]) for r in ens)
+    return "\n".join(lines) + ("\n\n" + "\n".join(f"- {n}" for n in notes) if notes else "") + "\n" + sections
 
 
 def study_from_dirs(out_dir: str | os.PathLike[str], runs: Sequence[tuple[str, str]] = STUDY_RUNS) -> dict[str, Any]:
@@ -403,18 +550,7 @@ def study_from_dirs(out_dir: str | os.PathLike[str], runs: Sequence[tuple[str, s
             raise ValueError(
                 f"{f}: expected a cwbc-navigation summary of {mode}{'/' + task if mode == 'assisted' else ''}"
             )
-        rows.append(
-            {
-                "label": label,
-                "mode": mode,
-                "task": task if mode == "assisted" else None,
-                "totals": s["totals"],
-                "seed": s.get("seed"),
-                "phantom": s.get("phantom"),
-                "targets": _brief(s["targets"]),
-                "setup": _setup(mode, s.get("config"), s.get("controller_model"), s.get("phantom")),
-            }
-        )
+        rows.append({**_row(mode, task, s), "seed": s.get("seed"), "phantom": s.get("phantom")})
     if not rows:
         raise ValueError(f"no run summaries under {out} (expected {', '.join(_run_dir(m, t) for m, t in runs)})")
     return _write_study(out, rows)
@@ -434,10 +570,31 @@ def _write_study(
         "table": table,
     }
     out.mkdir(parents=True, exist_ok=True)
-    _figures.plot_mode_table(rows, out / "modes.png")
+    # the bars of an ensemble run count its trials over all copies
+    bars = [{**r, "totals": ensemble_bars(r["ensemble"]["totals"])} if r.get("ensemble") else r for r in rows]
+    _figures.plot_mode_table(bars, out / "modes.png")
+    ens = [r for r in rows if r.get("ensemble")]
+    if ens:
+        csvs = [ensemble_csv(r["ensemble"]["targets"], {"run": r["label"]}) for r in ens]
+        write_text_atomic(out / "ensemble.csv", csvs[0] + "".join(c.split("\n", 1)[1] for c in csvs[1:]))
     write_text_atomic(out / "study.md", table)
     write_json_atomic(out / "study.json", study)
     return study
+
+
+def _row(mode: str, task: str, s: Mapping[str, Any]) -> dict[str, Any]:
+    """A study's row of one run, from its summary."""
+    row = {
+        "label": _run_dir(mode, task),
+        "mode": mode,
+        "task": task if mode == "assisted" else None,
+        "totals": s["totals"],
+        "targets": _brief(s["targets"]),
+        "setup": _setup(mode, s.get("config"), s.get("controller_model"), s.get("phantom")),
+    }
+    if s.get("ensemble"):
+        row["ensemble"] = s["ensemble"]
+    return row
 
 
 def run_study(
@@ -452,37 +609,25 @@ def run_study(
     runs: Sequence[tuple[str, str]] = STUDY_RUNS,
     phantom_info: Mapping[str, Any] | None = None,
     model: str | os.PathLike[str] | None = None,
+    ensemble: int = 1,
 ) -> dict[str, Any]:
     """The paper's bronchoscopy table: every (mode, task) of ``runs`` on the same targets and seed,
     each into ``DIR/<mode>[-<task>]/`` (see :func:`run_navigation`), plus ``DIR/study.json``,
     ``DIR/study.md`` (the table beside the paper's) and ``DIR/modes.png``.  model : the assisted
-    controller's learned model (folder), see :func:`run_navigation`."""
+    controller's learned model (folder), see :func:`run_navigation`.  ensemble : copies per target
+    (see :func:`run_navigation`); the table then gives rates and spreads over the copies, and
+    ``DIR/ensemble.csv`` the per-target spread of every run.  Every trial of every run (all copies
+    of all targets) is one task of a single :func:`cwbc.experiment.run_map`, so ``jobs`` (or a
+    cluster backend) runs them all side by side; progress is counted in trials under the label
+    ``study``."""
+    backend = experiment.get_backend(jobs)
     out = Path(out_dir)
-    rows = []
-    for mode, task in runs:
-        label = _run_dir(mode, task)
-        s = run_navigation(
-            airway,
-            spec,
-            out / label,
-            mode=mode,
-            task=task,
-            targets=targets,
-            seed=seed,
-            config=config,
-            jobs=jobs,
-            progress=progress,
-            phantom_info=phantom_info,
-            model=model,
-        )
-        rows.append(
-            {
-                "label": label,
-                "mode": mode,
-                "task": task if mode == "assisted" else None,
-                "totals": s["totals"],
-                "targets": _brief(s["targets"]),
-                "setup": _setup(mode, s.get("config"), s.get("controller_model"), s.get("phantom")),
-            }
-        )
+    plans = [_plan(airway, spec, m, t, targets, seed, config, True, None, model, ensemble) for m, t in runs]
+    tasks = [task for p in plans for task in p.tasks]
+    results: list[TargetResult] = experiment.run_map(_one, tasks, backend, progress, label="study", describe=_describe)
+    rows, start = [], 0
+    for p in plans:
+        part, start = results[start : start + len(p.tasks)], start + len(p.tasks)
+        s = _finish(p, part, airway, spec, out / _run_dir(p.mode, p.task), seed, backend, True, True, phantom_info)
+        rows.append(_row(p.mode, p.task, s))
     return _write_study(out, rows, seed=int(seed), phantom_info=phantom_info)
