@@ -194,3 +194,40 @@ def test_cli_ensemble_option_refuses_zero_and_negative(tmp_path, command):
     assert not (tmp_path / "x").exists()
     res = CliRunner().invoke(cli, ["broncho", command, "--help"])
     assert "--ensemble" in res.output and "1e-9 m" in res.output
+
+
+def test_study_runs_every_copy_of_every_run_in_one_map(airway, tmp_path):
+    """run_study puts all its trials into one run_map (one progress count over every copy of every
+    run), and each run's files are those run_navigation writes for it alone."""
+    spec = RobotSpec.default()
+    cfg = NavigationConfig(**{**SHORT, "time_limit": 0.5})
+    runs = (("assisted", "balanced"), ("joystick", "balanced"))
+    calls = []
+    study = run_study(
+        airway,
+        spec,
+        tmp_path / "s",
+        targets="RB1",
+        seed=4,
+        config=cfg,
+        runs=runs,
+        ensemble=2,
+        progress=lambda *a: calls.append(a[:3]),
+    )
+    assert calls[0] == (0, 4, "study") and [c[0] for c in calls] == [0, 1, 2, 3, 4]
+    assert [r["label"] for r in study["runs"]] == ["assisted-balanced", "joystick"]
+    assert all(r["ensemble"]["totals"]["n_trials"] == 2 for r in study["runs"])
+    alone = run_navigation(
+        airway, spec, tmp_path / "alone", mode="joystick", targets="RB1", seed=4, config=cfg, gif=False, ensemble=2
+    )
+    for f in ("RB1.npz", "RB1.copy1.npz"):
+        a, b = _load(tmp_path / "s" / "joystick" / f), _load(tmp_path / "alone" / f)
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=f"{f}: {k}", strict=True)
+    assert [_no_wall_time(r) for r in alone["copies"]] == [
+        _no_wall_time(r) for r in json.loads((tmp_path / "s" / "joystick" / "summary.json").read_text())["copies"]
+    ]
+    text = (tmp_path / "s" / "study.md").read_text()
+    assert "### assisted-balanced: 2 copies per target" in text and "### joystick: 2 copies per target" in text
+    rows = list(csv.DictReader(io.StringIO((tmp_path / "s" / "ensemble.csv").read_text())))
+    assert [(r["run"], r["name"]) for r in rows] == [("assisted-balanced", "RB1"), ("joystick", "RB1")]

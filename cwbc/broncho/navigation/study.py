@@ -265,12 +265,14 @@ def _finish(
     spec: RobotSpec,
     out_dir: str | os.PathLike[str] | None,
     seed: int,
-    backend: Backend,
+    prov: dict[str, Any],
     figures: bool,
     gif: bool,
     phantom_info: Mapping[str, Any] | None,
 ) -> dict[str, Any]:
-    """The summary of a run from its trials' results (in the order of ``run.tasks``), and its files."""
+    """The summary of a run from its trials' results (in the order of ``run.tasks``), and its
+    files; ``prov``: the provenance recorded before the trials started (the code that ran them,
+    even if the checkout changes while they run)."""
     n = run.copies
     plain = results[::n]  # copy 0 of every target: the plain trials
     records = [r.record for r in plain]
@@ -302,7 +304,7 @@ def _finish(
             "totals": ensemble_totals(copies),
         }
         summary["copies"] = copies
-    summary["provenance"] = experiment.provenance(backend=backend)
+    summary["provenance"] = prov
     if out_dir is not None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
@@ -363,10 +365,11 @@ def run_navigation(
     and ``DIR/ensemble.csv`` / ``DIR/ensemble.md`` hold the per-target table."""
     backend = experiment.get_backend(jobs)
     run = _plan(airway, spec, mode, task, targets, seed, config, figures, detector, model, ensemble)
+    prov = experiment.provenance(backend=backend)
     results: list[TargetResult] = experiment.run_map(
         _one, run.tasks, backend, progress, label=f"navigate {run.label}", describe=_describe
     )
-    return _finish(run, results, airway, spec, out_dir, seed, backend, figures, gif, phantom_info)
+    return _finish(run, results, airway, spec, out_dir, seed, prov, figures, gif, phantom_info)
 
 
 # ------------------------------------------------------------------------------ the study
@@ -624,10 +627,11 @@ def run_study(
     out = Path(out_dir)
     plans = [_plan(airway, spec, m, t, targets, seed, config, True, None, model, ensemble) for m, t in runs]
     tasks = [task for p in plans for task in p.tasks]
+    prov = experiment.provenance(backend=backend)
     results: list[TargetResult] = experiment.run_map(_one, tasks, backend, progress, label="study", describe=_describe)
     rows, start = [], 0
     for p in plans:
         part, start = results[start : start + len(p.tasks)], start + len(p.tasks)
-        s = _finish(p, part, airway, spec, out / _run_dir(p.mode, p.task), seed, backend, True, True, phantom_info)
+        s = _finish(p, part, airway, spec, out / _run_dir(p.mode, p.task), seed, prov, True, True, phantom_info)
         rows.append(_row(p.mode, p.task, s))
     return _write_study(out, rows, seed=int(seed), phantom_info=phantom_info)
