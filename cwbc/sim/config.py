@@ -28,7 +28,7 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-__all__ = ["SimConfig", "MPPIFactory", "config_toml", "load_config_file"]
+__all__ = ["SimConfig", "MPPIFactory", "config_toml", "load_config_file", "config_from_tables"]
 
 
 # ---------------------------------------------------------------------------- configuration
@@ -187,12 +187,20 @@ def load_config_file(
             data = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:
             raise ValueError(f"{path}: malformed TOML: {exc}") from None
-        unknown = set(data) - set(_CONFIG_TABLES)
-        if unknown:
-            raise ValueError(f"{path}: unknown table(s) {sorted(unknown)}; accepted: [mppi], [weights], [sim]")
-        for t in _CONFIG_TABLES:
-            if t in data and not isinstance(data[t], Mapping):
-                raise ValueError(f"{path}: {t} must be a table ([{t}])")
+    return config_from_tables(data, src, sim_overrides)
+
+
+def config_from_tables(
+    data: Mapping[str, Any], src: str = "defaults", sim_overrides: Mapping[str, Any] | None = None
+) -> tuple[MPPIFactory, SimConfig]:
+    """:func:`load_config_file` of already parsed tables ``{"mppi": {...}, "weights": {...},
+    "sim": {...}}`` (each optional); ``src`` names where they came from in the errors."""
+    unknown = set(data) - set(_CONFIG_TABLES)
+    if unknown:
+        raise ValueError(f"{src}: unknown table(s) {sorted(unknown)}; accepted: [mppi], [weights], [sim]")
+    for t in _CONFIG_TABLES:
+        if t in data and not isinstance(data[t], Mapping):
+            raise ValueError(f"{src}: {t} must be a table ([{t}])")
     sim_d = dict(data.get("sim", {}))
     sim_d.update({k: v for k, v in (sim_overrides or {}).items() if v is not None})
     mppi_d = dict(data.get("mppi", {}))
