@@ -16,6 +16,7 @@ from .hardware import emulate_robot_cmd, replay_cmd, run_robot_cmd
 from .learn import eval_model_cmd, export_model_cmd, make_dataset_cmd, train_residual_cmd
 from .model_cmds import bench, demo, model
 from .simulate import simulate
+from .sweep import sweep
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -49,6 +50,7 @@ cli.add_command(train_residual_cmd)
 cli.add_command(eval_model_cmd)
 cli.add_command(export_model_cmd)
 cli.add_command(broncho)
+cli.add_command(sweep)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -32,7 +32,15 @@ from scipy import stats
 from ..io import write_json_atomic, write_text_atomic
 from .tables import METRICS, Metric, metric_values
 
-__all__ = ["compare_pairs", "sides_from_arms", "sides_from_dirs", "paired_comparison", "compare_dirs", "write_paired", "paired_markdown"]
+__all__ = [
+    "compare_pairs",
+    "sides_from_arms",
+    "sides_from_dirs",
+    "paired_comparison",
+    "compare_dirs",
+    "write_paired",
+    "paired_markdown",
+]
 
 Side = dict[str, dict[str, Any]]
 
@@ -132,7 +140,9 @@ def _scored(kind: str, side_a: Side, side_b: Side) -> list[Metric]:
     return [m for m in METRICS.get(kind, []) if m.direction is not None and m.name in present]
 
 
-def _values(kind: str, m: Metric, side_a: Side, side_b: Side, ids: Sequence[str]) -> tuple[list[float], list[float], int]:
+def _values(
+    kind: str, m: Metric, side_a: Side, side_b: Side, ids: Sequence[str]
+) -> tuple[list[float], list[float], int]:
     a, b, skipped = [], [], 0
     for pid in ids:
         va = metric_values(kind, m.name, side_a[pid]["record"])
@@ -180,6 +190,8 @@ def paired_comparison(
     for m in _scored(kind, side_a, side_b):
         t = tol.get(m.name, 0.0)
         a, b, skipped = _values(kind, m, side_a, side_b, common)
+        if not a and not skipped:
+            continue  # no trial of either side has it (e.g. steady-state errors of runs shorter than the window)
         res["metrics"][m.name] = {**compare_pairs(a, b, m, t), "pairs_skipped": skipped, "where": m.where}
         for s in setups:
             ids = [p for p in common if side_a[p]["setup"] == s]
@@ -264,4 +276,3 @@ def compare_dirs(
         )
     tol = {**plans[1].get("tolerances", {}), **(tolerances or {})}
     return paired_comparison(side_a, side_b, plans[0]["kind"], tol, (str(dir_a), str(dir_b)))
-

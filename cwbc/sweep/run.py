@@ -265,7 +265,11 @@ def run_sweep(
     commit = experiment.provenance(backend=backend).get("git_commit")
 
     def store(i: int, rec: dict[str, Any]) -> None:
-        rec = {**rec, "git_commit": commit, "stored_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
+        rec = {
+            **rec,
+            "git_commit": commit,
+            "stored_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        }
         write_json_atomic(_trial_path(out, missing[i][0]), rec)
         stored[missing[i][0]] = rec
 
@@ -273,7 +277,7 @@ def run_sweep(
     if tasks:
         experiment.run_map(_trial, tasks, _StoringBackend(backend, store), progress, label="sweep", describe=_describe)
     wall = time.perf_counter() - t0
-    stale = sorted({r.get("git_commit") for r in stored.values()} - {commit, None})
+    stale = sorted({str(r.get("git_commit")) for r in stored.values()} - {str(commit), "None"})
     if stale:
         log.warning("sweep: some stored trials were made by another commit (%s); use a new folder to rerun them", stale)
 

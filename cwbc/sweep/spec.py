@@ -37,6 +37,7 @@ import hashlib
 import itertools
 import json
 import os
+import re
 import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -155,7 +156,7 @@ class SweepSpec:
 
 # ------------------------------------------------------------------------- setting names
 def _field_map(cls: type) -> dict[str, dataclasses.Field[Any]]:
-    return {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    return {f.name: f for f in dataclasses.fields(cls)}
 
 
 def _default(f: dataclasses.Field[Any]) -> Any:
@@ -207,7 +208,9 @@ def _flatten(kind: str, table: Mapping[str, Any], where: str, prefix: str = "") 
         elif isinstance(v, Mapping):
             out.update(_flatten(kind, v, where, name))
         else:
-            raise SpecError(f"{where}: {name!r} is a group of settings, not a setting; name a field, e.g. {name}.<field>")
+            raise SpecError(
+                f"{where}: {name!r} is a group of settings, not a setting; name a field, e.g. {name}.<field>"
+            )
     return out
 
 
@@ -366,13 +369,27 @@ def _load_robot(value: Any, base: Path, where: str) -> RobotSpec:
         raise SpecError(f"{where}: robot = {value!r}: {exc}") from None
 
 
+def _toml_error(source: str, text: str, exc: Exception) -> str:
+    """``FILE, line N: malformed TOML: what`` from tomllib's "what (at line N, column M)"."""
+    msg = str(exc)
+    m = re.search(r"\s*\(at line (\d+), column (\d+)\)", msg)
+    if m:
+        return f"{source}, line {m.group(1)}: malformed TOML: {msg[: m.start()]} (column {m.group(2)})"
+    if "(at end of document)" in msg:
+        line = text.count("\n") + (0 if text.endswith("\n") else 1)
+        return (
+            f"{source}, line {line} (the end of the file): malformed TOML: {msg.replace(' (at end of document)', '')}"
+        )
+    return f"{source}: malformed TOML: {msg}"
+
+
 def parse_spec(text: str, source: str = "<spec>", base: str | os.PathLike[str] | None = None) -> SweepSpec:
     """Parse and check a sweep spec given as TOML text; ``source`` names it in the errors and
     ``base`` is the folder relative paths (``robot``) start from (default: the working folder)."""
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise SpecError(f"{source}: malformed TOML: {exc}") from None
+        raise SpecError(_toml_error(source, text, exc)) from None
     unknown = set(data) - _TOP_KEYS
     if unknown:
         raise SpecError(f"{source}: unknown key(s) {sorted(unknown)}; accepted: {', '.join(sorted(_TOP_KEYS))}")
@@ -412,7 +429,8 @@ def parse_spec(text: str, source: str = "<spec>", base: str | os.PathLike[str] |
     if not isinstance(gs, Mapping):
         raise SpecError(f"{source}: grid.settings must be a table ([grid.settings])")
     settings_axes = {
-        n: _as_list(v, f"{source}: [grid.settings] {n}") for n, v in _flatten(kind, gs, f"{source}: [grid.settings]").items()
+        n: _as_list(v, f"{source}: [grid.settings] {n}")
+        for n, v in _flatten(kind, gs, f"{source}: [grid.settings]").items()
     }
     fixed_raw = data.get("settings", {})
     if not isinstance(fixed_raw, Mapping):
@@ -495,11 +513,12 @@ def _cells(
         coords = dict(zip(names, combo, strict=True))
         if kind == "broncho" and coords["mode"] == "joystick" and coords["task"] != "balanced":
             continue  # the joystick mode has no task manager: its cells take task = balanced only
-        for arm, extra in (arms or {None: {}}).items():
+        arm_list: list[tuple[str | None, Mapping[str, Any]]] = list(arms.items()) if arms else [(None, {})]
+        for arm, extra in arm_list:
             settings = {**fixed, **{n: coords[n] for n in settings_axes}, **extra, plant_name: coords["plant"]}
             where = f"{source}: cell {_canonical(coords)}" + (f" under [compare] {arm}" if arm else "")
             payload, setup = _cell_payload(kind, robot, coords, settings, where)
-            ids: list[Any] = list(range(trials)) if kind == "simulate" else list(targets or [])
+            ids: list[Any] = list(range(trials or 1)) if kind == "simulate" else list(targets or [])
             cells.append(Cell(len(cells), coords, arm, settings, setup, ids, payload))
     if not cells:
         raise SpecError(f"{source}: the grid has no valid cell (the joystick mode takes only task = balanced)")

@@ -62,7 +62,7 @@ METRICS: dict[str, list[Metric]] = {
     "broncho": [
         Metric("reached", "higher", boolean=True, description="target reached within the time limit"),
         Metric("wall_contacts", "lower", 0.0, description="wall contacts per trial"),
-        Metric("time_s", "lower", 1e-6, where="reached", description="time to the target (reached trials only)"),
+        Metric("time_s", "lower", 1e-6, where="reached", description="time to the target"),
         Metric("min_clearance_m", "higher", _L, description="smallest body-wall clearance"),
         Metric("final_tip_error_m", "lower", _L, description="tip distance to the target at the end"),
         Metric("path_length_m", None, description="tip path length"),
@@ -185,7 +185,10 @@ def tables_markdown(tables: Mapping[str, Any]) -> str:
         scale, unit = _scale(name)
         better = {"lower": "lower is better", "higher": "higher is better"}.get(t["direction"] or "", "not scored")
         where = f", {t['where']} trials only" if t["where"] else ""
-        lines += [f"### {name}" + (f" ({unit})" if unit else "") + f": {t['description'] or name} ({better}{where})", ""]
+        lines += [
+            f"### {name}" + (f" ({unit})" if unit else "") + f": {t['description'] or name} ({better}{where})",
+            "",
+        ]
         head = ["cell", *varying, *(["arm"] if compare else [])]
         if t["boolean"]:
             cols = ["trials", "count", "rate"]
@@ -213,7 +216,11 @@ def tables_markdown(tables: Mapping[str, Any]) -> str:
 def _csv(name: str, t: Mapping[str, Any], axes: Sequence[str]) -> str:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    stats = ["n", "n_missing", "count", "rate"] if t["boolean"] else ["n", "n_missing", "mean", "std", "min", "max", "median"]
+    stats = (
+        ["n", "n_missing", "count", "rate"]
+        if t["boolean"]
+        else ["n", "n_missing", "mean", "std", "min", "max", "median"]
+    )
     w.writerow(["cell", *axes, "arm", "setup_key", "trials", "stored", *stats])
     for r in t["rows"]:
         w.writerow(
