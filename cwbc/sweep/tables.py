@@ -129,7 +129,7 @@ def _stats(values: Sequence[float | None], boolean: bool) -> dict[str, Any]:
 def build_tables(plan: Mapping[str, Any], trials: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
     """One table per metric from a sweep plan (``sweep.json``) and its stored trials (by key).
 
-    Each row is a cell: ``coords``, ``arm``, ``setup_key``, ``trials`` (planned), ``stored``, and
+    Each row is a cell: ``coords``, ``arm``, ``settings`` (every dotted override), ``setup_key``, ``trials`` (planned), ``stored``, and
     ``n`` (trials with a value), ``n_missing``, then ``mean``, ``std`` (sample, n-1; None below
     two values), ``min``, ``max``, ``median`` -- or ``count`` and ``rate`` for a success flag."""
     kind = plan["kind"]
@@ -148,6 +148,7 @@ def build_tables(plan: Mapping[str, Any], trials: Mapping[str, Mapping[str, Any]
                     "cell": c["index"],
                     "coords": c["coords"],
                     "arm": c["arm"],
+                    "settings": c["settings"],
                     "setup_key": c["setup_key"],
                     "trials": len(c["trial_keys"]),
                     "stored": len(recs),
