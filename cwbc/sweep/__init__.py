@@ -9,8 +9,9 @@ comparison.
 """
 
 from .paired import compare_dirs, compare_pairs, paired_comparison, paired_markdown, write_paired
-from .run import load_trials, plan_status, read_plan, run_sweep
+from .run import plan_status, run_sweep
 from .spec import Cell, SpecError, SweepSpec, load_spec, parse_spec
+from .store import load_trials, read_plan
 from .tables import METRICS, Metric, build_tables, tables_markdown, write_tables
 
 __all__ = [

@@ -30,6 +30,7 @@ import numpy as np
 from scipy import stats
 
 from ..io import write_json_atomic, write_text_atomic
+from .store import load_trials, read_plan
 from .tables import METRICS, Metric, metric_values
 
 __all__ = [
@@ -169,7 +170,7 @@ def paired_comparison(
 
     tolerances : tie tolerance per metric (SI), replacing the registry's; names : what the
     sides are called (arms or folders); descriptions : what each side is (its settings).
-    ``pairs_skipped`` counts the pairs where a side has no value (e.g. time when a target was
+    ``pairs_skipped`` counts the pairs where exactly one side has no value (e.g. time when a target was
     not reached on one side, a settling time that never settled)."""
     tol = {**{m.name: m.tolerance for m in METRICS.get(kind, [])}, **(tolerances or {})}
     common = sorted(set(side_a) & set(side_b))
@@ -262,8 +263,6 @@ def compare_dirs(
 ) -> dict[str, Any]:
     """Pair two sweep folders trial by trial (see the module docstring); tolerances default to the
     registry's, then to ``[compare] tolerance`` of the second folder's spec."""
-    from .run import load_trials, read_plan
-
     plans, trials = [], []
     for d in (dir_a, dir_b):
         plan = read_plan(d)

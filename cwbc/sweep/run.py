@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import datetime as _dt
 import functools
-import json
 import logging
 import os
 import time
@@ -41,13 +40,14 @@ from ..io import to_jsonable, write_json_atomic, write_text_atomic
 from ..robot import RobotSpec
 from ..sim.runner import build_and_run, trial_seeds
 from ..sim.scenarios import get_scenario
+from .paired import paired_comparison, sides_from_arms, write_paired
 from .spec import Cell, SweepSpec
+from .store import FORMAT, load_trials, read_plan, trial_path
+from .tables import build_tables, write_tables
 
-__all__ = ["run_sweep", "plan_status", "load_trials", "read_plan", "FORMAT"]
+__all__ = ["run_sweep", "plan_status"]
 
 log = logging.getLogger(__name__)
-
-FORMAT = "cwbc-sweep"
 
 
 # ------------------------------------------------------------------------------ one trial
@@ -108,33 +108,6 @@ def _trial(kind: str, spec: RobotSpec, cell: Mapping[str, Any], trial: Any, key:
 
 
 # ---------------------------------------------------------------------------- the store
-def _trial_path(out: Path, key: str) -> Path:
-    return out / "trials" / f"{key}.json"
-
-
-def _read_trial(path: Path, key: str) -> dict[str, Any] | None:
-    """A stored trial, or None when it is missing, unreadable or not this key (then it reruns)."""
-    try:
-        rec = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError):
-        return None
-    if not isinstance(rec, dict) or rec.get("key") != key or "metrics" not in rec:
-        log.warning("%s: not a stored trial of key %s; it runs again", path, key)
-        return None
-    return rec
-
-
-def load_trials(out: str | os.PathLike[str], keys: Sequence[str]) -> dict[str, dict[str, Any]]:
-    """The stored trials of ``keys`` under ``out/trials/`` (missing ones left out)."""
-    out = Path(out)
-    found = {}
-    for k in keys:
-        p = _trial_path(out, k)
-        if p.exists() and (rec := _read_trial(p, k)) is not None:
-            found[k] = rec
-    return found
-
-
 class _StoringBackend:
     """A :class:`cwbc.experiment.Backend` that hands every result to ``store`` (in the driver, as
     it comes back) before run_map sees it: a sweep keeps its finished trials when it stops."""
@@ -191,20 +164,6 @@ def _plan(spec: SweepSpec) -> dict[str, Any]:
     }
 
 
-def read_plan(out: str | os.PathLike[str]) -> dict[str, Any]:
-    """``DIR/sweep.json`` of a sweep folder (a clear error when it is not one)."""
-    p = Path(out) / "sweep.json"
-    try:
-        plan = json.loads(p.read_text())
-    except FileNotFoundError:
-        raise ValueError(f"{out} is not a sweep folder: {p} does not exist") from None
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{p}: not a readable sweep plan ({exc})") from None
-    if not isinstance(plan, dict) or plan.get("format") != FORMAT:
-        raise ValueError(f"{p}: not a cwbc sweep plan (format {FORMAT!r})")
-    return plan
-
-
 def plan_status(spec: SweepSpec, out: str | os.PathLike[str]) -> dict[str, Any]:
     """How many of the spec's trials are stored under ``out`` and how many would run."""
     keys = sorted({k for c in spec.cells for k in c.trial_keys()})
@@ -234,9 +193,6 @@ def run_sweep(
     ``{"ran": n, "reused": n, "tables": ..., "paired": ... or None, "out": DIR}``.  Results do not
     depend on ``jobs``; trials with identical set-ups (e.g. two compare arms that agree) run once.
     """
-    from .paired import paired_comparison, sides_from_arms, write_paired
-    from .tables import build_tables, write_tables
-
     out = Path(out)
     backend = experiment.get_backend(jobs)
     out.mkdir(parents=True, exist_ok=True)
@@ -270,7 +226,7 @@ def run_sweep(
             "git_commit": commit,
             "stored_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         }
-        write_json_atomic(_trial_path(out, missing[i][0]), rec)
+        write_json_atomic(trial_path(out, missing[i][0]), rec)
         stored[missing[i][0]] = rec
 
     t0 = time.perf_counter()
