@@ -159,7 +159,11 @@ def test_spec_malformed_toml_names_file_and_line(tmp_path):
 def test_spec_broncho_joystick_takes_only_the_balanced_task():
     s = parse_spec(
         'kind = "broncho"\ntargets = ["RB1"]\n[grid]\nmode = ["assisted", "joystick"]\ntask = ["balanced", "clearance"]\n'
+        '[settings]\nnavigation.joystick.steer_gain = 1.5\n"navigation.time_limit" = 5.0\n'
     )
+    for c in s.cells:  # nested config fields reach the config, the other fields keep their defaults
+        cfg = c.payload["config"]
+        assert cfg.joystick.steer_gain == 1.5 and cfg.joystick.reaction_delay == 0.25 and cfg.time_limit == 5.0
     assert [(c.coords["mode"], c.coords["task"]) for c in s.cells] == [
         ("assisted", "balanced"),
         ("assisted", "clearance"),

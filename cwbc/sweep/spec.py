@@ -233,7 +233,9 @@ def _build_dc(cls: type, flat: Mapping[str, Any]) -> Any:
             nested.setdefault(head, {})[rest] = v
     fields = _field_map(cls)
     for head, sub in nested.items():
-        direct[head] = _build_dc(type(_default(fields[head])), sub)
+        base = _default(fields[head])  # a nested config (NavigationConfig.joystick): its default, changed
+        changed = _build_dc(type(base), sub)
+        direct[head] = dataclasses.replace(base, **{k: getattr(changed, k) for k in {n.split(".")[0] for n in sub}})
     return cls(**direct)
 
 
