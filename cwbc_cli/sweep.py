@@ -23,7 +23,7 @@ def _backend(jobs: int, cluster: str | None):
             "run without --cluster (--jobs N runs local worker processes)"
         ) from None
     try:
-        return RayBackend(cluster)
+        return RayBackend(cluster, num_cpus=None if jobs == -1 else jobs)  # as cwbc.experiment.get_backend
     except (ValueError, ConnectionError, RuntimeError) as exc:
         raise click.BadParameter(str(exc), param_hint="--cluster") from None
 
