@@ -102,6 +102,15 @@ def run_cmd(spec_path: str, out_dir: str, jobs: int, cluster: str | None, quiet:
             res = run_sweep(spec, out_dir, jobs=backend, progress=progress)
     except ValueError as exc:
         raise click.ClickException(str(exc)) from None
+    except KeyboardInterrupt:
+        from cwbc.sweep import plan_status
+
+        s = plan_status(spec, out_dir)
+        click.echo(
+            f"interrupted: {s['stored']} of {s['trials']} trial(s) stored in {out_dir}; run the same command to resume",
+            err=True,
+        )
+        raise SystemExit(130) from None
     out = Path(out_dir)
     click.echo(
         f"{len(spec.cells)} cell(s), {res['ran'] + res['reused']} distinct trial(s): ran {res['ran']}, "
