@@ -57,6 +57,7 @@ def sweep() -> None:
       cwbc sweep examples/sweeps/tiny.toml --out results/sweep-tiny
       cwbc sweep examples/sweeps/broncho.toml --out results/sweep-broncho --jobs 2
       cwbc sweep status examples/sweeps/tiny.toml --out results/sweep-tiny
+      cwbc sweep table results/sweep-broncho
       cwbc sweep compare results/sweep-before results/sweep-after --out results/sweep-diff
 
     See docs/howto/sweep.md for the spec format and how to read the tables.
@@ -139,6 +140,29 @@ def status_cmd(spec_path: str, out_dir: str) -> None:
     spec = _load(spec_path)
     s = plan_status(spec, out_dir)
     click.echo(f"{s['cells']} cell(s), {s['trials']} distinct trial(s): {s['stored']} stored, {s['to_run']} to run")
+
+
+@sweep.command("table")
+@click.argument("out_dir", metavar="DIR", type=click.Path(file_okay=False, exists=True))
+def table_cmd(out_dir: str) -> None:
+    """Rewrite DIR/tables.md (and paired.md) from the trials stored in DIR so far, running nothing:
+    the state of a sweep that is still running or was stopped part way.
+
+    \b
+    Example:
+      cwbc sweep table results/sweep-broncho
+    """
+    from cwbc.sweep import tables_from_dir
+
+    try:
+        res = tables_from_dir(out_dir)
+    except ValueError as exc:
+        raise click.ClickException(str(exc)) from None
+    click.echo(f"{res['stored']} of {res['trials']} trial(s) stored; tables in {Path(out_dir) / 'tables.md'}")
+    if res["paired"] is not None:
+        from cwbc.sweep import paired_markdown
+
+        click.echo(paired_markdown(res["paired"]))
 
 
 def _tolerances(items: tuple[str, ...]) -> dict[str, float]:

@@ -29,6 +29,7 @@ from cwbc.sweep import (
     plan_status,
     read_plan,
     run_sweep,
+    tables_from_dir,
 )
 from cwbc.sweep.tables import metric_info
 from cwbc_cli.main import cli
@@ -292,6 +293,10 @@ def test_interrupted_sweep_keeps_finished_trials_and_resumes(tmp_path):
     with pytest.raises(KeyboardInterrupt):
         run_sweep(spec, out, jobs=_Interrupted(3))
     assert len(_stored(out)) == 3
+    part = tables_from_dir(out)  # the tables of what is stored so far, running nothing
+    assert (part["stored"], part["trials"]) == (3, 4)
+    rows = part["tables"]["metrics"]["tip_rmse_m"]["rows"]
+    assert sorted(r["stored"] for r in rows) == [1, 2] and all(r["n"] == r["stored"] for r in rows)
     count = Counting()
     res = run_sweep(spec, out, progress=count)
     assert (res["ran"], res["reused"]) == (1, 3) and count.finished == 1 and res["paired"] is None

@@ -9,7 +9,7 @@ comparison.
 """
 
 from .paired import compare_dirs, compare_pairs, paired_comparison, paired_markdown, write_paired
-from .run import plan_status, run_sweep
+from .run import plan_status, run_sweep, tables_from_dir
 from .spec import Cell, SpecError, SweepSpec, load_spec, parse_spec
 from .store import load_trials, read_plan
 from .tables import METRICS, Metric, build_tables, tables_markdown, write_tables
@@ -21,6 +21,7 @@ __all__ = [
     "load_spec",
     "parse_spec",
     "run_sweep",
+    "tables_from_dir",
     "plan_status",
     "read_plan",
     "load_trials",

@@ -50,22 +50,35 @@ def _canonical(obj: Any) -> str:
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str)
 
 
-def _setup_label(coords: Mapping[str, Any], arm: str | None = None) -> str:
-    """The set-up of a pair: its coordinates without the seed (the seed is a replicate)."""
-    parts = [f"{k}={v}" for k, v in coords.items() if k != "seed"]
+def _varying(*plans: Mapping[str, Any]) -> set[str]:
+    """The grid axes with more than one value in any of ``plans``, the seed left out."""
+    return {a for p in plans for a, v in p.get("axes", {}).items() if len(v) > 1 and a != "seed"}
+
+
+def _setup_label(coords: Mapping[str, Any], arm: str | None, varying: set[str]) -> str:
+    """The set-up of a pair: its coordinates that vary in the grid, the seed left out (the seed is
+    a replicate)."""
+    parts = [f"{k}={v}" for k, v in coords.items() if k in varying]
     if arm is not None:
         parts.append(f"arm={arm}")
     return ", ".join(parts) or "all"
 
 
-def _side(cells: Sequence[Mapping[str, Any]], trials: Mapping[str, Mapping[str, Any]], with_arm: bool) -> Side:
+def _side(
+    cells: Sequence[Mapping[str, Any]], trials: Mapping[str, Mapping[str, Any]], with_arm: bool, varying: set[str]
+) -> Side:
     side: Side = {}
     for c in cells:
         arm = c["arm"] if with_arm else None
         for t, k in zip(c["trials"], c["trial_keys"], strict=True):
             if k in trials:
                 pid = _canonical({"coords": c["coords"], "arm": arm, "trial": t})
-                side[pid] = {"setup": _setup_label(c["coords"], arm), "trial": t, "key": k, "record": trials[k]}
+                side[pid] = {
+                    "setup": _setup_label(c["coords"], arm, varying),
+                    "trial": t,
+                    "key": k,
+                    "record": trials[k],
+                }
     return side
 
 
@@ -73,8 +86,9 @@ def sides_from_arms(
     plan: Mapping[str, Any], trials: Mapping[str, Mapping[str, Any]], arms: tuple[str, str] = ("a", "b")
 ) -> tuple[Side, Side]:
     """The two ``[compare]`` arms of one sweep (its ``sweep.json`` plan and stored trials)."""
-    a = _side([c for c in plan["cells"] if c["arm"] == arms[0]], trials, False)
-    b = _side([c for c in plan["cells"] if c["arm"] == arms[1]], trials, False)
+    v = _varying(plan)
+    a = _side([c for c in plan["cells"] if c["arm"] == arms[0]], trials, False, v)
+    b = _side([c for c in plan["cells"] if c["arm"] == arms[1]], trials, False, v)
     return a, b
 
 
@@ -87,7 +101,8 @@ def sides_from_dirs(
     """Two sweep folders, paired on (coordinates, arm, trial)."""
     if plan_a["kind"] != plan_b["kind"]:
         raise ValueError(f"cannot pair a {plan_a['kind']} sweep with a {plan_b['kind']} sweep")
-    return _side(plan_a["cells"], trials_a, True), _side(plan_b["cells"], trials_b, True)
+    v = _varying(plan_a, plan_b)
+    return _side(plan_a["cells"], trials_a, True, v), _side(plan_b["cells"], trials_b, True, v)
 
 
 def compare_pairs(a: Sequence[float], b: Sequence[float], metric: Metric, tolerance: float) -> dict[str, Any]:

@@ -45,7 +45,7 @@ from .spec import Cell, SweepSpec
 from .store import FORMAT, load_trials, read_plan, trial_path
 from .tables import build_tables, write_tables
 
-__all__ = ["run_sweep", "plan_status"]
+__all__ = ["run_sweep", "plan_status", "tables_from_dir"]
 
 log = logging.getLogger(__name__)
 
@@ -172,10 +172,34 @@ def plan_status(spec: SweepSpec, out: str | os.PathLike[str]) -> dict[str, Any]:
 
 
 # -------------------------------------------------------------------------------- running
-def _arm_labels(spec: SweepSpec) -> dict[str, str]:
+def _arm_labels(arms: Mapping[str, Mapping[str, Any]] | None) -> dict[str, str]:
     """``{"a": "mppi.lq_guide=0.75", "b": ...}``: what each compare arm sets."""
-    arms = spec.arms or {}
-    return {a: ", ".join(f"{k}={v!r}" for k, v in s.items()) or "defaults" for a, s in arms.items()}
+    return {a: ", ".join(f"{k}={v!r}" for k, v in s.items()) or "defaults" for a, s in (arms or {}).items()}
+
+
+def _write_results(out: Path, plan: Mapping[str, Any], stored: Mapping[str, Mapping[str, Any]]) -> tuple[Any, Any]:
+    """The tables and, for a plan with two compare arms, the paired comparison, from the stored trials."""
+    tables = build_tables(plan, stored)
+    write_tables(out, tables)
+    paired = None
+    if plan.get("compare") is not None:
+        side_a, side_b = sides_from_arms(plan, stored)
+        tol = plan.get("tolerances", {})
+        paired = paired_comparison(side_a, side_b, plan["kind"], tol, ("a", "b"), _arm_labels(plan["compare"]))
+        write_paired(out, paired)
+    return tables, paired
+
+
+def tables_from_dir(out: str | os.PathLike[str]) -> dict[str, Any]:
+    """Rewrite the tables (and the paired comparison) of a sweep folder from the trials stored in
+    it, running nothing: the state of a sweep still running or stopped part way (a cell's ``n``
+    counts its stored trials).  Returns ``{"stored": n, "trials": n, "tables": ..., "paired": ...}``."""
+    out = Path(out)
+    plan = read_plan(out)
+    keys = sorted({k for c in plan["cells"] for k in c["trial_keys"]})
+    stored = load_trials(out, keys)
+    tables, paired = _write_results(out, plan, stored)
+    return {"stored": len(stored), "trials": len(keys), "tables": tables, "paired": paired}
 
 
 def run_sweep(
@@ -237,14 +261,7 @@ def run_sweep(
     if stale:
         log.warning("sweep: some stored trials were made by another commit (%s); use a new folder to rerun them", stale)
 
-    plan = read_plan(out)
-    tables = build_tables(plan, stored)
-    write_tables(out, tables)
-    paired = None
-    if spec.arms is not None:
-        side_a, side_b = sides_from_arms(plan, stored)
-        paired = paired_comparison(side_a, side_b, spec.kind, spec.tolerances, ("a", "b"), _arm_labels(spec))
-        write_paired(out, paired)
+    tables, paired = _write_results(out, read_plan(out), stored)
     prov = experiment.provenance(
         command=command,
         backend=backend,
