@@ -17,6 +17,7 @@ from .learn import eval_model_cmd, export_model_cmd, make_dataset_cmd, train_res
 from .model_cmds import bench, demo, model
 from .reproduce import reproduce_cmd
 from .simulate import simulate
+from .sweep import sweep
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -51,6 +52,7 @@ cli.add_command(eval_model_cmd)
 cli.add_command(export_model_cmd)
 cli.add_command(broncho)
 cli.add_command(reproduce_cmd)
+cli.add_command(sweep)
 
 
 if __name__ == "__main__":  # pragma: no cover
