@@ -9,25 +9,59 @@ Names: every controller of :data:`cwbc.control.CONTROLLER_NAMES` except ``policy
 :func:`cwbc.control.make_controller`, their control period set to the loop's), ``hold`` (returns
 the measured actuation: nothing moves -- for link checks), and ``python:MODULE:FACTORY``
 (``FACTORY(spec, dt)`` returns a controller; for your own code).
+
+``model`` (a learned :class:`cwbc.learn.HybridModel`, :func:`load_model`) makes ``mppi`` plan
+with it; ``shape_feedback`` wraps ``mppi`` in :class:`cwbc.control.ShapeFeedback`: it plans with
+the model (kinematic or learned) corrected by the measured offset of every backbone point
+(:class:`cwbc.control.ShapeCorrectedModel`, the same code ``cwbc simulate --shape-feedback`` runs).
 """
 
 from __future__ import annotations
 
 import importlib
+import os
 import time
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ..control import CONTROLLER_NAMES, ControlInfo, Controller, MPCConfig, MPPIConfig
+from ..control import (
+    CONTROLLER_NAMES,
+    MPPI,
+    ControlInfo,
+    Controller,
+    MPCConfig,
+    MPPIConfig,
+    ShapeCorrectedModel,
+    ShapeFeedback,
+)
 from ..control import make_controller as make_named_controller
 from ..control.registry import configured
 from ..robot import RobotSpec
 
-__all__ = ["CONTROLLERS", "make_controller", "HoldController", "controller_horizon"]
+__all__ = ["CONTROLLERS", "MODEL_CONTROLLERS", "make_controller", "load_model", "HoldController", "controller_horizon"]
 
 CONTROLLERS = (*(n for n in CONTROLLER_NAMES if n != "policy"), "hold", "python:MODULE:FACTORY")
+#: Controllers that can plan with a learned model and with whole-shape feedback.
+MODEL_CONTROLLERS = ("mppi",)
+#: Weight of a new SHAPE measurement in the offset estimate (as ``cwbc simulate --shape-feedback``).
+FEEDBACK_GAIN = 0.5
+
+
+def load_model(path: str | os.PathLike[str], spec: RobotSpec) -> Any:
+    """The learned hybrid model of a ``cwbc train-residual --out DIR`` folder (or its
+    ``model.pt``), checked to describe ``spec``'s robot: ValueError when its segments (rest length,
+    tendon distance) differ, as :class:`cwbc.control.ShapeCorrectedModel` checks them.  (Imports
+    torch.)"""
+    from ..learn import load_cached
+
+    model = load_cached(path)
+    try:
+        ShapeCorrectedModel(spec, model)  # the one geometry check
+    except ValueError as exc:
+        raise ValueError(f"--model {path}: {exc}; train a model on this robot's data") from None
+    return model
 
 
 class HoldController:
@@ -64,11 +98,34 @@ def controller_horizon(ctrl: object, default: int = 10) -> int:
     return default
 
 
-def make_controller(name: str, spec: RobotSpec, dt: float, options: dict[str, Any] | None = None) -> Controller:
+def make_controller(
+    name: str,
+    spec: RobotSpec,
+    dt: float,
+    options: dict[str, Any] | None = None,
+    model: Any = None,
+    shape_feedback: bool = False,
+    feedback_gain: float = FEEDBACK_GAIN,
+) -> Controller:
     """Build a controller by name (see the module docstring).  ``options`` override fields of
-    the controller's config dataclass (``mppi``: e.g. ``{"n_samples": 1000, "horizon": 10}``;
-    names are checked against the dataclass and a wrong one is a ``ValueError``)."""
+    the controller's config dataclass (``mppi``: e.g. ``{"samples": 1000, "horizon": 10}``;
+    names are checked against the dataclass and a wrong one is a ``ValueError``).  ``model``: a
+    learned model to plan with; ``shape_feedback``: plan with the shape-corrected model
+    (``feedback_gain``: weight in (0, 1] of a new measurement); both only for
+    :data:`MODEL_CONTROLLERS`."""
     options = dict(options or {})
+    if (model is not None or shape_feedback) and name not in MODEL_CONTROLLERS:
+        what = "a learned model (--model)" if model is not None else "whole-shape feedback (--shape-feedback)"
+        raise ValueError(
+            f"controller {name!r} cannot plan with {what}: use one of {MODEL_CONTROLLERS}"
+            + ("" if model is not None else ", or the tip-only correction (--tip-feedback) with this controller")
+        )
+    if name in MODEL_CONTROLLERS:
+        cfg = configured(name, options, dt=float(dt))
+        if shape_feedback:
+            corrected = ShapeCorrectedModel(spec, model, gain=feedback_gain)
+            return ShapeFeedback(MPPI(spec, cfg, model=corrected), corrected, cfg.points_per_segment)
+        return MPPI(spec, cfg, model=model)
     if name == "hold":
         if options:
             raise ValueError(f"controller 'hold' takes no options, got {sorted(options)}")

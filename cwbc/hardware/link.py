@@ -16,6 +16,7 @@ valid), ``{"t": s, "bad": text, "why": reason}`` (received, dropped), and
 
 from __future__ import annotations
 
+import collections
 import json
 import os
 import threading
@@ -30,10 +31,22 @@ import serial
 from ..io import JsonLinesFile
 from . import protocol as P
 
-__all__ = ["open_port", "RunLog", "RobotLink", "LinkError", "StopInfo", "StateSample", "CLOCK_CREEP"]
+__all__ = [
+    "open_port",
+    "RunLog",
+    "RobotLink",
+    "LinkError",
+    "StopInfo",
+    "StateSample",
+    "ShapeSample",
+    "CLOCK_CREEP",
+    "HISTORY",
+]
 
 #: How fast the telemetry-transit baseline may rise (s per s): 1000 ppm, 20x a crystal's drift.
 CLOCK_CREEP = 1e-3
+#: STATE frames kept for pairing a SHAPE with the actuation at its robot time (2.5 s at 200 Hz).
+HISTORY = 512
 
 
 class LinkError(RuntimeError):
@@ -89,6 +102,23 @@ class RunLog(JsonLinesFile):
         self.write({"t": round(self.now() if t is None else t, 6), "event": name, **data})
 
 
+def interpolate_actuation(history: list[StateSample], t_ms: int, max_gap_s: float) -> np.ndarray | None:
+    """:meth:`RobotLink.actuation_at` on a list of STATE samples (oldest first)."""
+    after = None
+    for i in range(len(history) - 1, -1, -1):
+        st = history[i]
+        if st.t_ms == t_ms:
+            return st.q
+        if st.t_ms < t_ms:
+            if after is None or (after.t_ms - st.t_ms) * 1e-3 > max_gap_s:
+                return None
+            w = (t_ms - st.t_ms) / (after.t_ms - st.t_ms)
+            out: np.ndarray = st.q + w * (after.q - st.q)
+            return out
+        after = st
+    return None
+
+
 def _json_default(o: object) -> Any:
     if isinstance(o, np.ndarray):
         return o.tolist()
@@ -114,6 +144,16 @@ class StateSample:
 
     q: np.ndarray
     seq: int
+    t_ms: int
+    t_rx: float
+
+
+@dataclass(frozen=True)
+class ShapeSample:
+    """One SHAPE frame: measured backbone ``points (m, 3)`` (m), the robot time ``t_ms`` it was
+    measured at, and the host time it arrived (s, log clock)."""
+
+    points: np.ndarray
     t_ms: int
     t_rx: float
 
@@ -150,7 +190,11 @@ class RobotLink:
         self.stop_info: StopInfo | None = None
         self._armed = False
         self._state: StateSample | None = None
-        self._shape: tuple[float, np.ndarray] | None = None
+        self._shape: ShapeSample | None = None
+        #: the newest STATE frames, oldest first (for :meth:`actuation_at`)
+        self.state_history: collections.deque[StateSample] = collections.deque(maxlen=HISTORY)
+        #: when set to a list, every SHAPE frame is appended to it too (data collection)
+        self.shape_sink: list[ShapeSample] | None = None
         self._hello: P.HelloReply | None = None
         self._acks: dict[int | str, float] = {}  # ACK seq (SET, PING) or "STOP" / "RESET" -> receive time
         self._sent_at: dict[int, float] = {}
@@ -285,7 +329,26 @@ class RobotLink:
     def latest_shape(self) -> tuple[float, np.ndarray] | None:
         """``(t_rx, points (m, 3))`` of the newest SHAPE, or None."""
         with self._slock:
+            return None if self._shape is None else (self._shape.t_rx, self._shape.points)
+
+    def latest_shape_sample(self) -> ShapeSample | None:
+        """The newest SHAPE frame with its robot time, or None."""
+        with self._slock:
             return self._shape
+
+    def wait_shape(self, timeout: float, newer_than: float = -1.0) -> ShapeSample | None:
+        """The first SHAPE frame that arrives after host time ``newer_than``, within ``timeout`` s."""
+        ok = self.wait_for(lambda: self._shape is not None and self._shape.t_rx > newer_than, timeout)
+        return self._shape if ok else None
+
+    def actuation_at(self, t_ms: int, max_gap_s: float) -> np.ndarray | None:
+        """The measured actuation ``(nq,)`` at robot time ``t_ms``: linear interpolation between
+        the two STATE frames around it (their robot times at most ``max_gap_s`` apart), or the
+        STATE of exactly that time; None when no STATE on each side is in hand yet (or the gap is
+        wider)."""
+        with self._slock:
+            hist = list(self.state_history)
+        return interpolate_actuation(hist, t_ms, max_gap_s)
 
     def wait_for(self, pred: Callable[[], bool], timeout: float) -> bool:
         end = time.monotonic() + timeout
@@ -337,11 +400,14 @@ class RobotLink:
                     self.n_duplicate_states += 1  # a repeated frame is not fresh telemetry
                 else:
                     self._state = StateSample(np.asarray(msg.values, dtype=float), msg.seq, msg.t_ms, t)
+                    self.state_history.append(self._state)
                     self.n_states += 1
                     self._track_delay(t, msg.t_ms)
             elif isinstance(msg, P.Shape):
-                self._shape = (t, np.asarray(msg.values, dtype=float).reshape(-1, 3))
+                self._shape = ShapeSample(np.asarray(msg.values, dtype=float).reshape(-1, 3), msg.t_ms, t)
                 self.n_shapes += 1
+                if self.shape_sink is not None:
+                    self.shape_sink.append(self._shape)
             elif isinstance(msg, P.Ack):
                 self._acks[msg.seq] = t
                 if len(self._acks) > 64:

@@ -7,20 +7,30 @@ written and a :attr:`RunResult.stop_reason` with its :data:`EXIT_CODES` entry.
 
 Sequence:
 
-1. ``HELLO``; refuse (``HANDSHAKE``) unless the robot speaks protocol 1 and reports ``nq``
-   actuators, the size of the robot description;
-2. ``RESET`` (starting a run is the operator's clearance to move) and wait for ``ACK,RESET``;
-3. wait for a ``STATE`` with ``nq`` values; refuse if it is outside the limits;
-4. arm the monitors (stale telemetry, stalled loop; see :class:`~cwbc.hardware.link.RobotLink`)
+1. the safety host's handshake (:func:`cwbc.hardware.host.handshake`): ``HELLO`` (protocol 1,
+   ``nq`` actuators), ``RESET`` (starting a run is the operator's clearance to move), the first
+   ``STATE`` inside the limits; with shape feedback or a shape reference, a ``SHAPE`` frame within
+   ``shape_timeout_s`` whose point count fits (:func:`cwbc.hardware.host.require_shape`);
+2. arm the monitors (stale telemetry, stalled loop; see :class:`~cwbc.hardware.link.RobotLink`)
    and loop at ``rate_hz`` for ``duration_s``: newest STATE -> ``controller.step`` with the
    reference at ``t + dt * (1..T)`` -> :class:`~cwbc.hardware.safety.CommandGuard` (limits,
    per-cycle rate limit, finiteness) -> ``SET``;
-5. at the end, or on any fault, ``STOP`` (the robot holds position, latched until the next
+3. at the end, or on any fault, ``STOP`` (the robot holds position, latched until the next
    run's ``RESET``) and the summary.
 
 A controller output that is NaN/inf or of the wrong shape is never sent: the host sends STOP
 and ends with ``UNSAFE``.  An output outside the limits is clipped and counted (or, with
 ``strict_limits``, treated as unsafe).
+
+Shape: every fresh ``SHAPE`` frame is paired with the measured actuation at its robot time
+(``t_ms``, interpolated between the STATE frames around it), resampled to the controller's points
+per segment, given to a :class:`cwbc.control.ShapeSensing` controller (``shape_feedback``:
+whole-shape feedback, the controller's model corrected by the offset of every measured point),
+and scored: the measured tip against the tip reference, the mean point distance against the shape
+reference.  Every cycle event of the log carries the seq of the SET it sent, the tip reference
+(``ref``) and shape reference (``shape_ref``) as the task gives them, before any feedback
+correction, and on a fresh SHAPE the measured tip error (``shape_tip_err_mm``) and shape error
+(``shape_err_mm``).
 
 Timing: cycles are scheduled at ``t0 + k dt``; a cycle that starts more than one period late
 is an overrun, and the schedule skips ahead instead of bursting.  Achieved loop rate =
@@ -34,33 +44,35 @@ from __future__ import annotations
 import logging
 import math
 import os
-import signal
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from types import FrameType
 from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike
 
 from .. import metrics as M
-from ..control import Controller
+from ..control import Controller, ShapeSensing
 from ..io import write_json_atomic
 from ..model import tip as model_tip
 from ..references import TRACKING_KINDS, Reference, load_csv_reference, make_reference
 from ..robot import RobotSpec
 from . import protocol as P
-from .controllers import controller_horizon, make_controller
-from .link import LinkError, RobotLink, RunLog, open_port
+from .controllers import controller_horizon, load_model, make_controller
+from .host import EXIT_CODES, Handshake, Interrupts, Refuse, Schedule, finish, handshake, require_shape, resample
+from .link import LinkError, RobotLink, RunLog, ShapeSample, open_port
 from .safety import CommandGuard, UnsafeCommand
+from .shape_task import hold_reference, load_shape_reference, shape_error_stats
 
 if TYPE_CHECKING:
     import serial
 
 logger = logging.getLogger(__name__)
+
+#: Backbone sampling of a shape reference for a controller that has none of its own.
+DEFAULT_POINTS_PER_SEGMENT = 10
 
 __all__ = [
     "RunConfig",
@@ -71,21 +83,9 @@ __all__ = [
     "run_session",
     "make_run_reference",
     "tip_error_stats",
+    "measured_tip_stats",
+    "controller_points_per_segment",
 ]
-
-#: Exit status of ``cwbc run-robot`` for every way a run can end.
-EXIT_CODES = {
-    "COMPLETED": 0,
-    "HANDSHAKE": 3,
-    "STALE": 4,
-    "NAK": 5,
-    "FAULT": 6,
-    "UNSAFE": 7,
-    "LINK": 8,
-    "CONTROLLER": 9,
-    "STALL": 10,
-    "INTERRUPTED": 130,
-}
 
 
 def _pos(v: Any, name: str, unit: str) -> float:
@@ -123,16 +123,22 @@ class RunConfig:
     strict_limits: bool = False
     settle_s: float = 2.0
     shape_feedback: bool = False
-    shape_feedback_gain: float = 0.2
-    shape_feedback_max: float = 0.02
+    tip_feedback: bool = False
+    tip_feedback_gain: float = 0.2
+    tip_feedback_max: float = 0.02
+    shape_timeout_s: float = 2.0
 
     def __post_init__(self) -> None:
-        if not isinstance(self.shape_feedback, bool):
-            raise ValueError(f"shape_feedback must be true or false, got {self.shape_feedback!r}")
-        g = float(self.shape_feedback_gain)
+        for name in ("shape_feedback", "tip_feedback"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
+        if self.shape_feedback and self.tip_feedback:
+            raise ValueError("give shape_feedback (whole shape) or tip_feedback (tip only), not both")
+        g = float(self.tip_feedback_gain)
         if not (0 < g <= 1):
-            raise ValueError(f"shape_feedback_gain must be in (0, 1] (low-pass weight per cycle), got {g}")
-        _pos(self.shape_feedback_max, "shape_feedback_max", "m")
+            raise ValueError(f"tip_feedback_gain must be in (0, 1] (low-pass weight per cycle), got {g}")
+        _pos(self.tip_feedback_max, "tip_feedback_max", "m")
+        _pos(self.shape_timeout_s, "shape_timeout_s", "s")
         _pos(self.rate_hz, "rate_hz", "Hz")
         if self.duration_s is not None:
             _pos(self.duration_s, "duration_s", "s")
@@ -236,7 +242,9 @@ def measured_tip_stats(t: np.ndarray, shape_tip: np.ndarray, tip_ref: np.ndarray
     if not ok.any():
         return {}
     e = M.tip_errors(shape_tip[ok], np.asarray(tip_ref, dtype=float)[ok])
-    return {"shape_frames": int(ok.sum()), **_mm(M.tracking_metrics(np.asarray(t)[ok], e, settle_s), "shape_tip")}
+    out = {"shape_frames": int(ok.sum()), **_mm(M.tracking_metrics(np.asarray(t)[ok], e, settle_s), "shape_tip")}
+    out["shape_tip_final_mm"] = float(e[-1]) * 1e3
+    return out
 
 
 def run_on_port(
@@ -249,6 +257,7 @@ def run_on_port(
     log_path: str | os.PathLike[str] | None = None,
     meta: dict[str, Any] | None = None,
     log: RunLog | None = None,
+    shape_reference: np.ndarray | None = None,
 ) -> RunResult:
     """Open ``port`` (device path or pyserial URL) and :func:`run_robot` on it.  The log goes to
     ``log_path``, or into ``log`` when the caller has opened it already."""
@@ -263,38 +272,63 @@ def run_on_port(
         log.close()
         return RunResult("LINK", str(exc), EXIT_CODES["LINK"])
     return run_robot(
-        ser, spec, controller, reference, config, log=log, meta={"port": port, "baud": baud, **(meta or {})}
+        ser,
+        spec,
+        controller,
+        reference,
+        config,
+        log=log,
+        meta={"port": port, "baud": baud, **(meta or {})},
+        shape_reference=shape_reference,
     )
 
 
-class _Interrupts:
-    """Ctrl-C and SIGTERM during a session become a flag that the loop checks at safe points
-    (:meth:`check` raises ``KeyboardInterrupt`` there).  A ``KeyboardInterrupt`` raised
-    asynchronously inside ``threading.Event.wait`` can leave the event's internal lock held; the
-    STOP that follows would then deadlock on it (seen as a hung ``run-robot`` after Ctrl-C).  Only
-    the main thread can install signal handlers; elsewhere this does nothing."""
+def controller_points_per_segment(controller: object) -> int | None:
+    """The backbone sampling a controller plans with: ``points_per_segment`` of a
+    :class:`cwbc.control.ShapeSensing` controller, else of its ``config`` (None if it has none)."""
+    for obj in (controller, getattr(controller, "config", None)):
+        v = getattr(obj, "points_per_segment", None)
+        if isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 1:
+            return int(v)
+    return None
 
-    def __init__(self) -> None:
-        self.hit = False
-        self._old: dict[int, Any] = {}  # signal -> the handler it had (whatever signal.signal returned)
 
-    def _handler(self, signum: int, frame: FrameType | None) -> None:
-        self.hit = True
+class _ShapeTracker:
+    """The loop's view of the SHAPE stream: each fresh frame is paired with the measured actuation
+    at its robot time, resampled to the controller's sampling, given to a shape-sensing controller
+    and scored against the task (measured tip and, with a shape reference, the mean shape error)."""
 
-    def install(self) -> _Interrupts:
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                self._old[sig] = signal.signal(sig, self._handler)
-        return self
+    def __init__(self, link: RobotLink, spec: RobotSpec, pps_in: int, stride: int, max_gap_s: float) -> None:
+        self.link, self.spec = link, spec
+        self.pps_in, self.stride, self.max_gap_s = pps_in, stride, max_gap_s
+        self.pending: ShapeSample | None = None
+        self.last_t_rx: float | None = None
+        self.n_unpaired = 0
+        self.n_observed = 0
 
-    def check(self) -> None:
-        if self.hit:
-            raise KeyboardInterrupt
+    def fresh(self, now: float, stale_s: float) -> tuple[ShapeSample, np.ndarray | None] | None:
+        """The newest SHAPE not seen before (and at most ``stale_s`` old), with the actuation at
+        its robot time (None while no STATE after it is in hand); None when there is none."""
+        sh = self.link.latest_shape_sample()
+        if sh is not None and sh.t_rx != self.last_t_rx:
+            self.last_t_rx = sh.t_rx
+            if self.pending is not None:
+                self.n_unpaired += 1  # superseded before a later STATE paired it
+            self.pending = sh
+        sh = self.pending
+        if sh is None:
+            return None
+        if now - sh.t_rx > stale_s:
+            self.pending = None
+            self.n_unpaired += 1
+            return None
+        q = self.link.actuation_at(sh.t_ms, self.max_gap_s)
+        if q is not None:
+            self.pending = None
+        return sh, q
 
-    def restore(self) -> None:
-        for sig, handler in self._old.items():
-            signal.signal(sig, handler)
-        self._old.clear()
+    def points(self, sh: ShapeSample) -> np.ndarray:
+        return resample(sh.points, self.spec, self.pps_in, self.stride)
 
 
 def run_robot(
@@ -305,18 +339,40 @@ def run_robot(
     config: RunConfig = RunConfig(),
     log: RunLog | None = None,
     meta: dict[str, Any] | None = None,
+    shape_reference: np.ndarray | None = None,
 ) -> RunResult:
     """One hardware session on an open pyserial port ``ser`` (see the module docstring).
 
     ``controller``: a :class:`cwbc.control.Controller`; ``reference``: a
     :class:`cwbc.references.Reference` (or anything with ``positions(t) -> (..., 3)``) -- its time
-    0 is the first cycle.
+    0 is the first cycle; ``shape_reference``: a backbone ``(m, 3)`` to hold (m), at the
+    controller's points per segment (:func:`cwbc.hardware.shape_task.load_shape_reference`).
+    With ``config.shape_feedback`` the controller must be a :class:`cwbc.control.ShapeSensing`
+    one (:func:`cwbc.hardware.controllers.make_controller` with ``shape_feedback=True``).
     """
     if not isinstance(controller, Controller):
         raise ValueError(
             f"controller must be a cwbc.control.Controller (reset(seed=None), step(q, tip_ref, shape_ref=None, "
             f"obstacles=None), info), got {type(controller).__name__}"
         )
+    sensing = controller if isinstance(controller, ShapeSensing) else None
+    if config.shape_feedback and sensing is None:
+        raise ValueError(
+            "shape_feedback needs a controller that plans with the shape-corrected model (a "
+            "cwbc.control.ShapeSensing controller, e.g. make_controller('mppi', ..., shape_feedback=True)); "
+            f"got {type(controller).__name__} -- use tip_feedback for controllers without a model"
+        )
+    pps_ctrl = controller_points_per_segment(controller)
+    shape_ref = None
+    if shape_reference is not None:
+        shape_ref = np.asarray(shape_reference, dtype=float)
+        want = spec.n_segments * (pps_ctrl or shape_ref.shape[0] // spec.n_segments)
+        if shape_ref.shape != (want, 3) or not np.all(np.isfinite(shape_ref)):
+            raise ValueError(
+                f"shape_reference must be ({want}, 3) finite points (the controller's "
+                f"{pps_ctrl} points per segment), got shape {shape_ref.shape}"
+            )
+        pps_ctrl = want // spec.n_segments
     log = log or RunLog(None)
     ref = _ref_fn(reference)
     duration = config.duration_s if config.duration_s is not None else getattr(reference, "duration", None)
@@ -335,6 +391,8 @@ def run_robot(
         duration_s=float(duration),
         reference=(reference.describe() if hasattr(reference, "describe") else str(reference)),
         controller=type(controller).__name__,
+        shape_reference=shape_ref,
+        points_per_segment=pps_ctrl,
         **(meta or {}),
     )
     link = RobotLink(ser, spec.nq, log, stale_s=config.stale_s, stall_s=config.stall_s or config.stale_s)
@@ -344,103 +402,78 @@ def run_robot(
     rec_cmd: list[np.ndarray] = []
     rec_ref: list[np.ndarray] = []
     rec_shapes: list[tuple[float, np.ndarray, np.ndarray]] = []
+    rec_shape_err: list[tuple[float, float]] = []
     last_shape_t = None
     offset = np.zeros(3)
     ctrl_times: list[float] = []
     state_age: list[float] = []
     sense_to_set: list[float] = []
-    periods: list[float] = []
-    overruns = 0
-    guard: CommandGuard | None = None
+    hs: Handshake | None = None
+    sched: Schedule | None = None
+    tracker: _ShapeTracker | None = None
     reason, message = "COMPLETED", "run completed"
-    hello = None
     t_loop0 = t_end = None
-    intr = _Interrupts().install()
+    intr = Interrupts().install()
     try:
-        # ------------------------------------------------------------ handshake
         to = config.handshake_timeout_s
-        try:
-            hello = link.hello(timeout=to)
-        except LinkError as exc:
-            raise _Refuse(str(exc)) from None
-        intr.check()
-        log.event("hello", version=hello.version, n_actuators=hello.n_actuators, firmware=hello.firmware)
-        if hello.version != P.PROTOCOL_VERSION:
-            raise _Refuse(f"robot speaks protocol version {hello.version}; this host speaks {P.PROTOCOL_VERSION}")
-        if hello.n_actuators != spec.nq:
-            raise _Refuse(
-                f"robot '{hello.firmware}' reports {hello.n_actuators} actuators but the robot description "
-                f"'{spec.name}' has nq = {spec.nq} ({spec.n_segments} segments x 3); refusing to start -- "
-                "pass the matching --robot file"
-            )
-        if not link.request(P.Reset(), "RESET", to):
-            raise _Refuse(f"robot did not acknowledge RESET within {to:g} s")
-        t_reset = log.now()
-        intr.check()
-        st = link.wait_state(to, newer_than=t_reset)
-        intr.check()
-        if st is None:
-            raise _Refuse(f"no STATE with {spec.nq} values within {to:g} s after RESET")
-        late = [f for f in link.faults if f[0] >= t_reset]
-        if late:
-            raise _Refuse(f"robot reported FAULT {late[-1][1]}: {late[-1][2]} right after RESET; refusing to start")
-        try:
-            guard = CommandGuard(
-                spec,
-                CommandGuard.max_step_from_rate(config.max_rate, dt),
-                st.q,
-                strict=config.strict_limits,
-            )
-        except ValueError as exc:
-            raise _Refuse(str(exc)) from None
+        hs = handshake(link, spec, to, CommandGuard.max_step_from_rate(config.max_rate, dt), intr, config.strict_limits)
+        guard = hs.guard
+        if config.shape_feedback or shape_ref is not None:  # the task needs the measured shape
+            sh0, pps_in, stride = require_shape(link, spec, config.shape_timeout_s, hs.t_reset, pps_ctrl)
+            tracker = _ShapeTracker(link, spec, pps_in, stride, max_gap_s=config.stale_s)
+            log.event("shape_sensor", points=int(sh0.points.shape[0]), points_per_segment=pps_in, stride=stride)
         controller.reset()
         # ------------------------------------------------------------ loop
         link.arm()
         t_loop0 = log.now()
-        log.event("start", t=t_loop0, q0=st.q)
-        k = 0
-        last_start = None
+        log.event("start", t=t_loop0, q0=hs.state.q)
+        sched = Schedule(link, dt, t_loop0)
         while True:
-            t_sched = t_loop0 + k * dt
-            wait = t_sched - log.now()
-            if wait > 0 and link.stopped.wait(wait):
+            t_start = sched.wait(intr)
+            if t_start is None:
                 break
-            intr.check()
-            if link.stopped.is_set():
-                break
-            t_start = log.now()
             rel = t_start - t_loop0
             if rel >= duration:
                 break
-            if last_start is not None:
-                periods.append(t_start - last_start)
-            last_start = t_start
-            if t_start - t_sched > dt:
-                overruns += 1
-                k = int((t_start - t_loop0) / dt)  # skip ahead, do not burst
             st = link.latest_state()
             assert st is not None
             tip_ref = np.asarray(ref(rel + dt * np.arange(1, horizon + 1)), dtype=float)
             sh = link.latest_shape()
             shape_tip = sh[1][-1] if (sh is not None and t_start - sh[0] <= config.stale_s) else None
+            extra: dict[str, Any] = {}
             # sh is not None whenever shape_tip is (hence the ignores)
             if shape_tip is not None and sh[0] != last_shape_t:  # type: ignore[index]  # a new SHAPE: score it at its own time
                 last_shape_t = sh[0]  # type: ignore[index]
                 rel_sh = sh[0] - t_loop0  # type: ignore[index]
-                rec_shapes.append((rel_sh, shape_tip, np.asarray(ref(rel_sh), dtype=float)))
-            if config.shape_feedback and shape_tip is not None:
+                tip_at = np.asarray(ref(rel_sh), dtype=float)
+                rec_shapes.append((rel_sh, shape_tip, tip_at))
+                extra["shape_fresh"] = True
+                extra["shape_tip_err_mm"] = round(float(np.linalg.norm(shape_tip - tip_at)) * 1e3, 4)
+            if tracker is not None:
+                got = tracker.fresh(t_start, config.stale_s)
+                if got is not None and got[1] is not None:
+                    pts = tracker.points(got[0])
+                    if shape_ref is not None:
+                        e_sh = float(np.linalg.norm(pts - shape_ref, axis=-1).mean())
+                        rec_shape_err.append((got[0].t_rx - t_loop0, e_sh))
+                        extra["shape_err_mm"] = round(e_sh * 1e3, 4)
+                    if sensing is not None and config.shape_feedback:
+                        sensing.observe_shape(np.clip(got[1], spec.q_min, spec.q_max), pts)
+                        tracker.n_observed += 1
+                        extra["shape_observed_t_ms"] = got[0].t_ms
+            if config.tip_feedback and shape_tip is not None:
                 q_in = np.clip(st.q, spec.q_min, spec.q_max)
                 seen = shape_tip - model_tip(spec, q_in)
-                offset = offset + config.shape_feedback_gain * (seen - offset)
+                offset = offset + config.tip_feedback_gain * (seen - offset)
                 norm = float(np.linalg.norm(offset))
-                if norm > config.shape_feedback_max:
-                    offset *= config.shape_feedback_max / norm
+                if norm > config.tip_feedback_max:
+                    offset *= config.tip_feedback_max / norm
                 tip_ref = tip_ref - offset
             tc = time.perf_counter()
             try:
                 # sensor noise may put a measurement a hair outside the limits; controllers
                 # expect q inside them (the raw measurement is what the log keeps)
-                u = controller.step(np.clip(st.q, spec.q_min, spec.q_max), tip_ref, shape_ref=None, obstacles=None)
+                u = controller.step(np.clip(st.q, spec.q_min, spec.q_max), tip_ref, shape_ref=shape_ref, obstacles=None)
             except Exception as exc:  # a controller bug must still stop the robot
                 link.stop("CONTROLLER", f"controller raised {type(exc).__name__}: {exc}")
                 break
@@ -450,7 +483,8 @@ def run_robot(
             except UnsafeCommand as exc:
                 link.stop("UNSAFE", f"unsafe controller output never sent: {exc}")
                 break
-            if link.send_set(cmd) is None:
+            set_seq = link.send_set(cmd)
+            if set_seq is None:
                 break
             t_sent = log.now()
             state_age.append(t_start - st.t_rx)
@@ -459,36 +493,33 @@ def run_robot(
             rec_q.append(st.q)
             rec_cmd.append(cmd)
             rec_ref.append(np.asarray(ref(rel), dtype=float))
-            extra = {} if shape_tip is None else {"shape_t": round(sh[0] - t_loop0, 6), "shape_tip": shape_tip}  # type: ignore[index]
-            if config.shape_feedback:
+            if shape_tip is not None:
+                extra.update(shape_t=round(sh[0] - t_loop0, 6), shape_tip=shape_tip)  # type: ignore[index]
+            if config.tip_feedback:
                 extra["offset"] = offset
+            if shape_ref is not None:
+                extra["shape_ref"] = shape_ref
             log.event(
                 "cycle",
                 t=t_sent,
-                k=k,
+                k=sched.k,
                 t_cycle=round(rel, 6),
                 state_seq=st.seq,
+                set_seq=set_seq,
                 q=st.q,
                 ref=rec_ref[-1],
                 ctrl_ms=round(ctrl_times[-1] * 1e3, 4),
                 **extra,
             )
-            k += 1
+            sched.advance()
         t_end = log.now()
-    except _Refuse as exc:
+    except Refuse as exc:
         reason, message = "HANDSHAKE", str(exc)
     except KeyboardInterrupt:
         reason, message = "INTERRUPTED", "interrupted by the user (Ctrl-C)"
     finally:
-        if link.stop_info is None:
-            link.stop(reason, message)
-        info = link.stop_info
-        assert info is not None
+        info, stop_acked = finish(link, reason, message, intr)
         reason, message = info.reason, info.message
-        stop_acked = link.wait_stop_ack(0.3)
-        link.disarm()
-        link.close()
-        intr.restore()
     if t_end is None:
         t_end = log.now()
     cycles = len(rec_t)
@@ -499,25 +530,28 @@ def run_robot(
     ref_arr = np.asarray(rec_ref).reshape(-1, 3)
     stats: dict[str, Any] = {
         "robot": spec.name,
-        "firmware": hello.firmware if hello else None,
+        "firmware": hs.hello.firmware if hs else None,
         "cycles": cycles,
         "elapsed_s": elapsed,
         "loop_rate_hz": (cycles / elapsed) if elapsed > 0 else 0.0,
         "target_rate_hz": config.rate_hz,
-        "overruns": overruns,
-        "period_ms": _pct(periods),
+        "overruns": sched.overruns if sched else 0,
+        "period_ms": _pct(sched.periods if sched else []),
         "controller_ms": _pct(ctrl_times),
         "ack_rtt_ms": _pct(link.rtts),
         "state_age_ms": _pct(state_age),
         "sense_to_set_ms": _pct(sense_to_set),
         "state_extra_delay_ms": _pct(link.state_delays),
         "link": link.counters(),
-        "guard": guard.counters() if guard else {},
+        "guard": hs.guard.counters() if hs else {},
         "stop_acked": stop_acked,
         "stop_t_s": info.t,
         "faults": [list(f) for f in link.faults],
         "naks": [list(n) for n in link.naks],
     }
+    if tracker is not None:
+        stats["shape_observed"] = tracker.n_observed
+        stats["shape_unpaired"] = tracker.n_unpaired
     if cycles:
         stats.update(tip_error_stats(spec, t_arr, q_arr, ref_arr, config.settle_s))
         if rec_shapes:
@@ -529,15 +563,14 @@ def run_robot(
                     config.settle_s,
                 )
             )
+        if rec_shape_err:
+            e = np.array(rec_shape_err)
+            stats.update(shape_error_stats(e[:, 0], e[:, 1], config.settle_s))
     code = EXIT_CODES[reason]
     log.event("end", stop_reason=reason, message=message, exit_code=code, summary=stats)
     logger.info("run-robot stopped: %s (%s), exit code %d", reason, message, code)
     log.close()
     return RunResult(reason, message, code, stats, t_arr, q_arr, cmd_arr, ref_arr)
-
-
-class _Refuse(Exception):
-    """Internal: the handshake refused to start."""
 
 
 def make_run_reference(
@@ -562,24 +595,36 @@ def run_session(
     port: str,
     spec: RobotSpec,
     controller_name: str,
-    reference: TipReference | Callable[[ArrayLike], np.ndarray],
+    reference: TipReference | Callable[[ArrayLike], np.ndarray] | None,
     config: RunConfig,
     baud: int = P.DEFAULT_BAUD,
     log_path: str | os.PathLike[str] | None = None,
     controller_options: dict[str, Any] | None = None,
+    model_path: str | os.PathLike[str] | None = None,
+    shape_reference_path: str | os.PathLike[str] | None = None,
 ) -> tuple[RunResult, Path | None]:
-    """Build the controller by name, :func:`run_on_port`, and write the summary next to the log
-    (``<log>.summary.json``, atomically).  Returns the result and the summary path (or None)."""
-    ctrl = make_controller(controller_name, spec, config.dt, controller_options)
+    """Build the controller by name (planning with the learned model of ``model_path`` and with
+    whole-shape feedback when ``config.shape_feedback``), load the shape reference CSV, and
+    :func:`run_on_port`; write the summary next to the log (``<log>.summary.json``, atomically).
+    ``reference`` None: hold the shape reference's tip for ``config.duration_s``.  Every bad
+    input is a ValueError before anything is sent.  Returns the result and the summary path."""
+    model = load_model(model_path, spec) if model_path is not None else None
+    ctrl = make_controller(controller_name, spec, config.dt, controller_options, model, config.shape_feedback)
+    shape_ref = None
+    if shape_reference_path is not None:
+        pps = controller_points_per_segment(ctrl) or DEFAULT_POINTS_PER_SEGMENT
+        shape_ref = load_shape_reference(shape_reference_path, spec, pps)
+    if reference is None:
+        if shape_ref is None or config.duration_s is None:
+            raise ValueError("give a tip reference, or a shape reference and a duration (its tip is held)")
+        reference = hold_reference(shape_ref[-1], config.duration_s)
+    meta: dict[str, Any] = {"controller_name": controller_name, "controller_options": controller_options or {}}
+    if model_path is not None:
+        meta["model"] = {"path": str(model_path), "info": getattr(model, "info", {})}
+    if shape_reference_path is not None:
+        meta["shape_reference_path"] = str(shape_reference_path)
     res = run_on_port(
-        port,
-        spec,
-        ctrl,
-        reference,
-        config,
-        baud=baud,
-        log_path=log_path,
-        meta={"controller_name": controller_name, "controller_options": controller_options or {}},
+        port, spec, ctrl, reference, config, baud=baud, log_path=log_path, meta=meta, shape_reference=shape_ref
     )
     summary_path = None
     if log_path is not None:

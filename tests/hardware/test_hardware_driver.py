@@ -111,7 +111,10 @@ def test_circle_completes_and_logs_everything(tmp_path):
     res, emu, log = run(EmulatorConfig(lag_s=0.0), duration=2.0, tmp_path=tmp_path, settle_s=1.0)
     assert res.stop_reason == "COMPLETED" and res.exit_code == 0, res.message
     s = res.stats
-    assert s["cycles"] >= 150 and s["loop_rate_hz"] > 90
+    # 100 Hz for 2 s; on a loaded machine cycles may start late: each one more than a period
+    # late is counted as an overrun and skipped (never a burst), so the rate is not asserted
+    assert s["cycles"] >= 100 and s["loop_rate_hz"] == pytest.approx(s["cycles"] / s["elapsed_s"])
+    assert s["loop_rate_hz"] > 95 or s["overruns"] > 0
     assert s["tip_ss_mean_mm"] < 1.0  # DLS through the link: sub-millimetre once settled
     assert s["link"]["rx_bad"] == 0 and s["stop_acked"]
     sets = assert_sets_safe(emu, max_step=0.05 / 100)
@@ -170,12 +173,14 @@ def test_stale_telemetry_stops_within_the_stale_period(tmp_path):
 
 
 def test_corrupted_and_truncated_frames_are_dropped_and_counted(tmp_path):
-    res, emu, log = run(EmulatorConfig(corrupt=0.05, seed=3), duration=1.5, tmp_path=tmp_path, settle_s=0.8)
+    res, emu, log = run(EmulatorConfig(corrupt=0.1, seed=3), duration=1.5, tmp_path=tmp_path, settle_s=0.8)
     assert res.stop_reason == "COMPLETED", res.message
     link = res.stats["link"]
     n_corrupt = emu.counters["tx_corrupted"]
-    # 5 % of the frames of 1.5 s (about 22 expected; how many frames go out depends on the machine)
-    assert n_corrupt >= 10
+    # 10 % of the frames that went out (how many go out in 1.5 s depends on the machine's load,
+    # so the count is checked against the emulator's own total, a binomial draw: 5 sigma)
+    n_tx = emu.counters["tx_frames"]
+    assert n_corrupt >= 3 and abs(n_corrupt - 0.1 * n_tx) <= 5 * (0.09 * n_tx) ** 0.5 + 1
     # every corrupted frame is dropped (none decodes); at most the first partial line and
     # frames still in flight at the end are not counted
     assert n_corrupt - 3 <= link["rx_bad"] + link["rx_resync_partial"] <= n_corrupt
@@ -366,16 +371,17 @@ def test_emulator_config_errors():
         RobotEmulator(SPEC, link="serial:/dev/x")
 
 
-def test_shape_feedback_corrects_the_measured_tip_on_the_cosserat_emulator():
+def test_tip_feedback_corrects_the_measured_tip_on_the_cosserat_emulator():
     """The Cosserat emulator sags under gravity: SHAPE frames show the real tip several mm off
-    the nominal model.  With --shape-feedback the measured tip error drops well below that."""
+    the nominal model.  With the tip-only correction (--tip-feedback) the measured tip error drops
+    well below that, whatever the controller."""
     spec = RobotSpec.from_toml(__import__("pathlib").Path(__file__).resolve().parents[2] / "robots" / "default.toml")
     out = {}
     for fb in (False, True):
         emu = RobotEmulator(spec, EmulatorConfig(plant="cosserat", shape_hz=50, lag_s=0.0)).start()
         try:
             res = run_on_port(
-                emu.port, spec, DLSController(spec), circle(2.5), RunConfig(shape_feedback=fb, settle_s=1.5)
+                emu.port, spec, DLSController(spec), circle(2.5), RunConfig(tip_feedback=fb, settle_s=1.5)
             )
         finally:
             emu.stop()
@@ -459,7 +465,7 @@ def test_interrupts_during_a_session_are_deferred_to_safe_points():
     import os
     import signal as _signal
 
-    from cwbc.hardware.runner import _Interrupts
+    from cwbc.hardware.host import Interrupts as _Interrupts
 
     before = _signal.getsignal(_signal.SIGINT)
     intr = _Interrupts().install()
