@@ -1,5 +1,5 @@
-"""``cwbc run-robot``, ``cwbc emulate-robot`` and ``cwbc replay`` (see :mod:`cwbc.hardware` and
-:mod:`cwbc.teleop.replay`)."""
+"""``cwbc run-robot``, ``cwbc collect-dataset``, ``cwbc emulate-robot`` and ``cwbc replay`` (see
+:mod:`cwbc.hardware` and :mod:`cwbc.teleop.replay`)."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ from pathlib import Path
 
 import click
 
+from cwbc.hardware.collect import CollectConfig, collect_on_port
 from cwbc.hardware.emulator import EmulatorConfig, RobotEmulator
 from cwbc.hardware.runner import RunConfig, make_run_reference, run_session
 from cwbc.plant import PLANT_KINDS
@@ -18,7 +19,7 @@ from cwbc.references import TRACKING_KINDS
 from cwbc.sim.teleop_report import replay_control
 from cwbc.teleop.replay import CONTROL_LOG_KIND, log_kind, replay
 
-from .common import load_robot, robot_option
+from .common import load_robot, progress_bar, robot_option
 
 _SCENARIOS = TRACKING_KINDS
 
@@ -123,9 +124,34 @@ def _ms(d: dict, key: str) -> str:
     help="Treat controller output outside the limits as unsafe (STOP) instead of clipping it.",
 )
 @click.option(
+    "--shape-reference",
+    "shape_reference_path",
+    type=click.Path(dir_okay=False, exists=True),
+    default=None,
+    help=(
+        "CSV x,y,z (m): a whole-body shape to hold, one row per backbone point (base excluded, tip last, "
+        "points_per_segment per segment). Without --scenario/--reference its tip is held for --duration."
+    ),
+)
+@click.option(
+    "--model",
+    "model_path",
+    type=click.Path(exists=True),
+    default=None,
+    help="Plan with the learned hybrid model of this `cwbc train-residual --out` folder (mppi only).",
+)
+@click.option(
     "--shape-feedback",
     is_flag=True,
-    help="Correct the reference by the measured tip offset when the robot sends SHAPE frames.",
+    help=(
+        "Whole-shape feedback: every measured SHAPE point corrects the model the controller plans with "
+        "(mppi; refused without SHAPE frames)."
+    ),
+)
+@click.option(
+    "--tip-feedback",
+    is_flag=True,
+    help="Tip-only correction: shift the reference by the measured tip offset (any controller).",
 )
 @click.option(
     "--log",
@@ -149,7 +175,10 @@ def run_robot_cmd(
     stale_ms,
     max_rate,
     strict_limits,
+    shape_reference_path,
+    model_path,
     shape_feedback,
+    tip_feedback,
     log_path,
     as_json,
 ):
@@ -170,11 +199,16 @@ def run_robot_cmd(
       cwbc emulate-robot --link pty            # prints: PORT /dev/pts/5
       cwbc run-robot --port /dev/pts/5 --scenario circle --duration 10
       cwbc run-robot --port socket://127.0.0.1:5555 --reference path.csv --log run.jsonl
+      cwbc run-robot --port /dev/pts/5 --model model/ --shape-reference shape.csv --shape-feedback --duration 10
       cwbc replay run.jsonl
     """
     spec = load_robot(robot_path)
-    if scenario is None and reference_path is None:
+    if scenario is None and reference_path is None and shape_reference_path is None:
         scenario = "circle"
+    if shape_reference_path is not None and scenario is None and reference_path is None and duration_s is None:
+        raise click.BadParameter(
+            "holding a shape reference without a tip trajectory needs --duration", param_hint="--duration"
+        )
     if scenario is not None and reference_path is not None:
         raise click.BadParameter("give --scenario or --reference, not both", param_hint="--reference")
     opts = {}
@@ -187,7 +221,11 @@ def run_robot_cmd(
         except json.JSONDecodeError:
             opts[key] = val
     try:
-        reference = make_run_reference(scenario, reference_path, seed=seed, duration=duration_s)
+        reference = (
+            None
+            if scenario is None and reference_path is None
+            else make_run_reference(scenario, reference_path, seed=seed, duration=duration_s)
+        )
         config = RunConfig(
             rate_hz=rate_hz,
             duration_s=duration_s,
@@ -195,6 +233,7 @@ def run_robot_cmd(
             max_rate=max_rate,
             strict_limits=strict_limits,
             shape_feedback=shape_feedback,
+            tip_feedback=tip_feedback,
         )
     except ValueError as exc:
         raise click.UsageError(str(exc)) from None
@@ -203,9 +242,18 @@ def run_robot_cmd(
     _sigterm_as_interrupt()
     try:
         res, summary_path = run_session(
-            port, spec, controller_name, reference, config, baud=baud, log_path=log_path, controller_options=opts
+            port,
+            spec,
+            controller_name,
+            reference,
+            config,
+            baud=baud,
+            log_path=log_path,
+            controller_options=opts,
+            model_path=model_path,
+            shape_reference_path=shape_reference_path,
         )
-    except ValueError as exc:  # controller could not be built: nothing was sent
+    except ValueError as exc:  # a bad controller, model or shape file: nothing was sent
         raise click.UsageError(str(exc)) from None
     s = res.summary()
     if as_json:
@@ -232,6 +280,13 @@ def run_robot_cmd(
                 f"  measured tip     RMSE {s['shape_tip_rmse_mm']:.2f} mm, mean {s['shape_tip_mean_mm']:.2f} mm{ss} "
                 f"({s['shape_frames']} SHAPE frames)"
             )
+            click.echo(f"                   final {s['shape_tip_final_mm']:.3f} mm (the last SHAPE frame)")
+        if "shape_err_mean_mm" in s:
+            ss = f", steady mean {s['shape_err_ss_mean_mm']:.3f} mm" if "shape_err_ss_mean_mm" in s else ""
+            click.echo(
+                f"  shape error      mean {s['shape_err_mean_mm']:.3f} mm{ss}, final {s['shape_err_final_mm']:.3f} mm "
+                "(mean over the measured backbone points)"
+            )
         link = s.get("link", {})
         click.echo(
             f"  frames           sent {link.get('tx_frames', 0)}, received {link.get('rx_frames', 0)}, "
@@ -242,6 +297,145 @@ def run_robot_cmd(
         click.echo(f"cwbc run-robot: STOP sent -- {res.stop_reason}: {res.message}", err=True)
     else:
         click.echo("cwbc run-robot: completed; STOP sent (the robot holds until the next RESET)", err=True)
+    sys.exit(res.exit_code)
+
+
+@click.command("collect-dataset")
+@click.option("--port", required=True, help="Device path or pyserial URL of the robot (as for run-robot).")
+@click.option(
+    "--duration",
+    "duration_s",
+    type=click.FloatRange(min=0, min_open=True),
+    required=True,
+    help="How long to collect, s.",
+)
+@click.option("--out", "out_path", type=click.Path(dir_okay=False), required=True, help="Dataset file (.npz).")
+@robot_option
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Seed of the excitation.")
+@click.option(
+    "--max-rate",
+    type=click.FloatRange(min=0, min_open=True),
+    default=0.02,
+    show_default=True,
+    help="Largest speed of any actuation entry, m/s.",
+)
+@click.option(
+    "--rate",
+    "rate_hz",
+    type=click.FloatRange(min=0, min_open=True),
+    default=50.0,
+    show_default=True,
+    help="Setpoint rate, Hz.",
+)
+@click.option(
+    "--margin",
+    type=click.FloatRange(0, 0.45),
+    default=0.05,
+    show_default=True,
+    help="Fraction of each actuator's range kept clear of either limit.",
+)
+@click.option(
+    "--dwell",
+    "dwell_s",
+    type=click.FloatRange(min=0),
+    default=0.4,
+    show_default=True,
+    help="Time at each waypoint, s.",
+)
+@click.option(
+    "--settle",
+    "settle_s",
+    type=click.FloatRange(min=0),
+    default=0.15,
+    show_default=True,
+    help="A SHAPE counts only after the measured actuation was steady this long, s.",
+)
+@click.option(
+    "--steady-tol",
+    type=click.FloatRange(min=0, min_open=True),
+    default=5e-5,
+    show_default=True,
+    help="How steady, m (above the STATE noise).",
+)
+@click.option("--baud", type=click.IntRange(min=1), default=115200, show_default=True, help="Baud rate.")
+@click.option(
+    "--log",
+    "log_path",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="Log file (JSON lines; default: OUT with .jsonl).",
+)
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+def collect_dataset_cmd(
+    port,
+    duration_s,
+    out_path,
+    robot_path,
+    seed,
+    max_rate,
+    rate_hz,
+    margin,
+    dwell_s,
+    settle_s,
+    steady_tol,
+    baud,
+    log_path,
+    quiet,
+):
+    """Record a backbone dataset on the robot through its shape sensor (SHAPE frames).
+
+    Drives the robot through a smooth random excitation inside the limits (minus --margin) and
+    the rate limit, dwelling at each waypoint; keeps each SHAPE frame taken once the measured
+    actuation was steady for --settle s, paired with the STATE actuation at the same robot time.
+    Writes the dataset `cwbc train-residual --data` reads.  Same safety host as run-robot
+    (STOP on stale telemetry, NAK, FAULT, Ctrl-C; same exit codes); refuses to start when no
+    SHAPE frame comes within 2 s or its point count does not fit --robot.  On Ctrl-C or a fault
+    what was kept is written, marked incomplete (meta_json: complete false).
+
+    \b
+    Examples:
+      cwbc emulate-robot --plant cosserat --shape-hz 30     # prints: PORT /dev/pts/5
+      cwbc collect-dataset --port /dev/pts/5 --duration 120 --out robot.npz
+      cwbc train-residual --data robot.npz --out model/
+    """
+    spec = load_robot(robot_path)
+    try:
+        cfg = CollectConfig(
+            duration_s=duration_s,
+            rate_hz=rate_hz,
+            max_rate=max_rate,
+            margin=margin,
+            seed=seed,
+            dwell_s=dwell_s,
+            settle_s=settle_s,
+            steady_tol=steady_tol,
+        )
+    except ValueError as exc:
+        raise click.UsageError(str(exc)) from None
+    out = Path(out_path)
+    log = Path(log_path) if log_path else out.with_suffix(".jsonl")
+    _sigterm_as_interrupt()
+    with progress_bar(not quiet) as progress:
+        res = collect_on_port(port, spec, cfg, out, baud=baud, log_path=log, progress=progress)
+    m = res.meta
+    if m:
+        dropped = ", ".join(f"{k} {v}" for k, v in m.get("dropped", {}).items())
+        click.echo(
+            f"robot {spec.name} / firmware {m.get('firmware')}: {m.get('kept', 0)} samples kept of "
+            f"{m.get('shape_frames', 0)} SHAPE frames in {m.get('duration_s', 0):.1f} s (dropped: {dropped or '-'})"
+        )
+        cov = m.get("coverage", {})
+        if cov and m.get("kept"):
+            worst = min(cov, key=lambda k: cov[k]["span"])
+            click.echo(f"  coverage         lowest span {cov[worst]['span']:.0%} of the range ({worst})")
+    if res.path is not None:
+        click.echo(f"  wrote            {res.path} ({'complete' if res.complete else 'INCOMPLETE'}); log {log}")
+    else:
+        click.echo(f"  nothing written  (no sample kept); log {log}")
+    if res.exit_code != 0:
+        click.echo(f"cwbc collect-dataset: STOP sent -- {res.stop_reason}: {res.message}", err=True)
+    else:
+        click.echo("cwbc collect-dataset: completed; STOP sent (the robot holds until the next RESET)", err=True)
     sys.exit(res.exit_code)
 
 
@@ -306,6 +500,13 @@ def run_robot_cmd(
     show_default=True,
     help="SHAPE rate (0: none; cosserat: 20 by default).",
 )
+@click.option(
+    "--points-per-segment",
+    type=click.IntRange(min=1),
+    default=10,
+    show_default=True,
+    help="Backbone points per segment in each SHAPE frame.",
+)
 @click.option("--lag-ms", type=click.FloatRange(min=0), default=20.0, show_default=True, help="Actuator time constant.")
 @click.option(
     "--noise",
@@ -344,6 +545,7 @@ def emulate_robot_cmd(
     n_actuators,
     telemetry_hz,
     shape_hz,
+    points_per_segment,
     lag_ms,
     noise_m,
     watchdog_ms,
@@ -371,6 +573,7 @@ def emulate_robot_cmd(
             plant=plant,
             telemetry_hz=telemetry_hz,
             shape_hz=shape_hz,
+            points_per_segment=points_per_segment,
             lag_s=lag_ms / 1e3,
             noise_m=noise_m,
             watchdog_s=watchdog_ms / 1e3,

@@ -12,7 +12,7 @@ from rich.logging import RichHandler
 from .broncho import broncho
 from .compare import compare_cmd, train_policy_cmd
 from .control import control_cmd
-from .hardware import emulate_robot_cmd, replay_cmd, run_robot_cmd
+from .hardware import collect_dataset_cmd, emulate_robot_cmd, replay_cmd, run_robot_cmd
 from .learn import eval_model_cmd, export_model_cmd, make_dataset_cmd, train_residual_cmd
 from .model_cmds import bench, demo, model
 from .reproduce import reproduce_cmd
@@ -38,6 +38,7 @@ def cli(verbose: int) -> None:
 cli.add_command(model)
 cli.add_command(run_robot_cmd)
 cli.add_command(emulate_robot_cmd)
+cli.add_command(collect_dataset_cmd)
 cli.add_command(replay_cmd)
 cli.add_command(bench)
 cli.add_command(demo)

@@ -336,6 +336,15 @@ class RobotLink:
         with self._slock:
             return self._shape
 
+    def drain_shapes(self) -> tuple[list[ShapeSample], list[StateSample]]:
+        """The SHAPE frames gathered in :attr:`shape_sink` since the last call (the sink is
+        emptied) and a copy of the STATE history, taken together under the link's lock."""
+        with self._slock:
+            got = list(self.shape_sink or [])
+            if self.shape_sink is not None:
+                self.shape_sink.clear()
+            return got, list(self.state_history)
+
     def wait_shape(self, timeout: float, newer_than: float = -1.0) -> ShapeSample | None:
         """The first SHAPE frame that arrives after host time ``newer_than``, within ``timeout`` s."""
         ok = self.wait_for(lambda: self._shape is not None and self._shape.t_rx > newer_than, timeout)
