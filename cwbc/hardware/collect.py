@@ -192,15 +192,15 @@ class CollectResult:
         return self.stop_reason == "COMPLETED"
 
 
-def coverage(spec: RobotSpec, q: np.ndarray) -> dict[str, dict[str, float]]:
+def coverage(spec: RobotSpec, q: np.ndarray) -> dict[str, dict[str, float | None]]:
     """Per actuator: the kept samples' lowest and highest value (m), the fraction of the range
     between them (``span``) and the fraction of :data:`COVERAGE_BINS` equal bins of the range
     that hold a sample (``bins``)."""
-    out: dict[str, dict[str, float]] = {}
+    out: dict[str, dict[str, float | None]] = {}
     for j, label in enumerate(spec.q_labels()):
         lo, hi = float(spec.q_min[j]), float(spec.q_max[j])
         if q.shape[0] == 0:
-            out[label] = {"min": math.nan, "max": math.nan, "span": 0.0, "bins": 0.0}
+            out[label] = {"min": None, "max": None, "span": 0.0, "bins": 0.0}
             continue
         x = q[:, j]
         idx = np.clip(((x - lo) / (hi - lo) * COVERAGE_BINS).astype(int), 0, COVERAGE_BINS - 1)
@@ -284,7 +284,12 @@ def collect_dataset(
     try:
         max_step = CommandGuard.max_step_from_rate(config.max_rate, dt)
         hs = handshake(link, spec, config.handshake_timeout_s, max_step, intr)
-        sh0, pps, _ = require_shape(link, spec, config.shape_timeout_s, hs.t_reset, config.points_per_segment)
+        sh0, pps, _ = require_shape(link, spec, config.shape_timeout_s, hs.t_reset, None)
+        if config.points_per_segment is not None and pps != config.points_per_segment:
+            raise Refuse(
+                f"SHAPE frames carry {pps} points per segment ({sh0.points.shape[0]} points, {spec.n_segments} "
+                f"segments) but the robot's sensor was given as {config.points_per_segment} per segment"
+            )
         log.event("shape_sensor", points=int(sh0.points.shape[0]), points_per_segment=pps)
         pairer = _Pairer(spec, config, spec.n_segments * pps)
         exc_ = Excitation(spec, config, hs.state.q)

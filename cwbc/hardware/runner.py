@@ -415,6 +415,11 @@ def run_robot(
     t_loop0 = t_end = None
     intr = Interrupts().install()
     try:
+        # one step before the handshake: a controller's first step builds its caches (a learned
+        # model's first torch call, compiled functions) and may take longer than the stall period
+        tw = time.perf_counter()
+        controller.step(spec.zero(), np.asarray(ref(dt * np.arange(1, horizon + 1)), dtype=float), shape_ref, None)
+        log.event("warm_up", ms=round((time.perf_counter() - tw) * 1e3, 3))
         to = config.handshake_timeout_s
         hs = handshake(link, spec, to, CommandGuard.max_step_from_rate(config.max_rate, dt), intr, config.strict_limits)
         guard = hs.guard
