@@ -212,3 +212,106 @@ def test_csv_reference_and_usage_errors(tmp_path):
         assert both.returncode == 2
     finally:
         emu.close()
+
+
+def _cli(*args, timeout=300):
+    return subprocess.run(CWBC + list(args), capture_output=True, text=True, cwd=ROOT, env=ENV, timeout=timeout)
+
+
+@pytest.mark.slow
+def test_shape_sensor_to_whole_body_control_on_the_cosserat_emulator(tmp_path):
+    """The how-to's four commands: emulate-robot (Cosserat, SHAPE at 30 Hz) -> collect-dataset ->
+    train-residual --quick -> run-robot --model --shape-reference --shape-feedback.  The learned
+    model is slow to plan with until the fast hybrid lands, so the run is at 2 Hz with a long
+    stale period; what is checked is the workflow: every file, the refusal-free run, the log."""
+    emu = Emulator(
+        "--plant", "cosserat", "--shape-hz", "30", "--points-per-segment", "4", "--watchdog-ms", "3000", duration=240
+    )
+    try:
+        data = tmp_path / "robot.npz"
+        r = _cli(
+            "collect-dataset",
+            "--port",
+            emu.port,
+            "--duration",
+            "12",
+            "--out",
+            str(data),
+            "--max-rate",
+            "0.05",
+            "--quiet",
+        )
+        assert r.returncode == 0, r.stdout + r.stderr
+        ds = np.load(data)
+        meta = json.loads(str(ds["meta_json"]))
+        assert meta["complete"] and meta["kept"] == ds["q"].shape[0] >= 30 and int(ds["points_per_segment"]) == 4
+        model = tmp_path / "model"
+        r = _cli("train-residual", "--data", str(data), "--out", str(model), "--quick")
+        assert r.returncode == 0, r.stdout + r.stderr
+        shape = tmp_path / "shape.csv"
+        pts = ds["backbone"][ds["q"].shape[0] // 2]  # a measured, hence reachable, shape
+        shape.write_text("x,y,z\n" + "\n".join(",".join(f"{v:.6f}" for v in p) for p in pts) + "\n")
+        log = tmp_path / "run.jsonl"
+        res = run_robot(
+            emu.port,
+            "--model",
+            str(model),
+            "--shape-reference",
+            str(shape),
+            "--shape-feedback",
+            "--duration",
+            "4",
+            "--rate",
+            "2",
+            "--stale-ms",
+            "2000",
+            "--controller-option",
+            "points_per_segment=4",
+            "--controller-option",
+            "samples=50",
+            "--log",
+            str(log),
+            timeout=240,
+        )
+        assert res.returncode == 0, res.stdout + res.stderr
+        s = json.loads(res.stdout)
+        assert s["stop_reason"] == "COMPLETED" and s["cycles"] >= 4 and s["shape_observed"] >= 2
+        assert "shape_err_final_mm" in s and "shape_tip_final_mm" in s
+        header = json.loads(log.read_text().splitlines()[0])
+        assert header["model"]["path"] == str(model) and header["points_per_segment"] == 4
+    finally:
+        emu.close()
+
+
+def test_collect_dataset_and_a_bad_shape_file_through_the_command_line(tmp_path):
+    """The default-run check of the same commands: a short collection on the nominal emulator and
+    the refusals, each a clear message and nothing sent."""
+    emu = Emulator("--shape-hz", "30", "--points-per-segment", "4", "--lag-ms", "0")
+    try:
+        data = tmp_path / "robot.npz"
+        r = _cli(
+            "collect-dataset",
+            "--port",
+            emu.port,
+            "--duration",
+            "3",
+            "--out",
+            str(data),
+            "--max-rate",
+            "0.05",
+            "--quiet",
+        )
+        assert r.returncode == 0, r.stdout + r.stderr
+        assert "samples kept" in r.stdout and data.exists()
+        bad = tmp_path / "shape.csv"
+        bad.write_text("x,y,z\n0,0,0.01\n")
+        res = run_robot(emu.port, "--shape-reference", str(bad), "--duration", "1")
+        assert res.returncode == 2 and "1 point rows" in res.stderr and "30 backbone points" in res.stderr
+    finally:
+        emu.close()
+    none = Emulator("--lag-ms", "0")  # no shape sensor
+    try:
+        r = _cli("collect-dataset", "--port", none.port, "--duration", "3", "--out", str(tmp_path / "x.npz"), "--quiet")
+        assert r.returncode == 3 and "no SHAPE frame within 2 s" in r.stderr and not (tmp_path / "x.npz").exists()
+    finally:
+        none.close()
