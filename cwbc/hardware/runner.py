@@ -415,11 +415,6 @@ def run_robot(
     t_loop0 = t_end = None
     intr = Interrupts().install()
     try:
-        # one step before the handshake: a controller's first step builds its caches (a learned
-        # model's first torch call, compiled functions) and may take longer than the stall period
-        tw = time.perf_counter()
-        controller.step(spec.zero(), np.asarray(ref(dt * np.arange(1, horizon + 1)), dtype=float), shape_ref, None)
-        log.event("warm_up", ms=round((time.perf_counter() - tw) * 1e3, 3))
         to = config.handshake_timeout_s
         hs = handshake(link, spec, to, CommandGuard.max_step_from_rate(config.max_rate, dt), intr, config.strict_limits)
         guard = hs.guard
@@ -623,7 +618,19 @@ def run_session(
         if shape_ref is None or config.duration_s is None:
             raise ValueError("give a tip reference, or a shape reference and a duration (its tip is held)")
         reference = hold_reference(shape_ref[-1], config.duration_s)
+    # one step before the port is opened: a controller's first step builds its caches (a learned
+    # model's first torch call, compiled functions) and may take longer than the stall period;
+    # run_robot resets the controller before the loop
+    tw = time.perf_counter()
+    horizon = controller_horizon(ctrl)
+    try:
+        ctrl.step(spec.zero(), _ref_fn(reference)(config.dt * np.arange(1, horizon + 1)), shape_ref, None)
+    except Exception as exc:  # nothing was sent yet: a usage error
+        raise ValueError(
+            f"the controller failed its first step ({type(exc).__name__}: {exc}); nothing was sent"
+        ) from None
     meta: dict[str, Any] = {"controller_name": controller_name, "controller_options": controller_options or {}}
+    meta["warm_up_ms"] = round((time.perf_counter() - tw) * 1e3, 3)
     if model_path is not None:
         meta["model"] = {"path": str(model_path), "info": getattr(model, "info", {})}
     if shape_reference_path is not None:
