@@ -315,3 +315,43 @@ def test_collect_dataset_and_a_bad_shape_file_through_the_command_line(tmp_path)
         assert r.returncode == 3 and "no SHAPE frame within 2 s" in r.stderr and not (tmp_path / "x.npz").exists()
     finally:
         none.close()
+
+
+def test_ctrl_c_during_a_collection_keeps_what_was_collected(tmp_path):
+    emu = Emulator("--shape-hz", "30", "--points-per-segment", "4", "--lag-ms", "0")
+    data, log = tmp_path / "robot.npz", tmp_path / "robot.jsonl"
+    try:
+        proc = subprocess.Popen(
+            CWBC
+            + [
+                "collect-dataset",
+                "--port",
+                emu.port,
+                "--duration",
+                "60",
+                "--out",
+                str(data),
+                "--quiet",
+                "--max-rate",
+                "0.05",
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            cwd=ROOT,
+            env=ENV,
+        )
+        end = time.monotonic() + 30
+        # wait until the first sample is kept (the progress of the log: a SET after a dwell)
+        while time.monotonic() < end and not (log.exists() and log.read_text().count('"tx":"SET') > 60):
+            time.sleep(0.1)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        emu.close()
+    assert proc.returncode == 130, err
+    ds = np.load(data)
+    meta = json.loads(str(ds["meta_json"]))
+    assert meta["complete"] is False and meta["stop_reason"] == "INTERRUPTED" and meta["kept"] == ds["q"].shape[0] > 0
+    assert b"INCOMPLETE" in out
+    recs = [json.loads(x) for x in log.read_text().splitlines()]
+    assert [r["reason"] for r in recs if r.get("event") == "stop"] == ["INTERRUPTED"]
