@@ -345,7 +345,7 @@ def test_ctrl_c_during_a_collection_keeps_what_was_collected(tmp_path):
         while time.monotonic() < end and not (log.exists() and log.read_text().count('"tx":"SET') > 60):
             time.sleep(0.1)
         proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=30)
+        out, err = proc.communicate(timeout=180)  # writing imports torch: slow on a loaded machine
     finally:
         emu.close()
     assert proc.returncode == 130, err
