@@ -1,6 +1,7 @@
 """Every numeric table in docs/results/ says which command and which commit made it.
 
-A table counts as numeric when one of its body cells holds a digit.  Its context is the page's
+A table counts as numeric when one of its body cells starts with a number (a table of commands
+or names is not a result).  Its context is the page's
 header (the text before the first ``## `` section) plus its own ``## `` section up to the table;
 that context must name the command (a ``**Command`` line) and the commit (a ``**Commit`` line
 with a hexadecimal hash in backticks).
@@ -16,6 +17,7 @@ import pytest
 RESULTS = Path(__file__).resolve().parent.parent / "docs" / "results"
 COMMIT = re.compile(r"\*\*Commits?:?\*\*.*`[0-9a-f]{7,40}`")
 COMMAND = re.compile(r"\*\*Commands?:?\*\*")
+NUMBER = re.compile(r"^[~<>≤≥+-]?\s*\d")
 
 
 def _tables(text: str) -> list[tuple[int, list[str]]]:
@@ -46,7 +48,7 @@ def problems(path: Path) -> list[str]:
     bad = []
     for start, rows in _tables(text):
         body = rows[2:]
-        if not any(re.search(r"\d", cell) for row in body for cell in row.split("|")[1:-1]):
+        if not any(NUMBER.match(cell.strip(" *")) for row in body for cell in row.split("|")[1:-1]):
             continue
         sec = max((k for k in range(start) if lines[k].startswith("## ")), default=None)
         context = header + "\n" + ("\n".join(lines[sec:start]) if sec is not None else "")

@@ -24,7 +24,13 @@ from ..model import backbone as model_backbone
 from ..robot import RobotSpec
 from .interface import BackboneModel, ControlInfo, Controller
 
-__all__ = ["ShapeCorrectedModel", "ShapeFeedback", "ShapeSensing", "check_feedback_gain"]
+__all__ = ["ShapeCorrectedModel", "ShapeFeedback", "ShapeSensing", "check_feedback_gain", "DEFAULT_FEEDBACK_GAIN"]
+
+#: Weight of a new shape measurement in the offset estimate, used by ``cwbc simulate``, ``cwbc
+#: compare`` and ``cwbc run-robot`` (docs/concepts/controllers.md: on the Cosserat plant with
+#: 20 ms lag, 0.5 is the best of 0.2 / 0.5 / 1 with 0.5 mm sensor noise, and within 0.13 mm of
+#: the best without noise).
+DEFAULT_FEEDBACK_GAIN = 0.5
 
 
 def check_feedback_gain(gain: object) -> float:

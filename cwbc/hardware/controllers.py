@@ -37,6 +37,7 @@ from ..control import (
     ShapeFeedback,
 )
 from ..control import make_controller as make_named_controller
+from ..control.feedback import DEFAULT_FEEDBACK_GAIN
 from ..control.registry import configured
 from ..robot import RobotSpec
 
@@ -46,17 +47,18 @@ CONTROLLERS = (*(n for n in CONTROLLER_NAMES if n != "policy"), "hold", "python:
 #: Controllers that can plan with a learned model and with whole-shape feedback.
 MODEL_CONTROLLERS = ("mppi",)
 #: Weight of a new SHAPE measurement in the offset estimate (as ``cwbc simulate --shape-feedback``).
-FEEDBACK_GAIN = 0.5
+FEEDBACK_GAIN = DEFAULT_FEEDBACK_GAIN
 
 
 def load_model(path: str | os.PathLike[str], spec: RobotSpec) -> Any:
     """The learned hybrid model of a ``cwbc train-residual --out DIR`` folder (or its
     ``model.pt``), checked to describe ``spec``'s robot: ValueError when its segments (rest length,
-    tendon distance) differ, as :class:`cwbc.control.ShapeCorrectedModel` checks them.  (Imports
-    torch.)"""
-    from ..learn import load_cached
+    tendon distance) differ, as :class:`cwbc.control.ShapeCorrectedModel` checks them.  Returned
+    behind :class:`cwbc.learn.FastHybrid` (the same maths as the torch model, backbone and exact
+    Jacobian in one pass: fast enough to plan with at rate).  (Imports torch.)"""
+    from ..learn import load_fast
 
-    model = load_cached(path)
+    model = load_fast(path)
     try:
         ShapeCorrectedModel(spec, model)  # the one geometry check
     except ValueError as exc:

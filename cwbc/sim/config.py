@@ -15,7 +15,7 @@ import numpy as np
 import tomli_w
 
 from ..control import MPPI, CostWeights, MPPIConfig
-from ..control.feedback import ShapeCorrectedModel, ShapeFeedback, check_feedback_gain
+from ..control.feedback import DEFAULT_FEEDBACK_GAIN, ShapeCorrectedModel, ShapeFeedback, check_feedback_gain
 from ..io import read_text, to_jsonable
 from ..metrics import DEFAULT_SETTLE_THRESHOLD, DEFAULT_SETTLE_WINDOW
 from ..robot import RobotSpec
@@ -30,11 +30,6 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 __all__ = ["SimConfig", "MPPIFactory", "config_toml", "load_config_file", "DEFAULT_FEEDBACK_GAIN", "config_from_tables"]
-
-# weight of a new shape measurement in the offset estimate (docs/results/tracking.md: on the
-# Cosserat plant with 20 ms lag, 0.5 is the best of 0.2 / 0.5 / 1 with 0.5 mm sensor noise, and
-# within 0.13 mm of the best without noise)
-DEFAULT_FEEDBACK_GAIN = 0.5
 
 
 # ---------------------------------------------------------------------------- configuration
