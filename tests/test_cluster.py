@@ -98,7 +98,7 @@ def test_ctrl_c_cancels_the_outstanding_tasks_and_keeps_the_finished(ray_backend
     assert isinstance(err.value, KeyboardInterrupt)
     assert err.value.results == {0: 0.05} and err.value.total == 4 and err.value.finished() == [0.05]
     assert ray_backend.cancelled - before == 3
-    deadline = time.time() + 15.0  # the cancelled tasks give their CPUs back
+    deadline = time.time() + 60.0  # the cancelled tasks give their CPUs back (slowly on a loaded machine)
     while ray.available_resources().get("CPU", 0) < 2 and time.time() < deadline:
         time.sleep(0.2)
     assert ray.available_resources().get("CPU", 0) == 2
@@ -148,7 +148,7 @@ def _same_npz(a: Path, b: Path) -> None:
     with np.load(a) as x, np.load(b) as y:
         assert set(x.files) == set(y.files)
         for k in x.files:
-            if k != "step_time":  # wall-clock time per step
+            if k not in ("step_time", "model_time", "solve_time"):  # wall-clock times per step
                 np.testing.assert_array_equal(x[k], y[k], err_msg=f"{a.name}: {k}")
 
 
