@@ -145,7 +145,7 @@ class ComparisonFactory:
             assert self.model_path is not None
             model = _learned(self.model_path)
             if self.name in ("mpc", "mppi+mpc", "mpc<-mppi"):
-                mpc_model = _learned_casadi(self.model_path, mpc_cfg.points_per_segment)
+                mpc_model = _learned_casadi(self.model_path, mpc_cfg.points_per_segment, mpc_cfg.model == "linear")
         corrected = None
         if self.uses_feedback:
             corrected = ShapeCorrectedModel(spec, model, gain=self.feedback_gain)
@@ -189,12 +189,14 @@ FEEDBACK_CONTROLLERS = ("mppi", "tip-mppi")
 def model_label(factory: ComparisonFactory) -> str:
     """What the controller plans with, for the table: kinematic, learned (torch / CasADi), and
     "+ shape feedback"."""
+    linear = factory.mpc is not None and factory.mpc.model == "linear"
+    mpc_part = "FastHybrid x0 and J" if linear else "CasADi export"
     if not factory.uses_model:
         base = "kinematic"
     elif factory.name == "mpc":
-        base = "learned (CasADi export)"
+        base = f"learned ({mpc_part})"
     elif factory.name in ("mppi+mpc", "mpc<-mppi"):
-        base = "learned (FastHybrid; CasADi export in the MPC)"
+        base = f"learned (FastHybrid; {mpc_part} in the MPC)"
     else:
         base = "learned (FastHybrid)"
     return base + (" + shape feedback" if factory.uses_feedback else "")
@@ -208,18 +210,26 @@ def _learned(path: str) -> Any:
     return load_fast(path)
 
 
-_CASADI_MODELS: dict[tuple[str, int], Any] = {}
+_CASADI_MODELS: dict[tuple[str, int, bool], Any] = {}
 
 
-def _learned_casadi(path: str, pps: int) -> Any:
-    """The hybrid model of ``path`` as CasADi functions (naive export), built once per process
-    and sampling (the build takes seconds; a trial must not pay it)."""
-    key = (str(Path(path).resolve()), int(pps))
+def _learned_casadi(path: str, pps: int, linear: bool = False) -> Any:
+    """The hybrid model of ``path`` as the CasADi functions the gradient MPC plans with, built
+    once per process, sampling and kind: for the linear MPC (x0 and J enter as parameters) the
+    compiled evaluator behind two ``casadi.Callback``s (:mod:`cwbc.learn.fast_casadi`, the same
+    maths); for the nonlinear MPC, which differentiates the model inside the NLP, the naive CasADi
+    export (:func:`cwbc.learn.export.export_symbolic`)."""
+    key = (str(Path(path).resolve()), int(pps), bool(linear))
     if key not in _CASADI_MODELS:
-        from ..learn import load_cached
-        from ..learn.export import export_symbolic
+        if linear:
+            from ..learn.fast_casadi import linearization_functions
 
-        _CASADI_MODELS[key] = export_symbolic(load_cached(path), pps, mode="naive")
+            _CASADI_MODELS[key] = linearization_functions(_learned(path), pps)
+        else:
+            from ..learn import load_cached
+            from ..learn.export import export_symbolic
+
+            _CASADI_MODELS[key] = export_symbolic(load_cached(path), pps, mode="naive")
     return _CASADI_MODELS[key]
 
 

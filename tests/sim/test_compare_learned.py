@@ -48,6 +48,21 @@ def test_mpc_plans_with_the_exported_hybrid_as_torch_predicts_it(model_dir):
     assert np.abs(plain._backbones(q) - mpc._backbones(q)).max() > 1e-5
 
 
+def test_linear_mpc_takes_x0_and_j_from_the_fast_evaluator(model_dir):
+    """The linear MPC's model through the compiled evaluator: the same backbone as torch (1e-12 m)
+    and the same Jacobian as the CasADi export's exact one (1e-6)."""
+    hybrid = HybridModel.load(model_dir)
+    lin = _learned_casadi(str(model_dir), PPS, linear=True)
+    exact = _learned_casadi(str(model_dir), PPS)
+    mpc = GradientMPC(SPEC, MPCConfig(points_per_segment=PPS, model="linear"), model=lin)
+    rng = np.random.default_rng(1)
+    for q in rng.uniform(SPEC.q_min, SPEC.q_max, size=(3, SPEC.nq)):
+        np.testing.assert_allclose(mpc._backbones(q[None])[0], hybrid.backbone(q, PPS), atol=1e-12, rtol=0)
+        np.testing.assert_allclose(lin.jacobian(q).full(), exact.jacobian(q).full(), atol=1e-6, rtol=1e-5)
+    q_next = mpc.step(SPEC.zero(), [0.03, 0.01, 0.135])
+    assert mpc.info.success and np.all(np.isfinite(q_next))
+
+
 def test_factory_gives_every_planner_the_model_and_labels_it(model_dir):
     path = str(model_dir)
     for name, label in (
@@ -75,7 +90,7 @@ def test_quick_compare_on_the_cosserat_plant_with_a_learned_model(model_dir, tmp
     rows = {row["controller"]: row for row in data["rows"]}
     assert rows["mppi"]["plant"] == rows["mpc"]["plant"] == "cosserat+lag(0.02 s)"
     assert rows["mppi"]["model"] == "learned (FastHybrid) + shape feedback"
-    assert rows["mpc"]["model"] == "learned (CasADi export)"
+    assert rows["mpc"]["model"] == "learned (FastHybrid x0 and J)"  # --mpc-model linear
     assert sum(rows["mpc"]["solver_status_counts"].values()) == rows["mpc"]["solver_steps"] == 8
     for name in ("mppi", "mpc"):
         assert 0 < rows[name]["model_time_median_s"] < rows[name]["step_time_median_s"]
