@@ -14,6 +14,12 @@ status counted (failures included), tip RMSE.  The issue's target: warm-started 
 Part 2 -- warm starts between the controllers on circle and obstacles: ``mppi``, ``mpc``,
 ``mppi+mpc`` (MPPI nominal seeded with the MPC plan) and ``mpc<-mppi`` (MPC started from the
 MPPI plan): tip error, step time and MPC iterations, so each warm start can be judged.
+
+Part 3 -- the 20 Hz budget with obstacles (issue 25): in one run, the median MPPI step in free
+space (circle; the reference), the median MPC solve free (circle) and with two moving spheres
+(obstacles) with one clearance row per point (``clearance_rows="points"``, 600 rows) and with
+the aggregated KS rows (``"ks"``, 20 rows): ratios to the MPPI step (target <= 15x), min
+clearance, tip RMSE and every solver status.
 """
 
 from __future__ import annotations
@@ -140,11 +146,50 @@ def part2(spec, duration, trials):
             )
 
 
+def part3(spec, duration, trials):
+    print("\n## Part 3: gradient MPC with obstacles against the free-space MPPI step\n")
+    circle = _setups(spec, "circle", trials, duration)
+    obstacles = _setups(spec, "obstacles", trials, duration)
+    steps = []
+    for i, s in enumerate(circle):
+        r = run_trial(spec, s, MPPI(spec, MPPIConfig(seed=i)), config=SimConfig(check_reachability=False))
+        steps.append(r.arrays["step_time"])
+    t_mppi = float(np.median(np.concatenate(steps))) * 1e3
+    print(f"free-space MPPI step median: {t_mppi:.2f} ms (circle, {trials} x {duration:g} s)\n")
+    print(
+        "| scenario | clearance rows | solve median (ms) | / MPPI step | solve p95 (ms) | iterations median | min clearance (mm) | tip RMSE (mm) | statuses |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
+    for scen, setups, rows in (
+        ("circle", circle, "points"),
+        ("obstacles", obstacles, "points"),
+        ("obstacles", obstacles, "ks"),
+    ):
+        mpc = GradientMPC(spec, MPCConfig(clearance_rows=rows))
+        mpc.build(n_spheres=2 if scen == "obstacles" else 0)
+        rec = _Recorder(mpc, mpc)
+        rmse, clr = [], []
+        for s in setups:
+            mpc.reset()
+            r = run_trial(spec, s, rec, config=SimConfig(check_reachability=False))
+            rmse.append(r.metrics["tip_rmse_m"])
+            if "min_clearance_m" in r.metrics:
+                clr.append(r.metrics["min_clearance_m"])
+        t = np.array(rec.t) * 1e3
+        st = ", ".join(f"{k} {v}" for k, v in sorted(mpc.status_counts.items()))
+        c = f"{min(clr) * 1e3:.2f}" if clr else "-"
+        print(
+            f"| {scen} | {rows} | {np.median(t):.2f} | {np.median(t) / t_mppi:.1f}x | {np.percentile(t, 95):.2f} | "
+            f"{np.median(rec.it):.0f} | {c} | {np.mean(rmse) * 1e3:.3f} | {st} |",
+            flush=True,
+        )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--duration", type=float, default=3.0, help="seconds per trial (default 3)")
     ap.add_argument("--trials", type=int, default=2, help="trials per scenario (default 2)")
-    ap.add_argument("--part", choices=["1", "2", "all"], default="all")
+    ap.add_argument("--part", choices=["1", "2", "3", "all"], default="all")
     args = ap.parse_args()
     spec = RobotSpec.default()
     print(
@@ -155,6 +200,8 @@ def main() -> None:
         part1(spec, args.duration, args.trials)
     if args.part in ("2", "all"):
         part2(spec, args.duration, args.trials)
+    if args.part in ("3", "all"):
+        part3(spec, args.duration, args.trials)
 
 
 if __name__ == "__main__":

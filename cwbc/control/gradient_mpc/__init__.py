@@ -53,6 +53,7 @@ MPPI/MPC combinations).
 """
 
 from .config import (
+    CLEARANCE_ROWS,
     MPC_MODELS,
     MPC_SOLVERS,
     OBJ_SCALE,
@@ -72,6 +73,7 @@ __all__ = [
     "MPPIFromMPC",
     "MPC_MODELS",
     "MPC_SOLVERS",
+    "CLEARANCE_ROWS",
     "OBSTACLE_MODES",
     "OBJ_SCALE",
     "SUCCESS_STATUSES",

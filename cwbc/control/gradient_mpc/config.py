@@ -21,6 +21,7 @@ __all__ = [
     "MPC_MODELS",
     "MPC_SOLVERS",
     "OBSTACLE_MODES",
+    "CLEARANCE_ROWS",
     "OBJ_SCALE",
     "SUCCESS_STATUSES",
 ]
@@ -28,6 +29,7 @@ __all__ = [
 MPC_MODELS = ("nonlinear", "linear")
 MPC_SOLVERS = ("ipopt", "sqp")
 OBSTACLE_MODES = ("soft", "hard")
+CLEARANCE_ROWS = ("points", "ks")
 #: The NLP objective is the cost times this factor (variables in mm, see the module docstring).
 OBJ_SCALE = 100.0
 _MM = 1e3  # decision variables in millimetres
@@ -74,6 +76,16 @@ class MPCConfig:
     mu_init : float
         IPOPT's initial barrier parameter (small because the starts are warm; 0.1 is IPOPT's
         cold default).
+    clearance_rows : "points" | "ks"
+        One clearance row per (step, point, obstacle) ("points", T m k rows), or one per
+        (step, obstacle) ("ks", T k rows): the Kreisselmeier-Steinhauser soft minimum
+        ``KS = dmin - log(sum_i exp(-rho (d_i - dmin))) / rho`` of the point distances, a smooth
+        lower bound of the nearest one (``dmin - log(m) / rho <= KS <= dmin``), so the aggregated
+        row keeps every point's clearance and is at most ``log(m) / rho`` more conservative.
+        Fewer rows make the KKT system IPOPT factorises much smaller.
+    ks_rho : float
+        The KS sharpness rho, 1/m (1000: at most ln(30)/1000 = 3.4 mm conservative with 30
+        points, much less when one point is nearest by a few mm).
     seed : int
         Accepted for interface compatibility with the seeded controllers (the solver is
         deterministic).
@@ -90,6 +102,8 @@ class MPCConfig:
     max_step: float | str | None = "auto"
     warm_start: bool = True
     mu_init: float = 1e-4
+    clearance_rows: str = "points"
+    ks_rho: float = 1000.0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -116,6 +130,9 @@ class MPCConfig:
         if not isinstance(self.warm_start, (bool, np.bool_)):
             raise ValueError(f"warm_start must be true or false, got {self.warm_start!r}")
         object.__setattr__(self, "mu_init", check_number(self.mu_init, "mu_init", strict=True))
+        if self.clearance_rows not in CLEARANCE_ROWS:
+            raise ValueError(f"clearance_rows must be one of {CLEARANCE_ROWS}, got {self.clearance_rows!r}")
+        object.__setattr__(self, "ks_rho", check_number(self.ks_rho, "ks_rho", strict=True))
         validate_seed(self.seed)
 
     @property

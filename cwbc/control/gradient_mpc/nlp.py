@@ -127,15 +127,19 @@ def _build_nlp(spec: RobotSpec, cfg: MPCConfig, ks: int, kc: int, sdf: bool, mod
         q_prev = ut
         if has_obs:
             pts = [xt[3 * i : 3 * i + 3] for i in range(m)]
-            rows = []
+            per_obs: list[list[CasadiMatrix]] = [[] for _ in range(ks + kc + int(sdf))]  # [obstacle][point]
             for i, x in enumerate(pts):
                 for j in range(ks):
-                    rows.append(casadi_sphere_distance(x, sc[3 * j : 3 * j + 3, t], sr[j]))
+                    per_obs[j].append(casadi_sphere_distance(x, sc[3 * j : 3 * j + 3, t], sr[j]))
                 for j in range(kc):
                     a, b = ca_[3 * j : 3 * j + 3, t], cb_[3 * j : 3 * j + 3, t]
-                    rows.append(casadi_capsule_distance(x, a, b, cinv[j, t], cr[j]))
+                    per_obs[ks + j].append(casadi_capsule_distance(x, a, b, cinv[j, t], cr[j]))
                 if sdf:
-                    rows.append(casadi_plane_distance(x, hn[3 * i : 3 * i + 3, t], hb[i, t]))
+                    per_obs[-1].append(casadi_plane_distance(x, hn[3 * i : 3 * i + 3, t], hb[i, t]))
+            if cfg.clearance_rows == "ks":
+                rows = [_ks_min(ca.vertcat(*d), cfg.ks_rho) for d in per_obs]
+            else:
+                rows = [per_obs[j][i] for i in range(m) for j in range(len(per_obs))]  # point by point
             gt = _MM * (ca.vertcat(*rows) - cl)
             if n_s:
                 gt = gt + S[t]
@@ -145,7 +149,7 @@ def _build_nlp(spec: RobotSpec, cfg: MPCConfig, ks: int, kc: int, sdf: bool, mod
     z = ca.vertcat(Z, S)
     gg = ca.vertcat(*g) if g else SX(0, 1)
     nlp = {"x": z, "p": p, "f": OBJ_SCALE * cost, "g": gg}
-    name = f"cwbc_mpc_{cfg.model}_{cfg.solver}_{ks}_{kc}_{int(sdf)}"
+    name = f"cwbc_mpc_{cfg.model}_{cfg.solver}_{ks}_{kc}_{int(sdf)}_{cfg.clearance_rows}"
     solver = ca.nlpsol(name, "ipopt" if cfg.solver == "ipopt" else "sqpmethod", nlp, cfg.solver_options())
     g_block = int(gg.numel()) // T if g else 0
     return _Solver(
@@ -158,6 +162,15 @@ def _build_nlp(spec: RobotSpec, cfg: MPCConfig, ks: int, kc: int, sdf: bool, mod
         cost_fn=ca.Function("mpc_cost", [z, p], [cost]),
         tip_fn=ca.Function("mpc_tips", [z, p], [ca.vertcat(*tips)]),
     )
+
+
+def _ks_min(d: CasadiMatrix, rho: float) -> CasadiMatrix:
+    """Kreisselmeier-Steinhauser soft minimum of the entries of ``d`` (n, 1), m: a smooth lower
+    bound of ``min(d)`` within ``log(n) / rho`` of it.  Shifted by the minimum so the exponentials
+    neither overflow nor underflow; the shift's derivative cancels exactly (the softmax weights
+    sum to one), so gradient and Hessian are those of the unshifted form."""
+    dmin = ca.mmin(d)
+    return dmin - ca.log(ca.sum1(ca.exp(-rho * (d - dmin)))) / rho
 
 
 def _shift(v: np.ndarray, block: int) -> np.ndarray:
