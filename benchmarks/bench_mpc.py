@@ -18,7 +18,7 @@ MPPI plan): tip error, step time and MPC iterations, so each warm start can be j
 Part 3 -- the 20 Hz budget with obstacles (issue 25): in one run, the median MPPI step in free
 space (circle; the reference), the median MPC solve free (circle) and with two moving spheres
 (obstacles) with one clearance row per point (``clearance_rows="points"``, 600 rows) and with
-the aggregated KS rows (``"ks"``, 20 rows): ratios to the MPPI step (target <= 15x), min
+the aggregated KS rows (``"ks"``, 20 rows), nonlinear and linear model: ratios to the MPPI step (target <= 15x), min
 clearance, tip RMSE and every solver status.
 """
 
@@ -157,15 +157,17 @@ def part3(spec, duration, trials):
     t_mppi = float(np.median(np.concatenate(steps))) * 1e3
     print(f"free-space MPPI step median: {t_mppi:.2f} ms (circle, {trials} x {duration:g} s)\n")
     print(
-        "| scenario | clearance rows | solve median (ms) | / MPPI step | solve p95 (ms) | iterations median | min clearance (mm) | tip RMSE (mm) | statuses |"
+        "| scenario | model | clearance rows | solve median (ms) | / MPPI step | solve p95 (ms) | iterations median | min clearance (mm) | tip RMSE (mm) | statuses |"
     )
-    print("|---|---|---|---|---|---|---|---|---|")
-    for scen, setups, rows in (
-        ("circle", circle, "points"),
-        ("obstacles", obstacles, "points"),
-        ("obstacles", obstacles, "ks"),
-    ):
-        mpc = GradientMPC(spec, MPCConfig(clearance_rows=rows))
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    cases = [
+        (scen, model, rows)
+        for model in ("nonlinear", "linear")
+        for scen, rows in (("circle", "points"), ("obstacles", "points"), ("obstacles", "ks"))
+    ]
+    for scen, model, rows in cases:
+        setups = circle if scen == "circle" else obstacles
+        mpc = GradientMPC(spec, MPCConfig(model=model, clearance_rows=rows))
         mpc.build(n_spheres=2 if scen == "obstacles" else 0)
         rec = _Recorder(mpc, mpc)
         rmse, clr = [], []
@@ -179,7 +181,7 @@ def part3(spec, duration, trials):
         st = ", ".join(f"{k} {v}" for k, v in sorted(mpc.status_counts.items()))
         c = f"{min(clr) * 1e3:.2f}" if clr else "-"
         print(
-            f"| {scen} | {rows} | {np.median(t):.2f} | {np.median(t) / t_mppi:.1f}x | {np.percentile(t, 95):.2f} | "
+            f"| {scen} | {model} | {rows} | {np.median(t):.2f} | {np.median(t) / t_mppi:.1f}x | {np.percentile(t, 95):.2f} | "
             f"{np.median(rec.it):.0f} | {c} | {np.mean(rmse) * 1e3:.3f} | {st} |",
             flush=True,
         )
