@@ -100,25 +100,8 @@ def navigate_target(
     the target (:func:`trial_seeds`).  copy : an ensemble's copy (0: the plain trial; ``j > 0``:
     the same trial from the initial actuation moved by :func:`copy_perturbation`; its record
     then has ``copy`` and its log ``q0_perturbation``)."""
-    if copy != 0:
-        delta = copy_perturbation(seed, target, copy, spec.nq)
-        r = run_trial(
-            airway,
-            spec,
-            target,
-            mode,
-            task,
-            config,
-            trial_seeds(seed, target),
-            detector=detector,
-            keep_frames=keep_frames,
-            model=model,
-            q0=spec.zero() + delta,
-        )
-        r.record["copy"] = int(copy)
-        r.log["q0_perturbation"] = delta
-        return r
-    return run_trial(
+    delta = copy_perturbation(seed, target, copy, spec.nq) if copy != 0 else None
+    r = run_trial(
         airway,
         spec,
         target,
@@ -129,7 +112,12 @@ def navigate_target(
         detector=detector,
         keep_frames=keep_frames,
         model=model,
+        q0=None if delta is None else spec.zero() + delta,
     )
+    if delta is not None:
+        r.record["copy"] = int(copy)
+        r.log["q0_perturbation"] = delta
+    return r
 
 
 # ------------------------------------------------------------------------------ many trials
