@@ -144,6 +144,27 @@ class MPPIConfig:
         millimetres of cable in one step leaves the region where it is accurate (the tip moves
         ~13 mm per mm of base cable), which costs overshoot and, with obstacles, clearance.
         ``inf`` means the same as ``None`` (TOML has no null).
+    iterations : int
+        Sampling iterations per step (>= 1) in steps with obstacles (without them the objective
+        is the quadratic the guide minimizes, and one iteration is run); default 2.  Every iteration after the first draws
+        K new sequences around the previous iteration's weighted plan, evaluated with the same
+        cost, and takes their weighted mean: a share ``refine_blend`` are blends
+        ``plan + b_t (guide - plan)`` with ``b_t`` linear in t between two uniform [0, 1]
+        draws (how far toward the obstacle-blind QP guide the plan can go and stay clear),
+        plus offsets of ``guide_noise_scale`` sigma; the rest are time-correlated noise of
+        ``refine_sigma_scale`` sigma around the plan, which is itself sample 0.
+    refine_sigma_scale : float
+        Noise of the iterations after the first, as a multiple of ``noise_sigma`` (> 0).
+    refine_blend : float
+        Share in [0, 1] of the samples of the iterations after the first drawn on the segment
+        between the plan and the guide (without a guide, 0 is used).
+    refine_nullspace : float
+        Scale (multiple of ``noise_sigma``, >= 0) of time-correlated noise projected into the
+        null space of the tip Jacobian that the blends get instead of the constant guide
+        offsets (0: the offsets; default 3): posture changes that leave the tip on its reference to first
+        order, so the body can bend away from an obstacle without giving up the tip.
+    refine_samples : int
+        Samples of each iteration after the first (0: ``samples``; else in [2, samples]).
     """
 
     samples: int = 1000
@@ -160,6 +181,11 @@ class MPPIConfig:
     lq_guide: float = 0.75
     guide_noise_scale: float = 0.1
     max_step: float | None = 2e-3
+    iterations: int = 2
+    refine_sigma_scale: float = 0.5
+    refine_blend: float = 0.5
+    refine_nullspace: float = 3.0
+    refine_samples: int = 0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "samples", check_int(self.samples, "samples", 2))
@@ -207,6 +233,19 @@ class MPPIConfig:
         object.__setattr__(
             self, "guide_noise_scale", check_number(self.guide_noise_scale, "guide_noise_scale", strict=True)
         )
+        object.__setattr__(self, "iterations", check_int(self.iterations, "iterations", 1))
+        object.__setattr__(
+            self, "refine_sigma_scale", check_number(self.refine_sigma_scale, "refine_sigma_scale", strict=True)
+        )
+        b = check_number(self.refine_blend, "refine_blend")
+        if b > 1:
+            raise ValueError(f"refine_blend (fraction of samples) must be in [0, 1], got {b}")
+        object.__setattr__(self, "refine_blend", b)
+        object.__setattr__(self, "refine_nullspace", check_number(self.refine_nullspace, "refine_nullspace"))
+        rs = check_int(self.refine_samples, "refine_samples", 0)
+        if rs == 1 or rs > self.samples:
+            raise ValueError(f"refine_samples must be 0 (= samples) or in [2, samples = {self.samples}], got {rs}")
+        object.__setattr__(self, "refine_samples", rs)
         if self.max_step is not None:
             if (
                 isinstance(self.max_step, (int, float))
@@ -543,20 +582,7 @@ class MPPI(_Bounds, _Weights):
             else:
                 S[:] = cost(U)
         else:
-            X = self._backbone(U.reshape(K * T, nq), self.pps).reshape(K, T, self.m, 3)
-            S[:] = horizon_cost(
-                U,
-                q,
-                X,
-                ref,
-                w,
-                shape_ref=sref,
-                current_backbone=x0,
-                obstacles=obs,
-                q_rest=self._q_rest,
-                posture_projector=P,
-                points_per_segment=self.pps,
-            )
+            S[:] = self._nonlinear_cost(U, q, x0, ref, sref, obs, P)
         if cfg.control_cost > 0:
             # gamma lambda sum_t (u_t - q)^T Sigma^-1 eps_t, eps = clamped sample - its centre
             v = ((nominal - q) * self._inv_var).reshape(-1)  # (T nq,)
@@ -580,6 +606,11 @@ class MPPI(_Bounds, _Weights):
         else:
             plan = (wts @ Uf).reshape(T, nq)
         np.clip(plan, lo, hi, out=plan)
+        guide_weight = float(wts[nw:].sum()) if guide is not None else 0.0
+        # later iterations only where the barrier makes the objective non-quadratic: without
+        # obstacles the guide is already the bounded minimum of the linearized objective
+        for _ in range(0 if cost.obstacles is None else cfg.iterations - 1):
+            plan, wts = self._refine(plan, guide, nominal, q, lo, hi, (x0, ref, sref, obs, P))
         self._plan = plan
         cmd = plan[0].copy()
 
@@ -600,6 +631,84 @@ class MPPI(_Bounds, _Weights):
             t_step_s=time.perf_counter() - t_start,
             t_jacobian_s=t_jac,
             predicted_tip=pred_tip,
-            guide_weight=float(wts[nw:].sum()) if guide is not None else 0.0,
+            guide_weight=guide_weight,
         )
         return cmd
+
+    def _nonlinear_cost(
+        self,
+        U: np.ndarray,
+        q: np.ndarray,
+        x0: np.ndarray,
+        ref: np.ndarray,
+        sref: np.ndarray | None,
+        obs: Any,
+        P: np.ndarray,
+    ) -> np.ndarray:
+        """Costs (k,) of ``U (k, T, nq)`` through the full batch kinematics (``rollout="nonlinear"``)."""
+        k, T, nq = U.shape
+        X = self._backbone(U.reshape(k * T, nq), self.pps).reshape(k, T, self.m, 3)
+        return horizon_cost(
+            U,
+            q,
+            X,
+            ref,
+            self._weights,
+            shape_ref=sref,
+            current_backbone=x0,
+            obstacles=obs,
+            q_rest=self._q_rest,
+            posture_projector=P,
+            points_per_segment=self.pps,
+        )
+
+    def _refine(
+        self,
+        plan: np.ndarray,
+        guide: np.ndarray | None,
+        nominal: np.ndarray,
+        q: np.ndarray,
+        lo: np.ndarray,
+        hi: np.ndarray,
+        ctx: tuple[Any, ...],
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """One more sampling iteration around ``plan`` (see ``MPPIConfig.iterations``): K sequences
+        (sample 0 the plan itself), the same cost as the first iteration, the weighted mean."""
+        cfg = self.config
+        K, T, nq = cfg.refine_samples or cfg.samples, cfg.horizon, self.spec.nq
+        U = self._U[:K]
+        nb = int(round(K * cfg.refine_blend)) if guide is not None else 0
+        nb = min(nb, K - 1)
+        nr = K - nb  # [0, nr) noise around the plan, [nr, K) blends toward the guide
+        z = self._rng.standard_normal((nr, cfg.noise_knots, nq)) * (self._sigma * cfg.refine_sigma_scale)
+        z[0] = 0.0
+        U[:nr] = z if self._white else self._W @ z
+        U[:nr] += plan
+        if nb > 0 and guide is not None:
+            ends = self._rng.uniform(0.0, 1.0, (nb, 2))
+            s = np.linspace(0.0, 1.0, T)
+            b = ends[:, :1] + (ends[:, 1:] - ends[:, :1]) * s  # (nb, T)
+            U[nr:] = plan + b[:, :, None] * (guide - plan)
+            if cfg.refine_nullspace > 0:
+                # posture moves that leave the tip where it is (to first order): room to bend the
+                # body away from an obstacle while the tip stays on its reference
+                zn = self._rng.standard_normal((nb, cfg.noise_knots, nq)) * (self._sigma * cfg.refine_nullspace)
+                U[nr:] += (zn if self._white else self._W @ zn) @ ctx[4]
+            else:
+                U[nr:] += self._rng.standard_normal((nb, 1, nq)) * self._sigma_guide
+        np.maximum(U, lo, out=U)
+        np.minimum(U, hi, out=U)
+        if cfg.rollout == "linear":
+            S = np.array(self._cost(U, (nr,) if nb > 0 else ()))
+        else:
+            x0, ref, sref, obs, P = ctx
+            S = self._nonlinear_cost(U, q, x0, ref, sref, obs, P)
+        if cfg.control_cost > 0:
+            # eps measured from each sample's centre: the plan for all (blends are exploration)
+            v = ((nominal - q) * self._inv_var).reshape(-1)
+            S += (cfg.control_cost * cfg.temperature) * ((U.reshape(K, -1) - plan.reshape(-1)) @ v)
+        wts = np.exp(-(S - S.min()) / cfg.temperature)
+        wts /= wts.sum()
+        new = (wts @ U.reshape(K, T * nq)).reshape(T, nq)
+        np.clip(new, lo, hi, out=new)
+        return new, wts
