@@ -46,6 +46,16 @@ barrier gives it zero weight.  Without obstacles the costs of the samples around
 need no (K, T, nq) arrays (an exact quadratic in their offset), so the step is cheaper the
 more samples sit there.
 
+**Later iterations** (``iterations``, only in steps with obstacles: without them the guide
+already is the bounded minimum of the objective).  The guide ignores the obstacles, so when
+one approaches, its samples are barred and the plan falls back to the noisy shifted-plan group.
+Each further iteration draws samples around the weighted plan and evaluates them with the same
+cost: blends ``plan + b_t (guide - plan)``, ``b_t`` linear in t between two uniform [0, 1]
+draws (how far toward the guide the plan can go and stay clear), with time-correlated noise
+projected into the null space of the tip Jacobian (posture changes that leave the tip on its
+reference to first order, so the body can bend away from the obstacle), and noise of
+``refine_sigma_scale`` sigma around the plan, which is itself sample 0.
+
 **Trust region.**  The Jacobian is taken at the current actuation only; ``max_step`` bounds
 how far step t of a sequence may move from it (``(t + 1) max_step`` per entry, default 2 mm),
 so the linear prediction stays accurate and the clearance the barrier predicts is the one the
@@ -80,6 +90,7 @@ from ..robot import RobotSpec
 from .costs import CostWeights, horizon_cost, tip_nullspace_projector
 from .interface import BackboneModel, ControlInfo, _Bounds, _Weights
 from .linearized_cost import LinearizedCost
+from .mppi_refine import draw_refinement
 from .validation import validate_instance, validate_seed, validate_step
 
 __all__ = ["MPPIConfig", "MPPI", "StepInfo", "ROLLOUTS"]
@@ -145,26 +156,12 @@ class MPPIConfig:
         ~13 mm per mm of base cable), which costs overshoot and, with obstacles, clearance.
         ``inf`` means the same as ``None`` (TOML has no null).
     iterations : int
-        Sampling iterations per step (>= 1) in steps with obstacles (without them the objective
-        is the quadratic the guide minimizes, and one iteration is run); default 2.  Every iteration after the first draws
-        K new sequences around the previous iteration's weighted plan, evaluated with the same
-        cost, and takes their weighted mean: a share ``refine_blend`` are blends
-        ``plan + b_t (guide - plan)`` with ``b_t`` linear in t between two uniform [0, 1]
-        draws (how far toward the obstacle-blind QP guide the plan can go and stay clear),
-        plus offsets of ``guide_noise_scale`` sigma; the rest are time-correlated noise of
-        ``refine_sigma_scale`` sigma around the plan, which is itself sample 0.
-    refine_sigma_scale : float
-        Noise of the iterations after the first, as a multiple of ``noise_sigma`` (> 0).
-    refine_blend : float
-        Share in [0, 1] of the samples of the iterations after the first drawn on the segment
-        between the plan and the guide (without a guide, 0 is used).
-    refine_nullspace : float
-        Scale (multiple of ``noise_sigma``, >= 0) of time-correlated noise projected into the
-        null space of the tip Jacobian that the blends get instead of the constant guide
-        offsets (0: the offsets; default 3): posture changes that leave the tip on its reference to first
-        order, so the body can bend away from an obstacle without giving up the tip.
-    refine_samples : int
-        Samples of each iteration after the first (0: ``samples``; else in [2, samples]).
+        Sampling iterations per step with obstacles (>= 1, default 2; see the module docstring).
+    refine_sigma_scale, refine_blend, refine_nullspace, refine_samples
+        Of the iterations after the first: noise around the plan (multiple of ``noise_sigma``,
+        > 0); share in [0, 1] of blends toward the guide; their tip-null-space noise (multiple
+        of ``noise_sigma``, >= 0, default 3; 0: constant ``guide_noise_scale`` offsets instead);
+        samples (0 = ``samples``, else in [2, samples]).
     """
 
     samples: int = 1000
@@ -582,7 +579,7 @@ class MPPI(_Bounds, _Weights):
             else:
                 S[:] = cost(U)
         else:
-            S[:] = self._nonlinear_cost(U, q, x0, ref, sref, obs, P)
+            S[:] = self._nonlinear_cost(U, (q, x0, ref, sref, obs, P))
         if cfg.control_cost > 0:
             # gamma lambda sum_t (u_t - q)^T Sigma^-1 eps_t, eps = clamped sample - its centre
             v = ((nominal - q) * self._inv_var).reshape(-1)  # (T nq,)
@@ -610,7 +607,7 @@ class MPPI(_Bounds, _Weights):
         # later iterations only where the barrier makes the objective non-quadratic: without
         # obstacles the guide is already the bounded minimum of the linearized objective
         for _ in range(0 if cost.obstacles is None else cfg.iterations - 1):
-            plan, wts = self._refine(plan, guide, nominal, q, lo, hi, (x0, ref, sref, obs, P))
+            plan, wts = self._refine(plan, guide, nominal, lo, hi, (q, x0, ref, sref, obs, P))
         self._plan = plan
         cmd = plan[0].copy()
 
@@ -635,77 +632,37 @@ class MPPI(_Bounds, _Weights):
         )
         return cmd
 
-    def _nonlinear_cost(
-        self,
-        U: np.ndarray,
-        q: np.ndarray,
-        x0: np.ndarray,
-        ref: np.ndarray,
-        sref: np.ndarray | None,
-        obs: Any,
-        P: np.ndarray,
-    ) -> np.ndarray:
-        """Costs (k,) of ``U (k, T, nq)`` through the full batch kinematics (``rollout="nonlinear"``)."""
+    def _nonlinear_cost(self, U: np.ndarray, ctx: tuple[Any, ...]) -> np.ndarray:
+        """Costs (k,) of ``U (k, T, nq)`` through the full batch kinematics (``rollout="nonlinear"``);
+        ``ctx = (q, x0, ref, shape_ref, obstacles, P)`` of the step."""
+        q, x0, ref, sref, obs, P = ctx
         k, T, nq = U.shape
         X = self._backbone(U.reshape(k * T, nq), self.pps).reshape(k, T, self.m, 3)
-        return horizon_cost(
-            U,
-            q,
-            X,
-            ref,
-            self._weights,
-            shape_ref=sref,
-            current_backbone=x0,
-            obstacles=obs,
-            q_rest=self._q_rest,
-            posture_projector=P,
-            points_per_segment=self.pps,
-        )
+        S: np.ndarray = horizon_cost(
+            U, q, X, ref, self._weights, shape_ref=sref, current_backbone=x0, obstacles=obs,
+            q_rest=self._q_rest, posture_projector=P, points_per_segment=self.pps,
+        )  # fmt: skip
+        return S
 
     def _refine(
-        self,
-        plan: np.ndarray,
-        guide: np.ndarray | None,
-        nominal: np.ndarray,
-        q: np.ndarray,
-        lo: np.ndarray,
-        hi: np.ndarray,
-        ctx: tuple[Any, ...],
+        self, plan: np.ndarray, guide: np.ndarray | None, nominal: np.ndarray, lo: np.ndarray, hi: np.ndarray, ctx: Any
     ) -> tuple[np.ndarray, np.ndarray]:
-        """One more sampling iteration around ``plan`` (see ``MPPIConfig.iterations``): K sequences
-        (sample 0 the plan itself), the same cost as the first iteration, the weighted mean."""
+        """One more sampling iteration around ``plan`` (``MPPIConfig.iterations``; the proposal is
+        :func:`cwbc.control.mppi_refine.draw_refinement`), the same cost, the weighted mean."""
         cfg = self.config
         K, T, nq = cfg.refine_samples or cfg.samples, cfg.horizon, self.spec.nq
         U = self._U[:K]
-        nb = int(round(K * cfg.refine_blend)) if guide is not None else 0
-        nb = min(nb, K - 1)
-        nr = K - nb  # [0, nr) noise around the plan, [nr, K) blends toward the guide
-        z = self._rng.standard_normal((nr, cfg.noise_knots, nq)) * (self._sigma * cfg.refine_sigma_scale)
-        z[0] = 0.0
-        U[:nr] = z if self._white else self._W @ z
-        U[:nr] += plan
-        if nb > 0 and guide is not None:
-            ends = self._rng.uniform(0.0, 1.0, (nb, 2))
-            s = np.linspace(0.0, 1.0, T)
-            b = ends[:, :1] + (ends[:, 1:] - ends[:, :1]) * s  # (nb, T)
-            U[nr:] = plan + b[:, :, None] * (guide - plan)
-            if cfg.refine_nullspace > 0:
-                # posture moves that leave the tip where it is (to first order): room to bend the
-                # body away from an obstacle while the tip stays on its reference
-                zn = self._rng.standard_normal((nb, cfg.noise_knots, nq)) * (self._sigma * cfg.refine_nullspace)
-                U[nr:] += (zn if self._white else self._W @ zn) @ ctx[4]
-            else:
-                U[nr:] += self._rng.standard_normal((nb, 1, nq)) * self._sigma_guide
-        np.maximum(U, lo, out=U)
-        np.minimum(U, hi, out=U)
+        sig = self._sigma
+        nr = draw_refinement(
+            self._rng, U, plan, guide, lo, hi, self._W, sig * cfg.refine_sigma_scale,
+            sig * cfg.refine_nullspace, self._sigma_guide, ctx[5], int(round(K * cfg.refine_blend)),
+        )  # fmt: skip
         if cfg.rollout == "linear":
-            S = np.array(self._cost(U, (nr,) if nb > 0 else ()))
+            S = np.array(self._cost(U, (nr,) if nr < K else ()))
         else:
-            x0, ref, sref, obs, P = ctx
-            S = self._nonlinear_cost(U, q, x0, ref, sref, obs, P)
-        if cfg.control_cost > 0:
-            # eps measured from each sample's centre: the plan for all (blends are exploration)
-            v = ((nominal - q) * self._inv_var).reshape(-1)
+            S = self._nonlinear_cost(U, ctx)
+        if cfg.control_cost > 0:  # eps measured from the plan, the centre of this iteration
+            v = ((nominal - ctx[0]) * self._inv_var).reshape(-1)
             S += (cfg.control_cost * cfg.temperature) * ((U.reshape(K, -1) - plan.reshape(-1)) @ v)
         wts = np.exp(-(S - S.min()) / cfg.temperature)
         wts /= wts.sum()

@@ -1,0 +1,93 @@
+"""MPPI's later sampling iterations (MPPIConfig.iterations, cwbc.control.mppi_refine)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cwbc import RobotSpec
+from cwbc.control import MPPI, MPPIConfig, Sphere
+from cwbc.control.costs import tip_nullspace_projector
+from cwbc.control.mppi import _knot_weights
+from cwbc.control.mppi_refine import draw_refinement
+from cwbc.model.jacobian import jacobian
+from cwbc.sim import MPPIFactory, SimConfig
+from cwbc.sim.runner import run_trials
+from cwbc.sim.scenarios import get_scenario
+
+SPEC = RobotSpec.default()
+ONE = dict(iterations=1)
+TARGET = [0.03, 0.01, 0.135]
+SPHERE = [Sphere([0.02, 0.0, 0.12], 0.01)]
+
+
+def test_the_second_iteration_never_returns_a_costlier_plan():
+    """Same seed, same state: the first iteration is identical, the second starts from its plan
+    (sample 0) and may only lower the objective of the step (the obstacle barrier included)."""
+    gains = []
+    for seed in range(4):
+        q = SPEC.zero()
+        warm = MPPI(SPEC, MPPIConfig(seed=seed, **ONE))
+        for _ in range(3):  # move toward the sphere first, so the barrier matters
+            q = warm.step(q, TARGET, obstacles=SPHERE)
+        costs = []
+        for iters in (1, 2):
+            ctrl = MPPI(SPEC, MPPIConfig(seed=seed, iterations=iters))
+            ctrl.step(q, TARGET, obstacles=SPHERE)
+            plan = ctrl.plan
+            costs.append(float(ctrl._cost(np.ascontiguousarray(plan[None]))[0]))  # the step's objective
+        assert costs[1] <= costs[0] * (1 + 1e-9) + 1e-12
+        gains.append(costs[0] - costs[1])
+    assert max(gains) > 0  # and it does lower it
+
+
+def test_the_null_space_noise_leaves_the_tip_where_it_is():
+    q = np.array([0.001, 0.002, -0.001, 0.0, 0.001, 0.0, -0.001, 0.0, 0.002])
+    J = jacobian(SPEC, q, 10, method="central")
+    Jtip = J[-3:]
+    P = tip_nullspace_projector(Jtip)
+    T, nq, K = 10, SPEC.nq, 200
+    plan = np.broadcast_to(q, (T, nq)).copy()
+    out = np.empty((K, T, nq))
+    wide = np.full((T, nq), 1.0)
+    sig = np.full(nq, 3e-4)
+    nr = draw_refinement(
+        np.random.default_rng(0), out, plan, plan.copy(), -wide, wide, _knot_weights(T, 2), sig, 3 * sig, sig, P, 100
+    )
+    assert nr == 100
+    assert np.array_equal(out[0], plan)  # the plan itself is sample 0
+    moved = out[nr:] - plan  # guide = plan: the blends are only the null-space noise
+    assert np.abs(moved).max() > 1e-4  # they do move the body ...
+    assert np.abs(moved @ Jtip.T).max() < 1e-12  # ... not the tip (to first order)
+    assert np.abs(out[1:nr] - plan).max() > 0
+
+
+def test_without_obstacles_only_one_iteration_runs():
+    """Without obstacles the guide is the bounded minimum of the quadratic: the commands are
+    those of one iteration, exactly."""
+    a, b = MPPI(SPEC, MPPIConfig(seed=3)), MPPI(SPEC, MPPIConfig(seed=3, **ONE))
+    qa = qb = SPEC.zero()
+    for _ in range(5):
+        qa, qb = a.step(qa, TARGET), b.step(qb, TARGET)
+        assert np.array_equal(qa, qb)
+
+
+def test_the_obstacle_scenario_keeps_clearance_and_tracks_better_with_two_iterations():
+    """Trial 0 of seed 0, 5 s (as `cwbc simulate --scenario obstacles --duration 5`): one iteration
+    gives a steady mean of 2.4 mm, two 0.4 mm; both keep the 20 mm requirement."""
+    cfg = SimConfig(duration=5.0, check_reachability=False)
+    scen = get_scenario("obstacles")
+    one = run_trials(SPEC, scen, MPPIFactory(MPPIConfig(**ONE)), 1, 0, 1, cfg)[0].metrics
+    two = run_trials(SPEC, scen, MPPIFactory(MPPIConfig()), 1, 0, 1, cfg)[0].metrics
+    assert two["min_clearance_m"] >= 0.02 and one["min_clearance_m"] >= 0.02
+    assert two["tip_ss_mean_m"] <= 1e-3 < one["tip_ss_mean_m"]
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [("iterations", 0), ("refine_sigma_scale", 0.0), ("refine_blend", 1.5), ("refine_nullspace", -1.0),
+     ("refine_samples", 1), ("refine_samples", 2000)],
+)  # fmt: skip
+def test_bad_refinement_settings_name_the_field(field, value):
+    with pytest.raises(ValueError, match=field):
+        MPPIConfig(**{field: value})
