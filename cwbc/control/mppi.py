@@ -46,8 +46,8 @@ barrier gives it zero weight.  Without obstacles the costs of the samples around
 need no (K, T, nq) arrays (an exact quadratic in their offset), so the step is cheaper the
 more samples sit there.
 
-**Later iterations** (``iterations``, only in steps with obstacles: without them the guide
-already is the bounded minimum of the objective).  The guide ignores the obstacles, so when
+**Later iterations** (``iterations``, only in steps where the barrier acted on a sample of the
+first: elsewhere the guide already is the bounded minimum of the objective).  The guide ignores the obstacles, so when
 one approaches, its samples are barred and the plan falls back to the noisy shifted-plan group.
 Each further iteration draws samples around the weighted plan and evaluates them with the same
 cost: blends ``plan + b_t (guide - plan)``, ``b_t`` linear in t between two uniform [0, 1]
@@ -156,7 +156,7 @@ class MPPIConfig:
         ~13 mm per mm of base cable), which costs overshoot and, with obstacles, clearance.
         ``inf`` means the same as ``None`` (TOML has no null).
     iterations : int
-        Sampling iterations per step with obstacles (>= 1, default 2; see the module docstring).
+        Sampling iterations in a step where the barrier acts (>= 1, default 2; module docstring).
     refine_sigma_scale, refine_blend, refine_nullspace, refine_samples
         Of the iterations after the first: noise around the plan (multiple of ``noise_sigma``,
         > 0); share in [0, 1] of blends toward the guide; their tip-null-space noise (multiple
@@ -568,16 +568,22 @@ class MPPI(_Bounds, _Weights):
 
         # evaluate
         S = self._S
+        barred = cost.obstacles is not None  # did the barrier act on any sample (unknown: yes)
         if cfg.rollout == "linear":
             if guide is not None:
                 S[:nw] = cost.quadratic(U[:nw]) if nw > 0 else 0.0
                 S[nw:] = cost.offset_costs(guide, delta)
-                if cost.obstacles is not None:  # the guide group as offsets (formed only when not fast)
-                    S += (
+            else:
+                S[:] = cost.quadratic(U)
+            if cost.obstacles is not None:  # the guide group as offsets (formed only when not fast)
+                if guide is None:
+                    bar = cost.obstacle_cost(U)
+                else:
+                    bar = (
                         cost.obstacle_cost(U, (nw,)) if not fast else cost.obstacle_cost(U[:nw], offsets=(guide, delta))
                     )
-            else:
-                S[:] = cost(U)
+                barred = bool(bar.max() > 0)
+                S += bar
         else:
             S[:] = self._nonlinear_cost(U, (q, x0, ref, sref, obs, P))
         if cfg.control_cost > 0:
@@ -604,9 +610,9 @@ class MPPI(_Bounds, _Weights):
             plan = (wts @ Uf).reshape(T, nq)
         np.clip(plan, lo, hi, out=plan)
         guide_weight = float(wts[nw:].sum()) if guide is not None else 0.0
-        # later iterations only where the barrier makes the objective non-quadratic: without
-        # obstacles the guide is already the bounded minimum of the linearized objective
-        for _ in range(0 if cost.obstacles is None else cfg.iterations - 1):
+        # later iterations only where the barrier acted on a sample: elsewhere the objective is
+        # the quadratic whose bounded minimum the guide already is
+        for _ in range(cfg.iterations - 1 if barred else 0):
             plan, wts = self._refine(plan, guide, nominal, lo, hi, (q, x0, ref, sref, obs, P))
         self._plan = plan
         cmd = plan[0].copy()
