@@ -46,6 +46,16 @@ barrier gives it zero weight.  Without obstacles the costs of the samples around
 need no (K, T, nq) arrays (an exact quadratic in their offset), so the step is cheaper the
 more samples sit there.
 
+**Later iterations** (``iterations``, only in steps where the barrier acted on a sample of the
+first: elsewhere the guide already is the bounded minimum of the objective).  The guide ignores the obstacles, so when
+one approaches, its samples are barred and the plan falls back to the noisy shifted-plan group.
+Each further iteration draws samples around the weighted plan and evaluates them with the same
+cost: blends ``plan + b_t (guide - plan)``, ``b_t`` linear in t between two uniform [0, 1]
+draws (how far toward the guide the plan can go and stay clear), with time-correlated noise
+projected into the null space of the tip Jacobian (posture changes that leave the tip on its
+reference to first order, so the body can bend away from the obstacle), and noise of
+``refine_sigma_scale`` sigma around the plan, which is itself sample 0.
+
 **Trust region.**  The Jacobian is taken at the current actuation only; ``max_step`` bounds
 how far step t of a sequence may move from it (``(t + 1) max_step`` per entry, default 2 mm),
 so the linear prediction stays accurate and the clearance the barrier predicts is the one the
@@ -80,6 +90,7 @@ from ..robot import RobotSpec
 from .costs import CostWeights, horizon_cost, tip_nullspace_projector
 from .interface import BackboneModel, ControlInfo, _Bounds, _Weights
 from .linearized_cost import LinearizedCost
+from .mppi_refine import draw_refinement
 from .validation import validate_instance, validate_seed, validate_step
 
 __all__ = ["MPPIConfig", "MPPI", "StepInfo", "ROLLOUTS"]
@@ -144,6 +155,13 @@ class MPPIConfig:
         millimetres of cable in one step leaves the region where it is accurate (the tip moves
         ~13 mm per mm of base cable), which costs overshoot and, with obstacles, clearance.
         ``inf`` means the same as ``None`` (TOML has no null).
+    iterations : int
+        Sampling iterations in a step where the barrier acts (>= 1, default 2; module docstring).
+    refine_sigma_scale, refine_blend, refine_nullspace, refine_samples
+        Of the iterations after the first: noise around the plan (multiple of ``noise_sigma``,
+        > 0); share in [0, 1] of blends toward the guide; their tip-null-space noise (multiple
+        of ``noise_sigma``, >= 0, default 3; 0: constant ``guide_noise_scale`` offsets instead);
+        samples (0 = ``samples``, else in [2, samples]).
     """
 
     samples: int = 1000
@@ -160,6 +178,11 @@ class MPPIConfig:
     lq_guide: float = 0.75
     guide_noise_scale: float = 0.1
     max_step: float | None = 2e-3
+    iterations: int = 2
+    refine_sigma_scale: float = 0.5
+    refine_blend: float = 0.5
+    refine_nullspace: float = 3.0
+    refine_samples: int = 0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "samples", check_int(self.samples, "samples", 2))
@@ -207,6 +230,19 @@ class MPPIConfig:
         object.__setattr__(
             self, "guide_noise_scale", check_number(self.guide_noise_scale, "guide_noise_scale", strict=True)
         )
+        object.__setattr__(self, "iterations", check_int(self.iterations, "iterations", 1))
+        object.__setattr__(
+            self, "refine_sigma_scale", check_number(self.refine_sigma_scale, "refine_sigma_scale", strict=True)
+        )
+        b = check_number(self.refine_blend, "refine_blend")
+        if b > 1:
+            raise ValueError(f"refine_blend (fraction of samples) must be in [0, 1], got {b}")
+        object.__setattr__(self, "refine_blend", b)
+        object.__setattr__(self, "refine_nullspace", check_number(self.refine_nullspace, "refine_nullspace"))
+        rs = check_int(self.refine_samples, "refine_samples", 0)
+        if rs == 1 or rs > self.samples:
+            raise ValueError(f"refine_samples must be 0 (= samples) or in [2, samples = {self.samples}], got {rs}")
+        object.__setattr__(self, "refine_samples", rs)
         if self.max_step is not None:
             if (
                 isinstance(self.max_step, (int, float))
@@ -532,31 +568,24 @@ class MPPI(_Bounds, _Weights):
 
         # evaluate
         S = self._S
+        barred = cost.obstacles is not None  # did the barrier act on any sample (unknown: yes)
         if cfg.rollout == "linear":
             if guide is not None:
                 S[:nw] = cost.quadratic(U[:nw]) if nw > 0 else 0.0
                 S[nw:] = cost.offset_costs(guide, delta)
-                if cost.obstacles is not None:  # the guide group as offsets (formed only when not fast)
-                    S += (
+            else:
+                S[:] = cost.quadratic(U)
+            if cost.obstacles is not None:  # the guide group as offsets (formed only when not fast)
+                if guide is None:
+                    bar = cost.obstacle_cost(U)
+                else:
+                    bar = (
                         cost.obstacle_cost(U, (nw,)) if not fast else cost.obstacle_cost(U[:nw], offsets=(guide, delta))
                     )
-            else:
-                S[:] = cost(U)
+                barred = bool(bar.max() > 0)
+                S += bar
         else:
-            X = self._backbone(U.reshape(K * T, nq), self.pps).reshape(K, T, self.m, 3)
-            S[:] = horizon_cost(
-                U,
-                q,
-                X,
-                ref,
-                w,
-                shape_ref=sref,
-                current_backbone=x0,
-                obstacles=obs,
-                q_rest=self._q_rest,
-                posture_projector=P,
-                points_per_segment=self.pps,
-            )
+            S[:] = self._nonlinear_cost(U, (q, x0, ref, sref, obs, P))
         if cfg.control_cost > 0:
             # gamma lambda sum_t (u_t - q)^T Sigma^-1 eps_t, eps = clamped sample - its centre
             v = ((nominal - q) * self._inv_var).reshape(-1)  # (T nq,)
@@ -580,6 +609,11 @@ class MPPI(_Bounds, _Weights):
         else:
             plan = (wts @ Uf).reshape(T, nq)
         np.clip(plan, lo, hi, out=plan)
+        guide_weight = float(wts[nw:].sum()) if guide is not None else 0.0
+        # later iterations only where the barrier acted on a sample: elsewhere the objective is
+        # the quadratic whose bounded minimum the guide already is
+        for _ in range(cfg.iterations - 1 if barred else 0):
+            plan, wts = self._refine(plan, guide, nominal, lo, hi, (q, x0, ref, sref, obs, P))
         self._plan = plan
         cmd = plan[0].copy()
 
@@ -600,6 +634,44 @@ class MPPI(_Bounds, _Weights):
             t_step_s=time.perf_counter() - t_start,
             t_jacobian_s=t_jac,
             predicted_tip=pred_tip,
-            guide_weight=float(wts[nw:].sum()) if guide is not None else 0.0,
+            guide_weight=guide_weight,
         )
         return cmd
+
+    def _nonlinear_cost(self, U: np.ndarray, ctx: tuple[Any, ...]) -> np.ndarray:
+        """Costs (k,) of ``U (k, T, nq)`` through the full batch kinematics (``rollout="nonlinear"``);
+        ``ctx = (q, x0, ref, shape_ref, obstacles, P)`` of the step."""
+        q, x0, ref, sref, obs, P = ctx
+        k, T, nq = U.shape
+        X = self._backbone(U.reshape(k * T, nq), self.pps).reshape(k, T, self.m, 3)
+        S: np.ndarray = horizon_cost(
+            U, q, X, ref, self._weights, shape_ref=sref, current_backbone=x0, obstacles=obs,
+            q_rest=self._q_rest, posture_projector=P, points_per_segment=self.pps,
+        )  # fmt: skip
+        return S
+
+    def _refine(
+        self, plan: np.ndarray, guide: np.ndarray | None, nominal: np.ndarray, lo: np.ndarray, hi: np.ndarray, ctx: Any
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """One more sampling iteration around ``plan`` (``MPPIConfig.iterations``; the proposal is
+        :func:`cwbc.control.mppi_refine.draw_refinement`), the same cost, the weighted mean."""
+        cfg = self.config
+        K, T, nq = cfg.refine_samples or cfg.samples, cfg.horizon, self.spec.nq
+        U = self._U[:K]
+        sig = self._sigma
+        nr = draw_refinement(
+            self._rng, U, plan, guide, lo, hi, self._W, sig * cfg.refine_sigma_scale,
+            sig * cfg.refine_nullspace, self._sigma_guide, ctx[5], int(round(K * cfg.refine_blend)),
+        )  # fmt: skip
+        if cfg.rollout == "linear":
+            S = np.array(self._cost(U, (nr,) if nr < K else ()))
+        else:
+            S = self._nonlinear_cost(U, ctx)
+        if cfg.control_cost > 0:  # eps measured from the plan, the centre of this iteration
+            v = ((nominal - ctx[0]) * self._inv_var).reshape(-1)
+            S += (cfg.control_cost * cfg.temperature) * ((U.reshape(K, -1) - plan.reshape(-1)) @ v)
+        wts = np.exp(-(S - S.min()) / cfg.temperature)
+        wts /= wts.sum()
+        new = (wts @ U.reshape(K, T * nq)).reshape(T, nq)
+        np.clip(new, lo, hi, out=new)
+        return new, wts
