@@ -117,7 +117,11 @@ def run_trial(
             clearance=body_r + cfg.clearance_extra,
             segment_shape_scale=tuple([1.0] * (spec.n_segments - 1) + [cfg.distal_shape_scale]),
         )
-        mppi = MPPI(spec, MPPIConfig(samples=cfg.samples, horizon=T, dt=cfg.dt, seed=s_ctrl), weights, model=corrected)
+        # one sampling iteration: the navigation was tuned and measured with it; the second
+        # iteration (MPPIConfig.iterations = 2, the default since the obstacle study) costs 3x
+        # per step along the wall and has not been judged on the airways yet
+        mppi_cfg = MPPIConfig(samples=cfg.samples, horizon=T, dt=cfg.dt, seed=s_ctrl, iterations=1)
+        mppi = MPPI(spec, mppi_cfg, weights, model=corrected)
         settings = ModeSettings(
             clearance_extra=cfg.clearance_mode_extra, rate_limit=cfg.rate_limit, **dict(ts.get("manager", {}))
         )
