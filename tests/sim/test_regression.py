@@ -33,7 +33,7 @@ def test_dynamic_obstacles_keep_the_required_clearance():
     for m in _run("obstacles"):
         assert m["min_clearance_m"] >= 0.020  # the requirement, on the densely sampled plant body
         assert m["clearance_violations"] == 0
-        assert m["tip_ss_mean_m"] < 1.6e-3  # documented 1.24 +- 0.17 mm
+        assert m["tip_ss_mean_m"] <= 1.0e-3  # the requirement; two sampling iterations give about 0.3 mm
 
 
 def test_shape_constrained_reaching():
