@@ -248,6 +248,20 @@ def _blas() -> list[dict[str, Any]]:
     return [{k: v for k, v in lib.items() if k in keep} for lib in threadpool_info()]
 
 
+def _numpy_simd() -> dict[str, Any]:
+    """The SIMD levels numpy was built for (baseline) and dispatches to on this CPU: two machines
+    with the same libraries can still round differently when these differ."""
+    try:  # a private module: imported by name so type checkers do not need its stubs
+        mu = importlib.import_module("numpy._core._multiarray_umath")
+    except ImportError:  # pragma: no cover - numpy < 2
+        return {}
+    features = getattr(mu, "__cpu_features__", {})
+    return {
+        "baseline": list(getattr(mu, "__cpu_baseline__", [])),
+        "dispatched": [k for k in getattr(mu, "__cpu_dispatch__", []) if features.get(k)],
+    }
+
+
 def _version(pkg: str) -> str | None:
     try:
         return importlib.metadata.version(pkg)
@@ -281,6 +295,7 @@ def provenance(command: Sequence[str] | None = None, backend: Backend | None = N
             "cpu": _cpu_model(),
             "cores": os.cpu_count(),
             "blas": _blas(),
+            "numpy_simd": _numpy_simd(),
             "thread_env": env_threads,
         },
     }

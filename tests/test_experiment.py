@@ -80,6 +80,8 @@ def test_provenance_names_code_machine_and_command(tmp_path):
     assert rec["packages"]["numpy"] == np.__version__
     assert rec["machine"]["cores"] == os.cpu_count() and rec["machine"]["cpu"]
     assert any(lib.get("internal_api") for lib in rec["machine"]["blas"])  # numpy's BLAS and its kernel
+    simd = rec["machine"]["numpy_simd"]  # numpy's own SIMD level, beside the BLAS kernels
+    assert simd["baseline"] and set(simd["dispatched"]) <= set(np._core._multiarray_umath.__cpu_dispatch__)
     root = os.path.dirname(os.path.dirname(experiment.__file__))
     head = subprocess.run(["git", "-C", root, "rev-parse", "HEAD"], capture_output=True, text=True)
     if head.returncode == 0:  # a git checkout: the commit is recorded
