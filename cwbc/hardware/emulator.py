@@ -79,6 +79,8 @@ class EmulatorConfig:
     lag_s : actuator time constant (s, 0 = the actuator jumps to the setpoint).
     noise_m : standard deviation of the measurement noise on STATE (m).
     watchdog_s : fault when no valid frame arrived for this long (s).
+    clock_start_ms : the robot clock's ``t_ms`` at start (ms, 0 <= value < 2**32); a value just
+    below 2**32 makes the 32-bit clock wrap during a run.
     """
 
     plant: str = "nominal"
@@ -98,6 +100,7 @@ class EmulatorConfig:
     firmware: str = "cwbc-emulator"
     wire_baud: float | None = None
     seed: int = 0
+    clock_start_ms: int = 0
 
     def __post_init__(self) -> None:
         if self.plant not in PLANTS:
@@ -114,6 +117,8 @@ class EmulatorConfig:
         _prob(self.corrupt, "corrupt")
         for name in ("freeze_after_s", "fault_after_s", "nak_after_s"):
             _opt_nonneg(getattr(self, name), name)
+        if not isinstance(self.clock_start_ms, int) or not 0 <= self.clock_start_ms < 2**32:
+            raise ValueError(f"clock_start_ms must be an integer in [0, 2**32), got {self.clock_start_ms!r}")
         if self.n_actuators is not None and (not isinstance(self.n_actuators, int) or self.n_actuators < 1):
             raise ValueError(f"n_actuators must be a positive integer, got {self.n_actuators!r}")
         if not isinstance(self.points_per_segment, int) or self.points_per_segment < 1:
@@ -439,7 +444,7 @@ class RobotEmulator:
         self._send(P.Fault(code, text), now)
 
     def _t_ms(self, now: float) -> int:
-        return int((now - self._t0) * 1000.0) % (2**32)
+        return (self.config.clock_start_ms + int((now - self._t0) * 1000.0)) % (2**32)
 
     def _run(self) -> None:
         cfg = self.config

@@ -40,6 +40,8 @@ __all__ = [
     "StateSample",
     "ShapeSample",
     "CLOCK_CREEP",
+    "CLOCK_WRAP",
+    "RobotClock",
     "HISTORY",
 ]
 
@@ -102,6 +104,32 @@ class RunLog(JsonLinesFile):
         self.write({"t": round(self.now() if t is None else t, 6), "event": name, **data})
 
 
+CLOCK_WRAP = 2**32
+"""The robot clock ``t_ms`` is an unsigned 32-bit millisecond counter: it wraps after 49.7 days."""
+
+
+class RobotClock:
+    """Unwraps the robot's 32-bit ``t_ms`` into a monotone millisecond count, so that pairing and
+    interpolation by robot time (:func:`interpolate_actuation`, dataset collection) keep working
+    across a wrap.  A step back by more than half the counter's range is a wrap (add 2**32); a
+    smaller step back is a reordered frame (SHAPE and STATE frames interleave) or a robot reset,
+    and is passed through unchanged, so the extended time stays the robot's."""
+
+    def __init__(self) -> None:
+        self._last: int | None = None
+        self._offset = 0
+
+    def extend(self, t_ms: int) -> int:
+        """The unwrapped time (ms, may exceed 2**32) of the raw frame time ``t_ms``."""
+        if self._last is not None and self._last - t_ms > CLOCK_WRAP // 2:
+            self._offset += CLOCK_WRAP
+        elif self._last is not None and t_ms - self._last > CLOCK_WRAP // 2:
+            # a late frame from before the wrap, arriving after it
+            return self._offset - CLOCK_WRAP + t_ms
+        self._last = t_ms
+        return self._offset + t_ms
+
+
 def interpolate_actuation(history: list[StateSample], t_ms: int, max_gap_s: float) -> np.ndarray | None:
     """:meth:`RobotLink.actuation_at` on a list of STATE samples (oldest first)."""
     after = None
@@ -139,8 +167,8 @@ class StopInfo:
 
 @dataclass(frozen=True)
 class StateSample:
-    """The newest telemetry: measured actuation ``q (nq,)``, robot ``seq`` and ``t_ms``, and the
-    host time it arrived (s, log clock)."""
+    """The newest telemetry: measured actuation ``q (nq,)``, robot ``seq`` and ``t_ms`` (unwrapped
+    across the 32-bit wrap, :class:`RobotClock`), and the host time it arrived (s, log clock)."""
 
     q: np.ndarray
     seq: int
@@ -151,7 +179,7 @@ class StateSample:
 @dataclass(frozen=True)
 class ShapeSample:
     """One SHAPE frame: measured backbone ``points (m, 3)`` (m), the robot time ``t_ms`` it was
-    measured at, and the host time it arrived (s, log clock)."""
+    measured at (unwrapped, :class:`RobotClock`), and the host time it arrived (s, log clock)."""
 
     points: np.ndarray
     t_ms: int
@@ -213,6 +241,7 @@ class RobotLink:
         self._base_transit: float | None = None
         self._base_t = 0.0
         self._last_t_ms = 0
+        self._clock = RobotClock()  # STATE and SHAPE times unwrapped across the 32-bit wrap
         #: Extra transit of the newest STATE over the smallest seen (s); see :meth:`_track_delay`.
         self.state_delay = 0.0
         self.state_delays: list[float] = []
@@ -405,15 +434,19 @@ class RobotLink:
                 if len(msg.values) != self.nq:
                     self.n_bad_state_shape += 1
                     self.log.event("bad_state", t=t, n_values=len(msg.values), expected=self.nq)
-                elif self._state is not None and msg.seq == self._state.seq and msg.t_ms == self._state.t_ms:
+                elif (
+                    self._state is not None and msg.seq == self._state.seq and msg.t_ms == self._state.t_ms % CLOCK_WRAP
+                ):
                     self.n_duplicate_states += 1  # a repeated frame is not fresh telemetry
                 else:
-                    self._state = StateSample(np.asarray(msg.values, dtype=float), msg.seq, msg.t_ms, t)
+                    t_ms = self._clock.extend(msg.t_ms)
+                    self._state = StateSample(np.asarray(msg.values, dtype=float), msg.seq, t_ms, t)
                     self.state_history.append(self._state)
                     self.n_states += 1
-                    self._track_delay(t, msg.t_ms)
+                    self._track_delay(t, t_ms)
             elif isinstance(msg, P.Shape):
-                self._shape = ShapeSample(np.asarray(msg.values, dtype=float).reshape(-1, 3), msg.t_ms, t)
+                t_ms = self._clock.extend(msg.t_ms)
+                self._shape = ShapeSample(np.asarray(msg.values, dtype=float).reshape(-1, 3), t_ms, t)
                 self.n_shapes += 1
                 if self.shape_sink is not None:
                     self.shape_sink.append(self._shape)

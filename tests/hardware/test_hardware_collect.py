@@ -14,6 +14,7 @@ from cwbc import RobotSpec, backbone
 from cwbc.hardware.collect import CollectConfig, Excitation, collect_on_port
 from cwbc.hardware.emulator import EmulatorConfig, RobotEmulator
 from cwbc.hardware.host import EXIT_CODES, shape_resampler
+from cwbc.hardware.link import RobotClock
 from cwbc.learn import load_dataset
 
 SPEC = RobotSpec.default()
@@ -62,6 +63,35 @@ def test_kept_samples_pair_each_shape_with_the_actuation_it_was_measured_at(tmp_
     rng = SPEC.q_max - SPEC.q_min
     assert np.all(sets >= SPEC.q_min + 0.05 * rng - 1e-9) and np.all(sets <= SPEC.q_max - 0.05 * rng + 1e-9)
     assert np.abs(np.diff(sets, axis=0)).max() <= 0.05 / 50 + 1e-9
+
+
+def test_collection_pairs_shapes_across_the_robot_clock_wrap(tmp_path):
+    """The robot's t_ms is a 32-bit millisecond counter; started 1.5 s before it wraps, the
+    collection keeps pairing SHAPE frames with the actuation at their robot time, and keeps as
+    many steady samples as a run without the wrap (compared side by side: with raw t_ms the
+    settle window spans the wrap and 55 % of the samples were dropped as moving)."""
+    kept = {}
+    for start in (0, 2**32 - 1500):
+        emu_cfg = EmulatorConfig(shape_hz=30, points_per_segment=PPS, lag_s=0.02, clock_start_ms=start)
+        (tmp_path / str(start)).mkdir()
+        res, _, out = collect(tmp_path / str(start), emu_cfg, duration=4.0)
+        assert res.stop_reason == "COMPLETED" and res.exit_code == 0, res.message
+        ds = load_dataset(out, SPEC)
+        err = np.linalg.norm(backbone(SPEC, ds.q, PPS) - ds.backbone, axis=-1)
+        assert err.max() < 2e-5  # paired right on both sides of the wrap
+        kept[start] = ds.meta["kept"]
+    assert kept[0] >= 10 and kept[2**32 - 1500] >= 0.75 * kept[0], kept
+
+
+def test_the_robot_clock_unwraps_32_bit_time_and_passes_resets_and_reordering():
+    clock = RobotClock()
+    wrap = 2**32
+    assert [clock.extend(t) for t in (wrap - 20, wrap - 10, 5, 15)] == [wrap - 20, wrap - 10, wrap + 5, wrap + 15]
+    assert clock.extend(wrap - 5) == wrap - 5  # a late frame from before the wrap keeps its time
+    assert clock.extend(12) == wrap + 12  # a small step back (reordered SHAPE/STATE) is no wrap
+    assert clock.extend(25) == wrap + 25
+    with pytest.raises(ValueError, match="clock_start_ms"):
+        EmulatorConfig(clock_start_ms=wrap)
 
 
 def test_the_excitation_keeps_below_the_rate_limit_and_dwells():
