@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
@@ -12,7 +12,7 @@ import numpy as np
 if TYPE_CHECKING:
     from _typeshed import DataclassInstance
 
-__all__ = ["check_range", "check_number", "check_int", "config_from_dict"]
+__all__ = ["check_range", "check_number", "check_int", "check_keys", "config_from_dict"]
 
 _C = TypeVar("_C", bound="DataclassInstance")
 
@@ -80,6 +80,14 @@ def check_int(value: object, name: str, lo: int = 1, *, unit: str = "") -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lo:
         raise ValueError(f"{name} must be an integer >= {lo}{' ' + unit if unit else ''}, got {value!r}")
     return int(value)
+
+
+def check_keys(data: Mapping[str, Any], accepted: Collection[str], where: str, *, what: str = "keys") -> None:
+    """Refuse the keys of ``data`` that are not in ``accepted``: ``ValueError`` ``"{where}: unknown
+    key(s) [...]; accepted {what} are [...]"`` (both lists sorted)."""
+    unknown = set(data) - set(accepted)
+    if unknown:
+        raise ValueError(f"{where}: unknown key(s) {sorted(unknown)}; accepted {what} are {sorted(accepted)}")
 
 
 def config_from_dict(cls: type[_C], data: Mapping[str, Any], what: str) -> _C:

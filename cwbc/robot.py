@@ -52,6 +52,7 @@ except ModuleNotFoundError:  # pragma: no cover - Python 3.10
 
 import tomli_w
 
+from ._checks import check_keys
 from .io import read_text, write_text_atomic
 
 __all__ = ["SegmentSpec", "PlantParams", "RobotSpec", "TENDON_ANGLES", "as_actuation"]
@@ -132,9 +133,7 @@ class SegmentSpec:
     def from_dict(cls, data: Mapping[str, Any], where: str = "segment") -> SegmentSpec:
         if not isinstance(data, Mapping):
             raise ValueError(f"{where} must be a table with keys {sorted(_SEGMENT_KEYS)}, got {data!r}")
-        unknown = set(data) - _SEGMENT_KEYS
-        if unknown:
-            raise ValueError(f"{where}: unknown key(s) {sorted(unknown)}; accepted keys are {sorted(_SEGMENT_KEYS)}")
+        check_keys(data, _SEGMENT_KEYS, where)
         missing = {"l0", "d"} - set(data)
         if missing:
             raise ValueError(f"{where}: missing required key(s) {sorted(missing)}")
@@ -224,10 +223,7 @@ class PlantParams:
     def from_dict(cls, data: Mapping[str, Any], where: str = "plant") -> PlantParams:
         if not isinstance(data, Mapping):
             raise ValueError(f"{where} must be a table, got {data!r}")
-        keys = set(cls.__dataclass_fields__)
-        unknown = set(data) - keys
-        if unknown:
-            raise ValueError(f"{where}: unknown key(s) {sorted(unknown)}; accepted keys are {sorted(keys)}")
+        check_keys(data, cls.__dataclass_fields__, where)
         try:
             return cls(**dict(data))
         except (ValueError, TypeError) as exc:
@@ -401,11 +397,7 @@ class RobotSpec:
     def from_dict(cls, data: Mapping[str, Any], source: str = "robot description") -> RobotSpec:
         if not isinstance(data, Mapping):
             raise ValueError(f"{source}: expected a table, got {type(data).__name__}")
-        unknown = set(data) - _ROBOT_KEYS
-        if unknown:
-            raise ValueError(
-                f"{source}: unknown key(s) {sorted(unknown)}; accepted top-level keys are {sorted(_ROBOT_KEYS)}"
-            )
+        check_keys(data, _ROBOT_KEYS, source, what="top-level keys")
         if "segments" not in data:
             raise ValueError(f"{source}: missing [[segments]] tables (one per segment)")
         raw = data["segments"]

@@ -65,6 +65,7 @@ import torch
 from torch import nn
 from torchdiffeq import odeint
 
+from .._checks import check_keys
 from ..robot import RobotSpec
 
 __all__ = [
@@ -148,10 +149,7 @@ class HybridConfig:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> HybridConfig:
-        keys = {f.name for f in fields(cls)}
-        unknown = set(data) - keys
-        if unknown:
-            raise ValueError(f"model config: unknown key(s) {sorted(unknown)}; accepted keys are {sorted(keys)}")
+        check_keys(data, {f.name for f in fields(cls)}, "model config")
         return cls(**dict(data))
 
 

@@ -38,6 +38,7 @@ from typing import Any, Literal, TypedDict
 import numpy as np
 import torch
 
+from .._checks import check_keys
 from ..experiment import ProgressCallback
 from ..io import write_bytes_atomic, write_json_atomic, write_text_atomic
 from ..model.kinematics import backbone as kin_backbone
@@ -140,10 +141,7 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> TrainConfig:
-        keys = {f.name for f in fields(cls)}
-        unknown = set(data) - keys
-        if unknown:
-            raise ValueError(f"training config: unknown key(s) {sorted(unknown)}; accepted keys are {sorted(keys)}")
+        check_keys(data, {f.name for f in fields(cls)}, "training config")
         d = dict(data)
         if "model" in d:
             d["model"] = HybridConfig.from_dict(d["model"])
