@@ -154,23 +154,17 @@ def plot_mode_table(rows: Sequence[dict[str, Any]], path: str | os.PathLike[str]
     labels = [r["label"] for r in rows]
     x = np.arange(len(rows))
     tot = [r["totals"] for r in rows]
-    axes[0].bar(
-        x,
-        [t["wall_contacts_mean"] or 0 for t in tot],
-        yerr=[t["wall_contacts_std"] or 0 for t in tot],
-        color="tab:red",
-        capsize=4,
-    )
+
+    def mean_std_bars(ax: Any, key: str, color: str) -> None:
+        # one bar per mode: the totals' key with {} -> "mean", its error bar with {} -> "std" (None: 0)
+        mean, std = key.format("mean"), key.format("std")
+        ax.bar(x, [t[mean] or 0 for t in tot], yerr=[t[std] or 0 for t in tot], color=color, capsize=4)
+
+    mean_std_bars(axes[0], "wall_contacts_{}", "tab:red")
     axes[0].set_title("wall contacts per trial")
     axes[1].bar(x, [t["reached"] for t in tot], color="tab:green")
     axes[1].set_title(f"targets reached (of {tot[0]['n_targets'] if tot else 0})")
-    axes[2].bar(
-        x,
-        [t["time_s_mean_reached"] or 0 for t in tot],
-        yerr=[t["time_s_std_reached"] or 0 for t in tot],
-        color="tab:blue",
-        capsize=4,
-    )
+    mean_std_bars(axes[2], "time_s_{}_reached", "tab:blue")
     axes[2].set_title("time to target, s (reached trials)")
     mc = [1e3 * t["min_clearance_m"] for t in tot]
     axes[3].bar(x, mc, color=["tab:purple" if v >= 0 else "tab:red" for v in mc])
