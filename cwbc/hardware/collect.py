@@ -41,7 +41,7 @@ import numpy as np
 from ..experiment import ProgressCallback, provenance
 from ..robot import RobotSpec
 from . import protocol as P
-from .host import EXIT_CODES, Handshake, Interrupts, Refuse, Schedule, finish, handshake, require_shape
+from .host import EXIT_CODES, Handshake, Interrupts, Refuse, Schedule, SessionEnd, handshake, require_shape
 from .link import LinkError, RobotLink, RunLog, ShapeSample, StateSample, interpolate_actuation, open_port
 from .safety import CommandGuard
 
@@ -272,7 +272,6 @@ def collect_dataset(
     )
     link = RobotLink(ser, spec.nq, log, stale_s=config.stale_s, stall_s=config.stale_s)
     link.start()
-    reason, message = "COMPLETED", "collection completed"
     hs: Handshake | None = None
     pairer: _Pairer | None = None
     exc_: Excitation | None = None
@@ -281,7 +280,7 @@ def collect_dataset(
     t_loop0 = t_end = None
     intr = Interrupts().install()
     total = int(round(config.duration_s / dt))
-    try:
+    with SessionEnd(link, intr, "COMPLETED", "collection completed") as end:
         max_step = CommandGuard.max_step_from_rate(config.max_rate, dt)
         hs = handshake(link, spec, config.handshake_timeout_s, max_step, intr)
         sh0, pps, _ = require_shape(link, spec, config.shape_timeout_s, hs.t_reset, None)
@@ -318,13 +317,7 @@ def collect_dataset(
                 progress(min(sched.k, total), total, "collect-dataset", f"{len(pairer.q)} kept")
             sched.advance()
         t_end = log.now()
-    except Refuse as exc:
-        reason, message = "HANDSHAKE", str(exc)
-    except KeyboardInterrupt:
-        reason, message = "INTERRUPTED", "interrupted by the user (Ctrl-C)"
-    finally:
-        info, acked = finish(link, reason, message, intr)
-        reason, message = info.reason, info.message
+    reason, message, acked = end.reason, end.message, end.acked
     if pairer is not None:  # frames that arrived before the STOP and can still be paired
         got, hist = link.drain_shapes()
         for sh in pending + got:

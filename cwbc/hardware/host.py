@@ -43,6 +43,7 @@ __all__ = [
     "shape_resampler",
     "Schedule",
     "finish",
+    "SessionEnd",
 ]
 
 #: Exit status of ``cwbc run-robot`` and ``cwbc collect-dataset`` for every way a session can end.
@@ -261,3 +262,33 @@ def finish(link: RobotLink, reason: str, message: str, intr: Interrupts) -> tupl
         link.close()
         intr.restore()
     return info, acked
+
+
+class SessionEnd:
+    """``with SessionEnd(link, intr, "COMPLETED", "run completed") as end:`` around a session's
+    handshake and loop (``reason`` / ``message``: how it ends when the body finishes).  A
+    :class:`Refuse` ends it as ``HANDSHAKE`` and Ctrl-C as ``INTERRUPTED`` (neither propagates;
+    any other exception does); however it ends, :func:`finish` stops the robot, and then
+    ``end.reason`` / ``end.message`` are the reason that stands (a monitor's STOP wins),
+    ``end.info`` that STOP and ``end.acked`` whether the robot acknowledged it."""
+
+    def __init__(self, link: RobotLink, intr: Interrupts, reason: str, message: str) -> None:
+        self.link, self.intr = link, intr
+        self.reason, self.message = reason, message
+        self.info: StopInfo | None = None
+        self.acked = False
+
+    def __enter__(self) -> SessionEnd:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: object) -> bool:
+        # a class, not contextlib.contextmanager, so that the type checker knows the body may
+        # end early without an exception (its names may be unbound or still None afterwards)
+        handled = exc_type is not None and issubclass(exc_type, (Refuse, KeyboardInterrupt))
+        if exc_type is not None and issubclass(exc_type, Refuse):
+            self.reason, self.message = "HANDSHAKE", str(exc)
+        elif exc_type is not None and issubclass(exc_type, KeyboardInterrupt):
+            self.reason, self.message = "INTERRUPTED", "interrupted by the user (Ctrl-C)"
+        self.info, self.acked = finish(self.link, self.reason, self.message, self.intr)
+        self.reason, self.message = self.info.reason, self.info.message
+        return handled

@@ -61,7 +61,7 @@ from ..references import TRACKING_KINDS, Reference, load_csv_reference, make_ref
 from ..robot import RobotSpec
 from . import protocol as P
 from .controllers import controller_horizon, load_model, make_controller
-from .host import EXIT_CODES, Handshake, Interrupts, Refuse, Schedule, finish, handshake, require_shape, resample
+from .host import EXIT_CODES, Handshake, Interrupts, Schedule, SessionEnd, handshake, require_shape, resample
 from .link import LinkError, RobotLink, RunLog, ShapeSample, open_port
 from .safety import CommandGuard, UnsafeCommand
 from .shape_task import hold_reference, load_shape_reference, shape_error_stats
@@ -411,10 +411,9 @@ def run_robot(
     hs: Handshake | None = None
     sched: Schedule | None = None
     tracker: _ShapeTracker | None = None
-    reason, message = "COMPLETED", "run completed"
     t_loop0 = t_end = None
     intr = Interrupts().install()
-    try:
+    with SessionEnd(link, intr, "COMPLETED", "run completed") as end:
         to = config.handshake_timeout_s
         hs = handshake(link, spec, to, CommandGuard.max_step_from_rate(config.max_rate, dt), intr, config.strict_limits)
         guard = hs.guard
@@ -513,13 +512,8 @@ def run_robot(
             )
             sched.advance()
         t_end = log.now()
-    except Refuse as exc:
-        reason, message = "HANDSHAKE", str(exc)
-    except KeyboardInterrupt:
-        reason, message = "INTERRUPTED", "interrupted by the user (Ctrl-C)"
-    finally:
-        info, stop_acked = finish(link, reason, message, intr)
-        reason, message = info.reason, info.message
+    reason, message, info = end.reason, end.message, end.info
+    assert info is not None  # SessionEnd() always stops
     if t_end is None:
         t_end = log.now()
     cycles = len(rec_t)
@@ -544,7 +538,7 @@ def run_robot(
         "state_extra_delay_ms": _pct(link.state_delays),
         "link": link.counters(),
         "guard": hs.guard.counters() if hs else {},
-        "stop_acked": stop_acked,
+        "stop_acked": end.acked,
         "stop_t_s": info.t,
         "faults": [list(f) for f in link.faults],
         "naks": [list(n) for n in link.naks],
