@@ -8,11 +8,12 @@ from collections.abc import Collection, Mapping
 from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 if TYPE_CHECKING:
     from _typeshed import DataclassInstance
 
-__all__ = ["check_range", "check_number", "check_int", "check_keys", "config_from_dict"]
+__all__ = ["check_range", "check_number", "check_int", "check_keys", "config_from_dict", "float_array", "check_finite"]
 
 _C = TypeVar("_C", bound="DataclassInstance")
 
@@ -97,3 +98,20 @@ def config_from_dict(cls: type[_C], data: Mapping[str, Any], what: str) -> _C:
     if unknown:
         raise ValueError(f"unknown {what} setting(s) {sorted(unknown)}; accepted: {sorted(names)}")
     return cls(**dict(data))
+
+
+def float_array(value: ArrayLike, name: str, expected: str, *, copy: bool = False) -> np.ndarray:
+    """``value`` as a float array (a copy when ``copy``), else ``ValueError`` ``"{name} must be
+    {expected}"`` (``expected`` says what is accepted, e.g. ``"numbers with shape (3,)"``).  The
+    shape and the values are the caller's to check (see :func:`check_finite`)."""
+    try:
+        return np.array(value, dtype=float) if copy else np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be {expected}") from None
+
+
+def check_finite(arr: np.ndarray, name: str) -> np.ndarray:
+    """``arr`` itself when every entry is finite, else ``ValueError`` ``"{name} contains NaN or inf"``."""
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} contains NaN or inf")
+    return arr

@@ -13,6 +13,7 @@ from typing import Any, TypeVar
 import numpy as np
 from numpy.typing import ArrayLike
 
+from .._checks import check_finite, float_array
 from ..geometry import ObstacleLike, ObstacleSet, SDFObstacle, as_obstacle_set
 from ..robot import RobotSpec
 
@@ -114,18 +115,13 @@ def _per_step(
     """``ref`` as a (T, *point) float array; one ``point``-shaped value is held over the horizon
     (T None: any number of steps >= 1, one value becomes (1, *point)).  ``accepted`` spells the
     shapes for the messages, ``meaning`` what the entries are."""
-    try:
-        r = np.asarray(ref, dtype=float)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be an array of numbers with shape {accepted}") from None
+    r = float_array(ref, name, f"an array of numbers with shape {accepted}")
     if r.shape == point:
         r = r[None] if T is None else np.broadcast_to(r, (T,) + point)
     ok = r.ndim == len(point) + 1 and r.shape[1:] == point and r.shape[0] >= 1 if T is None else r.shape == (T,) + point
     if not ok:
         raise ValueError(f"{name} must have shape {meaning}, got shape {r.shape}")
-    if not np.all(np.isfinite(r)):
-        raise ValueError(f"{name} contains NaN or inf")
-    return r
+    return check_finite(r, name)
 
 
 def validate_tip_ref(tip_ref: ArrayLike, T: int | None, name: str = "tip_ref") -> np.ndarray:

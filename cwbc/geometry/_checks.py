@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .._checks import check_range
+from .._checks import check_finite, check_range, float_array
 
 
 def vec3(value: ArrayLike, name: str) -> np.ndarray:
@@ -30,43 +30,29 @@ def radius(value: object, name: str) -> float:
 
 def check_points(points: ArrayLike, name: str, min_ndim: int = 2) -> np.ndarray:
     """``points`` as a finite float array of shape ``(..., m, 3)`` (``(..., 3)`` with ``min_ndim=1``)."""
-    try:
-        p = np.asarray(points, dtype=float)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be an array of numbers with shape (..., 3)") from None
+    p = float_array(points, name, "an array of numbers with shape (..., 3)")
     if p.ndim < min_ndim or p.shape[-1] != 3:
         want = "(..., m, 3)" if min_ndim >= 2 else "(..., 3)"
         raise ValueError(f"{name} must have shape {want} (metres), got shape {p.shape}")
-    if not np.all(np.isfinite(p)):
-        raise ValueError(f"{name} contains NaN or inf")
-    return p
+    return check_finite(p, name)
 
 
 def positions(value: ArrayLike, name: str) -> np.ndarray:
     """Obstacle positions ``(*B, k, 3)`` as a finite float array."""
-    try:
-        arr = np.array(value, dtype=float)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be an array of numbers with shape (*B, k, 3)") from None
+    arr = float_array(value, name, "an array of numbers with shape (*B, k, 3)", copy=True)
     if arr.ndim < 2 or arr.shape[-1] != 3:
         raise ValueError(f"{name} must have shape (*B, k, 3) (metres; B = () or (T,)), got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} contains NaN or inf")
-    return arr
+    return check_finite(arr, name)
 
 
 def radii(value: ArrayLike, k: int, name: str) -> np.ndarray:
     """One radius per obstacle, ``(k,)`` (a scalar is repeated), finite and >= 0 (metres)."""
-    try:
-        arr = np.array(value, dtype=float)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be {k} numbers (metres)") from None
+    arr = float_array(value, name, f"{k} numbers (metres)", copy=True)
     if arr.ndim == 0:
         arr = np.full(k, float(arr))
     if arr.shape != (k,):
         raise ValueError(f"{name} must have shape ({k},) (one radius per obstacle), got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} contains NaN or inf")
+    check_finite(arr, name)
     if np.any(arr < 0):
         raise ValueError(f"{name} must be >= 0 m, got {arr.tolist()}")
     return arr

@@ -32,7 +32,7 @@ from functools import cached_property
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ..._checks import check_int, check_range
+from ..._checks import check_finite, check_int, check_range, float_array
 
 __all__ = ["PinholeCamera", "CameraPose", "camera_pose_from_tip"]
 
@@ -46,13 +46,7 @@ def _readonly(a: np.ndarray) -> np.ndarray:
 
 
 def _finite_array(x: ArrayLike, name: str, shape_desc: str) -> np.ndarray:
-    try:
-        a = np.asarray(x, dtype=float)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be numbers with shape {shape_desc}") from None
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"{name} contains NaN or inf")
-    return a
+    return check_finite(float_array(x, name, f"numbers with shape {shape_desc}"), name)
 
 
 @dataclass(frozen=True)
