@@ -91,7 +91,7 @@ from .costs import CostWeights, horizon_cost, tip_nullspace_projector
 from .interface import BackboneModel, ControlInfo, _Bounds, _Weights
 from .linearized_cost import LinearizedCost
 from .mppi_refine import draw_refinement
-from .validation import validate_instance, validate_seed, validate_step
+from .validation import max_step_for_toml, validate_instance, validate_seed, validate_step
 
 __all__ = ["MPPIConfig", "MPPI", "StepInfo", "ROLLOUTS"]
 
@@ -272,8 +272,7 @@ class MPPIConfig:
         d = dataclasses.asdict(self)
         if isinstance(d["noise_sigma"], tuple):
             d["noise_sigma"] = list(d["noise_sigma"])
-        if d["max_step"] is None:
-            d["max_step"] = math.inf
+        d["max_step"] = max_step_for_toml(d["max_step"])
         return d
 
     @classmethod

@@ -27,6 +27,7 @@ __all__ = [
     "validate_shape_ref",
     "validate_obstacles",
     "validate_step",
+    "max_step_for_toml",
 ]
 
 #: Tolerance (m) of the limit check on the applied actuation: a measured or integrated ``q`` may
@@ -187,3 +188,9 @@ def validate_step(
         validate_shape_ref(shape_ref, T, m),
         validate_obstacles(obstacles, T),
     )
+
+
+def max_step_for_toml(max_step: float | str | None) -> float | str:
+    """A config's ``max_step`` as written to TOML/JSON: ``None`` (no trust region) becomes
+    ``inf``, since TOML has no null; the configs read ``inf`` back as None."""
+    return math.inf if max_step is None else max_step

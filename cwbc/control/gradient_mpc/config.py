@@ -13,7 +13,7 @@ import numpy as np
 from ..._checks import check_int, check_number, config_from_dict
 from ...model.kinematics import check_points_per_segment
 from ..interface import ControlInfo
-from ..validation import validate_seed
+from ..validation import max_step_for_toml, validate_seed
 
 __all__ = [
     "MPCConfig",
@@ -147,8 +147,7 @@ class MPCConfig:
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
-        if d["max_step"] is None:
-            d["max_step"] = math.inf
+        d["max_step"] = max_step_for_toml(d["max_step"])
         return d
 
     @classmethod
