@@ -98,6 +98,33 @@ def trial_backend(jobs: int, cluster: str | None, kept: str = "") -> Iterator[An
             close()
 
 
+def seed_option(help: str):
+    """``--seed N``: an integer >= 0, default 0; ``help`` says what it seeds."""
+    return click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help=help)
+
+
+def baud_option(help: str = "Baud rate."):
+    """``--baud N``: the serial port's baud rate (default 115200); ``help`` says when it applies."""
+    return click.option("--baud", type=click.IntRange(min=1), default=115200, show_default=True, help=help)
+
+
+def quiet_option(f):
+    """``--quiet``: no progress bar."""
+    return click.option("--quiet", is_flag=True, help="No progress bar.")(f)
+
+
+def pps_option(f):
+    """``--pps N`` (``points_per_segment``): backbone points per segment, default 10."""
+    return click.option(
+        "--pps",
+        "points_per_segment",
+        type=click.IntRange(min=1),
+        default=10,
+        show_default=True,
+        help="Backbone points per segment.",
+    )(f)
+
+
 def robot_option(f):
     return click.option(
         "--robot",

@@ -13,7 +13,9 @@ from .common import (
     plant_model_options,
     plant_model_settings,
     progress_bar,
+    quiet_option,
     robot_option,
+    seed_option,
     trial_backend,
 )
 
@@ -35,13 +37,7 @@ from .common import (
 @click.option(
     "--trials", type=click.IntRange(min=1), default=20, show_default=True, help="Trials per scenario and controller."
 )
-@click.option(
-    "--seed",
-    type=click.IntRange(min=0),
-    default=0,
-    show_default=True,
-    help="Run seed (identical trials for every controller).",
-)
+@seed_option("Run seed (identical trials for every controller).")
 @jobs_option
 @cluster_option
 @click.option(
@@ -82,7 +78,7 @@ from .common import (
 )
 @robot_option
 @click.option("--no-figures", is_flag=True, help="Skip the error-over-time figures.")
-@click.option("--quiet", is_flag=True, help="No progress bar.")
+@quiet_option
 def compare_cmd(
     scenarios,
     controllers,
@@ -156,10 +152,10 @@ def compare_cmd(
 @click.option("--iterations", type=click.IntRange(min=1), default=None, help="Adam iterations (default 10000).")
 @click.option("--n-states", type=click.IntRange(min=1), default=None, help="Training set size (default 50000 pairs).")
 @click.option("--batch", type=click.IntRange(min=1), default=None, help="Batch size (default 256).")
-@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Training seed.")
+@seed_option("Training seed.")
 @click.option("--obstacle", default=None, help="Static sphere for the obstacle term: x,y,z,radius in metres.")
 @robot_option
-@click.option("--quiet", is_flag=True, help="No progress bar.")
+@quiet_option
 def train_policy_cmd(out_dir, iterations, n_states, batch, seed, obstacle, robot_path, quiet):
     """Train the learned end-to-end policy baseline through the differentiable kinematic model.
 

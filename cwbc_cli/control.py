@@ -27,7 +27,7 @@ from cwbc.teleop import (
     run_control_on_robot,
 )
 
-from .common import load_robot, robot_option
+from .common import baud_option, load_robot, robot_option, seed_option
 
 
 def _sigterm_as_interrupt() -> None:
@@ -116,9 +116,9 @@ def _obstacle(text: str) -> tuple[tuple[float, float, float], float]:
 @click.option(
     "--lag-ms", type=click.FloatRange(min=0, min_open=True), default=None, help="Actuator lag of a simulated plant, ms."
 )
-@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Controller seed.")
+@seed_option("Controller seed.")
 @click.option("--samples", type=click.IntRange(min=2), default=1000, show_default=True, help="MPPI samples.")
-@click.option("--baud", type=click.IntRange(min=1), default=115200, show_default=True, help="Baud rate for robot:PORT.")
+@baud_option("Baud rate for robot:PORT.")
 @click.option(
     "--log",
     "log_path",

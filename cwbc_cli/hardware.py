@@ -19,7 +19,7 @@ from cwbc.references import TRACKING_KINDS
 from cwbc.sim.teleop_report import replay_control
 from cwbc.teleop.replay import CONTROL_LOG_KIND, log_kind, replay
 
-from .common import load_robot, progress_bar, robot_option
+from .common import baud_option, load_robot, progress_bar, quiet_option, robot_option, seed_option
 
 _SCENARIOS = TRACKING_KINDS
 
@@ -44,13 +44,7 @@ def _ms(d: dict, key: str) -> str:
     required=True,
     help="Device path (/dev/ttyACM0, /dev/pts/N) or pyserial URL (socket://127.0.0.1:5555, loop://).",
 )
-@click.option(
-    "--baud",
-    type=click.IntRange(min=1),
-    default=115200,
-    show_default=True,
-    help="Baud rate (ignored by ptys, sockets and USB CDC).",
-)
+@baud_option("Baud rate (ignored by ptys, sockets and USB CDC).")
 @robot_option
 @click.option(
     "--scenario",
@@ -65,13 +59,7 @@ def _ms(d: dict, key: str) -> str:
     default=None,
     help="CSV reference t,x,y,z (s, m) instead of --scenario.",
 )
-@click.option(
-    "--seed",
-    type=click.IntRange(min=0),
-    default=0,
-    show_default=True,
-    help="Seed of the reference's random parameters.",
-)
+@seed_option("Seed of the reference's random parameters.")
 @click.option(
     "--controller",
     "controller_name",
@@ -311,7 +299,7 @@ def run_robot_cmd(
 )
 @click.option("--out", "out_path", type=click.Path(dir_okay=False), required=True, help="Dataset file (.npz).")
 @robot_option
-@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Seed of the excitation.")
+@seed_option("Seed of the excitation.")
 @click.option(
     "--max-rate",
     type=click.FloatRange(min=0, min_open=True),
@@ -357,7 +345,7 @@ def run_robot_cmd(
     show_default=True,
     help="How steady, m (above the STATE noise).",
 )
-@click.option("--baud", type=click.IntRange(min=1), default=115200, show_default=True, help="Baud rate.")
+@baud_option()
 @click.option(
     "--log",
     "log_path",
@@ -365,7 +353,7 @@ def run_robot_cmd(
     default=None,
     help="Log file (JSON lines; default: OUT with .jsonl).",
 )
-@click.option("--quiet", is_flag=True, help="No progress bar.")
+@quiet_option
 def collect_dataset_cmd(
     port,
     duration_s,
@@ -523,9 +511,7 @@ def collect_dataset_cmd(
     default=None,
     help="Model the wire time of the emulator's output at this baud rate.",
 )
-@click.option(
-    "--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Seed of the fault injection and noise."
-)
+@seed_option("Seed of the fault injection and noise.")
 @click.option(
     "--duration",
     type=click.FloatRange(min=0, min_open=True),

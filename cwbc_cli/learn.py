@@ -8,7 +8,16 @@ import click
 
 from cwbc.plant import PLANT_KINDS
 
-from .common import cluster_option, jobs_option, load_robot, progress_bar, robot_option, trial_backend
+from .common import (
+    cluster_option,
+    jobs_option,
+    load_robot,
+    pps_option,
+    progress_bar,
+    robot_option,
+    seed_option,
+    trial_backend,
+)
 
 
 @click.command("make-dataset")
@@ -20,17 +29,10 @@ from .common import cluster_option, jobs_option, load_robot, progress_bar, robot
     help="What produces the backbones: the Cosserat rod 'real robot' or the kinematic model.",
 )
 @click.option("--n", "n", type=click.IntRange(min=1), default=5000, show_default=True, help="Number of samples.")
-@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Run seed (sampling).")
+@seed_option("Run seed (sampling).")
 @click.option("--out", "out", type=click.Path(dir_okay=False), required=True, help="Output .npz file.")
 @robot_option
-@click.option(
-    "--pps",
-    "points_per_segment",
-    type=click.IntRange(min=1),
-    default=10,
-    show_default=True,
-    help="Backbone points per segment.",
-)
+@pps_option
 @click.option(
     "--sampling",
     type=click.Choice(["lhs", "uniform"]),
@@ -87,9 +89,7 @@ def make_dataset_cmd(plant, n, seed, out, robot_path, points_per_segment, sampli
 @click.option(
     "--iterations", type=click.IntRange(min=1), default=None, help="Adam steps (default 20000; 40 with --quick)."
 )
-@click.option(
-    "--seed", type=click.IntRange(min=0), default=0, show_default=True, help="Run seed (split, init, batches)."
-)
+@seed_option("Run seed (split, init, batches).")
 @click.option("--quick", is_flag=True, help="Tiny CI profile: 32-32 MLP, batch 32, 40 iterations.")
 @click.option("--batch-size", type=click.IntRange(min=1), default=None, help="Minibatch size (default 256).")
 @click.option(

@@ -8,7 +8,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from .common import load_robot, parse_vector, robot_option
+from .common import load_robot, parse_vector, pps_option, robot_option
 
 
 @click.command()
@@ -19,14 +19,7 @@ from .common import load_robot, parse_vector, robot_option
     help="Actuation, comma-separated [dL, c1, c2] per segment in metres (default: straight robot).",
 )
 @robot_option
-@click.option(
-    "--pps",
-    "points_per_segment",
-    type=click.IntRange(min=1),
-    default=10,
-    show_default=True,
-    help="Backbone points per segment.",
-)
+@pps_option
 @click.option(
     "--method",
     type=click.Choice(["closed-form", "ode"]),
@@ -94,7 +87,7 @@ def bench() -> None:
 
 @bench.command("model")
 @robot_option
-@click.option("--pps", "points_per_segment", type=click.IntRange(min=1), default=10, show_default=True)
+@pps_option
 @click.option("--repeats", type=click.IntRange(min=3), default=30, show_default=True)
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None, help="Also write the rows as JSON.")
 def bench_model(robot_path, points_per_segment, repeats, json_path):

@@ -15,7 +15,9 @@ from .common import (
     plant_model_options,
     plant_model_settings,
     progress_bar,
+    quiet_option,
     robot_option,
+    seed_option,
     trial_backend,
 )
 
@@ -98,13 +100,7 @@ def _print_table(results, out_dir: Path | None) -> None:
     help="Track your own tip reference: CSV with header t,x,y,z (seconds, metres).",
 )
 @click.option("--trials", type=click.IntRange(min=1), default=1, show_default=True, help="Trials per scenario.")
-@click.option(
-    "--seed",
-    type=click.IntRange(min=0),
-    default=0,
-    show_default=True,
-    help="Run seed (trials get SeedSequence children).",
-)
+@seed_option("Run seed (trials get SeedSequence children).")
 @jobs_option
 @cluster_option
 @click.option(
@@ -131,7 +127,7 @@ def _print_table(results, out_dir: Path | None) -> None:
 @plant_model_options
 @click.option("--no-figures", is_flag=True, help="Skip the PNG figures and the GIF.")
 @click.option("--no-gif", is_flag=True, help="Write the PNG figures but not the animated GIF.")
-@click.option("--quiet", is_flag=True, help="No progress bar.")
+@quiet_option
 def simulate(
     scenario,
     reference_path,

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from .common import cluster_option, jobs_option, progress_bar, trial_backend
+from .common import cluster_option, jobs_option, progress_bar, quiet_option, trial_backend
 
 
 class _SweepGroup(click.Group):
@@ -53,7 +53,7 @@ def _load(spec_path: str):
 )
 @jobs_option
 @cluster_option
-@click.option("--quiet", is_flag=True, help="No progress bar.")
+@quiet_option
 def run_cmd(spec_path: str, out_dir: str, jobs: int, cluster: str | None, quiet: bool) -> None:
     """Run every trial of SPEC not yet stored in OUT, then write OUT/tables.md (one table per metric:
     mean, spread and counts per cell; also tables.json and tables/<metric>.csv in SI units) and,
