@@ -108,21 +108,18 @@ def baud_option(help: str = "Baud rate."):
     return click.option("--baud", type=click.IntRange(min=1), default=115200, show_default=True, help=help)
 
 
-def quiet_option(f):
-    """``--quiet``: no progress bar."""
-    return click.option("--quiet", is_flag=True, help="No progress bar.")(f)
+#: ``--quiet``: no progress bar.
+quiet_option = click.option("--quiet", is_flag=True, help="No progress bar.")
 
-
-def pps_option(f):
-    """``--pps N`` (``points_per_segment``): backbone points per segment, default 10."""
-    return click.option(
-        "--pps",
-        "points_per_segment",
-        type=click.IntRange(min=1),
-        default=10,
-        show_default=True,
-        help="Backbone points per segment.",
-    )(f)
+#: ``--pps N`` (``points_per_segment``): backbone points per segment, default 10.
+pps_option = click.option(
+    "--pps",
+    "points_per_segment",
+    type=click.IntRange(min=1),
+    default=10,
+    show_default=True,
+    help="Backbone points per segment.",
+)
 
 
 def robot_option(f):

@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import math
 import shlex
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -126,6 +126,13 @@ def _trial_values(summary: dict[str, Any], key: str) -> list[float]:
     return [float(t["metrics"][key]) for t in summary.get("trials", []) if t["metrics"].get(key) is not None]
 
 
+def _ran(recipe: Recipe, res: dict[str, dict[str, Any]], name: str) -> Iterator[tuple[Row, dict[str, Any]]]:
+    """The recipe's rows that ran (in its order), each with its entry ``name`` (a scenario's summary, or "comparison")."""
+    for r in recipe.rows:
+        if r.key in res:
+            yield r, res[r.key][name]
+
+
 def _head(cols: Sequence[str]) -> list[str]:
     return ["| " + " | ".join(cols) + " |", "|" + "|".join("---" if i < 3 else "---:" for i in range(len(cols))) + "|"]
 
@@ -163,10 +170,7 @@ def _render_obstacles(recipe: Recipe, res: dict[str, dict[str, Any]], trials: in
             ]
         )
     ]
-    for r in recipe.rows:
-        if r.key not in res:
-            continue
-        s = res[r.key]["obstacles"]
+    for r, s in _ran(recipe, res, "obstacles"):
         clear = _trial_values(s, "min_clearance_m")
         ss = _trial_values(s, "tip_ss_mean_m")
         keep = sum(c >= 0.02 for c in clear)
@@ -181,10 +185,7 @@ def _render_obstacles(recipe: Recipe, res: dict[str, dict[str, Any]], trials: in
     lines += _head(
         ["method", "plant", "model", "final tip error (mm)", "final shape error (mm)", "settling tip / shape (s)"]
     )
-    for r in recipe.rows:
-        if r.key not in res:
-            continue
-        s = res[r.key]["reaching"]
+    for r, s in _ran(recipe, res, "reaching"):
         settle = " / ".join(_seconds(s, k) for k in ("settling_time_tip_s", "settling_time_shape_s"))
         lines.append(
             f"| {r.method} | {r.plant} | {r.model} | {_mm(s, 'final_tip_error_m')} | "
@@ -207,10 +208,7 @@ def _render_teleop(recipe: Recipe, res: dict[str, dict[str, Any]], trials: int) 
             "trials with E below the 0.1 mm resolution",
         ]
     )
-    for r in recipe.rows:
-        if r.key not in res:
-            continue
-        s = res[r.key]["teleop"]
+    for r, s in _ran(recipe, res, "teleop"):
         c_mean, c_std = _agg(s, "complexity_C")
         e_mean, e_std = _agg(s, "eta")
         floored = sum(v > 0 for v in _trial_values(s, "eta_floored"))
@@ -235,10 +233,7 @@ def _render_compare(recipe: Recipe, res: dict[str, dict[str, Any]], trials: int)
     cols += [f"{s} {m}" for s in scen for m in ("RMSE (mm)", "steady mean (mm)")]
     cols += ["step median (ms)", "model / solve median (ms)", "MPC solver status counts"]
     lines = _head(cols)
-    for r in recipe.rows:
-        if r.key not in res:
-            continue
-        data = res[r.key]["comparison"]
+    for r, data in _ran(recipe, res, "comparison"):
         for ctrl in data["controllers"]:
             by = {row["scenario"]: row for row in data["rows"] if row["controller"] == ctrl}
             first = by[scen[0]]
