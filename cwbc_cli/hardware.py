@@ -38,6 +38,15 @@ def _ms(d: dict, key: str) -> str:
     return f"{v['median']:.2f} / {v['p95']:.2f} / {v['max']:.2f}"
 
 
+_stale_option = click.option(
+    "--stale-ms",
+    type=click.FloatRange(min=0, min_open=True),
+    default=200.0,
+    show_default=True,
+    help="STOP when no STATE arrived for this long, or STATE frames arrive this much later than the link's usual transit.",
+)
+
+
 @click.command("run-robot")
 @click.option(
     "--port",
@@ -92,13 +101,7 @@ def _ms(d: dict, key: str) -> str:
     default=None,
     help="Run length, s (default: the reference's).",
 )
-@click.option(
-    "--stale-ms",
-    type=click.FloatRange(min=0, min_open=True),
-    default=200.0,
-    show_default=True,
-    help="STOP when no STATE arrived for this long.",
-)
+@_stale_option
 @click.option(
     "--max-rate",
     type=click.FloatRange(min=0, min_open=True),
@@ -345,6 +348,7 @@ def run_robot_cmd(
     show_default=True,
     help="How steady, m (above the STATE noise).",
 )
+@_stale_option
 @baud_option()
 @click.option(
     "--log",
@@ -366,6 +370,7 @@ def collect_dataset_cmd(
     dwell_s,
     settle_s,
     steady_tol,
+    stale_ms,
     baud,
     log_path,
     quiet,
@@ -397,6 +402,7 @@ def collect_dataset_cmd(
             dwell_s=dwell_s,
             settle_s=settle_s,
             steady_tol=steady_tol,
+            stale_s=stale_ms / 1e3,
         )
     except ValueError as exc:
         raise click.UsageError(str(exc)) from None

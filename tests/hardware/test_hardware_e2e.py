@@ -299,10 +299,14 @@ def test_collect_dataset_and_a_bad_shape_file_through_the_command_line(tmp_path)
             str(data),
             "--max-rate",
             "0.05",
+            "--stale-ms",
+            "1500",
             "--quiet",
         )
         assert r.returncode == 0, r.stdout + r.stderr
         assert "samples kept" in r.stdout and data.exists()
+        with np.load(data) as z:  # the stale period reaches the collection's recorded settings
+            assert json.loads(str(z["meta_json"]))["config"]["stale_s"] == 1.5
         bad = tmp_path / "shape.csv"
         bad.write_text("x,y,z\n0,0,0.01\n")
         res = run_robot(emu.port, "--shape-reference", str(bad), "--duration", "1")
