@@ -40,6 +40,7 @@ Shapes: ``q (nq,)``; backbone ``(m, 3)`` with the points of DESIGN.md (``pps`` p
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -50,7 +51,7 @@ from numpy.typing import ArrayLike
 from ..model.kinematics import check_points_per_segment
 from ..robot import RobotSpec
 
-__all__ = ["CosseratPlant", "CosseratSolver", "build_solver"]
+__all__ = ["CosseratPlant", "CosseratSolver", "build_solver", "RodTerms", "rod_terms", "rod_rhs", "integrate_rod"]
 
 
 @dataclass(frozen=True)
@@ -77,31 +78,36 @@ def _hat(u: Any) -> Any:
     )
 
 
-@functools.lru_cache(maxsize=16)
-def build_solver(spec: RobotSpec, points_per_segment: int = 10, steps_per_point: int = 2) -> CosseratSolver:
-    """Build the CasADi shooting function and its Newton rootfinder (cached per robot/sampling).
+@dataclass(frozen=True)
+class RodTerms:
+    """The rod's constitutive terms as CasADi expressions of the actuation ``q`` (SX or MX, the
+    type of the ``q`` given to :func:`rod_terms`): segment lengths ``lengths[i] = l0_i + dL_i``,
+    intrinsic curvatures ``u_star[i] (3, 1)`` and axial strains ``vz_star[i]`` (tendons and
+    coupling, see the module docstring), the compliances ``Kbt_inv``, ``Kse_inv`` (3, 3), the
+    bending stiffness ``EI`` (N m^2) and the mass per unit length ``rho_A`` (kg/m)."""
 
-    ``steps_per_point`` RK4 steps between consecutive backbone points (step ``l / (pps * steps)``).
-    """
-    pps = check_points_per_segment(points_per_segment)
-    steps = check_points_per_segment(steps_per_point)
+    lengths: list[Any]
+    u_star: list[Any]
+    vz_star: list[Any]
+    Kbt_inv: ca.DM
+    Kse_inv: ca.DM
+    EI: float
+    rho_A: float
+
+    @property
+    def total_length(self) -> Any:
+        return sum(self.lengths)
+
+
+def rod_terms(spec: RobotSpec, q: Any) -> RodTerms:
+    """The constitutive terms of ``spec``'s rod at the symbolic actuation ``q (nq, 1)``."""
     pl = spec.plant
     E, G, r, rho = pl.youngs_modulus, pl.shear_modulus, pl.rod_radius, pl.density
     A = np.pi * r**2
     I = np.pi * r**4 / 4.0
     EI, GJ, EA, GA = E * I, G * 2.0 * I, E * A, G * A
-    Kbt_inv = ca.DM(np.diag([1.0 / EI, 1.0 / EI, 1.0 / GJ]))
-    Kse_inv = ca.DM(np.diag([1.0 / GA, 1.0 / GA, 1.0 / EA]))
     gamma = pl.tendon_coupling
     nseg = spec.n_segments
-
-    q = ca.SX.sym("q", spec.nq)
-    g = ca.SX.sym("g", 3)
-    F_tip = ca.SX.sym("F_tip", 3)
-    M_tip = ca.SX.sym("M_tip", 3)
-    m0 = ca.SX.sym("m0", 3)
-    P = ca.vertcat(q, g, F_tip, M_tip)
-
     lengths = [spec.segments[i].l0 + q[3 * i] for i in range(nseg)]
     u_kin = [
         ca.vertcat(
@@ -112,46 +118,91 @@ def build_solver(spec: RobotSpec, points_per_segment: int = 10, steps_per_point:
     # tendon coupling: distal tendons bend and compress proximal segments (same EI for all segments)
     u_star, vz_star = [], []
     for i in range(nseg):
-        extra_u = ca.SX.zeros(3, 1)
+        extra_u: Any = 0 * u_kin[i]  # zeros of q's CasADi type
         compress: Any = 0  # a CasADi expression once a distal segment adds to it
         for k in range(i + 1, nseg):
             extra_u += u_kin[k]
             compress += EI * ca.sqrt(u_kin[k][0] ** 2 + u_kin[k][1] ** 2 + 1e-300) / spec.segments[k].d
         u_star.append(u_kin[i] + gamma * extra_u)
         vz_star.append(1 - gamma * compress / EA)
-    L_total = sum(lengths)
-    f = rho * A * g  # weight per unit reference length (world frame)
+    return RodTerms(
+        lengths=lengths,
+        u_star=u_star,
+        vz_star=vz_star,
+        Kbt_inv=ca.DM(np.diag([1.0 / EI, 1.0 / EI, 1.0 / GJ])),
+        Kse_inv=ca.DM(np.diag([1.0 / GA, 1.0 / GA, 1.0 / EA])),
+        EI=EI,
+        rho_A=rho * A,
+    )
 
-    def rhs(s_glob: Any, p: Any, R: Any, m: Any, i: int) -> tuple[Any, Any, Any]:
-        n = F_tip + f * (L_total - s_glob)
-        u = u_star[i] + Kbt_inv @ (R.T @ m)
-        v = ca.vertcat(0, 0, vz_star[i]) + Kse_inv @ (R.T @ n)
-        dp = R @ v
-        dR = R @ _hat(u)
-        dm = -ca.cross(dp, n)
-        return dp, dR, dm
 
-    p = ca.SX.zeros(3, 1)
-    R = ca.SX.eye(3)
-    m = m0
-    s_glob: Any = 0  # arc length from the base: a CasADi expression of the segment lengths
+#: A distributed load per unit reference length (3, 1), as a function of the arc length from the
+#: base and the backbone position there (both CasADi expressions), in the rod's base frame.
+Load = Callable[[Any, Any], Any]
+
+
+def rod_rhs(terms: RodTerms, i: int, R: Any, n: Any, m: Any, f: Any) -> tuple[Any, Any, Any, Any]:
+    """The one rod ODE right-hand side of segment ``i``: ``(p', R', n', m')`` at the state
+    ``R, n, m`` (base frame) under the distributed load ``f (3, 1)`` per unit length."""
+    u = terms.u_star[i] + terms.Kbt_inv @ (R.T @ m)
+    v = ca.vertcat(0, 0, terms.vz_star[i]) + terms.Kse_inv @ (R.T @ n)
+    dp = R @ v
+    dR = R @ _hat(u)
+    dm = -ca.cross(dp, n)
+    return dp, dR, -f, dm
+
+
+def integrate_rod(
+    terms: RodTerms, pps: int, steps: int, state: tuple[Any, Any, Any, Any], load: Load
+) -> tuple[list[Any], tuple[Any, Any, Any, Any]]:
+    """Fixed-step RK4 of :func:`rod_rhs` from the base state ``(p, R, n, m)`` to the tip, ``steps``
+    steps between consecutive backbone points (step ``l_i / (pps steps)``); returns the backbone
+    points (``pps`` per segment, base excluded) and the tip state."""
+    p, R, n, m = state
+    s: Any = 0  # arc length from the base: a CasADi expression of the segment lengths
     pts = []
-    for i in range(nseg):
-        h = lengths[i] / (pps * steps)
+
+    def d(i: int, s: Any, y: tuple[Any, Any, Any, Any]) -> tuple[Any, Any, Any, Any]:
+        return rod_rhs(terms, i, y[1], y[2], y[3], load(s, y[0]))
+
+    for i in range(len(terms.lengths)):
+        h = terms.lengths[i] / (pps * steps)
         for _j in range(pps):
             for _k in range(steps):
-                k1 = rhs(s_glob, p, R, m, i)
-                k2 = rhs(s_glob + h / 2, p + h / 2 * k1[0], R + h / 2 * k1[1], m + h / 2 * k1[2], i)
-                k3 = rhs(s_glob + h / 2, p + h / 2 * k2[0], R + h / 2 * k2[1], m + h / 2 * k2[2], i)
-                k4 = rhs(s_glob + h, p + h * k3[0], R + h * k3[1], m + h * k3[2], i)
-                p = p + h / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
-                R = R + h / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
-                m = m + h / 6 * (k1[2] + 2 * k2[2] + 2 * k3[2] + k4[2])
-                s_glob = s_glob + h
+                y = (p, R, n, m)
+                k1 = d(i, s, y)
+                k2 = d(i, s + h / 2, tuple(a + h / 2 * b for a, b in zip(y, k1)))
+                k3 = d(i, s + h / 2, tuple(a + h / 2 * b for a, b in zip(y, k2)))
+                k4 = d(i, s + h, tuple(a + h * b for a, b in zip(y, k3)))
+                p, R, n, m = (a + h / 6 * (b1 + 2 * b2 + 2 * b3 + b4) for a, b1, b2, b3, b4 in zip(y, k1, k2, k3, k4))
+                s = s + h
             pts.append(p)
+    return pts, (p, R, n, m)
+
+
+@functools.lru_cache(maxsize=16)
+def build_solver(spec: RobotSpec, points_per_segment: int = 10, steps_per_point: int = 2) -> CosseratSolver:
+    """Build the CasADi shooting function and its Newton rootfinder (cached per robot/sampling).
+
+    ``steps_per_point`` RK4 steps between consecutive backbone points (step ``l / (pps * steps)``).
+    """
+    pps = check_points_per_segment(points_per_segment)
+    steps = check_points_per_segment(steps_per_point)
+    q = ca.SX.sym("q", spec.nq)
+    g = ca.SX.sym("g", 3)
+    F_tip = ca.SX.sym("F_tip", 3)
+    M_tip = ca.SX.sym("M_tip", 3)
+    m0 = ca.SX.sym("m0", 3)
+    P = ca.vertcat(q, g, F_tip, M_tip)
+    terms = rod_terms(spec, q)
+    f = terms.rho_A * g  # weight per unit reference length (base frame): constant
+    # constant f: n(s) = F_tip + f (L - s) in closed form, so only m(0) is unknown (RK4 integrates
+    # the linear n exactly)
+    n0 = F_tip + f * terms.total_length
+    pts, (_p, _R, _n, m) = integrate_rod(terms, pps, steps, (ca.SX.zeros(3, 1), ca.SX.eye(3), n0, m0), lambda s, p: f)
     points = ca.vertcat(*pts)  # point by point
-    # residual scaled by 1/EI/L so that its magnitude is a curvature-like quantity (1/m)
-    residual = (m - M_tip) / EI
+    # residual scaled by 1/EI so that its magnitude is a curvature-like quantity (1/m)
+    residual = (m - M_tip) / terms.EI
     shoot = ca.Function("cosserat_shoot", [m0, P], [residual, points], ["m0", "P"], ["residual", "points"])
     rf = ca.rootfinder(
         "cosserat_equilibrium",
@@ -159,7 +210,7 @@ def build_solver(spec: RobotSpec, points_per_segment: int = 10, steps_per_point:
         shoot,
         {"abstol": 1e-12, "abstolStep": 1e-14, "max_iter": 30, "error_on_fail": False},
     )
-    return CosseratSolver(rootfinder=rf, shoot=shoot, nq=spec.nq, m=nseg * pps, steps_per_point=steps)
+    return CosseratSolver(rootfinder=rf, shoot=shoot, nq=spec.nq, m=spec.n_segments * pps, steps_per_point=steps)
 
 
 class CosseratPlant:
