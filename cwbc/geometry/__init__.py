@@ -23,6 +23,7 @@ from .symbolic import (
     CasadiMatrix,
     as_casadi_points,
     casadi_capsule_distance,
+    casadi_grid_sdf,
     casadi_plane_distance,
     casadi_sphere_distance,
 )
@@ -48,4 +49,5 @@ __all__ = [
     "casadi_sphere_distance",
     "casadi_capsule_distance",
     "casadi_plane_distance",
+    "casadi_grid_sdf",
 ]
