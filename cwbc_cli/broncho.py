@@ -107,6 +107,15 @@ def _nav_options(f):
         "(material, tendon coupling and gravity of the robot description; the patient supine).",
     )(f)
     f = click.option(
+        "--wall",
+        type=click.Choice(("rigid", "compliant")),
+        default="rigid",
+        show_default=True,
+        help="The wall: rigid (a step that pushes the body 1 mm into it is not taken) or compliant (the body "
+        "is a Cosserat rod the true airway pushes back, so it deflects along the wall; penetration is measured, "
+        "not capped; slower: one contact solve per body evaluation).",
+    )(f)
+    f = click.option(
         "--no-shape-feedback",
         is_flag=True,
         help="Assisted mode: do not correct the model with the measured shape (matters with --plant cosserat).",
@@ -140,7 +149,7 @@ def _ensemble_option(f):
     )(f)
 
 
-def _config(time_limit, samples, plant="nominal", no_shape_feedback=False, no_safety_filter=False):
+def _config(time_limit, samples, plant="nominal", no_shape_feedback=False, no_safety_filter=False, wall="rigid"):
     from cwbc.broncho.navigation import NavigationConfig
 
     kw = {}
@@ -149,6 +158,7 @@ def _config(time_limit, samples, plant="nominal", no_shape_feedback=False, no_sa
     if samples is not None:
         kw["samples"] = samples
     kw["plant"] = plant
+    kw["wall"] = wall
     kw["shape_feedback"] = not no_shape_feedback
     if no_safety_filter:
         kw["shield_margin"] = None
@@ -215,6 +225,7 @@ def navigate_cmd(
     samples,
     out_dir,
     plant,
+    wall,
     no_shape_feedback,
     no_safety_filter,
     model_path,
@@ -233,6 +244,7 @@ def navigate_cmd(
       cwbc broncho navigate --mode assisted --task clearance --targets RB1,LB6 --out results/nav-clear
       cwbc broncho navigate --mode assisted --targets all --cluster HEAD:6379 --out results/nav-assisted
       cwbc broncho navigate --mode assisted --plant cosserat --targets all --jobs 2 --out results/nav-cosserat
+      cwbc broncho navigate --mode joystick --wall compliant --targets RB1 --out results/nav-compliant
       cwbc broncho navigate --mode assisted --targets LB4,LB5 --seed 1 --ensemble 5 --jobs 2 --out results/nav-ens
     """
     from cwbc.broncho.navigation import run_navigation
@@ -241,7 +253,7 @@ def navigate_cmd(
         raise click.BadParameter("the joystick mode has no task manager; leave --task at balanced", param_hint="--task")
     spec = load_robot(robot_path)
     airway, info = _phantom(phantom_path, phantom_seed)
-    cfg = _config(time_limit, samples, plant, no_shape_feedback, no_safety_filter)
+    cfg = _config(time_limit, samples, plant, no_shape_feedback, no_safety_filter, wall)
     det = _detector(detector_kind, detector_model)
     try:
         with trial_backend(jobs, cluster, f"they are in {out_dir}") as backend, progress_bar(not quiet) as progress:
@@ -299,6 +311,7 @@ def study_cmd(
     samples,
     out_dir,
     plant,
+    wall,
     no_shape_feedback,
     no_safety_filter,
     model_path,
@@ -319,7 +332,7 @@ def study_cmd(
 
     spec = load_robot(robot_path)
     airway, info = _phantom(phantom_path, phantom_seed)
-    cfg = _config(time_limit, samples, plant, no_shape_feedback, no_safety_filter)
+    cfg = _config(time_limit, samples, plant, no_shape_feedback, no_safety_filter, wall)
     kept = f"the finished runs are in {out_dir}/<run>/ (rebuild the table with `cwbc broncho table`)"
     try:
         with trial_backend(jobs, cluster, kept) as backend, progress_bar(not quiet) as progress:

@@ -102,7 +102,7 @@ references), :mod:`~cwbc.broncho.navigation.safety` (the safety filter),
 """
 
 from .assisted import TASK_SETTINGS, InsertionPolicy, MovingWall, follow_the_leader
-from .config import MODES, PLANTS, TASKS, NavigationConfig, check_mode_task, with_extension_limit
+from .config import MODES, PLANTS, TASKS, WALLS, NavigationConfig, check_mode_task, with_extension_limit
 from .episode import TargetResult, run_trial
 from .joystick import JoystickOperator, JoystickParams, TipSteering
 from .perception import Observation, Perception, RouteGuide
@@ -125,6 +125,7 @@ from .study import (
 __all__ = [
     "MODES",
     "PLANTS",
+    "WALLS",
     "TASKS",
     "TASK_SETTINGS",
     "PAPER",

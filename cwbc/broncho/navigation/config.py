@@ -15,7 +15,7 @@ from ...plant import PLANT_KINDS
 from ...robot import RobotSpec
 from .joystick import JoystickParams
 
-__all__ = ["MODES", "TASKS", "PLANTS", "NavigationConfig", "check_mode_task", "with_extension_limit"]
+__all__ = ["MODES", "TASKS", "PLANTS", "WALLS", "NavigationConfig", "check_mode_task", "with_extension_limit"]
 
 MODES = ("assisted", "joystick")
 
@@ -24,6 +24,8 @@ TASKS = ("balanced", "clearance", "advance")
 
 
 PLANTS = PLANT_KINDS  # the plants by name: cwbc.plant.PLANT_KINDS
+
+WALLS = ("rigid", "compliant")  # the wall models (NavigationConfig.wall)
 
 
 def check_mode_task(mode: str, task: str) -> None:
@@ -95,6 +97,10 @@ class NavigationConfig:
     offset between the measured and the modelled backbone to the model it predicts with (MPPI
     and safety filter; offset-free MPC's constant-disturbance estimate) [True; no effect with
     the nominal plant, whose offset is zero].
+    wall : "rigid" (the wall stops a step that pushes the body more than ``max_penetration`` into
+    it) or "compliant" (the body is the contact rod of :class:`cwbc.plant.contact.ContactRod`,
+    pushed back by the true airway; it is never stopped, and its penetration is measured, not
+    capped; see :class:`~cwbc.broncho.navigation.plant.AirwayPlant`) ["rigid"].
     contact_points_per_segment : sampling of the metrics [10].  log_frames : camera frames kept
     for the figure [8].
     """
@@ -132,6 +138,7 @@ class NavigationConfig:
     plant: str = "nominal"
     gravity: tuple[float, float, float] = (0.0, -9.81, 0.0)
     shape_feedback: bool = True
+    wall: str = "rigid"
     contact_points_per_segment: int = 10
     log_frames: int = 8
 
@@ -190,6 +197,8 @@ class NavigationConfig:
             raise ValueError(f"joystick must be a JoystickParams, got {type(self.joystick).__name__}")
         if self.plant not in PLANTS:
             raise ValueError(f"plant must be one of {', '.join(PLANTS)}, got {self.plant!r}")
+        if self.wall not in WALLS:
+            raise ValueError(f"wall must be one of {', '.join(WALLS)}, got {self.wall!r}")
         g = np.asarray(self.gravity, dtype=float) if not isinstance(self.gravity, str) else np.array([np.nan])
         if g.shape != (3,) or not np.all(np.isfinite(g)):
             raise ValueError(f"gravity must be 3 finite numbers (m/s^2, phantom frame), got {self.gravity!r}")

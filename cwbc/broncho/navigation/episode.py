@@ -34,7 +34,7 @@ from .assisted import TASK_SETTINGS, InsertionPolicy, MovingWall, _centring, fol
 from .config import NavigationConfig, _min_lead, check_mode_task, with_extension_limit
 from .joystick import JoystickOperator, TipSteering
 from .perception import Perception, RouteGuide, _branch_at
-from .plant import AirwayPlant, ShapeCorrectedModel, _wall_blocks
+from .plant import AirwayPlant, ShapeCorrectedModel, _wall_blocks, compliant_wall_grid
 from .safety import _shield
 
 __all__ = ["TargetResult", "run_trial"]
@@ -91,7 +91,9 @@ def run_trial(
     reach_r = cfg.reach_fraction * end_r
 
     stage = InsertionStage(spec, min_lead=_min_lead(spec, cfg))
-    plant = AirwayPlant(spec, cfg.plant, cfg.gravity)  # the truth; the controller has its own model
+    # the truth; the controller has its own model.  Compliant wall: the body meets the true airway
+    true_wall = compliant_wall_grid(airway, route) if cfg.wall == "compliant" else None
+    plant = AirwayPlant(spec, cfg.plant, cfg.gravity, cfg.wall, true_wall)
     q = spec.zero() if q0 is None else spec.check(np.array(q0, dtype=float, copy=True), "q0")
     if q.shape != (spec.nq,):
         raise ValueError(f"q0 must have shape ({spec.nq},), got {q.shape}")
@@ -220,7 +222,7 @@ def run_trial(
                     last_chosen_branch = here
 
         if policy is not None:  # assisted (the joystick mode has no insertion policy)
-            x_b = plant.backbone(q, mppi.pps, stage.R)  # the body's shape (measured)
+            x_b = plant.backbone(q, mppi.pps, stage.R, stage.p)  # the body's shape (measured)
             if feedback and corrected is not None:
                 corrected.measure(q, x_b, mppi.pps)
             tip_t = tip_R[:, 2]
@@ -253,9 +255,12 @@ def run_trial(
             omega, v = operator.command()
             # the joystick bends the tip only (no shape, no wall: no whole-body awareness)
             q_cmd = steering.command(q, R_b, tip_R, omega)
-        q_new, adv = _wall_blocks(
-            stage, monitor, spec, q, spec.clip(q_cmd), v * cfg.dt, c, cfg.max_penetration, pps_c, plant
-        )
+        if cfg.wall == "compliant":  # the wall deflects the body instead of stopping it
+            q_new, adv = spec.clip(q_cmd), stage.advance(v * cfg.dt)
+        else:
+            q_new, adv = _wall_blocks(
+                stage, monitor, spec, q, spec.clip(q_cmd), v * cfg.dt, c, cfg.max_penetration, pps_c, plant
+            )
         if operator is not None:
             operator.feedback(v * cfg.dt, adv)
         elif policy is not None and v_req > 0 and adv < 0.25 * v_req * cfg.dt:

@@ -477,6 +477,8 @@ def _setup(
         parts.append(f"phantom from {Path(str(phantom['file'])).name}")
     if plant != "nominal":
         parts.append(f"{plant} plant")
+    if cfg.get("wall", "rigid") != "rigid":
+        parts.append(f"{cfg['wall']} wall")
     if mode == "assisted":
         if controller_model and controller_model != "kinematic":
             parts.append("learned model")
