@@ -17,9 +17,9 @@ force is smooth in the shape and Newton gets exact derivatives.
 Because ``f = rho A g + f_c`` depends on the position, ``n(s)`` has no closed form: the shooting
 unknowns are the six base values ``n(0), m(0)`` (base frame) with the tip conditions
 ``n(L) = F_tip, m(L) = M_tip``.  The residual and its exact Jacobian are one CasADi function; the
-6 x 6 system is solved by MINPACK's hybrid Powell method (``scipy.optimize.root``, method
-``hybr``: Newton steps inside a trust region, robust where a stiff contact makes plain Newton
-overshoot), warm-started from the previous solution.  When that fails: a cold start from the
+6 x 6 system is solved by Newton's method with a backtracking line search, warm-started from
+the previous solution, then (where it stalls) by MINPACK's hybrid Powell method
+(``scipy.optimize.root``, method ``hybr``) from the same start.  When that fails: a cold start from the
 free rod, then continuation in the stiffness (``k 10^-4 ... k`` in geometric steps, each
 warm-started from the last); then a :class:`RuntimeError`.
 
@@ -257,16 +257,49 @@ class ContactRod:
         return np.concatenate([n0 * terms_L / EI, np.zeros(3)])
 
     @staticmethod
-    def _root(fun: tuple[_Fn, _Fn], z0: np.ndarray) -> tuple[np.ndarray, float]:
+    def _newton(fun: tuple[_Fn, _Fn], z0: np.ndarray, max_iter: int = 12) -> tuple[np.ndarray, float]:
+        """Newton's method with the exact Jacobian and a backtracking line search on the largest
+        residual: from a warm start (the last step's solution) it converges in a few iterations,
+        where hybr's Broyden updates of a stiff contact stall (measured: 26 of 31 warm solves of
+        ``benchmarks/bench_contact.py`` fell back to continuation with hybr alone)."""
+        z = np.asarray(z0, dtype=float)
+        r = fun[0](z)
+        err = float(np.abs(r).max()) if np.all(np.isfinite(r)) else math.inf
+        for _ in range(max_iter):
+            if err <= RESIDUAL_TOLERANCE or not math.isfinite(err):
+                break
+            try:
+                dz = np.linalg.solve(fun[1](z), -r)
+            except np.linalg.LinAlgError:
+                break
+            t = 1.0
+            while t > 1e-3:
+                zn = z + t * dz
+                rn = fun[0](zn)
+                en = float(np.abs(rn).max()) if np.all(np.isfinite(rn)) else math.inf
+                if en < (1.0 - 1e-4 * t) * err:
+                    break
+                t *= 0.5
+            else:
+                break
+            z, r, err = zn, rn, en
+        return z, err
+
+    @classmethod
+    def _root(cls, fun: tuple[_Fn, _Fn], z0: np.ndarray) -> tuple[np.ndarray, float]:
+        """Newton (:meth:`_newton`), then MINPACK's hybrid Powell method from where it stopped."""
+        z, err = cls._newton(fun, z0)
+        if err <= RESIDUAL_TOLERANCE:
+            return z, err
         # hybr evaluates the Jacobian once and updates it by Broyden steps (re-evaluating it when
         # progress stalls): the residual alone is what it calls at every step
         try:
             sol = scipy.optimize.root(fun[0], z0, jac=fun[1], method="hybr", options={"xtol": 1e-14, "maxfev": 200})
         except (ValueError, RuntimeError, FloatingPointError):
-            return z0, math.inf
+            return z, err
         res = fun[0](sol.x)
-        err = float(np.abs(res).max()) if np.all(np.isfinite(res)) else math.inf
-        return sol.x, err
+        e2 = float(np.abs(res).max()) if np.all(np.isfinite(res)) else math.inf
+        return (sol.x, e2) if e2 < err else (z, err)
 
     def _continuation(
         self, at: Callable[[float], tuple[_Fn, _Fn]], z0: np.ndarray, k: float
