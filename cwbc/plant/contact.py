@@ -28,7 +28,7 @@ Stiffness: a penetration ``delta`` carries ``k delta`` per unit length.  The def
 (0.2 mm) where the wall shapes the body (0.06 mm in a curved tube with a 0.5 mm gap), but not
 under concentrated loads: 0.57 mm at a free tip pressed on the wall, 0.39 mm along the body and
 2.3 mm at the tip with a segment fully bent by its tendons held straight by the wall
-(``benchmarks/contact_stiffness.py``, ``docs/contact-mechanics.md``).  Single shooting of a rod on a stiff
+(``benchmarks/contact_stiffness.py``, ``docs/concepts/contact-mechanics.md``).  Single shooting of a rod on a stiff
 foundation amplifies errors by ~ ``exp(L_c / lambda)`` over a contact length ``L_c``, with
 ``lambda = (4 EI / k)^(1/4)`` (10.7 mm on the default robot at the default stiffness): the
 Jacobian's condition number grows from 2e3 at k = 1e6 to 7e7 at 1e7 in a 100 mm contact along
