@@ -124,6 +124,17 @@ def _nav_options(f):
         is_flag=True,
         help="Assisted mode: send the MPPI's command without the safety filter (an ablation).",
     )(f)
+    f = click.option(
+        "--registration-error",
+        "registration_error_mm",
+        metavar="MM",
+        type=click.FloatRange(min=0),
+        default=0.0,
+        show_default=True,
+        help="Misregister the CT roadmap (what the assisted controller, the safety filter and the route guide use) by "
+        "a random rigid transform with this target registration error (RMS displacement of the centreline points, "
+        "mm; drawn from the trial's seeds); the true airway judges contacts, clearance and reaching.",
+    )(f)
     f = click.option("--quiet", is_flag=True, help="No progress bar.")(f)
     return f
 
@@ -140,10 +151,12 @@ def _ensemble_option(f):
     )(f)
 
 
-def _config(time_limit, samples, plant="nominal", no_shape_feedback=False, no_safety_filter=False):
+def _config(
+    time_limit, samples, plant="nominal", no_shape_feedback=False, no_safety_filter=False, registration_error_mm=0.0
+):
     from cwbc.broncho.navigation import NavigationConfig
 
-    kw = {}
+    kw = {"registration_error": 1e-3 * float(registration_error_mm)}
     if time_limit is not None:
         kw["time_limit"] = time_limit
     if samples is not None:
@@ -172,11 +185,12 @@ def _detector(kind: str, model: str | None):
 @broncho.command("navigate")
 @click.option(
     "--mode",
-    type=click.Choice(["assisted", "joystick"]),
+    type=click.Choice(["assisted", "joystick", "assisted-tip"]),
     default="assisted",
     show_default=True,
     help="assisted: perception -> planned path -> whole-body MPPI (airway wall as obstacle) -> task manager; "
-    "joystick: a human operator model steering the tip only.",
+    "joystick: a human operator model steering the tip only; assisted-tip: the assisted pipeline with the "
+    "tip-only MPPI (no shape term, no obstacle; an ablation).",
 )
 @click.option(
     "--task",
@@ -218,11 +232,13 @@ def navigate_cmd(
     no_shape_feedback,
     no_safety_filter,
     model_path,
+    registration_error_mm,
     quiet,
     robot_path,
 ):
     """Navigate the robot to the phantom's segmental targets and write DIR/summary.json (one record
-    per target: reached, wall_contacts, time_s, path_length_m, min_clearance_m), DIR/phantom.json,
+    per target: reached, contact_episodes, wall_contacts, max_penetration_m, min_clearance_m, time_s,
+    path_length_m, registration, ...), DIR/phantom.json,
     DIR/<target>.npz (t, q, base, backbone, body_radius, ...), DIR/paths.png, DIR/camera_frames.png
     and a GIF of the first target.
 
@@ -234,6 +250,8 @@ def navigate_cmd(
       cwbc broncho navigate --mode assisted --targets all --cluster HEAD:6379 --out results/nav-assisted
       cwbc broncho navigate --mode assisted --plant cosserat --targets all --jobs 2 --out results/nav-cosserat
       cwbc broncho navigate --mode assisted --targets LB4,LB5 --seed 1 --ensemble 5 --jobs 2 --out results/nav-ens
+      cwbc broncho navigate --mode assisted --registration-error 2 --targets all --jobs 2 --out results/nav-tre2
+      cwbc broncho navigate --mode assisted-tip --targets all --jobs 2 --out results/nav-tip
     """
     from cwbc.broncho.navigation import run_navigation
 
@@ -241,7 +259,7 @@ def navigate_cmd(
         raise click.BadParameter("the joystick mode has no task manager; leave --task at balanced", param_hint="--task")
     spec = load_robot(robot_path)
     airway, info = _phantom(phantom_path, phantom_seed)
-    cfg = _config(time_limit, samples, plant, no_shape_feedback, no_safety_filter)
+    cfg = _config(time_limit, samples, plant, no_shape_feedback, no_safety_filter, registration_error_mm)
     det = _detector(detector_kind, detector_model)
     try:
         with trial_backend(jobs, cluster, f"they are in {out_dir}") as backend, progress_bar(not quiet) as progress:
@@ -276,18 +294,29 @@ def navigate_cmd(
     t = s["totals"]
     tm = t["time_s_mean_reached"]
     click.echo(
-        f"{mode}{'/' + task if mode == 'assisted' else ''}: reached {t['reached']}/{t['n_targets']}, "
-        f"wall contacts {t['wall_contacts_mean']:.2f} +- {t['wall_contacts_std']:.2f} per trial, "
+        f"{mode}{'/' + task if mode != 'joystick' else ''}: reached {t['reached']}/{t['n_targets']}, "
+        f"contact episodes {t['contact_episodes_mean']:.2f} +- {t['contact_episodes_std']:.2f} per trial "
+        f"(wall contacts {t['wall_contacts_mean']:.2f} +- {t['wall_contacts_std']:.2f}), "
         + (f"time {tm:.1f} s (reached), " if tm is not None else "time - (none reached), ")
-        + f"min clearance {t['min_clearance_m'] * 1e3:.2f} mm; wrote {out_dir}/summary.json"
+        + f"min clearance {t['min_clearance_m'] * 1e3:.2f} mm, max penetration {t['max_penetration_m'] * 1e3:.2f} mm; "
+        f"wrote {out_dir}/summary.json"
     )
 
 
 @broncho.command("study")
+@click.option(
+    "--modes",
+    metavar="LIST",
+    default="joystick,assisted",
+    show_default=True,
+    help="Comma-separated modes to run: joystick (one run), assisted (its three tasks: balanced, clearance, "
+    "advance), assisted-tip (the tip-only MPPI ablation, balanced task).",
+)
 @_nav_options
 @_ensemble_option
 @robot_option
 def study_cmd(
+    modes,
     ensemble,
     targets,
     seed,
@@ -302,24 +331,31 @@ def study_cmd(
     no_shape_feedback,
     no_safety_filter,
     model_path,
+    registration_error_mm,
     quiet,
     robot_path,
 ):
     """The paper's bronchoscopy table: joystick, assisted (balanced), assisted with the clearance
-    task and with the advance task, on the same targets; writes DIR/<run>/ for each, DIR/study.md
-    (our numbers beside the paper's), DIR/study.json and DIR/modes.png.
+    task and with the advance task (and with --modes the tip-only ablation), on the same targets;
+    writes DIR/<run>/ for each, DIR/study.md (our numbers beside the paper's), DIR/study.json and
+    DIR/modes.png.
 
     \b
     Example:
       cwbc broncho study --targets all --seed 0 --jobs 2 --out results/broncho-study
       cwbc broncho study --plant cosserat --targets all --seed 0 --jobs 2 --out results/broncho-study-cosserat
       cwbc broncho study --targets all --seed 1 --ensemble 3 --jobs 2 --out results/broncho-study-ens
+      cwbc broncho study --modes joystick,assisted,assisted-tip --registration-error 2 --jobs 2 --out results/study-tre2
     """
-    from cwbc.broncho.navigation import run_study
+    from cwbc.broncho.navigation import run_study, study_runs
 
+    try:
+        runs = study_runs(modes)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="--modes") from None
     spec = load_robot(robot_path)
     airway, info = _phantom(phantom_path, phantom_seed)
-    cfg = _config(time_limit, samples, plant, no_shape_feedback, no_safety_filter)
+    cfg = _config(time_limit, samples, plant, no_shape_feedback, no_safety_filter, registration_error_mm)
     kept = f"the finished runs are in {out_dir}/<run>/ (rebuild the table with `cwbc broncho table`)"
     try:
         with trial_backend(jobs, cluster, kept) as backend, progress_bar(not quiet) as progress:
@@ -335,6 +371,7 @@ def study_cmd(
                 model=model_path,
                 progress=progress,
                 ensemble=ensemble,
+                runs=runs,
             )
     except ValueError as exc:
         raise click.ClickException(str(exc)) from None
@@ -345,7 +382,7 @@ def study_cmd(
 @click.argument("study_dir", type=click.Path(file_okay=False, exists=True))
 def table_cmd(study_dir):
     """Rebuild STUDY_DIR/study.md, study.json and modes.png from the summary.json of the run folders
-    in it (joystick, assisted-balanced, assisted-clearance, assisted-advance), e.g. after
+    in it (joystick, assisted-balanced, assisted-clearance, assisted-advance, assisted-tip-balanced), e.g. after
     re-running one of them with `cwbc broncho navigate --out STUDY_DIR/<run>`.
     """
     from cwbc.broncho.navigation import study_from_dirs

@@ -30,6 +30,16 @@ edge of "the smallest clearance is below zero" (the issue's definition); a conta
 clearance is back above ``release`` (default 0.5 mm, a hysteresis so that a body grazing the
 wall at +-0.01 mm is one contact, not a hundred).  The passive shaft is not counted (it lies on
 the path the tip has already travelled).
+
+A *contact episode* (:class:`ContactEpisodes`) counts the same touches in time instead: it starts
+when the smallest clearance goes below zero and ends once the body has been clear (clearance
+>= 0) for ``episode_gap`` seconds (default 1 s).  The 0.5 mm hysteresis is small against a
+body that chatters along the wall (in a 30 s joystick trial 90 % of the re-contacts came within
+0.5 s of the last, median gap 0.10 s), so the rising-edge count counts chatter; the episode's
+time gap does the debouncing, and "clear" is simply "not touching" (clearance >= 0, not above
+``release``): one threshold defines touching, and a body resting a fraction of a millimetre off
+the wall for a second has left it.  The penetration depth (``max_penetration``, the deepest
+the body went into the wall) is measured beside the smallest clearance.
 """
 
 from __future__ import annotations
@@ -46,7 +56,15 @@ from ..model import backbone as model_backbone
 from ..robot import RobotSpec
 from .airway import Airway
 
-__all__ = ["Trail", "InsertionStage", "ContactMonitor", "transport_frame", "frame_from_tangent"]
+__all__ = [
+    "Trail",
+    "InsertionStage",
+    "ContactMonitor",
+    "ContactEpisodes",
+    "contact_episodes",
+    "transport_frame",
+    "frame_from_tangent",
+]
 
 
 def _vec3(value: ArrayLike, name: str) -> np.ndarray:
@@ -318,37 +336,110 @@ class InsertionStage:
 
 
 @dataclass
+class ContactEpisodes:
+    """Contact episodes in time (see the module docstring): an episode starts at a sample whose
+    smallest clearance is below zero while none is open, and ends at the first sample by which
+    the body has been clear (clearance >= 0) for ``gap`` seconds, counted from the first clear
+    sample (a sample holds until the next one: touches at 1.0 s and 2.2 s with clear samples
+    from 1.2 s on are two episodes at a 1 s gap, at 2.15 s one).  Feed samples in time order
+    with :meth:`update`.
+
+    gap : s (>= 0; 0: every touch after a clear sample is a new episode) [1.0].
+    """
+
+    gap: float = 1.0
+    count: int = field(init=False, default=0)
+    active: bool = field(init=False, default=False)
+    starts: list[float] = field(init=False, default_factory=list)
+    _clear_since: float | None = field(init=False, default=None, repr=False)
+    _t_last: float = field(init=False, default=-math.inf, repr=False)
+
+    def __post_init__(self) -> None:
+        self.gap = check_number(self.gap, "episode_gap")
+
+    def reset(self) -> None:
+        self.count, self.active, self.starts = 0, False, []
+        self._clear_since, self._t_last = None, -math.inf
+
+    def update(self, t: float, clearance: float) -> bool:
+        """One sample: time ``t`` (s, not before the previous sample) and the body's smallest
+        clearance (m).  Returns whether an episode is open after it."""
+        t = float(t)
+        if not math.isfinite(t) or t < self._t_last:
+            raise ValueError(f"contact samples must come in time order (finite t), got t = {t} after {self._t_last}")
+        self._t_last = t
+        # a sample holds until the next: by ``t`` the body has been clear since ``_clear_since``
+        # (1e-12: sample times are sums of dt)
+        if self.active and self._clear_since is not None and t - self._clear_since >= self.gap - 1e-12:
+            self.active, self._clear_since = False, None
+        if clearance < 0.0:
+            if not self.active:
+                self.active = True
+                self.count += 1
+                self.starts.append(t)
+            self._clear_since = None
+        elif self.active and self._clear_since is None:
+            self._clear_since = t
+        return self.active
+
+
+def contact_episodes(t: ArrayLike, clearance: ArrayLike, gap: float = 1.0) -> int:
+    """The number of contact episodes (:class:`ContactEpisodes`) in a series of sample times
+    ``t (n,)`` (s, non-decreasing) and smallest clearances ``clearance (n,)`` (m)."""
+    ts, cs = np.asarray(t, dtype=float).reshape(-1), np.asarray(clearance, dtype=float).reshape(-1)
+    if ts.shape != cs.shape:
+        raise ValueError(f"t and clearance must have the same length, got {ts.size} and {cs.size}")
+    ep = ContactEpisodes(gap)
+    for ti, ci in zip(ts, cs):
+        ep.update(float(ti), float(ci))
+    return ep.count
+
+
+@dataclass
 class ContactMonitor:
-    """Counts wall contacts (rising edges, see the module docstring) and the smallest clearance
-    from the body surface to the wall.
+    """Counts wall contacts (rising edges, see the module docstring), contact episodes
+    (:class:`ContactEpisodes`), the smallest clearance from the body surface to the wall and the
+    deepest penetration into it.
 
     airway : the phantom (its whole tree is the wall); body_radius : m (> 0);
-    release : clearance above which a contact ends, m (>= 0, default 0.5 mm).
+    release : clearance above which a contact ends, m (>= 0, default 0.5 mm);
+    episode_gap : how long the body must be clear for a contact episode to end, s (>= 0, 1 s).
     """
 
     airway: Airway
     body_radius: float
     release: float = 5e-4
+    episode_gap: float = 1.0
     contacts: int = field(init=False, default=0)
     in_contact: bool = field(init=False, default=False)
     min_clearance: float = field(init=False, default=math.inf)
+    episodes: ContactEpisodes = field(init=False)
 
     def __post_init__(self) -> None:
         self.body_radius = check_number(self.body_radius, "body_radius", strict=True)
         self.release = check_number(self.release, "release")
+        self.episodes = ContactEpisodes(self.episode_gap)
+        self.episode_gap = self.episodes.gap
 
     def reset(self) -> None:
         self.contacts = 0
         self.in_contact = False
         self.min_clearance = math.inf
+        self.episodes.reset()
+
+    @property
+    def max_penetration(self) -> float:
+        """The deepest the body has gone into the wall, m (>= 0; 0 when it never touched)."""
+        return max(0.0, -self.min_clearance)
 
     def clearance(self, points_world: np.ndarray) -> np.ndarray:
         """Clearance of the body surface at each backbone point ``(..., 3)`` -> ``(...)``, m."""
         c: np.ndarray = self.airway.signed_distance(points_world) - self.body_radius
         return c
 
-    def update(self, points_world: np.ndarray) -> float:
-        """Check one backbone ``(m, 3)`` (world); returns its smallest clearance (m)."""
+    def update(self, points_world: np.ndarray, t: float | None = None) -> float:
+        """Check one backbone ``(m, 3)`` (world) at time ``t`` (s; the contact episodes are
+        counted only for samples that give it); returns its smallest clearance (m)."""
         c = float(self.clearance(points_world).min())
         self.min_clearance = min(self.min_clearance, c)
         if not self.in_contact and c < 0.0:
@@ -356,4 +447,6 @@ class ContactMonitor:
             self.contacts += 1
         elif self.in_contact and c > self.release:
             self.in_contact = False
+        if t is not None:
+            self.episodes.update(t, c)
         return c

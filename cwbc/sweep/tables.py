@@ -61,7 +61,9 @@ METRICS: dict[str, list[Metric]] = {
     ],
     "broncho": [
         Metric("reached", "higher", boolean=True, description="target reached within the time limit"),
-        Metric("wall_contacts", "lower", 0.0, description="wall contacts per trial"),
+        Metric("contact_episodes", "lower", 0.0, description="contact episodes per trial (1 s clear ends one)"),
+        Metric("wall_contacts", "lower", 0.0, description="wall contacts per trial (rising edges, 0.5 mm release)"),
+        Metric("max_penetration_m", "lower", _L, description="deepest penetration into the wall"),
         Metric("time_s", "lower", 1e-6, where="reached", description="time to the target"),
         Metric("min_clearance_m", "higher", _L, description="smallest body-wall clearance"),
         Metric("final_tip_error_m", "lower", _L, description="tip distance to the target at the end"),

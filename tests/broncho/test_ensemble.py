@@ -101,6 +101,7 @@ def test_perturbation_is_a_seeded_direction_of_the_stated_norm():
 
 
 def _rec(name, copy, reached, t, clear_mm, contacts):
+    # hand-made episodes and penetrations: (contacts + 1) // 2 episodes, 0.1 mm per contact
     return {
         "name": name,
         "copy": copy,
@@ -108,6 +109,8 @@ def _rec(name, copy, reached, t, clear_mm, contacts):
         "time_s": t,
         "min_clearance_m": clear_mm * 1e-3,
         "wall_contacts": contacts,
+        "contact_episodes": (contacts + 1) // 2,
+        "max_penetration_m": 1e-4 * contacts,
         "final_tip_error_m": 0.001,
         "path_length_m": 0.3,
     }
@@ -132,6 +135,8 @@ def test_aggregation_of_hand_made_copies():
     assert a["time_s"] == {"median": 20.0, "min": 10.0, "max": 40.0}  # over the reached copies only
     assert a["min_clearance_m"] == pytest.approx({"median": 0.45e-3, "min": 0.3e-3, "max": 0.9e-3})
     assert a["wall_contacts"] == {"median": 0.5, "min": 0.0, "max": 3.0}
+    assert a["contact_episodes"] == {"median": 0.5, "min": 0.0, "max": 2.0}
+    assert a["max_penetration_m"] == pytest.approx({"median": 0.05e-3, "min": 0.0, "max": 0.3e-3})
     assert b["reached"] == 0 and b["reached_fraction"] == 0.0 and b["time_s"] is None
     assert b["min_clearance_m"] == pytest.approx({"median": 2.5e-3, "min": 1e-3, "max": 4e-3})
 
@@ -144,16 +149,21 @@ def test_aggregation_of_hand_made_copies():
         np.std([10, 20, 40], ddof=1)
     )
     assert t["wall_contacts_mean"] == pytest.approx(6 / 8) and t["wall_contacts_total"] == 6
+    assert t["contact_episodes_mean"] == pytest.approx(4 / 8) and t["contact_episodes_total"] == 4
+    assert t["max_penetration_m"] == pytest.approx(0.3e-3)
     assert t["min_clearance_m"] == pytest.approx(0.3e-3)
     assert t["min_clearance_m_per_copy"] == pytest.approx([0.5e-3, 0.4e-3, 0.3e-3, 0.9e-3])
     assert (t["targets_reached_by_all"], t["targets_reached_by_any"], t["targets_mixed"]) == (0, 1, ["A"])
 
     md = ensemble_markdown([a, b])
-    assert "| A | 3/4 | 20.0 [10.0, 40.0] | 0.45 [0.30, 0.90] | 0 [0, 3] |" in md
-    assert "| B | 0/4 | - | 2.50 [1.00, 4.00] | 0 [0, 2] |" in md
+    assert "| A | 3/4 | 20.0 [10.0, 40.0] | 0.45 [0.30, 0.90] | 0.05 [0.00, 0.30] | 0 [0, 2] | 0 [0, 3] |" in md
+    assert "| B | 0/4 | - | 2.50 [1.00, 4.00] | 0.00 [0.00, 0.20] | 0 [0, 1] | 0 [0, 2] |" in md
     rows = list(csv.DictReader(io.StringIO(ensemble_csv([a, b], {"run": "x"}))))
     assert rows[0]["run"] == "x" and float(rows[0]["time_s_median"]) == 20.0 and rows[1]["time_s_median"] == ""
     assert float(rows[1]["min_clearance_m_max"]) == pytest.approx(4e-3)
+    assert float(rows[1]["contact_episodes_max"]) == 1.0 and float(rows[0]["max_penetration_m_max"]) == pytest.approx(
+        3e-4
+    )
 
     # the study table gives the rates over the copies and their range per copy
     ens = {"copies": 4, "perturbation": {"norm_m": 1e-9}, "targets": [a, b], "totals": t}
@@ -161,10 +171,17 @@ def test_aggregation_of_hand_made_copies():
     row = {"label": "assisted-balanced", "mode": "assisted", "task": "balanced", "targets": plain}
     table = study_table([{**row, "totals": summarize(plain), "ensemble": ens}])
     assert (
-        "| assisted-balanced | 0.8 +- 1.2 | 3/8 (0–1 of 2 per copy) | 23.3 +- 15.3 (10.0–40.0) | 0.3 (0.30–0.90) |"
-        in (table)
+        "| assisted-balanced | 0.5 +- 0.8 | 0.8 +- 1.2 | 3/8 (0–1 of 2 per copy) | 23.3 +- 15.3 (10.0–40.0) "
+        "| 0.3 (0.30–0.90) | 0.30 |" in (table)
     )
     assert "the copies disagree on A" in table
+
+    # records written before the episodes and the penetration were measured: "-" for those
+    old = [{k: v for k, v in r.items() if k not in ("contact_episodes", "max_penetration_m")} for r in recs]
+    t_old = ensemble_totals(old)
+    assert t_old["contact_episodes_mean"] is None and t_old["max_penetration_m"] is None
+    assert ensemble_targets(old)[0]["contact_episodes"] is None
+    assert "| B | 0/4 | - | 2.50 [1.00, 4.00] | - | - | 0 [0, 2] |" in ensemble_markdown(ensemble_targets(old))
 
     # copies must be 0..n-1 for every target
     with pytest.raises(ValueError, match="copies"):

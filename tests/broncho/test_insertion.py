@@ -9,7 +9,15 @@ import numpy as np
 import pytest
 
 from cwbc.broncho import Airway, Branch
-from cwbc.broncho.insertion import ContactMonitor, InsertionStage, Trail, frame_from_tangent, transport_frame
+from cwbc.broncho.insertion import (
+    ContactEpisodes,
+    ContactMonitor,
+    InsertionStage,
+    Trail,
+    contact_episodes,
+    frame_from_tangent,
+    transport_frame,
+)
 from cwbc.model import backbone
 
 from ..conftest import TOL
@@ -178,3 +186,56 @@ def test_trail_behind_the_base_lies_on_the_trail(spec):
         st.trail_behind(0.01, spacing=0.0)
     with pytest.raises(ValueError, match="length"):
         st.trail_behind(float("nan"))
+
+
+def test_contact_episodes_join_chatter_and_split_touches_apart():
+    """A touch, 0.1 s clear, a touch again is one episode (chatter); two touches 2 s apart are
+    two; an episode ends only after ``gap`` seconds clear, counted from the first clear sample."""
+    dt = 0.05
+    t = np.arange(0.0, 6.0, dt)
+
+    def series(touch_windows):
+        c = np.full(t.shape, 2e-3)
+        for lo, hi in touch_windows:
+            c[(t >= lo - 1e-9) & (t < hi - 1e-9)] = -3e-4
+        return c
+
+    chatter = series([(1.0, 1.2), (1.3, 1.5)])  # 0.1 s clear between the touches
+    assert contact_episodes(t, chatter, gap=1.0) == 1
+    apart = series([(1.0, 1.2), (3.2, 3.4)])  # 2 s clear between them
+    assert contact_episodes(t, apart, gap=1.0) == 2
+    # the boundary: clear from 1.2 s; a touch at 2.2 s (1.0 s later) is a new episode, at 2.15 s not
+    assert contact_episodes(t, series([(1.0, 1.2), (2.2, 2.3)]), gap=1.0) == 2
+    assert contact_episodes(t, series([(1.0, 1.2), (2.15, 2.3)]), gap=1.0) == 1
+    # gap 0: every touch after a clear sample is its own episode, as the rising edges are
+    assert contact_episodes(t, chatter, gap=0.0) == 2
+    # the hysteresis count of the same chatter is two as well: the release (0.5 mm) is passed
+    ep = ContactEpisodes(1.0)
+    assert [ep.update(ti, ci) for ti, ci in zip(t[:4], [1e-3, -1e-4, 0.0, 1e-3])] == [False, True, True, True]
+    assert ep.count == 1 and ep.starts == [pytest.approx(0.05)]
+    with pytest.raises(ValueError, match="time order"):
+        ep.update(0.0, -1.0)
+    with pytest.raises(ValueError, match="episode_gap"):
+        ContactEpisodes(-1.0)
+    with pytest.raises(ValueError, match="same length"):
+        contact_episodes([0.0, 1.0], [0.0])
+
+
+def test_contact_monitor_counts_episodes_and_the_penetration_depth():
+    """The monitor's episodes come from its own clearances; a body pushed 0.7 mm into the wall
+    has penetrated 0.7 mm whatever its contacts."""
+    R, r_body = 0.015, 0.0085
+    air = Airway((Branch("tube", None, [[0, 0, -0.05], [0, 0, 0.3]], [R, R]),), (), 1.0)
+    mon = ContactMonitor(air, r_body, episode_gap=1.0)
+    line = np.stack([np.zeros(10), np.zeros(10), np.linspace(0, 0.1, 10)], axis=1)
+    free = R - r_body
+    # touch (0.3 mm in), out to 0.6 mm for 0.1 s (past the release: a second rising edge), 0.7 mm in,
+    # then clear for 2 s and a last touch
+    offsets = [free + 3e-4, free - 6e-4, free - 6e-4, free + 7e-4] + [0.0] * 40 + [free + 1e-4]
+    for k, o in enumerate(offsets):
+        mon.update(line + [o, 0, 0], 0.05 * k)
+    assert mon.contacts == 3 and mon.episodes.count == 2
+    assert mon.max_penetration == pytest.approx(7e-4, abs=1e-9)
+    assert mon.min_clearance == pytest.approx(-7e-4, abs=1e-9)
+    mon.reset()
+    assert mon.episodes.count == 0 and mon.max_penetration == 0.0

@@ -39,9 +39,7 @@ def _obs(goal, dets=("d",), est=None):
 
 
 def test_joystick_command_arrives_after_the_reaction_delay_through_the_low_pass():
-    p = JoystickParams(
-        reaction_delay=0.3, bandwidth_hz=1.0, motor_noise=0.0, motor_noise_floor=0.0, perception_noise_px=0.0
-    )
+    p = JoystickParams(reaction_delay=0.3, bandwidth_hz=1.0, motor_noise=0.0, motor_noise_floor=0.0)
     dt = 0.05
     op = JoystickOperator(p, dt, np.random.default_rng(0))
     g = np.array([math.sin(0.2), 0.0, math.cos(0.2)])  # lumen 0.2 rad to the right

@@ -163,7 +163,8 @@ def test_summary_and_table():
         {"label": "assisted-balanced", "mode": "assisted", "task": "balanced", "totals": t},
     ]
     table = study_table(rows)
-    assert "| joystick | 2.0 +- 1.4 | 1/2 |" in table and "7.4 +- 2.0" in table
+    # records without contact episodes and penetration (older summaries) give "-" for them
+    assert "| joystick | - | 2.0 +- 1.4 | 1/2 | 50.0 +- 0.0 | -1.0 | - |" in table and "7.4 +- 2.0" in table
     # a run off the default set-up says so after its label
     assert _setup("assisted", NavigationConfig().to_dict()) == "" and _setup("joystick", None) == ""
     off = NavigationConfig(plant="cosserat", shape_feedback=False, shield_margin=None).to_dict()
@@ -173,7 +174,9 @@ def test_summary_and_table():
     assert _setup("joystick", off, None, {"seed": 3, "nominal": False}) == "phantom seed 3, cosserat plant"
     assert _setup("assisted", None, None, {"file": "/data/patient7/phantom.json"}) == "phantom from phantom.json"
     rows[1]["setup"] = _setup("assisted", NavigationConfig(plant="cosserat").to_dict())
-    assert "| assisted-balanced (cosserat plant) | 2.0 +- 1.4 |" in study_table(rows)
+    assert "| assisted-balanced (cosserat plant) | - | 2.0 +- 1.4 |" in study_table(rows)
+    reg = NavigationConfig(registration_error=2e-3).to_dict()
+    assert _setup("assisted", reg) == "2 mm registration error" and _setup("joystick", reg) == "2 mm registration error"
 
 
 def test_paired_comparison_uses_only_targets_both_modes_reached():

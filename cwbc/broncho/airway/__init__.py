@@ -79,8 +79,10 @@ whole tree (one CPU core); ``branches=`` restricts the lumen for more speed.
 The package: :mod:`~cwbc.broncho.airway.anatomy` (the tables of the tree and the phantom's
 settings), :mod:`~cwbc.broncho.airway.generate` (building the tree, nominal or randomized),
 :mod:`~cwbc.broncho.airway.tree` (the :class:`Airway` and its branches, queries, signed distance,
-JSON), :mod:`~cwbc.broncho.airway.sdf` (round cones, their union, the sampled grid) and
-:mod:`~cwbc.broncho.airway.plot` (the figure).
+JSON), :mod:`~cwbc.broncho.airway.sdf` (round cones, their union, the sampled grid),
+:mod:`~cwbc.broncho.airway.plot` (the figure) and :mod:`~cwbc.broncho.airway.registration` (a
+misregistered CT roadmap: the airway moved by a random rigid transform of a given target
+registration error).
 """
 
 from ...geometry import GridSDF
@@ -96,6 +98,7 @@ from .anatomy import (
 )
 from .generate import export_phantom, make_airway
 from .plot import VIEWS, draw_tree, plot_airway, save_figure
+from .registration import misregister, registration_error
 from .sdf import round_cone_sd
 from .tree import Airway, Branch, Target, load_phantom, save_phantom
 
@@ -121,4 +124,6 @@ __all__ = [
     "draw_tree",
     "save_figure",
     "VIEWS",
+    "misregister",
+    "registration_error",
 ]

@@ -299,6 +299,32 @@ class Airway:
         values = self.signed_distance(P, branches=branches).reshape(tuple(n))
         return GridSDF(lo, h, values)
 
+    def centerline_points(self) -> np.ndarray:
+        """Every branch's centreline points, branch after branch ``(n, 3)`` (metres; a child's
+        first point repeats its parent's last)."""
+        return np.concatenate([b.points for b in self.branches])
+
+    def transformed(self, rotation: ArrayLike, translation: ArrayLike) -> Airway:
+        """This airway moved rigidly: every centreline point and target point ``p`` becomes
+        ``rotation @ p + translation``; the radii, the names and the tree stay.  rotation : (3, 3)
+        a proper rotation (orthonormal, determinant +1, to 1e-9); translation : (3,) metres.
+        (A misregistered CT roadmap, :func:`~cwbc.broncho.airway.registration.misregister`, is
+        one.)  Its signed distance at ``R p + t`` is this airway's at ``p``."""
+        try:
+            R = np.array(rotation, dtype=float)
+            t = np.array(translation, dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError("rotation must be a (3, 3) matrix and translation 3 numbers (metres)") from None
+        if R.shape != (3, 3) or not np.all(np.isfinite(R)):
+            raise ValueError(f"rotation must be a finite (3, 3) matrix, got shape {R.shape}")
+        if not (np.allclose(R.T @ R, np.eye(3), atol=1e-9) and abs(np.linalg.det(R) - 1.0) < 1e-9):
+            raise ValueError("rotation must be a proper rotation matrix (R^T R = I, det R = +1, to 1e-9)")
+        if t.shape != (3,) or not np.all(np.isfinite(t)):
+            raise ValueError(f"translation must be 3 finite numbers (metres), got {translation!r}")
+        branches = tuple(Branch(b.name, b.parent, b.points @ R.T + t, b.radius) for b in self.branches)
+        targets = tuple(Target(g.name, g.branch, R @ g.point + t) for g in self.targets)
+        return Airway(branches, targets, self.scale)
+
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Axis-aligned box ``(lo (3,), hi (3,))`` holding the whole lumen (metres)."""
         lo = np.min([(b.points - b.radius[:, None]).min(0) for b in self.branches], axis=0)

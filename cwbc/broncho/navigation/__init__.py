@@ -70,12 +70,34 @@ wall, no whole-body awareness) while pushing the insertion at a speed that depen
 centred the lumen is, pulling back on red-out or when stuck.  See :class:`JoystickParams` for its
 parameters and their sources.
 
-Metrics (per trial; :class:`~cwbc.broncho.insertion.ContactMonitor` against the **whole** tree,
-exact distances, ``contact_points_per_segment`` points per segment): ``reached`` (the tip within
-``reach_fraction`` of the target branch's end radius from the target point before
-``time_limit``), ``wall_contacts`` (rising edges of body clearance < 0), ``time_s`` (simulated
-seconds to reach, or the time limit), ``path_length_m`` (distance travelled by the tip),
-``min_clearance_m`` (smallest body-surface-to-wall distance).
+Tip-only ablation
+-----------------
+``assisted-tip``: the assisted pipeline (perception, task manager, insertion policy, safety
+filter, trail centring) with :class:`cwbc.control.baselines.TipMPPI` in place of the whole-body
+MPPI: no shape term (the follow-the-leader reference is not tracked) and no obstacle term (the
+tip-only MPPI drops the wall it is given); the safety filter still checks every step against
+the roadmap's wall.  It is the paper's claim as an ablation: what the whole-body terms add.
+
+Perception noise and registration error (every mode)
+----------------------------------------------------
+Every mode gets the same perception noise, ``perception_noise_px`` (2 px Gaussian per axis on
+each detection's centre, from the operator's random stream).  ``registration_error`` (m)
+misregisters the CT roadmap -- what the route guide, the assisted controller's wall, the trail
+centring and the safety filter use -- by a random rigid transform of that target registration
+error (:func:`cwbc.broncho.airway.misregister`, drawn from the trial's seeds, so the same for
+every mode of a (seed, target)); the true airway judges contacts, clearance and reaching and
+renders the camera images.
+
+Metrics (per trial; :class:`~cwbc.broncho.insertion.ContactMonitor` against the **whole** true
+tree, exact distances, ``contact_points_per_segment`` points per segment, the same in every
+mode): ``reached`` (the tip within ``reach_fraction`` of the target branch's end radius from
+the target point before ``time_limit``), ``contact_episodes`` (a touch, clearance < 0, starts
+one; it ends once the body has been clear for ``episode_gap``, 1 s), ``wall_contacts`` (rising
+edges of body clearance < 0 with the ``release`` hysteresis: counts chatter), ``max_penetration_m``
+(the deepest the body went into the wall, >= 0), ``min_clearance_m`` (smallest
+body-surface-to-wall distance), ``time_s`` (simulated seconds to reach, or the time limit),
+``path_length_m`` (distance travelled by the tip), ``registration`` (the roadmap's transform
+and its measured TRE).
 
 The plant (:class:`AirwayPlant`, ``NavigationConfig.plant``) is quasi-static: by default the
 kinematic model itself (the controller's own model, so the controller's only errors are the
@@ -102,21 +124,33 @@ references), :mod:`~cwbc.broncho.navigation.safety` (the safety filter),
 """
 
 from .assisted import TASK_SETTINGS, InsertionPolicy, MovingWall, follow_the_leader
-from .config import MODES, PLANTS, TASKS, NavigationConfig, check_mode_task, with_extension_limit
+from .config import (
+    ASSISTED_MODES,
+    MODES,
+    PLANTS,
+    TASKS,
+    NavigationConfig,
+    check_mode_task,
+    is_assisted,
+    with_extension_limit,
+)
 from .episode import TargetResult, run_trial
 from .joystick import JoystickOperator, JoystickParams, TipSteering
 from .perception import Observation, Perception, RouteGuide
 from .plant import AirwayPlant, ShapeCorrectedModel
 from .study import (
+    ALL_RUNS,
     PAPER,
     STUDY_RUNS,
     TARGET_INDEX,
+    TIP_RUN,
     navigate_target,
     paired,
     resolve_targets,
     run_navigation,
     run_study,
     study_from_dirs,
+    study_runs,
     study_table,
     summarize,
     trial_seeds,
@@ -124,11 +158,14 @@ from .study import (
 
 __all__ = [
     "MODES",
+    "ASSISTED_MODES",
     "PLANTS",
     "TASKS",
     "TASK_SETTINGS",
     "PAPER",
     "STUDY_RUNS",
+    "ALL_RUNS",
+    "TIP_RUN",
     "TARGET_INDEX",
     "AirwayPlant",
     "ShapeCorrectedModel",
@@ -143,6 +180,7 @@ __all__ = [
     "MovingWall",
     "TargetResult",
     "check_mode_task",
+    "is_assisted",
     "with_extension_limit",
     "follow_the_leader",
     "trial_seeds",
@@ -153,6 +191,7 @@ __all__ = [
     "resolve_targets",
     "paired",
     "study_table",
+    "study_runs",
     "study_from_dirs",
     "run_study",
 ]

@@ -15,9 +15,24 @@ from ...plant import PLANT_KINDS
 from ...robot import RobotSpec
 from .joystick import JoystickParams
 
-__all__ = ["MODES", "TASKS", "PLANTS", "NavigationConfig", "check_mode_task", "with_extension_limit"]
+__all__ = [
+    "MODES",
+    "ASSISTED_MODES",
+    "TASKS",
+    "PLANTS",
+    "NavigationConfig",
+    "check_mode_task",
+    "is_assisted",
+    "with_extension_limit",
+]
 
-MODES = ("assisted", "joystick")
+#: The navigation modes: the framework (whole-body MPPI), the joystick operator, and the tip-only
+#: ablation (the same assisted pipeline with :class:`cwbc.control.baselines.TipMPPI`).
+MODES = ("assisted", "joystick", "assisted-tip")
+
+#: The modes that run the assisted pipeline (perception, task manager, insertion policy, safety
+#: filter); they differ in the MPPI.
+ASSISTED_MODES = ("assisted", "assisted-tip")
 
 
 TASKS = ("balanced", "clearance", "advance")
@@ -33,6 +48,11 @@ def check_mode_task(mode: str, task: str) -> None:
         raise ValueError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
     if task not in TASKS:
         raise ValueError(f"task must be one of {', '.join(TASKS)}, got {task!r}")
+
+
+def is_assisted(mode: str) -> bool:
+    """Whether ``mode`` runs the assisted pipeline (one of :data:`ASSISTED_MODES`)."""
+    return mode in ASSISTED_MODES
 
 
 @dataclass(frozen=True)
@@ -59,7 +79,18 @@ class NavigationConfig:
     wall_grid_spacing : of the roadmap wall's grid [0.0015 m].
     samples / horizon : MPPI [500, 10].  camera_fov_deg / image_size : tip camera [100 degrees,
     128 px].  monocular : parameters of :class:`cwbc.broncho.camera.MonocularDepth` [None: its
-    defaults].  joystick : :class:`JoystickParams`.  release : contact hysteresis [5e-4 m].
+    defaults].  joystick : :class:`JoystickParams`.  release : contact hysteresis of the
+    ``wall_contacts`` count [5e-4 m].  episode_gap : a contact episode ends once the body has
+    been clear of the wall (clearance >= 0) for this long (:class:`~cwbc.broncho.insertion.ContactEpisodes`)
+    [1.0 s].  perception_noise_px : the error of the lumen centre's position in the image (pixels,
+    Gaussian per axis and detection), the same in every mode [2.0 px: the operator's estimate of
+    the lumen centre; the assisted mode's detector gets the same].  registration_error : the
+    target registration error of the CT roadmap (RMS displacement of its centreline points, m):
+    the roadmap that the assisted controller, the safety filter, the trail centring and the
+    route guide use is the airway moved by a random rigid transform of this size
+    (:func:`~cwbc.broncho.airway.registration.misregister`; drawn from the trial's seeds), while
+    the true airway judges contacts, clearances and reaching and renders the camera images
+    [0.0: the roadmap is the airway].
     max_penetration : the wall's give before it stops the body [0.001 m].  shield_margin : the
     assisted mode's safety filter keeps the body this far from the roadmap's wall (see
     :func:`~cwbc.broncho.navigation.safety._shield`) [0.0005 m; None: no filter].  extension_limit : the segments' extension
@@ -122,6 +153,9 @@ class NavigationConfig:
     monocular: Mapping[str, Any] | None = None
     joystick: JoystickParams = JoystickParams()
     release: float = 5e-4
+    episode_gap: float = 1.0
+    perception_noise_px: float = 2.0
+    registration_error: float = 0.0
     max_penetration: float = 0.001
     shield_margin: float | None = 0.0005
     extension_limit: float | None = 0.01
@@ -153,6 +187,9 @@ class NavigationConfig:
         for name in (
             "clearance_extra",
             "release",
+            "episode_gap",
+            "perception_noise_px",
+            "registration_error",
             "tip_lead",
             "max_penetration",
             "centre_clearance",

@@ -16,8 +16,8 @@ disagree, the outcome is as fragile as a change of machine.
 
 The aggregates (:func:`ensemble_targets`, :func:`ensemble_totals`): per target the fraction of
 copies that reached it and the spread (median, smallest, largest) of the time to target over
-the copies that reached, of the smallest clearance and of the wall contacts over all copies; per
-run the trials reached over all copies, and each copy's number of targets reached, its mean time
+the copies that reached, of the smallest clearance, the deepest penetration, the contact
+episodes and the wall contacts over all copies; per run the trials reached over all copies, and each copy's number of targets reached, its mean time
 and its smallest clearance (copy ``j`` of every target is one full run: the spread of those is
 what a re-run on another machine is expected to fall within).
 """
@@ -98,10 +98,12 @@ def _by_target(copies: Sequence[Mapping[str, Any]]) -> dict[str, list[Mapping[st
 
 def ensemble_targets(copies: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
     """Per target, over its copies (trial records with ``name``, ``copy``, ``reached``,
-    ``time_s``, ``min_clearance_m``, ``wall_contacts``): ``n_copies``, ``reached`` (how many
-    copies), ``reached_fraction``, ``reached_by_copy`` (bools in copy order), the spread
-    (:func:`spread`) of ``time_s`` over the reached copies, and of ``min_clearance_m``,
-    ``wall_contacts`` and ``final_tip_error_m`` over all copies."""
+    ``time_s``, ``min_clearance_m``, ``wall_contacts``, and where measured ``contact_episodes``
+    and ``max_penetration_m``): ``n_copies``, ``reached`` (how many copies),
+    ``reached_fraction``, ``reached_by_copy`` (bools in copy order), the spread (:func:`spread`)
+    of ``time_s`` over the reached copies, and of ``min_clearance_m``, ``max_penetration_m``,
+    ``contact_episodes``, ``wall_contacts`` and ``final_tip_error_m`` over all copies (None for
+    a quantity the records lack)."""
     out = []
     for name, g in _by_target(copies).items():
         reached = [bool(r["reached"]) for r in g]
@@ -114,6 +116,8 @@ def ensemble_targets(copies: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]
                 "reached_by_copy": reached,
                 "time_s": spread([float(r["time_s"]) for r in g if r["reached"]]),
                 "min_clearance_m": spread([float(r["min_clearance_m"]) for r in g]),
+                "max_penetration_m": spread([float(r["max_penetration_m"]) for r in g if "max_penetration_m" in r]),
+                "contact_episodes": spread([float(r["contact_episodes"]) for r in g if "contact_episodes" in r]),
                 "wall_contacts": spread([float(r["wall_contacts"]) for r in g]),
                 "final_tip_error_m": spread([float(r["final_tip_error_m"]) for r in g if "final_tip_error_m" in r]),
             }
@@ -125,8 +129,10 @@ def ensemble_totals(copies: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     """Totals over every trial of an ensemble run (records as for :func:`ensemble_targets`).
 
     Over all trials: ``n_targets``, ``n_copies``, ``n_trials``, ``reached_trials``,
-    ``reached_fraction``, contacts per trial (``wall_contacts_mean``/``_std``/``_total``), time to
-    target (``time_s_mean_reached``/``_std_reached`` over the reached trials), ``min_clearance_m``.
+    ``reached_fraction``, contact episodes and contacts per trial (``contact_episodes_mean`` /
+    ``_std`` / ``_total``, None where the records lack them; ``wall_contacts_mean``/``_std``/
+    ``_total``), time to target (``time_s_mean_reached``/``_std_reached`` over the reached
+    trials), ``min_clearance_m``, ``max_penetration_m`` (None where the records lack it).
     Per copy (copy ``j`` of every target is one run): ``reached_per_copy``,
     ``time_s_mean_per_copy`` (None where it reached nothing), ``min_clearance_m_per_copy``.  Per
     target: ``targets_reached_by_all`` and ``_by_any`` (how many targets every copy / some copy
@@ -139,7 +145,10 @@ def ensemble_totals(copies: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     per_copy = [[g[j] for g in groups.values()] for j in range(n)]
     times = [float(r["time_s"]) for r in trials if r["reached"]]
     contacts = [float(r["wall_contacts"]) for r in trials]
+    episodes = [float(r["contact_episodes"]) for r in trials if "contact_episodes" in r]
+    pens = [float(r["max_penetration_m"]) for r in trials if "max_penetration_m" in r]
     cm, cs = _mean_std(contacts)
+    em, es = _mean_std(episodes) if len(episodes) == len(trials) else (None, None)
     tm, tsd = _mean_std(times)
     reached_by = {name: [bool(r["reached"]) for r in g] for name, g in groups.items()}
     return {
@@ -148,12 +157,16 @@ def ensemble_totals(copies: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         "n_trials": len(trials),
         "reached_trials": int(sum(bool(r["reached"]) for r in trials)),
         "reached_fraction": sum(bool(r["reached"]) for r in trials) / len(trials),
+        "contact_episodes_mean": em,
+        "contact_episodes_std": es,
+        "contact_episodes_total": int(sum(episodes)) if em is not None else None,
         "wall_contacts_mean": cm,
         "wall_contacts_std": cs,
         "wall_contacts_total": int(sum(contacts)),
         "time_s_mean_reached": tm,
         "time_s_std_reached": tsd,
         "min_clearance_m": float(min(float(r["min_clearance_m"]) for r in trials)),
+        "max_penetration_m": float(max(pens)) if pens and len(pens) == len(trials) else None,
         "reached_per_copy": [int(sum(bool(r["reached"]) for r in c)) for c in per_copy],
         "time_s_mean_per_copy": [_mean_std([float(r["time_s"]) for r in c if r["reached"]])[0] for c in per_copy],
         "min_clearance_m_per_copy": [float(min(float(r["min_clearance_m"]) for r in c)) for c in per_copy],
@@ -173,15 +186,18 @@ def _sp(s: Mapping[str, float] | None, scale: float = 1.0, digits: int = 1) -> s
 
 def ensemble_markdown(targets: Sequence[Mapping[str, Any]]) -> str:
     """A markdown table of :func:`ensemble_targets`: per target the copies reached and the
-    spread, ``median [min, max]``, of time (reached copies), smallest clearance and contacts."""
+    spread, ``median [min, max]``, of time (reached copies), smallest clearance, deepest
+    penetration, contact episodes and contacts."""
     lines = [
-        "| target | reached | time to target (s) | smallest clearance (mm) | wall contacts |",
-        "|---|---|---|---|---|",
+        "| target | reached | time to target (s) | smallest clearance (mm) | max penetration (mm) "
+        "| contact episodes | wall contacts |",
+        "|---|---|---|---|---|---|---|",
     ]
     for t in targets:
         lines.append(
             f"| {t['name']} | {t['reached']}/{t['n_copies']} | {_sp(t['time_s'])} | "
-            f"{_sp(t['min_clearance_m'], 1e3, 2)} | {_sp(t['wall_contacts'], digits=0)} |"
+            f"{_sp(t['min_clearance_m'], 1e3, 2)} | {_sp(t.get('max_penetration_m'), 1e3, 2)} | "
+            f"{_sp(t.get('contact_episodes'), digits=0)} | {_sp(t['wall_contacts'], digits=0)} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -197,6 +213,12 @@ _CSV_FIELDS = (
     "min_clearance_m_median",
     "min_clearance_m_min",
     "min_clearance_m_max",
+    "max_penetration_m_median",
+    "max_penetration_m_min",
+    "max_penetration_m_max",
+    "contact_episodes_median",
+    "contact_episodes_min",
+    "contact_episodes_max",
     "wall_contacts_median",
     "wall_contacts_min",
     "wall_contacts_max",
@@ -212,8 +234,8 @@ def ensemble_csv(targets: Sequence[Mapping[str, Any]], extra: Mapping[str, Any] 
     w.writerow([*extra, *_CSV_FIELDS])
     for t in targets:
         row: list[Any] = [*extra.values(), t["name"], t["n_copies"], t["reached"], t["reached_fraction"]]
-        for key in ("time_s", "min_clearance_m", "wall_contacts"):
-            s = t[key]
+        for key in ("time_s", "min_clearance_m", "max_penetration_m", "contact_episodes", "wall_contacts"):
+            s = t.get(key)
             row += ["" if s is None else repr(s[k]) for k in ("median", "min", "max")]
         w.writerow(row)
     return buf.getvalue()
@@ -221,12 +243,16 @@ def ensemble_csv(targets: Sequence[Mapping[str, Any]], extra: Mapping[str, Any] 
 
 def ensemble_console(targets: Sequence[Mapping[str, Any]]) -> str:
     """A short fixed-width table of :func:`ensemble_targets` for the terminal."""
-    head = f"{'target':<7} {'reached':>7}  {'time s: median [min, max]':<26} {'clearance mm: median [min, max]':<32} contacts"
+    head = (
+        f"{'target':<7} {'reached':>7}  {'time s: median [min, max]':<26} {'clearance mm: median [min, max]':<32} "
+        f"{'episodes':<12} contacts"
+    )
     rows = [head]
     for t in targets:
         rows.append(
             f"{t['name']:<7} {t['reached']:>3}/{t['n_copies']:<3}  {_sp(t['time_s']):<26} "
-            f"{_sp(t['min_clearance_m'], 1e3, 2):<32} {_sp(t['wall_contacts'], digits=0)}"
+            f"{_sp(t['min_clearance_m'], 1e3, 2):<32} {_sp(t.get('contact_episodes'), digits=0):<12} "
+            f"{_sp(t['wall_contacts'], digits=0)}"
         )
     return "\n".join(rows)
 
@@ -240,20 +266,24 @@ def _range(values: Sequence[float | None], scale: float = 1.0, digits: int = 1) 
     return lo if lo == hi else f"{lo}–{hi}"
 
 
-def ensemble_cells(totals: Mapping[str, Any]) -> tuple[str, str, str, str]:
-    """The study table's cells of an ensemble run (:func:`ensemble_totals`): contacts per trial,
-    reached, time to target (s) and smallest clearance (mm), over all trials, each with its
-    range over the copies in brackets (the targets reached per copy, the per-copy mean time, the
-    per-copy smallest clearance)."""
+def ensemble_cells(totals: Mapping[str, Any]) -> tuple[str, str, str, str, str, str]:
+    """The study table's cells of an ensemble run (:func:`ensemble_totals`): contact episodes
+    and wall contacts per trial, reached, time to target (s), smallest clearance and deepest
+    penetration (mm), over all trials; reached, time and clearance with their range over the
+    copies in brackets (the targets reached per copy, the per-copy mean time, the per-copy
+    smallest clearance)."""
     t = totals
     cm, cs, tm, tsd = (
         t[k] for k in ("wall_contacts_mean", "wall_contacts_std", "time_s_mean_reached", "time_s_std_reached")
     )
+    em, es, pen = t.get("contact_episodes_mean"), t.get("contact_episodes_std"), t.get("max_penetration_m")
+    episodes = "-" if em is None else f"{em:.1f} +- {es:.1f}"
     contacts = "-" if cm is None else f"{cm:.1f} +- {cs:.1f}"
     reached = f"{t['reached_trials']}/{t['n_trials']} ({_range(t['reached_per_copy'], digits=0)} of {t['n_targets']} per copy)"
     time = "-" if tm is None else f"{tm:.1f} +- {tsd:.1f} ({_range(t['time_s_mean_per_copy'])})"
     clear = f"{1e3 * t['min_clearance_m']:.1f} ({_range(t['min_clearance_m_per_copy'], 1e3, 2)})"
-    return contacts, reached, time, clear
+    penetration = "-" if pen is None else f"{1e3 * pen:.2f}"
+    return episodes, contacts, reached, time, clear, penetration
 
 
 def ensemble_bars(totals: Mapping[str, Any]) -> dict[str, Any]:

@@ -24,20 +24,27 @@ from ...control import (
     PDConfig,
     TaskManager,
 )
+from ...control.baselines import TipMPPI
 from ...control.interface import BackboneModel
 from ...robot import RobotSpec
 from ..airway import Airway
+from ..airway.registration import misregister
 from ..camera import MonocularDepth, PinholeCamera
 from ..insertion import ContactMonitor, InsertionStage
 from ..lumen import ClassicalLumenDetector, LumenDetector
 from .assisted import TASK_SETTINGS, InsertionPolicy, MovingWall, _centring, follow_the_leader
-from .config import NavigationConfig, _min_lead, check_mode_task, with_extension_limit
+from .config import NavigationConfig, _min_lead, check_mode_task, is_assisted, with_extension_limit
 from .joystick import JoystickOperator, TipSteering
 from .perception import Perception, RouteGuide, _branch_at
 from .plant import AirwayPlant, ShapeCorrectedModel, _wall_blocks
 from .safety import _shield
 
-__all__ = ["TargetResult", "run_trial"]
+__all__ = ["TargetResult", "run_trial", "trial_roadmap", "REGISTRATION_STREAM"]
+
+#: The misregistration of a trial's roadmap is drawn from ``SeedSequence([*seeds,
+#: REGISTRATION_STREAM])``: the same for every mode of a (seed, target), and for every copy of
+#: an ensemble (they share the trial's seeds).
+REGISTRATION_STREAM = 4
 
 
 @dataclass
@@ -47,6 +54,17 @@ class TargetResult:
     record: dict[str, Any]
     log: dict[str, np.ndarray]
     frames: list[dict[str, Any]] = field(default_factory=list)
+
+
+def trial_roadmap(
+    airway: Airway, config: NavigationConfig, seeds: tuple[int, int, int]
+) -> tuple[Airway, dict[str, Any]]:
+    """The CT roadmap a trial navigates by: ``airway`` misregistered by
+    ``config.registration_error`` (:func:`~cwbc.broncho.airway.registration.misregister`, drawn
+    from ``SeedSequence([*seeds, REGISTRATION_STREAM])``; ``airway`` itself when it is 0), and
+    the record of the transform."""
+    ss = np.random.SeedSequence([*(int(s) for s in seeds), REGISTRATION_STREAM])
+    return misregister(airway, config.registration_error, ss)
 
 
 def run_trial(
@@ -65,7 +83,9 @@ def run_trial(
     """Drive the robot from the trachea entrance to ``target``; see :mod:`cwbc.broncho.navigation`.
 
     seeds : the trial's random streams (controller, camera, operator), e.g. from
-        :func:`cwbc.broncho.navigation.study.trial_seeds`.
+        :func:`cwbc.broncho.navigation.study.trial_seeds`; the perception noise (every mode)
+        and the operator's motor noise draw from the operator's stream, the roadmap's
+        misregistration (``config.registration_error``) from :data:`REGISTRATION_STREAM`.
     detector : a :class:`~cwbc.broncho.lumen.LumenDetector` (default the classical one).
     keep_frames : keep up to ``config.log_frames`` camera frames (for figures).
     model : the assisted controller's model of the robot (MPPI and safety filter): None, the
@@ -83,10 +103,13 @@ def run_trial(
     tgt = airway.target(target)
     s_ctrl, s_cam, s_op = seeds
     rng_op = np.random.default_rng(s_op)
+    # the CT roadmap (route guide, controller, safety filter, trail centring); ``airway`` stays
+    # the truth (contacts, clearance, reaching, the camera)
+    roadmap, registration = trial_roadmap(airway, cfg, seeds)
 
     body_r = float(spec.plant.rod_radius)
     route = airway.path_to(tgt.branch)
-    guide = RouteGuide(airway, target, cfg.final_approach)
+    guide = RouteGuide(roadmap, target, cfg.final_approach)
     end_r = float(airway.branch(tgt.branch).radius[-1])
     reach_r = cfg.reach_fraction * end_r
 
@@ -102,16 +125,16 @@ def run_trial(
     # shape sensing: the measured body's offset from the model corrects the controller's model
     feedback = cfg.shape_feedback and not (plant.is_model and model is None)
     corrected = ShapeCorrectedModel(spec, model) if (feedback or model is not None) else None
-    monitor = ContactMonitor(airway, body_r, release=cfg.release)
+    monitor = ContactMonitor(airway, body_r, release=cfg.release, episode_gap=cfg.episode_gap)
     camera = PinholeCamera(width=cfg.image_size, height=cfg.image_size, fov_deg=cfg.camera_fov_deg)
     mono = MonocularDepth(**dict(cfg.monocular or {}))
     perception = Perception(
         airway, camera, mono, detector or ClassicalLumenDetector(), s_cam, cfg.max_selection_angle_deg
     )
 
-    wall = airway.sdf_grid(route, spacing=cfg.wall_grid_spacing)  # the roadmap's wall along the route
+    wall = roadmap.sdf_grid(route, spacing=cfg.wall_grid_spacing)  # the roadmap's wall along the route
     T = cfg.horizon
-    if mode == "assisted":
+    if is_assisted(mode):
         ts = TASK_SETTINGS[task]
         weights = CostWeights(
             clearance=body_r + cfg.clearance_extra,
@@ -121,7 +144,9 @@ def run_trial(
         # iteration (MPPIConfig.iterations = 2, the default since the obstacle study) costs 3x
         # per step along the wall and has not been judged on the airways yet
         mppi_cfg = MPPIConfig(samples=cfg.samples, horizon=T, dt=cfg.dt, seed=s_ctrl, iterations=1)
-        mppi = MPPI(spec, mppi_cfg, weights, model=corrected)
+        # assisted-tip: the tip-only MPPI (no shape term; it drops the obstacle too), the rest of
+        # the pipeline unchanged
+        mppi = (TipMPPI if mode == "assisted-tip" else MPPI)(spec, mppi_cfg, weights, model=corrected)
         settings = ModeSettings(
             clearance_extra=cfg.clearance_mode_extra, rate_limit=cfg.rate_limit, **dict(ts.get("manager", {}))
         )
@@ -144,7 +169,19 @@ def run_trial(
     # and the wall: where they differ, the step was held back
     log: dict[str, list[Any]] = {
         k: []
-        for k in ("t", "q", "base", "backbone", "clearance", "in_contact", "speed", "speed_request", "goal", "tip")
+        for k in (
+            "t",
+            "q",
+            "base",
+            "backbone",
+            "clearance",
+            "in_contact",
+            "in_episode",
+            "speed",
+            "speed_request",
+            "goal",
+            "tip",
+        )
     }
     frames: list[dict[str, Any]] = []
     goal = stage.direction.copy()
@@ -162,7 +199,7 @@ def run_trial(
         if last_tip is not None:
             tip_path += float(np.linalg.norm(tip - last_tip))
         last_tip = tip
-        c = monitor.update(X)
+        c = monitor.update(X, t)
         p_b, R_b = stage.pose()
         Tb = np.eye(4)
         Tb[:3, :3], Tb[:3, 3] = R_b, p_b
@@ -172,6 +209,7 @@ def run_trial(
         log["backbone"].append(X)
         log["clearance"].append(c)
         log["in_contact"].append(monitor.in_contact)
+        log["in_episode"].append(monitor.episodes.active)
         log["tip"].append(tip)
         if np.linalg.norm(tip - tgt.point) <= reach_r and airway.signed_distance(tip) > 0:
             reached = True
@@ -188,7 +226,9 @@ def run_trial(
         # perception at the camera rate
         if k % cam_every == 0:
             desired = guide.desired(tip)
-            noise = (rng_op, cfg.joystick.perception_noise_px) if mode == "joystick" else None
+            # the same perception noise in every mode (the operator's stream: in the joystick
+            # mode it interleaves with the motor noise as it always has)
+            noise = (rng_op, cfg.perception_noise_px) if cfg.perception_noise_px > 0 else None
             obs = perception.observe(t, tip, tip_R, desired, pixel_noise=noise)
             # the chosen lumen's bearing; with no opening in view toward the route the previous
             # goal is kept for ``goal_hold`` s (the roadmap's straight line to the next branch
@@ -199,7 +239,7 @@ def run_trial(
             elif t - t_seen > cfg.goal_hold:
                 new_goal = desired
             if new_goal is not None:  # low-pass (time constant goal_tau): one noisy frame does not swing the tip
-                a = 1.0 - math.exp(-cfg.camera_period / cfg.goal_tau) if mode == "assisted" else 1.0
+                a = 1.0 - math.exp(-cfg.camera_period / cfg.goal_tau) if is_assisted(mode) else 1.0
                 goal = (1.0 - a) * goal + a * new_goal
                 goal /= np.linalg.norm(goal)
             if operator is not None:
@@ -271,21 +311,24 @@ def run_trial(
         q = plant.apply(q_new)
         Xn, Rn = stage.backbone_world(q, 1, frames=True) if plant.is_model else plant.body_world(stage, q, pps_c, True)
         tip_rec = Xn[-1]
-        if mode == "assisted" and cfg.trail_centring > 0:  # the shaft's path keeps some room
+        if is_assisted(mode) and cfg.trail_centring > 0:  # the shaft's path keeps some room
             tip_rec = tip_rec + _centring(wall, tip_rec, body_r, cfg.trail_centring)
         stage.record_tip(tip_rec, Rn[-1][:, 2])
 
     rec = {
         "name": target,
         "reached": bool(reached),
+        "contact_episodes": int(monitor.episodes.count),
         "wall_contacts": int(monitor.contacts),
+        "max_penetration_m": float(monitor.max_penetration),
+        "min_clearance_m": float(monitor.min_clearance),
         "time_s": float(t),
         "path_length_m": float(tip_path),
-        "min_clearance_m": float(monitor.min_clearance),
         "final_tip_error_m": float(np.linalg.norm(log["tip"][-1] - tgt.point)),
         "steps": len(log["t"]),
         "wall_time_s": time.perf_counter() - wall_t,
         "route": route,
+        "registration": registration,
     }
     arrays = {k: np.asarray(v) for k, v in log.items()}
     arrays["body_radius"] = np.asarray(body_r)

@@ -41,7 +41,8 @@ class JoystickParams:
         noise as a fraction of the deflection (Harris & Wolpert, Nature 394, 1998: noise grows
         with the command; 10-20 % is typical of hand movements), plus ``motor_noise_floor``
         0.02 rad/s of constant tremor-like noise.
-    perception_noise_px : 2.0 px -- error of the operator's estimate of the lumen centre.
+    The operator's error in placing the lumen centre (2 px) is not here: it is the perception
+    noise every mode gets, :attr:`NavigationConfig.perception_noise_px`.
     v_max : 0.015 m/s -- insertion speed with the lumen centred (same as the assisted mode's).
     centred_deg / off_deg : full insertion speed with the lumen within 15 degrees of the image
         centre, ``slow_fraction`` (0.3) of it beyond 35 degrees (linear in between).
@@ -63,7 +64,6 @@ class JoystickParams:
     damping: float = 0.05
     max_step: float = 0.001
     proximal_mobility: float = 0.3
-    perception_noise_px: float = 2.0
     v_max: float = 0.015
     centred_deg: float = 15.0
     off_deg: float = 35.0

@@ -1,5 +1,6 @@
 """Many trials: one per target of a run (seeding, the parallel map, the result files, the
-totals), and the study, the paper's bronchoscopy table over the modes and tasks."""
+totals), and the study, the paper's bronchoscopy table over the modes and tasks (the table
+itself: :mod:`~cwbc.broncho.navigation.table`)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TypedDict
+from typing import Any
 
 import numpy as np
 
@@ -21,12 +22,11 @@ from ...robot import RobotSpec
 from .. import figures as _figures
 from ..airway import TARGET_NAMES, Airway
 from ..lumen import LumenDetector
-from .config import NavigationConfig, check_mode_task, with_extension_limit
+from .config import NavigationConfig, check_mode_task, is_assisted, with_extension_limit
 from .ensemble import (
     PERTURBATION_M,
     check_ensemble,
     ensemble_bars,
-    ensemble_cells,
     ensemble_csv,
     ensemble_section,
     ensemble_targets,
@@ -35,11 +35,26 @@ from .ensemble import (
 )
 from .episode import TargetResult, run_trial
 from .plant import ShapeCorrectedModel
+from .table import (
+    ALL_RUNS,
+    PAPER,
+    STUDY_RUNS,
+    TIP_RUN,
+    _brief,
+    _run_dir,
+    _setup,
+    paired,
+    study_runs,
+    study_table,
+)
 
 __all__ = [
     "TARGET_INDEX",
     "PAPER",
     "STUDY_RUNS",
+    "TIP_RUN",
+    "ALL_RUNS",
+    "study_runs",
     "trial_seeds",
     "copy_perturbation",
     "navigate_target",
@@ -135,7 +150,7 @@ def _one(
     copy: int = 0,
 ) -> TargetResult:
     kw: dict[str, Any] = {"detector": detector, "keep_frames": keep_frames, "model": model, "copy": copy}
-    if model is not None and mode == "assisted":
+    if model is not None and is_assisted(mode):
         from ...learn.threads import torch_threads
 
         with torch_threads(1):  # one trial per core; the small networks run fastest on one thread
@@ -146,7 +161,10 @@ def _one(
 def _describe(r: TargetResult) -> str:
     rec = r.record
     name = rec["name"] + (f" copy {rec['copy']}" if rec.get("copy") else "")
-    return f"{name}: {'reached' if rec['reached'] else 'NOT reached'}, {rec['wall_contacts']} contacts, {rec['time_s']:.1f} s"
+    return (
+        f"{name}: {'reached' if rec['reached'] else 'NOT reached'}, {rec['contact_episodes']} contact episodes "
+        f"({rec['wall_contacts']} contacts), {rec['time_s']:.1f} s"
+    )
 
 
 def _mean_std(values: Sequence[float]) -> tuple[float | None, float | None]:
@@ -157,18 +175,27 @@ def _mean_std(values: Sequence[float]) -> tuple[float | None, float | None]:
 
 
 def summarize(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
-    """Totals over the trials: targets reached, contacts per trial (mean, std over all trials),
-    time (mean, std over the reached ones), the smallest clearance."""
+    """Totals over the trials: targets reached, contact episodes and wall contacts per trial
+    (mean, std over all trials), time (mean, std over the reached ones), the smallest clearance
+    and the deepest penetration.  Records without ``contact_episodes`` / ``max_penetration_m``
+    (written before they were measured) give None for those."""
     contacts = [r["wall_contacts"] for r in records]
+    episodes = [r["contact_episodes"] for r in records if "contact_episodes" in r]
+    pens = [r["max_penetration_m"] for r in records if "max_penetration_m" in r]
     times = [r["time_s"] for r in records if r["reached"]]
     cm, cs = _mean_std(contacts)
+    em, es = _mean_std(episodes) if len(episodes) == len(records) else (None, None)
     tm, tsd = _mean_std(times)
     return {
         "n_targets": len(records),
         "reached": int(sum(bool(r["reached"]) for r in records)),
+        "contact_episodes_mean": em,
+        "contact_episodes_std": es,
+        "contact_episodes_total": int(sum(episodes)) if em is not None else None,
         "wall_contacts_mean": cm,
         "wall_contacts_std": cs,
         "wall_contacts_total": int(sum(contacts)),
+        "max_penetration_m": float(max(pens)) if pens and len(pens) == len(records) else None,
         "time_s_mean_reached": tm,
         "time_s_std_reached": tsd,
         "path_length_m_mean": _mean_std([r["path_length_m"] for r in records])[0],
@@ -224,7 +251,7 @@ def _plan(
     """Check a run's settings and lay out its trials: every copy of every target, target by target."""
     cfg = NavigationConfig() if config is None else config
     check_mode_task(mode, task)
-    if mode == "joystick" and task != "balanced":
+    if not is_assisted(mode) and task != "balanced":
         raise ValueError("the joystick mode has no task manager: task must be 'balanced'")
     n = check_ensemble(ensemble)
     names = resolve_targets(airway, targets)
@@ -238,7 +265,7 @@ def _plan(
         for i, name in enumerate(names)
         for j in range(n)
     ]
-    label = f"{mode}" + (f"/{task}" if mode == "assisted" else "")
+    label = f"{mode}" + (f"/{task}" if is_assisted(mode) else "")
     return _Run(mode, task, names, n, tasks, cfg, None if model is None else str(model), label)
 
 
@@ -271,13 +298,13 @@ def _finish(
         "format": "cwbc-navigation",
         "version": 1,
         "mode": run.mode,
-        "task": run.task if run.mode == "assisted" else None,
+        "task": run.task if is_assisted(run.mode) else None,
         "seed": int(seed),
         "phantom": dict(phantom_info or {"scale": airway.scale}),
         "robot": spec.name,
         "body_radius_m": float(spec.plant.rod_radius),
         "config": run.config.to_dict(),
-        "controller_model": "kinematic" if run.model is None or run.mode != "assisted" else f"learned: {run.model}",
+        "controller_model": "kinematic" if run.model is None or not is_assisted(run.mode) else f"learned: {run.model}",
         "targets": records,
         "totals": summarize(records),
     }
@@ -402,163 +429,9 @@ def _complete_targets(run: _Run, exc: experiment.PartialResults) -> tuple[_Run, 
 
 
 # ------------------------------------------------------------------------------ the study
-#: The paper's Table (Kasaei et al. 2025, bronchoscopy experiment): contacts per trial (mean, std),
-#: targets reached of 18, time (mean, std) in seconds; the modes' relative changes vs balanced.
-class _PaperRow(TypedDict):
-    """One mode of the paper's Table: contacts per trial and time (mean, std), targets reached."""
-
-    contacts: tuple[float, float]
-    reached: int
-    time_s: tuple[float, float]
 
 
-PAPER: dict[str, Any] = {
-    "joystick": {"contacts": (7.4, 2.0), "reached": 12, "time_s": (61.0, 8.0)},
-    "assisted": {"contacts": (2.3, 1.1), "reached": 18, "time_s": (54.0, 6.0)},
-    "clearance_vs_balanced_contacts": -0.30,
-    "advance_vs_balanced_time": -0.10,
-}
-
-STUDY_RUNS = (("joystick", "balanced"), ("assisted", "balanced"), ("assisted", "clearance"), ("assisted", "advance"))
-
-
-def _run_dir(mode: str, task: str) -> str:
-    """The folder of one (mode, task) run in a study: ``joystick`` or ``assisted-<task>``."""
-    return mode if mode == "joystick" else f"assisted-{task}"
-
-
-def _fmt(mean: float | None, std: float | None, digits: int = 1) -> str:
-    if mean is None:
-        return "-"
-    return f"{mean:.{digits}f} +- {std:.{digits}f}" if std is not None else f"{mean:.{digits}f}"
-
-
-def _brief(records: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
-    keys = ("name", "reached", "wall_contacts", "time_s", "min_clearance_m")
-    return [{k: r[k] for k in keys} for r in records]
-
-
-def paired(a: Sequence[Mapping[str, Any]], b: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
-    """Compare two runs target by target: on the targets both reached, the total time of ``a``
-    relative to ``b`` (``time_change``, a fraction), and over all common targets the mean of each
-    trial's smallest clearance (m).  Means over different sets of reached targets mislead when
-    one mode fails on the hard targets the other reaches slowly."""
-    ra, rb = {r["name"]: r for r in a}, {r["name"]: r for r in b}
-    common = [n for n in ra if n in rb]
-    both = [n for n in common if ra[n]["reached"] and rb[n]["reached"]]
-    ta, tb = sum(ra[n]["time_s"] for n in both), sum(rb[n]["time_s"] for n in both)
-    return {
-        "both_reached": len(both),
-        "n_common": len(common),
-        "time_change": (ta / tb - 1.0) if both and tb > 0 else None,
-        "mean_min_clearance_m": (
-            float(np.mean([ra[n]["min_clearance_m"] for n in common])) if common else None,
-            float(np.mean([rb[n]["min_clearance_m"] for n in common])) if common else None,
-        ),
-    }
-
-
-def _setup(
-    mode: str,
-    cfg: Mapping[str, Any] | None,
-    controller_model: str | None = None,
-    phantom: Mapping[str, Any] | None = None,
-) -> str:
-    """How a run departs from the default set-up ("" when it does not): a randomized or loaded
-    phantom (``phantom``: the summary's record of it), the plant, and for the assisted mode the
-    learned model, the shape feedback and the safety filter."""
-    cfg = cfg or {}
-    phantom = phantom or {}
-    plant = cfg.get("plant", "nominal")
-    parts = []
-    if phantom.get("seed") is not None:
-        parts.append(f"phantom seed {phantom['seed']}")
-    elif phantom.get("file"):
-        parts.append(f"phantom from {Path(str(phantom['file'])).name}")
-    if plant != "nominal":
-        parts.append(f"{plant} plant")
-    if mode == "assisted":
-        if controller_model and controller_model != "kinematic":
-            parts.append("learned model")
-        if plant != "nominal" and not cfg.get("shape_feedback", True):
-            parts.append("no shape feedback")
-        if "shield_margin" in cfg and cfg["shield_margin"] is None:
-            parts.append("no safety filter")
-    return ", ".join(parts)
-
-
-def study_table(rows: Sequence[Mapping[str, Any]]) -> str:
-    """A markdown table of the study (ours beside the paper's); a run that departs from the
-    default set-up (plant, shape feedback, safety filter) says so after its label."""
-    lines = [
-        "| mode | wall contacts / trial | reached | time to target (s) | min clearance (mm) | paper contacts | paper reached | paper time (s) |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
-    for r in rows:
-        t = r["totals"]
-        p: _PaperRow | None = (
-            PAPER["joystick"] if r["mode"] == "joystick" else (PAPER["assisted"] if r["task"] == "balanced" else None)
-        )
-        pc = _fmt(*p["contacts"]) if p else "-"
-        pr = f"{p['reached']}/18" if p else "-"
-        pt = _fmt(*p["time_s"], digits=0) if p else "-"
-        label = r["label"] + (f" ({r['setup']})" if r.get("setup") else "")
-        if r.get("ensemble"):  # rates and spreads over every copy of every target
-            cells = " | ".join(ensemble_cells(r["ensemble"]["totals"]))
-        else:
-            cells = (
-                f"{_fmt(t['wall_contacts_mean'], t['wall_contacts_std'])} | {t['reached']}/{t['n_targets']} | "
-                f"{_fmt(t['time_s_mean_reached'], t['time_s_std_reached'])} | {t['min_clearance_m'] * 1e3:.1f}"
-            )
-        lines.append(f"| {label} | {cells} | {pc} | {pr} | {pt} |")
-    ens = [r for r in rows if r.get("ensemble")]
-    # the comparisons of the tasks: over all copies where a run is an ensemble
-    by = {(r["mode"], r["task"]): (r["ensemble"]["totals"] if r.get("ensemble") else r["totals"]) for r in rows}
-    bal = by.get(("assisted", "balanced"))
-    notes = []
-    if bal and ("assisted", "clearance") in by and bal["wall_contacts_mean"]:
-        c = by[("assisted", "clearance")]["wall_contacts_mean"]
-        notes.append(
-            f"clearance vs balanced: contacts {100 * (c / bal['wall_contacts_mean'] - 1):+.0f} % (paper -30 %)"
-        )
-    elif bal and ("assisted", "clearance") in by:
-        c = by[("assisted", "clearance")]["wall_contacts_mean"]
-        notes.append(
-            f"clearance vs balanced: contacts {c:.2f} vs {bal['wall_contacts_mean']:.2f} per trial (paper -30 %)"
-        )
-    if (
-        bal
-        and ("assisted", "advance") in by
-        and bal["time_s_mean_reached"]
-        and by[("assisted", "advance")]["time_s_mean_reached"]
-    ):
-        a = by[("assisted", "advance")]["time_s_mean_reached"]
-        notes.append(f"advance vs balanced: time {100 * (a / bal['time_s_mean_reached'] - 1):+.0f} % (paper -10 %)")
-    recs = {(r["mode"], r["task"]): r.get("targets") for r in rows}
-    base = recs.get(("assisted", "balanced"))
-    for task in ("clearance", "advance"):
-        other = recs.get(("assisted", task))
-        cmp = paired(other, base) if base and other else None
-        if cmp and cmp["n_common"]:
-            ch = cmp["time_change"]
-            ca, cb = cmp["mean_min_clearance_m"]
-            notes.append(
-                f"{task} vs balanced, target by target{' (copy 0)' if ens else ''}: time "
-                f"{'-' if ch is None else f'{100 * ch:+.0f} %'} on the {cmp['both_reached']} targets both reached; "
-                f"mean smallest clearance per trial {1e3 * ca:.2f} vs {1e3 * cb:.2f} mm"
-            )
-    if ens:
-        notes.insert(
-            0,
-            "ensemble rows: every target run as copies (copy 0 the plain trial, the others from an initial "
-            "actuation 1e-9 m away); reached counts trials over all copies, with the range of targets reached "
-            "per copy; contacts, time and clearance over all trials, with the range over the copies in brackets",
-        )
-    sections = "".join("\n" + ensemble_section(r["label"], r["ensemble"]) for r in ens)
-    return "\n".join(lines) + ("\n\n" + "\n".join(f"- {n}" for n in notes) if notes else "") + "\n" + sections
-
-
-def study_from_dirs(out_dir: str | os.PathLike[str], runs: Sequence[tuple[str, str]] = STUDY_RUNS) -> dict[str, Any]:
+def study_from_dirs(out_dir: str | os.PathLike[str], runs: Sequence[tuple[str, str]] = ALL_RUNS) -> dict[str, Any]:
     """Rebuild ``DIR/study.md``, ``study.json`` and ``modes.png`` from the ``summary.json`` of each
     run folder already in ``DIR`` (for example after re-running one mode with
     ``cwbc broncho navigate --out DIR/<run>``).  Runs without a summary are skipped; a summary
@@ -577,10 +450,10 @@ def study_from_dirs(out_dir: str | os.PathLike[str], runs: Sequence[tuple[str, s
         if (
             s.get("format") != "cwbc-navigation"
             or s.get("mode") != mode
-            or (mode == "assisted" and s.get("task") != task)
+            or (is_assisted(mode) and s.get("task") != task)
         ):
             raise ValueError(
-                f"{f}: expected a cwbc-navigation summary of {mode}{'/' + task if mode == 'assisted' else ''}"
+                f"{f}: expected a cwbc-navigation summary of {mode}{'/' + task if is_assisted(mode) else ''}"
             )
         rows.append({**_row(mode, task, s), "seed": s.get("seed"), "phantom": s.get("phantom")})
     if not rows:
@@ -619,7 +492,7 @@ def _row(mode: str, task: str, s: Mapping[str, Any]) -> dict[str, Any]:
     row = {
         "label": _run_dir(mode, task),
         "mode": mode,
-        "task": task if mode == "assisted" else None,
+        "task": task if is_assisted(mode) else None,
         "totals": s["totals"],
         "targets": _brief(s["targets"]),
         "setup": _setup(mode, s.get("config"), s.get("controller_model"), s.get("phantom")),
