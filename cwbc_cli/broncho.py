@@ -66,7 +66,7 @@ def _nav_options(f):
         "--targets",
         default="all",
         show_default=True,
-        help="'all' (the 18 segmental targets) or comma-separated names, e.g. RB1,LB6.",
+        help="'all' (the 18 segmental targets), 'calibration' (the trachea, main and lobar bronchi, where the operator model is calibrated) or comma-separated target or branch names, e.g. RB1,LB6,RUL.",
     )(f)
     f = click.option(
         "--seed",

@@ -178,3 +178,29 @@ def test_cli_runs_the_ablation_with_a_registration_error(tmp_path):
     assert "| assisted-tip-balanced (2 mm registration error) |" in res.output
     res = CliRunner().invoke(cli, args + ["--modes", "tip", "--out", str(tmp_path / "x")])
     assert res.exit_code != 0 and "assisted-tip" in res.output
+
+
+def test_calibration_targets_are_the_trachea_main_and_lobar_bronchi_inside_their_lumen():
+    """``--targets calibration``: a branch target lies on its branch's centreline, 3/4 of its
+    length from its start (inside the lumen, short of the bifurcation); a target name wins over
+    the branch of the same name."""
+    from cwbc.broncho.airway import CALIBRATION_BRANCHES, make_airway
+    from cwbc.broncho.navigation import resolve_targets
+
+    airway = make_airway(None)
+    names = resolve_targets(airway, "calibration")
+    assert names == list(CALIBRATION_BRANCHES)
+    for n in names:
+        b, t = airway.branch(n), airway.target(n)
+        assert t.branch == n
+        seg = np.linalg.norm(np.diff(b.points, axis=0), axis=1)
+        s = np.concatenate([[0.0], np.cumsum(seg)])
+        k = int(np.searchsorted(s, 0.75 * s[-1]))  # the centreline segment holding the point
+        a, c = b.points[k - 1], b.points[k]
+        along = np.dot(t.point - a, c - a) / np.dot(c - a, c - a)
+        assert 0 <= along <= 1 and np.linalg.norm(a + along * (c - a) - t.point) < 1e-12
+        assert np.isclose(s[k - 1] + along * seg[k - 1], 0.75 * s[-1])
+        assert airway.signed_distance(t.point) > 0.5 * b.radius[-1]
+    assert not np.allclose(airway.target("RB1").point, airway.branch_target("RB1").point)
+    with pytest.raises(ValueError, match="unknown targets"):
+        resolve_targets(airway, "RB1,nowhere")

@@ -100,10 +100,11 @@ from .generate import export_phantom, make_airway
 from .plot import VIEWS, draw_tree, plot_airway, save_figure
 from .registration import misregister, registration_error
 from .sdf import round_cone_sd
-from .tree import Airway, Branch, Target, load_phantom, save_phantom
+from .tree import CALIBRATION_BRANCHES, Airway, Branch, Target, load_phantom, save_phantom
 
 __all__ = [
     "Level",
+    "CALIBRATION_BRANCHES",
     "LEVELS",
     "BRANCH_TABLE",
     "TARGET_NAMES",

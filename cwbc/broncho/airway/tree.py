@@ -86,6 +86,11 @@ class Branch:
         }
 
 
+#: The trachea, the main bronchi, the bronchus intermedius and the lobar bronchi: where an
+#: operator model is calibrated before the segmental targets (``--targets calibration``).
+CALIBRATION_BRANCHES = ("trachea", "RMB", "LMB", "RUL", "BI", "RML", "RLL", "LUL", "LLL")
+
+
 @dataclass(frozen=True, eq=False)
 class Target:
     """A named target region: ``point (3,)`` (metres) on the centreline of ``branch``."""
@@ -210,10 +215,28 @@ class Airway:
             raise ValueError(f"no branch named {name!r}; branches: {', '.join(self.names)}") from None
 
     def target(self, name: str) -> Target:
+        """The target called ``name``; a branch name that is no target's name gives the branch's
+        own target (:meth:`branch_target`), for the trachea, main and lobar bronchi
+        (:data:`CALIBRATION_BRANCHES`) on which an operator model is calibrated."""
         for t in self.targets:
             if t.name == name:
                 return t
-        raise ValueError(f"no target named {name!r}; targets: {', '.join(t.name for t in self.targets)}")
+        if name in self._index:
+            return self.branch_target(name)
+        raise ValueError(f"no target or branch named {name!r}; targets: {', '.join(t.name for t in self.targets)}")
+
+    def branch_target(self, name: str, fraction: float = 0.75) -> Target:
+        """A target on branch ``name``'s centreline at ``fraction`` of its length from its start
+        (0.75: inside the branch, short of the bifurcation where the tip could as well be in a
+        child), named after the branch."""
+        f = float(fraction)
+        if not (math.isfinite(f) and 0.0 <= f <= 1.0):
+            raise ValueError(f"fraction must be a number in [0, 1], got {fraction!r}")
+        b = self.branch(name)
+        seg = np.linalg.norm(np.diff(b.points, axis=0), axis=1)
+        s = np.concatenate([[0.0], np.cumsum(seg)])
+        point = np.array([np.interp(f * s[-1], s, b.points[:, k]) for k in range(3)])
+        return Target(name, name, point)
 
     def children(self, name: str) -> tuple[Branch, ...]:
         self.branch(name)

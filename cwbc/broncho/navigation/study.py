@@ -20,7 +20,7 @@ from ...experiment import Backend, ProgressCallback
 from ...io import save_npz_atomic, write_json_atomic, write_text_atomic
 from ...robot import RobotSpec
 from .. import figures as _figures
-from ..airway import TARGET_NAMES, Airway
+from ..airway import CALIBRATION_BRANCHES, TARGET_NAMES, Airway
 from ..lumen import LumenDetector
 from .config import NavigationConfig, check_mode_task, is_assisted, with_extension_limit
 from .ensemble import (
@@ -204,19 +204,26 @@ def summarize(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
 
 
 def resolve_targets(airway: Airway, targets: str | Sequence[str]) -> list[str]:
-    """``"all"`` or names (a sequence, or one comma-separated string) -> target names, checked."""
+    """``"all"`` (the segmental targets), ``"calibration"`` (the trachea, main and lobar bronchi,
+    :data:`~cwbc.broncho.airway.CALIBRATION_BRANCHES`, as branch targets) or names of targets or
+    branches (a sequence, or one comma-separated string) -> names, checked."""
     if isinstance(targets, str):
         names = [t.strip() for t in targets.split(",") if t.strip()]
     else:
         names = [str(t) for t in targets]
     if names == ["all"]:
         return [t.name for t in airway.targets]
+    if names == ["calibration"]:
+        return [b for b in CALIBRATION_BRANCHES if b in airway.names]
     if not names:
-        raise ValueError("targets must be 'all' or a list of target names")
-    known = {t.name for t in airway.targets}
+        raise ValueError("targets must be 'all', 'calibration' or a list of target or branch names")
+    known = {t.name for t in airway.targets} | set(airway.names)
     bad = [n for n in names if n not in known]
     if bad:
-        raise ValueError(f"unknown targets {bad}; accepted: 'all' or {', '.join(sorted(known))}")
+        raise ValueError(
+            f"unknown targets {bad}; accepted: 'all', 'calibration', a target "
+            f"({', '.join(t.name for t in airway.targets)}) or a branch name"
+        )
     return names
 
 
