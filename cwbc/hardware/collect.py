@@ -262,6 +262,8 @@ def collect_dataset(
     second."""
     log = log or RunLog(None)
     dt = config.dt
+    # the code that runs the collection, recorded now: the checkout may change during a long one
+    prov = provenance()
     log.event(
         "header",
         kind="collect-dataset",
@@ -348,7 +350,7 @@ def collect_dataset(
         "seed": int(config.seed),
         "stop_acked": acked,
         "link": link.counters(),
-        "provenance": provenance(),
+        "provenance": prov,
         **(meta or {}),
     }
     code = EXIT_CODES[reason]

@@ -39,7 +39,7 @@ import numpy as np
 import torch
 
 from .._checks import check_keys
-from ..experiment import ProgressCallback
+from ..experiment import ProgressCallback, provenance
 from ..io import write_bytes_atomic, write_json_atomic, write_text_atomic
 from ..model.kinematics import backbone as kin_backbone
 from ..plotting import new_figure, save_png
@@ -289,6 +289,7 @@ def _train(
     stop_after: int | None,
     on_eval: Callable[[HistoryRecord], None] | None,
 ) -> TrainResult:
+    prov = provenance()  # the code that trains, recorded before a long run (the checkout may change)
     dtype = torch.float32 if cfg.dtype == "float32" else torch.float64
     spec = data.spec
     pps = data.points_per_segment
@@ -484,7 +485,9 @@ def _train(
             "n_train": int(n_tr),
             "n_val": int(len(val_idx)),
         },
+        "data": {"digest": digest, "n": int(data.n)},
         "units": "m",
+        "provenance": prov,
     }
     write_json_atomic(out / "metrics.json", metrics)
     _write_history(out / "history.csv", history)

@@ -88,6 +88,9 @@ def test_quick_pipeline_cli(tmp_path):
     assert v["nominal"]["mean_m"] > 5e-4  # the Cosserat plant is off the kinematic model
     assert v["hybrid"]["mean_m"] < v["nominal"]["mean_m"]  # even 40 iterations learn part of the residual
     assert metrics["training"]["iterations_run"] == 40
+    # the model folder names the code, the libraries and the data it was trained with
+    assert metrics["provenance"]["packages"]["torch"] == torch.__version__
+    assert metrics["data"]["n"] > 0 and len(metrics["data"]["digest"]) == 16
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["train"]["model"]["hidden"] == [32, 32] and cfg["points_per_segment"] == 4
 
