@@ -55,6 +55,7 @@ from numpy.typing import ArrayLike
 
 from .. import metrics as M
 from ..control import Controller, ShapeSensing
+from ..experiment import provenance
 from ..io import write_json_atomic
 from ..model import tip as model_tip
 from ..references import TRACKING_KINDS, Reference, load_csv_reference, make_reference
@@ -380,6 +381,7 @@ def run_robot(
         raise ValueError("duration_s is needed when the reference has no duration")
     dt = config.dt
     horizon = controller_horizon(controller)
+    prov = provenance()  # the code that drives the robot, recorded before it moves
     log.event(
         "header",
         kind="run-robot",
@@ -393,6 +395,7 @@ def run_robot(
         controller=type(controller).__name__,
         shape_reference=shape_ref,
         points_per_segment=pps_ctrl,
+        provenance=prov,
         **(meta or {}),
     )
     link = RobotLink(ser, spec.nq, log, stale_s=config.stale_s, stall_s=config.stall_s or config.stale_s)
@@ -560,6 +563,7 @@ def run_robot(
         if rec_shape_err:
             e = np.array(rec_shape_err)
             stats.update(shape_error_stats(e[:, 0], e[:, 1], config.settle_s))
+    stats["provenance"] = prov
     code = EXIT_CODES[reason]
     log.event("end", stop_reason=reason, message=message, exit_code=code, summary=stats)
     logger.info("run-robot stopped: %s (%s), exit code %d", reason, message, code)

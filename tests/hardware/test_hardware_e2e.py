@@ -156,7 +156,8 @@ def test_fault_exit_codes_through_the_cli(tmp_path, emu_args, code, words):
         emu.close()
     assert res.returncode == code, res.stderr
     assert words in res.stderr and "STOP sent" in res.stderr
-    assert (tmp_path / "r.jsonl.summary.json").exists()
+    summary = json.loads((tmp_path / "r.jsonl.summary.json").read_text())
+    assert summary["stop_reason"] and summary["provenance"]["packages"]["numpy"] == np.__version__  # names its code
 
 
 def test_ctrl_c_stops_the_robot_and_exits_130(tmp_path):
