@@ -16,7 +16,7 @@ shape (normals analytic for spheres and capsules, :func:`fd_normals` with the on
 
 from .moving import MovingSpheres, OscillatingSphere
 from .primitives import Capsule, Sphere, point_segment_distance, segment_inv_length2
-from .sdf import NORMAL_STEP, GridSDF, SDFObstacle, fd_normals
+from .sdf import NORMAL_STEP, GridSDF, LazyGridSDF, SDFObstacle, fd_normals
 from .sets import ObstacleLike, ObstacleSet, as_obstacle_set, min_expanded_sphere_distance
 from .symbolic import (
     SQRT_EPS,
@@ -38,6 +38,7 @@ __all__ = [
     "min_expanded_sphere_distance",
     "SDFObstacle",
     "GridSDF",
+    "LazyGridSDF",
     "fd_normals",
     "NORMAL_STEP",
     "MovingSpheres",

@@ -20,7 +20,7 @@ from numpy.typing import ArrayLike
 
 from . import _checks
 
-__all__ = ["NORMAL_STEP", "fd_normals", "SDFObstacle", "GridSDF"]
+__all__ = ["NORMAL_STEP", "fd_normals", "SDFObstacle", "GridSDF", "LazyGridSDF"]
 
 #: Step of the central differences of :func:`fd_normals` (m).  1 um is far below the size of
 #: any feature of the obstacles and airways modelled here (millimetres), so the truncation
@@ -189,7 +189,7 @@ class GridSDF:
         i = gc.astype(np.intp)  # gc >= 0: truncation is the floor
         np.minimum(i, self._imax, out=i)
         f = (gc - i).T.copy()  # (3, N) in [0, 1]
-        v = self._flat[self._corners[:, None] + i @ self._strides]  # (8, N), corners (dx, dy, dz) binary
+        v = self._corner_values(self._corners[:, None] + i @ self._strides)  # (8, N), corners (dx, dy, dz) binary
         a, b = v[0::2], v[1::2]
         b -= a
         b *= f[2]
@@ -206,6 +206,11 @@ class GridSDF:
             out -= self.spacing * np.sqrt(np.einsum("ni,ni->n", gc, gc))
         return out.reshape(shape)
 
+    def _corner_values(self, idx: np.ndarray) -> np.ndarray:
+        """The values at flat node indices ``idx`` (a new array)."""
+        v: np.ndarray = self._flat[idx]
+        return v
+
     def distance(self, points: ArrayLike) -> np.ndarray:
         """Interpolated signed distance of points ``(..., 3)`` -> ``(...)`` (validated)."""
         return self(_checks.check_points(points, "points", min_ndim=1))
@@ -214,3 +219,59 @@ class GridSDF:
         """Unit normals (toward larger values) at points ``(..., 3)`` -> ``(..., 3)``, by
         :func:`fd_normals`."""
         return fd_normals(self, _checks.check_points(points, "points", min_ndim=1))
+
+
+class LazyGridSDF(GridSDF):
+    """A :class:`GridSDF` whose node values are computed when a lookup first needs them.
+
+    ``shape (nx, ny, nz)`` nodes from ``origin`` at ``spacing``; ``fill(nodes (n,)) -> (idx (k,),
+    values (k,))`` computes (at least) the flat nodes asked for and returns what it computed.
+    A lookup gathers the 8 corners of every point's cell as :class:`GridSDF` does; where some
+    were never computed, it asks ``fill`` for them first, so a lookup gives what the full grid
+    gives as long as ``fill``'s value of a node does not depend on the nodes asked for with it
+    (:class:`cwbc.broncho.airway.sdf.GridFill` is such a fill).  A trial along one route of
+    the airway looks up a small part of a grid of millions of nodes (its box around the route
+    is mostly tissue), so this saves most of the build.  :attr:`values` holds zeros where
+    nothing was computed yet; :meth:`fill_all` computes the rest.  Memory: the value array
+    (float64) and one flag byte per node, their pages taken as they are written.
+    """
+
+    def __init__(
+        self,
+        origin: ArrayLike,
+        spacing: float,
+        shape: tuple[int, int, int],
+        fill: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
+    ) -> None:
+        n = tuple(int(k) for k in shape)
+        if len(n) != 3:
+            raise ValueError(f"shape must be 3 node counts (nx, ny, nz), got {shape!r}")
+        if not callable(fill):
+            raise ValueError(f"fill must be a callable flat node indices -> (indices, values), got {fill!r}")
+        super().__init__(origin, spacing, np.zeros(n))  # zeros: pages are allocated as written
+        self._fill = fill
+        self._done = np.zeros(self._flat.shape[0], dtype=bool)
+        self.computed = 0  # nodes computed so far
+
+    def _corner_values(self, idx: np.ndarray) -> np.ndarray:
+        missing = ~self._done[idx]
+        if missing.any():
+            self._compute(np.unique(idx[missing]))
+        v: np.ndarray = self._flat[idx]
+        return v
+
+    def _compute(self, nodes: np.ndarray) -> None:
+        k, vals = self._fill(nodes)
+        k = np.asarray(k, dtype=np.intp)
+        new = ~self._done[k]
+        self._flat[k[new]] = np.asarray(vals, dtype=float)[new]  # a value once written stays
+        self._done[k[new]] = True
+        self.computed += int(np.count_nonzero(new))
+        if not self._done[nodes].all():
+            raise RuntimeError("LazyGridSDF: fill did not compute every node it was asked for")
+
+    def fill_all(self) -> np.ndarray:
+        """Compute every node not computed yet; returns :attr:`values`."""
+        if not self._done.all():
+            self._compute(np.flatnonzero(~self._done))
+        return self.values

@@ -11,7 +11,7 @@ from collections.abc import Mapping
 import numpy as np
 from numpy.typing import ArrayLike
 
-__all__ = ["round_cone_sd"]
+__all__ = ["round_cone_sd", "GridFill"]
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:
@@ -103,13 +103,49 @@ def _spread3(v: np.ndarray) -> np.ndarray:
     return (v | (v << 2)) & 0x9249249
 
 
+def _morton(q: np.ndarray) -> np.ndarray:
+    """Morton (Z-curve) codes of quantized points ``q (N, 3)`` (10 bits per axis)."""
+    return _spread3(q[:, 0]) | (_spread3(q[:, 1]) << 1) | (_spread3(q[:, 2]) << 2)
+
+
+def _compact3(v: np.ndarray) -> np.ndarray:
+    """The inverse of :func:`_spread3`: every third bit of ``v`` packed into the low 10 bits."""
+    v = v & 0x9249249
+    v = (v | (v >> 2)) & 0x30C30C3
+    v = (v | (v >> 4)) & 0x300F00F
+    v = (v | (v >> 8)) & 0x30000FF
+    return (v | (v >> 16)) & 0x3FF
+
+
+def _chunk_min(p: np.ndarray, c: Mapping[str, np.ndarray]) -> np.ndarray:
+    """The union's ordinary signed distance of one spatially compact chunk ``p (n, 3)`` (without
+    the spheres): only the cones whose bounding box is within ``U = min_j sd_j(centre) + chunk
+    radius`` of the chunk's box are evaluated (the union's distance is 1-Lipschitz, so no other
+    cone can be the minimum)."""
+    plo, phi = p.min(axis=0), p.max(axis=0)
+    ctr = 0.5 * (plo + phi)
+    u = _cones_sd(ctr[None], c)[0].min() + 0.5 * float(np.linalg.norm(phi - plo))
+    gap = np.maximum(np.maximum(c["lo"] - phi, plo - c["hi"]), 0.0)
+    keep = np.einsum("si,si->s", gap, gap) <= u * u if u > 0 else np.all(gap == 0.0, axis=1)
+    sub = {k: c[k][keep] for k in _CONE_KEYS}
+    out: np.ndarray = _cones_sd(p, sub).min(axis=1)
+    return out
+
+
+def _with_spheres(flat: np.ndarray, out: np.ndarray, c: Mapping[str, np.ndarray]) -> np.ndarray:
+    """``out`` lowered to the distance of the degenerate cones (spheres) where that is smaller."""
+    if c["sph_r"].shape[0]:
+        d = np.linalg.norm(flat[:, None, :] - c["sph_c"][None], axis=-1) - c["sph_r"]
+        out = np.minimum(out, d.min(axis=1))
+    return out
+
+
 def _union_sd(flat: np.ndarray, c: Mapping[str, np.ndarray], chunk: int = 512) -> np.ndarray:
     """min over the cones and spheres of ``c`` of the ordinary signed distance, ``(N,)``; exact.
 
-    Points are put in Morton (Z-curve) order and processed in spatially compact chunks; for
-    each chunk only the cones whose bounding box is within ``U = min_j sd_j(centre) + chunk
-    radius`` of the chunk's box are evaluated (the union's distance is 1-Lipschitz, so no other
-    cone can be the minimum).  Every chunk is one vectorized expression."""
+    Points are put in Morton (Z-curve) order and processed in spatially compact chunks of
+    ``chunk`` points, each against only the cones that can be nearest (:func:`_chunk_min`).
+    Every chunk is one vectorized expression."""
     n = flat.shape[0]
     out = np.full(n, np.inf)
     ns = c["l2"].shape[0]
@@ -118,23 +154,77 @@ def _union_sd(flat: np.ndarray, c: Mapping[str, np.ndarray], chunk: int = 512) -
     elif ns:
         lo, hi = flat.min(axis=0), flat.max(axis=0)
         q = ((flat - lo) * (1023.0 / np.maximum(hi - lo, 1e-12))).astype(np.int64)
-        order = np.argsort(_spread3(q[:, 0]) | (_spread3(q[:, 1]) << 1) | (_spread3(q[:, 2]) << 2), kind="stable")
+        order = np.argsort(_morton(q), kind="stable")
         ps = flat[order]
         res = np.empty(n)
         for i in range(0, n, chunk):
-            p = ps[i : i + chunk]
-            plo, phi = p.min(axis=0), p.max(axis=0)
-            ctr = 0.5 * (plo + phi)
-            u = _cones_sd(ctr[None], c)[0].min() + 0.5 * float(np.linalg.norm(phi - plo))
-            gap = np.maximum(np.maximum(c["lo"] - phi, plo - c["hi"]), 0.0)
-            keep = np.einsum("si,si->s", gap, gap) <= u * u if u > 0 else np.all(gap == 0.0, axis=1)
-            sub = {k: c[k][keep] for k in _CONE_KEYS}
-            res[i : i + chunk] = _cones_sd(p, sub).min(axis=1)
+            res[i : i + chunk] = _chunk_min(ps[i : i + chunk], c)
         out[order] = res
-    if c["sph_r"].shape[0]:
-        d = np.linalg.norm(flat[:, None, :] - c["sph_c"][None], axis=-1) - c["sph_r"]
-        out = np.minimum(out, d.min(axis=1))
-    return out
+    return _with_spheres(flat, out, c)
+
+
+class GridFill:
+    """The union's ordinary signed distance at the nodes of a regular grid, computed chunk by
+    chunk on demand, **bit for bit as** :func:`_union_sd` **gives it on all nodes at once**.
+
+    ``axes``: the node coordinates along x, y, z (the grid's nodes are their product, in C
+    order); ``c`` the cones.  Calling it with flat node indices ``(n,)`` returns ``(nodes,
+    values)``: every node of the chunks that hold them and its value.  The chunks are those of
+    :func:`_union_sd` over the whole node array (the same Morton order of the same quantized
+    coordinates, the same 512 nodes per chunk), each evaluated by the same :func:`_chunk_min`,
+    so a node's value does not depend on which nodes were asked for before or with it (a chunk
+    of another size can round differently: numpy's matrix products take another BLAS kernel for
+    a single row or column).  Grids of more than 1024 nodes on an axis (whose quantized
+    coordinates collide) or with at most one chunk are computed whole on the first call."""
+
+    CHUNK = 512
+
+    def __init__(self, axes: tuple[np.ndarray, np.ndarray, np.ndarray], c: Mapping[str, np.ndarray]) -> None:
+        self.axes = tuple(np.asarray(a, dtype=float) for a in axes)
+        self.c = c
+        self.shape = tuple(len(a) for a in self.axes)
+        self.size = int(np.prod(self.shape))
+        self._codes: np.ndarray | None = None
+        self._spread: list[np.ndarray] = []
+        self._node_of_q: list[np.ndarray] = []
+        if c["l2"].shape[0] == 0 or self.size <= self.CHUNK:
+            return
+        lo = np.array([a[0] for a in self.axes])  # the nodes' min and max, as _union_sd takes them
+        hi = np.array([a[-1] for a in self.axes])
+        scale = 1023.0 / np.maximum(hi - lo, 1e-12)
+        qs = [((a - lo[k]) * scale[k]).astype(np.int64) for k, a in enumerate(self.axes)]
+        if any(np.any(np.diff(q) <= 0) for q in qs):
+            return  # colliding codes: the order of ties is the stable sort's; compute the grid whole
+        self._spread = [_spread3(q) << k for k, q in enumerate(qs)]
+        for q, n in zip(qs, self.shape, strict=True):
+            inv = np.full(1024, -1, dtype=np.intp)
+            inv[q] = np.arange(n)
+            self._node_of_q.append(inv)
+        sx, sy, sz = self._spread
+        codes = (sx[:, None, None] | sy[None, :, None] | sz[None, None, :]).astype(np.int32)
+        self._codes = np.sort(codes.reshape(-1))  # unique, so this is the order of _union_sd
+
+    def _points(self, flat: np.ndarray) -> np.ndarray:
+        i, j, k = np.unravel_index(flat, self.shape)
+        return np.stack([self.axes[0][i], self.axes[1][j], self.axes[2][k]], axis=-1)
+
+    def __call__(self, nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if self._codes is None:  # the whole grid at once
+            flat = np.arange(self.size)
+            return flat, _union_sd(self._points(flat), self.c)
+        i, j, k = np.unravel_index(np.asarray(nodes, dtype=np.intp), self.shape)
+        sx, sy, sz = self._spread
+        # the query in the sorted array's dtype (another dtype would convert the whole array)
+        rank = np.searchsorted(self._codes, (sx[i] | sy[j] | sz[k]).astype(self._codes.dtype))
+        out_nodes, out_vals = [], []
+        for ch in np.unique(rank // self.CHUNK):
+            code = self._codes[ch * self.CHUNK : (ch + 1) * self.CHUNK].astype(np.int64)
+            idx = [self._node_of_q[a][_compact3(code >> a)] for a in range(3)]
+            flat = np.ravel_multi_index(idx, self.shape)
+            p = self._points(flat)
+            out_nodes.append(flat)
+            out_vals.append(_with_spheres(p, _chunk_min(p, self.c), self.c))
+        return np.concatenate(out_nodes), np.concatenate(out_vals)
 
 
 def _points(points: ArrayLike) -> np.ndarray:

@@ -4,9 +4,11 @@ sampled grid of it) and its ``phantom.json`` form (:func:`save_phantom`, :func:`
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
+from collections import OrderedDict
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -15,14 +17,18 @@ from typing import Any, TypedDict
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ...geometry import GridSDF, SDFObstacle
+from ...geometry import GridSDF, LazyGridSDF, SDFObstacle
 from ...io import write_text_atomic
 from .anatomy import DEFAULT_SCALE
-from .sdf import _cone_arrays, _frozen, _points, _union_sd
+from .sdf import GridFill, _cone_arrays, _frozen, _points, _union_sd
 
 __all__ = ["Branch", "Target", "Airway", "save_phantom", "load_phantom"]
 
 _JSON_FORMAT = "cwbc-phantom"
+
+#: How many grids :meth:`Airway.sdf_grid` keeps for reuse (least recently used dropped first).
+GRID_CACHE_SIZE = 4
+_GRID_CACHE: OrderedDict[tuple[Any, ...], GridSDF] = OrderedDict()
 
 
 _FRAME = "origin = trachea entrance (robot base); +z caudal into the lung, +x patient's left, +y anterior; metres"
@@ -278,11 +284,21 @@ class Airway:
 
         return SDFObstacle(fn, name=name)
 
-    def sdf_grid(self, branches: Iterable[str] | None = None, spacing: float = 0.0015, margin: float = 0.01) -> GridSDF:
+    def sdf_grid(
+        self, branches: Iterable[str] | None = None, spacing: float = 0.0015, margin: float = 0.01, lazy: bool = True
+    ) -> GridSDF:
         """The signed distance of :meth:`signed_distance` (``branches`` as there) sampled on a
         regular grid over the lumen's bounding box plus ``margin``, for fast trilinear lookups
-        (:class:`cwbc.geometry.GridSDF`).  Building it evaluates every grid node once (about 1 s
-        for one route at the default 1.5 mm)."""
+        (:class:`cwbc.geometry.GridSDF`).
+
+        With ``lazy`` (the default) the grid is a :class:`cwbc.geometry.LazyGridSDF`: its nodes
+        are computed in chunks when a lookup first needs them, bit for bit the values of the
+        full grid (:class:`~cwbc.broncho.airway.sdf.GridFill`).  One route's grid has 3-9
+        million nodes at the default 1.5 mm (3-8 s to compute whole on one core), mostly
+        tissue that a trial never looks at.  Grids are kept for reuse (the last
+        :data:`GRID_CACHE_SIZE`), keyed by the airway's content (its round cones and branch
+        names, not the object or a seed: a transformed airway is another grid), the branches,
+        spacing, margin and ``lazy``; the same arguments return the same object."""
         h = float(spacing)
         if not (math.isfinite(h) and h > 0):
             raise ValueError(f"spacing must be a finite number > 0 m, got {spacing!r}")
@@ -290,14 +306,39 @@ class Airway:
         if not (math.isfinite(m) and m >= 0):
             raise ValueError(f"margin must be a finite number >= 0 m, got {margin!r}")
         names = self.names if branches is None else list(branches)
+        key = (self._content_digest(), None if branches is None else tuple(names), h, m, bool(lazy))
+        grid = _GRID_CACHE.get(key)
+        if grid is not None:
+            _GRID_CACHE.move_to_end(key)
+            return grid
         sub = [self.branch(n) for n in names]
         lo = np.min([(b.points - b.radius[:, None]).min(0) for b in sub], axis=0) - m
         hi = np.max([(b.points + b.radius[:, None]).max(0) for b in sub], axis=0) + m
         n = np.ceil((hi - lo) / h).astype(int) + 1
         axes = [lo[k] + h * np.arange(n[k]) for k in range(3)]
-        P = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-        values = self.signed_distance(P, branches=branches).reshape(tuple(n))
-        return GridSDF(lo, h, values)
+        if lazy:
+            fill = GridFill((axes[0], axes[1], axes[2]), self._subset(branches))
+
+            def signed(nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                idx, ordinary = fill(nodes)
+                return idx, -ordinary  # positive inside the lumen, as signed_distance
+
+            grid = LazyGridSDF(lo, h, (int(n[0]), int(n[1]), int(n[2])), signed)
+        else:
+            P = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+            grid = GridSDF(lo, h, self.signed_distance(P, branches=branches).reshape(tuple(n)))
+        _GRID_CACHE[key] = grid
+        while len(_GRID_CACHE) > GRID_CACHE_SIZE:
+            _GRID_CACHE.popitem(last=False)
+        return grid
+
+    def _content_digest(self) -> str:
+        """A digest of what the signed distance depends on: the round cones and branch names."""
+        d = hashlib.sha256()
+        for arr in self._cones["raw"]:
+            d.update(np.ascontiguousarray(arr).tobytes())
+        d.update("\0".join(self.names).encode())
+        return d.hexdigest()
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Axis-aligned box ``(lo (3,), hi (3,))`` holding the whole lumen (metres)."""
