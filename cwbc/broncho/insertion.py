@@ -263,8 +263,11 @@ class InsertionStage:
             d >= 0, np.maximum(self.s_base, np.minimum(self.s_base + d, s_max)), np.maximum(0.0, self.s_base + d)
         )
         P = self.trail.at(s)
-        R = np.stack([transport_frame(self.R, self.trail.tangent(float(si), self.tangent_window)) for si in s])
-        return P, R
+        # one frame per distinct arc length (the safety filter asks for the same advance many
+        # times); each is computed as for that value alone
+        su, inv = np.unique(s, return_inverse=True)
+        Ru = np.stack([transport_frame(self.R, self.trail.tangent(float(si), self.tangent_window)) for si in su])
+        return P, Ru[inv.reshape(-1)]
 
     def trail_behind(self, length: float, spacing: float = 0.002) -> np.ndarray:
         """The trail the base has come along: points from ``length`` m (at most ``s_base``)

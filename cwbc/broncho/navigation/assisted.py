@@ -202,6 +202,17 @@ def _centring(wall: GridSDF, p: np.ndarray, body_r: float, room: float) -> np.nd
     return (room - c) * _grad(wall, p)
 
 
+def _place(x: np.ndarray, P: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Points ``x (T, n, 3)`` given in the frames ``(P (T, 3), R (T, 3, 3))``, in the world:
+    ``P[t] + R[t] @ x[t, i]``, ``(T, n, 3)``.  The product is formed coordinate-major, ``(T, 3,
+    n)`` (2-5x faster than into ``(T, n, 3)``, and bit for bit the same sums), then laid out
+    point-major for the lookup."""
+    w = np.einsum("tnj,tij->tin", x, R)
+    w += P[:, :, None]
+    out: np.ndarray = np.ascontiguousarray(w.transpose(0, 2, 1))
+    return out
+
+
 class MovingWall(_SDFObstacle):
     """The roadmap's wall seen from the robot's base at each step of the MPPI horizon.
 
@@ -222,7 +233,7 @@ class MovingWall(_SDFObstacle):
         T = self.P.shape[0]
         if p.ndim >= 2 and p.shape[0] == T:
             flat = p.reshape(T, -1, 3)
-            w = self.P[:, None, :] + np.einsum("tnj,tij->tni", flat, self.R)
+            w = _place(flat, self.P, self.R)
         else:
             w = self.P[0] + p.reshape(-1, 3) @ self.R[0].T
         return np.asarray(self.fn(w)).reshape(p.shape[:-1])

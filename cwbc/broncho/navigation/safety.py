@@ -11,6 +11,7 @@ from ...geometry import GridSDF
 from ...model import backbone as model_backbone
 from ...robot import RobotSpec
 from ..insertion import InsertionStage
+from .assisted import _place
 
 
 def _shield(
@@ -107,7 +108,7 @@ def _roadmap_clearances(
     is the kinematic model's, or ``body.backbone(Q, pps)``."""
     P, R = stage.predict(advances)
     x = model_backbone(spec, Q, pps) if body is None else body.backbone(Q, pps)
-    X = P[:, None, :] + np.einsum("nmj,nij->nmi", x, R)
+    X = _place(x, P, R)
     return np.asarray(wall(X.reshape(-1, 3))).reshape(X.shape[:2]) - body_r
 
 
