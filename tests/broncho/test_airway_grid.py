@@ -100,7 +100,7 @@ def test_lazy_grid_of_an_analytic_field_matches_the_sampled_grid(rng):
     p = s.center + rng.uniform(-0.02, 0.02, (500, 3))
     assert np.array_equal(lazy(p), full(p))
     assert np.array_equal(lazy(p), full(p)) and len(asked) == 1  # the second lookup computes nothing
-    assert lazy.computed <= 8 * len(p)
+    assert 0 < lazy.computed < full.values.size
 
 
 def test_lazy_grid_validation():

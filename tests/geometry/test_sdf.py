@@ -86,3 +86,13 @@ def test_grid_as_an_obstacle():
 def test_grid_validation(make, match):
     with pytest.raises(ValueError, match=match):
         make()
+
+
+def test_lookup_leaves_the_points_alone(rng):
+    """The lookup works on its own copy of the coordinates (one point, many, outside the box)."""
+    s = Sphere(CENTER, RADIUS)
+    g = GridSDF.sample(s.distance, LO, HI, 0.002)
+    for p in (CENTER[None].copy(), _shell_points(rng, 50), HI + rng.uniform(0.0, 0.01, (5, 3))):
+        keep = p.copy()
+        g(p)
+        assert np.array_equal(p, keep)
