@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -60,16 +60,26 @@ _EXPOSURE_PERCENTILE = 99.0  # auto-exposure: this percentile of the wall pixels
 class DepthFrame:
     """One rendered frame.  ``depth (H, W)``: true z-depth, metres (``far`` where ``hit`` is
     False); ``hit (H, W)``: the ray met the wall at a depth ``<= far``; ``intensity (H, W)``:
-    the shaded endoscope image in [0, 1]; ``steps``: ray-casting passes used; ``inside``: the
-    camera centre was inside the lumen (when False: depth ``near``, hit all True, intensity 0)."""
+    the shaded endoscope image in [0, 1], shaded when first read (the navigation reads only
+    the depth; the figures and GIFs read the image); ``steps``: ray-casting passes used;
+    ``inside``: the camera centre was inside the lumen (when False: depth ``near``, hit all
+    True, intensity 0).  ``shading``: the image, or the :class:`_Shading` that makes it."""
 
     depth: np.ndarray
     hit: np.ndarray
-    intensity: np.ndarray
+    shading: np.ndarray | _Shading = field(repr=False)
     camera: PinholeCamera
     pose: CameraPose
     steps: int
     inside: bool
+
+    @property
+    def intensity(self) -> np.ndarray:
+        """The shaded image (H, W) in [0, 1] (shaded on the first read, then kept)."""
+        if isinstance(self.shading, _Shading):
+            object.__setattr__(self, "shading", self.shading())
+        img: np.ndarray = self.shading
+        return img
 
     def points_world(self) -> np.ndarray:
         """(H, W, 3) world points of the depth image (the wall where ``hit``)."""
@@ -353,7 +363,7 @@ def render_depth(
         return DepthFrame(
             _readonly(np.full((H, W), camera.near)),
             _readonly(np.ones((H, W), dtype=bool)),
-            _readonly(np.zeros((H, W))),
+            _readonly(np.zeros((H, W))),  # the image: black
             camera,
             pose,
             0,
@@ -374,32 +384,51 @@ def render_depth(
         hit = t <= t_far
         k = None
     depth = np.where(hit, np.maximum(t * dz, camera.near), camera.far)
-    # shading: headlight at the lens, Lambert / range^2, auto-exposure, gamma
-    intensity = np.zeros(H * W)
-    hi = np.flatnonzero(hit)
-    if hi.size:
-        p = o + t[hi, None] * D[hi]
-        if k is not None:
-            kh = k[hi]
-            nrm = _cone_normals(p, cones, np.maximum(kh, 0))  # outward of the cone = into the tissue
-            cosi = np.where(kh >= 0, np.einsum("ni,ni->n", nrm, D[hi]), 1.0)  # -1: the lens on the wall
-        else:
-            arr = _cone_arrays(cones.a, cones.b, cones.r1, cones.r2)
-            g = _sdf_grad(lambda q: -_union_sd(q, arr), p, 1e-5)  # into the lumen
-            cosi = -np.einsum("ni,ni->n", g, D[hi])
-        raw = np.clip(cosi, 0.0, 1.0) / np.maximum(t[hi], camera.near) ** 2
-        ref = float(np.percentile(raw, _EXPOSURE_PERCENTILE))
-        if ref > 0:
-            intensity[hi] = np.clip(raw / ref, 0.0, 1.0) ** _GAMMA
     return DepthFrame(
         depth=_readonly(depth.reshape(H, W)),
         hit=_readonly(hit.reshape(H, W)),
-        intensity=_readonly(intensity.reshape(H, W)),
+        shading=_Shading(o, D, t, hit, k, cones, camera),
         camera=camera,
         pose=pose,
         steps=int(steps),
         inside=True,
     )
+
+
+@dataclass(frozen=True, eq=False)
+class _Shading:
+    """What the shaded image of one render is made from: the rays ``o + t D`` (``D (N, 3)``,
+    ``t (N,)``), ``hit (N,)``, the exiting cone ``k (N,)`` of the analytic method (None: the
+    sphere tracer, whose normals are central differences), the kept cones and the camera."""
+
+    o: np.ndarray
+    D: np.ndarray
+    t: np.ndarray
+    hit: np.ndarray
+    k: np.ndarray | None
+    cones: _Cones
+    camera: PinholeCamera
+
+    def __call__(self) -> np.ndarray:
+        """Headlight at the lens, Lambert / range^2, auto-exposure, gamma: ``(H, W)``."""
+        o, D, t, k, cones, camera = self.o, self.D, self.t, self.k, self.cones, self.camera
+        intensity = np.zeros(camera.height * camera.width)
+        hi = np.flatnonzero(self.hit)
+        if hi.size:
+            p = o + t[hi, None] * D[hi]
+            if k is not None:
+                kh = k[hi]
+                nrm = _cone_normals(p, cones, np.maximum(kh, 0))  # outward of the cone = into the tissue
+                cosi = np.where(kh >= 0, np.einsum("ni,ni->n", nrm, D[hi]), 1.0)  # -1: the lens on the wall
+            else:
+                arr = _cone_arrays(cones.a, cones.b, cones.r1, cones.r2)
+                g = _sdf_grad(lambda q: -_union_sd(q, arr), p, 1e-5)  # into the lumen
+                cosi = -np.einsum("ni,ni->n", g, D[hi])
+            raw = np.clip(cosi, 0.0, 1.0) / np.maximum(t[hi], camera.near) ** 2
+            ref = float(np.percentile(raw, _EXPOSURE_PERCENTILE))
+            if ref > 0:
+                intensity[hi] = np.clip(raw / ref, 0.0, 1.0) ** _GAMMA
+        return _readonly(intensity.reshape(camera.height, camera.width))
 
 
 def _sdf_grad(fn: Callable[[np.ndarray], np.ndarray], p: np.ndarray, h: float) -> np.ndarray:
