@@ -76,9 +76,10 @@ class DepthFrame:
     @property
     def intensity(self) -> np.ndarray:
         """The shaded image (H, W) in [0, 1] (shaded on the first read, then kept)."""
-        if isinstance(self.shading, _Shading):
-            object.__setattr__(self, "shading", self.shading())
-        img: np.ndarray = self.shading
+        img = self.shading
+        if isinstance(img, _Shading):
+            img = img()
+            object.__setattr__(self, "shading", img)
         return img
 
     def points_world(self) -> np.ndarray:
