@@ -79,7 +79,9 @@ def transport_frame(R: np.ndarray, t_new: np.ndarray) -> np.ndarray:
     the minimal rotation taking ``R[:, 2]`` to ``t_new``, applied to the whole frame."""
     a = R[:, 2]
     b = t_new / np.linalg.norm(t_new)
-    v = np.cross(a, b)
+    a0, a1, a2 = a.tolist()
+    b0, b1, b2 = b.tolist()
+    v = np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])  # np.cross(a, b), its arithmetic
     c = float(np.dot(a, b))
     s = float(np.linalg.norm(v))
     if s < 1e-12:
@@ -159,7 +161,7 @@ class Trail:
     def at(self, s: ArrayLike) -> np.ndarray:
         """Points at arc lengths ``s (...)`` -> ``(..., 3)`` (clamped to the trail)."""
         P, S = self._arrays()
-        s = np.clip(np.asarray(s, dtype=float), 0.0, S[-1])
+        s = np.minimum(np.maximum(np.asarray(s, dtype=float), 0.0), S[-1])  # np.clip, without its overhead
         i = np.clip(np.searchsorted(S, s, side="right") - 1, 0, len(S) - 2)
         w = ((s - S[i]) / (S[i + 1] - S[i]))[..., None]
         points: np.ndarray = P[i] * (1.0 - w) + P[i + 1] * w
@@ -170,7 +172,8 @@ class Trail:
         lo, hi = max(0.0, s - window), min(self.length, s + window)
         if hi - lo < 1e-9:
             lo, hi = max(0.0, hi - 2 * window), hi
-        d = self.at(hi) - self.at(lo)
+        ends = self.at(np.array([hi, lo]))
+        d = ends[0] - ends[1]
         n = float(np.linalg.norm(d))
         if n < 1e-12:
             P = self.points

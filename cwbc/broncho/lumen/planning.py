@@ -37,9 +37,24 @@ def _resample_arclength(
 ) -> np.ndarray:
     """``n`` points uniform in arc length along the curve ``f(t)``, ``t`` in ``[t0, t1]``; with
     ``length``, the curve is cut at that arc length, or extended straight along ``extend``."""
+    return _resample_with_chords(f, t0, t1, n, length, extend, dense)[0]
+
+
+def _resample_with_chords(
+    f: Callable[[np.ndarray], np.ndarray],
+    t0: float,
+    t1: float,
+    n: int,
+    length: float | None = None,
+    extend: np.ndarray | None = None,
+    dense: int = 4000,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_resample_arclength` and the chord lengths ``(dense - 1,)`` of the dense sampling
+    ``f(linspace(t0, t1, dense))`` it measured the arc length with."""
     t = np.linspace(t0, t1, dense)
     p = f(t)
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+    chords = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(chords)])
     total = s[-1] if length is None else length
     want = np.linspace(0.0, total, n)
     out = np.empty((n, 3))
@@ -50,7 +65,7 @@ def _resample_arclength(
         if extend is None:
             raise ValueError("a length beyond the curve's arc length needs the direction to extend along")
         out[~inside] = p[-1] + (want[~inside] - s[-1])[:, None] * extend[None]
-    return out
+    return out, chords
 
 
 def plan_path(
@@ -105,8 +120,8 @@ def plan_path(
             return _resample_arclength(spl, 0.0, tk[-1], n, length=L, extend=g)
     # unit-chord Hermite curve 0 -> g (tangents t0, g); the path is p0 + c * curve, arc length c * unit length
     herm = CubicHermiteSpline([0.0, 1.0], np.stack([np.zeros(3), g]), np.stack([t0, g]))
-    unit = _resample_arclength(herm, 0.0, 1.0, n)
-    unit_len = float(np.linalg.norm(np.diff(herm(np.linspace(0.0, 1.0, 4000)), axis=0), axis=1).sum())
+    unit, chords = _resample_with_chords(herm, 0.0, 1.0, n)
+    unit_len = float(chords.sum())  # the curve's length over the same 4000 samples
     path: np.ndarray = p0 + (L / unit_len) * unit
     return path
 
