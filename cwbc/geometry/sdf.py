@@ -189,9 +189,20 @@ class GridSDF:
         contiguous rows (4x faster for 10^4 points than ``(N, 3)``, whose per-axis reductions
         and products are strided; the same arithmetic, bit for bit)."""
         p = np.asarray(points, dtype=float)
-        shape = p.shape[:-1]
         g = np.array(p.reshape(-1, 3).T, order="C")  # (3, N), a copy (the caller's points stay)
-        g -= self._origin_col
+        return self._trilinear(g).reshape(p.shape[:-1])
+
+    def at_columns(self, points: np.ndarray) -> np.ndarray:
+        """:meth:`__call__` of points given coordinate-major, ``(3, ...)`` -> ``(...)`` (the
+        same values; for callers that form their points that way, to save two transposes)."""
+        p = np.asarray(points, dtype=float)
+        return self._trilinear(p.reshape(3, -1) - self._origin_col, True).reshape(p.shape[1:])
+
+    def _trilinear(self, g: np.ndarray, shifted: bool = False) -> np.ndarray:
+        """The lookup of points ``g (3, N)`` (C order; overwritten): metres, or already minus
+        the origin when ``shifted``."""
+        if not shifted:
+            g -= self._origin_col
         g /= self.spacing  # grid coordinates
         inside = bool((g >= 0.0).all() and (g <= self._gmax_col).all())
         gc = g if inside else np.minimum(np.maximum(g, 0.0), self._gmax_col)  # the nearest point of the box
@@ -216,7 +227,7 @@ class GridSDF:
         if not inside:
             d = np.ascontiguousarray((gc - g).T)  # (N, 3), the offsets to the box
             out -= self.spacing * np.sqrt(np.einsum("ni,ni->n", d, d))
-        return out.reshape(shape)
+        return out
 
     def _corner_values(self, idx: np.ndarray) -> np.ndarray:
         """The values at flat node indices ``idx`` (a new array)."""

@@ -96,3 +96,15 @@ def test_lookup_leaves_the_points_alone(rng):
         keep = p.copy()
         g(p)
         assert np.array_equal(p, keep)
+
+
+def test_coordinate_major_lookup_is_the_same_lookup(rng):
+    """``at_columns`` of points (3, ...) gives ``__call__``'s values bit for bit, inside the box
+    and beyond it, and leaves its input alone."""
+    s = Sphere(CENTER, RADIUS)
+    g = GridSDF.sample(s.distance, LO, HI, 0.002)
+    p = np.concatenate([_shell_points(rng, 60), HI + rng.uniform(0.0, 0.01, (6, 3))]).reshape(6, 11, 3)
+    cols = np.ascontiguousarray(np.moveaxis(p, -1, 0))
+    keep = cols.copy()
+    assert np.array_equal(g.at_columns(cols), g(p))
+    assert np.array_equal(cols, keep)

@@ -202,15 +202,17 @@ def _centring(wall: GridSDF, p: np.ndarray, body_r: float, room: float) -> np.nd
     return (room - c) * _grad(wall, p)
 
 
-def _place(x: np.ndarray, P: np.ndarray, R: np.ndarray) -> np.ndarray:
-    """Points ``x (T, n, 3)`` given in the frames ``(P (T, 3), R (T, 3, 3))``, in the world:
-    ``P[t] + R[t] @ x[t, i]``, ``(T, n, 3)``.  The product is formed coordinate-major, ``(T, 3,
-    n)`` (2-5x faster than into ``(T, n, 3)``, and bit for bit the same sums), then laid out
-    point-major for the lookup."""
-    w = np.einsum("tnj,tij->tin", x, R)
-    w += P[:, :, None]
-    out: np.ndarray = np.ascontiguousarray(w.transpose(0, 2, 1))
-    return out
+def _wall_at(wall: Callable[[np.ndarray], np.ndarray], x: np.ndarray, P: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """The wall distance at points ``x (T, n, 3)`` given in the frames ``(P (T, 3), R (T, 3,
+    3))``, i.e. at ``P[t] + R[t] @ x[t, i]``: ``(T, n)``.  The placed points are formed
+    coordinate-major, ``(3, T, n)`` (2-5x faster than into ``(T, n, 3)``, and bit for bit the
+    same sums), which a :class:`~cwbc.geometry.GridSDF` looks up as they are
+    (:meth:`~cwbc.geometry.GridSDF.at_columns`); another field gets them point-major."""
+    w = np.einsum("tnj,tij->itn", x, R)
+    w += P.T[:, :, None]
+    if isinstance(wall, GridSDF):
+        return wall.at_columns(w)
+    return np.asarray(wall(np.ascontiguousarray(w.transpose(1, 2, 0)))).reshape(x.shape[:2])
 
 
 class MovingWall(_SDFObstacle):
@@ -232,8 +234,6 @@ class MovingWall(_SDFObstacle):
         p = np.asarray(p, dtype=float)
         T = self.P.shape[0]
         if p.ndim >= 2 and p.shape[0] == T:
-            flat = p.reshape(T, -1, 3)
-            w = _place(flat, self.P, self.R)
-        else:
-            w = self.P[0] + p.reshape(-1, 3) @ self.R[0].T
+            return _wall_at(self.fn, p.reshape(T, -1, 3), self.P, self.R).reshape(p.shape[:-1])
+        w = self.P[0] + p.reshape(-1, 3) @ self.R[0].T
         return np.asarray(self.fn(w)).reshape(p.shape[:-1])

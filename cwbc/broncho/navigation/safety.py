@@ -11,7 +11,7 @@ from ...geometry import GridSDF
 from ...model import backbone as model_backbone
 from ...robot import RobotSpec
 from ..insertion import InsertionStage
-from .assisted import _place
+from .assisted import _wall_at
 
 
 def _shield(
@@ -108,8 +108,7 @@ def _roadmap_clearances(
     is the kinematic model's, or ``body.backbone(Q, pps)``."""
     P, R = stage.predict(advances)
     x = model_backbone(spec, Q, pps) if body is None else body.backbone(Q, pps)
-    X = _place(x, P, R)
-    return np.asarray(wall(X.reshape(-1, 3))).reshape(X.shape[:2]) - body_r
+    return _wall_at(wall, x, P, R) - body_r
 
 
 def _clearance_gradient(
