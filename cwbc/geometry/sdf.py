@@ -277,9 +277,9 @@ class LazyGridSDF(GridSDF):
         self.computed = 0  # nodes computed so far
 
     def _corner_values(self, idx: np.ndarray) -> np.ndarray:
-        missing = ~self._done[idx]
-        if missing.any():
-            self._compute(np.unique(idx[missing]))
+        done = self._done[idx]
+        if not done.all():  # (one pass where everything is computed, the usual case)
+            self._compute(np.unique(idx[~done]))
         v: np.ndarray = self._flat[idx]
         return v
 
