@@ -4,7 +4,7 @@ trial logs against a run saved at another commit.
 
     OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/bench_broncho.py \\
         [--targets RB1,LB6,RB6,LB1+2] [--tasks balanced,clearance] [--time-limit 40] \\
-        [--repeats 1] [--save DIR] [--compare DIR] [--no-eager]
+        [--repeats 1] [--save DIR] [--compare DIR] [--no-eager] [--profile N]
 
 Trials: ``navigate_target`` on the nominal phantom, seed 0, the default robot and settings but
 ``--time-limit`` simulated seconds (a trial ends there or at its target), one core.  Rows:
@@ -22,15 +22,20 @@ commit before them, ``--save DIR`` there and ``--compare DIR`` here (every log a
 trial must be equal; the records are printed beside each other).  Medians over trials of
 (wall or CPU) s per simulated s; CPU is the process time, a steadier measure on a shared machine.
 
+``--profile N`` runs the first trial once more under cProfile and prints its N functions with the
+most cumulative and the most own time (the profiler's overhead inflates the Python-heavy ones).
+
 Goal (issue 25, item 3): 3x less wall time per simulated second of an assisted trial.
 """
 
 from __future__ import annotations
 
 import argparse
+import cProfile
 import inspect
 import json
 import os
+import pstats
 import time
 from pathlib import Path
 
@@ -85,8 +90,16 @@ def main() -> None:
     ap.add_argument("--save", type=Path, default=None, help="write each trial's record and log here")
     ap.add_argument("--compare", type=Path, default=None, help="compare the logs with a --save folder")
     ap.add_argument("--no-eager", action="store_true", help="skip the eager-grid rows")
+    ap.add_argument("--profile", type=int, default=0, help="profile the first trial: its top N functions")
     args = ap.parse_args()
     airway, spec = make_airway(None), RobotSpec.default()
+    if args.profile:
+        task, target = args.tasks.split(",")[0], args.targets.split(",")[0]
+        prof = cProfile.Profile()
+        prof.runcall(run, airway, spec, target, task, args.time_limit, False)
+        for key in ("cumulative", "tottime"):
+            print(f"--- {task} {target}, {args.time_limit:g} s: top {args.profile} by {key}")
+            pstats.Stats(prof).strip_dirs().sort_stats(key).print_stats(args.profile)
     eager = not args.no_eager and "lazy" in inspect.signature(Airway.sdf_grid).parameters
     if args.save:
         args.save.mkdir(parents=True, exist_ok=True)
