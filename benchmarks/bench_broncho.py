@@ -4,7 +4,7 @@ trial logs against a run saved at another commit.
 
     OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/bench_broncho.py \\
         [--targets RB1,LB6,RB6,LB1+2] [--tasks balanced,clearance] [--time-limit 40] \\
-        [--repeats 1] [--save DIR] [--compare DIR] [--no-eager] [--profile N]
+        [--repeats 1] [--save DIR] [--compare DIR] [--no-eager] [--profile N] [--breakdown]
 
 Trials: ``navigate_target`` on the nominal phantom, seed 0, the default robot and settings but
 ``--time-limit`` simulated seconds (a trial ends there or at its target), one core.  Rows:
@@ -22,7 +22,9 @@ commit before them, ``--save DIR`` there and ``--compare DIR`` here (every log a
 trial must be equal; the records are printed beside each other).  Medians over trials of
 (wall or CPU) s per simulated s; CPU is the process time, a steadier measure on a shared machine.
 
-``--profile N`` runs the first trial once more under cProfile and prints its N functions with the
+``--breakdown`` runs the first trial once more with the main pieces of a step wrapped in CPU-time
+counters and prints each one's ms per simulated second (nested pieces are indented; a piece's
+time includes those below it).  ``--profile N`` runs the first trial once more under cProfile and prints its N functions with the
 most cumulative and the most own time (the profiler's overhead inflates the Python-heavy ones).
 
 Goal (issue 25, item 3): 3x less wall time per simulated second of an assisted trial.
@@ -77,6 +79,63 @@ def run(airway: Airway, spec: RobotSpec, target: str, task: str, time_limit: flo
     return {"record": r.record, "log": r.log, "wall": wall, "cpu": cpu, "sim": sim}
 
 
+def breakdown(airway: Airway, spec: RobotSpec, target: str, task: str, time_limit: float) -> None:
+    """One trial with the main pieces of a step wrapped in CPU-time counters (thread time)."""
+    import cwbc.broncho.navigation.episode as ep
+    import cwbc.broncho.navigation.perception as per
+    import cwbc.control.linearized_cost as lc
+    from cwbc.broncho.insertion import ContactMonitor, InsertionStage
+    from cwbc.broncho.lumen import ClassicalLumenDetector
+    from cwbc.broncho.navigation.assisted import MovingWall
+    from cwbc.control import MPPI, ManagedController
+    from cwbc.geometry import GridSDF
+
+    pieces = [  # (owner, attribute, label); the order of the printout
+        (Airway, "sdf_grid", "route wall grid (build)"),
+        (per.Perception, "observe", "perception"),
+        (per, "render_depth", "  camera render"),
+        (ClassicalLumenDetector, "detect", "  lumen detection"),
+        (ep, "follow_the_leader", "references (follow the leader)"),
+        (ManagedController, "step", "controller (task manager + MPPI)"),
+        (MPPI, "step", "  MPPI step"),
+        (lc, "linear_min_distance", "    obstacle distances"),
+        (MovingWall, "_signed_distance", "      wall lookups (moving base)"),
+        (ep, "_shield", "safety filter"),
+        (InsertionStage, "predict", "base poses over the horizon (all callers)"),
+        (GridSDF, "__call__", "grid lookups, point-major (all callers)"),
+        (GridSDF, "at_columns", "grid lookups, coordinate-major (all callers)"),
+        (ep, "_wall_blocks", "wall stops the body"),
+        (ContactMonitor, "update", "contact monitor"),
+    ]
+    spent: dict[str, float] = {}
+    saved = []
+    for owner, name, label in pieces:
+        if not hasattr(owner, name):  # a piece of another commit
+            continue
+        f = getattr(owner, name)
+        saved.append((owner, name, f))
+
+        def timed(*a, _f=f, _label=label, **k):  # type: ignore[no-untyped-def]
+            t0 = time.thread_time()
+            try:
+                return _f(*a, **k)
+            finally:
+                spent[_label] = spent.get(_label, 0.0) + time.thread_time() - t0
+
+        setattr(owner, name, timed)
+    try:
+        r = run(airway, spec, target, task, time_limit, eager=False)
+    finally:
+        for owner, name, f in saved:
+            setattr(owner, name, f)
+    print(
+        f"--- {task} {target}: {r['sim']:.2f} simulated s, CPU {r['cpu']:.2f} s = {r['cpu'] / r['sim'] * 1e3:.0f} ms per simulated s"
+    )
+    for _, _, label in pieces:
+        if label in spent:
+            print(f"  {label:46s} {spent[label] / r['sim'] * 1e3:7.1f} ms per simulated s")
+
+
 def same_log(a: dict, b: dict) -> bool:
     return set(a) == set(b) and all(np.array_equal(np.asarray(a[k]), np.asarray(b[k])) for k in a)
 
@@ -91,8 +150,11 @@ def main() -> None:
     ap.add_argument("--compare", type=Path, default=None, help="compare the logs with a --save folder")
     ap.add_argument("--no-eager", action="store_true", help="skip the eager-grid rows")
     ap.add_argument("--profile", type=int, default=0, help="profile the first trial: its top N functions")
+    ap.add_argument("--breakdown", action="store_true", help="the first trial's CPU time by piece")
     args = ap.parse_args()
     airway, spec = make_airway(None), RobotSpec.default()
+    if args.breakdown:
+        breakdown(airway, spec, args.targets.split(",")[0], args.tasks.split(",")[0], args.time_limit)
     if args.profile:
         task, target = args.tasks.split(",")[0], args.targets.split(",")[0]
         prof = cProfile.Profile()
