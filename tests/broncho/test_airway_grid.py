@@ -113,3 +113,17 @@ def test_lazy_grid_validation():
     lazy = LazyGridSDF(np.zeros(3), 0.001, (4, 4, 4), lambda i: (i[:0], np.zeros(0)))  # computes nothing
     with pytest.raises(RuntimeError, match="did not compute"):
         lazy(np.full((1, 3), 0.0015))
+
+
+def test_lazy_grid_travels_by_pickle(seeded, rng):
+    """A worker can be handed a grid: the copy has what was computed and computes the rest."""
+    import pickle
+
+    route = seeded.path_to(seeded.target("RB1").branch)
+    g = seeded.sdf_grid(route, spacing=H)
+    p = _queries(seeded, route, rng, 200)
+    want = g(p)
+    copy = pickle.loads(pickle.dumps(g))
+    assert np.array_equal(copy(p), want)
+    q = _queries(seeded, route, rng, 200)
+    assert np.array_equal(copy(q), g(q))

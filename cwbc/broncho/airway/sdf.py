@@ -168,8 +168,9 @@ class GridFill:
     chunk on demand, **bit for bit as** :func:`_union_sd` **gives it on all nodes at once**.
 
     ``axes``: the node coordinates along x, y, z (the grid's nodes are their product, in C
-    order); ``c`` the cones.  Calling it with flat node indices ``(n,)`` returns ``(nodes,
-    values)``: every node of the chunks that hold them and its value.  The chunks are those of
+    order); ``c`` the cones; ``negate``: return the values negated (positive inside the lumen, as
+    :meth:`~cwbc.broncho.airway.Airway.signed_distance`).  Calling it with flat node indices
+    ``(n,)`` returns ``(nodes, values)``: every node of the chunks that hold them and its value.  The chunks are those of
     :func:`_union_sd` over the whole node array (the same Morton order of the same quantized
     coordinates, the same 512 nodes per chunk), each evaluated by the same :func:`_chunk_min`,
     so a node's value does not depend on which nodes were asked for before or with it (a chunk
@@ -179,9 +180,12 @@ class GridFill:
 
     CHUNK = 512
 
-    def __init__(self, axes: tuple[np.ndarray, np.ndarray, np.ndarray], c: Mapping[str, np.ndarray]) -> None:
+    def __init__(
+        self, axes: tuple[np.ndarray, np.ndarray, np.ndarray], c: Mapping[str, np.ndarray], negate: bool = False
+    ) -> None:
         self.axes = tuple(np.asarray(a, dtype=float) for a in axes)
         self.c = c
+        self.negate = bool(negate)
         self.shape = tuple(len(a) for a in self.axes)
         self.size = int(np.prod(self.shape))
         self._codes: np.ndarray | None = None
@@ -195,13 +199,13 @@ class GridFill:
         qs = [((a - lo[k]) * scale[k]).astype(np.int64) for k, a in enumerate(self.axes)]
         if any(np.any(np.diff(q) <= 0) for q in qs):
             return  # colliding codes: the order of ties is the stable sort's; compute the grid whole
-        self._spread = [_spread3(q) << k for k, q in enumerate(qs)]
+        self._spread = [(_spread3(q) << k).astype(np.int32) for k, q in enumerate(qs)]  # codes < 2^30
         for q, n in zip(qs, self.shape, strict=True):
             inv = np.full(1024, -1, dtype=np.intp)
             inv[q] = np.arange(n)
             self._node_of_q.append(inv)
         sx, sy, sz = self._spread
-        codes = (sx[:, None, None] | sy[None, :, None] | sz[None, None, :]).astype(np.int32)
+        codes = sx[:, None, None] | sy[None, :, None] | sz[None, None, :]
         self._codes = np.sort(codes.reshape(-1))  # unique, so this is the order of _union_sd
 
     def _points(self, flat: np.ndarray) -> np.ndarray:
@@ -211,11 +215,10 @@ class GridFill:
     def __call__(self, nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if self._codes is None:  # the whole grid at once
             flat = np.arange(self.size)
-            return flat, _union_sd(self._points(flat), self.c)
+            return flat, self._signed(_union_sd(self._points(flat), self.c))
         i, j, k = np.unravel_index(np.asarray(nodes, dtype=np.intp), self.shape)
         sx, sy, sz = self._spread
-        # the query in the sorted array's dtype (another dtype would convert the whole array)
-        rank = np.searchsorted(self._codes, (sx[i] | sy[j] | sz[k]).astype(self._codes.dtype))
+        rank = np.searchsorted(self._codes, sx[i] | sy[j] | sz[k])  # int32, as the sorted codes (no conversion)
         out_nodes, out_vals = [], []
         for ch in np.unique(rank // self.CHUNK):
             code = self._codes[ch * self.CHUNK : (ch + 1) * self.CHUNK].astype(np.int64)
@@ -224,7 +227,10 @@ class GridFill:
             p = self._points(flat)
             out_nodes.append(flat)
             out_vals.append(_with_spheres(p, _chunk_min(p, self.c), self.c))
-        return np.concatenate(out_nodes), np.concatenate(out_vals)
+        return np.concatenate(out_nodes), self._signed(np.concatenate(out_vals))
+
+    def _signed(self, v: np.ndarray) -> np.ndarray:
+        return np.negative(v) if self.negate else v
 
 
 def _points(points: ArrayLike) -> np.ndarray:

@@ -317,13 +317,8 @@ class Airway:
         n = np.ceil((hi - lo) / h).astype(int) + 1
         axes = [lo[k] + h * np.arange(n[k]) for k in range(3)]
         if lazy:
-            fill = GridFill((axes[0], axes[1], axes[2]), self._subset(branches))
-
-            def signed(nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-                idx, ordinary = fill(nodes)
-                return idx, -ordinary  # positive inside the lumen, as signed_distance
-
-            grid = LazyGridSDF(lo, h, (int(n[0]), int(n[1]), int(n[2])), signed)
+            fill = GridFill((axes[0], axes[1], axes[2]), self._subset(branches), negate=True)
+            grid = LazyGridSDF(lo, h, (int(n[0]), int(n[1]), int(n[2])), fill)
         else:
             P = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
             grid = GridSDF(lo, h, self.signed_distance(P, branches=branches).reshape(tuple(n)))
