@@ -46,7 +46,7 @@ from ..model import backbone as model_backbone
 from ..robot import RobotSpec
 from .airway import Airway
 
-__all__ = ["Trail", "InsertionStage", "ContactMonitor", "transport_frame", "frame_from_tangent"]
+__all__ = ["Trail", "InsertionStage", "ContactMonitor", "transport_frame", "transport_frames", "frame_from_tangent"]
 
 
 def _vec3(value: ArrayLike, name: str) -> np.ndarray:
@@ -77,25 +77,40 @@ def frame_from_tangent(t: ArrayLike, hint: ArrayLike = (1.0, 0.0, 0.0)) -> np.nd
 def transport_frame(R: np.ndarray, t_new: np.ndarray) -> np.ndarray:
     """Parallel transport of the frame ``R`` (z = its tangent) to the unit tangent ``t_new``:
     the minimal rotation taking ``R[:, 2]`` to ``t_new``, applied to the whole frame."""
+    return transport_frames(R, np.asarray(t_new, dtype=float)[None])[0]
+
+
+def transport_frames(R: np.ndarray, tangents: np.ndarray) -> np.ndarray:
+    """:func:`transport_frame` of ``R`` to each of ``tangents (k, 3)``: ``(k, 3, 3)``.  The
+    rotations' products and SVDs are stacked (numpy's stacked products and SVDs give each
+    matrix what it gets alone, bit for bit), one call each instead of one per frame."""
     a = R[:, 2]
-    b = t_new / np.linalg.norm(t_new)
     a0, a1, a2 = a.tolist()
-    b0, b1, b2 = b.tolist()
-    v = np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])  # np.cross(a, b), its arithmetic
-    c = float(np.dot(a, b))
-    s = float(np.linalg.norm(v))
-    if s < 1e-12:
-        if c > 0:
-            return R.copy()
-        return frame_from_tangent(b, R[:, 0])  # reversed (never happens on a trail); rebuild
-    k = v / s
-    Kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    Rot = np.eye(3) + s * Kx + (1.0 - c) * (Kx @ Kx)
-    out = Rot @ R
-    # re-orthonormalize (round-off over thousands of steps)
-    u, _, vt = np.linalg.svd(out)
-    R_new: np.ndarray = u @ vt
-    return R_new
+    out = np.empty((len(tangents), 3, 3))
+    turn, Ks, ss, cs = [], [], [], []
+    for i, t_new in enumerate(tangents):
+        b = t_new / np.linalg.norm(t_new)
+        b0, b1, b2 = b.tolist()
+        v = np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])  # np.cross(a, b), its arithmetic
+        c = float(np.dot(a, b))
+        s = float(np.linalg.norm(v))
+        if s < 1e-12:
+            # aligned: the frame itself; reversed (never happens on a trail): rebuilt
+            out[i] = R if c > 0 else frame_from_tangent(b, R[:, 0])
+            continue
+        k = v / s
+        Ks.append([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+        turn.append(i)
+        ss.append(s)
+        cs.append(c)
+    if turn:
+        Kx = np.array(Ks)
+        s_, c_ = np.array(ss)[:, None, None], np.array(cs)[:, None, None]
+        Rot = np.eye(3) + s_ * Kx + (1.0 - c_) * (Kx @ Kx)
+        # re-orthonormalize (round-off over thousands of steps)
+        u, _, vt = np.linalg.svd(Rot @ R)
+        out[turn] = u @ vt
+    return out
 
 
 class Trail:
@@ -269,7 +284,7 @@ class InsertionStage:
         # one frame per distinct arc length (the safety filter asks for the same advance many
         # times); each is computed as for that value alone
         su, inv = np.unique(s, return_inverse=True)
-        Ru = np.stack([transport_frame(self.R, self.trail.tangent(float(si), self.tangent_window)) for si in su])
+        Ru = transport_frames(self.R, np.array([self.trail.tangent(float(si), self.tangent_window) for si in su]))
         return P, Ru[inv.reshape(-1)]
 
     def trail_behind(self, length: float, spacing: float = 0.002) -> np.ndarray:
