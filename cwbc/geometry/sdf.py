@@ -20,7 +20,7 @@ from numpy.typing import ArrayLike
 
 from . import _checks
 
-__all__ = ["NORMAL_STEP", "fd_normals", "SDFObstacle", "GridSDF"]
+__all__ = ["NORMAL_STEP", "fd_normals", "SDFObstacle", "GridSDF", "LazyGridSDF"]
 
 #: Step of the central differences of :func:`fd_normals` (m).  1 um is far below the size of
 #: any feature of the obstacles and airways modelled here (millimetres), so the truncation
@@ -153,6 +153,11 @@ class GridSDF:
         self._hi = self.origin + self.spacing * (np.array(self.values.shape) - 1)
         self._gmax = np.array(self.values.shape, dtype=float) - 1.0  # the box in grid units
         self._imax = np.array(self.values.shape) - 2  # the last cell's first node per axis
+        self._origin_col, self._gmax_col, self._imax_col = (
+            self.origin[:, None],
+            self._gmax[:, None],
+            self._imax[:, None],
+        )
         # flat offsets of the 8 corners of a cell, (dx, dy, dz) in binary order (000, 001, ..., 111)
         self._corners = (np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)]) @ self._strides).astype(
             np.intp
@@ -179,17 +184,35 @@ class GridSDF:
     def __call__(self, points: ArrayLike) -> np.ndarray:
         """Trilinear value at points ``(..., 3)`` -> ``(...)`` (unvalidated; :meth:`distance`
         validates).  One gather of the 8 corner values of every point's cell, ``(8, N)``; outside
-        the box the value at the nearest box point minus the distance to the box."""
+        the box the value at the nearest box point minus the distance to the box.  The grid
+        coordinates are held coordinate-major, ``(3, N)``, so that every step runs over
+        contiguous rows (4x faster for 10^4 points than ``(N, 3)``, whose per-axis reductions
+        and products are strided; the same arithmetic, bit for bit)."""
         p = np.asarray(points, dtype=float)
-        shape = p.shape[:-1]
-        g = p.reshape(-1, 3) - self.origin
-        g /= self.spacing  # grid coordinates (N, 3)
-        inside = bool(np.all(g.min(axis=0, initial=0.0) >= 0.0) and np.all(g.max(axis=0, initial=0.0) <= self._gmax))
-        gc = g if inside else np.minimum(np.maximum(g, 0.0), self._gmax)  # the nearest point of the box
+        g = np.array(p.reshape(-1, 3).T, order="C")  # (3, N), a copy (the caller's points stay)
+        return self._trilinear(g).reshape(p.shape[:-1])
+
+    def at_columns(self, points: np.ndarray) -> np.ndarray:
+        """:meth:`__call__` of points given coordinate-major, ``(3, ...)`` -> ``(...)`` (the
+        same values; for callers that form their points that way, to save two transposes)."""
+        p = np.asarray(points, dtype=float)
+        return self._trilinear(p.reshape(3, -1) - self._origin_col, True).reshape(p.shape[1:])
+
+    def _trilinear(self, g: np.ndarray, shifted: bool = False) -> np.ndarray:
+        """The lookup of points ``g (3, N)`` (C order; overwritten): metres, or already minus
+        the origin when ``shifted``."""
+        if not shifted:
+            g -= self._origin_col
+        g /= self.spacing  # grid coordinates
+        inside = bool((g >= 0.0).all() and (g <= self._gmax_col).all())
+        gc = g if inside else np.minimum(np.maximum(g, 0.0), self._gmax_col)  # the nearest point of the box
         i = gc.astype(np.intp)  # gc >= 0: truncation is the floor
-        np.minimum(i, self._imax, out=i)
-        f = (gc - i).T.copy()  # (3, N) in [0, 1]
-        v = self._flat[self._corners[:, None] + i @ self._strides]  # (8, N), corners (dx, dy, dz) binary
+        np.minimum(i, self._imax_col, out=i)
+        f = gc - i  # (3, N) in [0, 1]
+        base = i[0] * self._strides[0]
+        base += i[1] * self._strides[1]
+        base += i[2]
+        v = self._corner_values(self._corners[:, None] + base)  # (8, N), corners (dx, dy, dz) binary
         a, b = v[0::2], v[1::2]
         b -= a
         b *= f[2]
@@ -202,9 +225,14 @@ class GridSDF:
         out *= f[0]
         out += c[0]
         if not inside:
-            gc -= g
-            out -= self.spacing * np.sqrt(np.einsum("ni,ni->n", gc, gc))
-        return out.reshape(shape)
+            d = np.ascontiguousarray((gc - g).T)  # (N, 3), the offsets to the box
+            out -= self.spacing * np.sqrt(np.einsum("ni,ni->n", d, d))
+        return out
+
+    def _corner_values(self, idx: np.ndarray) -> np.ndarray:
+        """The values at flat node indices ``idx`` (a new array)."""
+        v: np.ndarray = self._flat[idx]
+        return v
 
     def distance(self, points: ArrayLike) -> np.ndarray:
         """Interpolated signed distance of points ``(..., 3)`` -> ``(...)`` (validated)."""
@@ -214,3 +242,59 @@ class GridSDF:
         """Unit normals (toward larger values) at points ``(..., 3)`` -> ``(..., 3)``, by
         :func:`fd_normals`."""
         return fd_normals(self, _checks.check_points(points, "points", min_ndim=1))
+
+
+class LazyGridSDF(GridSDF):
+    """A :class:`GridSDF` whose node values are computed when a lookup first needs them.
+
+    ``shape (nx, ny, nz)`` nodes from ``origin`` at ``spacing``; ``fill(nodes (n,)) -> (idx (k,),
+    values (k,))`` computes (at least) the flat nodes asked for and returns what it computed.
+    A lookup gathers the 8 corners of every point's cell as :class:`GridSDF` does; where some
+    were never computed, it asks ``fill`` for them first, so a lookup gives what the full grid
+    gives as long as ``fill``'s value of a node does not depend on the nodes asked for with it
+    (:class:`cwbc.broncho.airway.sdf.GridFill` is such a fill).  A trial along one route of
+    the airway looks up a small part of a grid of millions of nodes (its box around the route
+    is mostly tissue), so this saves most of the build.  :attr:`values` holds zeros where
+    nothing was computed yet; :meth:`fill_all` computes the rest.  Memory: the value array
+    (float64) and one flag byte per node, their pages taken as they are written.
+    """
+
+    def __init__(
+        self,
+        origin: ArrayLike,
+        spacing: float,
+        shape: tuple[int, int, int],
+        fill: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
+    ) -> None:
+        n = tuple(int(k) for k in shape)
+        if len(n) != 3:
+            raise ValueError(f"shape must be 3 node counts (nx, ny, nz), got {shape!r}")
+        if not callable(fill):
+            raise ValueError(f"fill must be a callable flat node indices -> (indices, values), got {fill!r}")
+        super().__init__(origin, spacing, np.zeros(n))  # zeros: pages are allocated as written
+        self._fill = fill
+        self._done = np.zeros(self._flat.shape[0], dtype=bool)
+        self.computed = 0  # nodes computed so far
+
+    def _corner_values(self, idx: np.ndarray) -> np.ndarray:
+        done = self._done[idx]
+        if not done.all():  # (one pass where everything is computed, the usual case)
+            self._compute(np.unique(idx[~done]))
+        v: np.ndarray = self._flat[idx]
+        return v
+
+    def _compute(self, nodes: np.ndarray) -> None:
+        k, vals = self._fill(nodes)
+        k = np.asarray(k, dtype=np.intp)
+        new = ~self._done[k]
+        self._flat[k[new]] = np.asarray(vals, dtype=float)[new]  # a value once written stays
+        self._done[k[new]] = True
+        self.computed += int(np.count_nonzero(new))
+        if not self._done[nodes].all():
+            raise RuntimeError("LazyGridSDF: fill did not compute every node it was asked for")
+
+    def fill_all(self) -> np.ndarray:
+        """Compute every node not computed yet; returns :attr:`values`."""
+        if not self._done.all():
+            self._compute(np.flatnonzero(~self._done))
+        return self.values

@@ -86,3 +86,25 @@ def test_grid_as_an_obstacle():
 def test_grid_validation(make, match):
     with pytest.raises(ValueError, match=match):
         make()
+
+
+def test_lookup_leaves_the_points_alone(rng):
+    """The lookup works on its own copy of the coordinates (one point, many, outside the box)."""
+    s = Sphere(CENTER, RADIUS)
+    g = GridSDF.sample(s.distance, LO, HI, 0.002)
+    for p in (CENTER[None].copy(), _shell_points(rng, 50), HI + rng.uniform(0.0, 0.01, (5, 3))):
+        keep = p.copy()
+        g(p)
+        assert np.array_equal(p, keep)
+
+
+def test_coordinate_major_lookup_is_the_same_lookup(rng):
+    """``at_columns`` of points (3, ...) gives ``__call__``'s values bit for bit, inside the box
+    and beyond it, and leaves its input alone."""
+    s = Sphere(CENTER, RADIUS)
+    g = GridSDF.sample(s.distance, LO, HI, 0.002)
+    p = np.concatenate([_shell_points(rng, 60), HI + rng.uniform(0.0, 0.01, (6, 3))]).reshape(6, 11, 3)
+    cols = np.ascontiguousarray(np.moveaxis(p, -1, 0))
+    keep = cols.copy()
+    assert np.array_equal(g.at_columns(cols), g(p))
+    assert np.array_equal(cols, keep)
