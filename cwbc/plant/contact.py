@@ -52,7 +52,7 @@ from numpy.typing import ArrayLike
 from ..geometry import GridSDF, casadi_grid_sdf
 from ..model.kinematics import check_points_per_segment
 from ..robot import RobotSpec
-from .cosserat import integrate_rod, rod_terms
+from .cosserat import integrate_rod, rod_terms, update_load
 
 __all__ = [
     "DEFAULT_STIFFNESS",
@@ -184,14 +184,7 @@ class ContactRod:
         self, gravity: ArrayLike | None = None, tip_force: ArrayLike | None = None, tip_moment: ArrayLike | None = None
     ) -> None:
         """Change gravity (m/s^2), tip force (N) or tip moment (N m), world frame; None keeps."""
-        for k, v in enumerate((gravity, tip_force, tip_moment)):
-            if v is None:
-                continue
-            arr = np.asarray(v, dtype=float)
-            name = ("gravity", "tip_force", "tip_moment")[k]
-            if arr.shape != (3,) or not np.all(np.isfinite(arr)):
-                raise ValueError(f"{name} must be 3 finite numbers, got {v!r}")
-            self._load[3 * k : 3 * k + 3] = arr
+        update_load(self._load, gravity, tip_force, tip_moment)
 
     # ------------------------------------------------------------------ compiling
     def _compile(self, pps: int) -> _Compiled:

@@ -213,6 +213,21 @@ def build_solver(spec: RobotSpec, points_per_segment: int = 10, steps_per_point:
     return CosseratSolver(rootfinder=rf, shoot=shoot, nq=spec.nq, m=spec.n_segments * pps, steps_per_point=steps)
 
 
+def update_load(
+    load: np.ndarray, gravity: ArrayLike | None, tip_force: ArrayLike | None, tip_moment: ArrayLike | None
+) -> None:
+    """Write the given loads into ``load (9,)`` (gravity m/s^2, tip force N, tip moment N m, in
+    that order; None keeps an entry), each checked to be 3 finite numbers."""
+    for k, v in enumerate((gravity, tip_force, tip_moment)):
+        if v is None:
+            continue
+        arr = np.asarray(v, dtype=float)
+        name = ("gravity", "tip_force", "tip_moment")[k]
+        if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+            raise ValueError(f"{name} must be 3 finite numbers, got {v!r}")
+        load[3 * k : 3 * k + 3] = arr
+
+
 class CosseratPlant:
     """The Cosserat rod as a plant for the closed-loop runner (static: it settles at every step).
 
@@ -246,14 +261,7 @@ class CosseratPlant:
         self, gravity: ArrayLike | None = None, tip_force: ArrayLike | None = None, tip_moment: ArrayLike | None = None
     ) -> None:
         """Change gravity (m/s^2), tip force (N) or tip moment (N m), world frame; None keeps."""
-        for k, v in enumerate((gravity, tip_force, tip_moment)):
-            if v is None:
-                continue
-            arr = np.asarray(v, dtype=float)
-            name = ("gravity", "tip_force", "tip_moment")[k]
-            if arr.shape != (3,) or not np.all(np.isfinite(arr)):
-                raise ValueError(f"{name} must be 3 finite numbers, got {v!r}")
-            self._load[3 * k : 3 * k + 3] = arr
+        update_load(self._load, gravity, tip_force, tip_moment)
         self._points.clear()
 
     def _solver(self, pps: int) -> CosseratSolver:
