@@ -96,3 +96,34 @@ def test_tangent_jacobian_predicts_small_tangent_changes(rng):
         _, R0 = backbone(spec, q, 1, frames=True)
         _, R1 = backbone(spec, q + dq, 1, frames=True)
         np.testing.assert_allclose(R1[-1][:, 2] - R0[-1][:, 2], J @ dq, atol=1e-9, rtol=0)
+
+
+def test_passive_shaft_takes_the_curvature_of_a_circular_trail_and_only_the_tip_is_steered():
+    """A bronchoscope's passive shaft lies along the lumen its tip went through: on a trail that
+    is a circular arc of radius rho (in the x-z plane) each passive segment is bent to curvature
+    1 / rho (bending angle l0 / rho, c1 = d l0 / rho), its points on the arc; the joystick's bending
+    command moves only the distal (active) segment's bending entries."""
+    from cwbc.broncho.insertion import InsertionStage, Trail
+    from cwbc.broncho.navigation import TipSteering
+
+    spec = RobotSpec.default()
+    p = JoystickParams()
+    steer = TipSteering(spec, p, 0.05)
+    stage = InsertionStage(spec, min_lead=0.12)
+    rho = 0.2
+    phi = np.linspace(0.0, 1.2, 1201)  # 240 mm of arc turning toward +x, 0.2 mm apart
+    stage.trail = Trail(np.column_stack([rho * (1 - np.cos(phi)), np.zeros_like(phi), rho * np.sin(phi)]))
+    stage.advance(0.03)  # the base 30 mm along the arc, its frame on the arc's tangent
+    q = steer.passive(spec.zero(), stage)
+    for j in range(2):
+        np.testing.assert_allclose(q[3 * j : 3 * j + 3], [0.0, spec.d[j] * spec.l0[j] / rho, 0.0], rtol=2e-3, atol=2e-6)
+    X = stage.backbone_world(q, 10)[:20]  # the two passive segments
+    r = np.hypot(X[:, 0] - rho, X[:, 2])
+    np.testing.assert_allclose(r, rho, atol=1e-4)  # on the arc (its chords sag by < 0.1 mm)
+    assert np.all(q[6:] == 0.0)  # the bending section is left to the operator
+
+    _, R = backbone(spec, q, 1, frames=True)
+    tip_R = stage.R @ R[-1]
+    q_cmd = steer.command(q, stage, tip_R, np.array([0.5, -0.3]))
+    moved = np.flatnonzero(np.abs(q_cmd - q) > 1e-12)
+    assert set(moved) <= {7, 8} and len(moved) > 0

@@ -293,8 +293,8 @@ def run_trial(
                 )
         elif operator is not None:  # joystick
             omega, v = operator.command()
-            # the joystick bends the tip only (no shape, no wall: no whole-body awareness)
-            q_cmd = steering.command(q, R_b, tip_R, omega)
+            # the lever bends the tip; the passive shaft lies along the trail (no shape plan, no wall)
+            q_cmd = steering.command(q, stage, tip_R, omega)
         if cfg.wall == "compliant":  # the wall deflects the body instead of stopping it
             q_new, adv = spec.clip(q_cmd), stage.advance(v * cfg.dt)
         else:

@@ -14,6 +14,7 @@ import numpy as np
 from ..._checks import check_number
 from ...model import backbone as model_backbone
 from ...robot import RobotSpec
+from ..insertion import InsertionStage
 from .perception import Observation
 
 __all__ = ["JoystickParams", "JoystickOperator", "TipSteering"]
@@ -64,6 +65,7 @@ class JoystickParams:
     damping: float = 0.05
     max_step: float = 0.001
     proximal_mobility: float = 0.3
+    active_segments: float = 1
     v_max: float = 0.015
     centred_deg: float = 15.0
     off_deg: float = 35.0
@@ -73,6 +75,8 @@ class JoystickParams:
     stuck_time: float = 1.0
     near_wall_ratio: float = 0.5
     wall_gain: float = 0.5
+    carina_far_deg: float = 40.0
+    carina_near_deg: float = 70.0
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -124,7 +128,7 @@ class JoystickOperator:
         if obs.goal_world is None:
             self._intent = (np.zeros(2), p.slow_fraction * p.v_max)
             return
-        g = frame.pose.rotation.T @ obs.goal_world  # camera frame
+        g = frame.pose.rotation.T @ self.aim(obs)  # camera frame
         off = np.array([math.atan2(g[0], g[2]), math.atan2(g[1], g[2])])
         # the wall that looks close (the nearest tenth of the image, much nearer than the
         # frame's median) pushes the aim away from it: lumen centring as a human does it
@@ -148,6 +152,29 @@ class JoystickOperator:
             )
         )
         self._intent = (p.steer_gain * off, f * p.v_max)  # (tangent rate about camera x/y, rad/s; m/s)
+
+    def aim(self, obs: Observation) -> np.ndarray:
+        """The direction (world, unit) the operator steers toward: the chosen opening, or, while
+        the bifurcation ahead is still far, a point between it and its nearest neighbour in the
+        image (the carina): a bronchoscopist keeps to the middle of the airway they are in and
+        turns into the chosen orifice at the carina, judging how near it is by how far apart
+        the two orifices look.  Their angular separation ``sep`` blends the aim from the
+        midpoint (``sep <= carina_far_deg``) to the chosen opening (``sep >= carina_near_deg``);
+        a lone opening is aimed at directly."""
+        p = self.p
+        goal = obs.goal_world
+        assert goal is not None
+        others = [b for b in obs.bearings_world if float(b @ goal) < 1.0 - 1e-12]
+        if not others or p.carina_near_deg <= 0:
+            return goal
+        near = max(others, key=lambda b: float(b @ goal))
+        sep = math.degrees(math.acos(max(-1.0, min(1.0, float(near @ goal)))))
+        w = min(1.0, max(0.0, (sep - p.carina_far_deg) / max(p.carina_near_deg - p.carina_far_deg, 1e-9)))
+        mid = goal + near
+        mid /= np.linalg.norm(mid)
+        out = (1.0 - w) * mid + w * goal
+        aim: np.ndarray = out / np.linalg.norm(out)
+        return aim
 
     def feedback(self, commanded: float, moved: float) -> None:
         """What the operator sees of the insertion: pushing without moving for ``stuck_time``
@@ -181,24 +208,70 @@ class JoystickOperator:
 
 
 class TipSteering:
-    """What the joystick's bending command does to the robot: a tip-tangent rate ``omega`` about
-    the camera's x / y axes (rad/s), resolved over all segments by damped least squares on the
-    tip-tangent Jacobian (:func:`_tangent_jacobian`), each segment ``proximal_mobility`` times as
-    mobile as the next one (a bronchoscope's bending section: mostly the distal segment), at most
-    ``max_step`` per actuation entry and step.  No shape, no wall: no whole-body awareness."""
+    """What the joystick's bending command does to the robot, as on a flexible bronchoscope: the
+    distal ``active_segments`` (1) are the bending section the operator's lever drives, the
+    segments proximal to it are a passive shaft that lies along the path its tip has travelled.
+
+    Bending section: a tip-tangent rate ``omega`` about the camera's x / y axes (rad/s) is
+    resolved over the active segments by damped least squares on the tip-tangent Jacobian
+    (:func:`_tangent_jacobian`), each active segment ``proximal_mobility`` times as mobile as the
+    next one, at most ``max_step`` per actuation entry and step.  Passive shaft
+    (:meth:`passive`): a passive segment has no bending of its own; guided by the airway wall
+    it takes the shape of the lumen its tip went through, which we idealize as the trail of the
+    tip (:class:`~cwbc.broncho.insertion.Trail`), the same idealization that places the shaft
+    behind the insertion stage's base.  No perception of the wall, no shape plan: the body
+    follows only where the operator has already steered the tip."""
 
     def __init__(self, spec: RobotSpec, params: JoystickParams, dt: float) -> None:
         self.spec = spec
         self.p = params
         self.dt = dt
-        mobility = params.proximal_mobility ** np.arange(spec.n_segments - 1, -1, -1.0)  # base ... tip = 1
+        n_active = int(params.active_segments)
+        if not 1 <= n_active <= spec.n_segments or n_active != params.active_segments:
+            raise ValueError(
+                f"JoystickParams.active_segments must be an integer in [1, {spec.n_segments}] "
+                f"(the robot's segments), got {params.active_segments}"
+            )
+        self.n_passive = spec.n_segments - n_active
+        mobility = np.zeros(spec.n_segments)
+        mobility[self.n_passive :] = params.proximal_mobility ** np.arange(n_active - 1, -1, -1.0)  # ... tip = 1
         self.weights = np.repeat(mobility, 3)
+        self.weights[0::3] = 0.0  # the lever bends; it does not extend the segments
 
-    def command(self, q: np.ndarray, R_b: np.ndarray, tip_R: np.ndarray, omega: np.ndarray) -> np.ndarray:
+    def passive(self, q: np.ndarray, stage: InsertionStage) -> np.ndarray:
+        """``q`` with each passive segment (base first) bent along the trail: the constant
+        curvature arc from the segment's start (point and tangent, given by the segments before
+        it) through the trail's point one segment length further along, unextended.  A segment
+        on a circular trail takes its curvature exactly (its chord spans twice the arc's turn)."""
+        q = np.array(q, dtype=float, copy=True)
+        if self.n_passive == 0:
+            return q
+        p_b, R_b = stage.pose()
+        d = self.spec.d
+        s = stage.s_base
+        point, frame = p_b, R_b
+        for j in range(self.n_passive):
+            q[3 * j] = 0.0
+            s += float(self.spec.l0[j])
+            local = frame.T @ (stage.trail.at(s) - point)
+            r_xy = float(np.hypot(local[0], local[1]))
+            theta = 2.0 * math.atan2(r_xy, local[2])  # the chord leaves the tangent at half the turn
+            n = local[:2] / r_xy if r_xy > 1e-12 else np.zeros(2)
+            q[3 * j + 1 : 3 * j + 3] = d[j] * theta * n  # (c1, c2): the tangent turns toward (c1, c2)
+            q = self.spec.clip(q)
+            X, R = model_backbone(self.spec, q, 1, frames=True)
+            point, frame = p_b + R_b @ X[j], R_b @ R[j]
+        return q
+
+    def command(self, q: np.ndarray, stage: InsertionStage, tip_R: np.ndarray, omega: np.ndarray) -> np.ndarray:
         """The actuation command ``(nq,)`` for the bending rate ``omega (2,)``, from actuation ``q``
-        with the base rotation ``R_b`` and the tip frame ``tip_R`` (world_from_tip)."""
+        on the insertion ``stage`` (its base pose and trail) with the tip frame ``tip_R``
+        (world_from_tip): the passive shaft on the trail, then the bending section steered."""
         p = self.p
-        t_b = R_b.T @ tip_R[:, 2]
+        R_b = stage.R
+        q = self.passive(q, stage)
+        _, R = model_backbone(self.spec, q, 1, frames=True)
+        t_b = R[-1][:, 2]  # the tip tangent (base frame) with the shaft where it now lies
         turn = R_b.T @ (tip_R[:, 0] * omega[0] + tip_R[:, 1] * omega[1]) * self.dt
         t_des = t_b + turn
         t_des /= np.linalg.norm(t_des)

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -28,6 +28,7 @@ class Observation:
     chosen: Detection | None
     goal_world: np.ndarray | None  # unit bearing of the chosen lumen, world frame
     desired_world: np.ndarray  # the operator's desired direction (route), world frame
+    bearings_world: list[np.ndarray] = field(default_factory=list)  # each detection's unit bearing (with the pixel noise), world
 
 
 class Perception:
@@ -71,6 +72,7 @@ class Perception:
         best: Detection | None = None
         best_dir: np.ndarray | None = None
         best_cos = -2.0
+        bearings = []
         for d in dets:
             b = np.asarray(bearing(d, K), dtype=float)
             if pixel_noise is not None:
@@ -80,12 +82,13 @@ class Perception:
                 b = np.linalg.solve(K, np.array([u, v, 1.0]))
                 b /= np.linalg.norm(b)
             w = pose.rotation @ b
+            bearings.append(w)
             c = float(w @ desired_world)
             if c > best_cos:
                 best, best_cos, best_dir = d, c, w
         if best is not None and best_cos < math.cos(self.max_angle):
             best, best_dir = None, None
-        return Observation(t, frame, est, dets, best, best_dir, desired_world)
+        return Observation(t, frame, est, dets, best, best_dir, desired_world, bearings)
 
 
 class RouteGuide:
