@@ -174,6 +174,22 @@ class Trail:
         self._cache = None
         return True
 
+    def truncate(self, length: float) -> None:
+        """Forget the trail beyond arc length ``length`` (m; at least one ``spacing`` is kept): the
+        path ahead of a leader that has pulled back is no longer where the body goes."""
+        L = max(check_number(length, "length"), self.spacing)
+        if L >= self.length:
+            return
+        P, S = self._arrays()
+        k = int(np.searchsorted(S, L, side="right"))  # points 0..k-1 lie within L
+        end = self.at(L)
+        keep_p, keep_s = [row.copy() for row in P[:k]], list(S[:k])
+        if L - keep_s[-1] > 1e-9:
+            keep_p.append(end)
+            keep_s.append(L)
+        self._p, self._s = keep_p, keep_s
+        self._cache = None
+
     def at(self, s: ArrayLike) -> np.ndarray:
         """Points at arc lengths ``s (...)`` -> ``(..., 3)`` (clamped to the trail)."""
         P, S = self._arrays()

@@ -58,6 +58,24 @@ def test_trail_only_grows_ahead():
     assert tr.length > L + 0.08
 
 
+def test_trail_truncated_behind_a_retracted_leader_grows_from_the_cut():
+    """Forgetting the path ahead of a leader that pulled back: the trail ends on its old path at
+    the cut, and a tip ahead of the cut (but behind the old end) extends it again."""
+    tr = Trail(_arc(0.2, 1.0))
+    P0 = tr.points.copy()
+    tr.truncate(0.1234)
+    assert tr.length == pytest.approx(0.1234, abs=1e-12)
+    np.testing.assert_allclose(tr.at(0.05), Trail(P0).at(0.05), atol=1e-15)  # the kept part is unchanged
+    np.testing.assert_allclose(np.linalg.norm(tr.points[-1] - [0.2, 0, 0]), 0.2, atol=1e-6)  # on the arc (chord sag)
+    tr.truncate(0.5)  # beyond the end: nothing to forget
+    assert tr.length == pytest.approx(0.1234, abs=1e-12)
+    t_end = tr.tangent(tr.length, 0.0025)
+    assert tr.extend(tr.points[-1] + 2e-3 * t_end)  # ahead of the cut, behind the old end (0.2 m)
+    assert tr.length == pytest.approx(0.1254, abs=1e-9)
+    with pytest.raises(ValueError, match="length"):
+        tr.truncate(float("nan"))
+
+
 def test_trail_follows_the_leaders_heading():
     """With the tip's heading given, a step along it is taken even where the trail ended pointing
     elsewhere (a tip that turned in place), and a step against it never is."""

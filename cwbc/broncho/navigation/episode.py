@@ -319,6 +319,8 @@ def run_trial(
         if is_assisted(mode) and cfg.trail_centring > 0:  # the shaft's path keeps some room
             tip_rec = tip_rec + _centring(wall, tip_rec, body_r, cfg.trail_centring)
         stage.record_tip(tip_rec, Rn[-1][:, 2])
+        if operator is not None:  # pulled back, the scope's path ahead of its tip is open again
+            stage.trail.truncate(stage.s_base + float(spec.lengths(q).sum()))
 
     rec = {
         "name": target,

@@ -34,10 +34,10 @@ class JoystickParams:
         i.e. centred with a time constant of about 1.25 s (our choice: a gain of 2.0 1/s, or a
         camera frame every 0.1 s, reaches no more targets than 0.8 does, see
         ``examples/broncho_joystick_variants.py``).
-    damping / max_step : the joystick's bending command is resolved over the segments by damped
-        least squares on the tip-tangent Jacobian (damping 0.05 rad, at most 1 mm per actuation
-        entry and step), weighted toward the distal segment like a bronchoscope's bending
-        section: each segment is ``proximal_mobility`` (0.3) times as mobile as the next one.
+    damping / max_step : the joystick's bending command is resolved over the bending section's
+        segments by damped least squares on the tip-tangent Jacobian (damping 0.05 rad, at most
+        1 mm per actuation entry and step), each segment ``proximal_mobility`` (0.3) times as
+        mobile as the next one (with one active segment, the default, it does not matter).
     motor_noise : 0.15 -- signal-dependent motor noise, the standard deviation of the deflection
         noise as a fraction of the deflection (Harris & Wolpert, Nature 394, 1998: noise grows
         with the command; 10-20 % is typical of hand movements), plus ``motor_noise_floor``
@@ -45,8 +45,17 @@ class JoystickParams:
     The operator's error in placing the lumen centre (2 px) is not here: it is the perception
     noise every mode gets, :attr:`NavigationConfig.perception_noise_px`.
     v_max : 0.015 m/s -- insertion speed with the lumen centred (same as the assisted mode's).
-    centred_deg / off_deg : full insertion speed with the lumen within 15 degrees of the image
-        centre, ``slow_fraction`` (0.3) of it beyond 35 degrees (linear in between).
+    centred_deg / off_deg : full insertion speed with the aim within 10 degrees of the image
+        centre, ``slow_fraction`` (0.1) of it beyond 25 degrees (linear in between): steer first,
+        then push (the bronchoscopist's rule of advancing only with the lumen centred in view;
+        calibrated on the calibration targets: 15 / 35 degrees and 0.3 pushed the tip into the
+        wall before it had turned).
+    carina_far_deg / carina_near_deg : the carina approach (:meth:`JoystickOperator.aim`): with
+        two openings in view, the aim is their midpoint while they look closer together than
+        40 degrees, the chosen opening once they look 70 degrees apart (linear in between).
+    active_segments : 1 -- the bending section: the distal segments the lever bends; the rest are
+        the passive shaft (:class:`TipSteering`).  ``n_segments`` (3) restores the earlier
+        model, every segment bent by the lever and held bent.
     near_wall_ratio / wall_gain : when the nearest tenth of the image is closer than 0.5 x the
         frame's median depth (a wall close on one side; a scale-free test), the aim moves away from
         that region's direction by ``wall_gain`` (0.5) x its angular offset: lumen centring.
@@ -67,9 +76,9 @@ class JoystickParams:
     proximal_mobility: float = 0.3
     active_segments: float = 1
     v_max: float = 0.015
-    centred_deg: float = 15.0
-    off_deg: float = 35.0
-    slow_fraction: float = 0.3
+    centred_deg: float = 10.0
+    off_deg: float = 25.0
+    slow_fraction: float = 0.1
     retract_speed: float = 0.005
     retract_time: float = 2.0
     stuck_time: float = 1.0

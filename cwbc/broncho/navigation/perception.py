@@ -28,7 +28,9 @@ class Observation:
     chosen: Detection | None
     goal_world: np.ndarray | None  # unit bearing of the chosen lumen, world frame
     desired_world: np.ndarray  # the operator's desired direction (route), world frame
-    bearings_world: list[np.ndarray] = field(default_factory=list)  # each detection's unit bearing (with the pixel noise), world
+    bearings_world: list[np.ndarray] = field(
+        default_factory=list
+    )  # each detection's unit bearing (with the pixel noise), world
 
 
 class Perception:
