@@ -1,9 +1,10 @@
 """Does a stronger or faster joystick operator reach more targets?  A check of docs/results/bronchoscopy.md.
 
 Runs the joystick mode (nominal phantom, seed 0) on a few targets with the default operator
-(:class:`cwbc.broncho.navigation.JoystickParams`) and four variants: a steering gain of 2.0
-instead of 0.8 rad/s per rad, a camera frame every 0.1 s instead of 0.4 s, both, and insertion
-at 8 instead of 15 mm/s.  Prints, per variant, the targets reached and the contacts per trial.
+(:class:`cwbc.broncho.navigation.JoystickParams`) and five variants: a steering gain of 2.0
+instead of 0.8 rad/s per rad, a camera frame every 0.1 s instead of 0.4 s, both, insertion
+at 8 instead of 15 mm/s, and the earlier body (every segment bent by the lever and held bent,
+no passive shaft).  Prints, per variant, the targets reached and the contacts per trial.
 Default: RB1, RB4, LB6 and LB1+2, two trials at a time (about 5 minutes on two cores).
 
     .venv/bin/python examples/broncho_joystick_variants.py
@@ -26,6 +27,7 @@ VARIANTS = {
     "camera 0.1 s": ({"camera_period": 0.1}, {}),
     "both": ({"camera_period": 0.1}, {"steer_gain": 2.0}),
     "insertion 8 mm/s": ({}, {"v_max": 0.008}),
+    "all segments bent (the earlier body)": ({}, {"active_segments": 3}),
 }
 
 

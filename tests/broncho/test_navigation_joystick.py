@@ -127,3 +127,30 @@ def test_passive_shaft_takes_the_curvature_of_a_circular_trail_and_only_the_tip_
     q_cmd = steer.command(q, stage, tip_R, np.array([0.5, -0.3]))
     moved = np.flatnonzero(np.abs(q_cmd - q) > 1e-12)
     assert set(moved) <= {7, 8} and len(moved) > 0
+
+
+def test_joystick_aims_between_the_orifices_until_the_carina_is_near():
+    """The carina approach: two openings seen 30 degrees apart (the bifurcation far ahead) are
+    aimed between (their bisector); 80 degrees apart (at the carina) the chosen one is aimed at;
+    55 degrees apart, halfway between the two (linear in the separation from 40 to 70 degrees)."""
+    p = JoystickParams(reaction_delay=0.0, motor_noise=0.0, motor_noise_floor=0.0)
+    op = JoystickOperator(p, 0.05, np.random.default_rng(0))
+
+    def unit(deg):
+        a = math.radians(deg)
+        return np.array([math.sin(a), 0.0, math.cos(a)])
+
+    def aim_deg(chosen, other):
+        obs = _obs(unit(chosen))
+        obs.bearings_world = [unit(other), unit(chosen)]
+        a = op.aim(obs)
+        assert np.linalg.norm(a) == pytest.approx(1.0)
+        return math.degrees(math.atan2(a[0], a[2]))
+
+    assert aim_deg(20.0, -10.0) == pytest.approx(5.0, abs=1e-9)  # 30 apart: the bisector
+    assert aim_deg(50.0, -30.0) == pytest.approx(50.0, abs=1e-9)  # 80 apart: the chosen orifice
+    half = aim_deg(35.0, -20.0)  # 55 apart: w = 0.5 between the bisector (7.5) and the chosen (35)
+    assert 7.5 < half < 35.0 and half == pytest.approx(21.25, abs=0.2)
+    lone = _obs(unit(20.0))
+    lone.bearings_world = [unit(20.0)]
+    np.testing.assert_allclose(op.aim(lone), unit(20.0))

@@ -63,12 +63,15 @@ perception -> planned path -> whole-body MPPI with the airway wall as obstacle -
 
 Joystick only
 -------------
-A human operator model (:class:`JoystickOperator`) looks at the same camera image and bends the
-*tip* toward the chosen lumen (a tip-tangent rate resolved over the segments by damped least
-squares, weighted toward the distal segment like a bronchoscope's bending section: no shape, no
-wall, no whole-body awareness) while pushing the insertion at a speed that depends on how
-centred the lumen is, pulling back on red-out or when stuck.  See :class:`JoystickParams` for its
-parameters and their sources.
+A human operator model (:class:`JoystickOperator`) looks at the same camera image (with the same
+perception noise) and drives the robot as a flexible bronchoscope (:class:`TipSteering`): the
+lever bends the distal segment, the bending section, toward the lumen it aims at (between the
+two orifices of a bifurcation still far ahead, into the chosen one at the carina); the proximal
+segments are a passive shaft lying along the path the tip has travelled (no shape plan, no wall
+model, no whole-body awareness).  It pushes the insertion only with the aim near the image
+centre, pulling back on red-out or when stuck; the path ahead of a tip that pulled back is
+forgotten (:meth:`~cwbc.broncho.insertion.Trail.truncate`).  See :class:`JoystickParams` for
+its parameters and their sources.
 
 Tip-only ablation
 -----------------
