@@ -140,6 +140,7 @@ def test_joystick_variants_example_reports_each_variant():
         "camera 0.1 s",
         "both",
         "insertion 8 mm/s",
+        "all segments bent (the earlier body)",
     ]
     assert all("reached 0/1 (none)" in ln for ln in lines)  # 2 s: still in the trachea
 
