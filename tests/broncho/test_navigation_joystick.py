@@ -96,3 +96,61 @@ def test_tangent_jacobian_predicts_small_tangent_changes(rng):
         _, R0 = backbone(spec, q, 1, frames=True)
         _, R1 = backbone(spec, q + dq, 1, frames=True)
         np.testing.assert_allclose(R1[-1][:, 2] - R0[-1][:, 2], J @ dq, atol=1e-9, rtol=0)
+
+
+def test_passive_shaft_takes_the_curvature_of_a_circular_trail_and_only_the_tip_is_steered():
+    """A bronchoscope's passive shaft lies along the lumen its tip went through: on a trail that
+    is a circular arc of radius rho (in the x-z plane) each passive segment is bent to curvature
+    1 / rho (bending angle l0 / rho, c1 = d l0 / rho), its points on the arc; the joystick's bending
+    command moves only the distal (active) segment's bending entries."""
+    from cwbc.broncho.insertion import InsertionStage, Trail
+    from cwbc.broncho.navigation import TipSteering
+
+    spec = RobotSpec.default()
+    p = JoystickParams()
+    steer = TipSteering(spec, p, 0.05)
+    stage = InsertionStage(spec, min_lead=0.12)
+    rho = 0.2
+    phi = np.linspace(0.0, 1.2, 1201)  # 240 mm of arc turning toward +x, 0.2 mm apart
+    stage.trail = Trail(np.column_stack([rho * (1 - np.cos(phi)), np.zeros_like(phi), rho * np.sin(phi)]))
+    stage.advance(0.03)  # the base 30 mm along the arc, its frame on the arc's tangent
+    q = steer.passive(spec.zero(), stage)
+    for j in range(2):
+        np.testing.assert_allclose(q[3 * j : 3 * j + 3], [0.0, spec.d[j] * spec.l0[j] / rho, 0.0], rtol=2e-3, atol=2e-6)
+    X = stage.backbone_world(q, 10)[:20]  # the two passive segments
+    r = np.hypot(X[:, 0] - rho, X[:, 2])
+    np.testing.assert_allclose(r, rho, atol=1e-4)  # on the arc (its chords sag by < 0.1 mm)
+    assert np.all(q[6:] == 0.0)  # the bending section is left to the operator
+
+    _, R = backbone(spec, q, 1, frames=True)
+    tip_R = stage.R @ R[-1]
+    q_cmd = steer.command(q, stage, tip_R, np.array([0.5, -0.3]))
+    moved = np.flatnonzero(np.abs(q_cmd - q) > 1e-12)
+    assert set(moved) <= {7, 8} and len(moved) > 0
+
+
+def test_joystick_aims_between_the_orifices_until_the_carina_is_near():
+    """The carina approach: two openings seen 30 degrees apart (the bifurcation far ahead) are
+    aimed between (their bisector); 80 degrees apart (at the carina) the chosen one is aimed at;
+    55 degrees apart, halfway between the two (linear in the separation from 40 to 70 degrees)."""
+    p = JoystickParams(reaction_delay=0.0, motor_noise=0.0, motor_noise_floor=0.0)
+    op = JoystickOperator(p, 0.05, np.random.default_rng(0))
+
+    def unit(deg):
+        a = math.radians(deg)
+        return np.array([math.sin(a), 0.0, math.cos(a)])
+
+    def aim_deg(chosen, other):
+        obs = _obs(unit(chosen))
+        obs.bearings_world = [unit(other), unit(chosen)]
+        a = op.aim(obs)
+        assert np.linalg.norm(a) == pytest.approx(1.0)
+        return math.degrees(math.atan2(a[0], a[2]))
+
+    assert aim_deg(20.0, -10.0) == pytest.approx(5.0, abs=1e-9)  # 30 apart: the bisector
+    assert aim_deg(50.0, -30.0) == pytest.approx(50.0, abs=1e-9)  # 80 apart: the chosen orifice
+    half = aim_deg(35.0, -20.0)  # 55 apart: w = 0.5 between the bisector (7.5) and the chosen (35)
+    assert 7.5 < half < 35.0 and half == pytest.approx(21.25, abs=0.2)
+    lone = _obs(unit(20.0))
+    lone.bearings_world = [unit(20.0)]
+    np.testing.assert_allclose(op.aim(lone), unit(20.0))

@@ -293,8 +293,8 @@ def run_trial(
                 )
         elif operator is not None:  # joystick
             omega, v = operator.command()
-            # the joystick bends the tip only (no shape, no wall: no whole-body awareness)
-            q_cmd = steering.command(q, R_b, tip_R, omega)
+            # the lever bends the tip; the passive shaft lies along the trail (no shape plan, no wall)
+            q_cmd = steering.command(q, stage, tip_R, omega)
         if cfg.wall == "compliant":  # the wall deflects the body instead of stopping it
             q_new, adv = spec.clip(q_cmd), stage.advance(v * cfg.dt)
         else:
@@ -319,6 +319,8 @@ def run_trial(
         if is_assisted(mode) and cfg.trail_centring > 0:  # the shaft's path keeps some room
             tip_rec = tip_rec + _centring(wall, tip_rec, body_r, cfg.trail_centring)
         stage.record_tip(tip_rec, Rn[-1][:, 2])
+        if operator is not None:  # pulled back, the scope's path ahead of its tip is open again
+            stage.trail.truncate(stage.s_base + float(spec.lengths(q).sum()))
 
     rec = {
         "name": target,
