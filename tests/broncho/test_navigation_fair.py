@@ -204,3 +204,14 @@ def test_calibration_targets_are_the_trachea_main_and_lobar_bronchi_inside_their
     assert not np.allclose(airway.target("RB1").point, airway.branch_target("RB1").point)
     with pytest.raises(ValueError, match="unknown targets"):
         resolve_targets(airway, "RB1,nowhere")
+
+
+def test_branch_targets_draw_their_own_random_streams():
+    """Every calibration target gets its own streams (a shared index would make BI, RML and RLL,
+    which share their route, one trial seen three times); the segmental targets keep theirs."""
+    from cwbc.broncho.airway import CALIBRATION_BRANCHES
+    from cwbc.broncho.navigation.study import TARGET_INDEX, target_index, trial_seeds
+
+    seeds = {trial_seeds(0, n) for n in CALIBRATION_BRANCHES}
+    assert len(seeds) == len(CALIBRATION_BRANCHES)
+    assert target_index("RB1") == TARGET_INDEX["RB1"] and target_index("RMB") >= 1000

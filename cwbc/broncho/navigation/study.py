@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import zlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -70,12 +71,21 @@ __all__ = [
 TARGET_INDEX = {n: i for i, n in enumerate(TARGET_NAMES)}
 
 
+def target_index(target: str) -> int:
+    """The number a target's random streams are drawn with: its index in :data:`TARGET_NAMES`,
+    or for another name (a branch target such as ``RMB``) ``1000 +`` its CRC-32, so that two
+    branch targets never share their streams."""
+    if target in TARGET_INDEX:
+        return TARGET_INDEX[target]
+    return 1000 + zlib.crc32(target.encode())
+
+
 def trial_seeds(seed: int, target: str) -> tuple[int, int, int]:
     """The random streams of one trial, (controller, camera, operator) seeds: three children of
-    ``SeedSequence([seed, index of target in TARGET_NAMES])`` (index 99 for another name), so
+    ``SeedSequence([seed, target_index(target)])`` (:func:`target_index`), so
     that a trial's result depends only on the run's seed and its target, not on the other
     targets, their order or the number of workers."""
-    ss = np.random.SeedSequence([int(seed), TARGET_INDEX.get(target, 99)])
+    ss = np.random.SeedSequence([int(seed), target_index(target)])
     s_ctrl, s_cam, s_op = (int(c.generate_state(1)[0]) for c in ss.spawn(3))
     return s_ctrl, s_cam, s_op
 
@@ -91,7 +101,7 @@ def copy_perturbation(seed: int, target: str, copy: int, nq: int) -> np.ndarray:
         raise ValueError(f"copy must be an integer >= 0, got {copy}")
     if copy == 0:
         return np.zeros(int(nq))
-    ss = np.random.SeedSequence([int(seed), TARGET_INDEX.get(target, 99)])
+    ss = np.random.SeedSequence([int(seed), target_index(target)])
     return perturbation(ss.spawn(3 + copy)[-1], nq)
 
 
