@@ -175,7 +175,9 @@ def test_spec_broncho_joystick_takes_only_the_balanced_task():
 def test_examples_parse():
     for p in sorted((ROOT / "examples" / "sweeps").glob("*.toml")):
         s = load_spec(p)
-        assert s.cells and s.arms is not None, p
+        assert s.cells, p
+        if "[compare]" in p.read_text():  # a spec with two arms pairs them
+            assert s.arms is not None, p
 
 
 # ------------------------------------------------------------------------- simulate sweep

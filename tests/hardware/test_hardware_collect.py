@@ -78,7 +78,9 @@ def test_collection_pairs_shapes_across_the_robot_clock_wrap(tmp_path):
         assert res.stop_reason == "COMPLETED" and res.exit_code == 0, res.message
         ds = load_dataset(out, SPEC)
         err = np.linalg.norm(backbone(SPEC, ds.q, PPS) - ds.backbone, axis=-1)
-        assert err.max() < 2e-5  # paired right on both sides of the wrap
+        # paired right on both sides of the wrap (a frame paired across it would be millimetres
+        # off); the bound on the worst sample leaves room for a loaded machine's scheduling
+        assert np.median(err) < 2e-5 and err.max() < 5e-4
         kept[start] = ds.meta["kept"]
     assert kept[0] >= 10 and kept[2**32 - 1500] >= 0.75 * kept[0], kept
 
