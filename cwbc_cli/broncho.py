@@ -6,7 +6,7 @@ import click
 
 from cwbc.plant import PLANT_KINDS
 
-from .common import cluster_option, jobs_option, load_robot, progress_bar, robot_option, trial_backend
+from .common import cluster_option, jobs_option, load_robot, progress_bar, quiet_option, robot_option, trial_backend
 
 
 @click.group("broncho")
@@ -144,7 +144,7 @@ def _nav_options(f):
         "a random rigid transform with this target registration error (RMS displacement of the centreline points, "
         "mm; drawn from the trial's seeds); the true airway judges contacts, clearance and reaching.",
     )(f)
-    f = click.option("--quiet", is_flag=True, help="No progress bar.")(f)
+    f = quiet_option(f)
     return f
 
 
