@@ -51,16 +51,20 @@ def _run(args: list[str]) -> float:
     return wall
 
 
+#: The wall-clock timing arrays of a trial file (they differ between any two runs).
+TIMINGS = ("step_time", "model_time", "solve_time")
+
+
 def _same_npz(a: Path, b: Path) -> bool:
     with np.load(a) as x, np.load(b) as y:
-        keys = [k for k in x.files if k != "step_time"]
+        keys = [k for k in x.files if k not in TIMINGS]
         return set(x.files) == set(y.files) and all(np.array_equal(x[k], y[k]) for k in keys)
 
 
 def _strip(d: object) -> object:
     """A record without its wall-clock timings (keys with 'wall_time' or 'step_time')."""
     if isinstance(d, dict):
-        return {k: _strip(v) for k, v in d.items() if "wall_time" not in k and "step_time" not in k}
+        return {k: _strip(v) for k, v in d.items() if "wall_time" not in k and not any(t in k for t in TIMINGS)}
     if isinstance(d, list):
         return [_strip(v) for v in d]
     return d

@@ -144,6 +144,12 @@ def _nav_options(f):
         "a random rigid transform with this target registration error (RMS displacement of the centreline points, "
         "mm; drawn from the trial's seeds); the true airway judges contacts, clearance and reaching.",
     )(f)
+    f = click.option(
+        "--reregister",
+        is_flag=True,
+        help="Assisted mode: estimate the roadmap's offset from the patient near the tip from the camera (the "
+        "openings seen against those the roadmap predicts) and move the roadmap's wall and route back by it.",
+    )(f)
     f = quiet_option(f)
     return f
 
@@ -168,10 +174,11 @@ def _config(
     no_safety_filter=False,
     wall="rigid",
     registration_error_mm=0.0,
+    reregister=False,
 ):
     from cwbc.broncho.navigation import NavigationConfig
 
-    kw = {"registration_error": 1e-3 * float(registration_error_mm)}
+    kw = {"registration_error": 1e-3 * float(registration_error_mm), "reregistration": bool(reregister)}
     if time_limit is not None:
         kw["time_limit"] = time_limit
     if samples is not None:
@@ -250,6 +257,7 @@ def navigate_cmd(
     no_safety_filter,
     model_path,
     registration_error_mm,
+    reregister,
     quiet,
     robot_path,
 ):
@@ -277,7 +285,9 @@ def navigate_cmd(
         raise click.BadParameter("the joystick mode has no task manager; leave --task at balanced", param_hint="--task")
     spec = load_robot(robot_path)
     airway, info = _phantom(phantom_path, phantom_seed)
-    cfg = _config(time_limit, samples, plant, no_shape_feedback, no_safety_filter, wall, registration_error_mm)
+    cfg = _config(
+        time_limit, samples, plant, no_shape_feedback, no_safety_filter, wall, registration_error_mm, reregister
+    )
     det = _detector(detector_kind, detector_model)
     try:
         with trial_backend(jobs, cluster, f"they are in {out_dir}") as backend, progress_bar(not quiet) as progress:
@@ -351,6 +361,7 @@ def study_cmd(
     no_safety_filter,
     model_path,
     registration_error_mm,
+    reregister,
     quiet,
     robot_path,
 ):
@@ -374,7 +385,9 @@ def study_cmd(
         raise click.BadParameter(str(exc), param_hint="--modes") from None
     spec = load_robot(robot_path)
     airway, info = _phantom(phantom_path, phantom_seed)
-    cfg = _config(time_limit, samples, plant, no_shape_feedback, no_safety_filter, wall, registration_error_mm)
+    cfg = _config(
+        time_limit, samples, plant, no_shape_feedback, no_safety_filter, wall, registration_error_mm, reregister
+    )
     kept = f"the finished runs are in {out_dir}/<run>/ (rebuild the table with `cwbc broncho table`)"
     try:
         with trial_backend(jobs, cluster, kept) as backend, progress_bar(not quiet) as progress:

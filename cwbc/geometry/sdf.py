@@ -12,6 +12,7 @@ one step :data:`NORMAL_STEP`.  The shapes with analytic normals (spheres, capsul
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Callable
 
@@ -233,6 +234,15 @@ class GridSDF:
         """The values at flat node indices ``idx`` (a new array)."""
         v: np.ndarray = self._flat[idx]
         return v
+
+    def translated(self, offset: ArrayLike) -> GridSDF:
+        """The same field moved by ``offset (3,)`` m: its value at ``p + offset`` is this
+        field's at ``p``.  A view: the node values (and, for a :class:`LazyGridSDF`, the nodes
+        computed so far and the fill) are shared, only the origin moves."""
+        view = copy.copy(self)
+        o = self.origin + _checks.vec3(offset, "offset")
+        view.origin, view._hi, view._origin_col = o, self._hi + (o - self.origin), o[:, None]
+        return view
 
     def distance(self, points: ArrayLike) -> np.ndarray:
         """Interpolated signed distance of points ``(..., 3)`` -> ``(...)`` (validated)."""

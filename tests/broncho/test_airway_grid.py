@@ -101,6 +101,13 @@ def test_lazy_grid_of_an_analytic_field_matches_the_sampled_grid(rng):
     assert np.array_equal(lazy(p), full(p))
     assert np.array_equal(lazy(p), full(p)) and len(asked) == 1  # the second lookup computes nothing
     assert 0 < lazy.computed < full.values.size
+    # a translated view shares the nodes and the fill: what it computes the original has
+    off = np.array([0.003, 0.0, -0.002])
+    view = lazy.translated(off)
+    q = s.center + rng.uniform(-0.02, 0.02, (500, 3))
+    np.testing.assert_allclose(view(q + off), full(q), rtol=0, atol=1e-15)
+    n_asked = len(asked)
+    assert np.array_equal(lazy(q), full(q)) and len(asked) == n_asked
 
 
 def test_lazy_grid_validation():

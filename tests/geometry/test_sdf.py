@@ -108,3 +108,21 @@ def test_coordinate_major_lookup_is_the_same_lookup(rng):
     keep = cols.copy()
     assert np.array_equal(g.at_columns(cols), g(p))
     assert np.array_equal(cols, keep)
+
+
+def test_translated_grid_is_the_moved_field(rng):
+    """A translated grid is the field moved by the offset: the moved sphere's grid values, at
+    the moved points the old values (to rounding), outside the box too; the original is untouched."""
+    s = Sphere(CENTER, RADIUS)
+    g = GridSDF.sample(s.distance, LO, HI, 0.002)
+    off = np.array([0.0021, -0.0013, 0.0007])
+    moved = g.translated(off)
+    p = np.concatenate([_shell_points(rng, 60), HI + rng.uniform(0.0, 0.01, (6, 3))])
+    np.testing.assert_allclose(moved(p + off), g(p), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(moved.at_columns(np.ascontiguousarray((p + off).T)), g(p), rtol=0, atol=1e-15)
+    # the moved grid samples the moved sphere (the grid's own interpolation error aside)
+    inner = _shell_points(rng, 60)
+    np.testing.assert_allclose(moved(inner + off), Sphere(CENTER + off, RADIUS).distance(inner + off), atol=2e-4)
+    np.testing.assert_array_equal(g.origin, LO)
+    with pytest.raises(ValueError, match="offset"):
+        g.translated([0.0, np.nan, 0.0])

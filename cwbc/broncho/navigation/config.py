@@ -93,7 +93,13 @@ class NavigationConfig:
     route guide use is the airway moved by a random rigid transform of this size
     (:func:`~cwbc.broncho.airway.registration.misregister`; drawn from the trial's seeds), while
     the true airway judges contacts, clearances and reaching and renders the camera images
-    [0.0: the roadmap is the airway].
+    [0.0: the roadmap is the airway].  reregistration : the assisted mode estimates the
+    roadmap's offset from the patient near the tip from the camera (the openings it sees
+    against those the roadmap predicts,
+    :class:`~cwbc.broncho.navigation.reregistration.CameraReregistration`) and moves the
+    roadmap's wall and route back by it [False].  reregistration_prior / reregistration_memory
+    : the estimate's prior standard deviation per axis [0.002 m] and its memory's time constant
+    [15 s].
     max_penetration : the wall's give before it stops the body [0.001 m].  shield_margin : the
     assisted mode's safety filter keeps the body this far from the roadmap's wall (see
     :func:`~cwbc.broncho.navigation.safety._shield`) [0.0005 m; None: no filter].  extension_limit : the segments' extension
@@ -163,6 +169,9 @@ class NavigationConfig:
     episode_gap: float = 1.0
     perception_noise_px: float = 2.0
     registration_error: float = 0.0
+    reregistration: bool = False
+    reregistration_prior: float = 0.002
+    reregistration_memory: float = 15.0
     max_penetration: float = 0.001
     shield_margin: float | None = 0.0005
     extension_limit: float | None = 0.01
@@ -190,6 +199,8 @@ class NavigationConfig:
             "goal_hold",
             "goal_tau",
             "rate_limit",
+            "reregistration_prior",
+            "reregistration_memory",
         ):
             object.__setattr__(self, name, check_number(getattr(self, name), name, strict=True))
         for name in (
@@ -244,6 +255,9 @@ class NavigationConfig:
         if not isinstance(self.shape_feedback, (bool, np.bool_)):
             raise ValueError(f"shape_feedback must be true or false, got {self.shape_feedback!r}")
         object.__setattr__(self, "shape_feedback", bool(self.shape_feedback))
+        if not isinstance(self.reregistration, (bool, np.bool_)):
+            raise ValueError(f"reregistration must be true or false, got {self.reregistration!r}")
+        object.__setattr__(self, "reregistration", bool(self.reregistration))
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)

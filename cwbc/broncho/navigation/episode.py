@@ -37,6 +37,7 @@ from .config import NavigationConfig, _min_lead, check_mode_task, is_assisted, w
 from .joystick import JoystickOperator, TipSteering
 from .perception import Perception, RouteGuide, _branch_at
 from .plant import AirwayPlant, ShapeCorrectedModel, _wall_blocks, compliant_wall_grid
+from .reregistration import CameraReregistration
 from .safety import _shield
 
 __all__ = ["TargetResult", "run_trial", "trial_roadmap", "REGISTRATION_STREAM"]
@@ -130,11 +131,21 @@ def run_trial(
     monitor = ContactMonitor(airway, body_r, release=cfg.release, episode_gap=cfg.episode_gap)
     camera = PinholeCamera(width=cfg.image_size, height=cfg.image_size, fov_deg=cfg.camera_fov_deg)
     mono = MonocularDepth(**dict(cfg.monocular or {}))
-    perception = Perception(
-        airway, camera, mono, detector or ClassicalLumenDetector(), s_cam, cfg.max_selection_angle_deg
-    )
+    detector = detector or ClassicalLumenDetector()
+    perception = Perception(airway, camera, mono, detector, s_cam, cfg.max_selection_angle_deg)
 
-    wall = roadmap.sdf_grid(route, spacing=cfg.wall_grid_spacing)  # the roadmap's wall along the route
+    roadmap_wall = roadmap.sdf_grid(route, spacing=cfg.wall_grid_spacing)  # the roadmap's wall along the route
+    wall = roadmap_wall  # as the navigation uses it: moved back by the re-registration's offset
+    rereg = None
+    if cfg.reregistration and is_assisted(mode):
+        rereg = CameraReregistration(
+            roadmap,
+            camera,
+            blur_px=mono.blur_sigma_px,
+            prior_sd=cfg.reregistration_prior,
+            memory=cfg.reregistration_memory,
+        )
+    offset = np.zeros(3)  # the roadmap's estimated offset from the patient near the tip (m)
     T = cfg.horizon
     if is_assisted(mode):
         ts = TASK_SETTINGS[task]
@@ -185,6 +196,8 @@ def run_trial(
             "tip",
         )
     }
+    if rereg is not None:
+        log["reregistration_offset"] = []
     frames: list[dict[str, Any]] = []
     goal = stage.direction.copy()
     reached = False
@@ -213,6 +226,8 @@ def run_trial(
         log["in_contact"].append(monitor.in_contact)
         log["in_episode"].append(monitor.episodes.active)
         log["tip"].append(tip)
+        if rereg is not None:
+            log["reregistration_offset"].append(offset.copy())
         if np.linalg.norm(tip - tgt.point) <= reach_r and airway.signed_distance(tip) > 0:
             reached = True
             log["speed"].append(0.0)
@@ -227,11 +242,14 @@ def run_trial(
 
         # perception at the camera rate
         if k % cam_every == 0:
-            desired = guide.desired(tip)
+            desired = guide.desired(tip + offset)  # the tip as the (re-registered) roadmap sees it
             # the same perception noise in every mode (the operator's stream: in the joystick
             # mode it interleaves with the motor noise as it always has)
             noise = (rng_op, cfg.perception_noise_px) if cfg.perception_noise_px > 0 else None
             obs = perception.observe(t, tip, tip_R, desired, pixel_noise=noise)
+            if rereg is not None:
+                offset = rereg.update(t, tip, tip_R, obs.estimate)
+                wall = roadmap_wall.translated(-offset)
             # the chosen lumen's bearing; with no opening in view toward the route the previous
             # goal is kept for ``goal_hold`` s (the roadmap's straight line to the next branch
             # cuts corners), then the roadmap's direction is used until an opening is seen again
@@ -337,6 +355,15 @@ def run_trial(
         "route": route,
         "registration": registration,
     }
+    if rereg is not None:  # the estimate against the true offset of the roadmap at the final tip
+        R_reg, t_reg = np.asarray(registration["rotation"]), np.asarray(registration["translation_m"])
+        true_off = R_reg @ log["tip"][-1] + t_reg - log["tip"][-1]
+        rec["reregistration"] = {
+            "offset_m": offset.tolist(),
+            "true_offset_m": true_off.tolist(),
+            "error_m": float(np.linalg.norm(offset - true_off)),
+            "frames": int(rereg.frames),
+        }
     arrays = {k: np.asarray(v) for k, v in log.items()}
     arrays["body_radius"] = np.asarray(body_r)
     arrays["target_point"] = np.asarray(tgt.point)
