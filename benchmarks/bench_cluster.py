@@ -1,15 +1,18 @@
 """The Ray backend against the joblib one, side by side: whole commands, wall time, identity.
 
-    OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/bench_cluster.py [--out DIR] [--repeats N]
+    OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/bench_cluster.py [--out DIR] [--repeats N] [--joined PORT]
 
 Runs, one after the other, as a user would type them (each a fresh process, so every run pays
 its own start-up: Python imports, joblib's worker processes, or the start of a private Ray):
 
-* ``cwbc broncho navigate`` (assisted, 4 targets, ``--time-limit``) with ``--jobs 2`` and with
-  ``--cluster local --jobs 2`` (a 2-CPU private Ray);
+* ``cwbc broncho navigate`` (assisted, 4 targets, ``--time-limit``, by default the command's
+  100 s) with ``--jobs 2`` and with ``--cluster local --jobs 2`` (a 2-CPU private Ray);
 * ``cwbc simulate --scenario circle --trials 50`` (its default 20 s per trial) with ``--jobs 2``
   and ``--cluster local --jobs 2``, and ``--cluster local --jobs 1`` for the scaling from one
-  to two workers (trials per minute, start-up included).
+  to two workers (trials per minute, start-up included);
+* with ``--joined PORT``, both commands also with ``--cluster 127.0.0.1:PORT`` against a 2-CPU
+  cluster started once for the whole benchmark (``ray start --head``), the way a group's
+  cluster is used: the private Ray's start-up (about 7 s here) is then not part of a command.
 
 With ``--repeats N`` every run is made N times (the joblib / Ray order alternating from one
 repeat to the next) and the table shows the median wall times.  Checks that each Ray run's results are the joblib run's (every array and metric but the
@@ -55,6 +58,14 @@ def _run(args: list[str]) -> float:
 TIMINGS = ("step_time", "model_time", "solve_time")
 
 
+def _ray_cli(args: list[str]) -> None:
+    ray = Path(sys.executable).with_name("ray")
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
+    r = subprocess.run([str(ray), *args], env=env, capture_output=True, text=True)
+    if r.returncode != 0:
+        raise SystemExit(f"ray {' '.join(args)} failed ({r.returncode}):\n{r.stdout[-2000:]}\n{r.stderr[-2000:]}")
+
+
 def _same_npz(a: Path, b: Path) -> bool:
     with np.load(a) as x, np.load(b) as y:
         keys = [k for k in x.files if k not in TIMINGS]
@@ -83,9 +94,19 @@ def _identical(a: Path, b: Path, key: str) -> bool:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default=None, help="keep the runs' folders and bench.json here (default: a temp dir)")
-    ap.add_argument("--time-limit", type=float, default=20.0, help="simulated seconds per broncho target")
+    ap.add_argument(
+        "--time-limit", type=float, default=100.0, help="simulated seconds per broncho target (the command's default)"
+    )
     ap.add_argument("--trials", type=int, default=50, help="simulate trials")
     ap.add_argument("--repeats", type=int, default=1, help="runs of each command (median wall time)")
+    ap.add_argument(
+        "--joined",
+        type=int,
+        default=None,
+        metavar="PORT",
+        help="also time both commands joining a running 2-CPU cluster (`ray start --head --port PORT`, "
+        "started and stopped here): a research group's cluster is up before the command",
+    )
     a = ap.parse_args()
     root = Path(a.out) if a.out else Path(tempfile.mkdtemp(prefix="bench_cluster_"))
     root.mkdir(parents=True, exist_ok=True)
@@ -99,14 +120,23 @@ def main() -> None:
         "simulate ray": [*sim, "--cluster", "local", "--jobs", "2", "--out", str(root / "sim-ray")],
         "simulate ray 1 worker": [*sim, "--cluster", "local", "--jobs", "1", "--out", str(root / "sim-ray1")],
     }
+    if a.joined is not None:
+        addr = f"127.0.0.1:{a.joined}"
+        runs["broncho ray joined"] = [*nav, "--cluster", addr, "--jobs", "2", "--out", str(root / "nav-joined")]
+        runs["simulate ray joined"] = [*sim, "--cluster", addr, "--jobs", "2", "--out", str(root / "sim-joined")]
+        _ray_cli(["start", "--head", "--port", str(a.joined), "--num-cpus", "2", "--include-dashboard=false"])
     walls: dict[str, list[float]] = {name: [] for name in runs}
-    for rep in range(a.repeats):
-        names = list(runs)
-        if rep % 2:  # alternate which of each pair goes first
-            names = [names[1], names[0], names[3], names[2], names[4]]
-        for name in names:
-            walls[name].append(_run(runs[name]))
-            print(f"repeat {rep + 1}, {name}: {walls[name][-1]:.1f} s", file=sys.stderr)
+    try:
+        for rep in range(a.repeats):
+            names = list(runs)
+            if rep % 2:  # alternate which of each pair goes first
+                names = [names[1], names[0], names[3], names[2], *names[4:]]
+            for name in names:
+                walls[name].append(_run(runs[name]))
+                print(f"repeat {rep + 1}, {name}: {walls[name][-1]:.1f} s", file=sys.stderr)
+    finally:
+        if a.joined is not None:
+            _ray_cli(["stop"])
     wall = {name: float(np.median(w)) for name, w in walls.items()}
     same_nav = _identical(root / "nav-joblib", root / "nav-ray", "targets")
     same_sim = _identical(root / "sim-joblib", root / "sim-ray", "trials") and _identical(
@@ -129,6 +159,19 @@ def main() -> None:
         f"| simulate circle, {a.trials} trials, --cluster local --jobs 1 (1 CPU) | {wall['simulate ray 1 worker']:.1f} "
         f"| | | {same_sim} | {per_min['simulate ray 1 worker']:.1f} |",
     ]
+    if a.joined is not None:
+        same_joined = _identical(root / "nav-joblib", root / "nav-joined", "targets") and _identical(
+            root / "sim-joblib", root / "sim-joined", "trials"
+        )
+        for name, ref, goal in (
+            ("broncho ray joined", "broncho joblib", 1.10),
+            ("simulate ray joined", "simulate joblib", 1.20),
+        ):
+            r = wall[name] / wall[ref]
+            rows.append(
+                f"| {name.split()[0]}, joining a running 2-CPU cluster | {wall[name]:.1f} | {r:.3f} | "
+                f"<= {goal:.2f} {'met' if r <= goal else 'missed'} | {same_joined} | |"
+            )
     scaling = per_min["simulate ray"] / per_min["simulate ray 1 worker"]
     table = "\n".join(rows) + f"\n\nray, 1 -> 2 workers: {scaling:.2f}x the trials per minute (start-up included)\n"
     print(table)
