@@ -31,6 +31,7 @@ from typing import Any, Protocol, TypeVar, runtime_checkable
 
 import numpy as np
 
+from ._checks import check_int
 from .io import write_json_atomic
 
 __all__ = [
@@ -63,10 +64,8 @@ class ProgressCallback(Protocol):
 
 # ------------------------------------------------------------------------------ validation
 def check_seed(seed: object, name: str = "seed") -> int:
-    """``seed`` as an int; a clear error unless it is a non-negative integer."""
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"{name} must be a non-negative integer, got {seed!r}")
-    return int(seed)
+    """``seed`` as an int >= 0 (numpy integers accepted, bools refused), else ``ValueError``."""
+    return check_int(seed, name, 0)
 
 
 def check_jobs(jobs: object) -> int:

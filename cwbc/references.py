@@ -58,6 +58,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy.optimize import least_squares
 
+from ._checks import check_number, check_range
 from .io import read_text
 from .model import jacobian, tip
 from .robot import RobotSpec
@@ -149,16 +150,6 @@ _FORMULAS: Mapping[str, Callable[[np.ndarray, Mapping[str, float]], np.ndarray]]
 )
 
 
-def _positive(value: Any, name: str) -> float:
-    try:
-        out = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number, got {value!r}") from None
-    if not math.isfinite(out) or out <= 0:
-        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
-    return out
-
-
 class Reference:
     """A tip reference ``p(t)``: positions (m) at times (s) in ``[0, duration]``, held after.
 
@@ -177,8 +168,8 @@ class Reference:
 
     def sample(self, dt: float, duration: float | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Times ``k dt, k = 0..N`` with ``N = round(duration / dt)`` and positions ``(N+1, 3)``."""
-        dt = _positive(dt, "dt (control period, s)")
-        duration = self.duration if duration is None else _positive(duration, "duration (s)")
+        dt = check_number(dt, "dt (control period, s)", strict=True)
+        duration = self.duration if duration is None else check_number(duration, "duration (s)", strict=True)
         n = int(round(duration / dt))
         t = dt * np.arange(n + 1)
         return t, self.positions(t)
@@ -223,17 +214,11 @@ class AnalyticReference(Reference):
         if missing:
             raise ValueError(f"{self.kind} reference: missing parameter(s) {sorted(missing)}")
         for k, v in given.items():
-            try:
-                fv = float(v)
-            except (TypeError, ValueError):
-                raise ValueError(f"{self.kind} reference: parameter {k} must be a number, got {v!r}") from None
-            if not math.isfinite(fv):
-                raise ValueError(f"{self.kind} reference: parameter {k} must be finite, got {v!r}")
-            full[k] = fv
+            full[k] = check_range(v, f"{self.kind} reference: parameter {k}")
         if "T" in full:
-            _positive(full["T"], f"{self.kind} reference: period T")
+            check_number(full["T"], f"{self.kind} reference: period T", strict=True)
         object.__setattr__(self, "params", MappingProxyType(full))
-        object.__setattr__(self, "duration", _positive(self.duration, "duration (s)"))
+        object.__setattr__(self, "duration", check_number(self.duration, "duration (s)", strict=True))
         object.__setattr__(self, "_fn", _FORMULAS[self.kind])
 
     @property

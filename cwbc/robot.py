@@ -52,7 +52,7 @@ except ModuleNotFoundError:  # pragma: no cover - Python 3.10
 
 import tomli_w
 
-from ._checks import check_keys
+from ._checks import bounded, check_keys, check_range, validate_fields
 from .io import read_text, write_text_atomic
 
 __all__ = ["SegmentSpec", "PlantParams", "RobotSpec", "TENDON_ANGLES", "as_actuation"]
@@ -64,22 +64,11 @@ _SEGMENT_KEYS = {"l0", "d", "dl_limits", "c_limits"}
 _ROBOT_KEYS = {"name", "segments", "plant"}
 
 
-def _finite_float(value: Any, field_name: str) -> float:
-    # value: whatever a TOML table or a caller passed; anything float() accepts is a number
-    try:
-        out = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{field_name} must be a number, got {value!r}") from None
-    if not math.isfinite(out):
-        raise ValueError(f"{field_name} must be finite, got {value!r}")
-    return out
-
-
 def _limits(value: object, field_name: str) -> tuple[float, float]:
     if isinstance(value, (str, bytes)) or not isinstance(value, Sequence) or len(value) != 2:
         raise ValueError(f"{field_name} must be a pair (lo, hi) of numbers in metres, got {value!r}")
-    lo = _finite_float(value[0], f"{field_name}[0]")
-    hi = _finite_float(value[1], f"{field_name}[1]")
+    lo = check_range(value[0], f"{field_name}[0]")
+    hi = check_range(value[1], f"{field_name}[1]")
     if not lo < hi:
         raise ValueError(f"{field_name} must satisfy lo < hi, got ({lo}, {hi})")
     return lo, hi
@@ -107,12 +96,8 @@ class SegmentSpec:
     c_limits: tuple[float, float] = (-0.015, 0.015)
 
     def __post_init__(self) -> None:
-        l0 = _finite_float(self.l0, "l0")
-        d = _finite_float(self.d, "d")
-        if l0 <= 0:
-            raise ValueError(f"l0 (segment rest length) must be > 0 m, got {l0}")
-        if d <= 0:
-            raise ValueError(f"d (cable offset) must be > 0 m, got {d}")
+        l0 = check_range(self.l0, "l0 (segment rest length)", 0.0, lo_open=True, unit="m")
+        d = check_range(self.d, "d (cable offset)", 0.0, lo_open=True, unit="m")
         dl = _limits(self.dl_limits, "dl_limits")
         c = _limits(self.c_limits, "c_limits")
         if l0 + dl[0] <= 0:
@@ -154,7 +139,7 @@ class SegmentSpec:
 def _vec3(value: object, field_name: str) -> tuple[float, float, float]:
     if isinstance(value, (str, bytes)) or not isinstance(value, Sequence) or len(value) != 3:
         raise ValueError(f"{field_name} must be a list of 3 numbers, got {value!r}")
-    return tuple(_finite_float(v, f"{field_name}[{i}]") for i, v in enumerate(value))  # type: ignore[return-value]
+    return tuple(check_range(v, f"{field_name}[{i}]") for i, v in enumerate(value))  # type: ignore[return-value]
 
 
 @dataclass(frozen=True)
@@ -177,27 +162,19 @@ class PlantParams:
     weight moves the tip by a few millimetres when the robot is bent.
     """
 
-    youngs_modulus: float = 8.0e6
-    shear_modulus: float = 2.76e6  # Poisson ratio about 0.45
-    rod_radius: float = 0.0085
-    density: float = 1100.0
+    youngs_modulus: float = bounded(8.0e6, gt=0, unit="Pa")
+    shear_modulus: float = bounded(2.76e6, gt=0, unit="Pa")  # Poisson ratio about 0.45
+    rod_radius: float = bounded(0.0085, gt=0, unit="m")
+    density: float = bounded(1100.0, gt=0, unit="kg/m^3")
     gravity: tuple[float, float, float] = (0.0, 0.0, -9.81)
     tip_force: tuple[float, float, float] = (0.0, 0.0, 0.0)
     tip_moment: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    tendon_coupling: float = 0.03
+    tendon_coupling: float = bounded(0.03, ge=0, le=1)
 
     def __post_init__(self) -> None:
-        for name in ("youngs_modulus", "shear_modulus", "rod_radius", "density"):
-            v = _finite_float(getattr(self, name), name)
-            if v <= 0:
-                raise ValueError(f"plant.{name} must be > 0, got {v}")
-            object.__setattr__(self, name, v)
+        validate_fields(self, "plant.")
         for name in ("gravity", "tip_force", "tip_moment"):
             object.__setattr__(self, name, _vec3(getattr(self, name), f"plant.{name}"))
-        c = _finite_float(self.tendon_coupling, "plant.tendon_coupling")
-        if not 0.0 <= c <= 1.0:
-            raise ValueError(f"plant.tendon_coupling must be in [0, 1], got {c}")
-        object.__setattr__(self, "tendon_coupling", c)
 
     @property
     def area(self) -> float:

@@ -47,7 +47,7 @@ def test_trial_seeds_are_the_children_of_the_run_seed():
 
 @pytest.mark.parametrize("bad", [-1, 1.5, True, "0"])
 def test_bad_seed_is_refused(bad):
-    with pytest.raises(ValueError, match="seed must be a non-negative integer"):
+    with pytest.raises(ValueError, match="seed must be an integer >= 0"):
         trial_seeds(bad, 2)
 
 

@@ -22,9 +22,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .._checks import check_int, check_number
+from .._checks import bounded, flag, validate_fields
 from ..geometry import ObstacleLike
-from ..model.kinematics import check_points_per_segment
 from ..model.symbolic import symbolic_model
 from ..robot import RobotSpec
 from .costs import CostWeights
@@ -70,27 +69,18 @@ class PDConfig:
     points_per_segment : only for the runner's shape reference (the PD ignores shape).
     """
 
-    kp: float = 16.0
-    kd: float = 0.1
-    damping: float = 0.5
-    max_step: float | None = 2e-3
-    feedforward: bool = True
-    dt: float = 0.05
-    horizon: int = 10
-    points_per_segment: int = 10
+    kp: float = bounded(16.0, gt=0)
+    kd: float = bounded(0.1, ge=0)
+    damping: float = bounded(0.5, gt=0)
+    max_step: float | None = bounded(2e-3, gt=0, optional=True)
+    feedforward: bool = flag(True)
+    dt: float = bounded(0.05, gt=0)
+    horizon: int = bounded(10, ge=1, integer=True)
+    points_per_segment: int = bounded(10, ge=1, integer=True)
     seed: int = 0
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "kp", check_number(self.kp, "kp", strict=True))
-        object.__setattr__(self, "kd", check_number(self.kd, "kd"))
-        object.__setattr__(self, "damping", check_number(self.damping, "damping", strict=True))
-        if self.max_step is not None:
-            object.__setattr__(self, "max_step", check_number(self.max_step, "max_step", strict=True))
-        object.__setattr__(self, "dt", check_number(self.dt, "dt", strict=True))
-        object.__setattr__(self, "horizon", check_int(self.horizon, "horizon"))
-        object.__setattr__(self, "points_per_segment", check_points_per_segment(self.points_per_segment))
-        if not isinstance(self.feedforward, bool):
-            raise ValueError(f"feedforward must be true or false, got {self.feedforward!r}")
+        validate_fields(self)
 
 
 class JacobianPD(_Bounds):

@@ -12,6 +12,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+from .._checks import bounded, validate_fields
 from .validation import validate_number
 
 __all__ = [
@@ -50,34 +51,24 @@ class ModeSettings:
         weight change takes (> 0).
     """
 
-    clearance_extra: float = 0.01
-    clearance_obs_scale: float = 10.0
-    advance_tip_scale: float = 3.0
-    advance_shape_scale: float = 0.02
-    advance_u_scale: float = 0.2
-    directional_along: float = 2.0
-    directional_across: float = 0.2
-    free_shape_scale: float = 0.0
-    stiff_shape_scale: float = 5.0
-    stiff_range_fraction: float = 0.2
-    transition_time: float = 0.5
-    rate_limit: float = 0.05
-    balanced_speed: float = 0.5
-    advance_speed: float = 1.0
-    clearance_speed: float = 0.4
+    clearance_extra: float = bounded(0.01, ge=0, unit="m")
+    clearance_obs_scale: float = bounded(10.0, gt=0)
+    advance_tip_scale: float = bounded(3.0, gt=0)
+    advance_shape_scale: float = bounded(0.02, ge=0)
+    advance_u_scale: float = bounded(0.2, ge=0)
+    directional_along: float = bounded(2.0, ge=0)
+    directional_across: float = bounded(0.2, ge=0)
+    free_shape_scale: float = bounded(0.0, ge=0)
+    stiff_shape_scale: float = bounded(5.0, ge=0)
+    stiff_range_fraction: float = bounded(0.2, ge=0, le=1)
+    transition_time: float = bounded(0.5, gt=0, unit="s")
+    rate_limit: float = bounded(0.05, gt=0, unit="m/s")
+    balanced_speed: float = bounded(0.5, gt=0, le=1, unit="(fraction of rate_limit)")
+    advance_speed: float = bounded(1.0, gt=0, le=1, unit="(fraction of rate_limit)")
+    clearance_speed: float = bounded(0.4, gt=0, le=1, unit="(fraction of rate_limit)")
 
     def __post_init__(self) -> None:
-        for f in dataclasses.fields(self):
-            object.__setattr__(self, f.name, validate_number(getattr(self, f.name), f"ModeSettings.{f.name}", 0.0))
-        if self.stiff_range_fraction > 1:
-            raise ValueError(f"ModeSettings.stiff_range_fraction must be in [0, 1], got {self.stiff_range_fraction}")
-        for name in ("balanced_speed", "advance_speed", "clearance_speed"):
-            v = getattr(self, name)
-            if not 0 < v <= 1:
-                raise ValueError(f"ModeSettings.{name} is a fraction of rate_limit in (0, 1], got {v}")
-        for name in ("transition_time", "rate_limit", "clearance_obs_scale", "advance_tip_scale"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"ModeSettings.{name} must be > 0, got {getattr(self, name)}")
+        validate_fields(self, "ModeSettings.")
 
     def to_dict(self) -> dict[str, float]:
         return dataclasses.asdict(self)

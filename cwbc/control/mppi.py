@@ -82,10 +82,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .._checks import check_int, check_number, config_from_dict
+from .._checks import bounded, check_number, choice, config_from_dict, flag, validate_fields
 from ..geometry import ObstacleLike
 from ..model.jacobian import DEFAULT_EPS
-from ..model.kinematics import backbone, check_points_per_segment
+from ..model.kinematics import backbone
 from ..robot import RobotSpec
 from .costs import CostWeights, horizon_cost, tip_nullspace_projector
 from .interface import BackboneModel, ControlInfo, _Bounds, _Weights
@@ -164,30 +164,30 @@ class MPPIConfig:
         samples (0 = ``samples``, else in [2, samples]).
     """
 
-    samples: int = 1000
-    horizon: int = 10
-    temperature: float = 1e-3
+    samples: int = bounded(1000, ge=2, integer=True)
+    horizon: int = bounded(10, ge=1, integer=True)
+    temperature: float = bounded(1e-3, gt=0)
     noise_sigma: float | Sequence[float] = 3e-4
-    noise_knots: int = 2
-    dt: float = 0.05
-    seed: int = 0
-    rollout: str = "linear"
-    points_per_segment: int = 10
-    include_nominal: bool = True
-    control_cost: float = 0.0
-    lq_guide: float = 0.75
-    guide_noise_scale: float = 0.1
-    max_step: float | None = 2e-3
-    iterations: int = 2
-    refine_sigma_scale: float = 0.5
-    refine_blend: float = 0.5
-    refine_nullspace: float = 3.0
-    refine_samples: int = 0
+    noise_knots: int = bounded(2, ge=1, integer=True)
+    dt: float = bounded(0.05, gt=0)
+    seed: int = bounded(0, ge=0, integer=True)
+    rollout: str = choice("linear", ROLLOUTS)
+    points_per_segment: int = bounded(10, ge=1, integer=True)
+    include_nominal: bool = flag(True)
+    control_cost: float = bounded(0.0, ge=0, le=1)
+    lq_guide: float = bounded(0.75, ge=0, le=1)
+    guide_noise_scale: float = bounded(0.1, gt=0)
+    max_step: float | None = bounded(2e-3, gt=0, optional=True)
+    iterations: int = bounded(2, ge=1, integer=True)
+    refine_sigma_scale: float = bounded(0.5, gt=0)
+    refine_blend: float = bounded(0.5, ge=0, le=1)
+    refine_nullspace: float = bounded(3.0, ge=0)
+    refine_samples: int = bounded(0, ge=0, integer=True)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "samples", check_int(self.samples, "samples", 2))
-        object.__setattr__(self, "horizon", check_int(self.horizon, "horizon", 1))
-        object.__setattr__(self, "temperature", check_number(self.temperature, "temperature", strict=True))
+        if isinstance(self.max_step, float) and self.max_step == math.inf:
+            object.__setattr__(self, "max_step", None)  # inf (TOML has no null) = no trust region
+        validate_fields(self)
         raw = self.noise_sigma
         sig: tuple[float, ...]
         bad = f"noise_sigma must be a number or a sequence of numbers (metres), got {raw!r}"
@@ -207,51 +207,11 @@ class MPPIConfig:
         if all(s == 0 for s in sig):
             raise ValueError("noise_sigma must have at least one entry > 0 (otherwise MPPI cannot explore)")
         object.__setattr__(self, "noise_sigma", sig[0] if len(sig) == 1 else sig)
-        knots = check_int(self.noise_knots, "noise_knots", 1)
-        if knots > self.horizon:
-            raise ValueError(f"noise_knots must be in [1, horizon = {self.horizon}], got {knots}")
-        object.__setattr__(self, "noise_knots", knots)
-        object.__setattr__(self, "dt", check_number(self.dt, "dt", strict=True))
-        object.__setattr__(self, "seed", validate_seed(self.seed))
-        if self.rollout not in ROLLOUTS:
-            raise ValueError(f"rollout must be one of {ROLLOUTS}, got {self.rollout!r}")
-        object.__setattr__(self, "points_per_segment", check_points_per_segment(self.points_per_segment))
-        if not isinstance(self.include_nominal, (bool, np.bool_)):
-            raise ValueError(f"include_nominal must be true or false, got {self.include_nominal!r}")
-        object.__setattr__(self, "include_nominal", bool(self.include_nominal))
-        g = check_number(self.control_cost, "control_cost")
-        if g > 1:
-            raise ValueError(f"control_cost (gamma) must be in [0, 1], got {g}")
-        object.__setattr__(self, "control_cost", g)
-        f = check_number(self.lq_guide, "lq_guide")
-        if f > 1:
-            raise ValueError(f"lq_guide (fraction of samples) must be in [0, 1], got {f}")
-        object.__setattr__(self, "lq_guide", f)
-        object.__setattr__(
-            self, "guide_noise_scale", check_number(self.guide_noise_scale, "guide_noise_scale", strict=True)
-        )
-        object.__setattr__(self, "iterations", check_int(self.iterations, "iterations", 1))
-        object.__setattr__(
-            self, "refine_sigma_scale", check_number(self.refine_sigma_scale, "refine_sigma_scale", strict=True)
-        )
-        b = check_number(self.refine_blend, "refine_blend")
-        if b > 1:
-            raise ValueError(f"refine_blend (fraction of samples) must be in [0, 1], got {b}")
-        object.__setattr__(self, "refine_blend", b)
-        object.__setattr__(self, "refine_nullspace", check_number(self.refine_nullspace, "refine_nullspace"))
-        rs = check_int(self.refine_samples, "refine_samples", 0)
+        if self.noise_knots > self.horizon:
+            raise ValueError(f"noise_knots must be in [1, horizon = {self.horizon}], got {self.noise_knots}")
+        rs = self.refine_samples
         if rs == 1 or rs > self.samples:
             raise ValueError(f"refine_samples must be 0 (= samples) or in [2, samples = {self.samples}], got {rs}")
-        object.__setattr__(self, "refine_samples", rs)
-        if self.max_step is not None:
-            if (
-                isinstance(self.max_step, (int, float))
-                and not isinstance(self.max_step, bool)
-                and self.max_step == math.inf
-            ):
-                object.__setattr__(self, "max_step", None)  # inf (TOML has no null) = no trust region
-            else:
-                object.__setattr__(self, "max_step", check_number(self.max_step, "max_step", strict=True))
 
     def sigma_vector(self, spec: RobotSpec) -> np.ndarray:
         """``noise_sigma`` expanded to shape (nq,) for ``spec``."""

@@ -28,11 +28,11 @@ from typing import TYPE_CHECKING, Any, TypeVar
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .._checks import check_int, check_number
+from .._checks import bounded, validate_fields
 from ..experiment import ProgressCallback
 from ..geometry import ObstacleLike
 from ..io import write_text_atomic
-from ..model.kinematics import backbone, check_points_per_segment
+from ..model.kinematics import backbone
 from ..robot import RobotSpec
 from .interface import ControlInfo, _Bounds
 from .validation import validate_instance, validate_q, validate_seed, validate_shape_ref, validate_tip_ref
@@ -77,27 +77,28 @@ class PolicyConfig:
     """
 
     hidden: tuple[int, ...] = (256, 256)
-    input_points_per_segment: int = 2
-    n_states: int = 50_000
-    iterations: int = 10000
-    batch: int = 256
-    lr: float = 1e-3
-    w_tip: float = 1.0
-    w_u: float = 0.02
-    w_shape: float = 1.0
-    w_shape_change: float = 0.1
-    far_fraction: float = 0.5
-    near_scale: float = 3e-3
-    shape_target_fraction: float = 0.5
+    input_points_per_segment: int = bounded(2, ge=1, integer=True)
+    n_states: int = bounded(50_000, ge=1, integer=True)
+    iterations: int = bounded(10000, ge=1, integer=True)
+    batch: int = bounded(256, ge=1, integer=True)
+    lr: float = bounded(1e-3, gt=0)
+    w_tip: float = bounded(1.0, ge=0)
+    w_u: float = bounded(0.02, ge=0)
+    w_shape: float = bounded(1.0, ge=0)
+    w_shape_change: float = bounded(0.1, ge=0)
+    far_fraction: float = bounded(0.5, ge=0, le=1)
+    near_scale: float = bounded(3e-3, gt=0)
+    shape_target_fraction: float = bounded(0.5, ge=0, le=1)
     obstacle: tuple[float, float, float, float] | None = None
-    clearance: float = 0.02
-    w_obs: float = 10.0
-    points_per_segment: int = 10
-    seed: int = 0
-    dt: float = 0.05
-    horizon: int = 10
+    clearance: float = bounded(0.02, ge=0)
+    w_obs: float = bounded(10.0, ge=0)
+    points_per_segment: int = bounded(10, ge=1, integer=True)
+    seed: int = bounded(0, ge=0, integer=True)
+    dt: float = bounded(0.05, gt=0)
+    horizon: int = bounded(10, ge=1, integer=True)
 
     def __post_init__(self) -> None:
+        validate_fields(self)
         try:
             hidden = tuple(int(h) for h in self.hidden)
         except (TypeError, ValueError):
@@ -105,23 +106,11 @@ class PolicyConfig:
         if not hidden or min(hidden) < 1:
             raise ValueError(f"hidden must hold at least one width >= 1, got {self.hidden!r}")
         object.__setattr__(self, "hidden", hidden)
-        for name in ("n_states", "iterations", "batch", "input_points_per_segment", "horizon"):
-            object.__setattr__(self, name, check_int(getattr(self, name), name))
-        object.__setattr__(self, "points_per_segment", check_points_per_segment(self.points_per_segment))
         if self.points_per_segment % self.input_points_per_segment:
             raise ValueError(
                 f"input_points_per_segment ({self.input_points_per_segment}) must divide points_per_segment "
                 f"({self.points_per_segment})"
             )
-        for name in ("lr", "near_scale", "dt"):
-            object.__setattr__(self, name, check_number(getattr(self, name), name, strict=True))
-        for name in ("w_tip", "w_u", "w_shape", "w_shape_change", "clearance", "w_obs"):
-            object.__setattr__(self, name, check_number(getattr(self, name), name))
-        for name in ("far_fraction", "shape_target_fraction"):
-            v = check_number(getattr(self, name), name)
-            if v > 1:
-                raise ValueError(f"{name} must be in [0, 1], got {v}")
-            object.__setattr__(self, name, v)
         if self.obstacle is not None:
             try:
                 ob = tuple(float(v) for v in self.obstacle)
@@ -132,7 +121,6 @@ class PolicyConfig:
             if len(ob) != 4 or not all(math.isfinite(v) for v in ob) or ob[3] < 0:
                 raise ValueError(f"obstacle must be None or (x, y, z, radius >= 0) in metres, got {self.obstacle!r}")
             object.__setattr__(self, "obstacle", ob)
-        validate_seed(self.seed)
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)

@@ -13,7 +13,8 @@ from typing import Any, TypeVar
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .._checks import check_finite, float_array
+from .._checks import check_finite, check_range, float_array
+from ..experiment import check_seed
 from ..geometry import ObstacleLike, ObstacleSet, SDFObstacle, as_obstacle_set
 from ..robot import RobotSpec
 
@@ -48,31 +49,16 @@ def validate_instance(value: object, cls: type[_T], name: str) -> _T:
     return value
 
 
-def validate_seed(seed: object, name: str = "seed") -> int:
-    """``seed`` as an int >= 0 (numpy integers accepted, bools refused), else ``ValueError``."""
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"{name} must be a non-negative integer, got {seed!r}")
-    return int(seed)
+#: ``seed`` as an int >= 0 (numpy integers accepted, bools refused), else ``ValueError``.
+validate_seed = check_seed
 
 
 def validate_number(
     v: Any, name: str, lo: float | None = None, hi: float | None = None, open_lo: bool = False
 ) -> float:
     """``v`` as a finite float in ``[lo, hi]`` (``(lo, hi]`` when ``open_lo``; a None end is
-    unbounded), else ``ValueError`` naming ``name`` and the bound."""
-    if isinstance(v, bool):
-        raise ValueError(f"{name} must be a number, got {v!r}")
-    try:
-        f = float(v)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number, got {v!r}") from None
-    if not math.isfinite(f):
-        raise ValueError(f"{name} must be finite, got {v!r}")
-    if lo is not None and (f < lo or (open_lo and f == lo)):
-        raise ValueError(f"{name} must be {'>' if open_lo else '>='} {lo}, got {f}")
-    if hi is not None and f > hi:
-        raise ValueError(f"{name} must be <= {hi}, got {f}")
-    return f
+    unbounded), else ``ValueError`` naming ``name`` and the range (:func:`~cwbc._checks.check_range`)."""
+    return check_range(v, name, -math.inf if lo is None else lo, math.inf if hi is None else hi, lo_open=open_lo)
 
 
 def validate_q(spec: RobotSpec, q: ArrayLike, name: str = "q") -> np.ndarray:

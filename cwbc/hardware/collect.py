@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from .._checks import bounded, validate_fields
 from ..experiment import ProgressCallback, provenance
 from ..robot import RobotSpec
 from . import protocol as P
@@ -51,17 +52,6 @@ __all__ = ["CollectConfig", "CollectResult", "Excitation", "collect_dataset", "c
 
 #: Bins per actuator range for the coverage figure (fraction of bins holding a kept sample).
 COVERAGE_BINS = 10
-
-
-def _num(v: Any, name: str, lo: float, hi: float, unit: str, lo_open: bool = True) -> float:
-    try:
-        f = float(v)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number ({unit}), got {v!r}") from None
-    ok = math.isfinite(f) and (f > lo if lo_open else f >= lo) and f <= hi
-    if not ok:
-        raise ValueError(f"{name} must be in {'(' if lo_open else '['}{lo:g}, {hi:g}] {unit}, got {v!r}")
-    return f
 
 
 @dataclass(frozen=True)
@@ -79,39 +69,23 @@ class CollectConfig:
     known (None: any whole number of points per segment).
     """
 
-    duration_s: float = 60.0
-    rate_hz: float = 50.0
-    max_rate: float = 0.02
-    margin: float = 0.05
-    step: float = 0.3
-    dwell_s: float = 0.4
-    settle_s: float = 0.15
-    steady_tol: float = 5e-5
-    max_gap_s: float = 0.05
-    seed: int = 0
-    stale_s: float = 0.2
-    handshake_timeout_s: float = 2.0
-    shape_timeout_s: float = 2.0
-    points_per_segment: int | None = None
+    duration_s: float = bounded(60.0, gt=0, le=1e7, unit="s")
+    rate_hz: float = bounded(50.0, gt=0, le=1e4, unit="Hz")
+    max_rate: float = bounded(0.02, gt=0, le=10, unit="m/s")
+    margin: float = bounded(0.05, ge=0, le=0.45, unit="(fraction of each range)")
+    step: float = bounded(0.3, gt=0, le=1, unit="(fraction of each range)")
+    dwell_s: float = bounded(0.4, ge=0, le=1e4, unit="s")
+    settle_s: float = bounded(0.15, ge=0, le=1e4, unit="s")
+    steady_tol: float = bounded(5e-5, gt=0, le=0.01, unit="m")
+    max_gap_s: float = bounded(0.05, gt=0, le=10, unit="s")
+    seed: int = bounded(0, ge=0, integer=True)
+    stale_s: float = bounded(0.2, gt=0, le=60, unit="s")
+    handshake_timeout_s: float = bounded(2.0, gt=0, le=600, unit="s")
+    shape_timeout_s: float = bounded(2.0, gt=0, le=600, unit="s")
+    points_per_segment: int | None = bounded(None, ge=1, integer=True, optional=True)
 
     def __post_init__(self) -> None:
-        _num(self.duration_s, "duration_s", 0, 1e7, "s")
-        _num(self.rate_hz, "rate_hz", 0, 1e4, "Hz")
-        _num(self.max_rate, "max_rate", 0, 10, "m/s")
-        _num(self.margin, "margin", 0, 0.45, "(fraction of each range)", lo_open=False)
-        _num(self.step, "step", 0, 1, "(fraction of each range)")
-        _num(self.dwell_s, "dwell_s", 0, 1e4, "s", lo_open=False)
-        _num(self.settle_s, "settle_s", 0, 1e4, "s", lo_open=False)
-        _num(self.steady_tol, "steady_tol", 0, 0.01, "m")
-        _num(self.max_gap_s, "max_gap_s", 0, 10, "s")
-        _num(self.stale_s, "stale_s", 0, 60, "s")
-        _num(self.handshake_timeout_s, "handshake_timeout_s", 0, 600, "s")
-        _num(self.shape_timeout_s, "shape_timeout_s", 0, 600, "s")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
-            raise ValueError(f"seed must be an integer >= 0, got {self.seed!r}")
-        pps = self.points_per_segment
-        if pps is not None and (isinstance(pps, bool) or not isinstance(pps, int) or pps < 1):
-            raise ValueError(f"points_per_segment must be an integer >= 1 or None, got {pps!r}")
+        validate_fields(self)
         if 1.0 / self.rate_hz >= self.stale_s:
             raise ValueError(f"the period 1/rate_hz = {1 / self.rate_hz:g} s must be shorter than stale_s")
         if self.dwell_s < self.settle_s:

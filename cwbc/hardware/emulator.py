@@ -45,6 +45,7 @@ from typing import Any
 
 import numpy as np
 
+from .._checks import bounded, choice, validate_fields
 from ..model import backbone
 from ..plant import PLANT_KINDS, CosseratPlant
 from ..robot import RobotSpec
@@ -53,22 +54,6 @@ from . import protocol as P
 __all__ = ["EmulatorConfig", "RobotEmulator", "PLANTS"]
 
 PLANTS = PLANT_KINDS  # the plants by name: cwbc.plant.PLANT_KINDS
-
-
-def _prob(v: float, name: str) -> float:
-    v = float(v)
-    if not 0.0 <= v <= 1.0:
-        raise ValueError(f"{name} must be a probability in [0, 1], got {v}")
-    return v
-
-
-def _opt_nonneg(v: float | None, name: str) -> float | None:
-    if v is None:
-        return None
-    v = float(v)
-    if not (math.isfinite(v) and v >= 0):
-        raise ValueError(f"{name} must be a non-negative number of seconds, got {v}")
-    return v
 
 
 @dataclass(frozen=True)
@@ -83,48 +68,27 @@ class EmulatorConfig:
     below 2**32 makes the 32-bit clock wrap during a run.
     """
 
-    plant: str = "nominal"
-    telemetry_hz: float = 200.0
-    shape_hz: float = 0.0
-    points_per_segment: int = 10
-    lag_s: float = 0.02
-    noise_m: float = 0.0
-    watchdog_s: float = 0.25
-    drop: float = 0.0
-    corrupt: float = 0.0
-    delay_ms: float = 0.0
-    freeze_after_s: float | None = None
-    fault_after_s: float | None = None
-    nak_after_s: float | None = None
-    n_actuators: int | None = None
+    plant: str = choice("nominal", PLANTS)
+    telemetry_hz: float = bounded(200.0, gt=0, unit="Hz")
+    shape_hz: float = bounded(0.0, ge=0, unit="Hz")
+    points_per_segment: int = bounded(10, ge=1, integer=True)
+    lag_s: float = bounded(0.02, ge=0, unit="s")
+    noise_m: float = bounded(0.0, ge=0, unit="m")
+    watchdog_s: float = bounded(0.25, gt=0, unit="s")
+    drop: float = bounded(0.0, ge=0, le=1)
+    corrupt: float = bounded(0.0, ge=0, le=1)
+    delay_ms: float = bounded(0.0, ge=0, unit="ms")
+    freeze_after_s: float | None = bounded(None, ge=0, optional=True, unit="s")
+    fault_after_s: float | None = bounded(None, ge=0, optional=True, unit="s")
+    nak_after_s: float | None = bounded(None, ge=0, optional=True, unit="s")
+    n_actuators: int | None = bounded(None, ge=1, integer=True, optional=True)
     firmware: str = "cwbc-emulator"
-    wire_baud: float | None = None
+    wire_baud: float | None = bounded(None, gt=0, optional=True, unit="bits per second")
     seed: int = 0
-    clock_start_ms: int = 0
+    clock_start_ms: int = bounded(0, ge=0, lt=2**32, integer=True)
 
     def __post_init__(self) -> None:
-        if self.plant not in PLANTS:
-            raise ValueError(f"plant must be one of {PLANTS}, got {self.plant!r}")
-        for name in ("telemetry_hz", "watchdog_s"):
-            v = float(getattr(self, name))
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be a positive number, got {v}")
-        for name in ("shape_hz", "lag_s", "noise_m", "delay_ms"):
-            v = float(getattr(self, name))
-            if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"{name} must be a non-negative number, got {v}")
-        _prob(self.drop, "drop")
-        _prob(self.corrupt, "corrupt")
-        for name in ("freeze_after_s", "fault_after_s", "nak_after_s"):
-            _opt_nonneg(getattr(self, name), name)
-        if not isinstance(self.clock_start_ms, int) or not 0 <= self.clock_start_ms < 2**32:
-            raise ValueError(f"clock_start_ms must be an integer in [0, 2**32), got {self.clock_start_ms!r}")
-        if self.n_actuators is not None and (not isinstance(self.n_actuators, int) or self.n_actuators < 1):
-            raise ValueError(f"n_actuators must be a positive integer, got {self.n_actuators!r}")
-        if not isinstance(self.points_per_segment, int) or self.points_per_segment < 1:
-            raise ValueError(f"points_per_segment must be an integer >= 1, got {self.points_per_segment!r}")
-        if self.wire_baud is not None and not float(self.wire_baud) > 0:
-            raise ValueError(f"wire_baud must be > 0 (bits per second), got {self.wire_baud}")
+        validate_fields(self)
         P._check_text(self.firmware, "firmware")
 
     def to_dict(self) -> dict[str, Any]:

@@ -54,6 +54,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from .. import metrics as M
+from .._checks import bounded, flag, validate_fields
 from ..control import Controller, ShapeSensing
 from ..experiment import provenance
 from ..io import write_json_atomic
@@ -89,16 +90,6 @@ __all__ = [
 ]
 
 
-def _pos(v: Any, name: str, unit: str) -> float:
-    try:
-        f = float(v)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number ({unit}), got {v!r}") from None
-    if not (math.isfinite(f) and f > 0):
-        raise ValueError(f"{name} must be a positive number ({unit}), got {v!r}")
-    return f
-
-
 @dataclass(frozen=True)
 class RunConfig:
     """Settings of one hardware run (SI units).
@@ -115,41 +106,24 @@ class RunConfig:
     (m): the nominal model then steers the *measured* tip onto the reference.
     """
 
-    rate_hz: float = 100.0
-    duration_s: float | None = None
-    stale_s: float = 0.2
-    stall_s: float | None = None
-    max_rate: float = 0.05
-    handshake_timeout_s: float = 2.0
+    rate_hz: float = bounded(100.0, gt=0, unit="Hz")
+    duration_s: float | None = bounded(None, gt=0, optional=True, unit="s")
+    stale_s: float = bounded(0.2, gt=0, unit="s")
+    stall_s: float | None = bounded(None, gt=0, optional=True, unit="s")
+    max_rate: float = bounded(0.05, gt=0, unit="m/s")
+    handshake_timeout_s: float = bounded(2.0, gt=0, unit="s")
     strict_limits: bool = False
-    settle_s: float = 2.0
-    shape_feedback: bool = False
-    tip_feedback: bool = False
-    tip_feedback_gain: float = 0.2
-    tip_feedback_max: float = 0.02
-    shape_timeout_s: float = 2.0
+    settle_s: float = bounded(2.0, ge=0, unit="s")
+    shape_feedback: bool = flag(False)
+    tip_feedback: bool = flag(False)
+    tip_feedback_gain: float = bounded(0.2, gt=0, le=1, unit="(low-pass weight per cycle)")
+    tip_feedback_max: float = bounded(0.02, gt=0, unit="m")
+    shape_timeout_s: float = bounded(2.0, gt=0, unit="s")
 
     def __post_init__(self) -> None:
-        for name in ("shape_feedback", "tip_feedback"):
-            if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
+        validate_fields(self)
         if self.shape_feedback and self.tip_feedback:
             raise ValueError("give shape_feedback (whole shape) or tip_feedback (tip only), not both")
-        g = float(self.tip_feedback_gain)
-        if not (0 < g <= 1):
-            raise ValueError(f"tip_feedback_gain must be in (0, 1] (low-pass weight per cycle), got {g}")
-        _pos(self.tip_feedback_max, "tip_feedback_max", "m")
-        _pos(self.shape_timeout_s, "shape_timeout_s", "s")
-        _pos(self.rate_hz, "rate_hz", "Hz")
-        if self.duration_s is not None:
-            _pos(self.duration_s, "duration_s", "s")
-        _pos(self.stale_s, "stale_s", "s")
-        if self.stall_s is not None:
-            _pos(self.stall_s, "stall_s", "s")
-        _pos(self.max_rate, "max_rate", "m/s")
-        _pos(self.handshake_timeout_s, "handshake_timeout_s", "s")
-        if not (math.isfinite(float(self.settle_s)) and self.settle_s >= 0):
-            raise ValueError(f"settle_s must be >= 0 s, got {self.settle_s!r}")
         if 1.0 / self.rate_hz >= self.stale_s:
             raise ValueError(
                 f"the control period 1/rate_hz = {1 / self.rate_hz:g} s must be shorter than stale_s = {self.stale_s:g} s"

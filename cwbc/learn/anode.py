@@ -65,7 +65,7 @@ import torch
 from torch import nn
 from torchdiffeq import odeint
 
-from .._checks import check_keys
+from .._checks import bounded, check_keys, choice, flag, validate_fields
 from ..robot import RobotSpec
 
 __all__ = [
@@ -109,38 +109,22 @@ class HybridConfig:
     """
 
     hidden: tuple[int, ...] = (256, 256)
-    time_input: bool = True
-    solver: str = "fixed_adams"
-    ds: float = 0.008
-    length_batching: str = "normalized"
-    max_order: int = 4
-    negative_slope: float = 0.01
-    out_scale_p: float = 0.2
-    out_scale_R: float = 20.0
-    out_scale_a: float = 10.0
+    time_input: bool = flag(True)
+    solver: str = choice("fixed_adams", SOLVERS)
+    ds: float = bounded(0.008, gt=0, unit="m")
+    length_batching: str = choice("normalized", LENGTH_BATCHING)
+    max_order: int = bounded(4, ge=4, le=12, integer=True)
+    negative_slope: float = bounded(0.01, ge=0)
+    out_scale_p: float = bounded(0.2, gt=0)
+    out_scale_R: float = bounded(20.0, gt=0)
+    out_scale_a: float = bounded(10.0, gt=0)
 
     def __post_init__(self) -> None:
+        validate_fields(self)
         hidden = tuple(self.hidden) if isinstance(self.hidden, (list, tuple)) else None
         if not hidden or any(isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in hidden):
             raise ValueError(f"hidden must be a non-empty list of positive layer widths, got {self.hidden!r}")
         object.__setattr__(self, "hidden", hidden)
-        if self.solver not in SOLVERS:
-            raise ValueError(f"solver must be one of {SOLVERS}, got {self.solver!r}")
-        if self.length_batching not in LENGTH_BATCHING:
-            raise ValueError(f"length_batching must be one of {LENGTH_BATCHING}, got {self.length_batching!r}")
-        ds = float(self.ds)
-        if not math.isfinite(ds) or ds <= 0:
-            raise ValueError(f"ds (largest arc-length step) must be a positive number of metres, got {self.ds!r}")
-        object.__setattr__(self, "ds", ds)
-        if isinstance(self.max_order, bool) or not isinstance(self.max_order, int) or not 4 <= self.max_order <= 12:
-            raise ValueError(f"max_order must be an integer in [4, 12], got {self.max_order!r}")
-        for name in ("negative_slope", "out_scale_p", "out_scale_R", "out_scale_a"):
-            v = float(getattr(self, name))
-            if not math.isfinite(v) or v < 0 or (name != "negative_slope" and v == 0):
-                raise ValueError(f"{name} must be a finite number > 0 (>= 0 for negative_slope), got {v}")
-            object.__setattr__(self, name, v)
-        if not isinstance(self.time_input, bool):
-            raise ValueError(f"time_input must be true or false, got {self.time_input!r}")
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)

@@ -38,7 +38,7 @@ from typing import Any, Literal, TypedDict
 import numpy as np
 import torch
 
-from .._checks import check_keys
+from .._checks import bounded, check_keys, choice, validate_fields
 from ..experiment import ProgressCallback, provenance
 from ..io import write_bytes_atomic, write_json_atomic, write_text_atomic
 from ..model.kinematics import backbone as kin_backbone
@@ -94,41 +94,21 @@ class TrainConfig:
     model : HybridConfig
     """
 
-    iterations: int = 20000
-    batch_size: int = 256
-    lr: float = 1e-3
-    lr_schedule: str = "cosine"
-    lr_min: float = 1e-5
-    val_fraction: float = 0.1
-    eval_every: int = 250
-    patience: int = 20
-    checkpoint_every: int = 500
-    seed: int = 0
-    dtype: str = "float32"
+    iterations: int = bounded(20000, ge=1, integer=True)
+    batch_size: int = bounded(256, ge=1, integer=True)
+    lr: float = bounded(1e-3, gt=0)
+    lr_schedule: str = choice("cosine", LR_SCHEDULES)
+    lr_min: float = bounded(1e-5, gt=0)
+    val_fraction: float = bounded(0.1, gt=0, le=0.5)
+    eval_every: int = bounded(250, ge=1, integer=True)
+    patience: int = bounded(20, ge=0, integer=True)
+    checkpoint_every: int = bounded(500, ge=1, integer=True)
+    seed: int = bounded(0, ge=0, integer=True)
+    dtype: str = choice("float32", ("float32", "float64"))
     model: HybridConfig = field(default_factory=HybridConfig)
 
     def __post_init__(self) -> None:
-        for name in ("iterations", "batch_size", "eval_every", "checkpoint_every"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
-        for name in ("patience", "seed"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-                raise ValueError(f"{name} must be an integer >= 0, got {v!r}")
-        for name in ("lr", "lr_min"):
-            v = float(getattr(self, name))
-            if not math.isfinite(v) or v <= 0:
-                raise ValueError(f"{name} must be a positive number, got {v}")
-            object.__setattr__(self, name, v)
-        if self.lr_schedule not in LR_SCHEDULES:
-            raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
-        vf = float(self.val_fraction)
-        if not 0.0 < vf <= 0.5:
-            raise ValueError(f"val_fraction must be in (0, 0.5], got {vf}")
-        object.__setattr__(self, "val_fraction", vf)
-        if self.dtype not in ("float32", "float64"):
-            raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
+        validate_fields(self)
         if isinstance(self.model, Mapping):
             object.__setattr__(self, "model", HybridConfig.from_dict(self.model))
         if not isinstance(self.model, HybridConfig):

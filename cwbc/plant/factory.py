@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
+from .._checks import bounded, validate_fields
 from ..robot import RobotSpec
 from .cosserat import CosseratPlant
 from .nominal import NominalPlant
@@ -26,14 +26,13 @@ class PlantFactory:
     """
 
     kind: str = "nominal"
-    lag_tau: float | None = None
+    lag_tau: float | None = bounded(None, gt=0, optional=True, unit="s")
     points_per_segment: int = 10
 
     def __post_init__(self) -> None:
-        if self.kind not in PLANT_KINDS:
+        if self.kind not in PLANT_KINDS:  # named as the option that sets it, --plant
             raise ValueError(f"plant must be one of {', '.join(PLANT_KINDS)}, got {self.kind!r}")
-        if self.lag_tau is not None and (not math.isfinite(float(self.lag_tau)) or float(self.lag_tau) <= 0):
-            raise ValueError(f"lag_tau (actuator time constant) must be > 0 s or None, got {self.lag_tau}")
+        validate_fields(self)
 
     @property
     def __name__(self) -> str:  # shown in summary.json

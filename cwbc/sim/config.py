@@ -4,16 +4,15 @@ configuration file (``--config``: ``[mppi]``, ``[weights]``, ``[sim]`` tables) i
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 import sys
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
 import tomli_w
 
+from .._checks import bounded, flag, validate_fields
 from ..control import MPPI, CostWeights, MPPIConfig
 from ..control.feedback import DEFAULT_FEEDBACK_GAIN, ShapeCorrectedModel, ShapeFeedback, check_feedback_gain
 from ..io import read_text, to_jsonable
@@ -51,45 +50,19 @@ class SimConfig:
         only a controller with shape feedback sees the measured shape.
     """
 
-    dt: float | None = None
-    horizon: int = 10
-    duration: float | None = None
-    settle_window: float = DEFAULT_SETTLE_WINDOW
-    settle_threshold: float = DEFAULT_SETTLE_THRESHOLD
-    points_per_segment: int = 10
-    clearance_points_per_segment: int = 50
-    clearance_threshold: float = CLEARANCE_THRESHOLD
-    check_reachability: bool = True
-    sensor_noise: float = 0.0
+    dt: float | None = bounded(None, gt=0, optional=True, unit="s")
+    horizon: int = bounded(10, ge=1, integer=True)
+    duration: float | None = bounded(None, gt=0, optional=True, unit="s")
+    settle_window: float = bounded(DEFAULT_SETTLE_WINDOW, ge=0, unit="s")
+    settle_threshold: float = bounded(DEFAULT_SETTLE_THRESHOLD, gt=0, unit="m")
+    points_per_segment: int = bounded(10, ge=1, integer=True)
+    clearance_points_per_segment: int = bounded(50, ge=1, integer=True)
+    clearance_threshold: float = bounded(CLEARANCE_THRESHOLD, gt=0, unit="m")
+    check_reachability: bool = flag(True)
+    sensor_noise: float = bounded(0.0, ge=0, le=0.01, unit="m (a standard deviation)")
 
     def __post_init__(self) -> None:
-        def pos(name: str, allow_none: bool = False) -> None:
-            v = getattr(self, name)
-            if v is None and allow_none:
-                return
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
-                raise ValueError(f"SimConfig.{name} must be a positive number, got {v!r}")
-            object.__setattr__(self, name, float(v))
-
-        pos("dt", True)
-        pos("duration", True)
-        pos("settle_threshold")
-        pos("clearance_threshold")
-        sw = self.settle_window
-        if isinstance(sw, bool) or not isinstance(sw, (int, float)) or not math.isfinite(sw) or sw < 0:
-            raise ValueError(f"SimConfig.settle_window must be >= 0 seconds, got {sw!r}")
-        object.__setattr__(self, "settle_window", float(sw))
-        for name in ("horizon", "points_per_segment", "clearance_points_per_segment"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-                raise ValueError(f"SimConfig.{name} must be an integer >= 1, got {v!r}")
-            object.__setattr__(self, name, int(v))
-        sn = self.sensor_noise
-        if isinstance(sn, bool) or not isinstance(sn, (int, float)) or not math.isfinite(sn) or not 0 <= sn <= 0.01:
-            raise ValueError(f"SimConfig.sensor_noise must be in [0, 0.01] m (a standard deviation), got {sn!r}")
-        object.__setattr__(self, "sensor_noise", float(sn))
-        if not isinstance(self.check_reachability, bool):
-            raise ValueError(f"SimConfig.check_reachability must be true or false, got {self.check_reachability!r}")
+        validate_fields(self, "SimConfig.")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -31,6 +31,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from .._checks import check_range, choice, validate_fields
 from ..model import backbone, tip
 from ..references import (
     DEFAULT_DURATION,
@@ -105,7 +106,7 @@ class TrialSetup:
     shape_q: np.ndarray | None = None
     obstacles: MovingSpheres | None = None
     params: Mapping[str, Any] = field(default_factory=dict)
-    kind: str = "tracking"
+    kind: str = choice("tracking", ("tracking", "obstacles", "reaching", "teleop"))
     # optional hooks (tele-operation, :func:`teleop_trial`): a time-varying shape reference
     # with ``backbones(spec, t (n,), pps) -> (n, m, 3)``; ``preview=False`` hands the controller
     # only the references at the present time (held over its horizon), never the future;
@@ -115,12 +116,8 @@ class TrialSetup:
     metrics_hook: MetricsHook | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
-        if self.kind not in ("tracking", "obstacles", "reaching", "teleop"):
-            raise ValueError(f"kind must be tracking, obstacles, reaching or teleop, got {self.kind!r}")
-        d = float(self.duration)
-        if not (math.isfinite(d) and d > 0):
-            raise ValueError(f"duration must be a positive number of seconds, got {self.duration}")
-        object.__setattr__(self, "duration", d)
+        validate_fields(self)
+        object.__setattr__(self, "duration", check_range(self.duration, "duration", 0.0, lo_open=True, unit="s"))
 
     def shape_ref(self, spec: RobotSpec, points_per_segment: int) -> np.ndarray | None:
         """The reference backbone ``(m, 3)`` at ``points_per_segment``, or None."""

@@ -41,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from .._checks import bounded, validate_fields
 from ..control import Change, Controller, ManagedController, Sphere, TaskManager
 from ..geometry import ObstacleSet
 from ..io import JsonLinesFile
@@ -68,23 +69,18 @@ class LiveConfig:
     display_period : seconds between refreshes of the text display.  max_duration : hard cap (s).
     """
 
-    dt: float = 0.05
-    duration: float | None = None
+    dt: float = bounded(0.05, gt=0, unit="s")
+    duration: float | None = bounded(None, gt=0, optional=True, unit="s")
     realtime: bool = True
     points_per_segment: int = 10
-    settle_after: float = 2.0
+    settle_after: float = bounded(2.0, gt=0, unit="s")
     obstacles: tuple[tuple[tuple[float, float, float], float], ...] = ()
-    display_period: float = 0.2
-    max_duration: float = 3600.0
-    virtual_speed: float = 0.02
+    display_period: float = bounded(0.2, gt=0, unit="s")
+    max_duration: float = bounded(3600.0, gt=0, unit="s")
+    virtual_speed: float = bounded(0.02, gt=0)
 
     def __post_init__(self) -> None:
-        for name in ("dt", "settle_after", "display_period", "max_duration", "virtual_speed"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
-                raise ValueError(f"LiveConfig.{name} must be a positive number, got {v!r}")
-        if self.duration is not None and (not math.isfinite(float(self.duration)) or self.duration <= 0):
-            raise ValueError(f"LiveConfig.duration must be a positive number of seconds or None, got {self.duration!r}")
+        validate_fields(self, "LiveConfig.")
         obs = []
         for o in self.obstacles:
             try:

@@ -72,7 +72,7 @@ def test_every_controller_is_a_controller_with_info(name, policy):
     assert math.isfinite(info.cost) if has_cost else math.isnan(info.cost)
     ctrl.reset(seed=2)
     assert ctrl.info is None
-    with pytest.raises(ValueError, match="seed must be a non-negative integer"):
+    with pytest.raises(ValueError, match="seed must be an integer >= 0"):
         ctrl.reset(seed=-1)
 
 

@@ -7,9 +7,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
+
+from ..._checks import bounded, validate_fields
 
 __all__ = [
     "DEFAULT_SCALE",
@@ -98,16 +99,6 @@ TARGET_NAMES: tuple[str, ...] = (
 )  # fmt: skip
 
 
-def _check_frac(value: Any, name: str, hi: float) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"PhantomConfig.{name} must be a number, got {value!r}") from None
-    if not (math.isfinite(v) and 0.0 <= v <= hi):
-        raise ValueError(f"PhantomConfig.{name} must be in [0, {hi}], got {value!r}")
-    return v
-
-
 @dataclass(frozen=True)
 class PhantomConfig:
     """How the phantom is built.
@@ -126,42 +117,19 @@ class PhantomConfig:
         start below the larynx do, so an insertion need not cross half a metre of straight tube.
     """
 
-    scale: float = DEFAULT_SCALE
-    points_per_branch: int = 4
-    length_jitter: float = 0.15
-    diameter_jitter: float = 0.10
-    angle_jitter_deg: float = 8.0
-    azimuth_jitter_deg: float = 20.0
-    bow: float = 0.05
+    scale: float = bounded(DEFAULT_SCALE, gt=0)
+    points_per_branch: int = bounded(4, ge=2, integer=True)
+    length_jitter: float = bounded(0.15, ge=0, le=0.5)
+    diameter_jitter: float = bounded(0.10, ge=0, le=0.5)
+    angle_jitter_deg: float = bounded(8.0, ge=0, le=45, unit="degrees")
+    azimuth_jitter_deg: float = bounded(20.0, ge=0, le=90, unit="degrees")
+    bow: float = bounded(0.05, ge=0, le=0.2)
     subsegmental: bool = True
-    taper: float = 0.95
-    trachea_fraction: float = 0.5
+    taper: float = bounded(0.95, gt=0, le=1)
+    trachea_fraction: float = bounded(0.5, gt=0, le=1)
 
     def __post_init__(self) -> None:
-        tf = _check_frac(self.trachea_fraction, "trachea_fraction", 1.0)
-        if tf <= 0:
-            raise ValueError(f"PhantomConfig.trachea_fraction must be in (0, 1], got {self.trachea_fraction!r}")
-        object.__setattr__(self, "trachea_fraction", tf)
-        try:
-            s = float(self.scale)
-        except (TypeError, ValueError):
-            raise ValueError(f"PhantomConfig.scale must be a number > 0, got {self.scale!r}") from None
-        if not (math.isfinite(s) and s > 0):
-            raise ValueError(f"PhantomConfig.scale must be a finite number > 0, got {self.scale!r}")
-        object.__setattr__(self, "scale", s)
-        if isinstance(self.points_per_branch, bool) or not isinstance(self.points_per_branch, (int, np.integer)):
-            raise ValueError(f"PhantomConfig.points_per_branch must be an integer >= 2, got {self.points_per_branch!r}")
-        if self.points_per_branch < 2:
-            raise ValueError(f"PhantomConfig.points_per_branch must be >= 2, got {self.points_per_branch}")
-        object.__setattr__(self, "length_jitter", _check_frac(self.length_jitter, "length_jitter", 0.5))
-        object.__setattr__(self, "diameter_jitter", _check_frac(self.diameter_jitter, "diameter_jitter", 0.5))
-        object.__setattr__(self, "angle_jitter_deg", _check_frac(self.angle_jitter_deg, "angle_jitter_deg", 45.0))
-        object.__setattr__(self, "azimuth_jitter_deg", _check_frac(self.azimuth_jitter_deg, "azimuth_jitter_deg", 90.0))
-        object.__setattr__(self, "bow", _check_frac(self.bow, "bow", 0.2))
-        t = _check_frac(self.taper, "taper", 1.0)
-        if t <= 0:
-            raise ValueError(f"PhantomConfig.taper must be in (0, 1], got {self.taper!r}")
-        object.__setattr__(self, "taper", t)
+        validate_fields(self, "PhantomConfig.")
 
 
 def scale_for_robot(

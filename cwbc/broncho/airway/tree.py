@@ -17,6 +17,7 @@ from typing import Any, TypedDict
 import numpy as np
 from numpy.typing import ArrayLike
 
+from ..._checks import bounded, validate_fields
 from ...geometry import GridSDF, LazyGridSDF, SDFObstacle
 from ...io import write_text_atomic
 from .anatomy import DEFAULT_SCALE
@@ -140,11 +141,12 @@ class Airway:
 
     branches: tuple[Branch, ...]
     targets: tuple[Target, ...] = ()
-    scale: float = DEFAULT_SCALE
+    scale: float = bounded(DEFAULT_SCALE, gt=0)
     _index: dict[str, int] = field(init=False, repr=False)
     _cones: _Cones = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
+        validate_fields(self)
         branches = tuple(self.branches)
         targets = tuple(self.targets)
         for i, b in enumerate(branches):
@@ -155,12 +157,6 @@ class Airway:
                 raise ValueError(f"targets[{i}] must be a Target, got {type(t).__name__}")
         if not branches:
             raise ValueError("an airway needs at least one branch (the trachea)")
-        try:
-            s = float(self.scale)
-        except (TypeError, ValueError):
-            raise ValueError(f"scale must be a number > 0, got {self.scale!r}") from None
-        if not (math.isfinite(s) and s > 0):
-            raise ValueError(f"scale must be a finite number > 0, got {self.scale!r}")
         index: dict[str, int] = {}
         for i, b in enumerate(branches):
             if b.name in index:
@@ -189,7 +185,6 @@ class Airway:
                 raise ValueError(f"target {t.name!r}: branch {t.branch!r} is not a branch of this airway")
         object.__setattr__(self, "branches", branches)
         object.__setattr__(self, "targets", targets)
-        object.__setattr__(self, "scale", s)
         object.__setattr__(self, "_index", index)
         a = np.concatenate([b.points[:-1] for b in branches])
         bb = np.concatenate([b.points[1:] for b in branches])

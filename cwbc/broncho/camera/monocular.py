@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.ndimage import gaussian_filter
 
-from ..._checks import check_range
+from ..._checks import bounded, validate_fields
 from .render import DepthFrame
 
 __all__ = ["MonocularDepth", "MonocularDepthSequence"]
@@ -45,12 +45,13 @@ class MonocularDepth:
     """
 
     scale_range: tuple[float, float] = (0.5, 2.0)
-    blur_sigma_px: float = 1.5
-    noise_rel: float = 0.05
-    noise_corr_px: float = 2.0
-    scale_drift: float = 0.02
+    blur_sigma_px: float = bounded(1.5, ge=0, le=1e3)
+    noise_rel: float = bounded(0.05, ge=0, lt=1)
+    noise_corr_px: float = bounded(2.0, ge=0, le=1e3)
+    scale_drift: float = bounded(0.02, ge=0, lt=1)
 
     def __post_init__(self) -> None:
+        validate_fields(self, "MonocularDepth.")
         sr = self.scale_range
         try:
             lo, hi = (float(v) for v in sr)
@@ -59,15 +60,6 @@ class MonocularDepth:
         if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= hi):
             raise ValueError(f"MonocularDepth.scale_range must be finite with 0 < lo <= hi, got {sr!r}")
         object.__setattr__(self, "scale_range", (lo, hi))
-        big = 1e3
-        for name, top, top_open in (
-            ("blur_sigma_px", big, False),
-            ("noise_rel", 1.0, True),
-            ("noise_corr_px", big, False),
-            ("scale_drift", 1.0, True),
-        ):
-            v = check_range(getattr(self, name), f"MonocularDepth.{name}", 0.0, top, hi_open=top_open)
-            object.__setattr__(self, name, v)
 
     def sequence(self, seed: int | np.random.Generator | np.random.SeedSequence) -> MonocularDepthSequence:
         """A new sequence (one video): draws its hidden scale from ``seed`` (an int >= 0, a

@@ -32,7 +32,7 @@ from functools import cached_property
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ..._checks import check_finite, check_int, check_range, float_array
+from ..._checks import bounded, check_finite, check_range, float_array, validate_fields
 
 __all__ = ["PinholeCamera", "CameraPose", "camera_pose_from_tip"]
 
@@ -55,20 +55,15 @@ class PinholeCamera:
     horizontal field of view in degrees, in (1, 170); ``near``, ``far``: depth range in metres,
     ``0 < near < far`` (``far`` is the far plane, see the module docstring)."""
 
-    width: int = 128
-    height: int = 128
-    fov_deg: float = 100.0
-    near: float = 1e-3
+    width: int = bounded(128, ge=8, integer=True, unit="pixels")
+    height: int = bounded(128, ge=8, integer=True, unit="pixels")
+    fov_deg: float = bounded(100.0, gt=1, lt=170, unit="degrees")
+    near: float = bounded(1e-3, gt=0, unit="m (and < far)")
     far: float = 0.25
 
     def __post_init__(self) -> None:
-        for name in ("width", "height"):
-            object.__setattr__(self, name, check_int(getattr(self, name), f"PinholeCamera.{name}", 8, unit="pixels"))
-        fov = check_range(self.fov_deg, "PinholeCamera.fov_deg", 1.0, 170.0, lo_open=True, hi_open=True, unit="degrees")
-        near = check_range(self.near, "PinholeCamera.near", 0.0, lo_open=True, unit="m (and < far)")
-        far = check_range(self.far, "PinholeCamera.far", near, lo_open=True, unit="m (far > near)")
-        object.__setattr__(self, "fov_deg", fov)
-        object.__setattr__(self, "near", near)
+        validate_fields(self, "PinholeCamera.")
+        far = check_range(self.far, "PinholeCamera.far", self.near, lo_open=True, unit="m (far > near)")
         object.__setattr__(self, "far", far)
 
     @property

@@ -10,7 +10,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy import ndimage
 
-from ..._checks import check_int, check_range
+from ..._checks import bounded, validate_fields
 from .detection import Detection, _as_image, _nms
 
 __all__ = ["ClassicalLumenDetector"]
@@ -70,33 +70,20 @@ class ClassicalLumenDetector:
       ``nms_iou = 0.5``; ``max_detections = 6``.
     """
 
-    min_ratio: float = 1.6
-    n_levels: int = 16
-    top_fraction: float = 0.9
-    min_area: float = 0.002
-    min_prominence: float = 1.15
-    area_half: float = 0.02
-    smooth_sigma: float = 1.0
-    border_penalty: float = 0.5
-    min_score: float = 0.1
-    nms_iou: float = 0.5
-    max_detections: int = 6
+    min_ratio: float = bounded(1.6, gt=1)
+    n_levels: int = bounded(16, ge=2, integer=True)
+    top_fraction: float = bounded(0.9, gt=0, le=1)
+    min_area: float = bounded(0.002, gt=0, le=1)
+    min_prominence: float = bounded(1.15, ge=1, le=100)
+    area_half: float = bounded(0.02, gt=0, le=1)
+    smooth_sigma: float = bounded(1.0, ge=0, le=20)
+    border_penalty: float = bounded(0.5, ge=0, le=1)
+    min_score: float = bounded(0.1, ge=0, le=1)
+    nms_iou: float = bounded(0.5, ge=0, le=1)
+    max_detections: int = bounded(6, ge=1, integer=True)
 
     def __post_init__(self) -> None:
-        p = "ClassicalLumenDetector."
-        object.__setattr__(self, "min_ratio", check_range(self.min_ratio, p + "min_ratio", 1.0, lo_open=True))
-        object.__setattr__(self, "n_levels", check_int(self.n_levels, p + "n_levels", 2))
-        object.__setattr__(
-            self, "top_fraction", check_range(self.top_fraction, p + "top_fraction", 0.0, 1.0, lo_open=True)
-        )
-        object.__setattr__(self, "min_area", check_range(self.min_area, p + "min_area", 0.0, 1.0, lo_open=True))
-        object.__setattr__(self, "min_prominence", check_range(self.min_prominence, p + "min_prominence", 1.0, 100.0))
-        object.__setattr__(self, "area_half", check_range(self.area_half, p + "area_half", 0.0, 1.0, lo_open=True))
-        object.__setattr__(self, "smooth_sigma", check_range(self.smooth_sigma, p + "smooth_sigma", 0.0, 20.0))
-        object.__setattr__(self, "border_penalty", check_range(self.border_penalty, p + "border_penalty", 0.0, 1.0))
-        object.__setattr__(self, "min_score", check_range(self.min_score, p + "min_score", 0.0, 1.0))
-        object.__setattr__(self, "nms_iou", check_range(self.nms_iou, p + "nms_iou", 0.0, 1.0))
-        object.__setattr__(self, "max_detections", check_int(self.max_detections, p + "max_detections", 1))
+        validate_fields(self, "ClassicalLumenDetector.")
 
     def levels(self, r_max: float) -> np.ndarray:
         """The normalised-depth thresholds for a frame whose deepest normalised value is ``r_max``."""

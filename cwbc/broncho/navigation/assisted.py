@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ..._checks import check_number
+from ..._checks import bounded, validate_fields
 from ...geometry import GridSDF
 from ...geometry import SDFObstacle as _SDFObstacle
 from ...robot import RobotSpec
@@ -38,27 +38,16 @@ class InsertionPolicy:
     the body's own path, :func:`_follow_reference`) and the controller tries again from there.
     """
 
-    v_max: float = 0.015
-    slow_clearance: float = 0.002
-    turn_angle_deg: float = 60.0
-    min_fraction: float = 0.4
-    stuck_time: float = 1.0
-    back_off_time: float = 1.0
-    back_off_speed: float = 0.01
+    v_max: float = bounded(0.015, gt=0, unit="m/s")
+    slow_clearance: float = bounded(0.002, gt=0, unit="m")
+    turn_angle_deg: float = bounded(60.0, gt=0, lt=90, unit="degrees")
+    min_fraction: float = bounded(0.4, gt=0, le=1)
+    stuck_time: float = bounded(1.0, gt=0, unit="s")
+    back_off_time: float = bounded(1.0, gt=0, unit="s")
+    back_off_speed: float = bounded(0.01, gt=0, unit="m/s")
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "v_max", check_number(self.v_max, "v_max", strict=True))
-        object.__setattr__(self, "slow_clearance", check_number(self.slow_clearance, "slow_clearance", strict=True))
-        a = check_number(self.turn_angle_deg, "turn_angle_deg", strict=True)
-        if a >= 90:
-            raise ValueError(f"turn_angle_deg must be in (0, 90), got {a}")
-        object.__setattr__(self, "turn_angle_deg", a)
-        f = check_number(self.min_fraction, "min_fraction", strict=True)
-        if f > 1:
-            raise ValueError(f"min_fraction must be in (0, 1], got {f}")
-        object.__setattr__(self, "min_fraction", f)
-        for name in ("stuck_time", "back_off_time", "back_off_speed"):
-            object.__setattr__(self, name, check_number(getattr(self, name), name, strict=True))
+        validate_fields(self)
 
     def speed(self, clearance: float, cos_angle: float) -> float:
         fc = min(1.0, max(self.min_fraction, clearance / self.slow_clearance))

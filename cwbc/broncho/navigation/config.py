@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from ..._checks import check_int, check_number
+from ..._checks import bounded, choice, flag, validate_fields
 from ...plant import PLANT_KINDS
 from ...robot import RobotSpec
 from .joystick import JoystickParams
@@ -137,113 +137,56 @@ class NavigationConfig:
     for the figure [8].
     """
 
-    dt: float = 0.05
-    time_limit: float = 100.0
-    camera_period: float = 0.4
-    lookahead: float = 0.04
-    final_approach: float = 0.06
-    max_selection_angle_deg: float = 50.0
-    reach_fraction: float = 0.5
-    clearance_extra: float = 0.001
-    tip_lead: float = 0.008
-    centre_clearance: float = 0.004
-    goal_hold: float = 1.0
-    goal_tau: float = 0.5
-    rate_limit: float = 0.01
-    distal_shape_scale: float = 10.0
-    clearance_mode_extra: float = 0.0005
-    wall_grid_spacing: float = 0.0015
-    samples: int = 500
-    horizon: int = 10
-    camera_fov_deg: float = 100.0
-    image_size: int = 128
+    dt: float = bounded(0.05, gt=0, unit="s")
+    time_limit: float = bounded(100.0, gt=0, unit="s")
+    camera_period: float = bounded(0.4, gt=0, unit="s")
+    lookahead: float = bounded(0.04, gt=0, unit="m")
+    final_approach: float = bounded(0.06, gt=0, unit="m")
+    max_selection_angle_deg: float = bounded(50.0, gt=0, le=180, unit="degrees")
+    reach_fraction: float = bounded(0.5, gt=0)
+    clearance_extra: float = bounded(0.001, ge=0, unit="m")
+    tip_lead: float = bounded(0.008, ge=0, unit="m")
+    centre_clearance: float = bounded(0.004, ge=0, unit="m")
+    goal_hold: float = bounded(1.0, gt=0, unit="s")
+    goal_tau: float = bounded(0.5, gt=0, unit="s")
+    rate_limit: float = bounded(0.01, gt=0, unit="m/s")
+    distal_shape_scale: float = bounded(10.0, ge=0)
+    clearance_mode_extra: float = bounded(0.0005, ge=0, unit="m")
+    wall_grid_spacing: float = bounded(0.0015, gt=0, unit="m")
+    samples: int = bounded(500, ge=2, integer=True)
+    horizon: int = bounded(10, ge=1, integer=True)
+    camera_fov_deg: float = bounded(100.0, gt=0, unit="degrees")
+    image_size: int = bounded(128, ge=16, integer=True, unit="px")
     monocular: Mapping[str, Any] | None = None
     joystick: JoystickParams = JoystickParams()
-    release: float = 5e-4
-    episode_gap: float = 1.0
-    perception_noise_px: float = 2.0
-    registration_error: float = 0.0
-    max_penetration: float = 0.001
-    shield_margin: float | None = 0.0005
-    extension_limit: float | None = 0.01
-    min_lead: float | None = None
-    heading_length: float = 0.03
-    heading_hold: float = 15.0
-    trail_centring: float = 0.003
-    plant: str = "nominal"
+    release: float = bounded(5e-4, ge=0, unit="m")
+    episode_gap: float = bounded(1.0, ge=0, unit="s")
+    perception_noise_px: float = bounded(2.0, ge=0, unit="px")
+    registration_error: float = bounded(0.0, ge=0, unit="m")
+    max_penetration: float = bounded(0.001, ge=0, unit="m")
+    shield_margin: float | None = bounded(0.0005, ge=0, optional=True, unit="m")
+    extension_limit: float | None = bounded(0.01, gt=0, optional=True, unit="m")
+    min_lead: float | None = bounded(None, ge=0, optional=True, unit="m")
+    heading_length: float = bounded(0.03, ge=0, unit="m")
+    heading_hold: float = bounded(15.0, ge=0, unit="s")
+    trail_centring: float = bounded(0.003, ge=0, unit="m")
+    plant: str = choice("nominal", PLANTS)
     gravity: tuple[float, float, float] = (0.0, -9.81, 0.0)
-    shape_feedback: bool = True
-    wall: str = "rigid"
-    contact_points_per_segment: int = 10
-    log_frames: int = 8
+    shape_feedback: bool = flag(True)
+    wall: str = choice("rigid", WALLS)
+    contact_points_per_segment: int = bounded(10, ge=2, integer=True)
+    log_frames: int = bounded(8, ge=0, integer=True)
 
     def __post_init__(self) -> None:
-        for name in (
-            "dt",
-            "time_limit",
-            "camera_period",
-            "lookahead",
-            "final_approach",
-            "reach_fraction",
-            "camera_fov_deg",
-            "wall_grid_spacing",
-            "goal_hold",
-            "goal_tau",
-            "rate_limit",
-        ):
-            object.__setattr__(self, name, check_number(getattr(self, name), name, strict=True))
-        for name in (
-            "clearance_extra",
-            "release",
-            "episode_gap",
-            "perception_noise_px",
-            "registration_error",
-            "tip_lead",
-            "max_penetration",
-            "centre_clearance",
-            "distal_shape_scale",
-            "clearance_mode_extra",
-            "heading_length",
-            "heading_hold",
-            "trail_centring",
-        ):
-            object.__setattr__(self, name, check_number(getattr(self, name), name))
-        if self.shield_margin is not None:
-            object.__setattr__(self, "shield_margin", check_number(self.shield_margin, "shield_margin"))
-        if self.extension_limit is not None:
-            object.__setattr__(
-                self, "extension_limit", check_number(self.extension_limit, "extension_limit", strict=True)
-            )
-        if self.min_lead is not None:
-            object.__setattr__(self, "min_lead", check_number(self.min_lead, "min_lead"))
-        a = check_number(self.max_selection_angle_deg, "max_selection_angle_deg", strict=True)
-        if a > 180:
-            raise ValueError(f"max_selection_angle_deg must be in (0, 180], got {a}")
-        object.__setattr__(self, "max_selection_angle_deg", a)
+        validate_fields(self)
         if self.camera_period < self.dt - 1e-12:
             raise ValueError(f"camera_period ({self.camera_period} s) must be >= dt ({self.dt} s)")
-        object.__setattr__(self, "samples", check_int(self.samples, "samples", 2))
-        object.__setattr__(self, "horizon", check_int(self.horizon, "horizon", 1))
-        object.__setattr__(self, "image_size", check_int(self.image_size, "image_size", 16))
-        object.__setattr__(
-            self,
-            "contact_points_per_segment",
-            check_int(self.contact_points_per_segment, "contact_points_per_segment", 2),
-        )
-        object.__setattr__(self, "log_frames", check_int(self.log_frames, "log_frames", 0))
         if not isinstance(self.joystick, JoystickParams):
             raise ValueError(f"joystick must be a JoystickParams, got {type(self.joystick).__name__}")
-        if self.plant not in PLANTS:
-            raise ValueError(f"plant must be one of {', '.join(PLANTS)}, got {self.plant!r}")
-        if self.wall not in WALLS:
-            raise ValueError(f"wall must be one of {', '.join(WALLS)}, got {self.wall!r}")
         g = np.asarray(self.gravity, dtype=float) if not isinstance(self.gravity, str) else np.array([np.nan])
         if g.shape != (3,) or not np.all(np.isfinite(g)):
             raise ValueError(f"gravity must be 3 finite numbers (m/s^2, phantom frame), got {self.gravity!r}")
         object.__setattr__(self, "gravity", tuple(float(x) for x in g))
-        if not isinstance(self.shape_feedback, (bool, np.bool_)):
-            raise ValueError(f"shape_feedback must be true or false, got {self.shape_feedback!r}")
-        object.__setattr__(self, "shape_feedback", bool(self.shape_feedback))
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)

@@ -37,6 +37,8 @@ __all__ = [
     "check_ensemble",
     "perturbation",
     "spread",
+    "mean_std",
+    "contact_totals",
     "ensemble_targets",
     "ensemble_totals",
     "ensemble_markdown",
@@ -73,11 +75,29 @@ def spread(values: Sequence[float]) -> dict[str, float] | None:
     return {"median": float(np.median(a)), "min": float(a.min()), "max": float(a.max())}
 
 
-def _mean_std(values: Sequence[float]) -> tuple[float | None, float | None]:
+def mean_std(values: Sequence[float]) -> tuple[float | None, float | None]:
+    """Mean and sample standard deviation of ``values`` ((None, None) for none, std 0 for one)."""
     if len(values) == 0:
         return None, None
     a = np.asarray(values, dtype=float)
     return float(a.mean()), float(a.std(ddof=1)) if a.size > 1 else 0.0
+
+
+def contact_totals(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Contact episodes and wall contacts of ``records`` (one per trial): mean, std and total
+    per trial; the episode entries are None unless every record has ``contact_episodes``."""
+    contacts = [float(r["wall_contacts"]) for r in records]
+    episodes = [float(r["contact_episodes"]) for r in records if "contact_episodes" in r]
+    cm, cs = mean_std(contacts)
+    em, es = mean_std(episodes) if len(episodes) == len(records) else (None, None)
+    return {
+        "contact_episodes_mean": em,
+        "contact_episodes_std": es,
+        "contact_episodes_total": int(sum(episodes)) if em is not None else None,
+        "wall_contacts_mean": cm,
+        "wall_contacts_std": cs,
+        "wall_contacts_total": int(sum(contacts)),
+    }
 
 
 def _by_target(copies: Sequence[Mapping[str, Any]]) -> dict[str, list[Mapping[str, Any]]]:
@@ -144,12 +164,8 @@ def ensemble_totals(copies: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     trials = [r for g in groups.values() for r in g]
     per_copy = [[g[j] for g in groups.values()] for j in range(n)]
     times = [float(r["time_s"]) for r in trials if r["reached"]]
-    contacts = [float(r["wall_contacts"]) for r in trials]
-    episodes = [float(r["contact_episodes"]) for r in trials if "contact_episodes" in r]
     pens = [float(r["max_penetration_m"]) for r in trials if "max_penetration_m" in r]
-    cm, cs = _mean_std(contacts)
-    em, es = _mean_std(episodes) if len(episodes) == len(trials) else (None, None)
-    tm, tsd = _mean_std(times)
+    tm, tsd = mean_std(times)
     reached_by = {name: [bool(r["reached"]) for r in g] for name, g in groups.items()}
     return {
         "n_targets": len(groups),
@@ -157,18 +173,13 @@ def ensemble_totals(copies: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         "n_trials": len(trials),
         "reached_trials": int(sum(bool(r["reached"]) for r in trials)),
         "reached_fraction": sum(bool(r["reached"]) for r in trials) / len(trials),
-        "contact_episodes_mean": em,
-        "contact_episodes_std": es,
-        "contact_episodes_total": int(sum(episodes)) if em is not None else None,
-        "wall_contacts_mean": cm,
-        "wall_contacts_std": cs,
-        "wall_contacts_total": int(sum(contacts)),
+        **contact_totals(trials),
         "time_s_mean_reached": tm,
         "time_s_std_reached": tsd,
         "min_clearance_m": float(min(float(r["min_clearance_m"]) for r in trials)),
         "max_penetration_m": float(max(pens)) if pens and len(pens) == len(trials) else None,
         "reached_per_copy": [int(sum(bool(r["reached"]) for r in c)) for c in per_copy],
-        "time_s_mean_per_copy": [_mean_std([float(r["time_s"]) for r in c if r["reached"]])[0] for c in per_copy],
+        "time_s_mean_per_copy": [mean_std([float(r["time_s"]) for r in c if r["reached"]])[0] for c in per_copy],
         "min_clearance_m_per_copy": [float(min(float(r["min_clearance_m"]) for r in c)) for c in per_copy],
         "targets_reached_by_all": int(sum(all(v) for v in reached_by.values())),
         "targets_reached_by_any": int(sum(any(v) for v in reached_by.values())),

@@ -4,14 +4,13 @@ bronchoscope's bending section (:class:`TipSteering`)."""
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 
-from ..._checks import check_number
+from ..._checks import bounded, validate_fields
 from ...model import backbone as model_backbone
 from ...robot import RobotSpec
 from ..insertion import InsertionStage
@@ -66,37 +65,31 @@ class JoystickParams:
         ``retract_time`` longer, up to 4x.
     """
 
-    reaction_delay: float = 0.25
-    bandwidth_hz: float = 1.0
-    steer_gain: float = 0.8
-    motor_noise: float = 0.15
-    motor_noise_floor: float = 0.02
-    damping: float = 0.05
-    max_step: float = 0.001
-    proximal_mobility: float = 0.3
-    active_segments: float = 1
-    v_max: float = 0.015
-    centred_deg: float = 10.0
-    off_deg: float = 25.0
-    slow_fraction: float = 0.1
-    retract_speed: float = 0.005
-    retract_time: float = 2.0
-    stuck_time: float = 1.0
-    near_wall_ratio: float = 0.5
-    wall_gain: float = 0.5
-    carina_far_deg: float = 40.0
-    carina_near_deg: float = 70.0
+    reaction_delay: float = bounded(0.25, ge=0, unit="s")
+    bandwidth_hz: float = bounded(1.0, gt=0, unit="Hz")
+    steer_gain: float = bounded(0.8, ge=0, unit="1/s")
+    motor_noise: float = bounded(0.15, ge=0)
+    motor_noise_floor: float = bounded(0.02, ge=0, unit="rad/s")
+    damping: float = bounded(0.05, ge=0, unit="rad")
+    max_step: float = bounded(0.001, ge=0, unit="m")
+    proximal_mobility: float = bounded(0.3, ge=0)
+    active_segments: float = bounded(1, ge=0)
+    v_max: float = bounded(0.015, ge=0, unit="m/s")
+    centred_deg: float = bounded(10.0, ge=0, unit="degrees")
+    off_deg: float = bounded(25.0, ge=0, unit="degrees")
+    slow_fraction: float = bounded(0.1, gt=0, le=1)
+    retract_speed: float = bounded(0.005, ge=0, unit="m/s")
+    retract_time: float = bounded(2.0, ge=0, unit="s")
+    stuck_time: float = bounded(1.0, ge=0, unit="s")
+    near_wall_ratio: float = bounded(0.5, ge=0)
+    wall_gain: float = bounded(0.5, ge=0)
+    carina_far_deg: float = bounded(40.0, ge=0, unit="degrees")
+    carina_near_deg: float = bounded(70.0, ge=0, unit="degrees")
 
     def __post_init__(self) -> None:
-        for f in dataclasses.fields(self):
-            object.__setattr__(self, f.name, check_number(getattr(self, f.name), f"JoystickParams.{f.name}"))
-        if self.bandwidth_hz <= 0:
-            raise ValueError(f"JoystickParams.bandwidth_hz must be > 0, got {self.bandwidth_hz}")
+        validate_fields(self, "JoystickParams.")
         if not self.centred_deg < self.off_deg < 90:
             raise ValueError("JoystickParams needs 0 <= centred_deg < off_deg < 90")
-        for name in ("slow_fraction",):
-            if not 0 < getattr(self, name) <= 1:
-                raise ValueError(f"JoystickParams.{name} must be in (0, 1], got {getattr(self, name)}")
 
 
 class JoystickOperator:

@@ -27,11 +27,13 @@ from .config import NavigationConfig, check_mode_task, is_assisted, with_extensi
 from .ensemble import (
     PERTURBATION_M,
     check_ensemble,
+    contact_totals,
     ensemble_bars,
     ensemble_csv,
     ensemble_section,
     ensemble_targets,
     ensemble_totals,
+    mean_std,
     perturbation,
 )
 from .episode import TargetResult, run_trial
@@ -177,38 +179,22 @@ def _describe(r: TargetResult) -> str:
     )
 
 
-def _mean_std(values: Sequence[float]) -> tuple[float | None, float | None]:
-    if not values:
-        return None, None
-    a = np.asarray(values, dtype=float)
-    return float(a.mean()), float(a.std(ddof=1)) if a.size > 1 else 0.0
-
-
 def summarize(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     """Totals over the trials: targets reached, contact episodes and wall contacts per trial
     (mean, std over all trials), time (mean, std over the reached ones), the smallest clearance
     and the deepest penetration.  Records without ``contact_episodes`` / ``max_penetration_m``
     (written before they were measured) give None for those."""
-    contacts = [r["wall_contacts"] for r in records]
-    episodes = [r["contact_episodes"] for r in records if "contact_episodes" in r]
     pens = [r["max_penetration_m"] for r in records if "max_penetration_m" in r]
     times = [r["time_s"] for r in records if r["reached"]]
-    cm, cs = _mean_std(contacts)
-    em, es = _mean_std(episodes) if len(episodes) == len(records) else (None, None)
-    tm, tsd = _mean_std(times)
+    tm, tsd = mean_std(times)
     return {
         "n_targets": len(records),
         "reached": int(sum(bool(r["reached"]) for r in records)),
-        "contact_episodes_mean": em,
-        "contact_episodes_std": es,
-        "contact_episodes_total": int(sum(episodes)) if em is not None else None,
-        "wall_contacts_mean": cm,
-        "wall_contacts_std": cs,
-        "wall_contacts_total": int(sum(contacts)),
+        **contact_totals(records),
         "max_penetration_m": float(max(pens)) if pens and len(pens) == len(records) else None,
         "time_s_mean_reached": tm,
         "time_s_std_reached": tsd,
-        "path_length_m_mean": _mean_std([r["path_length_m"] for r in records])[0],
+        "path_length_m_mean": mean_std([r["path_length_m"] for r in records])[0],
         "min_clearance_m": float(min(r["min_clearance_m"] for r in records)) if records else None,
     }
 

@@ -10,10 +10,9 @@ from typing import Any
 
 import numpy as np
 
-from ..._checks import check_int, check_number, config_from_dict
-from ...model.kinematics import check_points_per_segment
+from ..._checks import bounded, check_number, choice, config_from_dict, flag, validate_fields
 from ..interface import ControlInfo
-from ..validation import max_step_for_toml, validate_seed
+from ..validation import max_step_for_toml
 
 __all__ = [
     "MPCConfig",
@@ -91,33 +90,23 @@ class MPCConfig:
         deterministic).
     """
 
-    horizon: int = 10
-    dt: float = 0.05
-    model: str = "nonlinear"
-    solver: str = "ipopt"
-    points_per_segment: int = 10
-    max_iter: int = 100
-    tol: float = 1e-8
-    obstacle_mode: str = "soft"
+    horizon: int = bounded(10, ge=1, integer=True)
+    dt: float = bounded(0.05, gt=0)
+    model: str = choice("nonlinear", MPC_MODELS)
+    solver: str = choice("ipopt", MPC_SOLVERS)
+    points_per_segment: int = bounded(10, ge=1, integer=True)
+    max_iter: int = bounded(100, ge=1, integer=True)
+    tol: float = bounded(1e-8, gt=0)
+    obstacle_mode: str = choice("soft", OBSTACLE_MODES)
     max_step: float | str | None = "auto"
-    warm_start: bool = True
-    mu_init: float = 1e-4
-    clearance_rows: str = "points"
-    ks_rho: float = 1000.0
-    seed: int = 0
+    warm_start: bool = flag(True)
+    mu_init: float = bounded(1e-4, gt=0)
+    clearance_rows: str = choice("points", CLEARANCE_ROWS)
+    ks_rho: float = bounded(1000.0, gt=0)
+    seed: int = bounded(0, ge=0, integer=True)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "horizon", check_int(self.horizon, "horizon"))
-        object.__setattr__(self, "dt", check_number(self.dt, "dt", strict=True))
-        if self.model not in MPC_MODELS:
-            raise ValueError(f"model must be one of {MPC_MODELS}, got {self.model!r}")
-        if self.solver not in MPC_SOLVERS:
-            raise ValueError(f"solver must be one of {MPC_SOLVERS}, got {self.solver!r}")
-        object.__setattr__(self, "points_per_segment", check_points_per_segment(self.points_per_segment))
-        object.__setattr__(self, "max_iter", check_int(self.max_iter, "max_iter"))
-        object.__setattr__(self, "tol", check_number(self.tol, "tol", strict=True))
-        if self.obstacle_mode not in OBSTACLE_MODES:
-            raise ValueError(f"obstacle_mode must be one of {OBSTACLE_MODES}, got {self.obstacle_mode!r}")
+        validate_fields(self)
         ms = self.max_step
         if isinstance(ms, str):
             if ms != "auto":
@@ -127,13 +116,6 @@ class MPCConfig:
             if v is None:
                 raise ValueError(f"max_step must be a positive number of metres, None or 'auto', got {ms!r}")
             object.__setattr__(self, "max_step", None if v == math.inf else check_number(v, "max_step", strict=True))
-        if not isinstance(self.warm_start, (bool, np.bool_)):
-            raise ValueError(f"warm_start must be true or false, got {self.warm_start!r}")
-        object.__setattr__(self, "mu_init", check_number(self.mu_init, "mu_init", strict=True))
-        if self.clearance_rows not in CLEARANCE_ROWS:
-            raise ValueError(f"clearance_rows must be one of {CLEARANCE_ROWS}, got {self.clearance_rows!r}")
-        object.__setattr__(self, "ks_rho", check_number(self.ks_rho, "ks_rho", strict=True))
-        validate_seed(self.seed)
 
     @property
     def trust_region(self) -> float | None:
