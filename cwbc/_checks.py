@@ -198,7 +198,7 @@ def bounded(
         optional=optional,
         unit=unit,
     )
-    return dataclasses.field(default=default, metadata={_CHECK: check})  # type: ignore[no-any-return]
+    return dataclasses.field(default=default, metadata={_CHECK: check})
 
 
 def _choice_value(value: Any, name: str, options: tuple[str, ...]) -> Any:
@@ -210,7 +210,7 @@ def _choice_value(value: Any, name: str, options: tuple[str, ...]) -> Any:
 def choice(default: str, options: Collection[str]) -> str:
     """A dataclass field with ``default`` that must be one of the strings ``options``."""
     check = functools.partial(_choice_value, options=tuple(options))
-    return dataclasses.field(default=default, metadata={_CHECK: check})  # type: ignore[no-any-return]
+    return dataclasses.field(default=default, metadata={_CHECK: check})
 
 
 def _flag_value(value: Any, name: str) -> bool:
@@ -222,7 +222,7 @@ def _flag_value(value: Any, name: str) -> bool:
 def flag(default: bool) -> bool:
     """A dataclass field with ``default`` that must be true or false (numpy bools accepted, stored
     as bool)."""
-    return dataclasses.field(default=default, metadata={_CHECK: _flag_value})  # type: ignore[no-any-return]
+    return dataclasses.field(default=default, metadata={_CHECK: _flag_value})
 
 
 def validate_fields(obj: DataclassInstance, prefix: str = "") -> None:

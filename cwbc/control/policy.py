@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING, Any, TypeVar
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .._checks import bounded, validate_fields
+from .._checks import bounded, float_array, validate_fields
 from ..experiment import ProgressCallback
 from ..geometry import ObstacleLike
 from ..io import write_text_atomic
@@ -112,15 +112,10 @@ class PolicyConfig:
                 f"({self.points_per_segment})"
             )
         if self.obstacle is not None:
-            try:
-                ob = tuple(float(v) for v in self.obstacle)
-            except (TypeError, ValueError):
-                raise ValueError(
-                    f"obstacle must be None or (x, y, z, radius) in metres, got {self.obstacle!r}"
-                ) from None
-            if len(ob) != 4 or not all(math.isfinite(v) for v in ob) or ob[3] < 0:
+            ob = float_array(self.obstacle, "obstacle", f"None or (x, y, z, radius) in metres, got {self.obstacle!r}")
+            if ob.shape != (4,) or not np.all(np.isfinite(ob)) or ob[3] < 0:
                 raise ValueError(f"obstacle must be None or (x, y, z, radius >= 0) in metres, got {self.obstacle!r}")
-            object.__setattr__(self, "obstacle", ob)
+            object.__setattr__(self, "obstacle", tuple(float(v) for v in ob))
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)

@@ -34,6 +34,7 @@ import binascii
 import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
+from typing import ClassVar
 
 __all__ = [
     "PROTOCOL_VERSION",
@@ -127,11 +128,20 @@ def _check_values(values: Sequence[float], name: str) -> tuple[float, ...]:
 
 
 @dataclass(frozen=True)
-class Hello:
-    """Host -> robot handshake request."""
+class _Keyword:
+    """A message that is its keyword alone (the class attribute ``keyword``), no fields."""
+
+    keyword: ClassVar[str]
 
     def fields(self) -> list[str]:
-        return ["HELLO"]
+        return [self.keyword]
+
+
+@dataclass(frozen=True)
+class Hello(_Keyword):
+    """Host -> robot handshake request."""
+
+    keyword = "HELLO"
 
 
 @dataclass(frozen=True)
@@ -172,19 +182,17 @@ class Ping:
 
 
 @dataclass(frozen=True)
-class Stop:
+class Stop(_Keyword):
     """Host -> robot: latched emergency stop."""
 
-    def fields(self) -> list[str]:
-        return ["STOP"]
+    keyword = "STOP"
 
 
 @dataclass(frozen=True)
-class Reset:
+class Reset(_Keyword):
     """Host -> robot: clear a latched stop or fault."""
 
-    def fields(self) -> list[str]:
-        return ["RESET"]
+    keyword = "RESET"
 
 
 @dataclass(frozen=True)

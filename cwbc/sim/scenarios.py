@@ -21,7 +21,6 @@ from the Generator it is given (one per trial, see :mod:`cwbc.sim.runner`).
 from __future__ import annotations
 
 import functools
-import math
 import os
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -145,10 +144,7 @@ class Scenario:
             raise ValueError("rng must be a numpy.random.Generator")
         if duration is None:
             duration = self.default_duration
-        duration = float(duration)
-        if not (math.isfinite(duration) and duration > 0):
-            raise ValueError(f"duration must be a positive number of seconds, got {duration}")
-        return self.make(spec, rng, duration)
+        return self.make(spec, rng, check_range(duration, "duration", 0.0, lo_open=True, unit="s"))
 
 
 def _tracking(kind: str) -> Scenario:

@@ -34,23 +34,11 @@ def _resample_arclength(
     length: float | None = None,
     extend: np.ndarray | None = None,
     dense: int = 4000,
-) -> np.ndarray:
-    """``n`` points uniform in arc length along the curve ``f(t)``, ``t`` in ``[t0, t1]``; with
-    ``length``, the curve is cut at that arc length, or extended straight along ``extend``."""
-    return _resample_with_chords(f, t0, t1, n, length, extend, dense)[0]
-
-
-def _resample_with_chords(
-    f: Callable[[np.ndarray], np.ndarray],
-    t0: float,
-    t1: float,
-    n: int,
-    length: float | None = None,
-    extend: np.ndarray | None = None,
-    dense: int = 4000,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`_resample_arclength` and the chord lengths ``(dense - 1,)`` of the dense sampling
-    ``f(linspace(t0, t1, dense))`` it measured the arc length with."""
+    """``n`` points uniform in arc length along the curve ``f(t)``, ``t`` in ``[t0, t1]`` (with
+    ``length``, the curve is cut at that arc length, or extended straight along ``extend``), and
+    the chord lengths ``(dense - 1,)`` of the dense sampling ``f(linspace(t0, t1, dense))`` it
+    measured the arc length with."""
     t = np.linspace(t0, t1, dense)
     p = f(t)
     chords = np.linalg.norm(np.diff(p, axis=0), axis=1)
@@ -117,10 +105,10 @@ def plan_path(
             X = np.array(knots)
             tk = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(X, axis=0), axis=1))])
             spl = make_interp_spline(tk, X, k=3, bc_type=([(1, t0)], [(1, g)]))
-            return _resample_arclength(spl, 0.0, tk[-1], n, length=L, extend=g)
+            return _resample_arclength(spl, 0.0, tk[-1], n, length=L, extend=g)[0]
     # unit-chord Hermite curve 0 -> g (tangents t0, g); the path is p0 + c * curve, arc length c * unit length
     herm = CubicHermiteSpline([0.0, 1.0], np.stack([np.zeros(3), g]), np.stack([t0, g]))
-    unit, chords = _resample_with_chords(herm, 0.0, 1.0, n)
+    unit, chords = _resample_arclength(herm, 0.0, 1.0, n)
     unit_len = float(chords.sum())  # the curve's length over the same 4000 samples
     path: np.ndarray = p0 + (L / unit_len) * unit
     return path
