@@ -129,7 +129,7 @@ def test_spec_unknown_names_are_named_with_the_accepted_ones(text, expected):
     [
         ('kind = "simulate"\n[grid.settings]\n"mppi.samples" = ["many"]\n', ["mppi.samples", "'many'", ">= 2"]),
         ('kind = "simulate"\n[settings]\n"mppi.lq_guide" = 2.0\n', ["mppi.lq_guide", "[0, 1]"]),
-        ('kind = "simulate"\n[settings]\n"sim.duration" = -1.0\n', ["sim.duration", "positive"]),
+        ('kind = "simulate"\n[settings]\n"sim.duration" = -1.0\n', ["sim.duration", "> 0"]),
         ('kind = "broncho"\n[settings]\n"navigation.time_limit" = "fast"\n', ["navigation.time_limit", "> 0"]),
         ('kind = "broncho"\n[settings]\n"navigation.joystick.steer_gain" = -1.0\n', ["steer_gain", ">= 0"]),
         ('kind = "simulate"\n[grid.settings]\n"sim.duration" = 2.0\n', ["sim.duration", "list"]),

@@ -260,7 +260,7 @@ def test_obstacle_penalty_shape():
     "kw, match",
     [
         ({"w_tip": -1}, "w_tip must be >= 0"),
-        ({"w_shape": float("nan")}, "w_shape must be finite"),
+        ({"w_shape": float("nan")}, "w_shape must be a finite number"),
         ({"w_u": "ten"}, "w_u must be a number"),
         ({"clearance": -0.01}, "clearance must be >= 0"),
         ({"obstacle_ramp": 0.0}, "obstacle_ramp must be > 0"),
