@@ -363,6 +363,22 @@ def test_metric_directions():
     assert d[("broncho", "time_s")] == "lower" and d[("broncho", "min_clearance_m")] == "higher"
 
 
+def test_a_nested_metric_is_read_from_its_record_and_tabled():
+    """``reregistration.error_m`` lives in the record's ``reregistration`` dict: it is read from
+    there, tabled where trials have it, and missing (not zero) where they do not."""
+    from cwbc.sweep.tables import build_tables, metric_values
+
+    with_it = {"metrics": {"reached": True, "reregistration": {"error_m": 2e-4, "frames": 9}}}
+    without = {"metrics": {"reached": False}}
+    assert metric_values("broncho", "reregistration.error_m", with_it) == 2e-4
+    assert metric_values("broncho", "reregistration.error_m", without) is None
+    cell = {"index": 0, "coords": {"seed": 0}, "arm": None, "settings": {}, "setup_key": "s", "trial_keys": ["a", "b"]}
+    plan = {"kind": "broncho", "cells": [cell], "axes": {"seed": [0]}}
+    table = build_tables(plan, {"a": with_it, "b": without})["metrics"]["reregistration.error_m"]
+    assert table["rows"][0]["n"] == 1 and table["rows"][0]["n_missing"] == 1 and table["rows"][0]["mean"] == 2e-4
+    assert "reregistration.error_m" not in build_tables(plan, {"b": without})["metrics"]
+
+
 # -------------------------------------------------------------------------- broncho sweep
 def test_tiny_broncho_sweep(tmp_path):
     from cwbc.broncho.airway import make_airway

@@ -69,6 +69,12 @@ METRICS: dict[str, list[Metric]] = {
         Metric("final_tip_error_m", "lower", _L, description="tip distance to the target at the end"),
         Metric("path_length_m", None, description="tip path length"),
         Metric("steps", None, description="control steps"),
+        Metric(
+            "reregistration.error_m",
+            "lower",
+            _L,
+            description="camera re-registration: the estimate's distance from the roadmap's true offset at the final tip",
+        ),
     ],
 }
 
@@ -97,17 +103,33 @@ def metric_values(kind: str, name: str, rec: Mapping[str, Any]) -> float | None:
     metrics = rec.get("metrics", {})
     if m.where is not None and not metrics.get(m.where):
         return None
-    v = metrics.get(name)
+    v = _lookup(metrics, name)
     if isinstance(v, bool):
         return float(v)
     return _number(v)
 
 
+def _lookup(metrics: Mapping[str, Any], name: str) -> Any:
+    """``metrics[name]``, or for a dotted name of the registry (``"reregistration.error_m"``)
+    the entry inside the record's nested dict; None when absent."""
+    v: Any = metrics.get(name)
+    if v is None and "." in name:
+        head, _, rest = name.partition(".")
+        inner = metrics.get(head)
+        v = inner.get(rest) if isinstance(inner, Mapping) else None
+    return v
+
+
 def _metric_names(kind: str, records: Sequence[Mapping[str, Any]]) -> list[str]:
     seen: list[str] = []
+    nested = [m.name for m in METRICS.get(kind, []) if "." in m.name]
     for r in records:
-        for k, v in r.get("metrics", {}).items():
+        metrics = r.get("metrics", {})
+        for k, v in metrics.items():
             if k not in seen and k not in _SKIP and (isinstance(v, (bool, int, float)) or v is None):
+                seen.append(k)
+        for k in nested:
+            if k not in seen and isinstance(_lookup(metrics, k), (int, float)):
                 seen.append(k)
     order = [m.name for m in METRICS.get(kind, [])]
     return [n for n in order if n in seen] + [n for n in seen if n not in order]
