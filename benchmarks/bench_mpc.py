@@ -18,8 +18,9 @@ MPPI plan): tip error, step time and MPC iterations, so each warm start can be j
 Part 3 -- the 20 Hz budget with obstacles (issue 25): in one run, the median MPPI step in free
 space (circle; the reference), the median MPC solve free (circle) and with two moving spheres
 (obstacles) with one clearance row per point (``clearance_rows="points"``, 600 rows) and with
-the aggregated KS rows (``"ks"``, 20 rows), nonlinear and linear model: ratios to the MPPI step (target <= 15x), min
-clearance, tip RMSE and every solver status.
+the aggregated KS rows (``"ks"``, 20 rows), nonlinear and linear model, exact and Gauss-Newton
+Hessian (``MPCConfig(hessian=...)``): ratios to the MPPI step (target <= 15x), min clearance, tip
+RMSE and every solver status.
 """
 
 from __future__ import annotations
@@ -157,17 +158,18 @@ def part3(spec, duration, trials):
     t_mppi = float(np.median(np.concatenate(steps))) * 1e3
     print(f"free-space MPPI step median: {t_mppi:.2f} ms (circle, {trials} x {duration:g} s)\n")
     print(
-        "| scenario | model | clearance rows | solve median (ms) | / MPPI step | solve p95 (ms) | iterations median | min clearance (mm) | tip RMSE (mm) | statuses |"
+        "| scenario | model | Hessian | clearance rows | solve median (ms) | / MPPI step | solve p95 (ms) | iterations median | min clearance (mm) | tip RMSE (mm) | statuses |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     cases = [
-        (scen, model, rows)
+        (scen, model, hess, rows)
         for model in ("nonlinear", "linear")
+        for hess in ("exact", "gauss-newton")
         for scen, rows in (("circle", "points"), ("obstacles", "points"), ("obstacles", "ks"))
     ]
-    for scen, model, rows in cases:
+    for scen, model, hess, rows in cases:
         setups = circle if scen == "circle" else obstacles
-        mpc = GradientMPC(spec, MPCConfig(model=model, clearance_rows=rows))
+        mpc = GradientMPC(spec, MPCConfig(model=model, clearance_rows=rows, hessian=hess))
         mpc.build(n_spheres=2 if scen == "obstacles" else 0)
         rec = _Recorder(mpc, mpc)
         rmse, clr = [], []
@@ -179,9 +181,11 @@ def part3(spec, duration, trials):
                 clr.append(r.metrics["min_clearance_m"])
         t = np.array(rec.t) * 1e3
         st = ", ".join(f"{k} {v}" for k, v in sorted(mpc.status_counts.items()))
+        if hess != "exact":
+            st += f" ({mpc.exact_fallbacks} exact-Hessian fallbacks)"
         c = f"{min(clr) * 1e3:.2f}" if clr else "-"
         print(
-            f"| {scen} | {model} | {rows} | {np.median(t):.2f} | {np.median(t) / t_mppi:.1f}x | {np.percentile(t, 95):.2f} | "
+            f"| {scen} | {model} | {hess} | {rows if scen != 'circle' else '-'} | {np.median(t):.2f} | {np.median(t) / t_mppi:.1f}x | {np.percentile(t, 95):.2f} | "
             f"{np.median(rec.it):.0f} | {c} | {np.mean(rmse) * 1e3:.3f} | {st} |",
             flush=True,
         )

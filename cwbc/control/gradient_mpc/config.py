@@ -22,6 +22,7 @@ __all__ = [
     "MPC_SOLVERS",
     "OBSTACLE_MODES",
     "CLEARANCE_ROWS",
+    "MPC_HESSIANS",
     "OBJ_SCALE",
     "SUCCESS_STATUSES",
 ]
@@ -30,6 +31,7 @@ MPC_MODELS = ("nonlinear", "linear")
 MPC_SOLVERS = ("ipopt", "sqp")
 OBSTACLE_MODES = ("soft", "hard")
 CLEARANCE_ROWS = ("points", "ks")
+MPC_HESSIANS = ("exact", "gauss-newton")
 #: The NLP objective is the cost times this factor (variables in mm, see the module docstring).
 OBJ_SCALE = 100.0
 _MM = 1e3  # decision variables in millimetres
@@ -86,6 +88,22 @@ class MPCConfig:
     ks_rho : float
         The KS sharpness rho, 1/m (1000: at most ln(30)/1000 = 3.4 mm conservative with 30
         points, much less when one point is nearest by a few mm).
+    hessian : "exact" | "gauss-newton"
+        The Hessian of the Lagrangian the solver is given: exact (CasADi's symbolic second
+        derivatives, the model's and the clearance rows' curvature included), or the
+        generalized Gauss-Newton one ``A^T H A`` -- ``H`` the constant Hessian of the objective,
+        a convex quadratic of the actuations, backbones and slacks, ``A`` the model's Jacobian
+        -- which drops the model's and the constraints' curvature: positive semi-definite and
+        about a quarter of the exact one's evaluation cost.  Exact for the linear model's
+        objective.  It converges as fast as the exact Hessian while the clearance multipliers
+        are small and slowly (linearly) where a clearance row is pushed hard (a target inside
+        an obstacle): a Gauss-Newton solve that has not converged in ``gn_max_iter``
+        iterations is redone with the exact Hessian from the same start (counted in
+        :attr:`GradientMPC.exact_fallbacks`), so every step ends with the exact-Hessian status
+        where Gauss-Newton fails.  ``docs/results/gradient-mpc-comparison.md`` has the
+        measurements.
+    gn_max_iter : int
+        Iteration limit of a Gauss-Newton solve before the exact-Hessian fallback.
     seed : int
         Accepted for interface compatibility with the seeded controllers (the solver is
         deterministic).
@@ -104,6 +122,8 @@ class MPCConfig:
     mu_init: float = 1e-4
     clearance_rows: str = "points"
     ks_rho: float = 1000.0
+    hessian: str = "exact"
+    gn_max_iter: int = 15
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -133,6 +153,9 @@ class MPCConfig:
         if self.clearance_rows not in CLEARANCE_ROWS:
             raise ValueError(f"clearance_rows must be one of {CLEARANCE_ROWS}, got {self.clearance_rows!r}")
         object.__setattr__(self, "ks_rho", check_number(self.ks_rho, "ks_rho", strict=True))
+        if self.hessian not in MPC_HESSIANS:
+            raise ValueError(f"hessian must be one of {MPC_HESSIANS}, got {self.hessian!r}")
+        object.__setattr__(self, "gn_max_iter", check_int(self.gn_max_iter, "gn_max_iter"))
         validate_seed(self.seed)
 
     @property
@@ -155,14 +178,17 @@ class MPCConfig:
         return config_from_dict(cls, data, "MPC")
 
     def solver_options(self) -> dict[str, Any]:
-        """The options handed to ``casadi.nlpsol`` (reported with the timings)."""
+        """The options handed to ``casadi.nlpsol`` (reported with the timings); with the
+        Gauss-Newton Hessian the iteration limit is ``gn_max_iter`` and the Hessian function is
+        added when the NLP is built."""
+        max_iter = self.gn_max_iter if self.hessian == "gauss-newton" else self.max_iter
         if self.solver == "ipopt":
             opts: dict[str, Any] = {
                 "print_time": False,
                 "error_on_fail": False,
                 "ipopt.print_level": 0,
                 "ipopt.sb": "yes",
-                "ipopt.max_iter": self.max_iter,
+                "ipopt.max_iter": max_iter,
                 "ipopt.tol": self.tol,
                 "ipopt.acceptable_tol": 1e-6,
                 "ipopt.nlp_scaling_method": "none",
@@ -192,7 +218,7 @@ class MPCConfig:
             "qpsol": "qrqp",
             "qpsol_options": qp_opts,
             "hessian_approximation": "exact",
-            "max_iter": self.max_iter,
+            "max_iter": max_iter,
             "tol_du": self.tol,
             "tol_pr": self.tol,
             "print_header": False,
@@ -213,7 +239,8 @@ class MPCStepInfo(ControlInfo):
     the solver call; max_slack_m : largest
     clearance slack (0 when the clearance holds or there is no obstacle); predicted_tip (T, 3)
     along the new plan under the model; fallback : the solver returned no usable point and
-    the shifted previous plan was used.
+    the shifted previous plan was used; exact_fallback : the Gauss-Newton solve did not converge
+    and the exact-Hessian one gave the result (``iterations`` and ``t_solve_s`` count both).
     """
 
     success: bool
@@ -222,3 +249,4 @@ class MPCStepInfo(ControlInfo):
     max_slack_m: float
     predicted_tip: np.ndarray
     fallback: bool = False
+    exact_fallback: bool = False

@@ -45,7 +45,8 @@ class GradientMPC(_Bounds, _Weights):
 
     Same interface as MPPI: :meth:`step`, :meth:`reset`, :meth:`set_weights`,
     :meth:`set_bounds`, :attr:`info` (:class:`MPCStepInfo`), :attr:`plan`; plus :attr:`status_counts`
-    (solver status -> number of steps since construction, failures included).
+    (solver status -> number of steps since construction, failures included; with the
+    Gauss-Newton Hessian the status that ended the step) and :attr:`exact_fallbacks`.
     """
 
     def __init__(
@@ -89,8 +90,9 @@ class GradientMPC(_Bounds, _Weights):
                 )
             self._model = model
         self._custom = model is not None
-        self._solvers: dict[tuple[int, int, bool], _Solver] = {}
+        self._solvers: dict[tuple[int, int, bool, str], _Solver] = {}
         self.status_counts: collections.Counter[str] = collections.Counter()
+        self.exact_fallbacks = 0  # Gauss-Newton solves redone with the exact Hessian
         self.solve_times: list[float] = []
         self.info: MPCStepInfo | None = None
         self.reset()
@@ -107,15 +109,21 @@ class GradientMPC(_Bounds, _Weights):
 
     def build(self, n_spheres: int = 0, n_capsules: int = 0, sdf: bool = False) -> None:
         """Build (or fetch from the cache) the solver for an obstacle structure ahead of time, so
-        the first step with it is not slowed down by the build."""
+        the first step with it is not slowed down by the build (with the Gauss-Newton Hessian
+        also the exact-Hessian fallback)."""
         self._solver(int(n_spheres), int(n_capsules), bool(sdf))
+        if self.config.hessian != "exact":
+            self._solver(int(n_spheres), int(n_capsules), bool(sdf), exact=True)
 
-    def _solver(self, ks: int, kc: int, sdf: bool) -> _Solver:
+    def _solver(self, ks: int, kc: int, sdf: bool, exact: bool = False) -> _Solver:
+        """The solver of an obstacle structure; ``exact``: with the exact Hessian whatever the
+        configured one (the Gauss-Newton fallback)."""
+        cfg = self.config.replace(hessian="exact") if exact else self.config
         if not self._custom:
-            return _build(self.spec, self.config, ks, kc, sdf)
-        key = (ks, kc, sdf)
+            return _build(self.spec, cfg, ks, kc, sdf)
+        key = (ks, kc, sdf, cfg.hessian)
         if key not in self._solvers:
-            self._solvers[key] = _build_nlp(self.spec, self.config, ks, kc, sdf, self._model)
+            self._solvers[key] = _build_nlp(self.spec, cfg, ks, kc, sdf, self._model)
         return self._solvers[key]
 
     def _backbones(self, U: np.ndarray) -> np.ndarray:
@@ -266,16 +274,12 @@ class GradientMPC(_Bounds, _Weights):
                 z0[sol.n_u :] = _shift(warm["x"][sol.n_u :], 1)
         if sol.n_s:
             z0[sol.n_u :] = np.maximum(z0[sol.n_u :], 0.0)
-        t_s = time.perf_counter()
-        res = sol.solver(**args)
-        t_solve = time.perf_counter() - t_s
-        try:
-            stats = sol.solver.stats()
-        except RuntimeError:  # seen with some sqpmethod failures
-            stats = {"return_status": "stats_unavailable", "success": False}
-        status = str(stats.get("return_status", "unknown"))
-        success = bool(stats.get("success", False)) or status in SUCCESS_STATUSES
-        iters = int(stats.get("iter_count", -1))
+        res, status, success, iters, t_solve = _solve(sol, args)
+        exact_fallback = cfg.hessian != "exact" and not success
+        if exact_fallback:  # Gauss-Newton did not converge: the exact Hessian, from the same start
+            self.exact_fallbacks += 1
+            res, status, success, it2, t2 = _solve(self._solver(ks, kc, sdf, exact=True), args)
+            iters, t_solve = iters + it2, t_solve + t2
         z = np.asarray(res["x"]).reshape(-1)
         fallback = not np.all(np.isfinite(z))
         if fallback:
@@ -306,6 +310,7 @@ class GradientMPC(_Bounds, _Weights):
             max_slack_m=max(max_slack, 0.0),
             predicted_tip=tips,
             fallback=fallback,
+            exact_fallback=exact_fallback,
         )
         return plan[0].copy()
 
@@ -316,3 +321,18 @@ class GradientMPC(_Bounds, _Weights):
             "solver_options": self.config.solver_options(),
             "weights": self._weights.to_dict(),
         }
+
+
+def _solve(sol: _Solver, args: dict[str, Any]) -> tuple[dict[str, Any], str, bool, int, float]:
+    """One solver call: the result, return status, whether it counts as converged, iterations
+    and the wall time of the call, s."""
+    t_s = time.perf_counter()
+    res = sol.solver(**args)
+    t_solve = time.perf_counter() - t_s
+    try:
+        stats = sol.solver.stats()
+    except RuntimeError:  # seen with some sqpmethod failures
+        stats = {"return_status": "stats_unavailable", "success": False}
+    status = str(stats.get("return_status", "unknown"))
+    success = bool(stats.get("success", False)) or status in SUCCESS_STATUSES
+    return res, status, success, int(stats.get("iter_count", -1)), t_solve

@@ -104,9 +104,40 @@ def _build_nlp(spec: RobotSpec, cfg: MPCConfig, ks: int, kc: int, sdf: bool, mod
     w_tip, w_sh, w_u, w_term, w_post, w_obs, inv_ramp = (w[i] for i in range(7))
     ps3 = ca.reshape(ca.repmat(ps.T, 3, 1), 3 * m, 1)  # per coordinate, point by point
 
+    def step_cost(t: int, ut: CasadiMatrix, u_prev: CasadiMatrix, xt: CasadiMatrix) -> CasadiMatrix:
+        """Step t's cost (all terms but the obstacle slack): a convex quadratic in (u, x) (M is
+        positive semi-definite, the point scales non-negative)."""
+        e = xt[3 * m - 3 :] - tip_ref[:, t]
+        eMe = ca.dot(e, M @ e)
+        r = xt - shape_ref[:, t]
+        du = ut - u_prev
+        pr = P @ (ut - q_rest)
+        c = w_tip * eMe + w_sh * ca.dot(ps3 * r, r) + w_u * ca.dot(du, du) + w_post * ca.dot(pr, pr)
+        return c + w_term * eMe if t == T - 1 else c
+
+    def clearance_rows(t: int, xt: CasadiMatrix) -> CasadiMatrix:
+        """Step t's clearance rows, mm: distance - clearance per (point, obstacle), or per
+        obstacle the KS soft minimum over the points (without the slack)."""
+        per_obs: list[list[CasadiMatrix]] = [[] for _ in range(ks + kc + int(sdf))]  # [obstacle][point]
+        for i in range(m):
+            x = xt[3 * i : 3 * i + 3]
+            for j in range(ks):
+                per_obs[j].append(casadi_sphere_distance(x, sc[3 * j : 3 * j + 3, t], sr[j]))
+            for j in range(kc):
+                a, b = ca_[3 * j : 3 * j + 3, t], cb_[3 * j : 3 * j + 3, t]
+                per_obs[ks + j].append(casadi_capsule_distance(x, a, b, cinv[j, t], cr[j]))
+            if sdf:
+                per_obs[-1].append(casadi_plane_distance(x, hn[3 * i : 3 * i + 3, t], hb[i, t]))
+        if cfg.clearance_rows == "ks":
+            rows = [_ks_min(ca.vertcat(*d), cfg.ks_rho) for d in per_obs]
+        else:
+            rows = [per_obs[j][i] for i in range(m) for j in range(len(per_obs))]  # point by point
+        return _MM * (ca.vertcat(*rows) - cl)
+
     cost = 0
     g = []
     tips = []
+    xs = []  # the backbone of every step under the model
     q_prev = q0
     for t in range(T):
         ut = U[:, t]
@@ -114,33 +145,12 @@ def _build_nlp(spec: RobotSpec, cfg: MPCConfig, ks: int, kc: int, sdf: bool, mod
             xt = x0 + J @ (ut - q0)  # (3m,)
         else:
             xt = ca.reshape(backbone_expr(spec, ut, pps).T, 3 * m, 1) if model is None else model.backbone(ut)
-        tip_t = xt[3 * m - 3 :]
-        tips.append(tip_t.T)
-        e = tip_t - tip_ref[:, t]
-        eMe = ca.dot(e, M @ e)
-        r = xt - shape_ref[:, t]
-        du = ut - q_prev
-        pr = P @ (ut - q_rest)
-        cost += w_tip * eMe + w_sh * ca.dot(ps3 * r, r) + w_u * ca.dot(du, du) + w_post * ca.dot(pr, pr)
-        if t == T - 1:
-            cost += w_term * eMe
+        xs.append(xt)
+        tips.append(xt[3 * m - 3 :].T)
+        cost += step_cost(t, ut, q_prev, xt)
         q_prev = ut
         if has_obs:
-            pts = [xt[3 * i : 3 * i + 3] for i in range(m)]
-            per_obs: list[list[CasadiMatrix]] = [[] for _ in range(ks + kc + int(sdf))]  # [obstacle][point]
-            for i, x in enumerate(pts):
-                for j in range(ks):
-                    per_obs[j].append(casadi_sphere_distance(x, sc[3 * j : 3 * j + 3, t], sr[j]))
-                for j in range(kc):
-                    a, b = ca_[3 * j : 3 * j + 3, t], cb_[3 * j : 3 * j + 3, t]
-                    per_obs[ks + j].append(casadi_capsule_distance(x, a, b, cinv[j, t], cr[j]))
-                if sdf:
-                    per_obs[-1].append(casadi_plane_distance(x, hn[3 * i : 3 * i + 3, t], hb[i, t]))
-            if cfg.clearance_rows == "ks":
-                rows = [_ks_min(ca.vertcat(*d), cfg.ks_rho) for d in per_obs]
-            else:
-                rows = [per_obs[j][i] for i in range(m) for j in range(len(per_obs))]  # point by point
-            gt = _MM * (ca.vertcat(*rows) - cl)
+            gt = clearance_rows(t, xt)
             if n_s:
                 gt = gt + S[t]
                 sm = S[t] / _MM * inv_ramp
@@ -149,8 +159,11 @@ def _build_nlp(spec: RobotSpec, cfg: MPCConfig, ks: int, kc: int, sdf: bool, mod
     z = ca.vertcat(Z, S)
     gg = ca.vertcat(*g) if g else SX(0, 1)
     nlp = {"x": z, "p": p, "f": OBJ_SCALE * cost, "g": gg}
-    name = f"cwbc_mpc_{cfg.model}_{cfg.solver}_{ks}_{kc}_{int(sdf)}_{cfg.clearance_rows}"
-    solver = ca.nlpsol(name, "ipopt" if cfg.solver == "ipopt" else "sqpmethod", nlp, cfg.solver_options())
+    name = f"cwbc_mpc_{cfg.model}_{cfg.solver}_{ks}_{kc}_{int(sdf)}_{cfg.clearance_rows}_{cfg.hessian.replace('-', '_')}"
+    opts = cfg.solver_options()
+    if cfg.hessian == "gauss-newton":
+        opts["hess_lag"] = _gauss_newton_hessian(SX, z, p, gg, U, S, xs, q0, step_cost, n_s, w_obs, inv_ramp, cfg.solver)
+    solver = ca.nlpsol(name, "ipopt" if cfg.solver == "ipopt" else "sqpmethod", nlp, opts)
     g_block = int(gg.numel()) // T if g else 0
     return _Solver(
         solver=solver,
@@ -162,6 +175,51 @@ def _build_nlp(spec: RobotSpec, cfg: MPCConfig, ks: int, kc: int, sdf: bool, mod
         cost_fn=ca.Function("mpc_cost", [z, p], [cost]),
         tip_fn=ca.Function("mpc_tips", [z, p], [ca.vertcat(*tips)]),
     )
+
+
+def _gauss_newton_hessian(
+    SX: Any,
+    z: CasadiMatrix,
+    p: CasadiMatrix,
+    gg: CasadiMatrix,
+    U: CasadiMatrix,
+    S: CasadiMatrix,
+    xs: list[CasadiMatrix],
+    q0: CasadiMatrix,
+    step_cost: Any,
+    n_s: int,
+    w_obs: CasadiMatrix,
+    inv_ramp: CasadiMatrix,
+    solver: str,
+) -> ca.Function:
+    """The (generalized) Gauss-Newton Hessian of the Lagrangian, ``lam_f OBJ_SCALE A^T H A``, as
+    the ``hess_lag`` function of ``casadi.nlpsol``.
+
+    The objective is a convex quadratic ``c(u, x, s)`` of the actuations, the model's backbones
+    ``x_t = x(u_t)`` and the slacks; ``H`` is its (constant, positive semi-definite) Hessian in
+    (u, x, s), ``A = d(u, x(u), s) / dz`` the Jacobian of the inner map.  Dropped: the model's
+    curvature weighted by the residuals, and the constraints' curvature (``lam_g`` is unused):
+    the Hessian is positive semi-definite, so every QP (SQP) is convex and IPOPT needs no
+    inertia correction.  With the linear model the objective part is exact.  IPOPT takes the
+    upper triangle, ``sqpmethod`` the full matrix."""
+    T = len(xs)
+    X = [SX.sym(f"X{t}", xt.numel()) for t, xt in enumerate(xs)]  # the backbones as free variables
+    c = 0
+    u_prev = q0
+    for t in range(T):
+        c += step_cost(t, U[:, t], u_prev, X[t])
+        u_prev = U[:, t]
+    if n_s:
+        sm = S / _MM * inv_ramp
+        c += w_obs * ca.sum1(sm + sm * sm)
+    v = ca.vertcat(z, *X)
+    lam_f = SX.sym("lam_f")
+    lam_g = SX.sym("lam_g", gg.numel())
+    H = ca.hessian(OBJ_SCALE * c, v)[0]  # constant in v (c is quadratic), depends on p only
+    A = ca.jacobian(ca.vertcat(z, *xs), z)
+    H_gn = A.T @ (H @ A)
+    out = lam_f * (ca.triu(H_gn) if solver == "ipopt" else H_gn)
+    return ca.Function("nlp_hess_l", [z, p, lam_f, lam_g], [out], ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"])
 
 
 def _ks_min(d: CasadiMatrix, rho: float) -> CasadiMatrix:
