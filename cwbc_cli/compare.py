@@ -67,6 +67,20 @@ from .common import (
     show_default=True,
     help="Solver of the gradient MPC.",
 )
+@click.option(
+    "--mpc-hessian",
+    type=click.Choice(["exact", "gauss-newton"]),
+    default="exact",
+    show_default=True,
+    help="Hessian of the gradient MPC (gauss-newton: falls back to the exact one where it does not converge).",
+)
+@click.option(
+    "--mpc-clearance-rows",
+    type=click.Choice(["points", "ks"]),
+    default="points",
+    show_default=True,
+    help="Clearance rows of the gradient MPC: one per (step, point, obstacle), or the KS soft minimum per (step, obstacle).",
+)
 @plant_model_options
 @click.option(
     "--out",
@@ -90,6 +104,8 @@ def compare_cmd(
     policy_dir,
     mpc_model,
     mpc_solver,
+    mpc_hessian,
+    mpc_clearance_rows,
     out_dir,
     robot_path,
     no_figures,
@@ -137,7 +153,9 @@ def compare_cmd(
                 shape_feedback=pm["shape_feedback"],
                 feedback_gain=pm["feedback_gain"],
                 sensor_noise=pm["sensor_noise"] or 0.0,
-                mpc_config=MPCConfig(model=mpc_model, solver=mpc_solver),
+                mpc_config=MPCConfig(
+                    model=mpc_model, solver=mpc_solver, hessian=mpc_hessian, clearance_rows=mpc_clearance_rows
+                ),
                 figures=not no_figures,
                 progress=progress,
             )

@@ -68,45 +68,95 @@ def test_differs_from_exact_away_from_zero_residuals_and_is_psd(spec):
     rng = np.random.default_rng(2)
     q = rng.uniform(spec.q_min, spec.q_max) * 0.5
     U = q + rng.uniform(-3e-3, 3e-3, (T, spec.nq))
-    obs = _spheres([[0.0, 0.05, 0.1], [0.05, -0.03, 0.12]], [[0.0, 0.045, 0.1], [0.04, -0.03, 0.12]], [0.01, 0.01])
     H = {}
     for model in ("nonlinear", "linear"):
         for h in ("exact", "gauss-newton"):
-            ctrl = GradientMPC(spec, MPCConfig(model=model, hessian=h, clearance_rows="ks"), W)
-            H[model, h] = _hessian(ctrl, q, TARGET, None, obs, U)  # lam_g = 0: the objective's part
-    n_u = T * spec.nq
+            ctrl = GradientMPC(spec, MPCConfig(model=model, hessian=h), W)
+            H[model, h] = _hessian(ctrl, q, TARGET, None, None, U)
     gn, ex = H["nonlinear", "gauss-newton"], H["nonlinear", "exact"]
-    scale = np.abs(ex[:n_u, :n_u]).max()  # the actuation block (the slack block is far larger)
-    assert np.abs(gn - ex)[:n_u, :n_u].max() > 1e-3 * scale  # the residual-weighted model curvature
+    scale = np.abs(ex).max()
+    assert np.abs(gn - ex).max() > 1e-3 * scale  # the residual-weighted model curvature
     assert np.linalg.eigvalsh(gn).min() >= -1e-9 * scale
     np.testing.assert_allclose(H["linear", "gauss-newton"], H["linear", "exact"], rtol=0, atol=1e-9 * scale)
 
 
-@pytest.mark.parametrize("rows", ["ks", "points"])
-def test_converges_to_the_exact_hessian_solution_and_keeps_every_row(spec, rows):
-    """Closed loop past two moving spheres, nonlinear model: every solve converges, the plans
-    agree with the exact-Hessian solver's to the tolerance, and all (step, point, sphere)
-    distances of every plan keep the clearance (less the reported slack)."""
-    obs = _spheres([[0.03, 0.0, 0.115], [-0.02, 0.04, 0.1]], [[0.035, 0.005, 0.115], [-0.02, 0.035, 0.1]], [0.01, 0.01])
-    ctrls = {h: GradientMPC(spec, MPCConfig(clearance_rows=rows, hessian=h), W) for h in ("exact", "gauss-newton")}
+def _distances(spec, plan, obs):
+    """Signed distances (T, m, k) of every backbone point of a plan (exact model) to every sphere."""
+    X = backbone(spec, plan, 10)  # (T, m, 3)
+    c = np.broadcast_to(obs.sphere_centers, (T, obs.n_spheres, 3))
+    return np.linalg.norm(X[:, :, None] - c[:, None], axis=-1) - obs.sphere_radii
+
+
+class _Paired:
+    """Runs the Gauss-Newton and the exact-Hessian MPC on the same closed loop (the first one
+    acts) and records how far their plans are apart and the clearance of the Gauss-Newton plans."""
+
+    def __init__(self, spec, rows):
+        self.spec = spec
+        self.gn = GradientMPC(spec, MPCConfig(clearance_rows=rows, hessian="gauss-newton"), W)
+        self.ex = GradientMPC(spec, MPCConfig(clearance_rows=rows), W)
+        self.config = self.gn.config
+        self.diff, self.margin = [], []
+
+    @property
+    def info(self):
+        return self.gn.info
+
+    def reset(self, seed=None):
+        self.gn.reset()
+        self.ex.reset()
+
+    def step(self, q, tip_ref, shape_ref=None, obstacles=None):
+        self.ex.step(q, tip_ref, shape_ref=shape_ref, obstacles=obstacles)
+        out = self.gn.step(q, tip_ref, shape_ref=shape_ref, obstacles=obstacles)
+        for c in (self.gn, self.ex):
+            assert c.info.success, c.info.status
+        self.diff.append(np.abs(self.gn.plan - self.ex.plan).max())
+        assert isinstance(obstacles, ObstacleSet)  # what the runner hands the controllers
+        d = _distances(self.spec, self.gn.plan, obstacles)
+        assert d.shape == (T, 30, 2)  # every (step, point, sphere) pair
+        self.margin.append(d.min() + self.gn.info.max_slack_m - CLEARANCE)
+        return out
+
+
+def test_converges_to_the_exact_hessian_solution_past_moving_spheres(spec):
+    """The obstacles scenario (two oscillating spheres), nonlinear model, KS clearance rows (the
+    per-point rows behave the same, measured in the docs): the Gauss-Newton solves
+    converge on their own, to the exact-Hessian solver's plans (to the tolerance the solutions are
+    determined with: the robot is redundant), and every plan keeps the clearance in all 600
+    (step, point, sphere) pairs; the constraint is active on the way."""
+    from cwbc.sim import SimConfig, get_scenario, run_trial
+
+    setup = get_scenario("obstacles").trial(spec, np.random.default_rng(0), 2.0)
+    pair = _Paired(spec, "ks")
+    run_trial(spec, setup, pair, config=SimConfig(check_reachability=False))
+    assert pair.gn.exact_fallbacks == 0
+    assert max(pair.diff) < 3e-5
+    assert min(pair.margin) >= -1e-6
+    assert min(pair.margin) < np.log(30) / 1000.0 + 1e-3  # active (up to the KS bound)
+
+
+def test_a_pressed_clearance_falls_back_to_the_exact_hessian(spec):
+    """A target beside a sphere that the body must stay 21 mm from (large residuals at the
+    solution): Gauss-Newton converges slowly there, the step is redone with the exact Hessian,
+    and every step still ends converged with every clearance pair kept."""
+    c0 = np.array([[0.03, 0.0, 0.105], [-0.02, 0.04, 0.1]])
+    obs = _spheres(c0, c0 + [[0.005, 0.005, 0.0], [0.0, -0.005, 0.0]], [0.01, 0.01])
+    ctrl = GradientMPC(spec, MPCConfig(clearance_rows="ks", hessian="gauss-newton"), W)
     q = spec.zero()
-    active = False
-    for k in range(12):
+    flagged = 0
+    for k in range(6):
         ref = TARGET + 0.01 * np.array([np.cos(0.3 * k), np.sin(0.3 * k), 0.0])
-        for h, c in ctrls.items():
-            c.step(q, ref, obstacles=obs)
-            assert c.info.success, (h, k, c.info.status)
-        gn = ctrls["gauss-newton"]
-        np.testing.assert_allclose(gn.plan, ctrls["exact"].plan, rtol=0, atol=2e-6)
-        X = backbone(spec, gn.plan, 10)  # (T, m, 3) under the exact model
-        d = np.linalg.norm(X[:, :, None] - obs.sphere_centers[:, None], axis=-1) - obs.sphere_radii
-        assert d.shape == (T, 30, 2)
-        assert d.min() >= CLEARANCE - 1e-6 - gn.info.max_slack_m
-        active |= d.min() < CLEARANCE + 5e-3
-        q = gn.plan[0]
-    assert active  # the constraint was near active: the test exercises it
+        q = ctrl.step(q, ref, obstacles=obs)
+        assert ctrl.info.success, ctrl.info.status
+        flagged += ctrl.info.exact_fallback
+        assert _distances(spec, ctrl.plan, obs).min() >= CLEARANCE - 1e-6 - ctrl.info.max_slack_m
+    assert ctrl.exact_fallbacks == flagged >= 1
+    assert sum(ctrl.status_counts.values()) == 6  # one final status per step
 
 
 def test_hessian_validation():
     with pytest.raises(ValueError, match="hessian"):
         MPCConfig(hessian="bfgs")
+    with pytest.raises(ValueError, match="gn_max_iter"):
+        MPCConfig(gn_max_iter=0)

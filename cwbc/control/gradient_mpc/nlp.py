@@ -159,10 +159,14 @@ def _build_nlp(spec: RobotSpec, cfg: MPCConfig, ks: int, kc: int, sdf: bool, mod
     z = ca.vertcat(Z, S)
     gg = ca.vertcat(*g) if g else SX(0, 1)
     nlp = {"x": z, "p": p, "f": OBJ_SCALE * cost, "g": gg}
-    name = f"cwbc_mpc_{cfg.model}_{cfg.solver}_{ks}_{kc}_{int(sdf)}_{cfg.clearance_rows}_{cfg.hessian.replace('-', '_')}"
+    name = (
+        f"cwbc_mpc_{cfg.model}_{cfg.solver}_{ks}_{kc}_{int(sdf)}_{cfg.clearance_rows}_{cfg.hessian.replace('-', '_')}"
+    )
     opts = cfg.solver_options()
     if cfg.hessian == "gauss-newton":
-        opts["hess_lag"] = _gauss_newton_hessian(SX, z, p, gg, U, S, xs, q0, step_cost, n_s, w_obs, inv_ramp, cfg.solver)
+        opts["hess_lag"] = _gauss_newton_hessian(
+            SX, z, p, gg, U, S, xs, q0, step_cost, n_s, w_obs, inv_ramp, cfg.solver
+        )
     solver = ca.nlpsol(name, "ipopt" if cfg.solver == "ipopt" else "sqpmethod", nlp, opts)
     g_block = int(gg.numel()) // T if g else 0
     return _Solver(
