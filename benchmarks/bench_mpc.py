@@ -20,7 +20,8 @@ space (circle; the reference), the median MPC solve free (circle) and with two m
 (obstacles) with one clearance row per point (``clearance_rows="points"``, 600 rows) and with
 the aggregated KS rows (``"ks"``, 20 rows), nonlinear and linear model, exact and Gauss-Newton
 Hessian (``MPCConfig(hessian=...)``): ratios to the MPPI step (target <= 15x), min clearance, tip
-RMSE and every solver status.
+RMSE and every solver status; then a clearance pressed with a large residual (where the
+Gauss-Newton Hessian falls back to the exact one).
 """
 
 from __future__ import annotations
@@ -191,6 +192,33 @@ def part3(spec, duration, trials):
         )
 
 
+def part3_pressed(spec):
+    """A clearance pressed with a large residual: a reference circle (radius 10 mm around
+    (40, 0, 130) mm) passing 5-15 mm from the surface of a sphere, inside the 21 mm clearance;
+    12 closed-loop steps, exact model, KS rows, exact vs Gauss-Newton Hessian."""
+    from cwbc.control import ObstacleSet
+
+    c0 = np.array([[0.03, 0.0, 0.115], [-0.02, 0.04, 0.1]])
+    c = np.linspace(c0, c0 + [[0.005, 0.005, 0.0], [0.0, -0.005, 0.0]], 10)
+    obs = ObstacleSet(sphere_centers=c, sphere_radii=[0.01, 0.01])
+    print("\npressed clearance (12 steps, exact model, KS rows):\n")
+    print("| Hessian | solve median (ms) | iterations per step | exact-Hessian fallbacks | statuses |")
+    print("|---|---|---|---|---|")
+    for hess in ("exact", "gauss-newton"):
+        mpc = GradientMPC(spec, MPCConfig(clearance_rows="ks", hessian=hess))
+        mpc.build(n_spheres=2)
+        q, its = spec.zero(), []
+        for k in range(12):
+            ref = np.array([0.04, 0.0, 0.13]) + 0.01 * np.array([np.cos(0.3 * k), np.sin(0.3 * k), 0.0])
+            q = mpc.step(q, ref, obstacles=obs)
+            its.append(mpc.info.iterations)
+        st = ", ".join(f"{k} {v}" for k, v in sorted(mpc.status_counts.items()))
+        print(
+            f"| {hess} | {np.median(mpc.solve_times) * 1e3:.1f} | {' '.join(map(str, its))} | {mpc.exact_fallbacks} | {st} |",
+            flush=True,
+        )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--duration", type=float, default=3.0, help="seconds per trial (default 3)")
@@ -208,6 +236,7 @@ def main() -> None:
         part2(spec, args.duration, args.trials)
     if args.part in ("3", "all"):
         part3(spec, args.duration, args.trials)
+        part3_pressed(spec)
 
 
 if __name__ == "__main__":
