@@ -142,17 +142,27 @@ def test_a_pressed_clearance_falls_back_to_the_exact_hessian(spec):
     and every step still ends converged with every clearance pair kept."""
     c0 = np.array([[0.03, 0.0, 0.105], [-0.02, 0.04, 0.1]])
     obs = _spheres(c0, c0 + [[0.005, 0.005, 0.0], [0.0, -0.005, 0.0]], [0.01, 0.01])
-    ctrl = GradientMPC(spec, MPCConfig(clearance_rows="ks", hessian="gauss-newton"), W)
+    ctrl = GradientMPC(spec, MPCConfig(clearance_rows="ks", hessian="gauss-newton", gn_retry_after=2), W)
     q = spec.zero()
-    flagged = 0
+    flagged, used = [], []
     for k in range(6):
         ref = TARGET + 0.01 * np.array([np.cos(0.3 * k), np.sin(0.3 * k), 0.0])
         q = ctrl.step(q, ref, obstacles=obs)
         assert ctrl.info.success, ctrl.info.status
-        flagged += ctrl.info.exact_fallback
+        flagged.append(ctrl.info.exact_fallback)
+        used.append(ctrl.info.hessian)
         assert _distances(spec, ctrl.plan, obs).min() >= CLEARANCE - 1e-6 - ctrl.info.max_slack_m
-    assert ctrl.exact_fallbacks == flagged >= 1
+    assert ctrl.exact_fallbacks == sum(flagged) >= 1
     assert sum(ctrl.status_counts.values()) == 6  # one final status per step
+    # a fallback holds the exact Hessian for the next gn_retry_after = 2 steps, then Gauss-Newton is tried
+    k = flagged.index(True)
+    assert used[k : k + 3] == ["exact"] * len(used[k : k + 3])
+    assert not any(flagged[k + 1 : k + 3])
+    if k + 3 < 6:
+        assert flagged[k + 3] or used[k + 3] == "gauss-newton"
+    ctrl.reset()  # forgets the hold with the warm start
+    ctrl.step(spec.zero(), TARGET)  # free space: Gauss-Newton converges
+    assert ctrl.info.hessian == "gauss-newton" and not ctrl.info.exact_fallback
 
 
 def test_hessian_validation():
@@ -160,3 +170,5 @@ def test_hessian_validation():
         MPCConfig(hessian="bfgs")
     with pytest.raises(ValueError, match="gn_max_iter"):
         MPCConfig(gn_max_iter=0)
+    with pytest.raises(ValueError, match="gn_retry_after"):
+        MPCConfig(gn_retry_after=-1)

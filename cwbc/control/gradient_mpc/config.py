@@ -100,10 +100,14 @@ class MPCConfig:
         an obstacle): a Gauss-Newton solve that has not converged in ``gn_max_iter``
         iterations is redone with the exact Hessian from the same start (counted in
         :attr:`GradientMPC.exact_fallbacks`), so every step ends with the exact-Hessian status
-        where Gauss-Newton fails.  ``docs/results/gradient-mpc-comparison.md`` has the
-        measurements.
+        where Gauss-Newton fails; the next ``gn_retry_after`` steps then use the exact Hessian
+        directly (a pressed clearance stays pressed for a while).
+        ``docs/results/gradient-mpc-comparison.md`` has the measurements.
     gn_max_iter : int
         Iteration limit of a Gauss-Newton solve before the exact-Hessian fallback.
+    gn_retry_after : int
+        Steps solved with the exact Hessian after a fallback before Gauss-Newton is tried again
+        (0: on every step).
     seed : int
         Accepted for interface compatibility with the seeded controllers (the solver is
         deterministic).
@@ -124,6 +128,7 @@ class MPCConfig:
     ks_rho: float = 1000.0
     hessian: str = "exact"
     gn_max_iter: int = 15
+    gn_retry_after: int = 5
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -156,6 +161,7 @@ class MPCConfig:
         if self.hessian not in MPC_HESSIANS:
             raise ValueError(f"hessian must be one of {MPC_HESSIANS}, got {self.hessian!r}")
         object.__setattr__(self, "gn_max_iter", check_int(self.gn_max_iter, "gn_max_iter"))
+        object.__setattr__(self, "gn_retry_after", check_int(self.gn_retry_after, "gn_retry_after", lo=0))
         validate_seed(self.seed)
 
     @property
@@ -240,7 +246,8 @@ class MPCStepInfo(ControlInfo):
     clearance slack (0 when the clearance holds or there is no obstacle); predicted_tip (T, 3)
     along the new plan under the model; fallback : the solver returned no usable point and
     the shifted previous plan was used; exact_fallback : the Gauss-Newton solve did not converge
-    and the exact-Hessian one gave the result (``iterations`` and ``t_solve_s`` count both).
+    and the exact-Hessian one gave the result (``iterations`` and ``t_solve_s`` count both);
+    hessian : the Hessian of the solve that gave the result ("exact" or "gauss-newton").
     """
 
     success: bool
@@ -250,3 +257,4 @@ class MPCStepInfo(ControlInfo):
     predicted_tip: np.ndarray
     fallback: bool = False
     exact_fallback: bool = False
+    hessian: str = "exact"

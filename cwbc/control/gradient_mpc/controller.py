@@ -99,12 +99,14 @@ class GradientMPC(_Bounds, _Weights):
 
     # ------------------------------------------------------------------ state
     def reset(self, seed: int | None = None) -> None:
-        """Forget the warm start (primal and dual).  ``seed`` is accepted for interface
-        compatibility; the solver is deterministic.  Status counts are kept."""
+        """Forget the warm start (primal and dual) and any hold of the exact Hessian.  ``seed``
+        is accepted for interface compatibility; the solver is deterministic.  Status counts
+        are kept."""
         if seed is not None:
             validate_seed(seed)
         self._plan: np.ndarray | None = None
         self._warm: dict[str, Any] | None = None
+        self._exact_hold = 0  # steps left that skip Gauss-Newton after a fallback
         self.info = None
 
     def build(self, n_spheres: int = 0, n_capsules: int = 0, sdf: bool = False) -> None:
@@ -274,10 +276,17 @@ class GradientMPC(_Bounds, _Weights):
                 z0[sol.n_u :] = _shift(warm["x"][sol.n_u :], 1)
         if sol.n_s:
             z0[sol.n_u :] = np.maximum(z0[sol.n_u :], 0.0)
+        # Gauss-Newton first, unless a recent step needed the exact Hessian (then it is held
+        # for gn_retry_after steps: a pressed clearance tends to stay pressed for a while)
+        gauss_newton = cfg.hessian != "exact" and self._exact_hold == 0
+        if cfg.hessian != "exact" and not gauss_newton:
+            self._exact_hold -= 1
+            sol = self._solver(ks, kc, sdf, exact=True)
         res, status, success, iters, t_solve = _solve(sol, args)
-        exact_fallback = cfg.hessian != "exact" and not success
+        exact_fallback = gauss_newton and not success
         if exact_fallback:  # Gauss-Newton did not converge: the exact Hessian, from the same start
             self.exact_fallbacks += 1
+            self._exact_hold = cfg.gn_retry_after
             res, status, success, it2, t2 = _solve(self._solver(ks, kc, sdf, exact=True), args)
             iters, t_solve = iters + it2, t_solve + t2
         z = np.asarray(res["x"]).reshape(-1)
@@ -311,6 +320,7 @@ class GradientMPC(_Bounds, _Weights):
             predicted_tip=tips,
             fallback=fallback,
             exact_fallback=exact_fallback,
+            hessian="gauss-newton" if gauss_newton and not exact_fallback else "exact",
         )
         return plan[0].copy()
 
