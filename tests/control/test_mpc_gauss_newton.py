@@ -172,3 +172,32 @@ def test_hessian_validation():
         MPCConfig(gn_max_iter=0)
     with pytest.raises(ValueError, match="gn_retry_after"):
         MPCConfig(gn_retry_after=-1)
+
+
+def test_capsules_sdf_and_a_casadi_model(spec):
+    """The other obstacle kinds (sphere + capsule, a linearized SDF wall) and the MX graph of a
+    model given as CasADi functions: the Gauss-Newton MPC converges on every step to the plans
+    of the exact-Hessian one, without falling back."""
+    from cwbc.control import SDFObstacle
+    from cwbc.model.symbolic import symbolic_model
+
+    caps = ObstacleSet(
+        sphere_centers=np.linspace([0.03, 0.03, 0.12], [0.02, 0.03, 0.12], T)[:, None, :],
+        sphere_radii=[0.005],
+        capsule_a=[[-0.05, -0.04, 0.1]],
+        capsule_b=[[0.05, -0.04, 0.1]],
+        capsule_radii=[0.004],
+    )
+    wall = SDFObstacle(lambda p: 0.05 - p[..., 0], name="wall x < 0.05")
+    cases = [(caps, TARGET, None), (wall, [0.07, 0.0, 0.12], None), (caps, TARGET, symbolic_model(spec, 10))]
+    for obs, target, model in cases:
+        plans = {}
+        for h in ("exact", "gauss-newton"):
+            ctrl = GradientMPC(spec, MPCConfig(hessian=h), W, model=model)
+            q = spec.zero()
+            for _ in range(6):
+                q = ctrl.step(q, target, obstacles=obs)
+                assert ctrl.info.success, (h, ctrl.info.status)
+            plans[h] = ctrl.plan
+        assert ctrl.exact_fallbacks == 0 and ctrl.info.hessian == "gauss-newton"  # its own solves
+        np.testing.assert_allclose(plans["gauss-newton"], plans["exact"], rtol=0, atol=3e-5)
