@@ -16,7 +16,8 @@ Part 2 -- warm starts between the controllers on circle and obstacles: ``mppi``,
 MPPI plan): tip error, step time and MPC iterations, so each warm start can be judged.
 
 Part 3 -- the 20 Hz budget with obstacles (issue 25): in one run, the median MPPI step in free
-space (circle; the reference), the median MPC solve free (circle) and with two moving spheres
+space (circle; the reference, measured before and after the MPC rows, the smaller of the two
+medians), the median MPC solve free (circle) and with two moving spheres
 (obstacles) with one clearance row per point (``clearance_rows="points"``, 600 rows) and with
 the aggregated KS rows (``"ks"``, 20 rows), nonlinear and linear model, exact and Gauss-Newton
 Hessian (``MPCConfig(hessian=...)``): ratios to the MPPI step (target <= 15x), min clearance, tip
@@ -152,25 +153,27 @@ def part3(spec, duration, trials):
     print("\n## Part 3: gradient MPC with obstacles against the free-space MPPI step\n")
     circle = _setups(spec, "circle", trials, duration)
     obstacles = _setups(spec, "obstacles", trials, duration)
-    steps = []
-    for i, s in enumerate(circle):
-        r = run_trial(spec, s, MPPI(spec, MPPIConfig(seed=i)), config=SimConfig(check_reachability=False))
-        steps.append(r.arrays["step_time"])
-    t_mppi = float(np.median(np.concatenate(steps))) * 1e3
-    print(f"free-space MPPI step median: {t_mppi:.2f} ms (circle, {trials} x {duration:g} s)\n")
-    print(
-        "| scenario | model | Hessian | clearance rows | solve median (ms) | / MPPI step | solve p95 (ms) | iterations median | min clearance (mm) | tip RMSE (mm) | statuses |"
-    )
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+
+    def mppi_step_ms():
+        steps = []
+        for i, s in enumerate(circle):
+            r = run_trial(spec, s, MPPI(spec, MPPIConfig(seed=i)), config=SimConfig(check_reachability=False))
+            steps.append(r.arrays["step_time"])
+        return float(np.median(np.concatenate(steps))) * 1e3
+
+    # the reference is measured before and after the MPC rows; the ratios use the smaller of
+    # the two medians (a load spike during one measurement does not flatter the MPC)
+    t_first = mppi_step_ms()
+    rows = []
     cases = [
-        (scen, model, hess, rows)
+        (scen, model, hess, rows_kind)
         for model in ("nonlinear", "linear")
         for hess in ("exact", "gauss-newton")
-        for scen, rows in (("circle", "points"), ("obstacles", "points"), ("obstacles", "ks"))
+        for scen, rows_kind in (("circle", "points"), ("obstacles", "points"), ("obstacles", "ks"))
     ]
-    for scen, model, hess, rows in cases:
+    for scen, model, hess, rows_kind in cases:
         setups = circle if scen == "circle" else obstacles
-        mpc = GradientMPC(spec, MPCConfig(model=model, clearance_rows=rows, hessian=hess))
+        mpc = GradientMPC(spec, MPCConfig(model=model, clearance_rows=rows_kind, hessian=hess))
         mpc.build(n_spheres=2 if scen == "obstacles" else 0)
         rec = _Recorder(mpc, mpc)
         rmse, clr = [], []
@@ -185,11 +188,25 @@ def part3(spec, duration, trials):
         if hess != "exact":
             st += f" ({mpc.exact_fallbacks} exact-Hessian fallbacks)"
         c = f"{min(clr) * 1e3:.2f}" if clr else "-"
-        print(
-            f"| {scen} | {model} | {hess} | {rows if scen != 'circle' else '-'} | {np.median(t):.2f} | {np.median(t) / t_mppi:.1f}x | {np.percentile(t, 95):.2f} | "
-            f"{np.median(rec.it):.0f} | {c} | {np.mean(rmse) * 1e3:.3f} | {st} |",
-            flush=True,
+        rows.append(
+            (
+                np.median(t),
+                f"| {scen} | {model} | {hess} | {rows_kind if scen != 'circle' else '-'} | {np.median(t):.2f} | {{ratio}} | "
+                f"{np.percentile(t, 95):.2f} | {np.median(rec.it):.0f} | {c} | {np.mean(rmse) * 1e3:.3f} | {st} |",
+            )
         )
+    t_last = mppi_step_ms()
+    t_mppi = min(t_first, t_last)
+    print(
+        f"free-space MPPI step median: {t_first:.2f} ms before and {t_last:.2f} ms after the MPC rows "
+        f"(circle, {trials} x {duration:g} s); ratios to {t_mppi:.2f} ms\n"
+    )
+    print(
+        "| scenario | model | Hessian | clearance rows | solve median (ms) | / MPPI step | solve p95 (ms) | iterations median | min clearance (mm) | tip RMSE (mm) | statuses |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for med, line in rows:
+        print(line.replace("{ratio}", f"{med / t_mppi:.1f}x"))
 
 
 def part3_pressed(spec):
