@@ -54,6 +54,7 @@ MPPI/MPC combinations).
 
 from .config import (
     CLEARANCE_ROWS,
+    MPC_HESSIANS,
     MPC_MODELS,
     MPC_SOLVERS,
     OBJ_SCALE,
@@ -74,6 +75,7 @@ __all__ = [
     "MPC_MODELS",
     "MPC_SOLVERS",
     "CLEARANCE_ROWS",
+    "MPC_HESSIANS",
     "OBSTACLE_MODES",
     "OBJ_SCALE",
     "SUCCESS_STATUSES",
