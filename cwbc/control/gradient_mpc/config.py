@@ -21,6 +21,7 @@ __all__ = [
     "MPC_SOLVERS",
     "OBSTACLE_MODES",
     "CLEARANCE_ROWS",
+    "MPC_HESSIANS",
     "OBJ_SCALE",
     "SUCCESS_STATUSES",
 ]
@@ -29,6 +30,7 @@ MPC_MODELS = ("nonlinear", "linear")
 MPC_SOLVERS = ("ipopt", "sqp")
 OBSTACLE_MODES = ("soft", "hard")
 CLEARANCE_ROWS = ("points", "ks")
+MPC_HESSIANS = ("exact", "gauss-newton")
 #: The NLP objective is the cost times this factor (variables in mm, see the module docstring).
 OBJ_SCALE = 100.0
 _MM = 1e3  # decision variables in millimetres
@@ -85,6 +87,26 @@ class MPCConfig:
     ks_rho : float
         The KS sharpness rho, 1/m (1000: at most ln(30)/1000 = 3.4 mm conservative with 30
         points, much less when one point is nearest by a few mm).
+    hessian : "exact" | "gauss-newton"
+        The Hessian of the Lagrangian the solver is given: exact (CasADi's symbolic second
+        derivatives, the model's and the clearance rows' curvature included), or the
+        generalized Gauss-Newton one ``A^T H A`` -- ``H`` the constant Hessian of the objective,
+        a convex quadratic of the actuations, backbones and slacks, ``A`` the model's Jacobian
+        -- which drops the model's and the constraints' curvature: positive semi-definite and
+        about a quarter of the exact one's evaluation cost.  Exact for the linear model's
+        objective.  It converges as fast as the exact Hessian while the clearance multipliers
+        are small and slowly (linearly) where a clearance row is pushed hard (a target inside
+        an obstacle): a Gauss-Newton solve that has not converged in ``gn_max_iter``
+        iterations is redone with the exact Hessian from the same start (counted in
+        :attr:`GradientMPC.exact_fallbacks`), so every step ends with the exact-Hessian status
+        where Gauss-Newton fails; the next ``gn_retry_after`` steps then use the exact Hessian
+        directly (a pressed clearance stays pressed for a while).
+        ``docs/results/gradient-mpc-comparison.md`` has the measurements.
+    gn_max_iter : int
+        Iteration limit of a Gauss-Newton solve before the exact-Hessian fallback.
+    gn_retry_after : int
+        Steps solved with the exact Hessian after a fallback before Gauss-Newton is tried again
+        (0: on every step).
     seed : int
         Accepted for interface compatibility with the seeded controllers (the solver is
         deterministic).
@@ -103,6 +125,9 @@ class MPCConfig:
     mu_init: float = bounded(1e-4, gt=0)
     clearance_rows: str = choice("points", CLEARANCE_ROWS)
     ks_rho: float = bounded(1000.0, gt=0)
+    hessian: str = choice("exact", MPC_HESSIANS)
+    gn_max_iter: int = bounded(15, ge=1, integer=True)
+    gn_retry_after: int = bounded(5, ge=0, integer=True)
     seed: int = bounded(0, ge=0, integer=True)
 
     def __post_init__(self) -> None:
@@ -137,14 +162,17 @@ class MPCConfig:
         return config_from_dict(cls, data, "MPC")
 
     def solver_options(self) -> dict[str, Any]:
-        """The options handed to ``casadi.nlpsol`` (reported with the timings)."""
+        """The options handed to ``casadi.nlpsol`` (reported with the timings); with the
+        Gauss-Newton Hessian the iteration limit is ``gn_max_iter`` and the Hessian function is
+        added when the NLP is built."""
+        max_iter = self.gn_max_iter if self.hessian == "gauss-newton" else self.max_iter
         if self.solver == "ipopt":
             opts: dict[str, Any] = {
                 "print_time": False,
                 "error_on_fail": False,
                 "ipopt.print_level": 0,
                 "ipopt.sb": "yes",
-                "ipopt.max_iter": self.max_iter,
+                "ipopt.max_iter": max_iter,
                 "ipopt.tol": self.tol,
                 "ipopt.acceptable_tol": 1e-6,
                 "ipopt.nlp_scaling_method": "none",
@@ -174,7 +202,7 @@ class MPCConfig:
             "qpsol": "qrqp",
             "qpsol_options": qp_opts,
             "hessian_approximation": "exact",
-            "max_iter": self.max_iter,
+            "max_iter": max_iter,
             "tol_du": self.tol,
             "tol_pr": self.tol,
             "print_header": False,
@@ -195,7 +223,9 @@ class MPCStepInfo(ControlInfo):
     the solver call; max_slack_m : largest
     clearance slack (0 when the clearance holds or there is no obstacle); predicted_tip (T, 3)
     along the new plan under the model; fallback : the solver returned no usable point and
-    the shifted previous plan was used.
+    the shifted previous plan was used; exact_fallback : the Gauss-Newton solve did not converge
+    and the exact-Hessian one gave the result (``iterations`` and ``t_solve_s`` count both);
+    hessian : the Hessian of the solve that gave the result ("exact" or "gauss-newton").
     """
 
     success: bool
@@ -204,3 +234,5 @@ class MPCStepInfo(ControlInfo):
     max_slack_m: float
     predicted_tip: np.ndarray
     fallback: bool = False
+    exact_fallback: bool = False
+    hessian: str = "exact"
