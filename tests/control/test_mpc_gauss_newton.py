@@ -136,6 +136,7 @@ def test_converges_to_the_exact_hessian_solution_past_moving_spheres(spec):
     assert min(pair.margin) < np.log(30) / 1000.0 + 1e-3  # active (up to the KS bound)
 
 
+@pytest.mark.slow  # minutes of IPOPT solves on the 2-core CI machine (make test-slow)
 def test_a_pressed_clearance_falls_back_to_the_exact_hessian(spec):
     """A target beside a sphere that the body must stay 21 mm from (large residuals at the
     solution): Gauss-Newton converges slowly there, the step is redone with the exact Hessian,
@@ -174,6 +175,7 @@ def test_hessian_validation():
         MPCConfig(gn_retry_after=-1)
 
 
+@pytest.mark.slow  # minutes of IPOPT solves on the 2-core CI machine (make test-slow)
 def test_capsules_sdf_and_a_casadi_model(spec):
     """The other obstacle kinds (sphere + capsule, a linearized SDF wall) and the MX graph of a
     model given as CasADi functions: the Gauss-Newton MPC converges on every step to the plans
