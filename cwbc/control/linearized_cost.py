@@ -12,7 +12,8 @@ import numpy as np
 from scipy.linalg import get_lapack_funcs
 
 from ..geometry import ObstacleSet, SDFObstacle
-from .costs import CostWeights, linear_min_distance, obstacle_penalty, point_gains, tip_nullspace_projector
+from .costs import CostWeights, obstacle_penalty, tip_nullspace_projector
+from .screening import linear_min_distance, point_gains
 
 __all__ = ["LinearizedCost"]
 
@@ -289,9 +290,9 @@ class LinearizedCost:
     ) -> np.ndarray:
         """Barrier summed over the horizon for actuations ``U (k, T, nq)`` -> ``(k,)`` (``(k +
         n,)`` with ``offsets = (center (T, nq), delta (n, nq))``: n more sequences ``center +
-        delta_i``, not formed; see :func:`~cwbc.control.costs.linear_min_distance`).
+        delta_i``, not formed; see :func:`~cwbc.control.screening.linear_min_distance`).
 
-        The smallest distance of each step comes from :func:`~cwbc.control.costs.linear_min_distance`,
+        The smallest distance of each step comes from :func:`~cwbc.control.screening.linear_min_distance`,
         which evaluates exact distances only where a bound around the candidates cannot rule out
         the barrier.  ``groups`` (indices into the k candidates) splits them into groups screened
         apart, e.g. samples around two different centres (MPPI's shifted plan and its guide),

@@ -61,7 +61,7 @@ class SDFObstacle:
 
     ``lipschitz`` (> 0) bounds how fast ``fn`` changes, ``|fn(a) - fn(b)| <= lipschitz |a - b|``:
     1 for a true signed distance (the default).  The controllers' costs use it to skip points
-    that cannot come within the clearance (:func:`cwbc.control.costs.linear_min_distance`), so a
+    that cannot come within the clearance (:func:`cwbc.control.screening.linear_min_distance`), so a
     field that changes faster than it says can have a near point skipped.
     """
 

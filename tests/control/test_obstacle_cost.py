@@ -11,7 +11,7 @@ import pytest
 
 import cwbc
 from cwbc.control import MPPI, CostWeights, LinearizedCost, MPPIConfig
-from cwbc.control.costs import SCREEN_SLACK, linear_min_distance, point_gains
+from cwbc.control.screening import SCREEN_SLACK, linear_min_distance, point_gains
 from cwbc.geometry import GridSDF, ObstacleSet, SDFObstacle
 
 from ..conftest import random_q
