@@ -60,18 +60,22 @@ class SDFObstacle:
     ``batch_shape == ()``.
 
     ``lipschitz`` (> 0) bounds how fast ``fn`` changes, ``|fn(a) - fn(b)| <= lipschitz |a - b|``:
-    1 for a true signed distance (the default).  The controllers' costs use it to skip points
-    that cannot come within the clearance (:func:`cwbc.control.screening.linear_min_distance`), so a
-    field that changes faster than it says can have a near point skipped.
+    by default ``fn.lipschitz`` where ``fn`` has one (a :class:`GridSDF` computes its own, see
+    :attr:`GridSDF.lipschitz`: a trilinear grid of a 1-Lipschitz field is not 1-Lipschitz), else 1
+    (a true signed distance).  The controllers' costs use it to skip points that cannot come
+    within the clearance (:func:`cwbc.control.screening.linear_min_distance`), so a field that
+    changes faster than it says can have a near point skipped.
     """
 
     batch_shape: tuple[int, ...] = ()
     is_empty = False
 
-    def __init__(self, fn: Callable[[np.ndarray], np.ndarray], name: str = "sdf", lipschitz: float = 1.0) -> None:
+    def __init__(
+        self, fn: Callable[[np.ndarray], np.ndarray], name: str = "sdf", lipschitz: float | None = None
+    ) -> None:
         if not callable(fn):
             raise ValueError(f"fn must be a callable points (..., 3) -> signed distance (...), got {fn!r}")
-        lip = float(lipschitz)
+        lip = float(getattr(fn, "lipschitz", 1.0) if lipschitz is None else lipschitz)
         if not (math.isfinite(lip) and lip > 0):
             raise ValueError(f"lipschitz must be a finite number > 0 (1 for a signed distance), got {lipschitz!r}")
         self.fn = fn
@@ -137,7 +141,14 @@ class GridSDF:
     by at most ``sqrt(3) h / 2``; on a smooth surface (the part a clearance test needs) the
     error is second order, ~ ``h^2 / (8 r)`` for a surface of radius of curvature r (0.02 mm at
     h = 1.5 mm, r = 12 mm).  Callable on points ``(..., 3)`` -> ``(...)``.
+
+    :attr:`lipschitz` bounds how fast the lookup changes (what a screen of far points needs):
+    trilinear interpolation of a 1-Lipschitz field is only sqrt(3)-Lipschitz in the worst case
+    (a cell whose three edges from one corner all rise by h), so the grid computes its bound
+    from its values.
     """
+
+    _lip: float | None = None
 
     def __init__(self, origin: ArrayLike, spacing: float, values: ArrayLike) -> None:
         self.origin = np.asarray(origin, dtype=float).reshape(3)
@@ -234,6 +245,35 @@ class GridSDF:
         v: np.ndarray = self._flat[idx]
         return v
 
+    @property
+    def lipschitz(self) -> float:
+        """A Lipschitz constant of the lookup everywhere, ``|f(a) - f(b)| <= L |a - b|``:
+        ``sqrt(L_box^2 + 1)``, with ``L_box`` that of the trilinear interpolant inside the box
+        (:meth:`interior_lipschitz`) and the 1 of the distance to the box outside it (``f(p) =
+        F(P p) - |p - P p|``, P the projection onto the box, whose two parts move orthogonally
+        enough: ``|dP|^2 + |d(p - P p)|^2 <= |dp|^2``).  Computed once."""
+        if self._lip is None:
+            self._lip = math.sqrt(self.interior_lipschitz() ** 2 + 1.0)
+        return self._lip
+
+    def interior_lipschitz(self) -> float:
+        """Lipschitz constant of the interpolant inside the box: in a cell, the derivative along
+        an axis is a bilinear blend of the differences along that axis's four parallel edges
+        over h, so ``|grad f| <= sqrt(sum over the axes of (largest |edge difference| / h)^2)``;
+        the largest over the cells (x-slabs at a time, to bound the memory)."""
+        v, h = self.values, self.spacing
+        worst = 0.0
+        for a in range(0, v.shape[0] - 1, 32):
+            s = v[a : min(a + 33, v.shape[0])]  # 33 x-planes: 32 cells deep
+            ex = np.abs(np.diff(s, axis=0))  # (cx + 1 planes - 1, ny, nz)
+            ey = np.abs(np.diff(s, axis=1))
+            ez = np.abs(np.diff(s, axis=2))
+            mx = np.maximum(np.maximum(ex[:, :-1, :-1], ex[:, 1:, :-1]), np.maximum(ex[:, :-1, 1:], ex[:, 1:, 1:]))
+            my = np.maximum(np.maximum(ey[:-1, :, :-1], ey[1:, :, :-1]), np.maximum(ey[:-1, :, 1:], ey[1:, :, 1:]))
+            mz = np.maximum(np.maximum(ez[:-1, :-1], ez[1:, :-1]), np.maximum(ez[:-1, 1:], ez[1:, 1:]))
+            worst = max(worst, float((mx * mx + my * my + mz * mz).max()))
+        return math.sqrt(worst) / h
+
     def distance(self, points: ArrayLike) -> np.ndarray:
         """Interpolated signed distance of points ``(..., 3)`` -> ``(...)`` (validated)."""
         return self(_checks.check_points(points, "points", min_ndim=1))
@@ -254,7 +294,10 @@ class LazyGridSDF(GridSDF):
     gives as long as ``fill``'s value of a node does not depend on the nodes asked for with it
     (:class:`cwbc.broncho.airway.sdf.GridFill` is such a fill).  A trial along one route of
     the airway looks up a small part of a grid of millions of nodes (its box around the route
-    is mostly tissue), so this saves most of the build.  :attr:`values` holds zeros where
+    is mostly tissue), so this saves most of the build.  ``source_lipschitz`` (default 1: a
+    signed distance) is the Lipschitz constant of the field ``fill`` samples; the grid's
+    :attr:`lipschitz` is then the worst case of its interpolation, ``sqrt(3 L^2 + 1)`` (its values
+    are not known up front).  :attr:`values` holds zeros where
     nothing was computed yet; :meth:`fill_all` computes the rest.  Memory: the value array
     (float64) and one flag byte per node, their pages taken as they are written.
     """
@@ -265,7 +308,14 @@ class LazyGridSDF(GridSDF):
         spacing: float,
         shape: tuple[int, int, int],
         fill: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
+        source_lipschitz: float = 1.0,
     ) -> None:
+        src = float(source_lipschitz)
+        if not (math.isfinite(src) and src > 0):
+            raise ValueError(f"source_lipschitz must be a finite number > 0, got {source_lipschitz!r}")
+        # the values are not known up front: the worst case of trilinear interpolation of a field
+        # with this constant (each edge differs by at most src h), sqrt(3) src inside the box
+        self._lip = math.sqrt(3.0 * src * src + 1.0)
         n = tuple(int(k) for k in shape)
         if len(n) != 3:
             raise ValueError(f"shape must be 3 node counts (nx, ny, nz), got {shape!r}")

@@ -317,3 +317,26 @@ def test_grid_normals_agree_with_finite_differences(rng):
     np.testing.assert_allclose(got[~near_node], fd[~near_node], atol=1e-6)  # (kinks at cell faces aside)
     exact = (p - c) / np.linalg.norm(p - c, axis=1, keepdims=True)
     assert np.max(np.linalg.norm(got - exact, axis=1)) < 0.1  # first order in h / r = 0.1
+
+
+def test_a_grid_wall_is_screened_with_its_own_lipschitz_bound():
+    """The grid of the 1-Lipschitz field ``A + min(h, |p - o|)`` rises by h along all three edges
+    from o, so its interpolant climbs the cell's diagonal at sqrt(3).  One point (J = I) sampled
+    at o (value A, inside the barrier) and at o + 2 (e, e, e): the box centre o + (e, e, e) is
+    3e above A, only sqrt(3) e from o.  With the bound 1 the screen would skip the sample at o
+    (no barrier where there is one); with the grid's own bound it evaluates it."""
+    h, e = 0.002, 0.0002
+    A = THR - 0.5 * e
+    o = np.array([0.01, -0.02, 0.1])
+    values = np.full((3, 3, 3), A + h)
+    values[0, 0, 0] = A
+    grid = GridSDF(o, h, values)
+    x0, J, q0 = o[None], np.eye(3), np.zeros(3)
+    U = np.array([[[0.0, 0.0, 0.0]], [[2 * e, 2 * e, 2 * e]]])  # (k = 2, T = 1, nq = 3)
+    exact = grid(o + U[:, 0])
+    assert exact[0] == A < THR < exact[1]
+    d = linear_min_distance(U, x0, J, q0, SDFObstacle(grid), THR)
+    assert d[0, 0] == A  # evaluated: exact where the barrier acts
+    assert d[0, 1] > THR
+    unsafe = linear_min_distance(U, x0, J, q0, SDFObstacle(grid, lipschitz=1.0), THR)
+    assert unsafe[0, 0] > THR  # what the 1-Lipschitz assumption gave: the barrier missed

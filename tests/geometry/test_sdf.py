@@ -108,3 +108,52 @@ def test_coordinate_major_lookup_is_the_same_lookup(rng):
     keep = cols.copy()
     assert np.array_equal(g.at_columns(cols), g(p))
     assert np.array_equal(cols, keep)
+
+
+def _slopes(g: GridSDF, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.abs(g(a) - g(b)) / np.linalg.norm(a - b, axis=-1)
+
+
+def test_trilinear_grid_of_a_distance_can_change_faster_than_1_and_its_bound_covers_it():
+    """f = min(h, |p - o|) is 1-Lipschitz, but on its grid the cell at o rises by h along all
+    three edges from o, so the interpolant climbs the cell's diagonal at sqrt(3): a screen that
+    assumed 1 would skip near points.  The grid's own bound covers it (and is at most sqrt(3 + 1)
+    for any 1-Lipschitz field)."""
+    h = 0.002
+    o = np.zeros(3)
+    g = GridSDF.sample(lambda p: np.minimum(h, np.linalg.norm(p - o, axis=-1)), o, o + 10 * h, h)
+    eps = 1e-6 * h  # the slope at the corner is sqrt(3), falling off as 1 - eps / h into the cell
+    a, b = o[None], o + np.full((1, 3), eps)
+    slope = float(_slopes(g, a, b)[0])
+    assert slope == pytest.approx(np.sqrt(3.0), rel=1e-5)
+    assert g.interior_lipschitz() == pytest.approx(np.sqrt(3.0), rel=1e-12)
+    assert slope <= g.lipschitz <= 2.0 + 1e-12
+    assert SDFObstacle(g).lipschitz == g.lipschitz  # an obstacle over the grid takes the grid's bound
+    assert SDFObstacle(g, lipschitz=5.0).lipschitz == 5.0
+
+
+def test_grid_lipschitz_bounds_every_pair_inside_and_outside_its_box(rng):
+    """Random pairs of points (some of them outside the box, where the grid subtracts the
+    distance to the box): no slope exceeds the bound."""
+    s = Sphere(CENTER, RADIUS)
+    g = GridSDF.sample(s.distance, LO, HI, 0.004)
+    a = rng.uniform(LO - 0.01, HI + 0.01, size=(20000, 3))
+    b = a + rng.normal(size=(20000, 3)) * rng.uniform(1e-5, 0.01, size=(20000, 1))
+    slopes = _slopes(g, a, b)
+    assert slopes.max() <= g.lipschitz * (1 + 1e-9)
+    assert slopes.max() > 1.0  # the bound is needed: the interpolant is steeper than the field
+    assert 1.0 <= g.interior_lipschitz() <= np.sqrt(3.0) + 1e-12
+
+
+def test_lazy_grid_takes_the_worst_case_of_its_source():
+    from cwbc.geometry import LazyGridSDF
+
+    def fill(nodes):
+        return nodes, np.zeros(nodes.shape[0])
+
+    assert LazyGridSDF(np.zeros(3), 0.001, (4, 4, 4), fill).lipschitz == pytest.approx(2.0)
+    assert LazyGridSDF(np.zeros(3), 0.001, (4, 4, 4), fill, source_lipschitz=2.0).lipschitz == pytest.approx(
+        np.sqrt(13.0)
+    )
+    with pytest.raises(ValueError, match="source_lipschitz"):
+        LazyGridSDF(np.zeros(3), 0.001, (4, 4, 4), fill, source_lipschitz=0.0)
