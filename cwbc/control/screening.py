@@ -92,7 +92,14 @@ def linear_min_distance(
     moving = (gains > 0)[:, None]
     base = x0 - J3 @ q0  # (m, 3): x0_i - J_i q0
     steps = np.arange(T)[:, None]
-    fields = []  # (first row, rows, (pairs, R), entries, their points (T, n, 3)) of every group, for one call
+    # a field placed in a frame per step (``frames = (P (T, 3), R (T, 3, 3))``: its distance at
+    # x is ``fn(P_t + R_t x)``) or a static one is looked up on the flat list of the entries
+    # the bound cannot clear; the frames are folded into the product (the points come out in
+    # the field's frame) and a grid gets them coordinate-major, as it computes
+    sdf = None if isinstance(obstacles, ObstacleSet) else obstacles
+    frames = None if sdf is None else getattr(sdf, "frames", None)
+    flat = oset is None and (frames is not None or tuple(obstacles.batch_shape) == ())
+    fields = []  # (first row, rows, (pairs, R), entries, their points) of every group, for one call
     for grp in parts:
         shift = ((grp.c - c0) @ J.T).reshape(T, m, 3)
         g = g0 - np.sqrt(np.einsum("tmi,tmi->tm", shift, shift))[..., None]
@@ -114,28 +121,58 @@ def linear_min_distance(
         # few rows: only those (a padded row repeats a real one: the same value, written twice)
         rows = _padded_nonzero(flag) if 2 * int(n_rows.max()) <= grp.n else None
         off = base[pts] if oset is None else base[pts] - _anchors(oset, obj)  # (T, pairs, 3)
-        P = grp.points(J3[pts].reshape(T, 3 * n_pairs, nq), off.reshape(T, 3 * n_pairs), rows)
+        Jp = J3[pts]  # (T, pairs, 3, nq)
+        if frames is not None:  # rows and offsets in the field's frame
+            Jp = np.einsum("tij,tpjq->tpiq", frames[1], Jp)
+            off = frames[0][:, None, :] + np.einsum("tij,tpj->tpi", frames[1], off)
+        P = grp.points(Jp.reshape(T, 3 * n_pairs, nq), off.reshape(T, 3 * n_pairs), rows)
         P = P.reshape(T, n_pairs, 3, -1)  # (T, pairs, 3, rows): the points, minus the anchors
         if oset is not None:
             _write_min(dmin, grp.a, rows, _pair_distances(oset, P, obj).min(axis=1))
             continue
         # a field: only the (pair, row) entries the bound cannot clear (field calls are the
-        # expensive part), at most ``take`` per step, padded with a real entry
+        # expensive part): their flat list, or at most ``take`` per step padded with a real entry
+        # for a field that takes the horizon first
         R = P.shape[3]
         er = e if rows is None else e[steps, rows]  # (T, R)
         need = r[steps, pair][:, :, None] <= er[:, None, :]  # (T, pairs, R)
+        if flat:
+            ent = np.flatnonzero(need)  # (T, pairs, R) entries
+            t_i, rest = np.divmod(ent, n_pairs * R)
+            p_i, r_i = np.divmod(rest, R)
+            fields.append((grp.a, rows, (n_pairs, R), ent, P[t_i, p_i, :, r_i]))  # (n, 3)
+            continue
         take = _padded_nonzero(need.reshape(T, -1))  # (T, n): flat (pair, row) entries
         fields.append((grp.a, rows, (n_pairs, R), take, P[steps, take // R, :, take % R]))  # (T, n, 3)
     if fields:
-        d = obstacles._signed_distance(np.concatenate([f[4] for f in fields], axis=1))
+        assert sdf is not None  # fields are only gathered for a field
+        d = _field_values(sdf, frames, flat, [f[4] for f in fields])
         at = 0
         for a, rows, (n_pairs, R), take, pts_f in fields:
-            n = pts_f.shape[1]
+            n = pts_f.shape[0 if flat else 1]
             D = np.full((T, n_pairs * R), np.inf)
-            D[steps, take] = d[:, at : at + n]  # a padded entry repeats a real one
+            if flat:
+                D.reshape(-1)[take] = d[at : at + n]
+            else:
+                D[steps, take] = d[:, at : at + n]  # a padded entry repeats a real one
             _write_min(dmin, a, rows, D.reshape(T, n_pairs, R).min(axis=1))
             at += n
     return dmin
+
+
+def _field_values(obstacles: SDFObstacle, frames: object, flat: bool, points: list[np.ndarray]) -> np.ndarray:
+    """One call of the field on the points of every group: ``(n, 3)`` each when ``flat`` (in the
+    field's frame when it has ``frames``: its ``fn`` directly, coordinate-major where it takes
+    that, :meth:`cwbc.geometry.GridSDF.at_columns`), else ``(T, n, 3)`` each, horizon first."""
+    if not flat:
+        return obstacles._signed_distance(np.concatenate(points, axis=1))
+    p = np.concatenate(points, axis=0)  # (n, 3)
+    if frames is None:
+        return obstacles._signed_distance(p)
+    fn = obstacles.fn
+    if hasattr(fn, "at_columns"):
+        return np.asarray(fn.at_columns(p.T))
+    return np.asarray(fn(p), dtype=float).reshape(p.shape[0])
 
 
 class _Group:

@@ -65,7 +65,14 @@ class SDFObstacle:
     (a true signed distance).  The controllers' costs use it to skip points that cannot come
     within the clearance (:func:`cwbc.control.screening.linear_min_distance`), so a field that
     changes faster than it says can have a near point skipped.
+
+    A subclass whose field moves over the horizon (``batch_shape (T,)``) by rigid poses may set
+    ``frames = (P (T, 3), R (T, 3, 3))`` (R rotations): its distance at point x in step t is then
+    ``fn(P[t] + R[t] x)``, and the costs place the points in the field's frame themselves and call
+    ``fn`` directly (the barrier of :func:`cwbc.control.screening.linear_min_distance`).
     """
+
+    frames: tuple[np.ndarray, np.ndarray] | None = None
 
     batch_shape: tuple[int, ...] = ()
     is_empty = False

@@ -143,7 +143,8 @@ def test_screened_barrier_equals_the_plain_formula_for_obstacle_sets(spec, rng, 
 
 def test_screened_barrier_equals_the_plain_formula_for_fields(spec, rng, model):
     """A tube whose wall is near the body: the analytic field, the same on a grid (trilinear),
-    and a field given per horizon step (batch shape (T,), points passed horizon first)."""
+    a field given per horizon step (batch shape (T,), points passed horizon first), and the grid
+    placed by a rigid pose per step (``frames``, looked up on the flat list of entries)."""
     q0, J, x0 = model
     K, T, nq = 300, 5, spec.nq
     m = x0.shape[0]
@@ -167,10 +168,31 @@ def test_screened_barrier_equals_the_plain_formula_for_fields(spec, rng, model):
         def _signed_distance(self, p):
             return tube(p - shifts.reshape((T,) + (1,) * (p.ndim - 2) + (3,)))
 
+    # rigid poses per step (a rotation about the tube's axis direction and a shift), given as
+    # ``frames``: the cost places the points in the field's frame itself
+    ang = np.linspace(0.0, 0.3, T)
+    Rs = np.stack([[[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]] for a in ang])
+    Ps = np.stack([np.append(axis, 0.0) - Rs[t] @ np.append(axis, 0.0) for t in range(T)]) + shifts
+
+    class Framed(SDFObstacle):
+        """``grid(P_t + R_t x)`` at step t: the tube's grid turned about its axis and moved."""
+
+        def __init__(self):
+            super().__init__(grid, name="framed grid")
+            self.batch_shape = (T,)
+            self.frames = (Ps, Rs)
+
+        def _signed_distance(self, p):
+            return grid(np.einsum("tij,t...j->t...i", Rs, p) + Ps.reshape((T,) + (1,) * (p.ndim - 2) + (3,)))
+
+    def framed(X):  # X (k, T, m, 3)
+        return grid(np.einsum("tij,ktmj->ktmi", Rs, X) + Ps[None, :, None, :])
+
     cases = {
         "analytic": (SDFObstacle(tube), tube),
         "grid": (SDFObstacle(grid), grid),
         "per step": (PerStep(), lambda X: tube(X - shifts[None, :, None, :])),
+        "grid in frames": (Framed(), framed),
     }
     cost = LinearizedCost(K, T, nq, m)
     for name, (obs, dist) in cases.items():

@@ -229,6 +229,9 @@ class MovingWall(_SDFObstacle):
         super().__init__(fn, name="airway wall (route roadmap, moving base frame)")
         self.P, self.R = P, R
         self.batch_shape = (P.shape[0],)
+        # the poses, for costs that place the points themselves (SDFObstacle.frames): the
+        # distance at x in step t is fn(P[t] + R[t] x)
+        self.frames = (P, R)
 
     def _signed_distance(self, p: np.ndarray) -> np.ndarray:
         p = np.asarray(p, dtype=float)
