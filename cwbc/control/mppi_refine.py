@@ -55,10 +55,15 @@ def draw_refinement(
     if nb > 0 and guide is not None:
         ends = rng.uniform(0.0, 1.0, (nb, 2))
         b = ends[:, :1] + (ends[:, 1:] - ends[:, :1]) * np.linspace(0.0, 1.0, T)  # (nb, T)
-        out[nr:] = plan + b[:, :, None] * (guide - plan)
+        blend = out[nr:]
+        np.multiply(b[:, :, None], guide - plan, out=blend)
+        blend += plan
         if np.any(null_sigma > 0):
             zn = rng.standard_normal((nb, knots.shape[1], nq)) * null_sigma
-            out[nr:] += (knots @ zn) @ projector  # projector symmetric: rows of P v
+            # projected at the knots, then interpolated (the same linear map, P applied to n knot
+            # values instead of T steps, in one product; projector symmetric: rows of P v)
+            zp = (zn.reshape(-1, nq) @ projector).reshape(zn.shape)
+            blend += knots @ zp
         else:
             out[nr:] += rng.standard_normal((nb, 1, nq)) * offset_sigma
     np.maximum(out, lo, out=out)
