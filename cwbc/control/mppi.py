@@ -47,7 +47,8 @@ need no (K, T, nq) arrays (an exact quadratic in their offset), so the step is c
 more samples sit there.
 
 **Later iterations** (``iterations``, only in steps where the barrier acted on a sample of the
-first: elsewhere the guide already is the bounded minimum of the objective).  The guide ignores the obstacles, so when
+guide group of the first, ``refine_trigger``: elsewhere the guide, or its clear neighbourhood,
+already is the bounded minimum of the objective).  The guide ignores the obstacles, so when
 one approaches, its samples are barred and the plan falls back to the noisy shifted-plan group.
 Each further iteration draws samples around the weighted plan and evaluates them with the same
 cost: blends ``plan + b_t (guide - plan)``, ``b_t`` linear in t between two uniform [0, 1]
@@ -96,6 +97,7 @@ from .validation import max_step_for_toml, validate_instance, validate_seed, val
 __all__ = ["MPPIConfig", "MPPI", "StepInfo", "ROLLOUTS"]
 
 ROLLOUTS = ("linear", "nonlinear")
+REFINE_TRIGGERS = ("guide", "any")
 
 
 @dataclass(frozen=True)
@@ -162,6 +164,11 @@ class MPPIConfig:
         > 0); share in [0, 1] of blends toward the guide; their tip-null-space noise (multiple
         of ``noise_sigma``, >= 0, default 3; 0: constant ``guide_noise_scale`` offsets instead);
         samples (0 = ``samples``, else in [2, samples]).
+    refine_trigger : "guide" | "any"
+        When the later iterations run: "guide" (default) only in steps where the barrier acted on
+        a sample of the guide group (the guide's neighbourhood is barred, so the plan falls back
+        to the noisier shifted-plan group), "any" in steps where it acted on any sample of the
+        first iteration.  Without a guide (``lq_guide = 0``) both mean "any".
     """
 
     samples: int = 1000
@@ -183,6 +190,7 @@ class MPPIConfig:
     refine_blend: float = 0.5
     refine_nullspace: float = 3.0
     refine_samples: int = 0
+    refine_trigger: str = "guide"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "samples", check_int(self.samples, "samples", 2))
@@ -243,6 +251,8 @@ class MPPIConfig:
         if rs == 1 or rs > self.samples:
             raise ValueError(f"refine_samples must be 0 (= samples) or in [2, samples = {self.samples}], got {rs}")
         object.__setattr__(self, "refine_samples", rs)
+        if self.refine_trigger not in REFINE_TRIGGERS:
+            raise ValueError(f"refine_trigger must be one of {REFINE_TRIGGERS}, got {self.refine_trigger!r}")
         if self.max_step is not None:
             if (
                 isinstance(self.max_step, (int, float))
@@ -581,7 +591,10 @@ class MPPI(_Bounds, _Weights):
                     bar = (
                         cost.obstacle_cost(U, (nw,)) if not fast else cost.obstacle_cost(U[:nw], offsets=(guide, delta))
                     )
-                barred = bool(bar.max() > 0)
+                # the trigger of the later iterations: the barrier acted on a sample of the guide
+                # group (its neighbourhood is barred), or on any sample
+                acted = bar[nw:] if guide is not None and cfg.refine_trigger == "guide" else bar
+                barred = bool(acted.max() > 0)
                 S += bar
         else:
             S[:] = self._nonlinear_cost(U, (q, x0, ref, sref, obs, P))
@@ -609,8 +622,8 @@ class MPPI(_Bounds, _Weights):
             plan = (wts @ Uf).reshape(T, nq)
         np.clip(plan, lo, hi, out=plan)
         guide_weight = float(wts[nw:].sum()) if guide is not None else 0.0
-        # later iterations only where the barrier acted on a sample: elsewhere the objective is
-        # the quadratic whose bounded minimum the guide already is
+        # later iterations only where the barrier acted on a (guide-group) sample: elsewhere the
+        # objective is the quadratic whose bounded minimum the guide already is
         for _ in range(cfg.iterations - 1 if barred else 0):
             plan, wts = self._refine(plan, guide, nominal, lo, hi, (q, x0, ref, sref, obs, P))
         self._plan = plan

@@ -86,8 +86,50 @@ def test_the_obstacle_scenario_keeps_clearance_and_tracks_better_with_two_iterat
 @pytest.mark.parametrize(
     ("field", "value"),
     [("iterations", 0), ("refine_sigma_scale", 0.0), ("refine_blend", 1.5), ("refine_nullspace", -1.0),
-     ("refine_samples", 1), ("refine_samples", 2000)],
+     ("refine_samples", 1), ("refine_samples", 2000), ("refine_trigger", "sometimes")],
 )  # fmt: skip
 def test_bad_refinement_settings_name_the_field(field, value):
     with pytest.raises(ValueError, match=field):
         MPPIConfig(**{field: value})
+
+
+def test_the_guide_trigger_refines_exactly_the_steps_whose_guide_group_is_barred():
+    """Three controllers on the same inputs, plan and random stream every step: the default
+    (refine where the barrier acts on a guide-group sample), "any" (where it acts on any sample)
+    and one iteration.  The default's command is the one-iteration command in steps whose guide
+    group is clear and the "any" command in steps where it is barred; both kinds of step occur
+    (a sphere beside the body, which only the noisier shifted-plan samples touch, then the one
+    beside the target, which bars the guide's neighbourhood)."""
+    beside = [Sphere([0.045, 0.0, 0.09], 0.01)]
+    ctrls = {
+        k: MPPI(SPEC, MPPIConfig(**kw)) for k, kw in (("guide", {}), ("any", dict(refine_trigger="any")), ("one", ONE))
+    }
+    cost = ctrls["guide"]._cost
+    plain = type(cost).obstacle_cost
+    guide_barred: list[bool] = []
+
+    def recording(self, U, groups=(), offsets=None):
+        out = plain(self, U, groups, offsets)
+        if offsets is not None:  # the first iteration: the guide group comes as offsets
+            guide_barred.append(bool(out[U.shape[0] :].max() > 0))
+        return out
+
+    cost.obstacle_cost = recording.__get__(cost)
+    q, plan = SPEC.zero(), None
+    kinds = set()
+    for k in range(14):
+        cmd = {}
+        for name, c in ctrls.items():
+            c.reset(seed=100 + k)
+            if plan is not None:
+                c.warm_start(plan)
+            cmd[name] = c.step(q, TARGET, obstacles=beside if k < 7 else SPHERE)
+        barred = guide_barred[-1]
+        acted = not np.array_equal(cmd["any"], cmd["one"])  # the "any" trigger refined
+        if barred:
+            assert np.array_equal(cmd["guide"], cmd["any"])
+        else:
+            assert np.array_equal(cmd["guide"], cmd["one"])
+        kinds.add((barred, acted))
+        q, plan = cmd["guide"], ctrls["guide"].plan
+    assert (True, True) in kinds and (False, True) in kinds, kinds  # refined, and skipped where "any" refines
