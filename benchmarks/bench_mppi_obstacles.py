@@ -19,12 +19,15 @@ Problems (each timed free and with its obstacles, on the same inputs):
   in the bronchi, where the body runs along the wall) are replayed on a fresh K = 1000
   controller, with and without the wall.
 
-Each problem is run ``--rounds`` times, the variants interleaved in every round; the table gives
-the median over all timed steps of the wall time and of the thread's CPU time (on a shared
-machine the wall time of a longer step includes more waiting for a core, so compare the CPU
-columns there).  "pre-change" swaps in the obstacle cost this commit replaced
-(kept below, :func:`legacy_obstacle_cost` and :func:`legacy_grid_call`; not in the library): it
-predicts all K T points of every backbone point that the box of all samples cannot rule out.
+Besides the default settings, each problem is timed with the variants of
+:data:`CONFIG_VARIANTS` (the trigger of the second sampling iteration before it became
+"guide", and one iteration).  Each problem is run ``--rounds`` times, the variants interleaved
+in every round; the table gives the median over all timed steps of the wall time and of the
+thread's CPU time (on a shared machine the wall time of a longer step includes more waiting for
+a core, so compare the CPU columns there).  "pre-change" swaps in the obstacle cost that
+commit d9b373a replaced (kept below, :func:`legacy_obstacle_cost` and
+:func:`legacy_grid_call`; not in the library): it predicts all K T points of every backbone
+point that the box of all samples cannot rule out.
 Before timing, the new and the pre-change barrier are compared on every sampled set of the
 spheres and airway runs (they must agree to 1e-12 relative).
 
@@ -34,6 +37,7 @@ Goal (issue 25): with obstacles at most 2x the free-space step.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import time
 from contextlib import contextmanager
@@ -128,6 +132,14 @@ def legacy_grid_call(self: GridSDF, points: np.ndarray) -> np.ndarray:
     return np.asarray((c0 * (1 - fx) + c1 * fx - outside).reshape(shape))
 
 
+#: Obstacle variants of the controller's settings, timed beside the default: the trigger of the
+#: second iteration before this change (any barred sample), and one sampling iteration.
+CONFIG_VARIANTS: dict[str, dict] = {
+    "refine_trigger = any": {"refine_trigger": "any"},
+    "iterations = 1": {"iterations": 1},
+}
+
+
 @contextmanager
 def pre_change():
     """Swap the pre-change obstacle cost and grid lookup in (and back)."""
@@ -152,8 +164,8 @@ def spheres_problem(steps: int):
     ref = setup.reference.positions(t)
     centers, radius = setup.obstacles.centers(t), setup.obstacles.radius
 
-    def run(with_obstacles: bool) -> list[tuple[float, float]]:
-        ctrl = MPPI(spec, cfg)
+    def run(with_obstacles: bool, changes: dict | None = None) -> list[tuple[float, float]]:
+        ctrl = MPPI(spec, dataclasses.replace(cfg, **(changes or {})))
         q = np.asarray(setup.q0, dtype=float).copy()
         times = []
         for k in range(steps):
@@ -206,8 +218,8 @@ def airway_problem(steps: int, windows: tuple[float, ...]):
     cfg = MPPIConfig(samples=1000, horizon=nav.horizon, dt=nav.dt, seed=0)
 
     def replay(window: list[dict]):
-        def run(with_obstacles: bool) -> list[tuple[float, float]]:
-            ctrl = MPPI(spec, cfg)
+        def run(with_obstacles: bool, changes: dict | None = None) -> list[tuple[float, float]]:
+            ctrl = MPPI(spec, dataclasses.replace(cfg, **(changes or {})))
             times = []
             for c in window:
                 ctrl.set_weights(c["weights"])
@@ -282,11 +294,14 @@ def main() -> int:
         f" {'wall p95 ms':>11s}"
     )
     for name, (_, run) in problems.items():
-        times: dict[str, list] = {"free space": [], "with obstacles": [], "with obstacles, pre-change": []}
+        times: dict[str, list] = {k: [] for k in ("free space", "with obstacles", *CONFIG_VARIANTS)}
+        times["with obstacles, pre-change"] = []
         run(True)  # warm-up
         for _ in range(args.rounds):
             times["free space"] += run(False)
             times["with obstacles"] += run(True)
+            for variant, changes in CONFIG_VARIANTS.items():
+                times[variant] += run(True, changes)
             with pre_change():
                 times["with obstacles, pre-change"] += run(True)
         free = np.median(np.asarray(times["free space"]), axis=0)
