@@ -163,7 +163,8 @@ class MPPIConfig:
         Of the iterations after the first: noise around the plan (multiple of ``noise_sigma``,
         > 0); share in [0, 1] of blends toward the guide; their tip-null-space noise (multiple
         of ``noise_sigma``, >= 0, default 3; 0: constant ``guide_noise_scale`` offsets instead);
-        samples (0 = ``samples``, else in [2, samples]).
+        samples (0 = ``samples``, else >= 2, at most ``samples`` are drawn; default 500: as good
+        as all 1000 on the obstacle scenario, at half the cost, ``docs/concepts/control-notes.md``).
     refine_trigger : "guide" | "any"
         When the later iterations run: "guide" (default) only in steps where the barrier acted on
         a sample of the guide group (the guide's neighbourhood is barred, so the plan falls back
@@ -189,7 +190,7 @@ class MPPIConfig:
     refine_sigma_scale: float = 0.5
     refine_blend: float = 0.5
     refine_nullspace: float = 3.0
-    refine_samples: int = 0
+    refine_samples: int = 500
     refine_trigger: str = "guide"
 
     def __post_init__(self) -> None:
@@ -248,8 +249,8 @@ class MPPIConfig:
         object.__setattr__(self, "refine_blend", b)
         object.__setattr__(self, "refine_nullspace", check_number(self.refine_nullspace, "refine_nullspace"))
         rs = check_int(self.refine_samples, "refine_samples", 0)
-        if rs == 1 or rs > self.samples:
-            raise ValueError(f"refine_samples must be 0 (= samples) or in [2, samples = {self.samples}], got {rs}")
+        if rs == 1:
+            raise ValueError(f"refine_samples must be 0 (= samples) or >= 2 (at most samples are drawn), got {rs}")
         object.__setattr__(self, "refine_samples", rs)
         if self.refine_trigger not in REFINE_TRIGGERS:
             raise ValueError(f"refine_trigger must be one of {REFINE_TRIGGERS}, got {self.refine_trigger!r}")
@@ -668,7 +669,7 @@ class MPPI(_Bounds, _Weights):
         """One more sampling iteration around ``plan`` (``MPPIConfig.iterations``; the proposal is
         :func:`cwbc.control.mppi_refine.draw_refinement`), the same cost, the weighted mean."""
         cfg = self.config
-        K, T, nq = cfg.refine_samples or cfg.samples, cfg.horizon, self.spec.nq
+        K, T, nq = min(cfg.refine_samples or cfg.samples, cfg.samples), cfg.horizon, self.spec.nq
         U = self._U[:K]
         sig = self._sigma
         nr = draw_refinement(

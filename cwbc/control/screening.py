@@ -99,7 +99,8 @@ def linear_min_distance(
     sdf = None if isinstance(obstacles, ObstacleSet) else obstacles
     frames = None if sdf is None else getattr(sdf, "frames", None)
     flat = oset is None and (frames is not None or tuple(obstacles.batch_shape) == ())
-    fields = []  # (first row, rows, (pairs, R), entries, their points) of every group, for one call
+    # (first row, rows, (pairs, R), entries (None: all), their points) of every group, for one call
+    fields: list[tuple[int, np.ndarray | None, tuple[int, int], np.ndarray | None, np.ndarray]] = []
     for grp in parts:
         shift = ((grp.c - c0) @ J.T).reshape(T, m, 3)
         g = g0 - np.sqrt(np.einsum("tmi,tmi->tm", shift, shift))[..., None]
@@ -136,6 +137,9 @@ def linear_min_distance(
         R = P.shape[3]
         er = e if rows is None else e[steps, rows]  # (T, R)
         need = r[steps, pair][:, :, None] <= er[:, None, :]  # (T, pairs, R)
+        if flat and 2 * np.count_nonzero(need) > need.size:  # most entries: all, without gathers
+            fields.append((grp.a, rows, (n_pairs, R), None, P.transpose(0, 1, 3, 2).reshape(-1, 3)))
+            continue
         if flat:
             ent = np.flatnonzero(need)  # (T, pairs, R) entries
             t_i, rest = np.divmod(ent, n_pairs * R)
@@ -148,14 +152,17 @@ def linear_min_distance(
         assert sdf is not None  # fields are only gathered for a field
         d = _field_values(sdf, frames, flat, [f[4] for f in fields])
         at = 0
-        for a, rows, (n_pairs, R), take, pts_f in fields:
+        for a, g_rows, (g_pairs, g_R), g_ent, pts_f in fields:
             n = pts_f.shape[0 if flat else 1]
-            D = np.full((T, n_pairs * R), np.inf)
-            if flat:
-                D.reshape(-1)[take] = d[at : at + n]
+            if g_ent is None:  # every entry
+                D = d[at : at + n].reshape(T, g_pairs * g_R)
             else:
-                D[steps, take] = d[:, at : at + n]  # a padded entry repeats a real one
-            _write_min(dmin, a, rows, D.reshape(T, n_pairs, R).min(axis=1))
+                D = np.full((T, g_pairs * g_R), np.inf)
+                if flat:
+                    D.reshape(-1)[g_ent] = d[at : at + n]
+                else:
+                    D[steps, g_ent] = d[:, at : at + n]  # a padded entry repeats a real one
+            _write_min(dmin, a, g_rows, D.reshape(T, g_pairs, g_R).min(axis=1))
             at += n
     return dmin
 

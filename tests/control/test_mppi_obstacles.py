@@ -86,7 +86,7 @@ def test_the_obstacle_scenario_keeps_clearance_and_tracks_better_with_two_iterat
 @pytest.mark.parametrize(
     ("field", "value"),
     [("iterations", 0), ("refine_sigma_scale", 0.0), ("refine_blend", 1.5), ("refine_nullspace", -1.0),
-     ("refine_samples", 1), ("refine_samples", 2000), ("refine_trigger", "sometimes")],
+     ("refine_samples", 1), ("refine_samples", -3), ("refine_trigger", "sometimes")],
 )  # fmt: skip
 def test_bad_refinement_settings_name_the_field(field, value):
     with pytest.raises(ValueError, match=field):
@@ -133,3 +133,24 @@ def test_the_guide_trigger_refines_exactly_the_steps_whose_guide_group_is_barred
         kinds.add((barred, acted))
         q, plan = cmd["guide"], ctrls["guide"].plan
     assert (True, True) in kinds and (False, True) in kinds, kinds  # refined, and skipped where "any" refines
+
+
+def test_the_later_iterations_draw_at_most_samples(monkeypatch):
+    """refine_samples (default 500) above samples draws every sample, no more; below, that many."""
+    import cwbc.control.mppi as mppi_module
+
+    drawn = []
+    real = mppi_module.draw_refinement
+
+    def recording(rng, out, *args):
+        drawn.append(out.shape[0])
+        return real(rng, out, *args)
+
+    monkeypatch.setattr(mppi_module, "draw_refinement", recording)
+    for samples, refine, want in ((300, 500, 300), (1000, 500, 500), (400, 0, 400)):
+        drawn.clear()
+        ctrl = MPPI(SPEC, MPPIConfig(samples=samples, refine_samples=refine, refine_trigger="any"))
+        q = SPEC.zero()
+        for _ in range(4):
+            q = ctrl.step(q, TARGET, obstacles=SPHERE)
+        assert drawn and set(drawn) == {want}

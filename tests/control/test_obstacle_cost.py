@@ -362,3 +362,50 @@ def test_a_grid_wall_is_screened_with_its_own_lipschitz_bound():
     assert d[0, 1] > THR
     unsafe = linear_min_distance(U, x0, J, q0, SDFObstacle(grid, lipschitz=1.0), THR)
     assert unsafe[0, 0] > THR  # what the 1-Lipschitz assumption gave: the barrier missed
+
+
+def test_a_field_near_a_few_entries_only_gets_the_plain_barrier(spec, rng, model):
+    """A ball given as a field (and its grid, static and placed by identity frames) beside one
+    point, samples of graded noise: the bound flags most rows, but few (pair, row) entries, which
+    are looked up on their flat list; the barrier equals the plain formula, and a field far from
+    every sample costs nothing."""
+    q0, J, x0 = model
+    K, T, nq = 200, 4, spec.nq
+    m = x0.shape[0]
+    scale = 1e-3 * np.linspace(0.0, 1.0, K)[:, None, None] ** 4
+    U = np.ascontiguousarray(np.broadcast_to(q0, (K, T, nq)) + rng.normal(size=(K, T, nq)) * scale)
+    i = int(np.argmax(x0[:, 0]))  # the point the ball is beside
+    c, radius = x0[i] + [THR + 0.004, 0.0, 0.0], 0.002
+
+    def ball(p):
+        return np.linalg.norm(p - c, axis=-1) - radius
+
+    grid = GridSDF.sample(ball, x0.min(axis=0) - 0.03, x0.max(axis=0) + 0.03, 0.001)
+
+    class Framed(SDFObstacle):
+        """``fn`` placed by identity frames (its point-major call, or a grid's coordinate-major one)."""
+
+        def __init__(self, fn):
+            super().__init__(fn, name="framed")
+            self.batch_shape = (T,)
+            self.frames = (np.zeros((T, 3)), np.broadcast_to(np.eye(3), (T, 3, 3)))
+
+        def _signed_distance(self, p):
+            return self.fn(p)
+
+    cost = LinearizedCost(K, T, nq, m)
+    for name, (obs, dist) in {
+        "ball": (SDFObstacle(ball), ball),
+        "grid": (SDFObstacle(grid), grid),
+        "framed ball": (Framed(ball), ball),
+        "framed grid": (Framed(grid), grid),
+    }.items():
+        want, dmin = reference_barrier(U, x0, J, q0, dist)
+        assert 0 < np.count_nonzero(want) < K, name
+        cost.update(J, x0, q0, np.broadcast_to(x0[-1], (T, 3)), W, obstacles=obs)
+        np.testing.assert_allclose(cost.obstacle_cost(U), want, rtol=1e-12, atol=0, err_msg=name)
+        d = linear_min_distance(U, x0, J, q0, obs, THR)
+        near = dmin.T <= THR + SCREEN_SLACK
+        np.testing.assert_allclose(d[near], dmin.T[near], rtol=1e-12, err_msg=name)
+    far = SDFObstacle(lambda p: 0.5 - p[..., 0])
+    assert np.all(np.isinf(linear_min_distance(U, x0, J, q0, far, THR)))
