@@ -61,7 +61,9 @@ def linear_min_distance(
     of a group with box centre ``c_t`` lies within ``|J_i (c_t - c0_t)| + g_i e_kt`` of that
     backbone point (``g_i = ||J_i||_2``, ``e_kt = |U_kt - c_t|``), so its distance is at least
     ``d_0 - L (|J_i (c_t - c0_t)| + g_i e_kt)`` (L = 1 for spheres and capsules,
-    ``obstacles.lipschitz`` for a field).  Exact distances are evaluated only for the (step,
+    ``obstacles.lipschitz`` for a field; a field with a ``clear_radius`` gives the reach itself,
+    e.g. a grid of a known Lipschitz field adds an interpolation slack instead of a factor,
+    :meth:`cwbc.geometry.GridSDF.clear_radius`).  Exact distances are evaluated only for the (step,
     candidate) rows and (point, obstacle) pairs this bound cannot clear, with one batched product
     ``(T, 3 pairs, nq) x (T, nq, rows)`` per group and one call of the field for all groups.
     """
@@ -83,11 +85,15 @@ def linear_min_distance(
     centers = (x0.reshape(-1) + (c0 - q0) @ J.T).reshape(T, m, 3)
     if oset is not None:
         dc = oset._distances(centers)  # (T, m, n_obstacles)
-        lip = 1.0
+        g0 = dc - (threshold + SCREEN_SLACK)  # the reach at which a pair can reach the threshold (L = 1)
     else:
         dc = obstacles._signed_distance(centers)[..., None]  # (T, m, 1)
-        lip = float(getattr(obstacles, "lipschitz", 1.0))
-    g0 = (dc - (threshold + SCREEN_SLACK)) / lip
+        drop = dc - (threshold + SCREEN_SLACK)
+        radius = getattr(obstacles, "clear_radius", None)
+        if radius is None:
+            g0 = drop / float(getattr(obstacles, "lipschitz", 1.0))
+        else:
+            g0 = np.asarray(radius(centers, drop[..., 0]), dtype=float)[..., None]
     n_obs = dc.shape[-1]
     moving = (gains > 0)[:, None]
     base = x0 - J3 @ q0  # (m, 3): x0_i - J_i q0

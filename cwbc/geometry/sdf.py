@@ -82,6 +82,7 @@ class SDFObstacle:
     ) -> None:
         if not callable(fn):
             raise ValueError(f"fn must be a callable points (..., 3) -> signed distance (...), got {fn!r}")
+        self._own_bound = lipschitz is None and hasattr(fn, "clear_radius")  # the field screens itself
         lip = float(getattr(fn, "lipschitz", 1.0) if lipschitz is None else lipschitz)
         if not (math.isfinite(lip) and lip > 0):
             raise ValueError(f"lipschitz must be a finite number > 0 (1 for a signed distance), got {lipschitz!r}")
@@ -121,6 +122,20 @@ class SDFObstacle:
         n = fd_normals(self._signed_distance, p)
         return n, d0 - np.einsum("...i,...i->...", n, p)
 
+    def clear_radius(self, points: np.ndarray, drop: np.ndarray) -> np.ndarray:
+        """Radii ``(...)`` within which the distance provably stays above its value at each of
+        ``points (..., 3)`` minus ``drop (...)`` (unvalidated; the screen of far points in the
+        costs): ``drop / lipschitz``, or the field's own :meth:`GridSDF.clear_radius` where
+        ``fn`` has one and no ``lipschitz`` was given (points placed by :attr:`frames` first,
+        when given horizon first)."""
+        if not self._own_bound:
+            return np.asarray(drop / self.lipschitz)
+        p = np.asarray(points, dtype=float)
+        if self.frames is not None and p.ndim >= 2 and p.shape[0] == self.frames[0].shape[0]:
+            P, R = self.frames
+            p = np.einsum("tij,t...j->t...i", R, p) + P.reshape((P.shape[0],) + (1,) * (p.ndim - 2) + (3,))
+        return np.asarray(self.fn.clear_radius(p, drop))  # type: ignore[attr-defined]
+
     def min_distance(self, points: ArrayLike) -> np.ndarray:
         """Smallest signed distance over the points, ``(..., m, 3)`` -> ``(...)``."""
         return self.signed_distance(points).min(axis=-1)
@@ -157,7 +172,16 @@ class GridSDF:
 
     _lip: float | None = None
 
-    def __init__(self, origin: ArrayLike, spacing: float, values: ArrayLike) -> None:
+    def __init__(
+        self, origin: ArrayLike, spacing: float, values: ArrayLike, source_lipschitz: float | None = None
+    ) -> None:
+        if source_lipschitz is not None:
+            src = float(source_lipschitz)
+            if not (math.isfinite(src) and src > 0):
+                raise ValueError(f"source_lipschitz must be a finite number > 0 or None, got {source_lipschitz!r}")
+            source_lipschitz = src
+        #: Lipschitz constant of the field the node values sample, where known (None: unknown)
+        self.source_lipschitz = source_lipschitz
         self.origin = np.asarray(origin, dtype=float).reshape(3)
         self.spacing = float(spacing)
         if not (math.isfinite(self.spacing) and self.spacing > 0):
@@ -182,10 +206,18 @@ class GridSDF:
         )
 
     @classmethod
-    def sample(cls, fn: Callable[[np.ndarray], np.ndarray], lo: ArrayLike, hi: ArrayLike, spacing: float) -> GridSDF:
+    def sample(
+        cls,
+        fn: Callable[[np.ndarray], np.ndarray],
+        lo: ArrayLike,
+        hi: ArrayLike,
+        spacing: float,
+        source_lipschitz: float | None = None,
+    ) -> GridSDF:
         """The field ``fn`` (points ``(N, 3)`` -> ``(N,)``) sampled at the nodes ``lo + spacing
         (i, j, k)`` of the smallest grid with origin ``lo`` that covers the box ``[lo, hi]`` (m);
-        ``fn`` is called once on all nodes."""
+        ``fn`` is called once on all nodes.  ``source_lipschitz``: ``fn``'s Lipschitz constant
+        where known (1 for a signed distance), for :meth:`clear_radius`."""
         h = float(spacing)
         if not (math.isfinite(h) and h > 0):
             raise ValueError(f"spacing must be a finite number > 0 m, got {spacing!r}")
@@ -197,7 +229,7 @@ class GridSDF:
         axes = [lo[k] + h * np.arange(n[k]) for k in range(3)]
         P = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
         values = np.asarray(fn(P), dtype=float).reshape(tuple(n))
-        return cls(lo, h, values)
+        return cls(lo, h, values, source_lipschitz)
 
     def __call__(self, points: ArrayLike) -> np.ndarray:
         """Trilinear value at points ``(..., 3)`` -> ``(...)`` (unvalidated; :meth:`distance`
@@ -262,6 +294,23 @@ class GridSDF:
         if self._lip is None:
             self._lip = math.sqrt(self.interior_lipschitz() ** 2 + 1.0)
         return self._lip
+
+    def clear_radius(self, points: np.ndarray, drop: np.ndarray) -> np.ndarray:
+        """Radii ``(...)`` within which the lookup provably stays above its value at each of
+        ``points (..., 3)`` minus ``drop (...)``: ``drop / lipschitz`` everywhere, and, where the
+        field the nodes sample is ``L``-Lipschitz (:attr:`source_lipschitz`), also
+        ``(drop - sqrt(3) h L) / L`` for balls inside the box: interpolation stays within ``eps =
+        sqrt(3) h L / 2`` of that field (the weighted distance to a cell's corners is largest at
+        its centre), so two lookups differ by at most ``L |a - b| + 2 eps`` -- an additive slack,
+        far smaller than a factor of up to 2 on the reach when that is a few centimetres."""
+        drop = np.asarray(drop, dtype=float)
+        r = drop / self.lipschitz
+        L = self.source_lipschitz
+        if L is None:
+            return r
+        p = np.asarray(points, dtype=float)
+        room = np.minimum(p - self.origin, self._hi - p).min(axis=-1)  # distance to the box's faces (< 0 outside)
+        return np.maximum(r, np.minimum((drop - math.sqrt(3.0) * self.spacing * L) / L, room))
 
     def interior_lipschitz(self) -> float:
         """Lipschitz constant of the interpolant inside the box: in a cell, the derivative along
@@ -328,7 +377,7 @@ class LazyGridSDF(GridSDF):
             raise ValueError(f"shape must be 3 node counts (nx, ny, nz), got {shape!r}")
         if not callable(fill):
             raise ValueError(f"fill must be a callable flat node indices -> (indices, values), got {fill!r}")
-        super().__init__(origin, spacing, np.zeros(n))  # zeros: pages are allocated as written
+        super().__init__(origin, spacing, np.zeros(n), src)  # zeros: pages are allocated as written
         self._fill = fill
         self._done = np.zeros(self._flat.shape[0], dtype=bool)
         self.computed = 0  # nodes computed so far

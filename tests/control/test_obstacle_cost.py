@@ -156,6 +156,7 @@ def test_screened_barrier_equals_the_plain_formula_for_fields(spec, rng, model):
         return radius - np.hypot(p[..., 0] - axis[0], p[..., 1] - axis[1])
 
     grid = GridSDF.sample(tube, x0.min(axis=0) - 0.05, x0.max(axis=0) + 0.05, 0.002)
+    known = GridSDF.sample(tube, x0.min(axis=0) - 0.05, x0.max(axis=0) + 0.05, 0.002, source_lipschitz=1.0)
     shifts = np.linspace(0.0, 0.004, T)[:, None] * np.array([1.0, 0.0, 0.0])
 
     class PerStep(SDFObstacle):
@@ -193,6 +194,7 @@ def test_screened_barrier_equals_the_plain_formula_for_fields(spec, rng, model):
         "grid": (SDFObstacle(grid), grid),
         "per step": (PerStep(), lambda X: tube(X - shifts[None, :, None, :])),
         "grid in frames": (Framed(), framed),
+        "grid of a known 1-Lipschitz field": (SDFObstacle(known), known),
     }
     cost = LinearizedCost(K, T, nq, m)
     for name, (obs, dist) in cases.items():

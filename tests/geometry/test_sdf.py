@@ -157,3 +157,35 @@ def test_lazy_grid_takes_the_worst_case_of_its_source():
     )
     with pytest.raises(ValueError, match="source_lipschitz"):
         LazyGridSDF(np.zeros(3), 0.001, (4, 4, 4), fill, source_lipschitz=0.0)
+
+
+def test_clear_radius_is_safe_and_beats_the_factor_for_a_known_source(rng):
+    """Around random points (some near the box's faces), every point y within the clear radius
+    of x keeps ``f(y) >= f(x) - drop``, for the sphere's grid with and without its source's
+    constant, and for the steep corner grid; with the source known, a drop of a few centimetres
+    gets nearly drop / 1 instead of drop / lipschitz (the slack is additive, sqrt(3) h)."""
+    s = Sphere(CENTER, RADIUS)
+    h = 0.004
+    known = GridSDF.sample(s.distance, LO, HI, h, source_lipschitz=1.0)
+    unknown = GridSDF.sample(s.distance, LO, HI, h)
+    corner = GridSDF.sample(lambda p: np.minimum(h, np.linalg.norm(p - LO, axis=-1)), LO, LO + 10 * h, h, 1.0)
+    # a plane falling along x + y: beyond the +x face the grid falls by the distance to the box
+    # on top, sqrt(1.5) times as fast along (1, 1/sqrt(2), 0), which a ball may only reach
+    # where it leaves the box
+    diag = GridSDF.sample(lambda p: 0.05 - (p[..., 0] + p[..., 1]) / np.sqrt(2.0), LO, HI, 0.001, 1.0)
+    steep = np.array([1.0, 1.0 / np.sqrt(2.0), 0.0]) / np.sqrt(1.5)
+    for g in (known, unknown, corner, diag):
+        x = rng.uniform(g.origin - 0.002, g._hi + 0.002, size=(400, 3))
+        x[:100, 0] = g._hi[0] - rng.uniform(0.0, 0.01, size=100)  # near the +x face, inside
+        drop = rng.uniform(0.0, 0.03, size=400)
+        rad = g.clear_radius(x, drop)
+        u = rng.normal(size=(400, 50, 3))
+        u *= (rng.uniform(0.0, 1.0, size=(400, 50, 1)) ** (1 / 3)) / np.linalg.norm(u, axis=-1, keepdims=True)
+        u[:, 0] = steep  # the ball's edge along the steepest way out
+        y = x[:, None] + np.maximum(rad, 0.0)[:, None, None] * u  # in the balls
+        assert np.all(g(y) >= g(x)[:, None] - drop[:, None] - 1e-12)
+    inside = np.broadcast_to(CENTER, (1, 3))
+    big = np.array([0.02])
+    assert unknown.clear_radius(inside, big)[0] == pytest.approx(0.02 / unknown.lipschitz)
+    assert known.clear_radius(inside, big)[0] == pytest.approx(0.02 - np.sqrt(3.0) * h)  # room: 30 mm
+    assert known.clear_radius(inside, big)[0] > 0.02 / known.lipschitz

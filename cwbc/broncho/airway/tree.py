@@ -344,7 +344,8 @@ class Airway:
             grid = LazyGridSDF(lo, h, (int(n[0]), int(n[1]), int(n[2])), fill)
         else:
             P = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-            grid = GridSDF(lo, h, self.signed_distance(P, branches=branches).reshape(tuple(n)))
+            # the union's distance is 1-Lipschitz (a signed distance): GridSDF.clear_radius uses it
+            grid = GridSDF(lo, h, self.signed_distance(P, branches=branches).reshape(tuple(n)), source_lipschitz=1.0)
         _GRID_CACHE[key] = grid
         while len(_GRID_CACHE) > GRID_CACHE_SIZE:
             _GRID_CACHE.popitem(last=False)
