@@ -20,8 +20,8 @@ Problems (each timed free and with its obstacles, on the same inputs):
   controller, with and without the wall.
 
 Besides the default settings, each problem is timed with the variants of
-:data:`CONFIG_VARIANTS` (the trigger of the second sampling iteration before it became
-"guide", and one iteration).  Each problem is run ``--rounds`` times, the variants interleaved
+:data:`CONFIG_VARIANTS` (the second sampling iteration as it was before, and one
+iteration).  Each problem is run ``--rounds`` times, the variants interleaved
 in every round; the table gives the median over all timed steps of the wall time and of the
 thread's CPU time (on a shared machine the wall time of a longer step includes more waiting for
 a core, so compare the CPU columns there).  "pre-change" swaps in the obstacle cost that
@@ -132,10 +132,11 @@ def legacy_grid_call(self: GridSDF, points: np.ndarray) -> np.ndarray:
     return np.asarray((c0 * (1 - fx) + c1 * fx - outside).reshape(shape))
 
 
-#: Obstacle variants of the controller's settings, timed beside the default: the trigger of the
-#: second iteration before this change (any barred sample), and one sampling iteration.
+#: Obstacle variants of the controller's settings, timed beside the default: the second
+#: iteration as it was before commit d6c5faf (in every step with any barred sample, all K
+#: samples), and one sampling iteration (what the bronchoscopy's assisted mode runs).
 CONFIG_VARIANTS: dict[str, dict] = {
-    "refine_trigger = any": {"refine_trigger": "any"},
+    "2nd iteration as before": {"refine_trigger": "any", "refine_samples": 0},
     "iterations = 1": {"iterations": 1},
 }
 
