@@ -47,7 +47,8 @@ need no (K, T, nq) arrays (an exact quadratic in their offset), so the step is c
 more samples sit there.
 
 **Later iterations** (``iterations``, only in steps where the barrier acted on a sample of the
-first: elsewhere the guide already is the bounded minimum of the objective).  The guide ignores the obstacles, so when
+guide group of the first, ``refine_trigger``: elsewhere the guide, or its clear neighbourhood,
+already is the bounded minimum of the objective).  The guide ignores the obstacles, so when
 one approaches, its samples are barred and the plan falls back to the noisy shifted-plan group.
 Each further iteration draws samples around the weighted plan and evaluates them with the same
 cost: blends ``plan + b_t (guide - plan)``, ``b_t`` linear in t between two uniform [0, 1]
@@ -96,6 +97,7 @@ from .validation import max_step_for_toml, validate_instance, validate_seed, val
 __all__ = ["MPPIConfig", "MPPI", "StepInfo", "ROLLOUTS"]
 
 ROLLOUTS = ("linear", "nonlinear")
+REFINE_TRIGGERS = ("guide", "any")
 
 
 @dataclass(frozen=True)
@@ -161,7 +163,13 @@ class MPPIConfig:
         Of the iterations after the first: noise around the plan (multiple of ``noise_sigma``,
         > 0); share in [0, 1] of blends toward the guide; their tip-null-space noise (multiple
         of ``noise_sigma``, >= 0, default 3; 0: constant ``guide_noise_scale`` offsets instead);
-        samples (0 = ``samples``, else in [2, samples]).
+        samples (0 = ``samples``, else >= 2, at most ``samples`` are drawn; default 500: as good
+        as all 1000 on the obstacle scenario, at half the cost, ``docs/concepts/control-notes.md``).
+    refine_trigger : "guide" | "any"
+        When the later iterations run: "guide" (default) only in steps where the barrier acted on
+        a sample of the guide group (the guide's neighbourhood is barred, so the plan falls back
+        to the noisier shifted-plan group), "any" in steps where it acted on any sample of the
+        first iteration.  Without a guide (``lq_guide = 0``) both mean "any".
     """
 
     samples: int = bounded(1000, ge=2, integer=True)
@@ -182,7 +190,8 @@ class MPPIConfig:
     refine_sigma_scale: float = bounded(0.5, gt=0)
     refine_blend: float = bounded(0.5, ge=0, le=1)
     refine_nullspace: float = bounded(3.0, ge=0)
-    refine_samples: int = bounded(0, ge=0, integer=True)
+    refine_samples: int = bounded(500, ge=0, integer=True)
+    refine_trigger: str = choice("guide", REFINE_TRIGGERS)
 
     def __post_init__(self) -> None:
         if isinstance(self.max_step, float) and self.max_step == math.inf:
@@ -209,9 +218,10 @@ class MPPIConfig:
         object.__setattr__(self, "noise_sigma", sig[0] if len(sig) == 1 else sig)
         if self.noise_knots > self.horizon:
             raise ValueError(f"noise_knots must be in [1, horizon = {self.horizon}], got {self.noise_knots}")
-        rs = self.refine_samples
-        if rs == 1 or rs > self.samples:
-            raise ValueError(f"refine_samples must be 0 (= samples) or in [2, samples = {self.samples}], got {rs}")
+        if self.refine_samples == 1:
+            raise ValueError(
+                f"refine_samples must be 0 (= samples) or >= 2 (at most samples are drawn), got {self.refine_samples}"
+            )
 
     def sigma_vector(self, spec: RobotSpec) -> np.ndarray:
         """``noise_sigma`` expanded to shape (nq,) for ``spec``."""
@@ -541,7 +551,10 @@ class MPPI(_Bounds, _Weights):
                     bar = (
                         cost.obstacle_cost(U, (nw,)) if not fast else cost.obstacle_cost(U[:nw], offsets=(guide, delta))
                     )
-                barred = bool(bar.max() > 0)
+                # the trigger of the later iterations: the barrier acted on a sample of the guide
+                # group (its neighbourhood is barred), or on any sample
+                acted = bar[nw:] if guide is not None and cfg.refine_trigger == "guide" else bar
+                barred = bool(acted.max() > 0)
                 S += bar
         else:
             S[:] = self._nonlinear_cost(U, (q, x0, ref, sref, obs, P))
@@ -569,8 +582,8 @@ class MPPI(_Bounds, _Weights):
             plan = (wts @ Uf).reshape(T, nq)
         np.clip(plan, lo, hi, out=plan)
         guide_weight = float(wts[nw:].sum()) if guide is not None else 0.0
-        # later iterations only where the barrier acted on a sample: elsewhere the objective is
-        # the quadratic whose bounded minimum the guide already is
+        # later iterations only where the barrier acted on a (guide-group) sample: elsewhere the
+        # objective is the quadratic whose bounded minimum the guide already is
         for _ in range(cfg.iterations - 1 if barred else 0):
             plan, wts = self._refine(plan, guide, nominal, lo, hi, (q, x0, ref, sref, obs, P))
         self._plan = plan
@@ -615,7 +628,7 @@ class MPPI(_Bounds, _Weights):
         """One more sampling iteration around ``plan`` (``MPPIConfig.iterations``; the proposal is
         :func:`cwbc.control.mppi_refine.draw_refinement`), the same cost, the weighted mean."""
         cfg = self.config
-        K, T, nq = cfg.refine_samples or cfg.samples, cfg.horizon, self.spec.nq
+        K, T, nq = min(cfg.refine_samples or cfg.samples, cfg.samples), cfg.horizon, self.spec.nq
         U = self._U[:K]
         sig = self._sigma
         nr = draw_refinement(

@@ -61,18 +61,30 @@ class SDFObstacle:
     ``batch_shape == ()``.
 
     ``lipschitz`` (> 0) bounds how fast ``fn`` changes, ``|fn(a) - fn(b)| <= lipschitz |a - b|``:
-    1 for a true signed distance (the default).  The controllers' costs use it to skip points
-    that cannot come within the clearance (:func:`cwbc.control.costs.linear_min_distance`), so a
-    field that changes faster than it says can have a near point skipped.
+    by default ``fn.lipschitz`` where ``fn`` has one (a :class:`GridSDF` computes its own, see
+    :attr:`GridSDF.lipschitz`: a trilinear grid of a 1-Lipschitz field is not 1-Lipschitz), else 1
+    (a true signed distance).  The controllers' costs use it to skip points that cannot come
+    within the clearance (:func:`cwbc.control.screening.linear_min_distance`), so a field that
+    changes faster than it says can have a near point skipped.
+
+    A subclass whose field moves over the horizon (``batch_shape (T,)``) by rigid poses may set
+    ``frames = (P (T, 3), R (T, 3, 3))`` (R rotations): its distance at point x in step t is then
+    ``fn(P[t] + R[t] x)``, and the costs place the points in the field's frame themselves and call
+    ``fn`` directly (the barrier of :func:`cwbc.control.screening.linear_min_distance`).
     """
+
+    frames: tuple[np.ndarray, np.ndarray] | None = None
 
     batch_shape: tuple[int, ...] = ()
     is_empty = False
 
-    def __init__(self, fn: Callable[[np.ndarray], np.ndarray], name: str = "sdf", lipschitz: float = 1.0) -> None:
+    def __init__(
+        self, fn: Callable[[np.ndarray], np.ndarray], name: str = "sdf", lipschitz: float | None = None
+    ) -> None:
         if not callable(fn):
             raise ValueError(f"fn must be a callable points (..., 3) -> signed distance (...), got {fn!r}")
-        lip = float(lipschitz)
+        self._own_bound = lipschitz is None and hasattr(fn, "clear_radius")  # the field screens itself
+        lip = float(getattr(fn, "lipschitz", 1.0) if lipschitz is None else lipschitz)
         if not (math.isfinite(lip) and lip > 0):
             raise ValueError(f"lipschitz must be a finite number > 0 (1 for a signed distance), got {lipschitz!r}")
         self.fn = fn
@@ -111,6 +123,20 @@ class SDFObstacle:
         n = fd_normals(self._signed_distance, p)
         return n, d0 - np.einsum("...i,...i->...", n, p)
 
+    def clear_radius(self, points: np.ndarray, drop: np.ndarray) -> np.ndarray:
+        """Radii ``(...)`` within which the distance provably stays above its value at each of
+        ``points (..., 3)`` minus ``drop (...)`` (unvalidated; the screen of far points in the
+        costs): ``drop / lipschitz``, or the field's own :meth:`GridSDF.clear_radius` where
+        ``fn`` has one and no ``lipschitz`` was given (points placed by :attr:`frames` first,
+        when given horizon first)."""
+        if not self._own_bound:
+            return np.asarray(drop / self.lipschitz)
+        p = np.asarray(points, dtype=float)
+        if self.frames is not None and p.ndim >= 2 and p.shape[0] == self.frames[0].shape[0]:
+            P, R = self.frames
+            p = np.einsum("tij,t...j->t...i", R, p) + P.reshape((P.shape[0],) + (1,) * (p.ndim - 2) + (3,))
+        return np.asarray(self.fn.clear_radius(p, drop))  # type: ignore[attr-defined]
+
     def min_distance(self, points: ArrayLike) -> np.ndarray:
         """Smallest signed distance over the points, ``(..., m, 3)`` -> ``(...)``."""
         return self.signed_distance(points).min(axis=-1)
@@ -138,9 +164,25 @@ class GridSDF:
     by at most ``sqrt(3) h / 2``; on a smooth surface (the part a clearance test needs) the
     error is second order, ~ ``h^2 / (8 r)`` for a surface of radius of curvature r (0.02 mm at
     h = 1.5 mm, r = 12 mm).  Callable on points ``(..., 3)`` -> ``(...)``.
+
+    :attr:`lipschitz` bounds how fast the lookup changes (what a screen of far points needs):
+    trilinear interpolation of a 1-Lipschitz field is only sqrt(3)-Lipschitz in the worst case
+    (a cell whose three edges from one corner all rise by h), so the grid computes its bound
+    from its values.
     """
 
-    def __init__(self, origin: ArrayLike, spacing: float, values: ArrayLike) -> None:
+    _lip: float | None = None
+
+    def __init__(
+        self, origin: ArrayLike, spacing: float, values: ArrayLike, source_lipschitz: float | None = None
+    ) -> None:
+        if source_lipschitz is not None:
+            src = float(source_lipschitz)
+            if not (math.isfinite(src) and src > 0):
+                raise ValueError(f"source_lipschitz must be a finite number > 0 or None, got {source_lipschitz!r}")
+            source_lipschitz = src
+        #: Lipschitz constant of the field the node values sample, where known (None: unknown)
+        self.source_lipschitz = source_lipschitz
         self.origin = np.asarray(origin, dtype=float).reshape(3)
         self.spacing = float(spacing)
         if not (math.isfinite(self.spacing) and self.spacing > 0):
@@ -165,10 +207,18 @@ class GridSDF:
         )
 
     @classmethod
-    def sample(cls, fn: Callable[[np.ndarray], np.ndarray], lo: ArrayLike, hi: ArrayLike, spacing: float) -> GridSDF:
+    def sample(
+        cls,
+        fn: Callable[[np.ndarray], np.ndarray],
+        lo: ArrayLike,
+        hi: ArrayLike,
+        spacing: float,
+        source_lipschitz: float | None = None,
+    ) -> GridSDF:
         """The field ``fn`` (points ``(N, 3)`` -> ``(N,)``) sampled at the nodes ``lo + spacing
         (i, j, k)`` of the smallest grid with origin ``lo`` that covers the box ``[lo, hi]`` (m);
-        ``fn`` is called once on all nodes."""
+        ``fn`` is called once on all nodes.  ``source_lipschitz``: ``fn``'s Lipschitz constant
+        where known (1 for a signed distance), for :meth:`clear_radius`."""
         h = float(spacing)
         if not (math.isfinite(h) and h > 0):
             raise ValueError(f"spacing must be a finite number > 0 m, got {spacing!r}")
@@ -180,7 +230,7 @@ class GridSDF:
         axes = [lo[k] + h * np.arange(n[k]) for k in range(3)]
         P = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
         values = np.asarray(fn(P), dtype=float).reshape(tuple(n))
-        return cls(lo, h, values)
+        return cls(lo, h, values, source_lipschitz)
 
     def __call__(self, points: ArrayLike) -> np.ndarray:
         """Trilinear value at points ``(..., 3)`` -> ``(...)`` (unvalidated; :meth:`distance`
@@ -244,6 +294,52 @@ class GridSDF:
         view.origin, view._hi, view._origin_col = o, self._hi + (o - self.origin), o[:, None]
         return view
 
+    @property
+    def lipschitz(self) -> float:
+        """A Lipschitz constant of the lookup everywhere, ``|f(a) - f(b)| <= L |a - b|``:
+        ``sqrt(L_box^2 + 1)``, with ``L_box`` that of the trilinear interpolant inside the box
+        (:meth:`interior_lipschitz`) and the 1 of the distance to the box outside it (``f(p) =
+        F(P p) - |p - P p|``, P the projection onto the box, whose two parts move orthogonally
+        enough: ``|dP|^2 + |d(p - P p)|^2 <= |dp|^2``).  Computed once."""
+        if self._lip is None:
+            self._lip = math.sqrt(self.interior_lipschitz() ** 2 + 1.0)
+        return self._lip
+
+    def clear_radius(self, points: np.ndarray, drop: np.ndarray) -> np.ndarray:
+        """Radii ``(...)`` within which the lookup provably stays above its value at each of
+        ``points (..., 3)`` minus ``drop (...)``: ``drop / lipschitz`` everywhere, and, where the
+        field the nodes sample is ``L``-Lipschitz (:attr:`source_lipschitz`), also
+        ``(drop - sqrt(3) h L) / L`` for balls inside the box: interpolation stays within ``eps =
+        sqrt(3) h L / 2`` of that field (the weighted distance to a cell's corners is largest at
+        its centre), so two lookups differ by at most ``L |a - b| + 2 eps`` -- an additive slack,
+        far smaller than a factor of up to 2 on the reach when that is a few centimetres."""
+        drop = np.asarray(drop, dtype=float)
+        r = drop / self.lipschitz
+        L = self.source_lipschitz
+        if L is None:
+            return r
+        p = np.asarray(points, dtype=float)
+        room = np.minimum(p - self.origin, self._hi - p).min(axis=-1)  # distance to the box's faces (< 0 outside)
+        return np.maximum(r, np.minimum((drop - math.sqrt(3.0) * self.spacing * L) / L, room))
+
+    def interior_lipschitz(self) -> float:
+        """Lipschitz constant of the interpolant inside the box: in a cell, the derivative along
+        an axis is a bilinear blend of the differences along that axis's four parallel edges
+        over h, so ``|grad f| <= sqrt(sum over the axes of (largest |edge difference| / h)^2)``;
+        the largest over the cells (x-slabs at a time, to bound the memory)."""
+        v, h = self.values, self.spacing
+        worst = 0.0
+        for a in range(0, v.shape[0] - 1, 32):
+            s = v[a : min(a + 33, v.shape[0])]  # 33 x-planes: 32 cells deep
+            ex = np.abs(np.diff(s, axis=0))  # (cx + 1 planes - 1, ny, nz)
+            ey = np.abs(np.diff(s, axis=1))
+            ez = np.abs(np.diff(s, axis=2))
+            mx = np.maximum(np.maximum(ex[:, :-1, :-1], ex[:, 1:, :-1]), np.maximum(ex[:, :-1, 1:], ex[:, 1:, 1:]))
+            my = np.maximum(np.maximum(ey[:-1, :, :-1], ey[1:, :, :-1]), np.maximum(ey[:-1, :, 1:], ey[1:, :, 1:]))
+            mz = np.maximum(np.maximum(ez[:-1, :-1], ez[1:, :-1]), np.maximum(ez[:-1, 1:], ez[1:, 1:]))
+            worst = max(worst, float((mx * mx + my * my + mz * mz).max()))
+        return math.sqrt(worst) / h
+
     def distance(self, points: ArrayLike) -> np.ndarray:
         """Interpolated signed distance of points ``(..., 3)`` -> ``(...)`` (validated)."""
         return self(_checks.check_points(points, "points", min_ndim=1))
@@ -264,7 +360,10 @@ class LazyGridSDF(GridSDF):
     gives as long as ``fill``'s value of a node does not depend on the nodes asked for with it
     (:class:`cwbc.broncho.airway.sdf.GridFill` is such a fill).  A trial along one route of
     the airway looks up a small part of a grid of millions of nodes (its box around the route
-    is mostly tissue), so this saves most of the build.  :attr:`values` holds zeros where
+    is mostly tissue), so this saves most of the build.  ``source_lipschitz`` (default 1: a
+    signed distance) is the Lipschitz constant of the field ``fill`` samples; the grid's
+    :attr:`lipschitz` is then the worst case of its interpolation, ``sqrt(3 L^2 + 1)`` (its values
+    are not known up front).  :attr:`values` holds zeros where
     nothing was computed yet; :meth:`fill_all` computes the rest.  Memory: the value array
     (float64) and one flag byte per node, their pages taken as they are written.
     """
@@ -275,13 +374,20 @@ class LazyGridSDF(GridSDF):
         spacing: float,
         shape: tuple[int, int, int],
         fill: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
+        source_lipschitz: float = 1.0,
     ) -> None:
+        src = float(source_lipschitz)
+        if not (math.isfinite(src) and src > 0):
+            raise ValueError(f"source_lipschitz must be a finite number > 0, got {source_lipschitz!r}")
+        # the values are not known up front: the worst case of trilinear interpolation of a field
+        # with this constant (each edge differs by at most src h), sqrt(3) src inside the box
+        self._lip = math.sqrt(3.0 * src * src + 1.0)
         n = tuple(int(k) for k in shape)
         if len(n) != 3:
             raise ValueError(f"shape must be 3 node counts (nx, ny, nz), got {shape!r}")
         if not callable(fill):
             raise ValueError(f"fill must be a callable flat node indices -> (indices, values), got {fill!r}")
-        super().__init__(origin, spacing, np.zeros(n))  # zeros: pages are allocated as written
+        super().__init__(origin, spacing, np.zeros(n), src)  # zeros: pages are allocated as written
         self._fill = fill
         self._done = np.zeros(self._flat.shape[0], dtype=bool)
         self.computed = 0  # nodes computed so far

@@ -11,7 +11,7 @@ import pytest
 
 import cwbc
 from cwbc.control import MPPI, CostWeights, LinearizedCost, MPPIConfig
-from cwbc.control.costs import SCREEN_SLACK, linear_min_distance, point_gains
+from cwbc.control.screening import SCREEN_SLACK, linear_min_distance, point_gains
 from cwbc.geometry import GridSDF, ObstacleSet, SDFObstacle
 
 from ..conftest import random_q
@@ -143,7 +143,8 @@ def test_screened_barrier_equals_the_plain_formula_for_obstacle_sets(spec, rng, 
 
 def test_screened_barrier_equals_the_plain_formula_for_fields(spec, rng, model):
     """A tube whose wall is near the body: the analytic field, the same on a grid (trilinear),
-    and a field given per horizon step (batch shape (T,), points passed horizon first)."""
+    a field given per horizon step (batch shape (T,), points passed horizon first), and the grid
+    placed by a rigid pose per step (``frames``, looked up on the flat list of entries)."""
     q0, J, x0 = model
     K, T, nq = 300, 5, spec.nq
     m = x0.shape[0]
@@ -155,6 +156,7 @@ def test_screened_barrier_equals_the_plain_formula_for_fields(spec, rng, model):
         return radius - np.hypot(p[..., 0] - axis[0], p[..., 1] - axis[1])
 
     grid = GridSDF.sample(tube, x0.min(axis=0) - 0.05, x0.max(axis=0) + 0.05, 0.002)
+    known = GridSDF.sample(tube, x0.min(axis=0) - 0.05, x0.max(axis=0) + 0.05, 0.002, source_lipschitz=1.0)
     shifts = np.linspace(0.0, 0.004, T)[:, None] * np.array([1.0, 0.0, 0.0])
 
     class PerStep(SDFObstacle):
@@ -167,10 +169,32 @@ def test_screened_barrier_equals_the_plain_formula_for_fields(spec, rng, model):
         def _signed_distance(self, p):
             return tube(p - shifts.reshape((T,) + (1,) * (p.ndim - 2) + (3,)))
 
+    # rigid poses per step (a rotation about the tube's axis direction and a shift), given as
+    # ``frames``: the cost places the points in the field's frame itself
+    ang = np.linspace(0.0, 0.3, T)
+    Rs = np.stack([[[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]] for a in ang])
+    Ps = np.stack([np.append(axis, 0.0) - Rs[t] @ np.append(axis, 0.0) for t in range(T)]) + shifts
+
+    class Framed(SDFObstacle):
+        """``grid(P_t + R_t x)`` at step t: the tube's grid turned about its axis and moved."""
+
+        def __init__(self):
+            super().__init__(grid, name="framed grid")
+            self.batch_shape = (T,)
+            self.frames = (Ps, Rs)
+
+        def _signed_distance(self, p):
+            return grid(np.einsum("tij,t...j->t...i", Rs, p) + Ps.reshape((T,) + (1,) * (p.ndim - 2) + (3,)))
+
+    def framed(X):  # X (k, T, m, 3)
+        return grid(np.einsum("tij,ktmj->ktmi", Rs, X) + Ps[None, :, None, :])
+
     cases = {
         "analytic": (SDFObstacle(tube), tube),
         "grid": (SDFObstacle(grid), grid),
         "per step": (PerStep(), lambda X: tube(X - shifts[None, :, None, :])),
+        "grid in frames": (Framed(), framed),
+        "grid of a known 1-Lipschitz field": (SDFObstacle(known), known),
     }
     cost = LinearizedCost(K, T, nq, m)
     for name, (obs, dist) in cases.items():
@@ -317,3 +341,73 @@ def test_grid_normals_agree_with_finite_differences(rng):
     np.testing.assert_allclose(got[~near_node], fd[~near_node], atol=1e-6)  # (kinks at cell faces aside)
     exact = (p - c) / np.linalg.norm(p - c, axis=1, keepdims=True)
     assert np.max(np.linalg.norm(got - exact, axis=1)) < 0.1  # first order in h / r = 0.1
+
+
+def test_a_grid_wall_is_screened_with_its_own_lipschitz_bound():
+    """The grid of the 1-Lipschitz field ``A + min(h, |p - o|)`` rises by h along all three edges
+    from o, so its interpolant climbs the cell's diagonal at sqrt(3).  One point (J = I) sampled
+    at o (value A, inside the barrier) and at o + 2 (e, e, e): the box centre o + (e, e, e) is
+    3e above A, only sqrt(3) e from o.  With the bound 1 the screen would skip the sample at o
+    (no barrier where there is one); with the grid's own bound it evaluates it."""
+    h, e = 0.002, 0.0002
+    A = THR - 0.5 * e
+    o = np.array([0.01, -0.02, 0.1])
+    values = np.full((3, 3, 3), A + h)
+    values[0, 0, 0] = A
+    grid = GridSDF(o, h, values)
+    x0, J, q0 = o[None], np.eye(3), np.zeros(3)
+    U = np.array([[[0.0, 0.0, 0.0]], [[2 * e, 2 * e, 2 * e]]])  # (k = 2, T = 1, nq = 3)
+    exact = grid(o + U[:, 0])
+    assert exact[0] == A < THR < exact[1]
+    d = linear_min_distance(U, x0, J, q0, SDFObstacle(grid), THR)
+    assert d[0, 0] == A  # evaluated: exact where the barrier acts
+    assert d[0, 1] > THR
+    unsafe = linear_min_distance(U, x0, J, q0, SDFObstacle(grid, lipschitz=1.0), THR)
+    assert unsafe[0, 0] > THR  # what the 1-Lipschitz assumption gave: the barrier missed
+
+
+def test_a_field_near_a_few_entries_only_gets_the_plain_barrier(spec, rng, model):
+    """A ball given as a field (and its grid, static and placed by identity frames) beside one
+    point, samples of graded noise: the bound flags most rows, but few (pair, row) entries, which
+    are looked up on their flat list; the barrier equals the plain formula, and a field far from
+    every sample costs nothing."""
+    q0, J, x0 = model
+    K, T, nq = 200, 4, spec.nq
+    m = x0.shape[0]
+    scale = 1e-3 * np.linspace(0.0, 1.0, K)[:, None, None] ** 4
+    U = np.ascontiguousarray(np.broadcast_to(q0, (K, T, nq)) + rng.normal(size=(K, T, nq)) * scale)
+    i = int(np.argmax(x0[:, 0]))  # the point the ball is beside
+    c, radius = x0[i] + [THR + 0.004, 0.0, 0.0], 0.002
+
+    def ball(p):
+        return np.linalg.norm(p - c, axis=-1) - radius
+
+    grid = GridSDF.sample(ball, x0.min(axis=0) - 0.03, x0.max(axis=0) + 0.03, 0.001)
+
+    class Framed(SDFObstacle):
+        """``fn`` placed by identity frames (its point-major call, or a grid's coordinate-major one)."""
+
+        def __init__(self, fn):
+            super().__init__(fn, name="framed")
+            self.batch_shape = (T,)
+            self.frames = (np.zeros((T, 3)), np.broadcast_to(np.eye(3), (T, 3, 3)))
+
+        def _signed_distance(self, p):
+            return self.fn(p)
+
+    cost = LinearizedCost(K, T, nq, m)
+    for name, (obs, dist) in {
+        "ball": (SDFObstacle(ball), ball),
+        "grid": (SDFObstacle(grid), grid),
+        "framed ball": (Framed(ball), ball),
+        "framed grid": (Framed(grid), grid),
+    }.items():
+        want, dmin = reference_barrier(U, x0, J, q0, dist)
+        assert 0 < np.count_nonzero(want) < K, name
+        cost.update(J, x0, q0, np.broadcast_to(x0[-1], (T, 3)), W, obstacles=obs)
+        np.testing.assert_allclose(cost.obstacle_cost(U), want, rtol=1e-12, atol=0, err_msg=name)
+        d = linear_min_distance(U, x0, J, q0, obs, THR)
+        near = dmin.T <= THR + SCREEN_SLACK
+        np.testing.assert_allclose(d[near], dmin.T[near], rtol=1e-12, err_msg=name)
+    far = SDFObstacle(lambda p: 0.5 - p[..., 0])
+    assert np.all(np.isinf(linear_min_distance(U, x0, J, q0, far, THR)))

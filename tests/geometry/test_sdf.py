@@ -126,3 +126,84 @@ def test_translated_grid_is_the_moved_field(rng):
     np.testing.assert_array_equal(g.origin, LO)
     with pytest.raises(ValueError, match="offset"):
         g.translated([0.0, np.nan, 0.0])
+
+
+def _slopes(g: GridSDF, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.abs(g(a) - g(b)) / np.linalg.norm(a - b, axis=-1)
+
+
+def test_trilinear_grid_of_a_distance_can_change_faster_than_1_and_its_bound_covers_it():
+    """f = min(h, |p - o|) is 1-Lipschitz, but on its grid the cell at o rises by h along all
+    three edges from o, so the interpolant climbs the cell's diagonal at sqrt(3): a screen that
+    assumed 1 would skip near points.  The grid's own bound covers it (and is at most sqrt(3 + 1)
+    for any 1-Lipschitz field)."""
+    h = 0.002
+    o = np.zeros(3)
+    g = GridSDF.sample(lambda p: np.minimum(h, np.linalg.norm(p - o, axis=-1)), o, o + 10 * h, h)
+    eps = 1e-6 * h  # the slope at the corner is sqrt(3), falling off as 1 - eps / h into the cell
+    a, b = o[None], o + np.full((1, 3), eps)
+    slope = float(_slopes(g, a, b)[0])
+    assert slope == pytest.approx(np.sqrt(3.0), rel=1e-5)
+    assert g.interior_lipschitz() == pytest.approx(np.sqrt(3.0), rel=1e-12)
+    assert slope <= g.lipschitz <= 2.0 + 1e-12
+    assert SDFObstacle(g).lipschitz == g.lipschitz  # an obstacle over the grid takes the grid's bound
+    assert SDFObstacle(g, lipschitz=5.0).lipschitz == 5.0
+
+
+def test_grid_lipschitz_bounds_every_pair_inside_and_outside_its_box(rng):
+    """Random pairs of points (some of them outside the box, where the grid subtracts the
+    distance to the box): no slope exceeds the bound."""
+    s = Sphere(CENTER, RADIUS)
+    g = GridSDF.sample(s.distance, LO, HI, 0.004)
+    a = rng.uniform(LO - 0.01, HI + 0.01, size=(20000, 3))
+    b = a + rng.normal(size=(20000, 3)) * rng.uniform(1e-5, 0.01, size=(20000, 1))
+    slopes = _slopes(g, a, b)
+    assert slopes.max() <= g.lipschitz * (1 + 1e-9)
+    assert slopes.max() > 1.0  # the bound is needed: the interpolant is steeper than the field
+    assert 1.0 <= g.interior_lipschitz() <= np.sqrt(3.0) + 1e-12
+
+
+def test_lazy_grid_takes_the_worst_case_of_its_source():
+    from cwbc.geometry import LazyGridSDF
+
+    def fill(nodes):
+        return nodes, np.zeros(nodes.shape[0])
+
+    assert LazyGridSDF(np.zeros(3), 0.001, (4, 4, 4), fill).lipschitz == pytest.approx(2.0)
+    assert LazyGridSDF(np.zeros(3), 0.001, (4, 4, 4), fill, source_lipschitz=2.0).lipschitz == pytest.approx(
+        np.sqrt(13.0)
+    )
+    with pytest.raises(ValueError, match="source_lipschitz"):
+        LazyGridSDF(np.zeros(3), 0.001, (4, 4, 4), fill, source_lipschitz=0.0)
+
+
+def test_clear_radius_is_safe_and_beats_the_factor_for_a_known_source(rng):
+    """Around random points (some near the box's faces), every point y within the clear radius
+    of x keeps ``f(y) >= f(x) - drop``, for the sphere's grid with and without its source's
+    constant, and for the steep corner grid; with the source known, a drop of a few centimetres
+    gets nearly drop / 1 instead of drop / lipschitz (the slack is additive, sqrt(3) h)."""
+    s = Sphere(CENTER, RADIUS)
+    h = 0.004
+    known = GridSDF.sample(s.distance, LO, HI, h, source_lipschitz=1.0)
+    unknown = GridSDF.sample(s.distance, LO, HI, h)
+    corner = GridSDF.sample(lambda p: np.minimum(h, np.linalg.norm(p - LO, axis=-1)), LO, LO + 10 * h, h, 1.0)
+    # a plane falling along x + y: beyond the +x face the grid falls by the distance to the box
+    # on top, sqrt(1.5) times as fast along (1, 1/sqrt(2), 0), which a ball may only reach
+    # where it leaves the box
+    diag = GridSDF.sample(lambda p: 0.05 - (p[..., 0] + p[..., 1]) / np.sqrt(2.0), LO, HI, 0.001, 1.0)
+    steep = np.array([1.0, 1.0 / np.sqrt(2.0), 0.0]) / np.sqrt(1.5)
+    for g in (known, unknown, corner, diag):
+        x = rng.uniform(g.origin - 0.002, g._hi + 0.002, size=(400, 3))
+        x[:100, 0] = g._hi[0] - rng.uniform(0.0, 0.01, size=100)  # near the +x face, inside
+        drop = rng.uniform(0.0, 0.03, size=400)
+        rad = g.clear_radius(x, drop)
+        u = rng.normal(size=(400, 50, 3))
+        u *= (rng.uniform(0.0, 1.0, size=(400, 50, 1)) ** (1 / 3)) / np.linalg.norm(u, axis=-1, keepdims=True)
+        u[:, 0] = steep  # the ball's edge along the steepest way out
+        y = x[:, None] + np.maximum(rad, 0.0)[:, None, None] * u  # in the balls
+        assert np.all(g(y) >= g(x)[:, None] - drop[:, None] - 1e-12)
+    inside = np.broadcast_to(CENTER, (1, 3))
+    big = np.array([0.02])
+    assert unknown.clear_radius(inside, big)[0] == pytest.approx(0.02 / unknown.lipschitz)
+    assert known.clear_radius(inside, big)[0] == pytest.approx(0.02 - np.sqrt(3.0) * h)  # room: 30 mm
+    assert known.clear_radius(inside, big)[0] > 0.02 / known.lipschitz
