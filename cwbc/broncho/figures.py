@@ -24,7 +24,7 @@ if TYPE_CHECKING:
 
     from .navigation.episode import TargetResult
 
-__all__ = ["plot_navigation_paths", "plot_camera_frames", "write_run_gif", "plot_mode_table"]
+__all__ = ["plot_navigation_paths", "plot_camera_frames", "write_run_gif", "plot_mode_table", "plot_reregistration"]
 
 
 def plot_navigation_paths(
@@ -50,6 +50,35 @@ def plot_navigation_paths(
     reached = sum(bool(r.record["reached"]) for r in results)
     contacts = sum(int(r.record["wall_contacts"]) for r in results)
     fig.suptitle(f"{title}  ({reached}/{n} reached, {contacts} wall contacts: red; green = reached, grey = not)")
+    fig.tight_layout()
+    return save_figure(fig, path, dpi)
+
+
+def plot_reregistration(
+    results: Sequence[TargetResult], path: str | os.PathLike[str], title: str = "", dpi: int = 110
+) -> Path:
+    """The camera re-registration of every trial that ran it: the distance of the estimate from
+    the roadmap's true offset at the tip over time (the truth: the misregistration's displacement
+    ``R p + t - p`` at each tip position ``p``), beside the true offset's size (what navigating by
+    the roadmap alone would be off by), in mm."""
+    runs = [r for r in results if "reregistration_offset" in r.log]
+    fig = new_figure((9, 4.5))
+    ax = fig.subplots()
+    for i, r in enumerate(runs):
+        reg = r.record["registration"]
+        R, t = np.asarray(reg["rotation"]), np.asarray(reg["translation_m"])
+        tip = np.asarray(r.log["tip"])
+        true = tip @ R.T + t - tip
+        err = np.linalg.norm(np.asarray(r.log["reregistration_offset"]) - true, axis=1) * 1e3
+        time = np.asarray(r.log["t"])
+        (line,) = ax.plot(time, err, lw=1.0, label=r.record["name"] if i < 10 else None)
+        ax.plot(time, np.linalg.norm(true, axis=1) * 1e3, lw=0.8, ls=":", color=line.get_color())
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("offset error (mm)")
+    ax.set_title(f"{title}  (solid: estimate's error; dotted: the roadmap's true offset at the tip)")
+    if runs:
+        ax.legend(fontsize=7, ncol=2, loc="upper right")
+    ax.grid(alpha=0.3)
     fig.tight_layout()
     return save_figure(fig, path, dpi)
 

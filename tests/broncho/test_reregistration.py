@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from cwbc.broncho.camera import MonocularDepth, PinholeCamera, camera_pose_from_tip, render_depth
+from cwbc.broncho.figures import plot_reregistration
 from cwbc.broncho.navigation import NavigationConfig, navigate_target
 from cwbc.broncho.navigation.reregistration import CameraReregistration
 from cwbc.robot import RobotSpec
@@ -62,7 +63,7 @@ def test_a_registered_roadmap_stays_put(airway):
     assert np.linalg.norm(rr.offset) < 0.3e-3
 
 
-def test_a_trial_records_the_estimate_against_the_truth(airway):
+def test_a_trial_records_the_estimate_against_the_truth(airway, tmp_path):
     """A short assisted trial with a 2 mm misregistration and re-registration: the record holds
     the estimate, the true offset at the final tip and their distance, the log the estimate per
     step; without re-registration neither exists."""
@@ -75,6 +76,8 @@ def test_a_trial_records_the_estimate_against_the_truth(airway):
     assert rec["error_m"] == pytest.approx(np.linalg.norm(np.asarray(rec["offset_m"]) - true))
     assert rec["error_m"] < np.linalg.norm(true)  # better than believing the roadmap
     assert r.log["reregistration_offset"].shape == (len(r.log["t"]), 3)
+    png = plot_reregistration([r], tmp_path / "reregistration.png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     plain = navigate_target(airway, spec, "RB1", config=NavigationConfig(**FAST, registration_error=0.002))
     assert "reregistration" not in plain.record and "reregistration_offset" not in plain.log
 

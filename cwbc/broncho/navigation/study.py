@@ -339,6 +339,8 @@ def _finish(
             setup = _setup(run.mode, summary["config"], summary["controller_model"], summary["phantom"])
             named = f"{run.label} ({setup})" if setup else run.label
             _figures.plot_navigation_paths(airway, plain, out / "paths.png", title=f"{named}: tip paths")
+            if any("reregistration_offset" in r.log for r in plain):
+                _figures.plot_reregistration(plain, out / "reregistration.png", title=f"{named}: re-registration")
             if plain and plain[0].frames:
                 _figures.plot_camera_frames(
                     plain[0].frames,
