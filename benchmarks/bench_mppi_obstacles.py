@@ -15,7 +15,7 @@ Problems (each timed free and with its obstacles, on the same inputs):
   assisted trial toward RB1 in the nominal phantom (tip and shape references, the route's wall
   ``MovingWall(airway.sdf_grid(route), P_t, R_t)`` in each horizon step's base frame, and the
   task manager's weights, bounds and trust region) are recorded once, then the ``--steps``
-  calls from each of ``--airway-windows`` (default: from 0 s, in the trachea, and from 24 s,
+  calls from each of ``--airway-windows`` (default: from 0 s, in the trachea, and from 23 s,
   in the bronchi, where the body runs along the wall) are replayed on a fresh K = 1000
   controller, with and without the wall.
 
@@ -274,9 +274,9 @@ def main() -> int:
         "--airway-windows",
         type=float,
         nargs="+",
-        default=[0.0, 24.0],
-        help="start times (s) of the replayed windows of the assisted trial (default 0 24: the trachea, and the "
-        "bronchi toward RB1 after 24 s)",
+        default=[0.0, 23.0],
+        help="start times (s) of the replayed windows of the assisted trial (default 0 23: the trachea, and the "
+        "bronchi toward RB1 after 23 s; the trial, with the perception noise, reaches RB1 at 29.55 s)",
     )
     args = ap.parse_args()
     problems = {"spheres": spheres_problem(args.steps), **airway_problem(args.steps, tuple(args.airway_windows))}
