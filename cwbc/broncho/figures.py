@@ -17,6 +17,7 @@ from ..model import backbone as model_backbone
 from ..plotting import new_figure
 from ..robot import RobotSpec
 from .airway import VIEWS, Airway, draw_tree, save_figure
+from .airway.registration import registration_displacement
 from .camera import PinholeCamera, camera_pose_from_tip, render_depth
 
 if TYPE_CHECKING:
@@ -66,9 +67,7 @@ def plot_reregistration(
     ax = fig.subplots()
     for i, r in enumerate(runs):
         reg = r.record["registration"]
-        R, t = np.asarray(reg["rotation"]), np.asarray(reg["translation_m"])
-        tip = np.asarray(r.log["tip"])
-        true = tip @ R.T + t - tip
+        true = registration_displacement(reg["rotation"], reg["translation_m"], r.log["tip"])
         err = np.linalg.norm(np.asarray(r.log["reregistration_offset"]) - true, axis=1) * 1e3
         time = np.asarray(r.log["t"])
         (line,) = ax.plot(time, err, lw=1.0, label=r.record["name"] if i < 10 else None)

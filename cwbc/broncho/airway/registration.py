@@ -34,17 +34,24 @@ from scipy.spatial.transform import Rotation
 from ..._checks import check_number
 from .tree import Airway
 
-__all__ = ["registration_error", "random_registration", "misregister"]
+__all__ = ["registration_error", "registration_displacement", "random_registration", "misregister"]
 
 #: The largest rotation a draw makes (rad): beyond it the rest of the error is translation.
 _MAX_ANGLE = math.radians(60.0)
 
 
+def registration_displacement(rotation: ArrayLike, translation: ArrayLike, points: ArrayLike) -> np.ndarray:
+    """How far the rigid transform ``p -> rotation @ p + translation`` moves each of ``points
+    (..., 3)``: ``(...,  3)``, m (where the roadmap shows a patient point, less the point)."""
+    P = np.asarray(points, dtype=float)
+    d: np.ndarray = P @ np.asarray(rotation, dtype=float).T + np.asarray(translation, dtype=float) - P
+    return d
+
+
 def registration_error(airway: Airway, rotation: ArrayLike, translation: ArrayLike) -> float:
     """The target registration error of the rigid transform ``p -> rotation @ p + translation``
     on ``airway``: the RMS displacement of its centreline points (m)."""
-    P = airway.centerline_points()
-    d = P @ np.asarray(rotation, dtype=float).T + np.asarray(translation, dtype=float) - P
+    d = registration_displacement(rotation, translation, airway.centerline_points())
     return float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
 
 

@@ -28,7 +28,7 @@ from ...control.baselines import TipMPPI
 from ...control.interface import BackboneModel
 from ...robot import RobotSpec
 from ..airway import Airway
-from ..airway.registration import misregister
+from ..airway.registration import misregister, registration_displacement
 from ..camera import MonocularDepth, PinholeCamera
 from ..insertion import ContactMonitor, InsertionStage
 from ..lumen import ClassicalLumenDetector, LumenDetector
@@ -356,8 +356,7 @@ def run_trial(
         "registration": registration,
     }
     if rereg is not None:  # the estimate against the true offset of the roadmap at the final tip
-        R_reg, t_reg = np.asarray(registration["rotation"]), np.asarray(registration["translation_m"])
-        true_off = R_reg @ log["tip"][-1] + t_reg - log["tip"][-1]
+        true_off = registration_displacement(registration["rotation"], registration["translation_m"], log["tip"][-1])
         rec["reregistration"] = {
             "offset_m": offset.tolist(),
             "true_offset_m": true_off.tolist(),
