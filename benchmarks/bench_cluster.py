@@ -5,7 +5,7 @@
 Runs, one after the other, as a user would type them (each a fresh process, so every run pays
 its own start-up: Python imports, joblib's worker processes, or the start of a private Ray):
 
-* ``cwbc broncho navigate`` (assisted, 4 targets, ``--time-limit``, by default the command's
+* ``cwbc broncho navigate`` (assisted, 4 targets or ``--targets``, ``--time-limit``, by default the command's
   100 s) with ``--jobs 2`` and with ``--cluster local --jobs 2`` (a 2-CPU private Ray);
 * ``cwbc simulate --scenario circle --trials 50`` (its default 20 s per trial) with ``--jobs 2``
   and ``--cluster local --jobs 2``, and ``--cluster local --jobs 1`` for the scaling from one
@@ -97,6 +97,12 @@ def main() -> None:
     ap.add_argument(
         "--time-limit", type=float, default=100.0, help="simulated seconds per broncho target (the command's default)"
     )
+    ap.add_argument(
+        "--targets",
+        default=TARGETS,
+        help=f"broncho targets, comma-separated (default {TARGETS}; more targets: a longer command, over "
+        "which a private Ray's fixed start-up weighs less)",
+    )
     ap.add_argument("--trials", type=int, default=50, help="simulate trials")
     ap.add_argument("--repeats", type=int, default=1, help="runs of each command (median wall time)")
     ap.add_argument(
@@ -108,9 +114,10 @@ def main() -> None:
         "started and stopped here): a research group's cluster is up before the command",
     )
     a = ap.parse_args()
+    n_nav = len([t for t in a.targets.split(",") if t.strip()])
     root = Path(a.out) if a.out else Path(tempfile.mkdtemp(prefix="bench_cluster_"))
     root.mkdir(parents=True, exist_ok=True)
-    nav = ["broncho", "navigate", "--mode", "assisted", "--targets", TARGETS, "--time-limit", str(a.time_limit)]
+    nav = ["broncho", "navigate", "--mode", "assisted", "--targets", a.targets, "--time-limit", str(a.time_limit)]
     nav += ["--no-gif", "--quiet"]
     sim = ["simulate", "--scenario", "circle", "--trials", str(a.trials), "--no-figures", "--quiet"]
     runs = {
@@ -148,10 +155,10 @@ def main() -> None:
     rows = [
         "| run | wall (s) | ray / joblib | goal | identical to joblib | trials / min |",
         "|---|---|---|---|---|---|",
-        f"| broncho navigate, 4 targets, --jobs 2 (joblib) | {wall['broncho joblib']:.1f} | | | | "
-        f"{240.0 / wall['broncho joblib']:.1f} |",
-        f"| broncho navigate, 4 targets, --cluster local (2 CPUs) | {wall['broncho ray']:.1f} | {r_nav:.3f} | "
-        f"<= 1.10 {'met' if r_nav <= 1.10 else 'missed'} | {same_nav} | {240.0 / wall['broncho ray']:.1f} |",
+        f"| broncho navigate, {n_nav} targets, --jobs 2 (joblib) | {wall['broncho joblib']:.1f} | | | | "
+        f"{60.0 * n_nav / wall['broncho joblib']:.1f} |",
+        f"| broncho navigate, {n_nav} targets, --cluster local (2 CPUs) | {wall['broncho ray']:.1f} | {r_nav:.3f} | "
+        f"<= 1.10 {'met' if r_nav <= 1.10 else 'missed'} | {same_nav} | {60.0 * n_nav / wall['broncho ray']:.1f} |",
         f"| simulate circle, {a.trials} trials, --jobs 2 (joblib) | {wall['simulate joblib']:.1f} | | | | "
         f"{per_min['simulate joblib']:.1f} |",
         f"| simulate circle, {a.trials} trials, --cluster local (2 CPUs) | {wall['simulate ray']:.1f} | {r_sim:.3f} | "
@@ -184,7 +191,7 @@ def main() -> None:
         "trials_per_min": per_min,
     }
     rec |= {"scaling_1_to_2": scaling, "identical_broncho": same_nav, "identical_simulate": same_sim}
-    rec |= {"time_limit_s": a.time_limit, "targets": TARGETS, "trials": a.trials, "table": table}
+    rec |= {"time_limit_s": a.time_limit, "targets": a.targets, "trials": a.trials, "table": table}
     (root / "bench.json").write_text(json.dumps(rec, indent=2))
     print(f"runs in {root}", file=sys.stderr)
 
