@@ -170,7 +170,9 @@ def _tolerances(items: tuple[str, ...]) -> dict[str, float]:
 def compare_cmd(dir_a: str, dir_b: str, out_dir: str | None, tol: tuple[str, ...]) -> None:
     """Compare two sweep folders trial by trial: trials with the same grid coordinates (seed,
     set-up, arm) and trial id pair up; prints wins / losses / ties of DIR_B against DIR_A per metric
-    and the paired test's p-value (Wilcoxon signed-rank; sign test for success flags).
+    and the paired test's p-value (Wilcoxon signed-rank; sign test for success flags).  Two
+    `cwbc broncho navigate` or `cwbc broncho study` folders pair the same way, on (run, target,
+    ensemble copy), with the commit and machine of each side.
 
     \b
     Example (the same spec before and after a change of the code):
@@ -178,6 +180,8 @@ def compare_cmd(dir_a: str, dir_b: str, out_dir: str | None, tol: tuple[str, ...
       ... change the code ...
       cwbc sweep examples/sweeps/tiny.toml --out results/sweep-after
       cwbc sweep compare results/sweep-before results/sweep-after --out results/sweep-diff
+    The same study on two machines:
+      cwbc sweep compare results/broncho-ens results/broncho-ens-other --out results/broncho-diff
     """
     from cwbc.sweep import compare_dirs, paired_markdown, write_paired
 

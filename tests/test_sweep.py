@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -330,6 +331,74 @@ def test_compare_dirs_pairs_the_same_trials(tmp_path):
             assert d["metrics"][name][k] == arms["metrics"][name][k], (name, k)
     with pytest.raises(ValueError, match="not a sweep folder"):
         compare_dirs(tmp_path / "A", tmp_path)
+
+
+def _nav_summary(mode: str, task: str, copies: list[dict[str, Any]], blas: str) -> dict[str, Any]:
+    """A navigation summary.json as `cwbc broncho navigate --ensemble` writes it (the fields the
+    pairing reads)."""
+    machine = {"cpu": "AMD EPYC", "blas": [{"architecture": blas}], "numpy_simd": {"baseline": ["X86_V2"]}}
+    return {
+        "format": "cwbc-navigation",
+        "mode": mode,
+        "task": task,
+        "targets": [c for c in copies if c["copy"] == 0],
+        "copies": copies,
+        "provenance": {"git_commit": "0123456789abcdef", "git_dirty": False, "machine": machine},
+    }
+
+
+def _write_study(root: Path, reached: dict[str, list[bool]], blas: str, times: dict[str, list[float]]) -> None:
+    """A study folder: study.json and one run folder per task, targets x copies."""
+    root.mkdir(parents=True)
+    (root / "study.json").write_text(json.dumps({"format": "cwbc-navigation-study"}))
+    for task in ("balanced", "advance"):
+        copies = [
+            {"name": t, "copy": c, "reached": r, "time_s": times[t][c], "min_clearance_m": 1e-3, "contact_episodes": 0}
+            for t, flags in reached.items()
+            for c, r in enumerate(flags)
+        ]
+        (root / f"assisted-{task}").mkdir()
+        (root / f"assisted-{task}" / "summary.json").write_text(
+            json.dumps(_nav_summary("assisted", task, copies, blas))
+        )
+
+
+def test_compare_dirs_pairs_two_bronchoscopy_studies_run_target_and_copy(tmp_path):
+    t = {"RB1": [30.0, 30.0, 31.0], "LB4": [60.0, 61.0, 62.0]}
+    _write_study(tmp_path / "A", {"RB1": [True] * 3, "LB4": [True, False, False]}, "Haswell", t)
+    # B: LB4 reached in copies 1 and 2 as well (2 wins per run), and RB1 one second slower in every copy
+    tb = {"RB1": [31.0, 31.0, 32.0], "LB4": [60.0, 61.0, 62.0]}
+    _write_study(tmp_path / "B", {"RB1": [True] * 3, "LB4": [True] * 3}, "Katmai", tb)
+    d = compare_dirs(tmp_path / "A", tmp_path / "B")
+    assert d["pairs"] == 12 and d["only_a"] == d["only_b"] == 0  # 2 runs x 2 targets x 3 copies
+    r = d["metrics"]["reached"]
+    assert (r["wins"], r["losses"], r["ties"]) == (4, 0, 8)
+    assert r["p"] == pytest.approx(2 / 16, rel=1e-12)  # sign test, 4 of 4: 2 * (1/2)^4
+    ts = d["metrics"]["time_s"]  # only where both reached: RB1 x 3 and LB4 copy 0, per run
+    assert ts["pairs"] == 8 and ts["pairs_skipped"] == 4 and (ts["wins"], ts["losses"]) == (0, 6)
+    assert set(d["by_setup"]) == {"assisted-balanced", "assisted-advance"}
+    desc = d["descriptions"]
+    assert "Haswell" in desc[str(tmp_path / "A")] and "Katmai" in desc[str(tmp_path / "B")]
+    # a single navigate folder pairs with the study's run of the same mode and task
+    one = tmp_path / "one"
+    shutil.copytree(tmp_path / "B" / "assisted-advance", one)
+    d1 = compare_dirs(tmp_path / "A", one)
+    assert d1["pairs"] == 6 and d1["only_a"] == 6
+
+
+def test_compare_dirs_refuses_what_is_not_a_result_folder(tmp_path):
+    _write_study(tmp_path / "A", {"RB1": [True]}, "Haswell", {"RB1": [30.0]})
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ValueError, match="neither a sweep folder"):
+        compare_dirs(tmp_path / "A", tmp_path / "empty")
+    run_sweep(parse_spec(TINY.split("[compare]")[0]), tmp_path / "S")
+    with pytest.raises(ValueError, match="cannot pair a sweep folder with a navigation folder"):
+        compare_dirs(tmp_path / "A", tmp_path / "S")
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "summary.json").write_text("{not json")
+    with pytest.raises(ValueError, match="not a readable navigation summary"):
+        compare_dirs(tmp_path / "A", bad)
 
 
 # ---------------------------------------------------------------------- paired, by hand

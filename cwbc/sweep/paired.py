@@ -6,6 +6,11 @@ Trials pair when they have the same grid coordinates (seed, scenario or phantom,
 and for two folders the same arm) and the same trial id (index or target): the same random
 streams under both sides, so the difference is the change alone.
 
+Two bronchoscopy result folders pair the same way (:func:`sides_from_navigation`): a ``cwbc broncho
+navigate`` folder (its ``summary.json``) or a ``cwbc broncho study`` folder (every run folder in
+it), trial by trial on (run, target, ensemble copy), e.g. the same study command on two machines
+or two commits.
+
 Per scored metric (:data:`cwbc.sweep.tables.METRICS`), with ``d = b - a`` for every pair:
 
 * **wins / losses / ties** of side ``b`` against side ``a``: a win is a pair where ``b`` is better
@@ -29,6 +34,7 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
+from ..broncho.navigation.table import run_folder
 from ..io import write_json_atomic, write_text_atomic
 from .store import load_trials, read_plan
 from .tables import METRICS, Metric, metric_values
@@ -37,6 +43,7 @@ __all__ = [
     "compare_pairs",
     "sides_from_arms",
     "sides_from_dirs",
+    "sides_from_navigation",
     "paired_comparison",
     "compare_dirs",
     "write_paired",
@@ -103,6 +110,65 @@ def sides_from_dirs(
         raise ValueError(f"cannot pair a {plan_a['kind']} sweep with a {plan_b['kind']} sweep")
     v = _varying(plan_a, plan_b)
     return _side(plan_a["cells"], trials_a, True, v), _side(plan_b["cells"], trials_b, True, v)
+
+
+def _navigation_summaries(d: Path) -> list[tuple[Path, dict[str, Any]]]:
+    """The ``summary.json`` of a navigate folder, or of every run folder of a study folder."""
+    if (d / "summary.json").exists():
+        paths = [d / "summary.json"]
+    elif (d / "study.json").exists():
+        paths = sorted(p / "summary.json" for p in d.iterdir() if (p / "summary.json").is_file())
+    else:
+        raise ValueError(
+            f"{d} is neither a sweep folder (sweep.json), a `cwbc broncho navigate` folder (summary.json) nor a "
+            "`cwbc broncho study` folder (study.json)"
+        )
+    out = []
+    for p in paths:
+        try:
+            s = json.loads(p.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise ValueError(f"{p}: not a readable navigation summary ({exc})") from None
+        if not isinstance(s, dict) or s.get("format") != "cwbc-navigation":
+            raise ValueError(f"{p}: not a cwbc navigation summary (format 'cwbc-navigation')")
+        out.append((p, s))
+    if not out:
+        raise ValueError(f"{d}: a study folder without run folders (no */summary.json)")
+    return out
+
+
+def _provenance_line(s: Mapping[str, Any]) -> str:
+    """Commit, BLAS kernels and numpy SIMD level of a run: what tells two machines apart."""
+    prov = s.get("provenance", {})
+    mach = prov.get("machine", {})
+    commit = str(prov.get("git_commit") or "?")[:7] + (" (dirty)" if prov.get("git_dirty") else "")
+    blas = sorted({str(b.get("architecture")) for b in mach.get("blas", [])}) or ["?"]
+    simd = mach.get("numpy_simd", {})
+    levels = [*simd.get("baseline", [])[-1:], *simd.get("dispatched", [])[-1:]]
+    return (
+        f"commit {commit}, {mach.get('cpu', '?')}, BLAS kernels {'/'.join(blas)}, numpy SIMD {'+'.join(levels) or '?'}"
+    )
+
+
+def sides_from_navigation(dir_: str | os.PathLike[str]) -> tuple[Side, str]:
+    """The trials of a navigate or study folder, keyed on (run, target, copy), and a line naming
+    the code and machine that made them (from the runs' provenance).  Every ensemble copy is a
+    trial (copy 0 alone without ``--ensemble``)."""
+    side: Side = {}
+    lines = set()
+    for _, s in _navigation_summaries(Path(dir_)):
+        run = run_folder(str(s.get("mode")), str(s.get("task")))
+        lines.add(_provenance_line(s))
+        for rec in s.get("copies") or s.get("targets", []):
+            copy = int(rec.get("copy", 0))
+            pid = _canonical({"run": run, "target": rec["name"], "copy": copy})
+            side[pid] = {
+                "setup": run,
+                "trial": rec["name"],
+                "key": f"{run}/{rec['name']}#{copy}",
+                "record": {"metrics": rec},
+            }
+    return side, "; ".join(sorted(lines))
 
 
 def compare_pairs(a: Sequence[float], b: Sequence[float], metric: Metric, tolerance: float) -> dict[str, Any]:
@@ -276,8 +342,21 @@ def write_paired(out: str | os.PathLike[str], res: Mapping[str, Any]) -> list[Pa
 def compare_dirs(
     dir_a: str | os.PathLike[str], dir_b: str | os.PathLike[str], tolerances: Mapping[str, float] | None = None
 ) -> dict[str, Any]:
-    """Pair two sweep folders trial by trial (see the module docstring); tolerances default to the
-    registry's, then to ``[compare] tolerance`` of the second folder's spec."""
+    """Pair two sweep folders, or two bronchoscopy navigate / study folders, trial by trial (see the
+    module docstring); tolerances default to the registry's, then (sweeps) to ``[compare]
+    tolerance`` of the second folder's spec."""
+    sweeps = [(Path(d) / "sweep.json").exists() for d in (dir_a, dir_b)]
+    if not any(sweeps):
+        (side_a, desc_a), (side_b, desc_b) = sides_from_navigation(dir_a), sides_from_navigation(dir_b)
+        if not set(side_a) & set(side_b):
+            raise ValueError(f"{dir_a} and {dir_b} have no trials in common (the same runs, targets and copies)")
+        names = (str(dir_a), str(dir_b))
+        return paired_comparison(side_a, side_b, "broncho", tolerances, names, dict(zip(names, (desc_a, desc_b))))
+    if not all(sweeps):
+        other = Path(dir_b if sweeps[0] else dir_a)
+        if (other / "summary.json").exists() or (other / "study.json").exists():
+            raise ValueError(f"cannot pair a sweep folder with a navigation folder ({dir_a}, {dir_b})")
+        read_plan(other)  # the clear error of a folder that is no sweep either
     plans, trials = [], []
     for d in (dir_a, dir_b):
         plan = read_plan(d)

@@ -44,7 +44,7 @@ from .table import (
     STUDY_RUNS,
     TIP_RUN,
     _brief,
-    _run_dir,
+    run_folder,
     _setup,
     paired,
     study_runs,
@@ -444,7 +444,7 @@ def study_from_dirs(out_dir: str | os.PathLike[str], runs: Sequence[tuple[str, s
     out = Path(out_dir)
     rows = []
     for mode, task in runs:
-        label = _run_dir(mode, task)
+        label = run_folder(mode, task)
         f = out / label / "summary.json"
         if not f.exists():
             continue
@@ -462,7 +462,7 @@ def study_from_dirs(out_dir: str | os.PathLike[str], runs: Sequence[tuple[str, s
             )
         rows.append({**_row(mode, task, s), "seed": s.get("seed"), "phantom": s.get("phantom")})
     if not rows:
-        raise ValueError(f"no run summaries under {out} (expected {', '.join(_run_dir(m, t) for m, t in runs)})")
+        raise ValueError(f"no run summaries under {out} (expected {', '.join(run_folder(m, t) for m, t in runs)})")
     return _write_study(out, rows)
 
 
@@ -495,7 +495,7 @@ def _write_study(
 def _row(mode: str, task: str, s: Mapping[str, Any]) -> dict[str, Any]:
     """A study's row of one run, from its summary."""
     row = {
-        "label": _run_dir(mode, task),
+        "label": run_folder(mode, task),
         "mode": mode,
         "task": task if is_assisted(mode) else None,
         "totals": s["totals"],
@@ -542,6 +542,6 @@ def run_study(
     rows, start = [], 0
     for p in plans:
         part, start = results[start : start + len(p.tasks)], start + len(p.tasks)
-        s = _finish(p, part, airway, spec, out / _run_dir(p.mode, p.task), seed, prov, True, True, phantom_info)
+        s = _finish(p, part, airway, spec, out / run_folder(p.mode, p.task), seed, prov, True, True, phantom_info)
         rows.append(_row(p.mode, p.task, s))
     return _write_study(out, rows, seed=int(seed), phantom_info=phantom_info)

@@ -14,7 +14,7 @@ import numpy as np
 from .config import MODES, is_assisted
 from .ensemble import ensemble_cells, ensemble_section
 
-__all__ = ["PAPER", "STUDY_RUNS", "TIP_RUN", "ALL_RUNS", "study_runs", "paired", "study_table"]
+__all__ = ["PAPER", "STUDY_RUNS", "TIP_RUN", "ALL_RUNS", "study_runs", "run_folder", "paired", "study_table"]
 
 
 #: The paper's Table (Kasaei et al. 2025, bronchoscopy experiment): contacts per trial (mean, std),
@@ -55,7 +55,7 @@ def study_runs(modes: str | Sequence[str]) -> tuple[tuple[str, str], ...]:
     return tuple(r for r in ALL_RUNS if r[0] in names)
 
 
-def _run_dir(mode: str, task: str) -> str:
+def run_folder(mode: str, task: str) -> str:
     """The folder of one (mode, task) run in a study: ``joystick``, ``assisted-<task>`` or
     ``assisted-tip-<task>``."""
     return mode if mode == "joystick" else f"{mode}-{task}"
