@@ -289,13 +289,22 @@ class InsertionStage:
         """Base position (3,) and rotation (3, 3) (world_from_base)."""
         return self.p.copy(), self.R.copy()
 
+    def _s_max(self) -> float:
+        """The farthest the base may go along the trail: ``min_lead`` behind its end (m)."""
+        return max(0.0, self.trail.length - self.min_lead)
+
+    def lead_room(self) -> float:
+        """How far (m) the base can still advance before it comes ``min_lead`` behind the trail's
+        end (0 when the tip has not drawn the trail far enough ahead: the tip does not lead)."""
+        return max(0.0, self._s_max() - self.s_base)
+
     def advance(self, distance: float) -> float:
         """Move the base by ``distance`` m along the trail (negative retracts), clamped to
         ``[0, trail length - min_lead]``; returns the distance actually moved."""
         d = float(distance)
         if not math.isfinite(d):
             raise ValueError(f"insertion distance must be finite, got {distance!r}")
-        s_max = max(0.0, self.trail.length - self.min_lead)
+        s_max = self._s_max()
         if d >= 0:  # forward, never past s_max (and never backward because of it)
             s_new = max(self.s_base, min(self.s_base + d, s_max))
         else:
@@ -311,7 +320,7 @@ class InsertionStage:
         """Base poses after advancing by each of ``distances (T,)`` (m, from the current pose;
         clamped like :meth:`advance`), without moving: positions (T, 3), rotations (T, 3, 3)."""
         d = np.asarray(distances, dtype=float).reshape(-1)
-        s_max = max(0.0, self.trail.length - self.min_lead)
+        s_max = self._s_max()
         s = np.where(
             d >= 0, np.maximum(self.s_base, np.minimum(self.s_base + d, s_max)), np.maximum(0.0, self.s_base + d)
         )

@@ -54,6 +54,18 @@ def test_short_trial_records_and_logs_are_consistent(airway, mode):
     assert np.all(np.abs(log["speed"]) <= np.abs(log["speed_request"]) + 1e-12)
     assert np.all(log["speed"] * log["speed_request"] >= 0.0)
     assert np.any(log["speed_request"] != 0.0)
+    # what the safety filter passed lies between the request and what the stage made, and the
+    # stage never advances the base farther than the trail's lead allowed
+    assert log["speed_filtered"].shape == log["lead_room"].shape == log["mppi_cost"].shape == (N,)
+    assert np.all(np.abs(log["speed"]) <= np.abs(log["speed_filtered"]) + 1e-12)
+    assert np.all(np.abs(log["speed_filtered"]) <= np.abs(log["speed_request"]) + 1e-12)
+    assert np.all(log["speed_filtered"] * log["speed_request"] >= 0.0)
+    assert np.all(log["lead_room"] >= 0.0)
+    assert np.all(log["speed"] * cfg.dt <= log["lead_room"] + 1e-12)
+    if mode == "assisted":  # the MPPI's smallest sampled cost, every step but the last
+        assert np.all(np.isfinite(log["mppi_cost"][:-1])) and np.all(log["mppi_cost"][:-1] >= 0.0)
+    else:
+        assert np.all(np.isnan(log["mppi_cost"]))
     # the recorded metrics are the ones of the recorded body, against the whole tree
     clear = airway.signed_distance(log["backbone"]) - spec.plant.rod_radius
     np.testing.assert_allclose(log["clearance"], clear.min(axis=1), atol=1e-12)

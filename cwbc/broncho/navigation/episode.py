@@ -179,7 +179,13 @@ def run_trial(
     cam_every = max(1, int(round(cfg.camera_period / cfg.dt)))
     # speed: the insertion the stage made (m/s); speed_request: what the policy (assisted,
     # negative while backing off) or the operator (joystick) asked for, before the safety filter
-    # and the wall: where they differ, the step was held back
+    # and the wall: where they differ, the step was held back; speed_filtered: what the safety
+    # filter passed (the request where there is none); lead_room: how far (m) the base could
+    # still advance before it comes ``min_lead`` behind the trail's end (0: the tip does not
+    # lead, and the stage holds the insertion however fast it is asked); mppi_cost: the MPPI's
+    # smallest sampled cost (assisted; NaN otherwise): at or above the barrier's height
+    # (CostWeights.w_obs) every sample came within the barrier's clearance, and the step only
+    # minimized the violation, whatever the references asked
     log: dict[str, list[Any]] = {
         k: []
         for k in (
@@ -192,6 +198,9 @@ def run_trial(
             "in_episode",
             "speed",
             "speed_request",
+            "speed_filtered",
+            "lead_room",
+            "mppi_cost",
             "goal",
             "tip",
         )
@@ -232,11 +241,17 @@ def run_trial(
             reached = True
             log["speed"].append(0.0)
             log["speed_request"].append(0.0)
+            log["speed_filtered"].append(0.0)
+            log["lead_room"].append(stage.lead_room())
+            log["mppi_cost"].append(math.nan)
             log["goal"].append(goal.copy())
             break
         if k == n_steps:
             log["speed"].append(0.0)
             log["speed_request"].append(0.0)
+            log["speed_filtered"].append(0.0)
+            log["lead_room"].append(stage.lead_room())
+            log["mppi_cost"].append(math.nan)
             log["goal"].append(goal.copy())
             break
 
@@ -313,6 +328,7 @@ def run_trial(
             omega, v = operator.command()
             # the lever bends the tip; the passive shaft lies along the trail (no shape plan, no wall)
             q_cmd = steering.command(q, stage, tip_R, omega)
+        v_filtered, lead_room = v, stage.lead_room()
         if cfg.wall == "compliant":  # the wall deflects the body instead of stopping it
             q_new, adv = spec.clip(q_cmd), stage.advance(v * cfg.dt)
         else:
@@ -330,6 +346,10 @@ def run_trial(
             stuck = 0.0
         log["speed"].append(adv / cfg.dt)
         log["speed_request"].append(v_req if operator is None else v)
+        log["speed_filtered"].append(v_filtered)
+        log["lead_room"].append(lead_room)
+        info = mppi.info if policy is not None else None
+        log["mppi_cost"].append(float(info.cost_min) if info is not None else math.nan)
         log["goal"].append(goal.copy())
         q = plant.apply(q_new)
         Xn, Rn = stage.backbone_world(q, 1, frames=True) if plant.is_model else plant.body_world(stage, q, pps_c, True)
