@@ -150,6 +150,16 @@ def _nav_options(f):
         help="Assisted mode: estimate the roadmap's offset from the patient near the tip from the camera (the "
         "openings seen against those the roadmap predicts) and move the roadmap's wall and route back by it.",
     )(f)
+    f = click.option(
+        "--barrier-follow",
+        "barrier_follow_mm",
+        metavar="MM",
+        type=click.FloatRange(min=0),
+        default=None,
+        help="Assisted mode: where the body has less room than the MPPI's wall barrier keeps (2 mm), lower the "
+        "barrier's clearance to the room the body has now less MM, every step, never below the safety filter's "
+        "margin, so that the references still rank the samples (default: off; NavigationConfig.barrier_follow).",
+    )(f)
     f = quiet_option(f)
     return f
 
@@ -175,10 +185,13 @@ def _config(
     wall="rigid",
     registration_error_mm=0.0,
     reregister=False,
+    barrier_follow_mm=None,
 ):
     from cwbc.broncho.navigation import NavigationConfig
 
     kw = {"registration_error": 1e-3 * float(registration_error_mm), "reregistration": bool(reregister)}
+    if barrier_follow_mm is not None:
+        kw["barrier_follow"] = 1e-3 * float(barrier_follow_mm)
     if time_limit is not None:
         kw["time_limit"] = time_limit
     if samples is not None:
@@ -258,6 +271,7 @@ def navigate_cmd(
     model_path,
     registration_error_mm,
     reregister,
+    barrier_follow_mm,
     quiet,
     robot_path,
 ):
@@ -286,7 +300,15 @@ def navigate_cmd(
     spec = load_robot(robot_path)
     airway, info = _phantom(phantom_path, phantom_seed)
     cfg = _config(
-        time_limit, samples, plant, no_shape_feedback, no_safety_filter, wall, registration_error_mm, reregister
+        time_limit,
+        samples,
+        plant,
+        no_shape_feedback,
+        no_safety_filter,
+        wall,
+        registration_error_mm,
+        reregister,
+        barrier_follow_mm,
     )
     det = _detector(detector_kind, detector_model)
     try:
@@ -362,6 +384,7 @@ def study_cmd(
     model_path,
     registration_error_mm,
     reregister,
+    barrier_follow_mm,
     quiet,
     robot_path,
 ):
@@ -386,7 +409,15 @@ def study_cmd(
     spec = load_robot(robot_path)
     airway, info = _phantom(phantom_path, phantom_seed)
     cfg = _config(
-        time_limit, samples, plant, no_shape_feedback, no_safety_filter, wall, registration_error_mm, reregister
+        time_limit,
+        samples,
+        plant,
+        no_shape_feedback,
+        no_safety_filter,
+        wall,
+        registration_error_mm,
+        reregister,
+        barrier_follow_mm,
     )
     kept = f"the finished runs are in {out_dir}/<run>/ (rebuild the table with `cwbc broncho table`)"
     try:

@@ -19,6 +19,7 @@ from collections.abc import Callable
 import numpy as np
 from numpy.typing import ArrayLike
 
+from .._checks import check_range
 from . import _checks
 
 __all__ = ["NORMAL_STEP", "fd_normals", "SDFObstacle", "GridSDF", "LazyGridSDF"]
@@ -172,6 +173,7 @@ class GridSDF:
     """
 
     _lip: float | None = None
+    _lift: float = 0.0  # added to every value (:meth:`raised`)
 
     def __init__(
         self, origin: ArrayLike, spacing: float, values: ArrayLike, source_lipschitz: float | None = None
@@ -278,6 +280,8 @@ class GridSDF:
         if not inside:
             d = np.ascontiguousarray((gc - g).T)  # (N, 3), the offsets to the box
             out -= self.spacing * np.sqrt(np.einsum("ni,ni->n", d, d))
+        if self._lift:
+            out += self._lift
         return out
 
     def _corner_values(self, idx: np.ndarray) -> np.ndarray:
@@ -292,6 +296,16 @@ class GridSDF:
         view = copy.copy(self)
         o = self.origin + _checks.vec3(offset, "offset")
         view.origin, view._hi, view._origin_col = o, self._hi + (o - self.origin), o[:, None]
+        return view
+
+    def raised(self, lift: float) -> GridSDF:
+        """The field plus ``lift`` (m) everywhere: every point seems that much farther from the
+        surface, so a clearance test of threshold ``c`` on it is that of ``c - lift`` on this
+        field.  A view like :meth:`translated` (the nodes and the fill are shared); its
+        Lipschitz bound and :meth:`clear_radius` are this field's (a constant does not change
+        how fast it varies)."""
+        view = copy.copy(self)
+        view._lift = self._lift + check_range(lift, "lift", unit="m")
         return view
 
     @property

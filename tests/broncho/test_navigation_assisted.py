@@ -7,10 +7,18 @@ import math
 import numpy as np
 import pytest
 
+import cwbc
 from cwbc.broncho.insertion import InsertionStage, Trail
-from cwbc.broncho.navigation import TASK_SETTINGS, InsertionPolicy
-from cwbc.broncho.navigation.assisted import _centring, _curve_at, _follow_reference, _heading_reference
-from cwbc.control import ModeSettings
+from cwbc.broncho.navigation import TASK_SETTINGS, InsertionPolicy, with_extension_limit
+from cwbc.broncho.navigation.assisted import (
+    _centring,
+    _curve_at,
+    _follow_reference,
+    _heading_reference,
+    barrier_lift,
+)
+from cwbc.control import MPPI, CostWeights, ModeSettings, MPPIConfig, SDFObstacle
+from cwbc.geometry import GridSDF
 from cwbc.robot import RobotSpec
 
 
@@ -117,3 +125,65 @@ def test_centring_gives_a_point_near_the_wall_the_room_asked_for(airway):
     assert float(wall(p + off)) - r == pytest.approx(0.003, abs=3e-4)
     np.testing.assert_array_equal(_centring(wall, centre, r, 0.003), np.zeros(3))
     np.testing.assert_array_equal(_centring(wall, p, r, 0.0), np.zeros(3))
+
+
+def test_barrier_lift_follows_the_room_between_the_filter_margin_and_the_barrier():
+    """The barrier's clearance ``zone - lift`` is the barrier's own while the body has ``zone +
+    slack`` or more, the room less the slack below that, never below the floor, and continuous in
+    the room; the lift is never negative."""
+    zone, floor, slack = 0.002, 0.0005, 0.0003
+    rooms = np.linspace(-0.001, 0.004, 501)
+    keep = np.array([zone - barrier_lift(r, zone, floor, slack) for r in rooms])
+    assert np.all(keep <= zone + 1e-15) and np.all(keep >= floor - 1e-15)
+    np.testing.assert_allclose(keep[rooms >= zone + slack], zone, atol=1e-15)
+    mid = (rooms - slack > floor) & (rooms < zone + slack)
+    np.testing.assert_allclose(keep[mid], rooms[mid] - slack, atol=1e-15)
+    np.testing.assert_allclose(keep[rooms - slack <= floor], floor, atol=1e-15)
+    assert np.abs(np.diff(keep)).max() <= np.diff(rooms).max() + 1e-15  # continuous (1-Lipschitz) in the room
+    assert barrier_lift(0.001, zone, 0.003, slack) == 0.0  # a floor above the barrier's clearance: no lift
+
+
+def _tapering_tube(spec, room_at_tip, taper):
+    """A lumen around the straight body (q = 0, along z) that leaves its surface ``room_at_tip``
+    at the tip and narrows by ``taper`` m of radius per m from 10 mm behind it on."""
+    r = spec.plant.rod_radius
+    z0 = float(cwbc.tip(spec, spec.zero())[2])
+
+    def field(p):
+        return r + room_at_tip - taper * np.clip(p[..., 2] - z0 + 0.01, 0.0, None) - np.hypot(p[..., 0], p[..., 1])
+
+    return field, GridSDF.sample(field, [-0.03, -0.03, -0.02], [0.03, 0.03, 0.22], 0.0015, source_lipschitz=1.0)
+
+
+@pytest.mark.parametrize("slack", [None, 3e-4])
+def test_a_barrier_that_follows_the_body_lets_it_advance_in_a_narrow_lumen(slack):
+    """Inside the MPPI barrier's clearance (1.5 mm of room, the barrier keeps 2 mm) every sample is
+    barred, and the least violating one holds the body still: the tip does not move toward a
+    reference 15 mm ahead, though the lumen narrows by only 0.3 mm over those 15 mm.  With the
+    barrier following the body (its clearance the room less 0.3 mm, never below the 0.5 mm floor)
+    the references rank the samples again: the tip reaches the reference, staying on the axis,
+    and the body never comes closer than the floor (exact distances of a dense backbone)."""
+    spec = with_extension_limit(RobotSpec.default(), 0.01)
+    r = spec.plant.rod_radius
+    field, grid = _tapering_tube(spec, 0.0015, 0.02)
+    w = CostWeights(clearance=r + 0.001)
+    zone = w.clearance + w.clearance_margin - r
+    ctrl = MPPI(spec, MPPIConfig(samples=500, horizon=10, seed=0, iterations=1), w)
+    q = spec.zero()
+    tip0 = cwbc.tip(spec, q)
+    ref = tip0 + np.array([0.0, 0.0, 0.015])
+    closest = np.inf
+    for _ in range(25):
+        room = float(grid(cwbc.backbone(spec, q, 10)).min()) - r
+        assert room < zone  # inside the barrier's clearance throughout
+        wall = grid if slack is None else grid.raised(barrier_lift(room, zone, 0.0005, slack))
+        q = spec.clip(ctrl.step(q, ref, obstacles=SDFObstacle(wall)))
+        closest = min(closest, float(field(cwbc.backbone(spec, q, 50)).min()) - r)
+    tip = cwbc.tip(spec, q)
+    if slack is None:
+        assert ctrl.info.cost_min >= w.w_obs  # every sample barred
+        assert tip[2] - tip0[2] < 0.002
+    else:
+        assert ctrl.info.cost_min < w.w_obs
+        assert tip[2] - tip0[2] > 0.012 and np.hypot(tip[0], tip[1]) < 0.001
+        assert closest > 0.0005

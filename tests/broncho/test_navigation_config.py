@@ -24,6 +24,8 @@ from cwbc.robot import RobotSpec
         ("min_lead", -0.01, "min_lead"),
         ("heading_length", -0.01, "heading_length"),
         ("trail_centring", -0.01, "trail_centring"),
+        ("barrier_follow", -0.001, "barrier_follow"),
+        ("barrier_follow", float("inf"), "barrier_follow"),
         ("plant", "rigid", "plant"),
         ("gravity", (0.0, float("nan"), 0.0), "gravity"),
         ("gravity", (0.0, 9.81), "gravity"),

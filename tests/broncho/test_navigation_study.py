@@ -23,6 +23,7 @@ from cwbc.broncho.navigation import (
     with_extension_limit,
 )
 from cwbc.broncho.navigation.study import _setup
+from cwbc.control import CostWeights
 from cwbc.model import backbone
 from cwbc.robot import RobotSpec
 
@@ -78,6 +79,24 @@ def test_short_trial_records_and_logs_are_consistent(airway, mode):
     # the same seed reproduces the trial exactly
     r2 = navigate_target(airway, spec, "RB1", mode, config=cfg, seed=3)
     np.testing.assert_array_equal(r2.log["q"], log["q"])
+
+
+def test_a_following_barrier_ranks_the_samples_where_the_fixed_one_bars_them_all(airway):
+    """A barrier that keeps more room than the trachea has (clearance_extra 40 mm) bars every MPPI
+    sample of every step (the smallest sampled cost is at least w_obs): the step only minimizes
+    the violation.  The same barrier following the body (barrier_follow 2 mm: its clearance the
+    room the body has less 2 mm) lets samples through in every step, and the body keeps the
+    safety filter's margin either way."""
+    spec = RobotSpec.default()
+    w_obs = CostWeights().w_obs
+    costs = {}
+    for follow in (None, 0.002):
+        cfg = NavigationConfig(**FAST, clearance_extra=0.04, barrier_follow=follow)
+        r = navigate_target(airway, spec, "RB1", "assisted", config=cfg, seed=3)
+        costs[follow] = r.log["mppi_cost"][:-1]
+        assert r.record["min_clearance_m"] > cfg.shield_margin
+    assert np.all(costs[None] >= w_obs)
+    assert np.all(costs[0.002] < w_obs)
 
 
 def test_run_navigation_writes_the_result_files(airway, tmp_path):
@@ -264,6 +283,8 @@ def test_cli_navigate_passes_the_plant_and_the_ablations_to_the_trial(tmp_path):
             "cosserat",
             "--no-shape-feedback",
             "--no-safety-filter",
+            "--barrier-follow",
+            "0.3",
             "--no-gif",
             "--out",
             str(out),
@@ -274,6 +295,7 @@ def test_cli_navigate_passes_the_plant_and_the_ablations_to_the_trial(tmp_path):
     cfg = json.loads((out / "summary.json").read_text())["config"]
     assert cfg["plant"] == "cosserat" and cfg["shape_feedback"] is False and cfg["shield_margin"] is None
     assert cfg["gravity"] == [0.0, -9.81, 0.0]
+    assert cfg["barrier_follow"] == pytest.approx(3e-4, rel=1e-12)
     res = CliRunner().invoke(cli, ["broncho", "navigate", "--plant", "rigid", "--out", str(tmp_path / "x")])
     assert res.exit_code != 0 and "nominal" in res.output and "cosserat" in res.output
 

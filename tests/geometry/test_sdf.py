@@ -128,6 +128,28 @@ def test_translated_grid_is_the_moved_field(rng):
         g.translated([0.0, np.nan, 0.0])
 
 
+def test_raised_grid_is_the_field_plus_a_constant(rng):
+    """A raised grid is the field plus the lift, inside the box and beyond it, through both
+    lookups; its Lipschitz bound and clear radii are the field's, the original is untouched, and
+    lifts add up (a raised view of a raised or translated view)."""
+    s = Sphere(CENTER, RADIUS)
+    g = GridSDF.sample(s.distance, LO, HI, 0.002, source_lipschitz=1.0)
+    p = np.concatenate([_shell_points(rng, 60), HI + rng.uniform(0.0, 0.01, (6, 3))])
+    before = g(p)
+    up = g.raised(0.0015)
+    np.testing.assert_allclose(up(p), g(p) + 0.0015, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(up.at_columns(np.ascontiguousarray(p.T)), g(p) + 0.0015, rtol=0, atol=1e-15)
+    assert up.lipschitz == g.lipschitz
+    np.testing.assert_array_equal(up.clear_radius(p, np.full(len(p), 0.003)), g.clear_radius(p, np.full(len(p), 0.003)))
+    np.testing.assert_allclose(up.raised(-0.0005)(p), g(p) + 0.001, rtol=0, atol=1e-15)
+    off = np.array([0.001, 0.0, -0.002])
+    np.testing.assert_allclose(g.translated(off).raised(0.001)(p + off), g(p) + 0.001, rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(g.raised(0.0)(p), g(p))  # no lift: the same values, bit for bit
+    np.testing.assert_array_equal(g(p), before)  # the original keeps its values
+    with pytest.raises(ValueError, match="lift"):
+        g.raised(float("nan"))
+
+
 def _slopes(g: GridSDF, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.abs(g(a) - g(b)) / np.linalg.norm(a - b, axis=-1)
 

@@ -21,7 +21,7 @@ from ..insertion import InsertionStage
 from ..lumen import plan_path
 from .config import NavigationConfig
 
-__all__ = ["InsertionPolicy", "TASK_SETTINGS", "MovingWall", "follow_the_leader"]
+__all__ = ["InsertionPolicy", "TASK_SETTINGS", "MovingWall", "follow_the_leader", "barrier_lift"]
 
 
 @dataclass(frozen=True)
@@ -117,6 +117,19 @@ def follow_the_leader(
     shape_ref = np.einsum("tmj,tjk->tmk", shape_w - P_t[:, None, :], R_t)  # each step's base frame
     tip_ref = np.einsum("tj,tjk->tk", tip_w - P_t, R_t)
     return tip_ref, shape_ref, P_t, R_t
+
+
+def barrier_lift(room: float, zone: float, floor: float, slack: float) -> float:
+    """How far (m) to raise the roadmap's wall for the MPPI's barrier so that its clearance
+    follows the body: the barrier keeps ``zone`` of room (m), the body has ``room`` now (its
+    smallest clearance on the roadmap, m); the barrier's clearance becomes ``min(zone, max(floor,
+    room - slack))``: unchanged while the body has ``zone + slack`` or more, else the room the
+    body has less ``slack`` (what a step may give up), never below ``floor`` (the safety filter's
+    margin: below it every sample is barred again and the least violating wins, as the filter's
+    repair asks).  Returns ``zone`` minus that clearance (>= 0), the lift of
+    :meth:`~cwbc.geometry.GridSDF.raised`."""
+    keep = min(zone, max(floor, room - slack))
+    return max(0.0, zone - keep)
 
 
 def _curve_at(points: np.ndarray, s: np.ndarray) -> np.ndarray:

@@ -121,6 +121,15 @@ class NavigationConfig:
     is asked for only while retrying because asking for it all the time turns the tip toward the
     right upper lobe's opening from the main bronchus, before reaching it, and it stalls at its
     wall (RB1-RB3 fail on both seeds).
+    barrier_follow : the MPPI's wall barrier follows the body where it has less room than the
+    barrier keeps (``clearance_extra`` plus the weights' ``clearance_margin``, 2 mm): its clearance
+    is lowered to the room the body has now on the roadmap less this slack per control step, never
+    below the safety filter's margin (see :func:`~cwbc.broncho.navigation.assisted.barrier_lift`)
+    [None: off, the barrier keeps its clearance].  Inside the barrier's clearance every MPPI sample
+    is barred, and the step only minimizes the violation: the tip and shape references count for
+    nothing, the body shrinks and bends away from the wall while the insertion pushes the base,
+    and the trial stalls in the back-off / retry loop (unseen phantoms, 2 mm registration error,
+    re-registered: every sample barred in 90-100 % of the steps of the stalls).
     trail_centring : the assisted mode records the tip's position for the trail (the path the
     base will follow) pulled up the roadmap wall's gradient until it has this much room (m), when
     it has less [0.003 m; 0: the tip's raw position].  The shaft follows the trail: on a raw trail,
@@ -179,6 +188,7 @@ class NavigationConfig:
     heading_length: float = bounded(0.03, ge=0, unit="m")
     heading_hold: float = bounded(15.0, ge=0, unit="s")
     trail_centring: float = bounded(0.003, ge=0, unit="m")
+    barrier_follow: float | None = bounded(None, ge=0, optional=True, unit="m")
     plant: str = choice("nominal", PLANTS)
     gravity: tuple[float, float, float] = (0.0, -9.81, 0.0)
     shape_feedback: bool = flag(True)

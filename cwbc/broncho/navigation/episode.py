@@ -32,7 +32,7 @@ from ..airway.registration import misregister, registration_displacement
 from ..camera import MonocularDepth, PinholeCamera
 from ..insertion import ContactMonitor, InsertionStage
 from ..lumen import ClassicalLumenDetector, LumenDetector
-from .assisted import TASK_SETTINGS, InsertionPolicy, MovingWall, _centring, follow_the_leader
+from .assisted import TASK_SETTINGS, InsertionPolicy, MovingWall, _centring, barrier_lift, follow_the_leader
 from .config import NavigationConfig, _min_lead, check_mode_task, is_assisted, with_extension_limit
 from .joystick import JoystickOperator, TipSteering
 from .perception import Perception, RouteGuide, _branch_at
@@ -299,7 +299,8 @@ def run_trial(
             if feedback and corrected is not None:
                 corrected.measure(q, x_b, mppi.pps)
             tip_t = tip_R[:, 2]
-            v = policy.speed(float(wall(X).min()) - body_r, float(tip_t @ goal))
+            room = float(wall(X).min()) - body_r  # the body's smallest clearance on the roadmap
+            v = policy.speed(room, float(tip_t @ goal))
             if backing > 0:  # backing off after being stuck
                 backing -= cfg.dt
                 v = -policy.back_off_speed
@@ -307,7 +308,14 @@ def run_trial(
             tip_ref, shape_ref, P_t, R_t = follow_the_leader(
                 stage, spec, cfg, wall, x_b, tip, tip_t, goal, v, body_r, heading=t < heading_until
             )
-            q_cmd = ctrl.step(q, tip_ref, shape_ref=shape_ref, obstacles=MovingWall(wall, P_t, R_t))
+            barrier_wall = wall
+            if cfg.barrier_follow is not None:  # the barrier's clearance follows the body in tight places
+                w_now = manager.weights
+                zone = w_now.clearance + w_now.clearance_margin - body_r
+                lift = barrier_lift(room, zone, 0.0 if shield is None else shield, cfg.barrier_follow)
+                if lift > 0:
+                    barrier_wall = wall.raised(lift)
+            q_cmd = ctrl.step(q, tip_ref, shape_ref=shape_ref, obstacles=MovingWall(barrier_wall, P_t, R_t))
             v_req = v  # what the policy asked for: the filter holding it back is being stuck too
             if shield is not None:
                 q_cmd, v = _shield(
