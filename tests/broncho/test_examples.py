@@ -161,3 +161,31 @@ def test_broncho_examples_refuse_bad_arguments_with_a_message(tmp_path):
     for args, msg in cases:
         r = subprocess.run([sys.executable, str(ex / args[0]), *args[1:]], capture_output=True, text=True, timeout=120)
         assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
+
+
+def test_stalls_example_reports_where_a_trial_that_did_not_arrive_stopped(airway, tmp_path):
+    """examples/broncho_stalls.py backs the stall classification of the unseen airways: on a short
+    logged run (not reached) it prints one row, with the branch of the route the tip got to, what
+    held the insertion (every column filled from the new log keys) and the final branch."""
+    import pathlib
+    import subprocess
+    import sys
+
+    from cwbc.broncho.navigation import run_navigation
+
+    run_navigation(
+        airway, RobotSpec.default(), tmp_path, targets="RB1", config=NavigationConfig(**FAST), figures=False, gif=False
+    )
+    root = pathlib.Path(__file__).resolve().parents[2]
+    out = subprocess.run(
+        [sys.executable, str(root / "examples" / "broncho_stalls.py"), str(tmp_path)],
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=300,
+    ).stdout
+    rows = [ln for ln in out.splitlines() if ln.startswith("| nominal | RB1 |")]
+    assert len(rows) == 1
+    cells = [c.strip() for c in rows[0].strip("|").split("|")]
+    assert cells[2].startswith("trachea +") and "?" not in rows[0]
+    assert cells[-1] == "trachea"
