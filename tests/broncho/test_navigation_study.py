@@ -23,6 +23,7 @@ from cwbc.broncho.navigation import (
     with_extension_limit,
 )
 from cwbc.broncho.navigation.study import _setup
+from cwbc.control import CostWeights
 from cwbc.model import backbone
 from cwbc.robot import RobotSpec
 
@@ -54,6 +55,18 @@ def test_short_trial_records_and_logs_are_consistent(airway, mode):
     assert np.all(np.abs(log["speed"]) <= np.abs(log["speed_request"]) + 1e-12)
     assert np.all(log["speed"] * log["speed_request"] >= 0.0)
     assert np.any(log["speed_request"] != 0.0)
+    # what the safety filter passed lies between the request and what the stage made, and the
+    # stage never advances the base farther than the trail's lead allowed
+    assert log["speed_filtered"].shape == log["lead_room"].shape == log["mppi_cost"].shape == (N,)
+    assert np.all(np.abs(log["speed"]) <= np.abs(log["speed_filtered"]) + 1e-12)
+    assert np.all(np.abs(log["speed_filtered"]) <= np.abs(log["speed_request"]) + 1e-12)
+    assert np.all(log["speed_filtered"] * log["speed_request"] >= 0.0)
+    assert np.all(log["lead_room"] >= 0.0)
+    assert np.all(log["speed"] * cfg.dt <= log["lead_room"] + 1e-12)
+    if mode == "assisted":  # the MPPI's smallest sampled cost, every step but the last
+        assert np.all(np.isfinite(log["mppi_cost"][:-1])) and np.all(log["mppi_cost"][:-1] >= 0.0)
+    else:
+        assert np.all(np.isnan(log["mppi_cost"]))
     # the recorded metrics are the ones of the recorded body, against the whole tree
     clear = airway.signed_distance(log["backbone"]) - spec.plant.rod_radius
     np.testing.assert_allclose(log["clearance"], clear.min(axis=1), atol=1e-12)
@@ -66,6 +79,24 @@ def test_short_trial_records_and_logs_are_consistent(airway, mode):
     # the same seed reproduces the trial exactly
     r2 = navigate_target(airway, spec, "RB1", mode, config=cfg, seed=3)
     np.testing.assert_array_equal(r2.log["q"], log["q"])
+
+
+def test_a_following_barrier_ranks_the_samples_where_the_fixed_one_bars_them_all(airway):
+    """A barrier that keeps more room than the trachea has (clearance_extra 40 mm) bars every MPPI
+    sample of every step (the smallest sampled cost is at least w_obs): the step only minimizes
+    the violation.  The same barrier following the body (barrier_follow 2 mm: its clearance the
+    room the body has less 2 mm) lets samples through in every step, and the body keeps the
+    safety filter's margin either way."""
+    spec = RobotSpec.default()
+    w_obs = CostWeights().w_obs
+    costs = {}
+    for follow in (None, 0.002):
+        cfg = NavigationConfig(**FAST, clearance_extra=0.04, barrier_follow=follow)
+        r = navigate_target(airway, spec, "RB1", "assisted", config=cfg, seed=3)
+        costs[follow] = r.log["mppi_cost"][:-1]
+        assert r.record["min_clearance_m"] > cfg.shield_margin
+    assert np.all(costs[None] >= w_obs)
+    assert np.all(costs[0.002] < w_obs)
 
 
 def test_run_navigation_writes_the_result_files(airway, tmp_path):
@@ -252,6 +283,8 @@ def test_cli_navigate_passes_the_plant_and_the_ablations_to_the_trial(tmp_path):
             "cosserat",
             "--no-shape-feedback",
             "--no-safety-filter",
+            "--barrier-follow",
+            "0.3",
             "--no-gif",
             "--out",
             str(out),
@@ -262,6 +295,7 @@ def test_cli_navigate_passes_the_plant_and_the_ablations_to_the_trial(tmp_path):
     cfg = json.loads((out / "summary.json").read_text())["config"]
     assert cfg["plant"] == "cosserat" and cfg["shape_feedback"] is False and cfg["shield_margin"] is None
     assert cfg["gravity"] == [0.0, -9.81, 0.0]
+    assert cfg["barrier_follow"] == pytest.approx(3e-4, rel=1e-12)
     res = CliRunner().invoke(cli, ["broncho", "navigate", "--plant", "rigid", "--out", str(tmp_path / "x")])
     assert res.exit_code != 0 and "nominal" in res.output and "cosserat" in res.output
 

@@ -32,7 +32,7 @@ from ..airway.registration import misregister, registration_displacement
 from ..camera import MonocularDepth, PinholeCamera
 from ..insertion import ContactMonitor, InsertionStage
 from ..lumen import ClassicalLumenDetector, LumenDetector
-from .assisted import TASK_SETTINGS, InsertionPolicy, MovingWall, _centring, follow_the_leader
+from .assisted import TASK_SETTINGS, InsertionPolicy, MovingWall, _centring, barrier_lift, follow_the_leader
 from .config import NavigationConfig, _min_lead, check_mode_task, is_assisted, with_extension_limit
 from .joystick import JoystickOperator, TipSteering
 from .perception import Perception, RouteGuide, _branch_at
@@ -179,7 +179,13 @@ def run_trial(
     cam_every = max(1, int(round(cfg.camera_period / cfg.dt)))
     # speed: the insertion the stage made (m/s); speed_request: what the policy (assisted,
     # negative while backing off) or the operator (joystick) asked for, before the safety filter
-    # and the wall: where they differ, the step was held back
+    # and the wall: where they differ, the step was held back; speed_filtered: what the safety
+    # filter passed (the request where there is none); lead_room: how far (m) the base could
+    # still advance before it comes ``min_lead`` behind the trail's end (0: the tip does not
+    # lead, and the stage holds the insertion however fast it is asked); mppi_cost: the MPPI's
+    # smallest sampled cost (assisted; NaN otherwise): at or above the barrier's height
+    # (CostWeights.w_obs) every sample came within the barrier's clearance, and the step only
+    # minimized the violation, whatever the references asked
     log: dict[str, list[Any]] = {
         k: []
         for k in (
@@ -192,6 +198,9 @@ def run_trial(
             "in_episode",
             "speed",
             "speed_request",
+            "speed_filtered",
+            "lead_room",
+            "mppi_cost",
             "goal",
             "tip",
         )
@@ -232,11 +241,17 @@ def run_trial(
             reached = True
             log["speed"].append(0.0)
             log["speed_request"].append(0.0)
+            log["speed_filtered"].append(0.0)
+            log["lead_room"].append(stage.lead_room())
+            log["mppi_cost"].append(math.nan)
             log["goal"].append(goal.copy())
             break
         if k == n_steps:
             log["speed"].append(0.0)
             log["speed_request"].append(0.0)
+            log["speed_filtered"].append(0.0)
+            log["lead_room"].append(stage.lead_room())
+            log["mppi_cost"].append(math.nan)
             log["goal"].append(goal.copy())
             break
 
@@ -284,7 +299,8 @@ def run_trial(
             if feedback and corrected is not None:
                 corrected.measure(q, x_b, mppi.pps)
             tip_t = tip_R[:, 2]
-            v = policy.speed(float(wall(X).min()) - body_r, float(tip_t @ goal))
+            room = float(wall(X).min()) - body_r  # the body's smallest clearance on the roadmap
+            v = policy.speed(room, float(tip_t @ goal))
             if backing > 0:  # backing off after being stuck
                 backing -= cfg.dt
                 v = -policy.back_off_speed
@@ -292,7 +308,14 @@ def run_trial(
             tip_ref, shape_ref, P_t, R_t = follow_the_leader(
                 stage, spec, cfg, wall, x_b, tip, tip_t, goal, v, body_r, heading=t < heading_until
             )
-            q_cmd = ctrl.step(q, tip_ref, shape_ref=shape_ref, obstacles=MovingWall(wall, P_t, R_t))
+            barrier_wall = wall
+            if cfg.barrier_follow is not None:  # the barrier's clearance follows the body in tight places
+                w_now = manager.weights
+                zone = w_now.clearance + w_now.clearance_margin - body_r
+                lift = barrier_lift(room, zone, 0.0 if shield is None else shield, cfg.barrier_follow)
+                if lift > 0:
+                    barrier_wall = wall.raised(lift)
+            q_cmd = ctrl.step(q, tip_ref, shape_ref=shape_ref, obstacles=MovingWall(barrier_wall, P_t, R_t))
             v_req = v  # what the policy asked for: the filter holding it back is being stuck too
             if shield is not None:
                 q_cmd, v = _shield(
@@ -313,6 +336,7 @@ def run_trial(
             omega, v = operator.command()
             # the lever bends the tip; the passive shaft lies along the trail (no shape plan, no wall)
             q_cmd = steering.command(q, stage, tip_R, omega)
+        v_filtered, lead_room = v, stage.lead_room()
         if cfg.wall == "compliant":  # the wall deflects the body instead of stopping it
             q_new, adv = spec.clip(q_cmd), stage.advance(v * cfg.dt)
         else:
@@ -330,6 +354,10 @@ def run_trial(
             stuck = 0.0
         log["speed"].append(adv / cfg.dt)
         log["speed_request"].append(v_req if operator is None else v)
+        log["speed_filtered"].append(v_filtered)
+        log["lead_room"].append(lead_room)
+        info = mppi.info if policy is not None else None
+        log["mppi_cost"].append(float(info.cost_min) if info is not None else math.nan)
         log["goal"].append(goal.copy())
         q = plant.apply(q_new)
         Xn, Rn = stage.backbone_world(q, 1, frames=True) if plant.is_model else plant.body_world(stage, q, pps_c, True)
