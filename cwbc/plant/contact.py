@@ -52,7 +52,7 @@ from numpy.typing import ArrayLike
 from ..geometry import GridSDF, casadi_grid_sdf
 from ..model.kinematics import check_points_per_segment
 from ..robot import RobotSpec
-from .cosserat import integrate_rod, rod_terms, update_load
+from .cosserat import integrate_rod, rk4_step, rod_rhs, rod_terms, update_load
 
 __all__ = [
     "DEFAULT_STIFFNESS",
@@ -202,7 +202,6 @@ class ContactRod:
         terms = rod_terms(spec, q)
         L = terms.total_length
         r, w = float(spec.plant.rod_radius), self.width
-        weight = terms.rho_A * g
 
         # the wall's force per unit length at a base-frame position, world frame
         xs = ca.MX.sym("x", 3)
@@ -213,15 +212,22 @@ class ContactRod:
         pen = r - d
         ramp = ca.fmax(pen, 0.0) + w * ca.log1p(ca.exp(-ca.fabs(pen) / w))
         wall = ca.Function("wall_force", [xs, ps, Rs, ks], [ks * ramp * grad, pen])
+        steps = self._step_functions(wall)
 
-        def load(s: Any, x: Any) -> Any:
-            return weight + R_b.T @ wall(x, p_b, R_b, k)[0]
+        def step(i: int, s: Any, h: Any, y: tuple[Any, Any, Any, Any]) -> tuple[Any, Any, Any, Any]:
+            p, R, n, m = steps[i](q, h, *y, g, p_b, R_b, k)
+            return p, R, n, m
 
         # unknowns scaled to curvature-like sizes (1/m): z = [n(0) L / EI, m(0) / EI]
         n0 = z[:3] * terms.EI / L
         m0 = z[3:] * terms.EI
         pts, (_p, _R, n, m) = integrate_rod(
-            terms, pps, self.steps_per_point, (ca.MX.zeros(3, 1), ca.MX.eye(3), n0, m0), load
+            terms,
+            pps,
+            self.steps_per_point,
+            (ca.MX.zeros(3, 1), ca.MX.eye(3), n0, m0),
+            None,
+            step=step,
         )
         residual = ca.vertcat((n - F_tip) * L / terms.EI, (m - M_tip) / terms.EI)
         X = ca.horzcat(*pts)  # (3, m) base frame
@@ -231,6 +237,34 @@ class ContactRod:
             jacobian=ca.Function("contact_jacobian", [z, P], [ca.jacobian(residual, z)]),
             outputs=ca.Function("contact_outputs", [z, P], [ca.vec(X), pen_pts.T, ca.vec(fc)]),
         )
+
+    def _step_functions(self, wall: ca.Function) -> list[ca.Function]:
+        """One RK4 step (:func:`~cwbc.plant.cosserat.rk4_step` of
+        :func:`~cwbc.plant.cosserat.rod_rhs`) of each segment as a CasADi Function
+        ``(q, h, p, R, n, m, g, p_base, R_base, k) -> (p, R, n, m)`` under the weight and the
+        wall's force: the right-hand side is an SX function (the wall's spline, MX only, the one
+        MX call in it), and the shooting graph calls the step once per step instead of holding
+        ``pps steps`` copies of it.  The same arithmetic as the inline graph (to rounding: a
+        compliant joystick trial's logs agree to 6e-14 m over 600 steps); the residual and its
+        Jacobian cost ~30 % less (``docs/concepts/contact-mechanics.md``, Cost)."""
+        spec = self.spec
+        qx, Rx = ca.SX.sym("q", spec.nq), ca.SX.sym("R", 3, 3)
+        nx, mx, fx = ca.SX.sym("n", 3), ca.SX.sym("m", 3), ca.SX.sym("f", 3)
+        tx = rod_terms(spec, qx)
+        q, h, g, k = ca.MX.sym("q", spec.nq), ca.MX.sym("h"), ca.MX.sym("g", 3), ca.MX.sym("k")
+        p, R, n, m = ca.MX.sym("p", 3), ca.MX.sym("R", 3, 3), ca.MX.sym("n", 3), ca.MX.sym("m", 3)
+        p_b, R_b = ca.MX.sym("p_base", 3), ca.MX.sym("R_base", 3, 3)
+        weight = tx.rho_A * g
+        fns = []
+        for i in range(spec.n_segments):
+            rhs = ca.Function(f"rod_rhs_{i}", [qx, Rx, nx, mx, fx], list(rod_rhs(tx, i, Rx, nx, mx, fx)))
+
+            def d(s: Any, y: tuple[Any, ...], rhs: ca.Function = rhs) -> tuple[Any, ...]:
+                return tuple(rhs(q, y[1], y[2], y[3], weight + R_b.T @ wall(y[0], p_b, R_b, k)[0]))
+
+            y_next = rk4_step(d, 0, h, (p, R, n, m))
+            fns.append(ca.Function(f"contact_step_{i}", [q, h, p, R, n, m, g, p_b, R_b, k], list(y_next)))
+        return fns
 
     def _get(self, pps: int) -> _Compiled:
         if pps not in self._compiled:

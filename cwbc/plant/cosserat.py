@@ -51,7 +51,16 @@ from numpy.typing import ArrayLike
 from ..model.kinematics import check_points_per_segment
 from ..robot import RobotSpec
 
-__all__ = ["CosseratPlant", "CosseratSolver", "build_solver", "RodTerms", "rod_terms", "rod_rhs", "integrate_rod"]
+__all__ = [
+    "CosseratPlant",
+    "CosseratSolver",
+    "build_solver",
+    "RodTerms",
+    "rod_terms",
+    "rod_rhs",
+    "rk4_step",
+    "integrate_rod",
+]
 
 
 @dataclass(frozen=True)
@@ -152,29 +161,56 @@ def rod_rhs(terms: RodTerms, i: int, R: Any, n: Any, m: Any, f: Any) -> tuple[An
     return dp, dR, -f, dm
 
 
+#: One integration step of segment ``i``: ``(i, s, h, y) -> y`` after a step ``h`` from arc length
+#: ``s``, ``y = (p, R, n, m)`` (e.g. :func:`rk4_step` of :func:`rod_rhs` compiled as one CasADi
+#: Function, as :class:`~cwbc.plant.contact.ContactRod` does).
+Step = Callable[[int, Any, Any, tuple[Any, Any, Any, Any]], tuple[Any, Any, Any, Any]]
+
+
+def rk4_step(
+    d: Callable[[Any, tuple[Any, ...]], tuple[Any, ...]], s: Any, h: Any, y: tuple[Any, ...]
+) -> tuple[Any, ...]:
+    """One classical RK4 step of ``y' = d(s, y)`` (``y`` a tuple of CasADi or NumPy arrays)."""
+    k1 = d(s, y)
+    k2 = d(s + h / 2, tuple(a + h / 2 * b for a, b in zip(y, k1)))
+    k3 = d(s + h / 2, tuple(a + h / 2 * b for a, b in zip(y, k2)))
+    k4 = d(s + h, tuple(a + h * b for a, b in zip(y, k3)))
+    return tuple(a + h / 6 * (b1 + 2 * b2 + 2 * b3 + b4) for a, b1, b2, b3, b4 in zip(y, k1, k2, k3, k4))
+
+
 def integrate_rod(
-    terms: RodTerms, pps: int, steps: int, state: tuple[Any, Any, Any, Any], load: Load
+    terms: RodTerms,
+    pps: int,
+    steps: int,
+    state: tuple[Any, Any, Any, Any],
+    load: Load | None,
+    step: Step | None = None,
 ) -> tuple[list[Any], tuple[Any, Any, Any, Any]]:
     """Fixed-step RK4 of :func:`rod_rhs` from the base state ``(p, R, n, m)`` to the tip, ``steps``
     steps between consecutive backbone points (step ``l_i / (pps steps)``); returns the backbone
-    points (``pps`` per segment, base excluded) and the tip state."""
+    points (``pps`` per segment, base excluded) and the tip state.  ``step``: the step to take
+    instead of the inline :func:`rk4_step` of :func:`rod_rhs` under ``load`` (the same step,
+    compiled once per segment: the graph then holds one call per step instead of its copies)."""
+    if (load is None) == (step is None):
+        raise ValueError("integrate_rod needs exactly one of load (the inline RK4 of rod_rhs) and step")
     p, R, n, m = state
     s: Any = 0  # arc length from the base: a CasADi expression of the segment lengths
     pts = []
 
-    def d(i: int, s: Any, y: tuple[Any, Any, Any, Any]) -> tuple[Any, Any, Any, Any]:
-        return rod_rhs(terms, i, y[1], y[2], y[3], load(s, y[0]))
+    def inline(i: int, s: Any, h: Any, y: tuple[Any, Any, Any, Any]) -> tuple[Any, Any, Any, Any]:
+        def d(s: Any, y: tuple[Any, ...]) -> tuple[Any, Any, Any, Any]:
+            assert load is not None
+            return rod_rhs(terms, i, y[1], y[2], y[3], load(s, y[0]))
 
+        p, R, n, m = rk4_step(d, s, h, y)
+        return p, R, n, m
+
+    take = inline if step is None else step
     for i in range(len(terms.lengths)):
         h = terms.lengths[i] / (pps * steps)
         for _j in range(pps):
             for _k in range(steps):
-                y = (p, R, n, m)
-                k1 = d(i, s, y)
-                k2 = d(i, s + h / 2, tuple(a + h / 2 * b for a, b in zip(y, k1)))
-                k3 = d(i, s + h / 2, tuple(a + h / 2 * b for a, b in zip(y, k2)))
-                k4 = d(i, s + h, tuple(a + h * b for a, b in zip(y, k3)))
-                p, R, n, m = (a + h / 6 * (b1 + 2 * b2 + 2 * b3 + b4) for a, b1, b2, b3, b4 in zip(y, k1, k2, k3, k4))
+                p, R, n, m = take(i, s, h, (p, R, n, m))
                 s = s + h
             pts.append(p)
     return pts, (p, R, n, m)

@@ -16,6 +16,7 @@ from scipy.spatial.transform import Rotation
 from cwbc.geometry import GridSDF, casadi_grid_sdf
 from cwbc.plant import CosseratPlant
 from cwbc.plant.contact import PENETRATION_TOLERANCE, ContactRod
+from cwbc.plant.cosserat import integrate_rod, rod_terms
 
 R_C = 0.1  # the tube's centreline radius (m)
 GAP = 0.0005  # lumen radius - body radius (m)
@@ -175,6 +176,55 @@ def test_far_wall_reproduces_the_cosserat_plant(spec, rng):
         assert np.abs(sol.points - ref).max() < 1e-6
         assert np.allclose(sol.points_world, pb + ref @ Rb.T, atol=1e-6)
         assert sol.max_penetration < -0.1 and np.abs(sol.contact_force).max() < 1e-12
+
+
+def test_compiled_steps_are_the_inline_rk4_of_the_documented_model(tube):
+    # the shooting graph calls one compiled RK4 step per step (ContactRod._step_functions); the
+    # reference here is the documented model built inline from the public pieces: rod_terms,
+    # integrate_rod's own RK4 of rod_rhs, and f = rho A g + R_b^T k phi(r - sdf) grad sdf
+    spec0, _, _, field, _, sol = tube
+    spec = _with_plant(spec0, gravity=(0.0, -9.81, 0.0), tendon_coupling=0.3)
+    rod = ContactRod(spec, field)
+    pps = 5
+    comp = rod._get(pps)
+    q, g, F, M = ca.MX.sym("q", spec.nq), ca.MX.sym("g", 3), ca.MX.sym("F", 3), ca.MX.sym("M", 3)
+    pb, Rf, k, z = ca.MX.sym("pb", 3), ca.MX.sym("R", 9), ca.MX.sym("k"), ca.MX.sym("z", 6)
+    Rb = ca.reshape(Rf, 3, 3)
+    terms = rod_terms(spec, q)
+    r, w = spec.plant.rod_radius, rod.width
+
+    def load(s, x):
+        d, grad = field(pb + Rb @ x)
+        pen = r - d
+        phi = ca.fmax(pen, 0.0) + w * ca.log1p(ca.exp(-ca.fabs(pen) / w))  # w log(1 + exp(pen / w)), no overflow
+        return terms.rho_A * g + Rb.T @ (k * phi * grad)
+
+    L = terms.total_length
+    state = (ca.MX.zeros(3, 1), ca.MX.eye(3), z[:3] * terms.EI / L, z[3:] * terms.EI)
+    pts, (_p, _R, n, m) = integrate_rod(terms, pps, rod.steps_per_point, state, load)
+    res = ca.vertcat((n - F) * L / terms.EI, (m - M) / terms.EI)
+    P = ca.vertcat(q, g, F, M, pb, Rf, k)
+    ref_res = ca.Function("ref", [z, P], [res])
+    ref_jac = ca.Function("ref_jac", [z, P], [ca.jacobian(res, z)])
+    ref_pts = ca.Function("ref_pts", [z, P], [ca.vec(ca.horzcat(*pts))])
+    rng = np.random.default_rng(3)
+    Rb0 = Rotation.from_rotvec([0.0, 0.02, 0.0]).as_matrix()  # turned into the tube's outer wall
+    checked_contact = False
+    for j in range(3):
+        qj = spec.zero() + 0.02 * rng.uniform(spec.q_min, spec.q_max) * (j > 0)
+        rod.solve(qj, np.zeros(3), Rb0, pps)  # an equilibrium against the wall, then a state near it
+        zj = rod._z[pps] + 1e-6 * rng.standard_normal(6)
+        Pj = rod._params(qj, Rb0, np.zeros(3), rod.stiffness)
+        got = np.asarray(comp.residual(zj, Pj)).ravel()
+        want = np.asarray(ref_res(zj, Pj)).ravel()
+        assert np.all(np.isfinite(want)) and np.abs(want).max() > 1e-7  # off the equilibrium
+        assert np.allclose(got, want, rtol=1e-10, atol=1e-10 * np.abs(want).max())
+        Jg, Jw = np.asarray(comp.jacobian(zj, Pj)), np.asarray(ref_jac(zj, Pj))
+        assert np.allclose(Jg, Jw, rtol=1e-10, atol=1e-10 * np.abs(Jw).max())
+        X, pen, _fc = comp.outputs(zj, Pj)
+        assert np.allclose(np.asarray(X).ravel(), np.asarray(ref_pts(zj, Pj)).ravel(), rtol=0, atol=1e-13)
+        checked_contact |= float(np.asarray(pen).max()) > 0.0
+    assert checked_contact  # some of the states press into the wall
 
 
 def test_grid_spline_matches_the_field_it_samples():
