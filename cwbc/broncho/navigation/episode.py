@@ -36,7 +36,7 @@ from .assisted import TASK_SETTINGS, InsertionPolicy, MovingWall, _centring, fol
 from .config import NavigationConfig, _min_lead, check_mode_task, is_assisted, with_extension_limit
 from .joystick import JoystickOperator, TipSteering
 from .perception import Perception, RouteGuide, _branch_at
-from .plant import AirwayPlant, ShapeCorrectedModel, _wall_blocks, compliant_wall_grid
+from .plant import AirwayPlant, ShapeCorrectedModel, _compliant_step, _wall_blocks, compliant_wall_grid
 from .reregistration import CameraReregistration
 from .safety import _shield
 
@@ -202,6 +202,7 @@ def run_trial(
     goal = stage.direction.copy()
     reached = False
     stuck = backing = t_seen = heading_until = 0.0
+    unsolved = 0  # compliant wall: steps whose commanded body the contact solver found no equilibrium for
     t = 0.0
     tip_path = 0.0
     last_tip = None
@@ -314,7 +315,8 @@ def run_trial(
             # the lever bends the tip; the passive shaft lies along the trail (no shape plan, no wall)
             q_cmd = steering.command(q, stage, tip_R, omega)
         if cfg.wall == "compliant":  # the wall deflects the body instead of stopping it
-            q_new, adv = spec.clip(q_cmd), stage.advance(v * cfg.dt)
+            q_new, adv, refused = _compliant_step(stage, plant, q, spec.clip(q_cmd), v * cfg.dt, pps_c)
+            unsolved += refused  # no equilibrium found for the commanded step: (part of) it not taken
         else:
             q_new, adv = _wall_blocks(
                 stage, monitor, spec, q, spec.clip(q_cmd), v * cfg.dt, c, cfg.max_penetration, pps_c, plant
@@ -352,6 +354,7 @@ def run_trial(
         "final_tip_error_m": float(np.linalg.norm(log["tip"][-1] - tgt.point)),
         "steps": len(log["t"]),
         "wall_time_s": time.perf_counter() - wall_t,
+        "unsolved_steps": int(unsolved),
         "route": route,
         "registration": registration,
     }

@@ -1,7 +1,7 @@
 """The robot's body in the airway: the plant that the metrics, the camera and the wall see
 (:class:`AirwayPlant`), the rigid wall it cannot be pushed through (:func:`_wall_blocks`) or the
 compliant body that the wall deflects (:class:`cwbc.plant.contact.ContactRod` against
-:func:`compliant_wall_grid`), and the controller's model corrected by the measured shape
+:func:`compliant_wall_grid`, stepped by :func:`_compliant_step`), and the controller's model corrected by the measured shape
 (:class:`ShapeCorrectedModel`, from :mod:`cwbc.control.feedback`)."""
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from ...control.feedback import ShapeCorrectedModel
 from ...geometry import GridSDF
 from ...model import backbone as model_backbone
 from ...plant import CosseratPlant
-from ...plant.contact import ContactRod, ContactSolution
+from ...plant.contact import ContactRod, ContactSolution, ContactSolveError
 from ...robot import RobotSpec
 from ..airway import Airway
 from ..insertion import ContactMonitor, InsertionStage, transport_frame
@@ -204,3 +204,34 @@ def _wall_blocks(
     if ok(q_cmd):
         return q_cmd, 0.0
     return q.copy(), 0.0
+
+
+def _compliant_step(
+    stage: InsertionStage, plant: AirwayPlant, q: np.ndarray, q_cmd: np.ndarray, advance: float, pps: int
+) -> tuple[np.ndarray, float, bool]:
+    """The compliant wall's step: the actuation change and the insertion, the body solved
+    against the wall (:meth:`AirwayPlant.body_world`).  Where the rod has no equilibrium that its
+    solver finds (:class:`~cwbc.plant.contact.ContactSolveError`: e.g. a shaft pushed from its
+    base past a limit point against a pinned tip, where a real one snaps through), the insertion
+    with the old actuation, then the actuation change without the insertion, then neither (the
+    body stays the last solved one) are tried, as :func:`_wall_blocks` tries them for a step into
+    the rigid wall.  Advances the stage by what is taken; returns (actuation, insertion distance,
+    whether the commanded step was refused)."""
+    saved = (stage.s_base, stage.p.copy(), stage.R.copy(), stage.inserted)
+
+    def ok(qq: np.ndarray) -> bool:
+        try:
+            plant.body_world(stage, qq, pps)
+        except ContactSolveError:
+            return False
+        return True
+
+    moved = stage.advance(advance)
+    if ok(q_cmd):
+        return q_cmd, moved, False
+    if ok(q):
+        return q.copy(), moved, True
+    stage.s_base, stage.p, stage.R, stage.inserted = saved
+    if ok(q_cmd):
+        return q_cmd, 0.0, True
+    return q.copy(), 0.0, True
