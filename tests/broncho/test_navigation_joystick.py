@@ -87,6 +87,32 @@ def test_joystick_pulls_back_farther_after_repeated_sticking():
     assert second > first > 0
 
 
+def test_a_lost_operator_creeps_on_or_with_lost_time_pulls_back():
+    dt, period = 0.05, 0.4
+
+    def speeds(lost_time, frames):
+        p = JoystickParams(reaction_delay=0.0, motor_noise=0.0, motor_noise_floor=0.0, lost_time=lost_time)
+        op = JoystickOperator(p, dt, np.random.default_rng(0))
+        out = []
+        for k in range(frames):  # openings in view, none toward the route
+            obs = _obs(None)
+            obs.t = k * period
+            op.perceive(obs)
+            out += [op.command()[1] for _ in range(int(period / dt))]
+        return p, np.array(out)
+
+    p, never = speeds(None, 20)
+    assert np.allclose(never, p.slow_fraction * p.v_max)  # the default: creeps on for ever
+    p, lost = speeds(2.0, 20)
+    first = int(np.argmax(lost < 0)) * dt
+    assert lost.min() == -p.retract_speed and first == pytest.approx(2.0, abs=dt)
+    assert np.all(lost[: int(round(2.0 / dt))] > 0)  # not before it has been lost for lost_time
+    # pulled back for retract_time, then a new spell of lost_time before the next pull-back
+    assert (lost < 0).sum() * dt == pytest.approx(2 * p.retract_time, abs=2 * period)
+    with pytest.raises(ValueError, match="lost_time"):
+        JoystickParams(lost_time=-1.0)
+
+
 def test_tangent_jacobian_predicts_small_tangent_changes(rng):
     spec = RobotSpec.default()
     for _ in range(5):

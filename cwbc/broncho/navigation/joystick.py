@@ -63,6 +63,14 @@ class JoystickParams:
         the wall, or after pushing ``stuck_time`` (1.0 s) without the insertion moving; every
         further attempt that sticks (without 2 cm of progress in between) pulls back one
         ``retract_time`` longer, up to 4x.
+    lost_time : None -- with no opening toward the route in view the operator creeps on at
+        ``slow_fraction`` of ``v_max`` without steering; with ``lost_time`` (s) they pull back
+        (``retract_time`` at ``retract_speed``) once that has lasted ``lost_time``, and again
+        after each further ``lost_time`` lost once the pull-back is over: "when lost, withdraw until the anatomy is
+        recognized".  None (never) is the rigid wall's calibration, where a tip that creeps into
+        the wall sticks and the stuck rule pulls it back; on the compliant wall the body slides
+        along the wall, the insertion never sticks, and the tip crept past its target or on into
+        a wrong branch (``docs/howto/bronchoscopy.md``, "Joystick only").
     """
 
     reaction_delay: float = bounded(0.25, ge=0, unit="s")
@@ -85,6 +93,7 @@ class JoystickParams:
     wall_gain: float = bounded(0.5, ge=0)
     carina_far_deg: float = bounded(40.0, ge=0, unit="degrees")
     carina_near_deg: float = bounded(70.0, ge=0, unit="degrees")
+    lost_time: float | None = bounded(None, ge=0, optional=True, unit="s")
 
     def __post_init__(self) -> None:
         validate_fields(self, "JoystickParams.")
@@ -116,6 +125,7 @@ class JoystickOperator:
         self._attempts = 0
         self._progress = 0.0
         self._t = 0.0
+        self._lost_since: float | None = None  # the first frame of the current spell without the route's opening
 
     def perceive(self, obs: Observation) -> None:
         """Update the operator's intent from a camera frame."""
@@ -127,9 +137,16 @@ class JoystickOperator:
             return
         if not obs.detections:  # "red-out": no opening in view, the wall fills the image
             self._retract_left = p.retract_time
-        if obs.goal_world is None:
+        if obs.goal_world is None:  # no opening toward the route in view: creep on, or pull back when lost
+            if self._lost_since is None and self._retract_left <= 0:  # a spell starts once not pulling back
+                self._lost_since = obs.t
+            lost = self._lost_since is not None and obs.t - self._lost_since >= (p.lost_time or 0.0)
+            if p.lost_time is not None and lost:
+                self._retract_left = p.retract_time
+                self._lost_since = None
             self._intent = (np.zeros(2), p.slow_fraction * p.v_max)
             return
+        self._lost_since = None
         g = frame.pose.rotation.T @ self.aim(obs)  # camera frame
         off = np.array([math.atan2(g[0], g[2]), math.atan2(g[1], g[2])])
         # the wall that looks close (the nearest tenth of the image, much nearer than the
