@@ -150,6 +150,15 @@ def _nav_options(f):
         help="Assisted mode: estimate the roadmap's offset from the patient near the tip from the camera (the "
         "openings seen against those the roadmap predicts) and move the roadmap's wall and route back by it.",
     )(f)
+    f = click.option(
+        "--joystick-lost-time",
+        "lost_time",
+        metavar="S",
+        type=click.FloatRange(min=0),
+        default=None,
+        help="Joystick mode: with no opening toward the route in view for S seconds the operator pulls back "
+        "(JoystickParams.lost_time; default: never, they creep on). Calibrated at 2 on the compliant wall.",
+    )(f)
     f = quiet_option(f)
     return f
 
@@ -175,8 +184,9 @@ def _config(
     wall="rigid",
     registration_error_mm=0.0,
     reregister=False,
+    lost_time=None,
 ):
-    from cwbc.broncho.navigation import NavigationConfig
+    from cwbc.broncho.navigation import JoystickParams, NavigationConfig
 
     kw = {"registration_error": 1e-3 * float(registration_error_mm), "reregistration": bool(reregister)}
     if time_limit is not None:
@@ -189,6 +199,8 @@ def _config(
     if no_safety_filter:
         kw["shield_margin"] = None
     try:
+        if lost_time is not None:
+            kw["joystick"] = JoystickParams(lost_time=lost_time)
         return NavigationConfig(**kw)
     except ValueError as exc:
         raise click.ClickException(str(exc)) from None
@@ -258,6 +270,7 @@ def navigate_cmd(
     model_path,
     registration_error_mm,
     reregister,
+    lost_time,
     quiet,
     robot_path,
 ):
@@ -275,6 +288,7 @@ def navigate_cmd(
       cwbc broncho navigate --mode assisted --targets all --cluster HEAD:6379 --out results/nav-assisted
       cwbc broncho navigate --mode assisted --plant cosserat --targets all --jobs 2 --out results/nav-cosserat
       cwbc broncho navigate --mode joystick --wall compliant --targets RB1 --out results/nav-compliant
+      cwbc broncho navigate --mode joystick --wall compliant --joystick-lost-time 2 --targets calibration --out results/nav-fair
       cwbc broncho navigate --mode assisted --targets LB4,LB5 --seed 1 --ensemble 5 --jobs 2 --out results/nav-ens
       cwbc broncho navigate --mode assisted --registration-error 2 --targets all --jobs 2 --out results/nav-tre2
       cwbc broncho navigate --mode assisted-tip --targets all --jobs 2 --out results/nav-tip
@@ -286,7 +300,15 @@ def navigate_cmd(
     spec = load_robot(robot_path)
     airway, info = _phantom(phantom_path, phantom_seed)
     cfg = _config(
-        time_limit, samples, plant, no_shape_feedback, no_safety_filter, wall, registration_error_mm, reregister
+        time_limit,
+        samples,
+        plant,
+        no_shape_feedback,
+        no_safety_filter,
+        wall,
+        registration_error_mm,
+        reregister,
+        lost_time,
     )
     det = _detector(detector_kind, detector_model)
     try:
@@ -362,6 +384,7 @@ def study_cmd(
     model_path,
     registration_error_mm,
     reregister,
+    lost_time,
     quiet,
     robot_path,
 ):
@@ -386,7 +409,15 @@ def study_cmd(
     spec = load_robot(robot_path)
     airway, info = _phantom(phantom_path, phantom_seed)
     cfg = _config(
-        time_limit, samples, plant, no_shape_feedback, no_safety_filter, wall, registration_error_mm, reregister
+        time_limit,
+        samples,
+        plant,
+        no_shape_feedback,
+        no_safety_filter,
+        wall,
+        registration_error_mm,
+        reregister,
+        lost_time,
     )
     kept = f"the finished runs are in {out_dir}/<run>/ (rebuild the table with `cwbc broncho table`)"
     try:

@@ -180,6 +180,18 @@ def test_cli_runs_the_ablation_with_a_registration_error(tmp_path):
     assert res.exit_code != 0 and "assisted-tip" in res.output
 
 
+def test_cli_sets_the_joysticks_lost_time(tmp_path):
+    from cwbc_cli.main import cli
+
+    out = tmp_path / "nav"
+    args = ["broncho", "navigate", "--mode", "joystick", "--targets", "RB1", "--time-limit", "0.3", "--no-gif"]
+    res = CliRunner().invoke(cli, args + ["--quiet", "--joystick-lost-time", "2", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    assert json.loads((out / "summary.json").read_text())["config"]["joystick"]["lost_time"] == 2.0
+    res = CliRunner().invoke(cli, args + ["--joystick-lost-time", "-1", "--out", str(tmp_path / "x")])
+    assert res.exit_code != 0 and "--joystick-lost-time" in res.output
+
+
 def test_calibration_targets_are_the_trachea_main_and_lobar_bronchi_inside_their_lumen():
     """``--targets calibration``: a branch target lies on its branch's centreline, 3/4 of its
     length from its start (inside the lumen, short of the bifurcation); a target name wins over
