@@ -160,6 +160,15 @@ def _nav_options(f):
         "barrier's clearance to the room the body has now less MM, every step, never below the safety filter's "
         "margin, so that the references still rank the samples (default: off; NavigationConfig.barrier_follow).",
     )(f)
+    f = click.option(
+        "--joystick-lost-time",
+        "lost_time",
+        metavar="S",
+        type=click.FloatRange(min=0),
+        default=None,
+        help="Joystick mode: with no opening toward the route in view for S seconds the operator pulls back "
+        "(JoystickParams.lost_time; default: never, they creep on). Calibrated at 2 on the compliant wall.",
+    )(f)
     f = quiet_option(f)
     return f
 
@@ -186,8 +195,9 @@ def _config(
     registration_error_mm=0.0,
     reregister=False,
     barrier_follow_mm=None,
+    lost_time=None,
 ):
-    from cwbc.broncho.navigation import NavigationConfig
+    from cwbc.broncho.navigation import JoystickParams, NavigationConfig
 
     kw = {"registration_error": 1e-3 * float(registration_error_mm), "reregistration": bool(reregister)}
     if barrier_follow_mm is not None:
@@ -202,6 +212,8 @@ def _config(
     if no_safety_filter:
         kw["shield_margin"] = None
     try:
+        if lost_time is not None:
+            kw["joystick"] = JoystickParams(lost_time=lost_time)
         return NavigationConfig(**kw)
     except ValueError as exc:
         raise click.ClickException(str(exc)) from None
@@ -272,6 +284,7 @@ def navigate_cmd(
     registration_error_mm,
     reregister,
     barrier_follow_mm,
+    lost_time,
     quiet,
     robot_path,
 ):
@@ -289,6 +302,7 @@ def navigate_cmd(
       cwbc broncho navigate --mode assisted --targets all --cluster HEAD:6379 --out results/nav-assisted
       cwbc broncho navigate --mode assisted --plant cosserat --targets all --jobs 2 --out results/nav-cosserat
       cwbc broncho navigate --mode joystick --wall compliant --targets RB1 --out results/nav-compliant
+      cwbc broncho navigate --mode joystick --wall compliant --joystick-lost-time 2 --targets calibration --out results/nav-fair
       cwbc broncho navigate --mode assisted --targets LB4,LB5 --seed 1 --ensemble 5 --jobs 2 --out results/nav-ens
       cwbc broncho navigate --mode assisted --registration-error 2 --targets all --jobs 2 --out results/nav-tre2
       cwbc broncho navigate --mode assisted-tip --targets all --jobs 2 --out results/nav-tip
@@ -309,6 +323,7 @@ def navigate_cmd(
         registration_error_mm,
         reregister,
         barrier_follow_mm,
+        lost_time,
     )
     det = _detector(detector_kind, detector_model)
     try:
@@ -385,6 +400,7 @@ def study_cmd(
     registration_error_mm,
     reregister,
     barrier_follow_mm,
+    lost_time,
     quiet,
     robot_path,
 ):
@@ -418,6 +434,7 @@ def study_cmd(
         registration_error_mm,
         reregister,
         barrier_follow_mm,
+        lost_time,
     )
     kept = f"the finished runs are in {out_dir}/<run>/ (rebuild the table with `cwbc broncho table`)"
     try:
