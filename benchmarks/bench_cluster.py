@@ -69,7 +69,10 @@ def _ray_cli(args: list[str]) -> None:
 def _same_npz(a: Path, b: Path) -> bool:
     with np.load(a) as x, np.load(b) as y:
         keys = [k for k in x.files if k not in TIMINGS]
-        return set(x.files) == set(y.files) and all(np.array_equal(x[k], y[k]) for k in keys)
+        # NaN marks "no value" in some logs (e.g. mppi_cost in a step without an MPPI call): equal where both are NaN
+        return set(x.files) == set(y.files) and all(
+            np.array_equal(x[k], y[k], equal_nan=x[k].dtype.kind in "fc") for k in keys
+        )
 
 
 def _strip(d: object) -> object:
