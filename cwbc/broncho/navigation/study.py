@@ -44,9 +44,9 @@ from .table import (
     STUDY_RUNS,
     TIP_RUN,
     _brief,
-    run_folder,
     _setup,
     paired,
+    run_folder,
     study_runs,
     study_table,
 )
