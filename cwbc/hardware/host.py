@@ -132,8 +132,10 @@ def handshake(
             f"'{spec.name}' has nq = {spec.nq} ({spec.n_segments} segments x 3); refusing to start -- "
             "pass the matching --robot file"
         )
-    if not link.request(P.Reset(), "RESET", timeout):
-        raise Refuse(f"robot did not acknowledge RESET within {timeout:g} s")
+    # RESET is idempotent (it clears a latched STOP/FAULT and holds the measured position), so
+    # it is sent again when its ACK is lost on a noisy link, as HELLO is
+    if not link.request(P.Reset(), "RESET", timeout, tries=3):
+        raise Refuse(f"robot did not acknowledge RESET within {timeout:g} s (3 tries)")
     t_reset = log.now()
     intr.check()
     st = link.wait_state(timeout, newer_than=t_reset)

@@ -410,12 +410,20 @@ class RobotLink:
                 return self._hello  # type: ignore[return-value]
         raise LinkError(f"no HELLO reply within {timeout:g} s: is a protocol-v1 robot on this port?")
 
-    def request(self, msg: P.Message, key: int | str, timeout: float) -> bool:
-        """Send ``msg`` and wait for ``ACK,<key>``; True when it came in time."""
+    def request(self, msg: P.Message, key: int | str, timeout: float, tries: int = 1) -> bool:
+        """Send ``msg`` and wait for ``ACK,<key>``; True when it came within ``timeout``.  With
+        ``tries`` > 1 the message is sent again every ``timeout / tries`` s while no ACK has come
+        (for idempotent requests only: a lost or corrupted ACK then costs one retry, not the run);
+        an ACK of an earlier try counts."""
+        if isinstance(tries, bool) or not isinstance(tries, int) or tries < 1:
+            raise ValueError(f"tries must be an integer >= 1, got {tries!r}")
         with self._slock:
             self._acks.pop(key, None)
-        self.send(msg)
-        return self.wait_for(lambda: key in self._acks, timeout)
+        for _ in range(tries):
+            self.send(msg)
+            if self.wait_for(lambda: key in self._acks, timeout / tries):
+                return True
+        return False
 
     def ping(self, timeout: float = 0.5) -> float | None:
         """Round-trip time of a PING (s), or None when no ACK came within ``timeout``."""

@@ -223,6 +223,47 @@ def test_garbage_on_the_link_is_never_acted_on():
         link.close()
 
 
+@pytest.mark.parametrize(("tries", "timeout", "expect_ok", "expect_sent"), [(3, 0.9, True, 2), (1, 0.3, False, 1)])
+def test_a_lost_reset_ack_costs_a_retry_not_the_run(tries, timeout, expect_ok, expect_sent):
+    """RESET is resent while its ACK has not come (a corrupted ACK on a noisy link), within the
+    same timeout; without retries the same late ACK misses it."""
+    import threading
+
+    import serial
+
+    ser = serial.serial_for_url("loop://", timeout=0.005)
+    link = RobotLink(ser, 3, RunLog(None)).start()
+    sent: list[str] = []
+    send = link.send
+
+    # the robot's ACK arrives 0.45 s after the first RESET: in the second try's window (0.3-0.6 s)
+    # with 3 tries in 0.9 s, after the whole timeout with one try in 0.3 s
+    ack = threading.Timer(0.45, lambda: ser.write(P.encode(P.Ack("RESET"))))
+
+    def counting_send(msg: P.Message) -> None:
+        sent.append(type(msg).__name__)
+        send(msg)
+        if len(sent) == 1:
+            ack.start()
+
+    link.send = counting_send  # type: ignore[method-assign]
+    try:
+        ok = link.request(P.Reset(), "RESET", timeout, tries=tries)
+        ack.join()
+        assert ok is expect_ok
+        assert sent == ["Reset"] * expect_sent
+    finally:
+        link.close()
+
+
+def test_request_tries_must_be_a_positive_integer():
+    import serial
+
+    link = RobotLink(serial.serial_for_url("loop://"), 3, RunLog(None))
+    with pytest.raises(ValueError, match="tries must be an integer >= 1"):
+        link.request(P.Reset(), "RESET", 0.1, tries=0)
+
+
 def test_nak_stops(tmp_path):
     res, emu, log = run(EmulatorConfig(nak_after_s=0.4), duration=2.0, tmp_path=tmp_path)
     assert res.stop_reason == "NAK" and res.exit_code == 5 and "RANGE" in res.message
