@@ -186,8 +186,9 @@ def _ensemble_option(f):
 
 
 def _config(
-    time_limit,
-    samples,
+    *,
+    time_limit=None,
+    samples=None,
     plant="nominal",
     no_shape_feedback=False,
     no_safety_filter=False,
@@ -273,20 +274,11 @@ def navigate_cmd(
     phantom_path,
     jobs,
     cluster,
-    time_limit,
-    samples,
     out_dir,
-    plant,
-    wall,
-    no_shape_feedback,
-    no_safety_filter,
     model_path,
-    registration_error_mm,
-    reregister,
-    barrier_follow_mm,
-    lost_time,
     quiet,
     robot_path,
+    **settings,
 ):
     """Navigate the robot to the phantom's segmental targets and write DIR/summary.json (one record
     per target: reached, contact_episodes, wall_contacts, max_penetration_m, min_clearance_m, time_s,
@@ -313,18 +305,7 @@ def navigate_cmd(
         raise click.BadParameter("the joystick mode has no task manager; leave --task at balanced", param_hint="--task")
     spec = load_robot(robot_path)
     airway, info = _phantom(phantom_path, phantom_seed)
-    cfg = _config(
-        time_limit,
-        samples,
-        plant,
-        no_shape_feedback,
-        no_safety_filter,
-        wall,
-        registration_error_mm,
-        reregister,
-        barrier_follow_mm,
-        lost_time,
-    )
+    cfg = _config(**settings)  # the NavigationConfig options of _nav_options, by name
     det = _detector(detector_kind, detector_model)
     try:
         with trial_backend(jobs, cluster, f"they are in {out_dir}") as backend, progress_bar(not quiet) as progress:
@@ -389,20 +370,11 @@ def study_cmd(
     phantom_path,
     jobs,
     cluster,
-    time_limit,
-    samples,
     out_dir,
-    plant,
-    wall,
-    no_shape_feedback,
-    no_safety_filter,
     model_path,
-    registration_error_mm,
-    reregister,
-    barrier_follow_mm,
-    lost_time,
     quiet,
     robot_path,
+    **settings,
 ):
     """The paper's bronchoscopy table: joystick, assisted (balanced), assisted with the clearance
     task and with the advance task (and with --modes the tip-only ablation), on the same targets;
@@ -424,18 +396,7 @@ def study_cmd(
         raise click.BadParameter(str(exc), param_hint="--modes") from None
     spec = load_robot(robot_path)
     airway, info = _phantom(phantom_path, phantom_seed)
-    cfg = _config(
-        time_limit,
-        samples,
-        plant,
-        no_shape_feedback,
-        no_safety_filter,
-        wall,
-        registration_error_mm,
-        reregister,
-        barrier_follow_mm,
-        lost_time,
-    )
+    cfg = _config(**settings)  # the NavigationConfig options of _nav_options, by name
     kept = f"the finished runs are in {out_dir}/<run>/ (rebuild the table with `cwbc broncho table`)"
     try:
         with trial_backend(jobs, cluster, kept) as backend, progress_bar(not quiet) as progress:
